@@ -1,0 +1,22 @@
+# The two set-up commands of the README: `make demo` and `make test`. Both build .venv
+# through `make setup` when it is missing; every step is idempotent.
+PY := .venv/bin/python
+STAMP := .venv/.osp-setup
+export OMP_NUM_THREADS ?= 2
+
+.PHONY: setup demo test clean-venv
+
+setup: $(STAMP)
+
+$(STAMP): setup.py package.xml scripts/setup_venv.sh
+	bash scripts/setup_venv.sh .venv
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m osp_ros.cli demo --out out
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+clean-venv:
+	rm -rf .venv

@@ -1,0 +1,173 @@
+"""ResNet-18/34/50/101 and an FPN: multi-scale image features.
+
+Parameter names follow torchvision's ResNet (conv1, bn1, layer1.0.conv1, ...,
+layerN.0.downsample.0/1), so torchvision or mmdet ResNet weights load with the key map in
+`checkpoint.py` (torchvision: unchanged under the `backbone.` prefix; mmdet: the same names
+under `img_backbone.`). The FPN is mmdet-like: 1x1 lateral convs, top-down sum, 3x3 output
+convs, extra levels by stride-2 3x3 convs on the last output (with ReLU before them).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class FrozenBatchNorm2d(nn.Module):
+    """BatchNorm with fixed statistics and affine parameters (same buffer names as BN)."""
+
+    def __init__(self, num_features: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("weight", torch.ones(num_features))
+        self.register_buffer("bias", torch.zeros(num_features))
+        self.register_buffer("running_mean", torch.zeros(num_features))
+        self.register_buffer("running_var", torch.ones(num_features))
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        # BN checkpoints carry a step counter that frozen statistics have no use for.
+        state_dict.pop(prefix + "num_batches_tracked", None)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scale = self.weight * (self.running_var + self.eps).rsqrt()
+        shift = self.bias - self.running_mean * scale
+        return x * scale[None, :, None, None] + shift[None, :, None, None]
+
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch"):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+        self.bn1 = norm(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = norm(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = None
+        if stride != 1 or inplanes != planes:
+            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride, bias=False), norm(planes))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch"):
+        super().__init__()
+        s1, s2 = (stride, 1) if style == "caffe" else (1, stride)
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, s1, bias=False)
+        self.bn1 = norm(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, s2, 1, bias=False)
+        self.bn2 = norm(planes)
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = norm(planes * 4)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = None
+        if stride != 1 or inplanes != planes * 4:
+            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes * 4, 1, stride, bias=False), norm(planes * 4))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.relu(self.bn2(self.conv2(out)))
+        return self.relu(self.bn3(self.conv3(out)) + identity)
+
+
+RESNET_SPECS = {
+    18: (BasicBlock, (2, 2, 2, 2)),
+    34: (BasicBlock, (3, 4, 6, 3)),
+    50: (Bottleneck, (3, 4, 6, 3)),
+    101: (Bottleneck, (3, 4, 23, 3)),
+}
+
+
+class ResNet(nn.Module):
+    """ResNet returning the outputs of the requested stages (0..3 = C2..C5)."""
+
+    def __init__(self, depth: int, out_stages: Sequence[int] = (1, 2, 3), frozen_bn: bool = True, frozen_stages: int = -1, style: str = "pytorch"):
+        super().__init__()
+        block, layers = RESNET_SPECS[depth]
+        norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
+        self.out_stages = tuple(out_stages)
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = norm(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        inplanes = 64
+        self.out_channels = []
+        for i, (planes, n) in enumerate(zip((64, 128, 256, 512), layers)):
+            blocks = []
+            for j in range(n):
+                blocks.append(block(inplanes, planes, (1 if i == 0 else 2) if j == 0 else 1, norm, style))
+                inplanes = planes * block.expansion
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+            self.out_channels.append(inplanes)
+        self.out_channels = [self.out_channels[s] for s in self.out_stages]
+        self.frozen_stages = frozen_stages
+        self._freeze()
+
+    def _freeze(self) -> None:
+        if self.frozen_stages < 0:
+            return
+        mods = [self.conv1, self.bn1] + [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
+        for m in mods:
+            for p in m.parameters():
+                p.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        outs = []
+        for i in range(4):
+            x = getattr(self, f"layer{i + 1}")(x)
+            if i in self.out_stages:
+                outs.append(x)
+            if i >= max(self.out_stages):
+                break
+        return outs
+
+
+class FPN(nn.Module):
+    """Feature pyramid with `num_outs` levels of `out_channels` each."""
+
+    def __init__(self, in_channels: Sequence[int], out_channels: int, num_outs: int):
+        super().__init__()
+        self.num_ins = len(in_channels)
+        self.num_outs = num_outs
+        self.lateral = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
+        self.output = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in in_channels)
+        for _ in range(num_outs - self.num_ins):
+            self.output.append(nn.Conv2d(out_channels, out_channels, 3, stride=2, padding=1))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        lat = [conv(f) for conv, f in zip(self.lateral, feats)]
+        for i in range(len(lat) - 1, 0, -1):
+            lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[-2:], mode="nearest")
+        outs = [self.output[i](lat[i]) for i in range(self.num_ins)]
+        for i in range(self.num_ins, self.num_outs):
+            outs.append(self.output[i](F.relu(outs[-1])))
+        return outs
+
+
+class ImageBackbone(nn.Module):
+    """ResNet + FPN: (B, 3, H, W) -> list of (B, C, H / s, W / s), strides 8, 16, 32, 64 ..."""
+
+    def __init__(self, depth: int, fpn_stages: Sequence[int], num_levels: int, out_channels: int, frozen_bn: bool = True, frozen_stages: int = -1, style: str = "pytorch"):
+        super().__init__()
+        self.resnet = ResNet(depth, fpn_stages, frozen_bn, frozen_stages, style)
+        self.fpn = FPN(self.resnet.out_channels, out_channels, num_levels)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        return self.fpn(self.resnet(images))

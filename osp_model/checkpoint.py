@@ -1,0 +1,174 @@
+"""Checkpoints: config + weights, loaded with `torch.load(weights_only=True)` only.
+
+A checkpoint is a dict {"format": "osp", "version": 1, "config": {...plain values...},
+"model": state_dict, "meta": {...}} (training state such as the optimiser may sit beside
+it). Anything else, and any pickle that needs code to load, is refused with a clear error.
+
+Also here: key maps from other codebases' names to ours, for weights a user has:
+- torchvision ResNet (`conv1.weight`, `layer1.0.conv1.weight`, ... `fc.*` dropped);
+- mmdet ResNet as used by the official hustvl/osp (`img_backbone.*`), its FPN
+  (`img_neck.lateral_convs.N.conv.*`, `img_neck.fpn_convs.N.conv.*`), and its head
+  (`pts_bbox_head.query_embedding.*`, `pts_bbox_head.transformer.encoder.layers.N.*`,
+  `pts_bbox_head.transformer.encoder.sampling_offsets_3d.*`,
+  `pts_bbox_head.transformer.point_predicter.*`).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import re
+import zipfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from .config import OSPConfig, get_preset
+
+FORMAT = "osp"
+VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used, with the reason in the message."""
+
+
+def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, cfg: OSPConfig, meta: Mapping[str, Any] | None = None, **extra: Any) -> None:
+    """Write atomically (temp file + rename) so a crash never leaves half a checkpoint."""
+    payload = {"format": FORMAT, "version": VERSION, "config": cfg.to_dict(), "model": model.state_dict(), "meta": dict(meta or {})}
+    payload.update(extra)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load and validate a checkpoint dict; never executes pickled code."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"refused {path}: it needs arbitrary code to load (only weights and plain values are accepted): {exc}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError) as exc:
+        raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an osp checkpoint (no 'format': 'osp' entry); for other weights use load_external_weights")
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {data.get('version')}, this osp reads {VERSION}")
+    for key in ("config", "model"):
+        if key not in data:
+            raise CheckpointError(f"{path} lacks '{key}'")
+    return data
+
+
+def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_location: str | torch.device = "cpu"):
+    """Build the model a checkpoint describes and load its weights (strict)."""
+    from .model import OSP  # model imports config only; keep checkpoint importable alone
+
+    data = read_checkpoint(path, map_location)
+    try:
+        cfg = OSPConfig.from_dict(data["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad config: {exc}") from None
+    if expect_preset is not None and cfg.name != expect_preset:
+        raise CheckpointError(f"{path} holds preset {cfg.name!r}, expected {expect_preset!r}")
+    model = OSP(cfg)
+    try:
+        model.load_state_dict(data["model"], strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit preset {cfg.name!r}: {exc}") from None
+    return model, data.get("meta", {})
+
+
+# -- key maps ---------------------------------------------------------------------------
+
+def map_torchvision_resnet(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """torchvision ResNet keys -> ours (the classifier `fc.*` is dropped)."""
+    return {"backbone.resnet." + k: v for k, v in state.items() if not k.startswith("fc.")}
+
+
+_OFFICIAL_RULES: list[tuple[str, str]] = [
+    (r"^img_backbone\.(.*)$", r"backbone.resnet.\1"),
+    (r"^img_neck\.lateral_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.lateral.\1.\2"),
+    (r"^img_neck\.fpn_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.output.\1.\2"),
+    (r"^pts_bbox_head\.query_embedding\.(\d+)\.(weight|bias)$", r"decoder.pos_encoder.mlp.\1.\2"),
+    (r"^pts_bbox_head\.transformer\.encoder\.sampling_offsets_3d\.(weight|bias)$", r"decoder.group_offsets.\1"),
+    (
+        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.deformable_attention\.(sampling_offsets|attention_weights|value_proj)\.(weight|bias)$",
+        r"decoder.layers.\1.attn.\2.\3",
+    ),
+    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.output_proj\.(weight|bias)$", r"decoder.layers.\1.attn.output_proj.\2"),
+    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.0\.(weight|bias)$", r"decoder.layers.\1.norm1.\2"),
+    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.1\.(weight|bias)$", r"decoder.layers.\1.norm2.\2"),
+    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.0\.0\.(weight|bias)$", r"decoder.layers.\1.ffn.0.\2"),
+    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.1\.(weight|bias)$", r"decoder.layers.\1.ffn.3.\2"),
+    (r"^pts_bbox_head\.transformer\.point_predicter\.(\d+)\.(weight|bias)$", r"head.mlp.\1.\2"),
+]
+
+# Parts of the official model that OSP's point path does not use (its BEV branch and DCN
+# offsets of the ResNet); they are reported, not loaded.
+_OFFICIAL_UNUSED = re.compile(
+    r"^(pts_bbox_head\.(bev_embedding|positional_encoding|feat_adapt_pos3d|feat_position_encoder|transformer\.(predicter|decoder|level_embeds|cams_embeds|can_bus_mlp|reference_points)).*"
+    r"|img_backbone\..*conv_offset.*|.*num_batches_tracked)$"
+)
+
+
+def map_official_osp(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """Official hustvl/osp (mmdet3d) keys -> ours. Returns (mapped, skipped keys).
+
+    Raises CheckpointError for a key that is neither mappable nor a known unused part, so
+    a silent partial load cannot happen.
+    """
+    out: dict[str, torch.Tensor] = {}
+    skipped: list[str] = []
+    unknown: list[str] = []
+    for key, value in state.items():
+        for pat, rep in _OFFICIAL_RULES:
+            if re.match(pat, key):
+                out[re.sub(pat, rep, key)] = value
+                break
+        else:
+            (skipped if _OFFICIAL_UNUSED.match(key) else unknown).append(key)
+    if unknown:
+        raise CheckpointError(f"{len(unknown)} official keys have no mapping, e.g. {unknown[:5]}")
+    return out, skipped
+
+
+def load_external_weights(model: torch.nn.Module, path: str | os.PathLike, kind: str, strict: bool = False) -> list[str]:
+    """Load torchvision (`kind='torchvision'`) or official OSP (`kind='official'`) weights.
+
+    The file is read with weights_only=True; an mmcv checkpoint's `state_dict` entry is used
+    when present. Returns the keys of the model that stayed unset (empty when all loaded).
+    """
+    try:
+        data = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"refused {path}: it needs arbitrary code to load: {exc}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, FileNotFoundError) as exc:
+        raise CheckpointError(f"cannot read {path}: {exc}") from None
+    state = data.get("state_dict", data) if isinstance(data, dict) else data
+    if kind == "torchvision":
+        mapped = map_torchvision_resnet(state)
+    elif kind == "official":
+        mapped, _ = map_official_osp(state)
+    else:
+        raise ValueError("kind must be 'torchvision' or 'official'")
+    result = model.load_state_dict(mapped, strict=strict)
+    return list(result.missing_keys) if result is not None else []
+
+
+__all__ = [
+    "CheckpointError",
+    "save_checkpoint",
+    "read_checkpoint",
+    "load_model",
+    "map_torchvision_resnet",
+    "map_official_osp",
+    "load_external_weights",
+    "get_preset",
+]

@@ -1,0 +1,207 @@
+"""The point decoder: point cross-attention (PCA) and group point cross-attention (GPCA).
+
+Queries are flat: Q points of any number of frames, each with the index of its frame, so
+that a subset of points (chunks, or the points still undecided in gated inference) runs
+through the same code. A point attends only to the cameras it projects into: the
+(point, camera) hit pairs are built from geometry and sampled by `ms_deform_attn_hits`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .config import OSPConfig
+from .deformable_attention import ms_deform_attn_hits
+from .geometry import Cameras, project_points
+from .position_encoding import PositionEncoder
+
+
+@dataclass
+class HitPairs:
+    """(point, camera) pairs where the point projects into the camera image.
+
+    point (K,) index into the flat point list; camera (K,) flat camera index
+    frame * num_cams + cam, sorted ascending; uv (K, 2) normalised image location.
+    """
+
+    point: torch.Tensor
+    camera: torch.Tensor
+    uv: torch.Tensor
+
+
+def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) -> HitPairs:
+    """Project flat points (Q, 3) of frames `frame` (Q,) into their frame's cameras."""
+    h, w = cameras.image_size
+    num_cams = cameras.num_cams
+    pts_idx, cams_idx, uvs = [], [], []
+    for b in torch.unique(frame).tolist():
+        sel = torch.nonzero(frame == b).squeeze(1)
+        proj = project_points(points[sel], cameras.intrinsics[b], cameras.cam2ego[b], (h, w))
+        cam, p = torch.nonzero(proj.hit, as_tuple=True)  # row-major: sorted by camera
+        pts_idx.append(sel[p])
+        cams_idx.append(cam + b * num_cams)
+        uvs.append(proj.uv[cam, p] / proj.uv.new_tensor([w, h]))
+    if not pts_idx:
+        z = points.new_zeros(0, dtype=torch.long)
+        return HitPairs(z, z, points.new_zeros(0, 2))
+    return HitPairs(torch.cat(pts_idx), torch.cat(cams_idx), torch.cat(uvs))
+
+
+class PointCrossAttention(nn.Module):
+    """Deformable attention on the hit cameras, averaged over hits, projected, residual."""
+
+    def __init__(self, embed_dim: int, num_heads: int, num_levels: int, num_points: int, dropout: float):
+        super().__init__()
+        self.embed_dim, self.num_heads, self.num_levels, self.num_points = embed_dim, num_heads, num_levels, num_points
+        self.sampling_offsets = nn.Linear(embed_dim, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(embed_dim, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(embed_dim, embed_dim)
+        self.output_proj = nn.Linear(embed_dim, embed_dim)
+        self.dropout = nn.Dropout(dropout)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)
+        # Initial offsets fan out per head in a direction, farther for later points.
+        theta = torch.arange(self.num_heads, dtype=torch.float32) * (2 * math.pi / self.num_heads)
+        grid = torch.stack([theta.cos(), theta.sin()], -1)
+        grid = grid / grid.abs().max(-1, keepdim=True)[0]
+        grid = grid[:, None, None, :].repeat(1, self.num_levels, self.num_points, 1)
+        grid = grid * torch.arange(1, self.num_points + 1, dtype=torch.float32)[None, None, :, None]
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        for lin in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+
+    def project_values(self, levels: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Image features per level (C, E, h, w) -> value maps per level (C, H, D, h, w)."""
+        out = []
+        for f in levels:
+            c, e, h, w = f.shape
+            v = self.value_proj(f.flatten(2).transpose(1, 2))  # (C, h*w, E)
+            out.append(v.transpose(1, 2).reshape(c, self.num_heads, e // self.num_heads, h, w).contiguous())
+        return out
+
+    def forward(
+        self,
+        query: torch.Tensor,
+        query_pos: torch.Tensor,
+        pairs: HitPairs,
+        group: int,
+        values: list[torch.Tensor],
+        level_shapes: list[tuple[int, int]],
+    ) -> torch.Tensor:
+        """query (Q, E); query_pos (Q*group, E), one per reference point; pairs over the
+        Q*group reference points (point index p*group + g). Returns the updated (Q, E)."""
+        q_count = query.shape[0]
+        q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
+        nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
+        rows = q_in[pairs.point]  # the offsets and weights depend on the query only
+        offsets = self.sampling_offsets(rows).view(-1, nh, nl, npnt, 2)
+        weights = self.attention_weights(rows).view(-1, nh, nl * npnt).softmax(-1).view(-1, nh, nl, npnt)
+        norm = rows.new_tensor([[w, h] for h, w in level_shapes])  # (L, 2) as (w, h)
+        locs = pairs.uv[:, None, None, None, :] + offsets / norm[None, None, :, None, :]
+        sampled = ms_deform_attn_hits(values, pairs.camera, locs, weights)  # (K, E)
+        owner = torch.div(pairs.point, group, rounding_mode="floor")
+        slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)
+        count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)
+        return self.dropout(self.output_proj(slots / count[:, None])) + query
+
+
+class DecoderLayer(nn.Module):
+    """PCA -> LayerNorm -> FFN (with residual) -> LayerNorm."""
+
+    def __init__(self, cfg: OSPConfig):
+        super().__init__()
+        e = cfg.embed_dim
+        self.attn = PointCrossAttention(e, cfg.num_heads, cfg.num_levels, cfg.num_points, cfg.dropout)
+        self.norm1 = nn.LayerNorm(e)
+        self.ffn = nn.Sequential(nn.Linear(e, cfg.ffn_dim), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.ffn_dim, e), nn.Dropout(cfg.dropout))
+        self.norm2 = nn.LayerNorm(e)
+
+    def forward(self, query, query_pos, pairs, group, values, level_shapes) -> torch.Tensor:
+        q = self.norm1(self.attn(query, query_pos, pairs, group, values, level_shapes))
+        return self.norm2(q + self.ffn(q))
+
+
+@dataclass
+class DecoderMemory:
+    """Per-frame state the decoder reads: projected value maps of every attention module.
+
+    Computed once per set of images; any number of point chunks or service queries reuse it.
+    """
+
+    values: list[list[torch.Tensor]]  # [module][level] (B*N, H, D, h, w)
+    level_shapes: list[tuple[int, int]]
+    cameras: Cameras
+
+
+class PointDecoder(nn.Module):
+    """N decoder layers, each PCA on the PoIs then GPCA on adaptively offset group points."""
+
+    def __init__(self, cfg: OSPConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.pos_encoder = PositionEncoder(cfg.embed_dim, cfg.pos_feats, cfg.scene_range, cfg.pos_temperature)
+        self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_layers))
+        self.group_layers = None
+        if cfg.use_gpca and not cfg.gpca_shared:
+            self.group_layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_layers))
+        self.group_offsets = nn.Linear(cfg.embed_dim, cfg.gpca_points * 3) if cfg.use_gpca else None
+        if self.group_offsets is not None:
+            nn.init.zeros_(self.group_offsets.weight)
+            # The first M offsets of the 3x3x3 neighbourhood, |init| metres apart (M=1: -1 m each).
+            r = torch.tensor([-1.0, 0.0, 1.0])
+            grid = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+            reps = -(-cfg.gpca_points // 27)
+            with torch.no_grad():
+                self.group_offsets.bias.copy_(grid.repeat(reps, 1)[: cfg.gpca_points].reshape(-1) * abs(cfg.gpca_offset_init))
+
+    def _attention_modules(self) -> list[DecoderLayer]:
+        mods = list(self.layers)
+        if self.group_layers is not None:
+            mods += list(self.group_layers)
+        return mods
+
+    def prepare(self, levels: list[torch.Tensor], cameras: Cameras) -> DecoderMemory:
+        """Value maps of every attention module from image features per level (B*N, E, h, w)."""
+        values = [m.attn.project_values(levels) for m in self._attention_modules()]
+        return DecoderMemory(values, [tuple(f.shape[-2:]) for f in levels], cameras)
+
+    def _values_of(self, memory: DecoderMemory, layer: int, group: bool) -> list[torch.Tensor]:
+        if group and self.group_layers is not None:
+            return memory.values[len(self.layers) + layer]
+        return memory.values[layer]
+
+    def layer_step(self, i: int, query: torch.Tensor, points: torch.Tensor, frame: torch.Tensor, pos: torch.Tensor, pairs: HitPairs, memory: DecoderMemory) -> torch.Tensor:
+        """One decoder layer (PCA then GPCA) for flat points; returns the new queries."""
+        shapes = memory.level_shapes
+        query = self.layers[i](query, pos, pairs, 1, self._values_of(memory, i, False), shapes)
+        if self.group_offsets is None:
+            return query
+        m = self.cfg.gpca_points
+        gpts = (points[:, None, :] + self.group_offsets(query).view(-1, m, 3)).reshape(-1, 3)
+        gframe = frame.repeat_interleave(m) if m > 1 else frame
+        # Gradients reach the offset layer through the sampling locations and the encoding.
+        gpairs = make_hit_pairs(gpts, gframe, memory.cameras)
+        layer = self.group_layers[i] if self.group_layers is not None else self.layers[i]
+        return layer(query, self.pos_encoder(gpts), gpairs, m, self._values_of(memory, i, True), shapes)
+
+    def forward(self, points: torch.Tensor, frame: torch.Tensor, memory: DecoderMemory) -> list[torch.Tensor]:
+        """Flat points (Q, 3) with frame indices (Q,) -> query features after each layer."""
+        pos = self.pos_encoder(points)
+        pairs = make_hit_pairs(points, frame, memory.cameras)
+        query = points.new_zeros(points.shape[0], self.cfg.embed_dim)  # content starts at zero
+        outs = []
+        for i in range(len(self.layers)):
+            query = self.layer_step(i, query, points, frame, pos, pairs, memory)
+            outs.append(query)
+        return outs
+

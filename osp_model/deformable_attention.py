@@ -1,0 +1,93 @@
+"""Multi-scale deformable attention sampling: the reference formulation and the hit-pair path.
+
+Both compute, for each query q and head h,
+    out[q, h] = sum_l sum_p A[q, h, l, p] * bilinear(V_l[h], loc[q, h, l, p])
+with bilinear sampling at normalised locations in [0, 1] (x right, y down), zero padding
+outside the map and align_corners=False (a location 0 is the left edge of pixel 0).
+
+- `ms_deform_attn` is the standard formulation: every query against one value map set.
+- `ms_deform_attn_hits` is what the model runs: the value maps of all cameras stay
+  separate and only the (point, camera) pairs where the point projects into that camera
+  are sampled, never the full points x cameras product.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+
+
+def split_levels(value: torch.Tensor, spatial_shapes: Sequence[Sequence[int]]) -> list[torch.Tensor]:
+    """(B, S, H, D) flattened multi-level values -> per level (B, H, D, h, w)."""
+    b, s, nh, d = value.shape
+    sizes = [int(h) * int(w) for h, w in spatial_shapes]
+    if sum(sizes) != s:
+        raise ValueError(f"value has {s} keys but spatial shapes give {sum(sizes)}")
+    out = []
+    for v, (h, w) in zip(value.split(sizes, dim=1), spatial_shapes):
+        out.append(v.permute(0, 2, 3, 1).reshape(b, nh, d, int(h), int(w)))
+    return out
+
+
+def ms_deform_attn(
+    value: torch.Tensor,
+    spatial_shapes: Sequence[Sequence[int]],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Reference multi-scale deformable attention.
+
+    value (B, S, H, D); spatial_shapes (L, 2) as (h, w); sampling_locations
+    (B, Q, H, L, P, 2) in [0, 1]; attention_weights (B, Q, H, L, P). Returns (B, Q, H*D).
+    """
+    b, _, nh, d = value.shape
+    _, q, _, nl, npnt, _ = sampling_locations.shape
+    grids = 2 * sampling_locations - 1
+    sampled = []
+    for lvl, v in enumerate(split_levels(value, spatial_shapes)):
+        g = grids[:, :, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q, npnt, 2)
+        s = F.grid_sample(v.reshape(b * nh, d, *v.shape[-2:]), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled.append(s)  # (B*H, D, Q, P)
+    sampled = torch.stack(sampled, dim=-2).flatten(-2)  # (B*H, D, Q, L*P)
+    w = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl * npnt)
+    out = (sampled * w).sum(-1)  # (B*H, D, Q)
+    return out.reshape(b, nh * d, q).transpose(1, 2)
+
+
+def ms_deform_attn_hits(
+    values: Sequence[torch.Tensor],
+    pair_camera: torch.Tensor,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Deformable attention for (point, camera) hit pairs only.
+
+    values: per level (C, H, D, h, w), the value maps of all C cameras of a batch;
+    pair_camera (K,) camera index of each pair, sorted ascending; sampling_locations
+    (K, H, L, P, 2) in [0, 1] on that camera's maps; attention_weights (K, H, L, P).
+    Returns (K, H*D), one row per pair, equal to `ms_deform_attn` for that pair.
+    """
+    k, nh, nl, npnt, _ = sampling_locations.shape
+    num_cams, _, d = values[0].shape[:3]
+    if k == 0:
+        return sampling_locations.new_zeros(0, nh * d)
+    if pair_camera.numel() > 1 and bool((pair_camera[1:] < pair_camera[:-1]).any()):
+        raise ValueError("pair_camera must be sorted")
+    counts = torch.bincount(pair_camera, minlength=num_cams).tolist()
+    grids = (2 * sampling_locations - 1).split(counts, dim=0)
+    weights = attention_weights.split(counts, dim=0)
+    outs = []
+    for cam, kc in enumerate(counts):
+        if kc == 0:
+            continue
+        g_all = grids[cam].permute(1, 0, 2, 3, 4)  # (H, Kc, L, P, 2)
+        w_all = weights[cam].permute(1, 0, 2, 3)  # (H, Kc, L, P)
+        acc = None
+        for lvl in range(nl):
+            s = F.grid_sample(values[lvl][cam], g_all[:, :, lvl], mode="bilinear", padding_mode="zeros", align_corners=False)
+            s = (s * w_all[:, None, :, lvl]).sum(-1)  # (H, D, Kc)
+            acc = s if acc is None else acc + s
+        outs.append(acc.permute(2, 0, 1).reshape(kc, nh * d))
+    return torch.cat(outs, dim=0)

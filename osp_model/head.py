@@ -1,0 +1,25 @@
+"""The point predictor: an MLP from query features to the 18 Occ3D class logits."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class PointHead(nn.Module):
+    """Linear-LN-ReLU-Linear-LN-ReLU-Linear, as the official `point_predicter`."""
+
+    def __init__(self, embed_dim: int, num_classes: int = 18):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(embed_dim, embed_dim),
+            nn.LayerNorm(embed_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(embed_dim, embed_dim),
+            nn.LayerNorm(embed_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(embed_dim, num_classes),
+        )
+
+    def forward(self, query: torch.Tensor) -> torch.Tensor:
+        return self.mlp(query)

@@ -1,0 +1,176 @@
+"""Points of Interest: every kind of point set the paper feeds its decoder.
+
+- standard grids: voxel centres of any range and voxel size (Occ3D: 200x200x16 at 0.4 m);
+- camera-visible selection from geometry alone (a vehicle has no ground-truth mask);
+- the training sampler: K points from the camera-visible voxels, padded, jittered;
+- manual PoIs: boxes, explicit arrays, regions anywhere (also beyond the 40 m box);
+- adaptive selection of low-confidence points (for gated inference and the volume plugin).
+
+All functions are numpy in, numpy out (float32 points (P, 3) in the ego frame, metres).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from .config import SCENE_RANGE
+from .geometry import project_points
+
+OCC3D_VOXEL_SIZE = 0.4
+
+
+def grid_shape(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE) -> tuple[int, int, int]:
+    """Number of voxels along x, y, z (rounded: a range must be a whole number of voxels)."""
+    vs = np.broadcast_to(np.asarray(voxel_size, dtype=np.float64), (3,))
+    lo, hi = np.asarray(scene_range[:3], np.float64), np.asarray(scene_range[3:], np.float64)
+    if np.any(vs <= 0):
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    if np.any(hi <= lo):
+        raise ValueError(f"range must have max > min on each axis, got {list(scene_range)}")
+    n = (hi - lo) / vs
+    shape = np.round(n).astype(np.int64)
+    if np.any(np.abs(n - shape) > 1e-4) or np.any(shape < 1):
+        raise ValueError(f"range {list(scene_range)} is not a whole number of {voxel_size} m voxels")
+    return int(shape[0]), int(shape[1]), int(shape[2])
+
+
+def grid_centers(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE) -> np.ndarray:
+    """Voxel centres (X*Y*Z, 3), x-major so that row i*Y*Z + j*Z + k is voxel [i, j, k]."""
+    nx, ny, nz = grid_shape(scene_range, voxel_size)
+    vs = np.broadcast_to(np.asarray(voxel_size, dtype=np.float64), (3,))
+    axes = [scene_range[a] + (np.arange(n) + 0.5) * vs[a] for a, n in enumerate((nx, ny, nz))]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return g.reshape(-1, 3).astype(np.float32)
+
+
+def grid_count(scene_range: Sequence[float], voxel_size: float | Sequence[float]) -> int:
+    """How many points `grid_centers` would return, without building them."""
+    nx, ny, nz = grid_shape(scene_range, voxel_size)
+    return nx * ny * nz
+
+
+def points_to_voxel_index(
+    points: np.ndarray, scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float = OCC3D_VOXEL_SIZE
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integer voxel indices (P, 3) of points and a bool mask of those inside the grid."""
+    shape = np.array(grid_shape(scene_range, voxel_size))
+    idx = np.floor((points - np.asarray(scene_range[:3], np.float32)) / voxel_size).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < shape), axis=-1)
+    return idx, inside
+
+
+def visible_mask(
+    points: np.ndarray,
+    intrinsics: np.ndarray,
+    cam2ego: np.ndarray,
+    image_size: tuple[int, int],
+    min_cameras: int = 1,
+) -> np.ndarray:
+    """Which points project into at least `min_cameras` images (geometry only, no occlusion)."""
+    hit = project_points(points.astype(np.float64), intrinsics, cam2ego, image_size).hit
+    return hit.sum(axis=-2) >= min_cameras
+
+
+def visible_grid(
+    intrinsics: np.ndarray,
+    cam2ego: np.ndarray,
+    image_size: tuple[int, int],
+    scene_range: Sequence[float] = SCENE_RANGE,
+    voxel_size: float = OCC3D_VOXEL_SIZE,
+) -> np.ndarray:
+    """Centres of the grid voxels that some camera sees (by frustum, from calibration alone)."""
+    pts = grid_centers(scene_range, voxel_size)
+    return pts[visible_mask(pts, intrinsics, cam2ego, image_size)]
+
+
+def sample_training_points(
+    semantics: np.ndarray,
+    mask_camera: np.ndarray,
+    num_points: int = 8000,
+    jitter: float = 0.19,
+    rng: np.random.Generator | None = None,
+    scene_range: Sequence[float] = SCENE_RANGE,
+    voxel_size: float = OCC3D_VOXEL_SIZE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
+
+    When fewer than K voxels are visible, the rest is padded with invisible voxels marked
+    invalid (valid=False) so that batches keep one shape; their labels are 255 (ignored).
+    The jitter is uniform in [-jitter, +jitter] per axis (official code: 0.19 m; the paper's
+    text says 0.1 m); the label stays the voxel's, as a jittered point is still inside it
+    when jitter < voxel_size / 2.
+    Returns points (K, 3) float32, labels (K,) int64, valid (K,) bool.
+    """
+    rng = np.random.default_rng() if rng is None else rng
+    if semantics.shape != mask_camera.shape:
+        raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
+    flat_sem = semantics.reshape(-1)
+    vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
+    if len(vis) >= num_points:
+        chosen = rng.choice(vis, size=num_points, replace=False)
+        valid = np.ones(num_points, dtype=bool)
+    else:
+        invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
+        pad = rng.choice(invis, size=num_points - len(vis), replace=len(invis) < num_points - len(vis))
+        chosen = np.concatenate([rng.permutation(vis), pad])
+        valid = np.arange(num_points) < len(vis)
+    centres = _index_to_centre(chosen, semantics.shape, scene_range, voxel_size)
+    if jitter > 0:
+        centres = centres + rng.uniform(-jitter, jitter, size=centres.shape)
+    labels = flat_sem[chosen].astype(np.int64)
+    labels[~valid] = 255
+    return centres.astype(np.float32), labels, valid
+
+
+def _index_to_centre(flat: np.ndarray, shape: tuple[int, ...], scene_range: Sequence[float], voxel_size: float) -> np.ndarray:
+    ijk = np.stack(np.unravel_index(flat, shape), axis=-1).astype(np.float64)
+    return np.asarray(scene_range[:3], np.float64) + (ijk + 0.5) * voxel_size
+
+
+def box_points(box: Sequence[float], voxel_size: float = OCC3D_VOXEL_SIZE) -> np.ndarray:
+    """Manual PoIs: voxel centres filling an axis-aligned box [xmin, ymin, zmin, xmax, ymax, zmax].
+
+    Any box works, also outside the 80 m scene (e.g. [160, -20, -1, 240, 20, 5.4] samples
+    a region 200 m ahead); the position encoding simply extrapolates there.
+    """
+    box = [float(v) for v in box]
+    if len(box) != 6 or not np.all(np.isfinite(box)):
+        raise ValueError(f"a box is 6 finite numbers [xmin, ymin, zmin, xmax, ymax, zmax], got {box}")
+    return grid_centers(box, voxel_size)
+
+
+def manual_points(points: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    """Manual PoIs from an explicit (P, 3) array, validated (finite, 3 columns)."""
+    arr = np.asarray(points, dtype=np.float32)
+    if arr.ndim == 1 and arr.size % 3 == 0:
+        arr = arr.reshape(-1, 3)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("points contain NaN or Inf")
+    return arr
+
+
+def select_low_confidence(
+    confidence: np.ndarray, threshold: float | None = None, fraction: float | None = None
+) -> np.ndarray:
+    """Adaptive PoIs: indices of the least confident points.
+
+    Either every point with confidence < threshold, or the `fraction` least confident ones
+    (paper: ~20 %); with both, the union. Indices come back sorted.
+    """
+    if threshold is None and fraction is None:
+        raise ValueError("give a confidence threshold, a fraction, or both")
+    conf = np.asarray(confidence).reshape(-1)
+    chosen = np.zeros(conf.shape[0], dtype=bool)
+    if threshold is not None:
+        chosen |= conf < threshold
+    if fraction is not None:
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"fraction must be in [0, 1], got {fraction}")
+        k = int(round(fraction * conf.shape[0]))
+        if k > 0:
+            chosen[np.argpartition(conf, k - 1)[:k]] = True
+    return np.flatnonzero(chosen)

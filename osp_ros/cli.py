@@ -1,0 +1,47 @@
+"""The `osp` command line: one tool, one subcommand per job.
+
+Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
+modules are imported only when their subcommand runs, so `osp world` works without ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "world": ("osp_model.data.world", "generate a synthetic Occ3D-format driving data set"),
+    "train": ("osp_model.train", "train an OSP model"),
+    "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="osp", description="Occupancy as Set of Points")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except ImportError as exc:  # a subcommand whose optional deps are missing
+            p.set_defaults(_import_error=str(exc))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    if getattr(args, "_import_error", None):
+        print(f"osp {args.command}: cannot run: {args._import_error}", file=sys.stderr)
+        return 2
+    rc = importlib.import_module(args._module).run(args)
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""The OSP network end to end on a small config: shapes, chunking, gating, plugin, learning."""
+
+import numpy as np
+import pytest
+import torch
+
+from osp_model.config import OSPConfig, get_preset
+from osp_model.geometry import Cameras
+from osp_model.model import OSP
+from osp_model.pois import box_points, grid_centers
+from osp_model.rig import rig_arrays
+from osp_model.volume import VolumeBaseline, refine_volume
+
+SMALL = OSPConfig(name="test_small", depth=18, num_levels=3, embed_dim=32, num_heads=2, num_points=2, ffn_dim=64, pos_feats=8, image_size=(64, 128), dropout=0.0, frozen_stages=-1)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    model = OSP(SMALL).eval()
+    k, t, _ = rig_arrays(128 / 1600)
+    k[:, 1] *= 64 / (900 * 128 / 1600)  # resize 72 rows to 64
+    cams = Cameras.from_numpy(k, t, SMALL.image_size)
+    images = torch.randn(1, 6, 3, *SMALL.image_size)
+    with torch.no_grad():
+        memory = model.encode(images, cams)
+    pts = torch.as_tensor(grid_centers((-20, -20, -1, 20, 20, 5.4), 0.8))
+    return model, cams, images, memory, pts
+
+
+def test_presets_build():
+    tiny = get_preset("tiny")
+    paper = get_preset("paper_r101")
+    assert paper.depth == 101 and paper.num_levels == 4 and paper.embed_dim == 256 and paper.num_points == 8
+    assert paper.num_layers == 3 and paper.num_heads == 8 and paper.image_size == (736, 1280)
+    m = OSP(tiny)
+    assert 5e6 < m.num_parameters() < 2e7
+
+
+def test_forward_shapes_and_per_layer_logits(setup):
+    model, cams, images, memory, pts = setup
+    with torch.no_grad():
+        outs = model(images, cams, pts[None, :500])
+    assert len(outs) == 3 and all(o.shape == (1, 500, 18) for o in outs)
+    assert not torch.allclose(outs[0], outs[-1])
+
+
+def test_chunked_predict_equals_one_pass(setup):
+    model, _, _, memory, pts = setup
+    with torch.no_grad():
+        ref = model.decode(memory, pts[None])[-1][0].softmax(-1)
+    pred = model.predict(memory, pts, chunk_size=777, return_probs=True)
+    assert pred.labels.shape == (pts.shape[0],)
+    assert torch.allclose(pred.probs, ref, atol=1e-5)
+    assert torch.equal(pred.labels, ref.argmax(-1))
+    assert pred.work_fraction == 1.0
+
+
+def test_gated_inference_extremes(setup):
+    model, _, _, memory, pts = setup
+    with torch.no_grad():
+        layers = model.decode(memory, pts[None])
+    full = model.predict(memory, pts, return_probs=True)
+    above = model.predict(memory, pts, confidence_threshold=1.01, return_probs=True)
+    assert torch.allclose(above.probs, full.probs, atol=1e-6) and above.work_fraction == 1.0
+    zero = model.predict(memory, pts, confidence_threshold=0.0, return_probs=True)
+    assert torch.allclose(zero.probs, layers[0][0].softmax(-1), atol=1e-5)
+    assert zero.work_fraction == pytest.approx(1 / 3)
+    assert bool((zero.exit_layer == 0).all())
+    # In between, the work done lies between the extremes and exits happen at several layers.
+    conf0 = layers[0][0].softmax(-1).max(-1).values
+    thr = float(conf0.median())
+    mid = model.predict(memory, pts, confidence_threshold=thr)
+    assert 1 / 3 < mid.work_fraction < 1.0
+
+
+def test_points_beyond_the_box_and_outside_all_cameras(setup):
+    model, _, _, memory, _ = setup
+    far = torch.as_tensor(box_points([180, -4, -1, 220, 4, 3.0], 2.0))  # 200 m ahead
+    pred = model.predict(memory, far)
+    assert pred.labels.shape == (far.shape[0],)
+    assert torch.isfinite(pred.confidence).all()
+    # Straight above the car no camera sees: such points still get a (prior) prediction.
+    up = torch.tensor([[0.0, 0.0, 40.0]])
+    assert model.predict(memory, up).labels.shape == (1,)
+
+
+def test_gradients_reach_every_trainable_part(setup):
+    _, cams, images, _, pts = setup
+    torch.manual_seed(1)
+    model = OSP(SMALL).train()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    # The offset and attention-weight layers start at zero, so the position embedding only
+    # receives gradient once they have moved: take one step first.
+    for _ in range(2):
+        opt.zero_grad()
+        outs = model(images, cams, pts[None, ::7])
+        sum(o.logsumexp(-1).mean() for o in outs).backward()
+        opt.step() if _ == 0 else None
+    for name in ("decoder.group_offsets.weight", "decoder.layers.0.attn.sampling_offsets.weight", "decoder.layers.2.attn.value_proj.weight", "backbone.resnet.layer1.0.conv1.weight", "backbone.fpn.lateral.0.weight", "decoder.pos_encoder.mlp.0.weight"):
+        g = dict(model.named_parameters())[name].grad
+        assert g is not None and g.abs().sum() > 0, name
+
+
+def test_separate_gpca_weights_and_groups():
+    cfg = SMALL.replace(gpca_shared=False, gpca_points=3)
+    model = OSP(cfg).eval()
+    assert len(model.decoder.group_layers) == 3
+    assert model.decoder.group_offsets.out_features == 9
+    # The first offsets of the neighbourhood grid, -1 m: (-1,-1,-1), (-1,-1,0), (-1,-1,1).
+    assert torch.allclose(model.decoder.group_offsets.bias, torch.tensor([-1.0, -1, -1, -1, -1, 0, -1, -1, 1]))
+    k, t, _ = rig_arrays(128 / 1600)
+    cams = Cameras.from_numpy(k, t, (64, 128))
+    mem = model.encode(torch.randn(1, 6, 3, 64, 128), cams)
+    assert len(mem.values) == 6
+    out = model.predict(mem, torch.as_tensor(grid_centers((-10, -10, -1, 10, 10, 5.4), 0.8)))
+    assert out.labels.shape == (25 * 25 * 8,)
+
+
+def test_volume_baseline_and_plugin(setup):
+    model, cams, images, memory, _ = setup
+    vol = VolumeBaseline(SMALL, coarse=4).eval()
+    with torch.no_grad():
+        logits = vol(images, cams)
+    assert logits.shape == (1, 200, 200, 16, 18)
+    lg = logits[0].numpy()
+    unchanged = refine_volume(lg, lambda p: (_ for _ in ()).throw(AssertionError("no call")), threshold=0.0)
+    assert unchanged.refined.size == 0
+    assert np.array_equal(unchanged.labels, lg.argmax(-1))
+    assert np.allclose(unchanged.probs, torch.as_tensor(lg).softmax(-1).numpy())
+    # Refining 1 % of the voxels changes only those, with the weighted sum of probabilities.
+    calls = []
+
+    def osp_infer(points):
+        calls.append(points.shape[0])
+        return model.predict(memory, points, return_probs=True).probs.numpy()
+
+    ref = refine_volume(lg, osp_infer, threshold=None, fraction=0.01, volume_weight=0.25)
+    n = int(round(0.01 * lg[..., 0].size))
+    assert calls == [n] and ref.refined.size == n
+    flat_before = torch.as_tensor(lg).softmax(-1).numpy().reshape(-1, 18)
+    flat_after = ref.probs.reshape(-1, 18)
+    others = np.setdiff1d(np.arange(flat_before.shape[0]), ref.refined)
+    assert np.allclose(flat_after[others], flat_before[others])
+    assert np.allclose(flat_after[ref.refined].sum(-1), 1.0, atol=1e-5)
+    # The refined voxels are the least confident ones.
+    conf = flat_before.max(-1)
+    assert conf[ref.refined].max() <= np.sort(conf)[n - 1] + 1e-7
+
+
+def test_training_step_lowers_loss_on_fixed_batch(setup):
+    from osp_model.losses import class_weights, occupancy_loss
+
+    _, cams, images, _, pts = setup
+    torch.manual_seed(0)
+    model = OSP(SMALL).train()
+    p = pts[None, ::5]
+    labels = (p[0, :, 2] < 0.5).long() * 11 + (p[0, :, 2] >= 0.5).long() * 17  # road below, free above
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    w = class_weights()
+    losses = []
+    for _ in range(20):
+        outs = model(images, cams, p)
+        loss = occupancy_loss(outs[-1][0], labels, w)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0], losses

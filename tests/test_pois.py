@@ -1,0 +1,102 @@
+"""Points of Interest: grids, visibility from geometry, the training sampler, manual, adaptive."""
+
+import numpy as np
+import pytest
+
+from osp_model.pois import (
+    box_points,
+    grid_centers,
+    grid_count,
+    grid_shape,
+    manual_points,
+    points_to_voxel_index,
+    sample_training_points,
+    select_low_confidence,
+    visible_grid,
+    visible_mask,
+)
+from osp_model.rig import rig_arrays
+
+
+def test_occ3d_standard_grid():
+    assert grid_shape() == (200, 200, 16)
+    g = grid_centers()
+    assert g.shape == (640000, 3) and g.dtype == np.float32
+    assert np.allclose(g[0], [-39.8, -39.8, -0.8])
+    assert np.allclose(g[-1], [39.8, 39.8, 5.2])
+    # Row i*Y*Z + j*Z + k is voxel [i, j, k].
+    i, j, k = 17, 150, 9
+    assert np.allclose(g[i * 200 * 16 + j * 16 + k], [-40 + 0.4 * i + 0.2, -40 + 0.4 * j + 0.2, -1 + 0.4 * k + 0.2], atol=1e-5)
+    idx, inside = points_to_voxel_index(g[[0, 12345, 639999]])
+    assert inside.all() and np.array_equal(idx[1], np.unravel_index(12345, (200, 200, 16)))
+
+
+def test_any_range_and_voxel_size():
+    assert grid_shape((-10, -10, -1, 10, 10, 5.4), 0.8) == (25, 25, 8)
+    assert grid_count((0, 0, 0, 4, 2, 1), 0.5) == 8 * 4 * 2
+    with pytest.raises(ValueError, match="whole number"):
+        grid_shape((0, 0, 0, 1, 1, 1), 0.3)
+    with pytest.raises(ValueError, match="positive"):
+        grid_shape((0, 0, 0, 1, 1, 1), 0.0)
+
+
+def test_visible_grid_from_geometry():
+    k, t, hw = rig_arrays(0.5)
+    vis = visible_grid(k, t, hw, (-40, -40, -1, 40, 40, 5.4), 0.8)
+    total = grid_count((-40, -40, -1, 40, 40, 5.4), 0.8)
+    assert 0.5 * total < len(vis) < total
+    # Right above the ego no camera looks.
+    assert not visible_mask(np.array([[0.5, 0.0, 5.0]]), k, t, hw)[0]
+    assert visible_mask(np.array([[20.0, 0.0, 0.0]]), k, t, hw)[0]
+
+
+def test_training_sampler_counts_labels_and_jitter():
+    rng = np.random.default_rng(0)
+    sem = rng.integers(0, 18, size=(200, 200, 16)).astype(np.uint8)
+    mask = np.zeros_like(sem, dtype=bool)
+    mask[50:150, 50:150, :8] = True  # 80000 visible voxels
+    pts, labels, valid = sample_training_points(sem, mask, 8000, jitter=0.19, rng=rng)
+    assert pts.shape == (8000, 3) and valid.all()
+    idx, inside = points_to_voxel_index(pts)
+    assert inside.all()
+    assert mask[tuple(idx.T)].all()  # jitter < half a voxel keeps points in their voxel
+    assert np.array_equal(labels, sem[tuple(idx.T)])
+    centres = np.array([-40.0, -40.0, -1.0]) + idx * 0.4 + 0.2
+    off = pts - centres
+    assert np.abs(off).max() <= 0.19 + 1e-5 and np.abs(off).max() > 0.15
+    assert len(np.unique(idx, axis=0)) == 8000  # without replacement
+
+
+def test_training_sampler_pads_when_few_visible():
+    sem = np.full((200, 200, 16), 17, np.uint8)
+    mask = np.zeros_like(sem, dtype=bool)
+    mask[100, 100, :5] = True
+    sem[100, 100, 0] = 11
+    pts, labels, valid = sample_training_points(sem, mask, 100, jitter=0.0, rng=np.random.default_rng(1))
+    assert valid.sum() == 5 and not valid[5:].any()
+    assert (labels[~valid] == 255).all()
+    assert sorted(labels[valid].tolist()) == [11, 17, 17, 17, 17]
+
+
+def test_manual_pois_beyond_the_box():
+    far = box_points([180, -20, -1, 220, 20, 5.4], 0.4)
+    assert far.shape == (100 * 100 * 16, 3)
+    assert far[:, 0].min() > 180 and far[:, 0].max() < 220
+    assert manual_points([[1, 2, 3], [4, 5, 6]]).shape == (2, 3)
+    assert manual_points([1, 2, 3, 4, 5, 6]).shape == (2, 3)
+    with pytest.raises(ValueError, match="NaN"):
+        manual_points([[0, 0, np.nan]])
+    with pytest.raises(ValueError, match=r"\(P, 3\)"):
+        manual_points(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="6 finite"):
+        box_points([0, 0, 0, 1, 1])
+
+
+def test_adaptive_low_confidence_selection():
+    conf = np.array([0.95, 0.2, 0.85, 0.5, 0.99, 0.91])
+    assert select_low_confidence(conf, threshold=0.9).tolist() == [1, 2, 3]
+    assert select_low_confidence(conf, fraction=1 / 3).tolist() == [1, 3]
+    assert select_low_confidence(conf, threshold=0.3, fraction=1 / 3).tolist() == [1, 3]
+    assert select_low_confidence(conf, fraction=0.0).tolist() == []
+    with pytest.raises(ValueError):
+        select_low_confidence(conf)
