@@ -4,7 +4,7 @@ PY := .venv/bin/python
 STAMP := .venv/.osp-setup
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test clean-venv
+.PHONY: setup interfaces demo test clean-venv
 
 setup: $(STAMP)
 
@@ -12,10 +12,14 @@ $(STAMP): setup.py package.xml scripts/setup_venv.sh
 	bash scripts/setup_venv.sh .venv
 	touch $(STAMP)
 
-demo: $(STAMP)
+# Idempotent (a source hash): rebuilds osp_interfaces into the venv only when it changed.
+interfaces: $(STAMP)
+	bash scripts/build_interfaces.sh .venv
+
+demo: interfaces
 	$(PY) -m osp_ros.cli demo --out out
 
-test: $(STAMP)
+test: interfaces
 	$(PY) -m pytest -q tests
 
 clean-venv:

@@ -103,11 +103,13 @@ class PointCrossAttention(nn.Module):
         q_count = query.shape[0]
         q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
         nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
-        rows = q_in[pairs.point]  # the offsets and weights depend on the query only
-        offsets = self.sampling_offsets(rows).view(-1, nh, nl, npnt, 2)
-        weights = self.attention_weights(rows).view(-1, nh, nl * npnt).softmax(-1).view(-1, nh, nl, npnt)
-        norm = rows.new_tensor([[w, h] for h, w in level_shapes])  # (L, 2) as (w, h)
-        locs = pairs.uv[:, None, None, None, :] + offsets / norm[None, None, :, None, :]
+        # Offsets and weights depend on the query only: compute them once per reference
+        # point, in units of each level's size, then pick the rows of the hit pairs.
+        inv = q_in.new_tensor([[1.0 / w, 1.0 / h] for h, w in level_shapes])  # (L, 2)
+        offsets = self.sampling_offsets(q_in).view(-1, nh, nl, npnt, 2) * inv[None, None, :, None, :]
+        weights = self.attention_weights(q_in).view(-1, nh, nl * npnt).softmax(-1).view(-1, nh, nl, npnt)
+        locs = pairs.uv[:, None, None, None, :] + offsets[pairs.point]
+        weights = weights[pairs.point]
         sampled = ms_deform_attn_hits(values, pairs.camera, locs, weights)  # (K, E)
         owner = torch.div(pairs.point, group, rounding_mode="floor")
         slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)

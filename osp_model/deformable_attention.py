@@ -78,16 +78,19 @@ def ms_deform_attn_hits(
     counts = torch.bincount(pair_camera, minlength=num_cams).tolist()
     grids = (2 * sampling_locations - 1).split(counts, dim=0)
     weights = attention_weights.split(counts, dim=0)
+    in_place = not (torch.is_grad_enabled() and (attention_weights.requires_grad or values[0].requires_grad or sampling_locations.requires_grad))
     outs = []
     for cam, kc in enumerate(counts):
         if kc == 0:
             continue
-        g_all = grids[cam].permute(1, 0, 2, 3, 4)  # (H, Kc, L, P, 2)
-        w_all = weights[cam].permute(1, 0, 2, 3)  # (H, Kc, L, P)
+        # Points along the output height and pairs along its width: grid_sample then gives
+        # (H, D, P, Kc), and the weighted sum over P runs over contiguous rows of pairs.
+        g_all = grids[cam].permute(1, 2, 3, 0, 4)  # (H, L, P, Kc, 2)
+        w_all = weights[cam].permute(1, 2, 3, 0)[:, None]  # (H, 1, L, P, Kc)
         acc = None
         for lvl in range(nl):
-            s = F.grid_sample(values[lvl][cam], g_all[:, :, lvl], mode="bilinear", padding_mode="zeros", align_corners=False)
-            s = (s * w_all[:, None, :, lvl]).sum(-1)  # (H, D, Kc)
+            s = F.grid_sample(values[lvl][cam], g_all[:, lvl], mode="bilinear", padding_mode="zeros", align_corners=False)
+            s = (s.mul_(w_all[:, :, lvl]) if in_place else s * w_all[:, :, lvl]).sum(2)  # (H, D, Kc)
             acc = s if acc is None else acc + s
         outs.append(acc.permute(2, 0, 1).reshape(kc, nh * d))
     return torch.cat(outs, dim=0)

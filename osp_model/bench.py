@@ -1,0 +1,304 @@
+"""`osp bench`: how osp's cost grows with its work, measured side by side in one process.
+
+Every table runs its variants in the same process on the same inputs, reports medians
+over repeats after a warm-up, and derives ratios only from figures of the same run. The
+markdown goes to stdout and to `docs/benchmarks.md` (with the machine it ran on).
+Tables that need other parts of osp (a trained checkpoint, ROS, bags) register
+themselves in TABLES from their own modules' functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .config import OSPConfig, get_preset
+from .decoder import make_hit_pairs
+from .deformable_attention import ms_deform_attn, ms_deform_attn_hits
+from .geometry import Cameras
+from .model import OSP
+from .pois import grid_centers, visible_grid
+from .rig import rig_arrays
+
+
+@dataclass
+class Table:
+    title: str
+    header: list[str]
+    rows: list[list[str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        out = [f"### {self.title}", "", "| " + " | ".join(self.header) + " |", "|" + "---|" * len(self.header)]
+        out += ["| " + " | ".join(r) + " |" for r in self.rows]
+        if self.notes:
+            out += [""] + [f"- {n}" for n in self.notes]
+        return "\n".join(out) + "\n"
+
+
+@dataclass
+class BenchContext:
+    device: torch.device
+    quick: bool
+    repeats: int
+    checkpoint: str | None = None
+    data: str | None = None
+
+
+def timed(fn: Callable[[], object], repeats: int, device: torch.device, warmup: int = 1) -> float:
+    """Median wall time of fn over repeats, after warm-up calls."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+class PeakMemory:
+    """Peak memory above the start of a block: CUDA allocator stats, or sampled RSS on CPU."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.peak = 0
+
+    @staticmethod
+    def _rss() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    def __enter__(self):
+        if self.device.type != "cuda":
+            try:  # hand freed heap back to the OS so that RSS growth is this block's own
+                import ctypes
+
+                ctypes.CDLL("libc.so.6").malloc_trim(0)
+            except OSError:
+                pass
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            self.base = torch.cuda.memory_allocated()
+        else:
+            self.base = self._rss()
+            self._stop = False
+            self._max = self.base
+
+            def poll():
+                while not self._stop:
+                    self._max = max(self._max, self._rss())
+                    time.sleep(0.002)
+
+            self._thread = threading.Thread(target=poll, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+            self.peak = torch.cuda.max_memory_allocated() - self.base
+        else:
+            self._stop = True
+            self._thread.join()
+            self.peak = max(self._max, self._rss()) - self.base
+
+
+def rig_cameras(cfg: OSPConfig, device: torch.device) -> Cameras:
+    """The nuScenes rig scaled to a preset's input size."""
+    h, w = cfg.image_size
+    k, t, (h0, _) = rig_arrays(w / 1600)
+    k[:, 1] *= h / h0
+    return Cameras.from_numpy(k, t, (h, w)).to(device)
+
+
+def _model_and_memory(ctx: BenchContext, cfg: OSPConfig):
+    torch.manual_seed(0)
+    model = OSP(cfg).eval().to(ctx.device)
+    cams = rig_cameras(cfg, ctx.device)
+    images = torch.randn(1, 6, 3, *cfg.image_size, device=ctx.device)
+    with torch.inference_mode():
+        memory = model.encode(images, cams)
+    return model, cams, images, memory
+
+
+def _visible_points(cfg: OSPConfig, n: int, seed: int = 0) -> torch.Tensor:
+    h, w = cfg.image_size
+    k, t, (h0, _) = rig_arrays(w / 1600)
+    k[:, 1] *= h / h0
+    pool = visible_grid(k, t, (h, w))
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(pool), size=n, replace=n > len(pool))
+    jitter = rng.uniform(-0.19, 0.19, size=(n, 3)).astype(np.float32)
+    return torch.as_tensor(pool[idx] + jitter)
+
+
+def table_decoder_scaling(ctx: BenchContext) -> Table:
+    cfg = get_preset("tiny")
+    model, _, _, memory = _model_and_memory(ctx, cfg)
+    sizes = [2000, 8000, 32000, 128000]
+    t = Table("1. Decoder scaling (tiny preset, cached image features, visible PoIs)", ["PoIs", "time (s)", "ms per 1k PoIs", "peak memory (MiB)"])
+    times = {}
+    for n in sizes:
+        pts = _visible_points(cfg, n).to(ctx.device)
+        reps = max(1, ctx.repeats if n <= 32000 else ctx.repeats // 2)
+        with PeakMemory(ctx.device) as pm:
+            model.predict(memory, pts, chunk_size=16384)
+        times[n] = timed(lambda: model.predict(memory, pts, chunk_size=16384), reps, ctx.device, warmup=0)
+        t.rows.append([f"{n:,}", f"{times[n]:.3f}", f"{1000 * times[n] / n * 1000:.2f}", f"{pm.peak / 2**20:.0f}"])
+    ratio = times[128000] / (64 * times[2000])
+    verdict = "met" if ratio <= 1.3 else "MISSED"
+    t.notes.append(f"linearity t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
+    t.notes.append("points run in chunks of 16,384, so memory is bounded by the chunk, not the request")
+    return t
+
+
+def table_attention_paths(ctx: BenchContext) -> Table:
+    cfg = get_preset("tiny")
+    torch.manual_seed(0)
+    cams = rig_cameras(cfg, ctx.device)
+    n_pts = 8000
+    pts = _visible_points(cfg, n_pts).to(ctx.device)
+    nh, nl, npnt, d = cfg.num_heads, cfg.num_levels, cfg.num_points, cfg.embed_dim // cfg.num_heads
+    h, w = cfg.image_size
+    shapes = [(h // s, w // s) for s in (8, 16, 32, 64)[:nl]]
+    num_cams = 6
+    value = torch.randn(num_cams, sum(a * b for a, b in shapes), nh, d, device=ctx.device)
+    levels = [v.permute(0, 2, 3, 1).reshape(num_cams, nh, d, a, b).contiguous() for v, (a, b) in zip(value.split([a * b for a, b in shapes], 1), shapes)]
+    from .geometry import project_points
+
+    proj = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], (h, w))
+    uv = proj.uv / proj.uv.new_tensor([w, h])  # (N, Q, 2)
+    offsets = torch.randn(n_pts, nh, nl, npnt, 2, device=ctx.device) * 0.02
+    weights = torch.rand(n_pts, nh, nl * npnt, device=ctx.device).softmax(-1).view(n_pts, nh, nl, npnt)
+    pairs = make_hit_pairs(pts, torch.zeros(n_pts, dtype=torch.long, device=ctx.device), cams)
+
+    def reference():
+        locs = uv[:, :, None, None, None, :] + offsets[None]
+        out = ms_deform_attn(value, shapes, locs, weights[None].expand(num_cams, -1, -1, -1, -1))  # (N, Q, E)
+        hit = proj.hit.to(out.dtype)
+        return (out * hit[..., None]).sum(0) / hit.sum(0).clamp(min=1)[:, None]
+
+    def hits():
+        locs = pairs.uv[:, None, None, None, :] + offsets[pairs.point]
+        out = ms_deform_attn_hits(levels, pairs.camera, locs, weights[pairs.point])
+        slots = out.new_zeros(n_pts, out.shape[1]).index_add_(0, pairs.point, out)
+        return slots / torch.bincount(pairs.point, minlength=n_pts).clamp(min=1)[:, None]
+
+    with torch.inference_mode():
+        diff = (reference() - hits()).abs().max().item()
+        t_ref = timed(reference, ctx.repeats, ctx.device)
+        t_hit = timed(hits, ctx.repeats, ctx.device)
+    t = Table("2. Attention paths (8,000 points, six cameras, tiny preset sizes)", ["path", "time (ms)", "pairs sampled"])
+    t.rows.append(["reference, all cameras", f"{1000 * t_ref:.1f}", f"{num_cams * n_pts:,}"])
+    t.rows.append(["hit pairs only", f"{1000 * t_hit:.1f}", f"{pairs.point.numel():,}"])
+    speedup = t_ref / t_hit
+    t.notes.append(f"speed-up {speedup:.2f}x (target >= 2x: {'met' if speedup >= 2 else 'MISSED'}); max |difference| {diff:.2e}")
+    return t
+
+
+def table_region_queries(ctx: BenchContext) -> Table:
+    cfg = get_preset("tiny")
+    model, _, _, memory = _model_and_memory(ctx, cfg)
+    t = Table("3. Region queries (standard 0.4 m grid, tiny preset, cached features)", ["region", "PoIs", "decoder time (s)", "time share", "area share", "time share / area share"])
+    res = {}
+    for side in (20, 40, 80):
+        pts = torch.as_tensor(grid_centers((-side / 2, -side / 2, -1.0, side / 2, side / 2, 5.4), 0.4)).to(ctx.device)
+        reps = ctx.repeats if side < 80 else max(1, ctx.repeats // 2)
+        res[side] = (pts.shape[0], timed(lambda: model.predict(memory, pts), reps, ctx.device))
+    full = res[80][1]
+    worst = 0.0
+    for side, (n, tm) in res.items():
+        share, area = tm / full, (side / 80) ** 2
+        worst = max(worst, share / area)
+        t.rows.append([f"{side} x {side} m", f"{n:,}", f"{tm:.3f}", f"{share:.3f}", f"{area:.3f}", f"{share / area:.2f}"])
+    t.notes.append(f"worst time share / area share {worst:.2f} (target <= 1.5: {'met' if worst <= 1.5 else 'MISSED'})")
+    t.notes.append("points no camera sees (above and right beside the ego) cost only the position encoder and the head, so small regions around the ego are cheaper per point")
+    return t
+
+
+def table_backbone_split(ctx: BenchContext) -> Table:
+    t = Table("5. Backbone vs decoder split of one frame (six images, random weights)", ["preset", "input", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"])
+    for name in ("tiny", "paper_r101"):
+        cfg = get_preset(name)
+        torch.manual_seed(0)
+        model = OSP(cfg).eval().to(ctx.device)
+        cams = rig_cameras(cfg, ctx.device)
+        images = torch.randn(1, 6, 3, *cfg.image_size, device=ctx.device)
+        n = 20000 if not (ctx.quick and name == "paper_r101") else 8000
+        pts = _visible_points(cfg, n).to(ctx.device)
+        reps = ctx.repeats if name == "tiny" else (1 if ctx.quick else max(1, ctx.repeats // 2))
+        with torch.inference_mode():
+            t_enc = timed(lambda: model.encode(images, cams), reps, ctx.device, warmup=1)
+            memory = model.encode(images, cams)
+            t_dec = timed(lambda: model.predict(memory, pts), reps, ctx.device, warmup=1)
+        t.rows.append([name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", f"{n:,}", f"{t_enc:.2f}", f"{t_dec:.2f}", f"{t_dec / (t_enc + t_dec):.0%}"])
+        del model, memory
+    return t
+
+
+TABLES: dict[str, Callable[[BenchContext], Table]] = {
+    "decoder": table_decoder_scaling,
+    "attention": table_attention_paths,
+    "regions": table_region_queries,
+    "backbone": table_backbone_split,
+}
+
+
+def machine_line(device: torch.device) -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    dev = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    return f"{cpu}; {os.cpu_count()} cores; torch {torch.__version__}; {torch.get_num_threads()} threads; device {dev}"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="fewer repeats and smaller cases (< 2 min on 2 cores)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--tables", default=",".join(TABLES), help=f"comma-separated subset of: {', '.join(TABLES)}")
+    p.add_argument("--repeats", type=int, help="timing repeats (default 5, quick 3)")
+    p.add_argument("--checkpoint", help="checkpoint for the tables that need a trained model")
+    p.add_argument("--data", help="data root for the tables that score mIoU")
+    p.add_argument("--out", default="docs/benchmarks.md", help="markdown output ('' to skip)")
+
+
+def run(args: argparse.Namespace) -> int:
+    device = torch.device(args.device)
+    ctx = BenchContext(device, args.quick, args.repeats or (3 if args.quick else 5), args.checkpoint, args.data)
+    names = [n.strip() for n in args.tables.split(",") if n.strip()]
+    unknown = [n for n in names if n not in TABLES]
+    if unknown:
+        print(f"osp bench: unknown tables {unknown}; known: {list(TABLES)}")
+        return 2
+    parts = [f"Machine: {machine_line(device)}.", f"Command: `osp bench {'--quick ' if args.quick else ''}--device {args.device} --tables {','.join(names)}`", ""]
+    for name in names:
+        table = TABLES[name](ctx)
+        md = table.markdown()
+        print(md, flush=True)
+        parts.append(md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text("# osp benchmarks\n\n" + "\n".join(parts))
+    return 0
