@@ -1,7 +1,8 @@
 """The `osp` command line: one tool, one subcommand per job.
 
-Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`;
-modules are imported only when their subcommand runs, so `osp world` works without ROS.
+Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`.
+Modules import their optional dependencies (rclpy, bag libraries) inside `run`, so the
+pure subcommands work without ROS.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world": ("osp_model.data.world", "generate a synthetic Occ3D-format driving data set"),
     "train": ("osp_model.train", "train an OSP model"),
     "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
+    "bench": ("osp_model.bench", "measure how osp's cost grows with its work"),
 }
 
 
