@@ -1,0 +1,246 @@
+"""Occ3D-nuScenes loader: one Dataset for real Occ3D and for the synthetic world alike.
+
+Info files are JSON (as `osp world` writes them) or pickle (the mmdet3d-style infos of
+real Occ3D-nuScenes): a dict with an `infos` list (or a bare list). Per sample it reads
+`cams[CAM]` (`data_path`, `cam_intrinsic`, `sensor2ego_rotation` wxyz,
+`sensor2ego_translation`) and the ground truth from `occ_gt_path` (a labels.npz, or the
+folder holding one), else from `gts/<scene_name>/<token>/labels.npz`.
+
+Relative paths are taken relative to the data root; paths as the public infos spell them
+(`./data/nuscenes/samples/CAM_FRONT/...`, `./data/occ3d/gts/...`) are also found under the
+root by their `samples/`, `sweeps/` or `gts/` part.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..config import OSPConfig
+from ..geometry import rigid_transform, scale_intrinsics
+from ..rig import CAMERA_NAMES
+
+_ANCHORS = ("samples/", "sweeps/", "gts/")
+
+
+def load_infos(path: str | os.PathLike) -> dict[str, Any]:
+    """{'infos': [...], 'metadata': {...}} from a .json or .pkl info file.
+
+    Pickle runs code from the file: load only info files you trust.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"info file not found: {p}")
+    if p.suffix == ".json":
+        data = json.loads(p.read_text())
+    elif p.suffix in (".pkl", ".pickle"):
+        with open(p, "rb") as f:
+            data = pickle.load(f)
+    else:
+        raise ValueError(f"info file must be .json or .pkl, got {p}")
+    if isinstance(data, list):
+        data = {"infos": data, "metadata": {}}
+    if not isinstance(data, dict) or "infos" not in data:
+        raise ValueError(f"{p}: expected a dict with an 'infos' list or a list of infos")
+    data.setdefault("metadata", {})
+    return data
+
+
+class Occ3DDataset(Dataset):
+    """Six images, calibration and Occ3D ground truth per keyframe.
+
+    Items: `images` float32 (6,3,H,W) resized to config.image_size and normalised with
+    config.image_mean/std (RGB); `intrinsics` float32 (6,3,3) at that size; `cam2ego`
+    float32 (6,4,4); `semantics` int64 (X,Y,Z); `mask_camera`, `mask_lidar` bool (X,Y,Z);
+    `token`, `scene_name`, `timestamp`, `ego2global` float64 (4,4); and when `train`,
+    `points` float32 (K,3), `labels` int64 (K,), `valid` bool (K,) from
+    `pois.sample_training_points`, drawn with an RNG seeded by (seed, epoch, index).
+
+    `extrinsics="sensor2lidar"` builds cam2ego as lidar2ego @ sensor2lidar instead of
+    sensor2ego: on real nuScenes that folds in the ego motion between each camera's
+    exposure and the keyframe (the synthetic world renders all cameras at the keyframe
+    instant, so there both are the same).
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        info_file: str | os.PathLike,
+        config: OSPConfig,
+        train: bool,
+        num_points: int = 8000,
+        jitter: float = 0.19,
+        seed: int = 0,
+        cameras: Sequence[str] = CAMERA_NAMES,
+        extrinsics: str = "sensor2ego",
+    ):
+        self.root = Path(root)
+        info = Path(info_file)
+        if not info.is_absolute() and not info.exists():
+            info = self.root / info
+        data = load_infos(info)
+        self.info_path = info
+        self.infos: list[dict] = list(data["infos"])
+        self.metadata: dict = dict(data["metadata"])
+        if not self.infos:
+            raise ValueError(f"{info}: no samples")
+        if extrinsics not in ("sensor2ego", "sensor2lidar"):
+            raise ValueError("extrinsics must be 'sensor2ego' or 'sensor2lidar'")
+        self.config = config
+        self.train = train
+        self.num_points = num_points
+        self.jitter = jitter
+        self.seed = seed
+        self.cameras = tuple(cameras)
+        self.extrinsics = extrinsics
+        self.epoch = 0
+        self._mean = np.asarray(config.image_mean, np.float32)
+        self._inv_std = 1.0 / np.asarray(config.image_std, np.float32)
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw other training points from now on (same epoch: same points)."""
+        self.epoch = int(epoch)
+
+    # ----- paths
+
+    def _resolve(self, path: str, what: str) -> Path:
+        p = str(path)
+        cands = [Path(p)] if os.path.isabs(p) else []
+        rel = p[2:] if p.startswith("./") else p
+        cands.append(self.root / rel)
+        for anchor in _ANCHORS:
+            i = p.find(anchor)
+            if i > 0:
+                cands.append(self.root / p[i:])
+        for c in cands:
+            if c.is_file():
+                return c
+        raise FileNotFoundError(f"{what} not found: {p} (looked for {', '.join(str(c) for c in cands)})")
+
+    def gt_path(self, index: int) -> Path:
+        """Path of a sample's labels.npz."""
+        info = self.infos[index]
+        p = info.get("occ_gt_path") or info.get("occ_path")
+        if p:
+            p = str(p)
+            if not p.endswith(".npz"):
+                p = p.rstrip("/") + "/labels.npz"
+        elif "scene_name" in info and "token" in info:
+            p = f"gts/{info['scene_name']}/{info['token']}/labels.npz"
+        else:
+            raise KeyError(f"sample {index} has neither occ_gt_path nor scene_name + token")
+        return self._resolve(p, f"ground truth of sample {info.get('token', index)}")
+
+    def grid_of(self, shape: tuple[int, ...]) -> tuple[tuple[float, ...], float]:
+        """(scene_range, voxel_size) of ground truth of this shape: the info file's own
+        (`osp world --extent 160` writes a wider one), else the config's range."""
+        scene_range = tuple(float(v) for v in self.metadata.get("scene_range", self.config.scene_range))
+        sizes = [(scene_range[a + 3] - scene_range[a]) / shape[a] for a in range(3)]
+        if max(sizes) - min(sizes) > 1e-6:
+            raise ValueError(f"ground truth of shape {tuple(shape)} does not fit scene range {list(scene_range)} with cubic voxels")
+        return scene_range, float(sizes[0])
+
+    # ----- loading
+
+    def load_labels(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(semantics uint8 (X,Y,Z), mask_camera bool (X,Y,Z)) without the images."""
+        gt = self._load_gt(index)
+        return gt["semantics"], gt["mask_camera"]
+
+    def _load_gt(self, index: int) -> dict[str, np.ndarray]:
+        path = self.gt_path(index)
+        with np.load(path) as z:
+            missing = [k for k in ("semantics", "mask_camera", "mask_lidar") if k not in z.files]
+            if missing:
+                raise KeyError(f"{path} lacks {missing} (has {z.files})")
+            return {
+                "semantics": z["semantics"].astype(np.uint8),
+                "mask_camera": z["mask_camera"].astype(bool),
+                "mask_lidar": z["mask_lidar"].astype(bool),
+            }
+
+    def _cam2ego(self, info: dict, cam: dict) -> np.ndarray:
+        if self.extrinsics == "sensor2lidar":
+            l2e = rigid_transform(info["lidar2ego_rotation"], info["lidar2ego_translation"])
+            return l2e @ rigid_transform(np.asarray(cam["sensor2lidar_rotation"]), cam["sensor2lidar_translation"])
+        return rigid_transform(cam["sensor2ego_rotation"], cam["sensor2ego_translation"])
+
+    def _load_image(self, path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+        from PIL import Image
+
+        h, w = self.config.image_size
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            size = (im.height, im.width)
+            if size != (h, w):
+                im = im.resize((w, h), Image.BILINEAR)
+            arr = np.asarray(im, dtype=np.float32)
+        arr = (arr - self._mean) * self._inv_std
+        return np.ascontiguousarray(arr.transpose(2, 0, 1)), size
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        info = self.infos[index]
+        token = info.get("token", str(index))
+        h, w = self.config.image_size
+        images, ks, exts = [], [], []
+        for name in self.cameras:
+            try:
+                cam = info["cams"][name]
+            except KeyError:
+                raise KeyError(f"sample {token} has no camera {name}") from None
+            img, (h0, w0) = self._load_image(self._resolve(cam["data_path"], f"image {name} of sample {token}"))
+            images.append(img)
+            ks.append(scale_intrinsics(np.asarray(cam["cam_intrinsic"], np.float64), w / w0, h / h0))
+            exts.append(self._cam2ego(info, cam))
+        gt = self._load_gt(index)
+        item: dict[str, Any] = {
+            "images": torch.from_numpy(np.stack(images)),
+            "intrinsics": torch.from_numpy(np.stack(ks).astype(np.float32)),
+            "cam2ego": torch.from_numpy(np.stack(exts).astype(np.float32)),
+            "semantics": torch.from_numpy(gt["semantics"].astype(np.int64)),
+            "mask_camera": torch.from_numpy(gt["mask_camera"]),
+            "mask_lidar": torch.from_numpy(gt["mask_lidar"]),
+            "token": token,
+            "scene_name": info.get("scene_name", ""),
+            "timestamp": int(info.get("timestamp", 0)),
+            "ego2global": torch.from_numpy(_ego2global(info)),
+        }
+        if self.train:
+            from ..pois import sample_training_points
+
+            sem = gt["semantics"]
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            scene_range, voxel = self.grid_of(sem.shape)
+            pts, labels, valid = sample_training_points(sem, gt["mask_camera"], self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel)
+            item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
+            item["labels"] = torch.from_numpy(np.asarray(labels, np.int64))
+            item["valid"] = torch.from_numpy(np.asarray(valid, bool))
+        return item
+
+
+def _ego2global(info: dict) -> np.ndarray:
+    if "ego2global_rotation" in info and "ego2global_translation" in info:
+        return rigid_transform(info["ego2global_rotation"], info["ego2global_translation"])
+    return np.eye(4)
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack a list of items into a batch: tensors gain a leading batch dim, the rest
+    (tokens, names, timestamps) become lists."""
+    if not items:
+        raise ValueError("cannot collate an empty batch")
+    out: dict[str, Any] = {}
+    for key in items[0]:
+        vals = [it[key] for it in items]
+        out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
+    return out

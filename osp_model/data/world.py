@@ -1,0 +1,356 @@
+"""The synthetic world: frames, ground truth, and an Occ3D-nuScenes-layout writer (`osp world`).
+
+A scene (`scene.make_scene`) is rendered by the nuScenes six-camera rig at 12 Hz; every 6th
+frame is a keyframe (a 2 Hz sample) with Occ3D ground truth in the ego frame of that frame:
+
+- `semantics` (X,Y,Z) uint8 over [-40,-40,-1, 40,40,5.4] at 0.4 m (17 = free), from the
+  primitives sampled 2x2x2 per voxel (see `scene.voxelize`);
+- `mask_camera`: voxels that rays of the six full-resolution cameras (about 0.006 rad apart)
+  pass through before, or stop in, their first occupied voxel;
+- `mask_lidar`: the same for a 32-beam roof lidar, 70 m range.
+Every ray marks the voxels it crosses until it stops or leaves the grid (rays into the sky
+included), so "visible" means "observed, free or occupied".
+
+All cameras of a frame see the world at the frame's instant; their timestamps carry
+nuScenes-like firing offsets (within 50 ms) as metadata only, so the calibration in the
+infos is exact for the images.
+
+Layout under the output root (as Occ3D-nuScenes):
+    samples/<CAM>/<scene>__<CAM>__<timestamp>.jpg       keyframe images
+    sweeps/<CAM>/<scene>__<CAM>__<timestamp>.jpg        other frames
+    gts/<scene>/<sample_token>/labels.npz               semantics, mask_lidar, mask_camera
+    gts/<scene>/<sample_token>/maps.npz                 (--save-maps) per-pixel class, depth
+    infos_<split>.json                                  {"metadata": ..., "infos": [...]}
+    world_<split>.json                                  the generation parameters
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..classes import CLASS_NAMES, FREE
+from ..geometry import matrix_to_quaternion, rigid_transform
+from ..rig import CAMERA_NAMES, NUSCENES_RIG
+from . import render as _render
+from .scene import FRAME_RATE, KEYFRAME_INTERVAL, Scene, VoxelGrid, make_scene, voxelize
+
+VERSION = "osp-world-1.0"
+BASE_TIMESTAMP = 1_533_000_000_000_000  # microseconds, an August 2018 day like nuScenes
+JPEG_QUALITY = 95
+
+
+@dataclass
+class GroundTruth:
+    """Occ3D ground truth of one keyframe (ego frame), arrays (X, Y, Z)."""
+
+    semantics: np.ndarray  # uint8, 17 = free
+    mask_camera: np.ndarray  # bool
+    mask_lidar: np.ndarray  # bool
+    grid: VoxelGrid
+
+
+@dataclass
+class Frame:
+    """One 12 Hz frame: six images and what produced them."""
+
+    index: int
+    timestamp: int  # microseconds
+    is_keyframe: bool
+    ego2global: np.ndarray  # (4, 4)
+    images: np.ndarray  # (6, H, W, 3) uint8 RGB
+    classes: np.ndarray  # (6, H, W) uint8, per-pixel class of the surface seen (17 = sky)
+    depth: np.ndarray  # (6, H, W) float32 along the optical axis, inf = sky
+    intrinsics: np.ndarray  # (6, 3, 3) at the image size
+    cam2ego: np.ndarray  # (6, 4, 4)
+    gt: GroundTruth | None
+
+
+def is_keyframe(frame: int) -> bool:
+    return frame % KEYFRAME_INTERVAL == 0
+
+
+def frame_timestamp(scene_index: int, frame: int) -> int:
+    """Microsecond timestamp of a frame; scenes are an hour apart."""
+    return BASE_TIMESTAMP + scene_index * 3_600_000_000 + int(round(frame * 1e6 / FRAME_RATE))
+
+
+def camera_time_offsets() -> dict[str, int]:
+    """Microsecond offsets of each camera's exposure from the frame time: as in nuScenes,
+    the cameras fire as the roof lidar, turning clockwise at 20 Hz, sweeps past them
+    (CAM_FRONT at 0, then FRONT_RIGHT, BACK_RIGHT, BACK, BACK_LEFT, FRONT_LEFT)."""
+    def yaw(name: str) -> float:
+        axis = NUSCENES_RIG[name].cam2ego[:3, 2]
+        return math.atan2(axis[1], axis[0])
+
+    front = yaw("CAM_FRONT")
+    return {n: int(round(((front - yaw(n)) % (2 * math.pi)) / (2 * math.pi) * 50_000)) for n in CAMERA_NAMES}
+
+
+def ground_truth(scene: Scene, frame: int, extent: float = 80.0, lidar_azimuths: int = 1084) -> GroundTruth:
+    """Occ3D semantics and visibility masks at a frame, in that frame's ego frame."""
+    grid = VoxelGrid.occ3d(extent)
+    ego2global = scene.ego_pose(frame)
+    prims = scene.primitives_at(frame).transformed(np.linalg.inv(ego2global))
+    semantics = voxelize(prims, scene.road, ego2global, grid)
+    occupied = semantics != FREE
+    o, d = _render.mask_camera_rays()
+    mask_camera, _ = _render.traverse(o, d, occupied, grid)
+    o, d = _render.lidar_rays(lidar_azimuths)
+    mask_lidar, _ = _render.traverse(o, d, occupied, grid, max_dist=_render.LIDAR_RANGE)
+    return GroundTruth(semantics, mask_camera, mask_lidar, grid)
+
+
+def render_frame(scene: Scene, frame: int, scale: float = 0.5, with_gt: bool | None = None, extent: float = 80.0, scene_index: int = 0) -> Frame:
+    """Render one frame of a scene by the six cameras at `scale` (0.5: 450x800).
+
+    Ground truth is computed for keyframes unless `with_gt` says otherwise.
+    """
+    if not 0 <= frame < scene.num_frames:
+        raise ValueError(f"frame {frame} outside the scene's {scene.num_frames} frames")
+    ego2global = scene.ego_pose(frame)
+    prims = scene.primitives_at(frame).transformed(np.linalg.inv(ego2global))
+    result = _render.render(prims, scene.road, ego2global, scale)
+    rig = _render.Rig.nuscenes(scale)
+    key = is_keyframe(frame)
+    gt = ground_truth(scene, frame, extent) if (key if with_gt is None else with_gt) else None
+    return Frame(frame, frame_timestamp(scene_index, frame), key, ego2global, result.images, result.classes, result.depth, rig.intrinsics, rig.cam2ego, gt)
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def scene_seed(seed: int, split: str, index: int) -> int:
+    """The seed of scene `index` of a split: independent of workers and of other scenes."""
+    h = hashlib.sha256(f"osp-world/{seed}/{split}/{index}".encode()).digest()
+    return int.from_bytes(h[:8], "little") >> 1
+
+
+def _token(*parts: Any) -> str:
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def _jpeg(image: np.ndarray, quality: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality, subsampling=0)
+    return buf.getvalue()
+
+
+def _pose_fields(t: np.ndarray) -> tuple[list[float], list[float]]:
+    return [float(v) for v in t[:3, 3]], [float(v) for v in matrix_to_quaternion(t[:3, :3])]
+
+
+@dataclass(frozen=True)
+class _Job:
+    out: str
+    split: str
+    seed: int
+    index: int
+    frames: int
+    scale: float
+    extent: float
+    keyframes_only: bool
+    save_maps: bool
+    jpeg_quality: int
+
+
+def _write_scene(job: _Job) -> list[dict]:
+    """Generate, render and write one scene; return its keyframe infos."""
+    out = Path(job.out)
+    sseed = scene_seed(job.seed, job.split, job.index)
+    scene = make_scene(sseed, job.frames)
+    name = f"scene-{job.split}-{job.index:04d}"
+    scene_token = _token(job.seed, job.split, job.index, "scene")
+    offsets = camera_time_offsets()
+    lidar2ego = rigid_transform(_render.LIDAR_ROTATION, _render.LIDAR_TRANSLATION)
+    ego2lidar = np.linalg.inv(lidar2ego)
+    keyframes = [f for f in range(job.frames) if is_keyframe(f)]
+    sample_tokens = {f: _token(job.seed, job.split, job.index, f, "sample") for f in keyframes}
+    rig = _render.Rig.nuscenes(job.scale)
+    infos: list[dict] = []
+    sweeps: list[dict] = []
+    for f in range(job.frames):
+        key = is_keyframe(f)
+        if job.keyframes_only and not key:
+            continue
+        frame = render_frame(scene, f, job.scale, with_gt=key, extent=job.extent, scene_index=job.index)
+        folder = "samples" if key else "sweeps"
+        cams = {}
+        for c, cam in enumerate(CAMERA_NAMES):
+            ts = frame.timestamp + offsets[cam]
+            rel = f"{folder}/{cam}/{name}__{cam}__{ts}.jpg"
+            path = out / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(_jpeg(frame.images[c], job.jpeg_quality))
+            s2e = rig.cam2ego[c]
+            s2l = ego2lidar @ s2e
+            cams[cam] = {
+                "data_path": rel,
+                "type": cam,
+                "sample_data_token": _token(job.seed, job.split, job.index, f, cam),
+                "timestamp": ts,
+                "cam_intrinsic": rig.intrinsics[c].tolist(),
+                "sensor2ego_translation": [float(v) for v in s2e[:3, 3]],
+                "sensor2ego_rotation": [float(v) for v in matrix_to_quaternion(s2e[:3, :3])],
+                "sensor2lidar_rotation": s2l[:3, :3].tolist(),
+                "sensor2lidar_translation": [float(v) for v in s2l[:3, 3]],
+            }
+        e_t, e_r = _pose_fields(frame.ego2global)
+        if not key:
+            sweeps.append({
+                "frame_idx": f, "timestamp": frame.timestamp, "ego2global_translation": e_t, "ego2global_rotation": e_r,
+                "cams": {k: {kk: v[kk] for kk in ("data_path", "sample_data_token", "timestamp")} for k, v in cams.items()},
+            })
+            continue
+        token = sample_tokens[f]
+        gt_rel = f"gts/{name}/{token}/labels.npz"
+        gt_dir = out / "gts" / name / token
+        gt_dir.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            gt_dir / "labels.npz",
+            semantics=frame.gt.semantics.astype(np.uint8),
+            mask_lidar=frame.gt.mask_lidar.astype(np.uint8),
+            mask_camera=frame.gt.mask_camera.astype(np.uint8),
+        )
+        if job.save_maps:
+            np.savez_compressed(gt_dir / "maps.npz", classes=frame.classes, depth=np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float16))
+        k = keyframes.index(f)
+        l_t, l_r = _pose_fields(lidar2ego)
+        infos.append({
+            "token": token,
+            "scene_name": name,
+            "scene_token": scene_token,
+            "frame_idx": k,
+            "frame_index_12hz": f,
+            "timestamp": frame.timestamp,
+            "prev": sample_tokens[keyframes[k - 1]] if k > 0 else "",
+            "next": sample_tokens[keyframes[k + 1]] if k + 1 < len(keyframes) else "",
+            "ego2global_translation": e_t,
+            "ego2global_rotation": e_r,
+            "lidar2ego_translation": l_t,
+            "lidar2ego_rotation": l_r,
+            "occ_gt_path": gt_rel,
+            "cams": cams,
+            "sweeps": sweeps,
+        })
+        sweeps = []
+    return infos
+
+
+def _init_worker() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def generate_split(
+    out_dir: str | os.PathLike,
+    split: str = "train",
+    num_scenes: int = 2,
+    seed: int = 0,
+    scale: float = 0.5,
+    frames_per_scene: int = 120,
+    extent: float = 80.0,
+    workers: int = 1,
+    keyframes_only: bool = False,
+    save_maps: bool = False,
+    jpeg_quality: int = JPEG_QUALITY,
+    progress: bool = False,
+) -> Path:
+    """Write a synthetic split in the Occ3D-nuScenes layout; returns the info file's path.
+
+    Scene i is seeded from (seed, split, i), so the output does not depend on `workers`
+    (the split name is part of the seed so that train and val never share scenes).
+    Workers are spawned processes: a script calling this with workers > 1 needs the usual
+    `if __name__ == "__main__":` guard. Frames after a scene's last keyframe are written to
+    sweeps/ but belong to no sample's `sweeps` list.
+    """
+    if num_scenes < 1 or frames_per_scene < 1:
+        raise ValueError("need at least one scene of at least one frame")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [_Job(str(out), split, seed, i, frames_per_scene, scale, extent, keyframes_only, save_maps, jpeg_quality) for i in range(num_scenes)]
+    t0 = time.time()
+    if workers <= 1 or num_scenes == 1:
+        results = []
+        for i, job in enumerate(jobs):
+            results.append(_write_scene(job))
+            if progress:
+                print(f"scene {i + 1}/{num_scenes} done ({time.time() - t0:.1f} s)", file=sys.stderr)
+    else:
+        # spawn: workers start clean even when the parent has torch's thread pools running.
+        with mp.get_context("spawn").Pool(min(workers, num_scenes), initializer=_init_worker) as pool:
+            results = []
+            for i, r in enumerate(pool.imap(_write_scene, jobs)):
+                results.append(r)
+                if progress:
+                    print(f"scene {i + 1}/{num_scenes} done ({time.time() - t0:.1f} s)", file=sys.stderr)
+    infos = [info for r in results for info in r]
+    grid = VoxelGrid.occ3d(extent)
+    image_size = _render.Rig.nuscenes(scale).image_size
+    params = {
+        "version": VERSION,
+        "generator": "osp_model.data.world",
+        "split": split,
+        "seed": seed,
+        "num_scenes": num_scenes,
+        "frames_per_scene": frames_per_scene,
+        "frame_rate": FRAME_RATE,
+        "keyframe_interval": KEYFRAME_INTERVAL,
+        "keyframes_only": keyframes_only,
+        "scale": scale,
+        "image_size": list(image_size),
+        "extent": extent,
+        "scene_range": list(grid.scene_range),
+        "voxel_size": grid.voxel_size,
+        "grid_shape": list(grid.dims),
+        "jpeg_quality": jpeg_quality,
+        "save_maps": save_maps,
+        "lidar": {"translation": _render.LIDAR_TRANSLATION.tolist(), "beams": _render.LIDAR_BEAMS, "elevation_deg": list(_render.LIDAR_ELEVATION), "range": _render.LIDAR_RANGE},
+        "class_names": list(CLASS_NAMES),
+    }
+    info_path = out / f"infos_{split}.json"
+    info_path.write_text(json.dumps({"metadata": params, "infos": infos}, indent=1))
+    (out / f"world_{split}.json").write_text(json.dumps(params, indent=1))
+    return info_path
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `osp world`."""
+    parser.add_argument("--out", required=True, help="output root (Occ3D-nuScenes layout)")
+    parser.add_argument("--split", default="train", help="split name: writes infos_<split>.json")
+    parser.add_argument("--scenes", type=int, default=4, help="number of scenes")
+    parser.add_argument("--frames-per-scene", type=int, default=120, help="12 Hz frames per scene (every 6th is a keyframe)")
+    parser.add_argument("--scale", type=float, default=0.5, help="image scale of the 1600x900 rig (0.5: 800x450)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (output does not depend on it)")
+    parser.add_argument("--extent", type=float, default=80.0, choices=(80.0, 160.0), help="ground-truth box side in metres")
+    parser.add_argument("--keyframes-only", action="store_true", help="skip the non-keyframe sweeps")
+    parser.add_argument("--save-maps", action="store_true", help="also store per-pixel class and depth maps")
+    parser.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY)
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.time()
+    path = generate_split(
+        args.out, args.split, args.scenes, args.seed, args.scale, args.frames_per_scene, args.extent,
+        args.workers, args.keyframes_only, args.save_maps, args.jpeg_quality, progress=True,
+    )
+    n = len(json.loads(path.read_text())["infos"])
+    print(f"wrote {n} samples of {args.scenes} scenes to {path} in {time.time() - t0:.1f} s")
+    return 0
