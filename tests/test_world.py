@@ -282,3 +282,26 @@ def test_screen_rectangles_never_cut_off_a_primitive(monkeypatch):
     slow = R.render(prims, scene.road, ego, 0.06)
     assert np.array_equal(fast.prim, slow.prim) and np.array_equal(fast.images, slow.images)
     assert len(np.unique(fast.prim)) > 50
+
+
+def test_flat_ground_in_view_is_all_visible():
+    """With nothing on it, every ground voxel a camera frames is camera-visible, also far out
+    where the fixed-step camera rays alone would leave stripes."""
+    from osp_model.data.scene import VoxelGrid
+    from osp_model.data.world import visible_occupied
+    from osp_model.geometry import project_points
+    from osp_model.pois import grid_centers
+    from osp_model.rig import rig_arrays
+
+    grid = VoxelGrid.occ3d()
+    occupied = np.zeros(grid.dims, bool)
+    occupied[:, :, 2] = True  # the layer holding z = 0
+    vis = visible_occupied(occupied, grid)
+    centres = grid_centers().reshape(*grid.dims, 3)[:, :, 2]
+    k, t, hw = rig_arrays(1.0)
+    framed = project_points(centres.reshape(-1, 3), k, t, hw).hit.any(0).reshape(grid.dims[:2])
+    dist = np.hypot(centres[..., 0], centres[..., 1])
+    ring = framed & (dist > 8) & (dist < 38)
+    assert ring.sum() > 20000
+    assert vis[:, :, 2][ring].mean() > 0.995
+    assert not vis[:, :, [0, 1, 3]].any()  # only occupied voxels are returned

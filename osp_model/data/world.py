@@ -108,9 +108,39 @@ def ground_truth(scene: Scene, frame: int, extent: float = 80.0, lidar_azimuths:
     occupied = semantics != FREE
     o, d = _render.mask_camera_rays()
     mask_camera, _ = _render.traverse(o, d, occupied, grid)
+    mask_camera |= visible_occupied(occupied, grid)
     o, d = _render.lidar_rays(lidar_azimuths)
     mask_lidar, _ = _render.traverse(o, d, occupied, grid, max_dist=_render.LIDAR_RANGE)
     return GroundTruth(semantics, mask_camera, mask_lidar, grid)
+
+
+def visible_occupied(occupied: np.ndarray, grid: VoxelGrid, inset: tuple[float, float, float] = (0.05, 0.05, 1e-4)) -> np.ndarray:
+    """Occupied voxels some camera sees: nothing occupied lies between it and the voxel.
+
+    Camera rays at a fixed angular step meet the ground only every few metres far away
+    (at grazing angles one step moves the hit point by d^2/h * step), leaving stripes of
+    unmarked ground; so every occupied voxel in a frustum is also tested with a ray of its
+    own from the camera to the voxel's point nearest that camera, moved inside the voxel
+    by `inset`: far in x and y and a hair in z, so that a ray grazing the top face of a
+    ground layer does not clip the neighbouring voxel before it (down to slopes of 1/500).
+    """
+    from ..geometry import project_points
+
+    rig = _render.Rig.nuscenes(1.0)
+    flat = np.flatnonzero(occupied.reshape(-1))
+    ijk = np.stack(np.unravel_index(flat, occupied.shape), -1)
+    lo = np.asarray(grid.lo) + ijk * grid.voxel_size
+    hit = project_points(lo + grid.voxel_size / 2, rig.intrinsics, rig.cam2ego, rig.image_size).hit
+    cam, v = np.nonzero(hit)
+    origin = rig.cam2ego[cam, :3, 3]
+    ins = np.asarray(inset)
+    target = np.clip(origin, lo[v] + ins, lo[v] + grid.voxel_size - ins)
+    dirs = target - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    _, first = _render.traverse(origin, dirs, occupied, grid)
+    out = np.zeros(occupied.size, bool)
+    out[flat[v[first == flat[v]]]] = True
+    return out.reshape(occupied.shape)
 
 
 def render_frame(scene: Scene, frame: int, scale: float = 0.5, with_gt: bool | None = None, extent: float = 80.0, scene_index: int = 0) -> Frame:
