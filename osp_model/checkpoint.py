@@ -50,6 +50,12 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(2)
+    # torch.save writes a zip; a bare pickle starts with its protocol byte. Anything else
+    # is not a checkpoint at all, whatever the unpickler would say about it.
+    if not zipfile.is_zipfile(path) and head[:1] != b"\x80":
+        raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:

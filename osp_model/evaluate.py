@@ -1,0 +1,138 @@
+"""`osp eval`: the Occ3D mIoU (camera mask) of a checkpoint, with trivial baselines.
+
+The metric only counts camera-visible voxels, so the model is run at exactly those voxel
+centres (the score is the same as predicting the full 200x200x16 grid, for less work).
+Options restrict the scored voxels to a square region around the ego (`--region 20`) or
+a distance band (`--band 60 80`: voxels outside the 60x60 m square and inside 80x80 m,
+as in the paper's Table 4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_model
+from .classes import FREE, NUM_CLASSES
+from .geometry import Cameras
+from .metrics import OccupancyMetric
+from .pois import grid_centers, grid_shape
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="osp checkpoint (default: the shipped model)")
+    p.add_argument("--data", required=True, help="data root")
+    p.add_argument("--info", default="infos_val.json", help="info file of the split to score")
+    p.add_argument("--train-info", help="training split info file: enables the trivial baselines")
+    p.add_argument("--region", type=float, help="score only |x|, |y| <= region/2 (metres)")
+    p.add_argument("--band", type=float, nargs=2, metavar=("INNER", "OUTER"), help="score only inner/2 < max(|x|,|y|) <= outer/2")
+    p.add_argument("--confidence-threshold", type=float, help="gated inference threshold (e.g. 0.9)")
+    p.add_argument("--max-frames", type=int, help="score the first N frames only")
+    p.add_argument("--chunk-size", type=int, default=16384)
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
+
+
+def region_mask(shape: tuple[int, int, int], scene_range: Sequence[float], voxel_size: float, region: float | None = None, band: Sequence[float] | None = None) -> np.ndarray:
+    """Voxels to score: a centred square region and/or a square distance band."""
+    centres = grid_centers(scene_range, voxel_size).reshape(*shape, 3)
+    cheb = np.maximum(np.abs(centres[..., 0]), np.abs(centres[..., 1]))
+    keep = np.ones(shape, dtype=bool)
+    if region is not None:
+        keep &= cheb <= region / 2
+    if band is not None:
+        keep &= (cheb > band[0] / 2) & (cheb <= band[1] / 2)
+    return keep
+
+
+def trivial_baselines(train_ds, max_frames: int | None = None) -> tuple[int, np.ndarray]:
+    """(most frequent visible class, majority class per height layer) of a training split."""
+    counts = np.zeros(NUM_CLASSES, np.int64)
+    per_z = None
+    for i in range(len(train_ds) if max_frames is None else min(max_frames, len(train_ds))):
+        sem, mask = train_ds.load_labels(i)
+        mask = mask.astype(bool)
+        counts += np.bincount(sem[mask], minlength=NUM_CLASSES)[:NUM_CLASSES]
+        if per_z is None:
+            per_z = np.zeros((sem.shape[2], NUM_CLASSES), np.int64)
+        for z in range(sem.shape[2]):
+            per_z[z] += np.bincount(sem[..., z][mask[..., z]], minlength=NUM_CLASSES)[:NUM_CLASSES]
+    return int(counts.argmax()), per_z.argmax(1)
+
+
+def evaluate(model, dataset, device: torch.device, region=None, band=None, threshold=None, max_frames=None, chunk_size=16384, baselines=None) -> dict:
+    """Score a model (and optional baselines) on a dataset; returns the results dict."""
+    cfg = model.cfg
+    voxel = 0.4
+    shape = grid_shape(cfg.scene_range, voxel)
+    keep = region_mask(shape, cfg.scene_range, voxel, region, band)
+    centres = grid_centers(cfg.scene_range, voxel)
+    metric = OccupancyMetric()
+    base_metrics = {"most_frequent_class": OccupancyMetric(), "height_layer_majority": OccupancyMetric()} if baselines else {}
+    n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
+    work, times = [], []
+    model.eval().to(device)
+    for i in range(n):
+        item = dataset[i]
+        mask = np.asarray(item["mask_camera"], dtype=bool) & keep
+        sem = np.asarray(item["semantics"])
+        idx = np.flatnonzero(mask.reshape(-1))
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            cams = Cameras(torch.as_tensor(item["intrinsics"])[None].to(device), torch.as_tensor(item["cam2ego"])[None].to(device), tuple(cfg.image_size))
+            memory = model.encode(torch.as_tensor(item["images"])[None].to(device), cams)
+            pred = model.predict(memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold)
+        times.append(time.perf_counter() - t0)
+        work.append(pred.work_fraction)
+        full = np.full(sem.size, FREE, np.int64)
+        full[idx] = pred.labels.cpu().numpy()
+        metric.update(full.reshape(sem.shape), sem, mask)
+        if baselines:
+            top, per_z = baselines
+            base_metrics["most_frequent_class"].update(np.full(sem.shape, top), sem, mask)
+            base_metrics["height_layer_majority"].update(np.broadcast_to(per_z[None, None, :], sem.shape), sem, mask)
+    res = {"frames": n, "model": metric.summary(), "work_fraction": float(np.mean(work)) if work else 1.0, "seconds_per_frame": float(np.median(times)) if times else 0.0, "region": region, "band": band, "confidence_threshold": threshold}
+    res["table"] = metric.table()
+    for name, m in base_metrics.items():
+        res[name] = m.summary()
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    from .data.occ3d import Occ3DDataset
+    from .shipped import default_checkpoint
+
+    ckpt = args.checkpoint or default_checkpoint()
+    try:
+        model, meta = load_model(ckpt)
+    except CheckpointError as exc:
+        print(f"osp eval: {exc}", file=sys.stderr)
+        return 2
+    info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
+    ds = Occ3DDataset(args.data, info, model.cfg, train=False)
+    baselines = None
+    if args.train_info:
+        tinfo = args.train_info if os.path.isabs(args.train_info) else os.path.join(args.data, args.train_info)
+        baselines = trivial_baselines(Occ3DDataset(args.data, tinfo, model.cfg, train=False))
+    res = evaluate(model, ds, torch.device(args.device), args.region, args.band, args.confidence_threshold, args.max_frames, args.chunk_size, baselines)
+    res["checkpoint"] = str(ckpt)
+    print(res["table"])
+    print(f"frames {res['frames']}  mIoU {res['model']['mIoU']:.2f}  geometric IoU {res['model']['geometric_IoU']:.2f}  work {res['work_fraction']:.3f}  {res['seconds_per_frame']:.2f} s/frame")
+    for name in ("most_frequent_class", "height_layer_majority"):
+        if name in res:
+            print(f"baseline {name}: mIoU {res[name]['mIoU']:.2f}  geometric IoU {res[name]['geometric_IoU']:.2f}")
+    if args.json:
+        text = json.dumps({k: v for k, v in res.items() if k != "table"}, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            with open(args.json, "w") as f:
+                f.write(text + "\n")
+    return 0

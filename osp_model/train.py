@@ -1,0 +1,256 @@
+"""`osp train`: train OSP on an Occ3D-format data set (synthetic or real).
+
+AdamW (lr 2e-4, weight decay 0.01, backbone lr x0.1), grad clip 35, linear warmup then
+cosine decay, K points per sample from the camera-visible voxels, periodic and final
+checkpoints, resume. Under `torchrun --nproc_per_node=N` it trains with DDP (gloo on CPU,
+nccl on GPU); rank 0 writes checkpoints and the progress bar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+
+from .checkpoint import read_checkpoint, save_checkpoint
+from .config import OSPConfig, get_preset
+from .geometry import Cameras
+from .losses import class_weights, occupancy_loss
+from .model import OSP
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="data root (holds gts/, samples/ and the info files)")
+    p.add_argument("--info", default="infos_train.json", help="info file, relative to --data or absolute")
+    p.add_argument("--preset", default="tiny", help="model preset (tiny, paper_r101)")
+    p.add_argument("--out", required=True, help="output folder for checkpoints and the training log")
+    p.add_argument("--steps", type=int, default=2000, help="optimiser steps")
+    p.add_argument("--batch-size", type=int, default=1, help="samples per step and process")
+    p.add_argument("--points", type=int, default=8000, help="training PoIs per sample (K)")
+    p.add_argument("--jitter", type=float, default=0.19, help="uniform PoI jitter, metres (paper text: 0.1)")
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--backbone-lr-mult", type=float, default=0.1)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--grad-clip", type=float, default=35.0)
+    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--warmup-ratio", type=float, default=1.0 / 3)
+    p.add_argument("--min-lr-ratio", type=float, default=1e-3)
+    p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
+    p.add_argument("--resume", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
+    p.add_argument("--init", help="osp checkpoint whose weights start the run (a fresh optimiser)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--workers", type=int, default=1, help="data loader processes")
+    p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--class-weights", default="data", choices=["data", "nuscenes", "none"], help="CE weights from the training split's voxel counts, the nuScenes counts, or none")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio: float) -> float:
+    """Linear warmup from warmup_ratio to 1, then cosine from 1 to min_ratio."""
+    if warmup > 0 and step < warmup:
+        return warmup_ratio + (1.0 - warmup_ratio) * step / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
+
+
+def param_groups(model: OSP, lr: float, backbone_mult: float, weight_decay: float) -> list[dict]:
+    backbone, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (backbone if name.startswith("backbone.") else rest).append(p)
+    return [
+        {"params": backbone, "lr": lr * backbone_mult, "base_lr": lr * backbone_mult, "weight_decay": weight_decay},
+        {"params": rest, "lr": lr, "base_lr": lr, "weight_decay": weight_decay},
+    ]
+
+
+def batch_to_device(batch: dict, device: torch.device, image_size: tuple[int, int]):
+    images = batch["images"].to(device, non_blocking=True)
+    cams = Cameras(batch["intrinsics"].to(device), batch["cam2ego"].to(device), tuple(image_size))
+    return images, cams, batch["points"].to(device), batch["labels"].to(device)
+
+
+def training_loss(outs: list[torch.Tensor], labels: torch.Tensor, weights: torch.Tensor | None, cfg: OSPConfig) -> torch.Tensor:
+    """Final layer's loss plus aux_loss_weight times each intermediate layer's."""
+    loss = occupancy_loss(outs[-1], labels, weights, cfg.dice_weight)
+    if cfg.aux_loss_weight > 0:
+        for o in outs[:-1]:
+            loss = loss + cfg.aux_loss_weight * occupancy_loss(o, labels, weights, cfg.dice_weight)
+    return loss
+
+
+def split_class_frequencies(dataset) -> np.ndarray:
+    """Voxel counts per class among camera-visible voxels of a split (for CE weights)."""
+    counts = np.zeros(18, np.float64)
+    for i in range(len(dataset)):
+        sem, mask = dataset.load_labels(i)
+        counts += np.bincount(sem[mask.astype(bool)].reshape(-1), minlength=18)[:18]
+    return counts
+
+
+def apply_overrides(cfg: OSPConfig, items: list[str]) -> OSPConfig:
+    """Preset fields replaced by KEY=VALUE strings (values parsed as YAML)."""
+    import yaml
+
+    if not items:
+        return cfg
+    d = cfg.to_dict()
+    d["name"] = cfg.name + "+custom"  # a changed preset is no longer that preset
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in d:
+            raise SystemExit(f"osp train: --set {item!r}: expected KEY=VALUE with KEY one of {sorted(d)}")
+        d[key] = yaml.safe_load(value)
+    return OSPConfig.from_dict(d)
+
+
+def _dist_setup(device: str) -> tuple[int, int, int]:
+    if "WORLD_SIZE" not in os.environ or int(os.environ["WORLD_SIZE"]) <= 1:
+        return 0, 1, 0
+    backend = "nccl" if device == "cuda" else "gloo"
+    dist.init_process_group(backend)
+    return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def run(args: argparse.Namespace) -> int:
+    from .data.occ3d import Occ3DDataset, collate
+
+    rank, world, local_rank = _dist_setup(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("osp train: --device cuda but no CUDA device is available", file=sys.stderr)
+        return 2
+    device = torch.device("cuda", local_rank) if args.device == "cuda" else torch.device("cpu")
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    out = Path(args.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    resume = args.resume
+    if resume == "auto":
+        resume = str(out / "last.pt") if (out / "last.pt").exists() else None
+    state = read_checkpoint(resume) if resume else None
+    cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
+
+    info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
+    dataset = Occ3DDataset(args.data, info, cfg, train=True, num_points=args.points, jitter=args.jitter, seed=args.seed + 1000 * rank)
+    if args.class_weights == "data":
+        freq = split_class_frequencies(dataset) + 1000.0  # a floor keeps absent classes finite
+        weights = class_weights(freq)
+    elif args.class_weights == "nuscenes":
+        weights = class_weights()
+    else:
+        weights = None
+
+    def epoch_loader(epoch: int) -> DataLoader:
+        # New training points every epoch: the dataset draws them from (seed, epoch, index),
+        # and a fresh loader hands the new epoch to its worker processes.
+        dataset.set_epoch(epoch)
+        if world > 1:
+            sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=args.seed)
+            sampler.set_epoch(epoch)
+        else:
+            sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
+        return DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers, collate_fn=collate, drop_last=True)
+
+    model = OSP(cfg).to(device)
+    if args.init and not state:
+        init = read_checkpoint(args.init)
+        model.load_state_dict(init["model"], strict=True)
+    opt = torch.optim.AdamW(param_groups(model, args.lr, args.backbone_lr_mult, args.weight_decay))
+    step = 0
+    if state:
+        model.load_state_dict(state["model"], strict=True)
+        if "optimizer" in state:
+            opt.load_state_dict(state["optimizer"])
+        step = int(state.get("step", 0))
+    ddp = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
+    ddp.train()
+
+    meta_base = {"preset": cfg.name, "seed": args.seed, "data": os.path.abspath(args.data), "info": os.path.basename(info), "world_size": world, "points": args.points, "jitter": args.jitter, "lr": args.lr, "steps_total": args.steps, "command": " ".join(sys.argv)}
+
+    def save(name: str) -> None:
+        if rank != 0:
+            return
+        meta = dict(meta_base, step=step)
+        save_checkpoint(out / name, model, cfg, meta=meta, optimizer=opt.state_dict(), step=step)
+
+    log = open(out / "train_log.jsonl", "a") if rank == 0 else None
+    bar = None
+    if rank == 0 and not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.steps, initial=step, unit="step", dynamic_ncols=True)
+    steps_per_epoch = max(1, len(dataset) // (args.batch_size * world))
+    epoch = step // steps_per_epoch
+    t0 = time.time()
+    ema = None
+    try:
+        while step < args.steps:
+            for batch in epoch_loader(epoch):
+                if step >= args.steps:
+                    break
+                f = lr_factor(step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
+                for g in opt.param_groups:
+                    g["lr"] = g["base_lr"] * f
+                images, cams, points, labels = batch_to_device(batch, device, cfg.image_size)
+                outs = ddp(images, cams, points)
+                loss = training_loss(outs, labels, weights.to(device) if weights is not None else None, cfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+                opt.step()
+                step += 1
+                lv = float(loss.detach())
+                ema = lv if ema is None else 0.98 * ema + 0.02 * lv
+                if rank == 0:
+                    log.write(json.dumps({"step": step, "loss": lv, "lr": opt.param_groups[1]["lr"], "grad_norm": float(gnorm), "time": time.time() - t0}) + "\n")
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{ema:.3f}", lr=f"{opt.param_groups[1]['lr']:.2e}")
+                        bar.update(1)
+                    if args.ckpt_every and step % args.ckpt_every == 0:
+                        save("last.pt")
+            epoch += 1
+    except KeyboardInterrupt:
+        if rank == 0:
+            print(f"\ninterrupted at step {step}: writing {out / 'last.pt'}", file=sys.stderr)
+            save("last.pt")
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+        if log is not None:
+            log.close()
+    save("last.pt")
+    save("final.pt")
+    if rank == 0:
+        rate = step / max(1e-9, time.time() - t0)
+        print(f"trained {step} steps ({rate:.2f} steps/s, world size {world}); final loss (EMA) {ema:.4f}; wrote {out / 'final.pt'}")
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="osp train")
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""diagnostic_msgs content from the node's statistics (pure: messages only, no rclpy).
+
+One DiagnosticStatus per camera (`<node>: camera <NAME>`) and one for the whole node
+(`<node>: occupancy`). Levels:
+
+camera   OK     images arrive (age <= stale_timeout) and CameraInfo is valid
+         WARN   no image yet, stale (no image for more than stale_timeout), no valid
+                CameraInfo (the camera is not used), a rejected CameraInfo (the last valid
+                one stays in use), or bad images since the last report
+node     ERROR  every camera stale or silent (nothing can be predicted)
+         WARN   some camera WARN, sets dropped or frames failed since the last report,
+                or the last frame ran degraded (fewer cameras)
+         OK     otherwise
+
+The node's message names the cameras at fault, e.g. "stale: CAM_BACK; 3 sets dropped".
+Counters since start, per-reason drops, latencies and rates go into the values.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Mapping, Optional, Sequence
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from std_msgs.msg import Header
+
+__all__ = ["CameraStatus", "DiagnosticsBuilder", "NodeStatus", "RateMeter", "camera_level"]
+
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+
+class RateMeter:
+    """Events per second over a sliding window (monotonic seconds), thread-safe."""
+
+    def __init__(self, window: float = 2.0) -> None:
+        self.window = float(window)
+        self._times: deque[float] = deque()
+        self._lock = threading.Lock()
+        self.last: Optional[float] = None
+        self.count = 0
+
+    def tick(self, now: Optional[float] = None) -> None:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self._times.append(now)
+            self.last = now
+            self.count += 1
+            self._trim(now)
+
+    def _trim(self, now: float) -> None:
+        while self._times and self._times[0] < now - self.window:
+            self._times.popleft()
+
+    def rate(self, now: Optional[float] = None) -> float:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self._trim(now)
+            n = len(self._times)
+            if n < 2:
+                return 0.0
+            # n events span n-1 intervals; events older than the window are gone, so a
+            # stream that stopped reads 0 once its last events leave the window.
+            return (n - 1) / max(self._times[-1] - self._times[0], 1e-9)
+
+    def age(self, now: Optional[float] = None) -> Optional[float]:
+        """Seconds since the last event; None when there was none."""
+        now = time.monotonic() if now is None else now
+        return None if self.last is None else now - self.last
+
+
+@dataclass
+class CameraStatus:
+    """What the node knows about one camera at report time."""
+
+    name: str
+    rate_hz: float
+    age_s: Optional[float]  # since the last image arrived; None: never
+    has_info: bool
+    info_error: str = ""  # why the last CameraInfo was rejected
+    bad_images: int = 0  # since start
+    last_image_error: str = ""
+    used: bool = True  # part of the sets the node waits for (False: degraded without it)
+
+
+@dataclass
+class NodeStatus:
+    """A snapshot of the node's counters for one report."""
+
+    cameras: Sequence[CameraStatus]
+    stale_timeout: float
+    sets_emitted: int = 0
+    dropped: Mapping[str, int] = field(default_factory=dict)  # sync drops by reason, since start
+    superseded: int = 0  # complete sets replaced before the worker took them
+    resets: int = 0  # clock jumps back
+    frames_processed: int = 0
+    frames_failed: int = 0
+    last_failure: str = ""
+    inference_s: Optional[float] = None  # last frame, pipeline.process
+    end_to_end_s: Optional[float] = None  # last frame, publish time - anchor stamp
+    last_missing: Sequence[str] = ()  # cameras the last published frame ran without
+    points_published: int = 0  # in the last cloud
+    queries: int = 0
+    queries_failed: int = 0
+
+
+def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> tuple[int, str]:
+    """(level, message) of one camera."""
+    problems = []
+    if cam.age_s is None:
+        problems.append("no image received")
+    elif cam.age_s > stale_timeout:
+        problems.append(f"stale: no image for {cam.age_s:.1f} s")
+    if not cam.has_info:
+        problems.append("no valid CameraInfo" + (f" ({cam.info_error})" if cam.info_error else "") + ": camera not used")
+    elif cam.info_error:
+        problems.append(f"bad CameraInfo ({cam.info_error}): using the last valid one")
+    if new_bad:
+        problems.append(f"{new_bad} bad image(s): {cam.last_image_error}")
+    if problems:
+        return WARN, "; ".join(problems)
+    return OK, f"ok, {cam.rate_hz:.1f} Hz"
+
+
+def _kv(key: str, value: object) -> KeyValue:
+    return KeyValue(key=key, value=str(value))
+
+
+def _ms(v: Optional[float]) -> str:
+    return "n/a" if v is None else f"{v * 1e3:.1f}"
+
+
+class DiagnosticsBuilder:
+    """Builds DiagnosticArrays; remembers the last report's counters to see what is new."""
+
+    def __init__(self, node_name: str = "occupancy_node", hardware_id: str = "") -> None:
+        self.node_name = node_name
+        self.hardware_id = hardware_id or node_name
+        self._prev_dropped: Counter = Counter()
+        self._prev_failed = 0
+        self._prev_bad: dict[str, int] = {}
+
+    def build(self, status: NodeStatus, header: Optional[Header] = None) -> DiagnosticArray:
+        """The DiagnosticArray of one report (the header carries the node's clock stamp)."""
+        out = DiagnosticArray()
+        out.header = header if header is not None else Header()
+        silent = []
+        cam_problems: dict[str, str] = {}
+        for cam in status.cameras:
+            new_bad = max(0, cam.bad_images - self._prev_bad.get(cam.name, 0))  # a restarted counter is no news
+            self._prev_bad[cam.name] = cam.bad_images
+            level, msg = camera_level(cam, status.stale_timeout, new_bad)
+            if cam.age_s is None or cam.age_s > status.stale_timeout:
+                silent.append(cam.name)
+            if level != OK:
+                cam_problems[cam.name] = msg
+            s = DiagnosticStatus(level=level, name=f"{self.node_name}: camera {cam.name}", message=msg, hardware_id=self.hardware_id)
+            s.values = [
+                _kv("rate_hz", f"{cam.rate_hz:.2f}"),
+                _kv("age_s", "never" if cam.age_s is None else f"{cam.age_s:.3f}"),
+                _kv("camera_info", "ok" if cam.has_info else (cam.info_error or "missing")),
+                _kv("bad_images", cam.bad_images),
+                _kv("last_image_error", cam.last_image_error or "none"),
+                _kv("used", cam.used),
+            ]
+            out.status.append(s)
+        out.status.append(self._summary(status, silent, cam_problems))
+        return out
+
+    def _summary(self, st: NodeStatus, silent: list[str], cam_problems: dict[str, str]) -> DiagnosticStatus:
+        dropped = Counter(st.dropped)
+        new_drops = dropped - self._prev_dropped
+        self._prev_dropped = dropped
+        new_failed = max(0, st.frames_failed - self._prev_failed)
+        self._prev_failed = st.frames_failed
+        parts = []
+        stale = list(silent)
+        no_info = [c.name for c in st.cameras if not c.has_info and c.name not in silent]
+        if stale:
+            parts.append("stale: " + ", ".join(stale))
+        if no_info:
+            parts.append("no CameraInfo: " + ", ".join(no_info))
+        others = [c for c in cam_problems if c not in stale and c not in no_info]
+        if others:
+            parts.append("bad input: " + ", ".join(others))
+        if new_drops:
+            n = sum(new_drops.values())
+            parts.append(f"{n} set(s) dropped (" + ", ".join(f"{r}: {k}" for r, k in sorted(new_drops.items())) + ")")
+        if new_failed:
+            parts.append(f"{new_failed} frame(s) failed: {st.last_failure}")
+        if st.last_missing:
+            parts.append("degraded, last frame without " + ", ".join(st.last_missing))
+        if st.cameras and len(silent) == len(st.cameras):
+            level = ERROR
+            parts.insert(0, "all cameras stale")
+        elif parts:
+            level = WARN
+        else:
+            level = OK
+        msg = "; ".join(parts) if parts else f"ok, {st.frames_processed} frames"
+        s = DiagnosticStatus(level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id)
+        s.values = [
+            _kv("frames_processed", st.frames_processed),
+            _kv("frames_failed", st.frames_failed),
+            _kv("sets_emitted", st.sets_emitted),
+            _kv("sets_superseded", st.superseded),
+            _kv("sync_resets", st.resets),
+            _kv("dropped_total", sum(dropped.values())),
+            *[_kv(f"dropped[{r}]", k) for r, k in sorted(dropped.items())],
+            _kv("inference_ms", _ms(st.inference_s)),
+            _kv("end_to_end_ms", _ms(st.end_to_end_s)),
+            _kv("points_published", st.points_published),
+            _kv("queries", st.queries),
+            _kv("queries_failed", st.queries_failed),
+            _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
+        ]
+        return s

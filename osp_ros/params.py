@@ -1,0 +1,146 @@
+"""Every parameter of the occupancy node, with its descriptor and default, in one place.
+
+`config/osp.params.yaml` mirrors `DEFAULTS` (a test keeps them equal). Read-only parameters
+are fixed at start-up (set them in the params file or with `-p`); the others can change at
+run time and are validated by the node's on-set-parameters callback, which rejects a bad
+value with the reason (`check_value` here, `poi_params` for the `pois.*` group).
+
+Semantics worth knowing:
+- `confidence_threshold`: 0.0 = off (full inference, every point through every decoder
+  layer); a value in (0, 1] is the paper's gated inference: a point whose max softmax
+  reaches it after a layer keeps that layer's prediction (paper: 0.9).
+- `min_confidence`: published points below it are dropped (0.0 keeps all).
+- `calibration_file` '' = the installed config/calibration_nuscenes.yaml;
+  `model.checkpoint` '' = the shipped model (osp_model.shipped).
+- `base_frame` must be the calibration's base frame; the cloud is published in it and the
+  query service accepts points in it (or with an empty frame_id).
+- `sync.min_cameras`: the fewest cameras a frame may run with when cameras are stale or
+  lack CameraInfo (degraded mode); set it to the number of cameras to disable degraded mode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from osp_model.config import SCENE_RANGE
+from osp_model.rig import CAMERA_NAMES
+
+__all__ = ["DEFAULTS", "PARAMS", "ParamSpec", "check_value", "declare_all", "default_calibration_file", "descriptor", "spec"]
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name, default (its type is the parameter's type), description, limits."""
+
+    name: str
+    default: Any
+    description: str
+    read_only: bool = False
+    range: Optional[tuple[float, float]] = None  # inclusive, for numbers
+    choices: Optional[tuple[str, ...]] = None  # for strings
+
+
+PARAMS: tuple[ParamSpec, ...] = (
+    # -- inputs -------------------------------------------------------------------------
+    ParamSpec("cameras", list(CAMERA_NAMES), "Camera names, in the order the model sees them; each needs an entry in calibration_file.", True),
+    ParamSpec("anchor_camera", "CAM_FRONT", "The camera whose frames open a synchronised set; the cloud carries its image stamp.", True),
+    ParamSpec("image_topic_pattern", "/{camera}/image_rect_compressed", "Image topic of a camera; {camera} is replaced by its name.", True),
+    ParamSpec("info_topic_pattern", "/{camera}/camera_info", "CameraInfo topic of a camera; {camera} is replaced by its name.", True),
+    ParamSpec("image_transport", "compressed", "Message type on the image topics: compressed (sensor_msgs/CompressedImage, JPEG/PNG) or raw (sensor_msgs/Image).", True, choices=("compressed", "raw")),
+    ParamSpec("qos.reliability", "best_effort", "Reliability of the image and CameraInfo subscriptions (best_effort = SensorDataQoS; reliable for bags and lossless links).", True, choices=("best_effort", "reliable")),
+    ParamSpec("qos.depth", 5, "History depth of the image and CameraInfo subscriptions.", True, range=(1, 100)),
+    # -- synchronisation ------------------------------------------------------------------
+    ParamSpec("sync.max_time_diff", 0.06, "Seconds: a camera's frame belongs to an anchor frame when their stamps differ by at most this (the nearest is chosen).", True, range=(0.001, 1.0)),
+    ParamSpec("sync.wait", 0.0, "Extra seconds of stream time to wait for a late camera before a set is dropped as incomplete.", True, range=(0.0, 5.0)),
+    ParamSpec("sync.reset_threshold", 1.0, "Seconds: a stamp this much older than the newest seen is a clock jump back (bag loop, sim reset); buffers and the cache are reset.", True, range=(0.01, 3600.0)),
+    ParamSpec("sync.min_cameras", 1, "Fewest cameras a frame may run with when some are stale or lack CameraInfo (degraded mode); the number of cameras disables degraded mode.", True, range=(1, 64)),
+    ParamSpec("stale_timeout", 1.0, "Seconds without an image after which a camera is stale: WARN in diagnostics, and frames run without it (degraded mode).", False, range=(0.05, 3600.0)),
+    # -- calibration and model ---------------------------------------------------------------
+    ParamSpec("calibration_file", "", "Camera-to-base extrinsics YAML (osp_ros/calibration.py format); '' = the installed config/calibration_nuscenes.yaml.", True),
+    ParamSpec("base_frame", "base_link", "Frame of the published cloud and of query points; must be the calibration's base_frame.", True),
+    ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
+    ParamSpec("model.device", "cpu", "Torch device for the model: cpu or cuda.", True, choices=("cpu", "cuda")),
+    ParamSpec("model.threads", 2, "Torch intra-op threads (CPU).", True, range=(1, 256)),
+    # -- points of interest (runtime) ----------------------------------------------------------
+    ParamSpec("pois.mode", "visible_grid", "Which points are predicted each frame: grid (pois.range at pois.voxel_size), visible_grid (the grid voxels some camera sees), boxes (pois.boxes), points (pois.points).", choices=("grid", "visible_grid", "boxes", "points")),
+    ParamSpec("pois.range", [float(v) for v in SCENE_RANGE], "Grid box [xmin, ymin, zmin, xmax, ymax, zmax], metres in base_frame; a whole number of voxels per axis."),
+    ParamSpec("pois.voxel_size", 0.8, "Grid pitch in metres (grid, visible_grid and boxes).", range=(0.01, 100.0)),
+    ParamSpec("pois.boxes", [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2], "Boxes for mode boxes: 6 numbers per box [xmin, ymin, zmin, xmax, ymax, zmax], filled at pois.voxel_size."),
+    ParamSpec("pois.points", [10.0, 0.0, 0.0], "Points for mode points: 3 numbers per point (x, y, z), metres in base_frame."),
+    ParamSpec("pois.max_points", 200000, "Safety cap: PoI settings giving more points than this are rejected.", range=(1, 10_000_000)),
+    # -- output (runtime) -------------------------------------------------------------------------
+    ParamSpec("confidence_threshold", 0.0, "Gated inference: 0 = off (full inference); in (0, 1] a point leaves the decoder after the first layer whose max softmax reaches it (paper: 0.9).", range=(0.0, 1.0)),
+    ParamSpec("publish_free", False, "Publish points predicted free (class 17) too."),
+    ParamSpec("min_confidence", 0.0, "Published points with a lower confidence are dropped.", range=(0.0, 1.0)),
+    ParamSpec("cache_frames", 3, "Encoded frames kept for ~/query_points.", range=(1, 100)),
+    ParamSpec("service.max_points", 100000, "Most points one ~/query_points request may ask for.", range=(1, 10_000_000)),
+    ParamSpec("service.stamp_tolerance", 0.5, "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).", range=(0.0, 3600.0)),
+    ParamSpec("diagnostics.period", 1.0, "Seconds between /diagnostics reports.", True, range=(0.05, 60.0)),
+)
+
+DEFAULTS: dict[str, Any] = {p.name: p.default for p in PARAMS}
+_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def spec(name: str) -> ParamSpec:
+    """The ParamSpec of a parameter name (KeyError for an unknown one)."""
+    return _BY_NAME[name]
+
+
+def descriptor(p: ParamSpec) -> ParameterDescriptor:
+    """ParameterDescriptor of a spec: description, read_only, ranges, choices in the constraints."""
+    d = ParameterDescriptor(description=p.description, read_only=p.read_only)
+    if p.choices:
+        d.additional_constraints = "one of: " + ", ".join(p.choices)
+    if p.range is not None:
+        lo, hi = p.range
+        if isinstance(p.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        elif isinstance(p.default, int) and not isinstance(p.default, bool):
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
+
+
+def check_value(name: str, value: Any) -> str:
+    """'' when `value` suits parameter `name` (type, choices, range), else the reason."""
+    p = _BY_NAME.get(name)
+    if p is None:
+        return f"unknown parameter {name!r}"
+    if p.choices is not None and value not in p.choices:
+        return f"{name} must be one of {', '.join(p.choices)}, got {value!r}"
+    if p.range is not None and isinstance(value, (int, float)) and not isinstance(value, bool):
+        lo, hi = p.range
+        if not (math.isfinite(float(value)) and lo <= value <= hi):
+            return f"{name} must be in [{lo}, {hi}], got {value}"
+    return ""
+
+
+def declare_all(node: Any) -> dict[str, Any]:
+    """Declare every parameter on an rclpy node; returns their values (after overrides)."""
+    out = {}
+    for p in PARAMS:
+        value = node.declare_parameter(p.name, p.default, descriptor(p)).value
+        out[p.name] = list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+    return out
+
+
+def default_calibration_file() -> Path:
+    """The installed config/calibration_nuscenes.yaml (ament share dir, else the source tree)."""
+    name = "calibration_nuscenes.yaml"
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+        try:
+            candidate = Path(get_package_share_directory("osp_ros")) / "config" / name
+            if candidate.is_file():
+                return candidate
+        except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH (pip install)
+            pass
+    except ImportError:
+        pass
+    return Path(__file__).resolve().parents[1] / "config" / name

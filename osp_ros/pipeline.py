@@ -1,0 +1,431 @@
+"""One frame set in, occupancy points out: decode -> prepare -> encode (cached) -> decode points.
+
+Pure (no rclpy): osp_model, numpy and the message conversions of `osp_ros.conversions`.
+The live node, offline replay and the tests drive it the same way.
+
+Frames
+    `process(frame_set)` takes a `sync.FrameSet` whose payloads are sensor_msgs Image or
+    CompressedImage messages (or rosbags/mcap objects with the same fields, or (H, W, 3)
+    uint8 RGB arrays). Each camera needs its intrinsics (`set_intrinsics`, from CameraInfo)
+    and extrinsics (the `ExtrinsicsSource`, looked up once per camera and kept). An image
+    must have the size its CameraInfo states.
+
+Degraded mode (a camera missing, stale, without CameraInfo, or with an undecodable image)
+    The frame runs with the cameras it has: `model.encode` sees N < 6 images (the Cameras
+    tensors have N rows). Whatever the camera count, a point that no camera of the frame
+    sees (by the decoder's own frustum test) is *unobserved*: the decoder would only have
+    its position to go on, so it is neither predicted nor published, and a query answers it
+    with label 255 (UNOBSERVED, the Occ3D ignore index) and confidence 0. A frame with fewer
+    than `min_cameras` usable cameras fails with PipelineError.
+
+Cache
+    Every encoded frame's DecoderMemory is kept under its anchor stamp (the last
+    `cache_frames`); `query(points, stamp_ns)` reuses it (decoder only): stamp 0 = the newest
+    frame, else the nearest cached one, which must lie within `tolerance_ns` when given. A
+    frame older than the newest cached one means time went back (a bag loop, a simulator
+    reset): the cache is cleared first, so queries never mix timelines.
+
+Threads
+    `process` (a worker thread) and `query` (a service callback) may run at the same time.
+    The model is not locked: inference-mode forward passes of an eval() model share no
+    mutable state, so a query never waits for a running frame (on CPU the two share the
+    cores). A short lock guards the cache, the PoIs and the settings.
+
+Errors
+    A model failure (RuntimeError, MemoryError, ValueError from torch) fails that call with
+    PipelineError naming the stage; the pipeline stays usable.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence, Union
+
+import numpy as np
+import torch
+
+from osp_model.classes import FREE
+from osp_model.geometry import Cameras, project_points
+from osp_model.preprocess import prepare_images
+
+from .calibration import ExtrinsicsSource
+from .conversions import compressed_to_rgb, image_to_rgb, label_colors
+from .poi_params import CameraGeometry, PoiError, PoiSpec
+from .sync import FrameSet
+
+__all__ = ["FrameResult", "OccupancyPipeline", "PipelineError", "QueryResult", "UNOBSERVED", "payload_to_rgb"]
+
+UNOBSERVED = 255  # label of a query point that no camera of the frame sees
+
+_MODEL_ERRORS = (RuntimeError, MemoryError, ValueError)
+_KEEP = object()  # `configure` default: leave the setting as it is
+
+
+class PipelineError(RuntimeError):
+    """A frame or query that could not be answered; the message says why."""
+
+
+@dataclass
+class FrameResult:
+    """Published points of one frame set (all arrays share their first dimension M)."""
+
+    stamp_ns: int
+    xyz: np.ndarray  # (M, 3) float32, base frame
+    label: np.ndarray  # (M,) uint8
+    confidence: np.ndarray  # (M,) float32
+    rgb: np.ndarray  # (M, 3) uint8, palette colour of the label
+    cameras: tuple[str, ...]  # cameras the frame was encoded with
+    missing: tuple[str, ...]  # configured cameras that were not used
+    camera_errors: dict[str, str]  # camera -> why it was not used (absent from the set: not listed)
+    num_pois: int  # PoIs asked for
+    num_observed: int  # of them, seen by some camera (and predicted)
+    work_fraction: float  # point-layer work done (1.0 without gating)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+    @property
+    def degraded(self) -> bool:
+        return bool(self.missing)
+
+
+@dataclass
+class QueryResult:
+    """Per query point, in order: label (UNOBSERVED when no camera sees it) and confidence."""
+
+    labels: np.ndarray  # (P,) uint8
+    confidence: np.ndarray  # (P,) float32, 0 where unobserved
+    frame_stamp_ns: int
+    observed: np.ndarray  # (P,) bool
+
+
+@dataclass
+class _Cached:
+    stamp_ns: int
+    memory: Any  # DecoderMemory
+    cameras: tuple[str, ...]
+
+
+def payload_to_rgb(payload: Any) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an Image / CompressedImage (any object with their fields) or array."""
+    if isinstance(payload, np.ndarray):
+        if payload.ndim != 3 or payload.shape[2] != 3 or payload.dtype != np.uint8:
+            raise ValueError(f"image array must be (H, W, 3) uint8, got {payload.dtype} {payload.shape}")
+        return payload
+    if hasattr(payload, "encoding"):
+        return image_to_rgb(payload)
+    if hasattr(payload, "format") and hasattr(payload, "data"):
+        return compressed_to_rgb(payload)
+    raise ValueError(f"cannot read an image from a {type(payload).__name__}")
+
+
+class OccupancyPipeline:
+    """Frame sets -> occupancy points, with a cache of encoded frames for point queries."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        extrinsics: ExtrinsicsSource,
+        camera_names: Sequence[str],
+        pois: Union[PoiSpec, np.ndarray, None] = None,
+        confidence_threshold: Optional[float] = None,
+        publish_free: bool = False,
+        min_confidence: float = 0.0,
+        cache_frames: int = 3,
+        min_cameras: int = 1,
+        chunk_size: int = 16384,
+    ) -> None:
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.extrinsics = extrinsics
+        self.camera_names = tuple(camera_names)
+        if not self.camera_names or len(set(self.camera_names)) != len(self.camera_names):
+            raise ValueError(f"camera_names must be distinct, got {list(self.camera_names)}")
+        if not 1 <= min_cameras <= len(self.camera_names):
+            raise ValueError(f"min_cameras must be in [1, {len(self.camera_names)}], got {min_cameras}")
+        self.min_cameras = min_cameras
+        self.chunk_size = int(chunk_size)
+        self.device = next(model.parameters()).device
+        self._lock = threading.Lock()
+        self._intrinsics: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
+        self._cam2base: dict[str, np.ndarray] = {}
+        self._geometry_version = 0
+        self._cache: "OrderedDict[int, _Cached]" = OrderedDict()
+        self._spec: Optional[PoiSpec] = None
+        self._points: Optional[np.ndarray] = None
+        self._points_version = -1  # geometry version the built points belong to
+        self._observed_cache: dict[tuple, np.ndarray] = {}
+        self.configure(
+            confidence_threshold=confidence_threshold,
+            publish_free=publish_free,
+            min_confidence=min_confidence,
+            cache_frames=cache_frames,
+        )
+        if pois is not None:
+            self.set_pois(pois)
+
+    # -- configuration ----------------------------------------------------------------------
+    def configure(
+        self,
+        confidence_threshold: Any = _KEEP,
+        publish_free: Optional[bool] = None,
+        min_confidence: Optional[float] = None,
+        cache_frames: Optional[int] = None,
+    ) -> None:
+        """Change settings; arguments left out keep their value. confidence_threshold=None: off."""
+        with self._lock:
+            if confidence_threshold is not _KEEP:
+                if confidence_threshold is not None and not 0.0 < float(confidence_threshold) <= 1.0:
+                    raise ValueError(f"confidence_threshold must be in (0, 1] or None, got {confidence_threshold}")
+                self.confidence_threshold = None if confidence_threshold is None else float(confidence_threshold)
+            if publish_free is not None:
+                self.publish_free = bool(publish_free)
+            if min_confidence is not None:
+                if not 0.0 <= float(min_confidence) <= 1.0:
+                    raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+                self.min_confidence = float(min_confidence)
+            if cache_frames is not None:
+                if int(cache_frames) < 1:
+                    raise ValueError(f"cache_frames must be >= 1, got {cache_frames}")
+                self.cache_frames = int(cache_frames)
+                while len(self._cache) > self.cache_frames:
+                    self._cache.popitem(last=False)
+
+    def set_intrinsics(self, camera: str, K: np.ndarray, image_size: tuple[int, int]) -> bool:
+        """Intrinsics of a camera's images (from CameraInfo); returns True when they changed."""
+        if camera not in self.camera_names:
+            raise ValueError(f"unknown camera {camera!r}; known: {list(self.camera_names)}")
+        K = np.asarray(K, np.float64)
+        size = (int(image_size[0]), int(image_size[1]))
+        with self._lock:
+            old = self._intrinsics.get(camera)
+            if old is not None and old[1] == size and np.array_equal(old[0], K):
+                return False
+            self._intrinsics[camera] = (K.copy(), size)
+            self._geometry_version += 1
+            self._observed_cache.clear()
+            return True
+
+    def has_intrinsics(self, camera: str) -> bool:
+        return camera in self._intrinsics
+
+    def set_pois(self, pois: Union[PoiSpec, np.ndarray]) -> None:
+        """New PoIs: a PoiSpec (built now, or lazily once intrinsics are known) or a (P, 3) array."""
+        if isinstance(pois, PoiSpec):
+            spec, points = pois, None
+            if not pois.needs_calibration:
+                points = pois.build()
+        else:
+            arr = np.asarray(pois, np.float32)
+            if arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr)):
+                raise ValueError(f"PoIs must be a finite (P, 3) array, got {arr.shape}")
+            spec, points = None, arr
+        with self._lock:
+            self._spec, self._points = spec, points
+            self._points_version = self._geometry_version
+            self._observed_cache.clear()
+
+    @property
+    def pois(self) -> Optional[np.ndarray]:
+        """The current PoIs, or None while a visible_grid waits for intrinsics."""
+        try:
+            return self._current_points()
+        except PipelineError:
+            return None
+
+    def cached_stamps(self) -> list[int]:
+        """Anchor stamps of the cached frames, oldest first."""
+        with self._lock:
+            return list(self._cache)
+
+    def clear_cache(self) -> None:
+        with self._lock:
+            self._cache.clear()
+
+    # -- geometry -----------------------------------------------------------------------------
+    def _extrinsic(self, camera: str) -> np.ndarray:
+        t = self._cam2base.get(camera)
+        if t is None:
+            t = np.asarray(self.extrinsics.get(camera), np.float64)  # KeyError when unknown
+            self._cam2base[camera] = t
+        return t
+
+    def _current_points(self) -> np.ndarray:
+        with self._lock:
+            spec, points, version = self._spec, self._points, self._geometry_version
+            if spec is None and points is None:
+                raise PipelineError("no PoIs set")
+            if points is not None and (spec is None or not spec.needs_calibration or self._points_version == version):
+                return points
+            geoms = []
+            for cam in self.camera_names:
+                intr = self._intrinsics.get(cam)
+                if intr is None:
+                    continue
+                try:
+                    geoms.append(CameraGeometry(intr[0], self._extrinsic(cam), intr[1]))
+                except KeyError:
+                    continue
+        try:
+            built = spec.build(geoms)
+        except PoiError as exc:
+            raise PipelineError(str(exc)) from None
+        with self._lock:
+            if self._spec is spec and self._geometry_version == version:
+                self._points, self._points_version = built, version
+                self._observed_cache.clear()
+        return built
+
+    @staticmethod
+    def _hit_any(points: np.ndarray, cameras: Cameras) -> np.ndarray:
+        """The decoder's own frustum test (float32 torch), any camera of frame 0."""
+        pts = torch.as_tensor(points, dtype=torch.float32)
+        k, t = cameras.intrinsics[0].cpu(), cameras.cam2ego[0].cpu()
+        return project_points(pts, k, t, cameras.image_size).hit.any(0).numpy()
+
+    # -- frames ---------------------------------------------------------------------------------
+    def process(self, frame_set: FrameSet) -> FrameResult:
+        """Encode a frame set (cached under its stamp) and predict the current PoIs."""
+        stamp = int(frame_set.stamp_ns)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        images, ks, ts, used = [], [], [], []
+        errors: dict[str, str] = {}
+        for cam in self.camera_names:
+            frame = frame_set.frames.get(cam)
+            if frame is None:
+                continue
+            intr = self._intrinsics.get(cam)
+            if intr is None:
+                errors[cam] = "no CameraInfo received"
+                continue
+            try:
+                t = self._extrinsic(cam)
+            except KeyError as exc:
+                errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
+                continue
+            try:
+                rgb = payload_to_rgb(frame.payload)
+            except ValueError as exc:
+                errors[cam] = f"bad image: {exc}"
+                continue
+            if rgb.shape[:2] != intr[1]:
+                errors[cam] = (
+                    f"bad image: it is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo says "
+                    f"{intr[1][1]}x{intr[1][0]}"
+                )
+                continue
+            images.append(rgb)
+            ks.append(intr[0])
+            ts.append(t)
+            used.append(cam)
+        if len(used) < self.min_cameras:
+            why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
+            raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
+        x, k_model = prepare_images(images, ks, self.cfg)
+        cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size)
+        t1 = time.perf_counter()
+        timings["decode_images"] = t1 - t0
+        try:
+            with torch.inference_mode():
+                memory = self.model.encode(x[None].to(self.device), cameras.to(self.device))
+        except _MODEL_ERRORS as exc:
+            raise PipelineError(f"frame {stamp}: model.encode failed: {type(exc).__name__}: {exc}") from exc
+        t2 = time.perf_counter()
+        timings["encode"] = t2 - t1
+        used_t = tuple(used)
+        with self._lock:
+            if self._cache and stamp < next(reversed(self._cache)):
+                self._cache.clear()  # time went back: a new timeline
+            self._cache.pop(stamp, None)
+            self._cache[stamp] = _Cached(stamp, memory, used_t)
+            while len(self._cache) > self.cache_frames:
+                self._cache.popitem(last=False)
+            threshold, publish_free, min_conf = self.confidence_threshold, self.publish_free, self.min_confidence
+
+        points = self._current_points()
+        observed = self._observed(points, cameras, used_t)
+        pts_obs = points[observed]
+        try:
+            pred = self.model.predict(memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold)
+        except _MODEL_ERRORS as exc:
+            raise PipelineError(f"frame {stamp}: model.predict failed on {len(pts_obs)} points: {type(exc).__name__}: {exc}") from exc
+        t3 = time.perf_counter()
+        timings["decode_points"] = t3 - t2
+
+        labels = pred.labels.cpu().numpy()
+        conf = pred.confidence.cpu().numpy().astype(np.float32, copy=False)
+        keep = conf >= min_conf
+        if not publish_free:
+            keep &= labels != FREE
+        lab = labels[keep].astype(np.uint8)
+        result = FrameResult(
+            stamp_ns=stamp,
+            xyz=np.ascontiguousarray(pts_obs[keep], dtype=np.float32),
+            label=lab,
+            confidence=conf[keep],
+            rgb=label_colors(lab),
+            cameras=used_t,
+            missing=tuple(c for c in self.camera_names if c not in used_t),
+            camera_errors=errors,
+            num_pois=len(points),
+            num_observed=int(observed.sum()),
+            work_fraction=float(pred.work_fraction),
+            timings=timings,
+        )
+        timings["pack"] = time.perf_counter() - t3
+        return result
+
+    def _observed(self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...]) -> np.ndarray:
+        # The mask depends on the PoIs and the camera geometry only: cache it per camera subset.
+        key = (id(points), used)
+        with self._lock:
+            entry = self._observed_cache.get(key)
+        if entry is not None and entry[0] is points:
+            return entry[1]
+        hit = self._hit_any(points, cameras)
+        with self._lock:
+            if len(self._observed_cache) > 64:
+                self._observed_cache.clear()
+            self._observed_cache[key] = (points, hit)
+        return hit
+
+    # -- queries --------------------------------------------------------------------------------
+    def query(self, points: np.ndarray, stamp_ns: int = 0, tolerance_ns: Optional[int] = None) -> QueryResult:
+        """Labels and confidence at any points (P, 3), from a cached frame (decoder only).
+
+        stamp_ns 0 asks the newest frame; otherwise the cached frame nearest the stamp, which
+        must be within `tolerance_ns` of it when that is given.
+        """
+        pts = np.asarray(points, np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise PipelineError(f"query points must be (P, 3), got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise PipelineError("query points contain NaN or Inf")
+        stamp_ns = int(stamp_ns)
+        with self._lock:
+            if not self._cache:
+                raise PipelineError("no frame has been predicted yet")
+            if stamp_ns == 0:
+                entry = self._cache[next(reversed(self._cache))]
+            else:
+                entry = min(self._cache.values(), key=lambda c: abs(c.stamp_ns - stamp_ns))
+                if tolerance_ns is not None and abs(entry.stamp_ns - stamp_ns) > tolerance_ns:
+                    stamps = list(self._cache)
+                    raise PipelineError(
+                        f"no cached frame within {tolerance_ns / 1e9:g} s of stamp {stamp_ns / 1e9:.9f} s "
+                        f"(cached: {len(stamps)} frames, {stamps[0] / 1e9:.9f} .. {stamps[-1] / 1e9:.9f} s)"
+                    )
+            threshold = self.confidence_threshold
+        observed = self._hit_any(pts, entry.memory.cameras)
+        labels = np.full(len(pts), UNOBSERVED, np.uint8)
+        conf = np.zeros(len(pts), np.float32)
+        if observed.any():
+            try:
+                pred = self.model.predict(entry.memory, pts[observed], chunk_size=self.chunk_size, confidence_threshold=threshold)
+            except _MODEL_ERRORS as exc:
+                raise PipelineError(f"query of {int(observed.sum())} points failed: {type(exc).__name__}: {exc}") from exc
+            labels[observed] = pred.labels.cpu().numpy().astype(np.uint8)
+            conf[observed] = pred.confidence.cpu().numpy()
+        return QueryResult(labels, conf, entry.stamp_ns, observed)

@@ -1,0 +1,1 @@
+"""Helpers for the ROS tests: deterministic camera frames and the publisher process."""

@@ -1,0 +1,82 @@
+"""A fake six-camera rig for the node tests: JPEG CompressedImage + CameraInfo per camera and
+/clock (sim time), paced by the wall clock.
+
+    python tests/ros_helpers/publisher.py CONTROL_DIR [--period 0.1]
+
+Frame i has sim time frames.T0_NS + i * PERIOD_NS; each camera stamps it with its firing
+offset. While CONTROL_DIR/stop_<CAMERA> exists that camera is silent (images and
+CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K.
+Prints READY once its publishers exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import rclpy  # noqa: E402
+from rclpy.executors import ExternalShutdownException  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
+
+from osp_model.rig import CAMERA_NAMES  # noqa: E402
+from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp  # noqa: E402
+from ros_helpers import frames  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("control", type=Path)
+    ap.add_argument("--period", type=float, default=frames.PERIOD_NS / 1e9, help="wall seconds per frame")
+    args = ap.parse_args()
+    k, _, size = frames.rig()
+    rclpy.init()
+    node = rclpy.create_node("osp_test_camera_rig")
+    clock_pub = node.create_publisher(Clock, "/clock", 10)
+    pubs = {
+        cam: (
+            node.create_publisher(CompressedImage, f"/{cam}/image_rect_compressed", 5),
+            node.create_publisher(CameraInfo, f"/{cam}/camera_info", 5),
+        )
+        for cam in CAMERA_NAMES
+    }
+    state = {"i": 0}
+
+    def tick() -> None:
+        i = state["i"]
+        state["i"] += 1
+        clock_pub.publish(Clock(clock=ns_to_stamp(frames.T0_NS + i * frames.PERIOD_NS)))
+        for ci, cam in enumerate(CAMERA_NAMES):
+            if (args.control / f"stop_{cam}").exists():
+                continue
+            stamp = ns_to_stamp(frames.stamp(cam, i))
+            img = frames.jpeg(ci, i, size)
+            img.header.stamp, img.header.frame_id = stamp, cam
+            if (args.control / f"corrupt_{cam}").exists():
+                img.data = img.data[: len(img.data) // 3]  # a truncated JPEG
+            info = intrinsics_to_camera_info(k[ci], size, frame_id=cam, stamp=stamp)
+            if (args.control / f"badinfo_{cam}").exists():
+                info.k = [0.0] * 9  # an uncalibrated camera
+            pubs[cam][1].publish(info)
+            pubs[cam][0].publish(img)
+
+    node.create_timer(args.period, tick)
+    print("READY", flush=True)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

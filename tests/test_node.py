@@ -1,0 +1,660 @@
+"""The occupancy node across real processes: a fake camera rig publishes six JPEG streams,
+CameraInfo and /clock; the node runs in its own process with a random `tiny` checkpoint;
+this process checks the cloud, the query service, remote parameter changes, diagnostics
+and shutdown. Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
+
+Also here, without ROS processes: the params file mirrors osp_ros.params, the launch file
+compiles, the Fast DDS profile is what its comment says.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+import xml.etree.ElementTree as ET
+from types import SimpleNamespace
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter, parameter_value_to_python
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.srv import GetParameters, SetParameters
+from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import Header
+
+from osp_interfaces.srv import QueryPoints
+from osp_model.checkpoint import load_model, save_checkpoint
+from osp_model.classes import FREE
+from osp_model.config import get_preset
+from osp_model.geometry import Cameras
+from osp_model.model import OSP
+from osp_model.pois import box_points
+from osp_model.preprocess import prepare_images
+from osp_model.rig import CAMERA_NAMES
+from osp_ros.calibration import YamlExtrinsics
+from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
+from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
+from osp_ros.params import DEFAULTS, PARAMS
+from osp_ros.pipeline import OccupancyPipeline
+from osp_ros.poi_params import parse_poi_params
+from osp_ros.sync import Frame, FrameSet
+from ros_helpers import frames
+
+REPO = Path(__file__).resolve().parents[1]
+HELPERS = Path(__file__).resolve().parent / "ros_helpers"
+BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]  # the node's default pois.boxes: 20 x 20 m at 0.8 m
+VOXEL = 0.8
+SERVICE_MAX = 5000
+NODE = "/occupancy_node"
+
+
+# -- files -----------------------------------------------------------------------------------
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def test_params_file_mirrors_the_declared_defaults() -> None:
+    doc = yaml.safe_load((REPO / "config" / "osp.params.yaml").read_text())
+    values = _flatten(doc["occupancy_node"]["ros__parameters"])
+    assert values == DEFAULTS
+    for name, v in values.items():  # same types too: ROS parameters are statically typed
+        assert type(v) is type(DEFAULTS[name]), name
+    assert all(p.description for p in PARAMS)
+
+
+def test_launch_file_compiles_and_uses_the_params_file() -> None:
+    src = (REPO / "launch" / "osp.launch.py").read_text()
+    tree = ast.parse(src)
+    compile(tree, "osp.launch.py", "exec")
+    assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
+    assert "osp.params.yaml" in src and '"occupancy_node"' in src
+
+
+def test_fastdds_profile_has_shm_and_udp_without_builtin_transports() -> None:
+    text = (REPO / "config" / "fastdds_shm.xml").read_text()
+    assert "FASTDDS_DEFAULT_PROFILES_FILE" in text.split("<dds")[0]  # usage in the top comment
+    ns = {"d": "http://www.eprosima.com"}
+    root = ET.fromstring(text)
+    descs = {d.findtext("d:transport_id", namespaces=ns): d for d in root.iter("{http://www.eprosima.com}transport_descriptor")}
+    types = {tid: d.findtext("d:type", namespaces=ns) for tid, d in descs.items()}
+    assert sorted(types.values()) == ["SHM", "UDPv4"]
+    shm = next(d for d in descs.values() if d.findtext("d:type", namespaces=ns) == "SHM")
+    assert int(shm.findtext("d:segment_size", namespaces=ns)) == 64 * 1024 * 1024
+    part = root.find(".//d:participant", ns)
+    assert part.get("is_default_profile") == "true"
+    assert part.findtext(".//d:useBuiltinTransports", namespaces=ns) == "false"
+    assert [e.text for e in part.findall(".//d:userTransports/d:transport_id", ns)] == list(descs)
+
+
+def _cams(**over) -> list[CameraStatus]:
+    out = []
+    for name in CAMERA_NAMES:
+        kw = dict(name=name, rate_hz=10.0, age_s=0.05, has_info=True)
+        kw.update(over.get(name, {}))
+        out.append(CameraStatus(**kw))
+    return out
+
+
+def _levels(arr: DiagnosticArray) -> dict:
+    return {s.name.split(": ", 1)[1]: (s.level, s.message) for s in arr.status}
+
+
+def test_diagnostics_levels_and_messages() -> None:
+    b = DiagnosticsBuilder("occupancy_node")
+    lv = _levels(b.build(NodeStatus(_cams(), stale_timeout=1.0, frames_processed=7)))
+    assert lv["occupancy"] == (DiagnosticStatus.OK, "ok, 7 frames")
+    assert lv["camera CAM_BACK"] == (DiagnosticStatus.OK, "ok, 10.0 Hz")
+
+    st = NodeStatus(_cams(CAM_BACK=dict(age_s=3.5), CAM_FRONT_LEFT=dict(has_info=False, info_error="K is all zeros")),
+                    stale_timeout=1.0, dropped={"missing CAM_BACK": 4}, last_missing=("CAM_BACK", "CAM_FRONT_LEFT"))
+    lv = _levels(b.build(st))
+    assert lv["camera CAM_BACK"] == (DiagnosticStatus.WARN, "stale: no image for 3.5 s")
+    assert lv["camera CAM_FRONT_LEFT"] == (DiagnosticStatus.WARN, "no valid CameraInfo (K is all zeros): camera not used")
+    assert lv["occupancy"] == (
+        DiagnosticStatus.WARN,
+        "stale: CAM_BACK; no CameraInfo: CAM_FRONT_LEFT; 4 set(s) dropped (missing CAM_BACK: 4); "
+        "degraded, last frame without CAM_BACK, CAM_FRONT_LEFT",
+    )
+    # Drops and bad images count as news once; the next report with the same totals is OK.
+    st2 = NodeStatus(_cams(CAM_FRONT=dict(bad_images=2, last_image_error="bad image: truncated")), stale_timeout=1.0,
+                     dropped={"missing CAM_BACK": 4}, frames_failed=0)
+    lv = _levels(b.build(st2))
+    assert lv["camera CAM_FRONT"] == (DiagnosticStatus.WARN, "2 bad image(s): bad image: truncated")
+    assert lv["occupancy"] == (DiagnosticStatus.WARN, "bad input: CAM_FRONT")
+    lv = _levels(b.build(st2))
+    assert lv["camera CAM_FRONT"][0] == DiagnosticStatus.OK and lv["occupancy"][0] == DiagnosticStatus.OK
+    lv = _levels(b.build(NodeStatus(_cams(CAM_FRONT=dict(info_error="K is all zeros")), stale_timeout=1.0,
+                                    frames_failed=1, last_failure="model.predict failed")))
+    assert lv["camera CAM_FRONT"] == (DiagnosticStatus.WARN, "bad CameraInfo (K is all zeros): using the last valid one")
+    assert "1 frame(s) failed: model.predict failed" in lv["occupancy"][1]
+
+    silent = {c: dict(age_s=None) for c in CAMERA_NAMES}
+    silent["CAM_FRONT"] = dict(age_s=5.0)
+    lv = _levels(b.build(NodeStatus(_cams(**silent), stale_timeout=1.0)))
+    assert lv["occupancy"][0] == DiagnosticStatus.ERROR and lv["occupancy"][1].startswith("all cameras stale; stale: CAM_FRONT, ")
+    assert lv["camera CAM_BACK"] == (DiagnosticStatus.WARN, "no image received")
+
+
+def test_diagnostics_values_and_rate_meter() -> None:
+    arr = DiagnosticsBuilder("n").build(NodeStatus(_cams(), stale_timeout=1.0, inference_s=0.5, end_to_end_s=0.75,
+                                                   dropped={"late": 2, "missing CAM_BACK": 1}, superseded=3),
+                                        Header(frame_id="x"))
+    values = {kv.key: kv.value for kv in arr.status[-1].values}
+    assert values["inference_ms"] == "500.0" and values["end_to_end_ms"] == "750.0"
+    assert values["dropped_total"] == "3" and values["dropped[late]"] == "2" and values["sets_superseded"] == "3"
+    assert arr.header.frame_id == "x" and all(s.hardware_id == "n" for s in arr.status)
+    meter = RateMeter(window=2.0)
+    assert meter.rate(0.0) == 0.0 and meter.age(0.0) is None
+    for i in range(11):
+        meter.tick(10.0 + 0.1 * i)
+    assert meter.rate(11.0) == pytest.approx(10.0) and meter.age(11.5) == pytest.approx(0.5)
+    assert meter.rate(13.5) == 0.0  # everything left the window
+
+
+# -- processes ---------------------------------------------------------------------------------
+
+
+def _env(domain: int) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _domain() -> int:
+    return random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> Optional[int]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.returncode
+
+
+def _node_cmd(checkpoint: Path, *extra: str, script: Optional[Path] = None) -> list[str]:
+    head = [sys.executable, str(script)] if script else [sys.executable, "-m", "osp_ros.occupancy_node"]
+    return head + [
+        "--ros-args", "--params-file", str(REPO / "config" / "osp.params.yaml"),
+        "-p", f"model.checkpoint:={checkpoint}",
+        "-p", "model.threads:=1",
+        "-p", "pois.mode:=boxes",
+        "-p", "use_sim_time:=true",
+        "-p", f"service.max_points:={SERVICE_MAX}",
+        "-p", "cache_frames:=30",
+        "-p", "stale_timeout:=1.0",
+        *extra,
+    ]
+
+
+def _tail(path: Path, n: int = 3000) -> str:
+    return path.read_text(errors="replace")[-n:] if path.exists() else "(no file)"
+
+
+def make_checkpoint(path: Path) -> None:
+    """A random tiny model, its free logit shifted so that about half the points come out free."""
+    torch.manual_seed(0)
+    model = OSP(get_preset("tiny")).eval()
+    k, t, size = frames.rig()
+    imgs = [compressed_to_rgb(frames.jpeg(i, 0, size)) for i in range(6)]
+    x, km = prepare_images(imgs, list(k), model.cfg)
+    with torch.inference_mode():
+        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), t, model.cfg.image_size))
+        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
+        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
+        model.head.mlp[-1].bias[FREE] += margin.median()
+    save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
+    make_checkpoint(path)
+    return path
+
+
+def test_unloadable_checkpoint_exits_nonzero_with_the_reason(tmp_path: Path) -> None:
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(b"PK\x03\x04 not really a checkpoint")
+    proc = subprocess.run(_node_cmd(bad), env=_env(_domain()), cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "cannot load the model" in proc.stderr and "truncated or not a torch checkpoint" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_sigterm_before_spin_shuts_down_cleanly(checkpoint: Path) -> None:
+    proc = subprocess.run(_node_cmd(checkpoint, script=HELPERS / "early_sigterm.py"), env=_env(_domain()), cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    assert "ready:" not in proc.stderr  # it really stopped during start-up
+
+
+# -- the graph ------------------------------------------------------------------------------------
+
+
+class Checker:
+    """This process's side of the graph: subscriptions and clients on a spinning thread."""
+
+    def __init__(self, domain: int) -> None:
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node("osp_test_checker", context=self.ctx)
+        self._cond = threading.Condition()
+        self.clouds: list[PointCloud2] = []
+        self.diags: list[DiagnosticArray] = []
+        self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self._on(self.clouds), 10)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on(self.diags), 10)
+        self.query = self.node.create_client(QueryPoints, f"{NODE}/query_points")
+        self.set_params = self.node.create_client(SetParameters, f"{NODE}/set_parameters")
+        self.get_params = self.node.create_client(GetParameters, f"{NODE}/get_parameters")
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:
+                if self.ctx.ok():
+                    raise
+
+    def _on(self, store: list) -> Callable[[Any], None]:
+        def cb(msg: Any) -> None:
+            with self._cond:
+                store.append(msg)
+                self._cond.notify_all()
+        return cb
+
+    def wait_for(self, store: list, pred: Callable[[Any], bool], timeout: float, start: int = 0, what: str = "message") -> Any:
+        """The first message in store[start:] (arrived or arriving) that satisfies pred."""
+        deadline = time.monotonic() + timeout
+        i = start
+        with self._cond:
+            while True:
+                while i < len(store):
+                    if pred(store[i]):
+                        return store[i]
+                    i += 1
+                left = deadline - time.monotonic()
+                assert left > 0, f"no {what} within {timeout} s ({len(store)} received)"
+                self._cond.wait(left)
+
+    def call(self, client, request, timeout: float = 30.0):
+        deadline = time.monotonic() + timeout
+        while not client.wait_for_service(timeout_sec=0.2):
+            assert time.monotonic() < deadline, f"{client.srv_name} not available"
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _f: done.set())
+        assert done.wait(max(0.1, deadline - time.monotonic())), f"{client.srv_name}: no response in {timeout} s"
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self._thread.join(timeout=5.0)
+
+
+class Reference:
+    """The same checkpoint in this process, fed the same images through the same pipeline."""
+
+    def __init__(self, checkpoint: Path) -> None:
+        torch.set_num_threads(1)  # as the node (model.threads 1): identical float paths
+        model, _ = load_model(checkpoint)
+        self.extrinsics = YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")
+        self.model = model
+        self._pipes: dict[tuple, OccupancyPipeline] = {}
+
+    def pipeline(self, pois: Any) -> OccupancyPipeline:
+        """A pipeline predicting `pois`: a box (list of 6) at VOXEL, or a PoiSpec."""
+        key = tuple(pois) if isinstance(pois, list) else pois
+        if key not in self._pipes:
+            pts = box_points(pois, VOXEL) if isinstance(pois, list) else pois
+            pipe = OccupancyPipeline(self.model, self.extrinsics, CAMERA_NAMES, pois=pts, cache_frames=50)
+            k, _, size = frames.rig()
+            for i, cam in enumerate(CAMERA_NAMES):
+                pipe.set_intrinsics(cam, k[i], size)
+            self._pipes[key] = pipe
+        return self._pipes[key]
+
+    def process(self, stamp_ns: int, box: Any = BOX, cameras=CAMERA_NAMES):
+        """(FrameResult, pipeline) of the rig's frame at an anchor stamp, from `cameras` only."""
+        i = frames.frame_index(stamp_ns)
+        _, _, size = frames.rig()
+        fs = FrameSet(stamp_ns, {c: Frame(c, frames.stamp(c, i), frames.jpeg(CAMERA_NAMES.index(c), i, size)) for c in cameras})
+        pipe = self.pipeline(box)
+        return pipe.process(fs), pipe
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory, checkpoint: Path):
+    tmp = tmp_path_factory.mktemp("graph")
+    control = tmp / "control"
+    control.mkdir()
+    domain = _domain()
+    env = _env(domain)
+    procs = []
+    checker = None
+    try:
+        with open(tmp / "publisher.log", "wb") as log:
+            pub = subprocess.Popen([sys.executable, str(HELPERS / "publisher.py"), str(control)], env=env, cwd=REPO,
+                                   stdout=log, stderr=subprocess.STDOUT)
+        procs.append(pub)
+        with open(tmp / "node.log", "wb") as log:
+            node = subprocess.Popen(_node_cmd(checkpoint), env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        procs.append(node)
+        checker = Checker(domain)
+        g = SimpleNamespace(checker=checker, node=node, pub=pub, control=control, tmp=tmp)
+        g.log = lambda: f"\n--- node log ---\n{_tail(tmp / 'node.log')}\n--- publisher log ---\n{_tail(tmp / 'publisher.log', 1000)}"
+        g.ref = Reference(checkpoint)
+        try:
+            checker.wait_for(checker.clouds, lambda m: True, timeout=90.0, what="first cloud")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}{g.log()}") from None
+        yield g
+    finally:
+        if checker is not None:
+            checker.close()
+        for p in reversed(procs):
+            _stop(p)
+
+
+def _layout(msg: PointCloud2) -> list[tuple[str, int, int, int]]:
+    return [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+
+
+CLOUD_LAYOUT = [
+    ("x", 0, PointField.FLOAT32, 1),
+    ("y", 4, PointField.FLOAT32, 1),
+    ("z", 8, PointField.FLOAT32, 1),
+    ("confidence", 12, PointField.FLOAT32, 1),
+    ("rgb", 16, PointField.FLOAT32, 1),
+    ("label", 20, PointField.UINT8, 1),
+]
+
+
+def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
+    cloud = graph.checker.clouds[-1]
+    assert cloud.header.frame_id == "base_link"
+    assert _layout(cloud) == CLOUD_LAYOUT
+    assert cloud.point_step == 24 and cloud.height == 1 and not cloud.is_bigendian
+    assert cloud.row_step == 24 * cloud.width and len(cloud.data) == cloud.row_step
+    stamp = stamp_to_ns(cloud.header.stamp)
+    frames.frame_index(stamp)  # the anchor (CAM_FRONT) image's stamp, exactly
+    ref, _ = graph.ref.process(stamp)
+    got = cloud_to_points(cloud)
+    assert ref.cameras == CAMERA_NAMES
+    assert 0 < len(ref.label) < ref.num_observed  # some free points were dropped: the count means something
+    assert cloud.width == len(ref.label)  # the non-free predictions, no more, no less
+    np.testing.assert_array_equal(got["xyz"], ref.xyz)
+    np.testing.assert_array_equal(got["label"], ref.label)
+    np.testing.assert_array_equal(got["confidence"], ref.confidence)
+    np.testing.assert_array_equal(got["rgb"], ref.rgb)
+    assert FREE not in got["label"]
+
+
+def _query_request(xyz: np.ndarray, stamp_ns: int = 0, frame_id: str = "base_link") -> QueryPoints.Request:
+    req = QueryPoints.Request()
+    req.header = Header(frame_id=frame_id, stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9))
+    req.points = points_to_cloud(xyz.astype(np.float32), Header(frame_id=frame_id))
+    return req
+
+
+def _query_points() -> np.ndarray:
+    rng = np.random.default_rng(1)
+    q = np.concatenate([rng.uniform(-15, 15, (400, 2)), rng.uniform(-1, 3, (400, 1))], axis=1).astype(np.float32)
+    q[0] = (0.0, 0.0, 40.0)  # straight up: no camera sees it
+    return q
+
+
+def test_query_service_answers_from_the_cache(graph) -> None:
+    ch = graph.checker
+    q = _query_points()
+    resp = ch.call(ch.query, _query_request(q))  # zero stamp: the latest frame
+    assert resp.success, resp.message
+    latest = stamp_to_ns(resp.frame_stamp)
+    _, pipe = graph.ref.process(latest)
+    ref = pipe.query(q, latest)
+    out = cloud_to_points(resp.cloud)
+    assert resp.cloud.header.frame_id == "base_link" and stamp_to_ns(resp.cloud.header.stamp) == latest
+    np.testing.assert_array_equal(out["xyz"], q)
+    np.testing.assert_array_equal(out["label"], ref.labels)
+    np.testing.assert_array_equal(out["confidence"], ref.confidence)
+    assert out["label"][0] == 255 and out["confidence"][0] == 0.0
+    unseen = int((~ref.observed).sum())
+    assert 0 < unseen < len(q)
+    assert resp.message == f"{len(q)} points from frame {latest / 1e9:.9f} s; {unseen} seen by no camera of that frame (label 255, confidence 0)"
+    # A stamp near an earlier cloud's frame picks that frame.
+    first = stamp_to_ns(ch.clouds[0].header.stamp)  # cache_frames 30 keeps it
+    resp2 = ch.call(ch.query, _query_request(q[:50], first + 30_000_000, frame_id=""))
+    assert resp2.success, resp2.message
+    assert stamp_to_ns(resp2.frame_stamp) == first
+
+
+def _cloud_with(fields: list[tuple[str, int]], step: int, n: int) -> PointCloud2:
+    msg = PointCloud2()
+    msg.height, msg.width, msg.point_step, msg.row_step = 1, n, step, step * n
+    msg.fields = [PointField(name=name, offset=off, datatype=PointField.FLOAT32, count=1) for name, off in fields]
+    msg.data = bytes(step * n)
+    return msg
+
+
+def test_query_service_rejects_hostile_requests_with_a_reason(graph) -> None:
+    ch = graph.checker
+    good = _query_points()[:10]
+
+    def ask(req) -> str:
+        resp = ch.call(ch.query, req)
+        assert not resp.success, f"accepted: {resp.message}"
+        assert stamp_to_ns(resp.frame_stamp) == 0 and resp.cloud.width == 0
+        return resp.message
+
+    assert ask(_query_request(np.zeros((0, 3)))) == "no query points (empty cloud)"
+    nan = good.copy()
+    nan[3, 1] = np.nan
+    nan[7, 2] = np.inf
+    assert ask(_query_request(nan)) == "2 query point(s) have NaN/Inf coordinates (first at index 3)"
+    assert ask(_query_request(np.zeros((SERVICE_MAX + 1, 3)))) == f"{SERVICE_MAX + 1} points requested, service.max_points is {SERVICE_MAX}"
+    req = _query_request(good)
+    req.points = _cloud_with([("x", 0), ("y", 4)], 8, 10)
+    assert "lacks field(s) z" in ask(req)
+    req = _query_request(good)
+    req.points.point_step = 8
+    req.points.row_step = 80
+    assert "does not fit in point_step 8" in ask(req)
+    req = _query_request(good)
+    req.points.data = req.points.data[:-4]
+    assert "data has" in ask(req)
+    msg = ask(_query_request(good, frame_id="map"))
+    assert msg.startswith("frame_id 'map' is not supported") and "base_link" in msg
+    msg = ask(_query_request(good, stamp_ns=frames.T0_NS - 100 * 10**9))
+    assert msg.startswith("no cached frame within 0.5 s of stamp 900.000000000 s")
+    # ... and the service is still fine afterwards.
+    assert ch.call(ch.query, _query_request(good)).success
+
+
+def _set(ch: Checker, values: dict) -> list:
+    req = SetParameters.Request()
+    req.parameters = [Parameter(name, value=v).to_parameter_msg() for name, v in values.items()]
+    return list(ch.call(ch.set_params, req).results)
+
+
+def _get(ch: Checker, *names: str) -> list:
+    values = ch.call(ch.get_params, GetParameters.Request(names=list(names))).values
+    out = [parameter_value_to_python(v) for v in values]
+    return [list(v) if hasattr(v, "tolist") or isinstance(v, tuple) else v for v in out]
+
+
+NEW_BOX = [-10.0, -4.0, -1.0, -2.0, 4.0, 1.4]  # behind the car: CAM_BACK sees most of it
+
+
+def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> None:
+    ch = graph.checker
+    (r,) = _set(ch, {"pois.boxes": [0.0, 0.0, 0.0, 1.0, 1.0]})
+    assert not r.successful and r.reason == "pois.boxes must hold 6 numbers per box (a multiple of 6), got 5"
+    (r,) = _set(ch, {"pois.voxel_size": 0.1})  # the 20 x 20 x 3.2 m box at 0.1 m
+    assert not r.successful and r.reason == "pois.boxes at 0.1 m give 1280000 points, above pois.max_points 200000"
+    (r,) = _set(ch, {"pois.mode": "voxels"})
+    assert not r.successful and r.reason.startswith("pois.mode must be one of grid, visible_grid, boxes, points")
+    (r,) = _set(ch, {"min_confidence": 2.0})  # outside the descriptor's range: rclpy says so
+    assert not r.successful and r.reason
+    (r,) = _set(ch, {"model.checkpoint": "/elsewhere.pt"})
+    assert not r.successful and "read-only" in r.reason.lower()
+    assert _get(ch, "pois.boxes", "pois.voxel_size", "pois.mode") == [BOX, VOXEL, "boxes"]
+
+    (r,) = _set(ch, {"pois.boxes": NEW_BOX})
+    assert r.successful, r.reason
+    start = len(ch.clouds)
+    inside = box_points(NEW_BOX, VOXEL)
+
+    def in_new_box(m: PointCloud2) -> bool:
+        xyz = cloud_to_points(m)["xyz"]
+        return m.width > 0 and bool(np.all((xyz >= NEW_BOX[:3]) & (xyz <= NEW_BOX[3:])))
+
+    # The frame in flight when the change landed may still use the old box; later ones follow.
+    cloud = ch.wait_for(ch.clouds, in_new_box, timeout=60.0, start=start, what="cloud in the new box")
+    later = ch.wait_for(ch.clouds, lambda m: m is not cloud and stamp_to_ns(m.header.stamp) > stamp_to_ns(cloud.header.stamp),
+                        timeout=60.0, start=start, what="next cloud")
+    assert in_new_box(later)
+    ref, _ = graph.ref.process(stamp_to_ns(later.header.stamp), box=NEW_BOX)
+    got = cloud_to_points(later)
+    assert ref.num_pois == len(inside)
+    np.testing.assert_array_equal(got["xyz"], ref.xyz)
+    np.testing.assert_array_equal(got["label"], ref.label)
+
+    # visible_grid, built lazily from the calibration and the CameraInfo sizes.
+    small = [-8.0, -8.0, -1.0, 8.0, 8.0, 2.2]
+    r1, r2 = _set(ch, {"pois.range": small, "pois.mode": "visible_grid"})  # range first: never a huge grid
+    assert r1.successful and r2.successful, (r1.reason, r2.reason)
+    spec = parse_poi_params({"pois.mode": "visible_grid", "pois.range": small, "pois.voxel_size": VOXEL,
+                             "pois.boxes": NEW_BOX, "pois.points": [10.0, 0.0, 0.0], "pois.max_points": 200000})
+
+    def in_small(m: PointCloud2) -> bool:
+        xyz = cloud_to_points(m)["xyz"]
+        return m.width > 0 and bool(np.all((xyz >= small[:3]) & (xyz <= small[3:]))) and not in_new_box(m)
+
+    start = len(ch.clouds)
+    first = ch.wait_for(ch.clouds, in_small, timeout=60.0, start=start, what="visible_grid cloud")
+    vg = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > stamp_to_ns(first.header.stamp), timeout=60.0,
+                     start=start, what="next visible_grid cloud")
+    ref, pipe = graph.ref.process(stamp_to_ns(vg.header.stamp), box=spec)
+    assert ref.num_pois == len(pipe.pois) < 20 * 20 * 4  # the invisible voxels were left out
+    np.testing.assert_array_equal(cloud_to_points(vg)["xyz"], ref.xyz)
+    np.testing.assert_array_equal(cloud_to_points(vg)["label"], ref.label)
+
+    (r,) = _set(ch, {"pois.mode": "boxes"})
+    assert r.successful
+    start = len(ch.clouds)
+    ch.wait_for(ch.clouds, in_new_box, timeout=60.0, start=start, what="cloud back in the box")
+
+
+def _status(diag: DiagnosticArray, suffix: str) -> Optional[DiagnosticStatus]:
+    return next((s for s in diag.status if s.name.endswith(suffix)), None)
+
+
+def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -> None:
+    ch = graph.checker
+    def all_ok(d: DiagnosticArray) -> bool:
+        return all((st := _status(d, f": camera {cam}")) is not None and st.level == DiagnosticStatus.OK for cam in CAMERA_NAMES)
+
+    ok = ch.wait_for(ch.diags, all_ok, timeout=10.0, start=max(0, len(ch.diags) - 1), what="diagnostics with every camera OK")
+    assert _status(ok, ": camera CAM_BACK").message.startswith("ok, ")  # e.g. "ok, 10.0 Hz"
+    start = len(ch.diags)
+    (graph.control / "stop_CAM_BACK").touch()
+
+    def warns_back(d: DiagnosticArray) -> bool:
+        summary, back = _status(d, ": occupancy"), _status(d, ": camera CAM_BACK")
+        return (summary is not None and summary.level == DiagnosticStatus.WARN and "stale: CAM_BACK" in summary.message
+                and back is not None and back.level == DiagnosticStatus.WARN and back.message.startswith("stale"))
+
+    try:
+        diag = ch.wait_for(ch.diags, warns_back, timeout=30.0, start=start, what="WARN naming CAM_BACK")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; last: {[(s.name, s.level, s.message) for s in ch.diags[-1].status]}") from None
+    # use_sim_time: the node's clock (the diagnostics stamp) is the rig's /clock, not wall time.
+    t_diag = stamp_to_ns(diag.header.stamp)
+    assert frames.T0_NS <= t_diag < frames.T0_NS + 3600 * 10**9
+    for cam in CAMERA_NAMES:
+        if cam != "CAM_BACK":
+            assert _status(diag, f": camera {cam}").level == DiagnosticStatus.OK
+
+    # The node keeps publishing, from the five cameras it has.
+    cloud = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_diag + 500_000_000, timeout=60.0,
+                        start=0, what="degraded cloud")
+    stamp = stamp_to_ns(cloud.header.stamp)
+    five = tuple(c for c in CAMERA_NAMES if c != "CAM_BACK")
+    ref5, _ = graph.ref.process(stamp, box=NEW_BOX, cameras=five)
+    ref6, _ = graph.ref.process(stamp, box=NEW_BOX)
+    assert ref5.missing == ("CAM_BACK",) and ref5.num_observed < ref6.num_observed
+    got = cloud_to_points(cloud)
+    np.testing.assert_array_equal(got["xyz"], ref5.xyz)
+    np.testing.assert_array_equal(got["label"], ref5.label)
+    later = ch.wait_for(ch.diags, lambda d: "degraded, last frame without CAM_BACK" in _status(d, ": occupancy").message,
+                        timeout=30.0, start=start, what="degraded note")
+    back = _status(later, ": camera CAM_BACK")
+    assert {kv.key: kv.value for kv in back.values}["used"] == "False"
+    assert "running without CAM_BACK: no image on /CAM_BACK/image_rect_compressed for 1 s" in _tail(graph.tmp / "node.log", 100000)
+    (graph.control / "stop_CAM_BACK").unlink()
+
+
+def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> None:
+    ch = graph.checker
+    start_d, start_c = len(ch.diags), len(ch.clouds)
+    (graph.control / "corrupt_CAM_FRONT_LEFT").touch()
+    (graph.control / "badinfo_CAM_FRONT_RIGHT").touch()
+    try:
+        def reported(d: DiagnosticArray) -> bool:
+            left, right = _status(d, ": camera CAM_FRONT_LEFT"), _status(d, ": camera CAM_FRONT_RIGHT")
+            return (left.level == DiagnosticStatus.WARN and "bad image(s): bad image: compressed image" in left.message
+                    and right.level == DiagnosticStatus.WARN and "bad CameraInfo" in right.message
+                    and "K is all zeros" in right.message)
+
+        diag = ch.wait_for(ch.diags, reported, timeout=30.0, start=start_d, what="bad input WARN")
+        summary = _status(diag, ": occupancy")
+        assert summary.level == DiagnosticStatus.WARN and "CAM_FRONT_LEFT" in summary.message and "CAM_FRONT_RIGHT" in summary.message
+        left = {kv.key: kv.value for kv in _status(diag, ": camera CAM_FRONT_LEFT").values}
+        assert int(left["bad_images"]) > 0 and "truncated or corrupt" in left["last_image_error"]
+        ch.wait_for(ch.clouds, lambda m: True, timeout=60.0, start=start_c, what="cloud despite bad input")
+    finally:
+        (graph.control / "corrupt_CAM_FRONT_LEFT").unlink()
+        (graph.control / "badinfo_CAM_FRONT_RIGHT").unlink()
+    assert graph.node.poll() is None
+    assert "truncated or corrupt" in _tail(graph.tmp / "node.log", 100000)  # logged with the reason
+
+
+def test_sigterm_stops_the_node_cleanly(graph) -> None:
+    rc = _stop(graph.node, timeout=20.0)
+    assert rc == 0, graph.log()
+    log = _tail(graph.tmp / "node.log", 100000)
+    assert "Traceback" not in log, graph.log()

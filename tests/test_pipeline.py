@@ -1,0 +1,323 @@
+"""osp_ros.pipeline on synthetic images with a small random model: same labels as a direct
+model call, filtering, queries from the cache, degraded mode, failures that leave it alive.
+
+The model is a narrower, lower-resolution sibling of the `tiny` preset so that the many
+encodes here stay cheap on two shared cores; the pipeline reads everything it needs from
+model.cfg, and test_node.py runs the real `tiny` preset end to end.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from osp_model.classes import FREE
+from osp_model.config import OSPConfig
+from osp_model.geometry import Cameras, project_points
+from osp_model.model import OSP
+from osp_model.pois import box_points
+from osp_model.preprocess import prepare_images
+from osp_model.rig import CAMERA_NAMES
+from osp_ros.calibration import YamlExtrinsics
+from osp_ros.conversions import rgb_to_compressed_msg, rgb_to_image_msg
+from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
+from osp_ros.poi_params import parse_poi_params
+from osp_ros.sync import Frame, FrameSet
+from ros_helpers.frames import render, rig
+
+REPO = Path(__file__).resolve().parents[1]
+BOX = [-12.0, -12.0, -1.0, 12.0, 12.0, 2.2]
+VOXEL = 0.8
+S = 1_000_000_000
+
+SMALL = OSPConfig(
+    name="test_small", depth=18, num_levels=3, embed_dim=32, num_heads=2, num_points=2, ffn_dim=64,
+    pos_feats=8, image_size=(64, 128), dropout=0.0, frozen_stages=-1,
+)
+
+torch.set_num_threads(2)
+
+
+def make_model(seed: int = 0) -> OSP:
+    """A random small model whose free logit is shifted so that about half the points are free."""
+    torch.manual_seed(seed)
+    model = OSP(SMALL).eval()
+    k, t, size = rig()
+    imgs = [render(i, 0, size) for i in range(6)]
+    x, km = prepare_images(imgs, list(k), model.cfg)
+    with torch.inference_mode():
+        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), t, model.cfg.image_size))
+        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
+        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
+        model.head.mlp[-1].bias[FREE] += margin.median()
+    return model
+
+
+@pytest.fixture(scope="module")
+def model() -> OSP:
+    return make_model()
+
+
+@pytest.fixture(scope="module")
+def extrinsics() -> YamlExtrinsics:
+    return YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")
+
+
+def new_pipeline(model, extrinsics, cameras=CAMERA_NAMES, **kw) -> OccupancyPipeline:
+    kw.setdefault("pois", box_points(BOX, VOXEL))
+    pipe = OccupancyPipeline(model, extrinsics, cameras, **kw)
+    k, _, size = rig()
+    for i, cam in enumerate(CAMERA_NAMES):
+        if cam in cameras:
+            pipe.set_intrinsics(cam, k[i], size)
+    return pipe
+
+
+def frame_set(frame: int, stamp_ns: int, cameras=CAMERA_NAMES, payload="array") -> FrameSet:
+    _, _, size = rig()
+    frames = {}
+    for i, cam in enumerate(CAMERA_NAMES):
+        if cam not in cameras:
+            continue
+        img = render(i, frame, size)
+        if payload == "jpeg":
+            img = rgb_to_compressed_msg(img, "jpeg", 90)
+        elif payload == "raw":
+            img = rgb_to_image_msg(img, encoding="bgr8")
+        frames[cam] = Frame(cam, stamp_ns, img)
+    return FrameSet(stamp_ns, frames)
+
+
+_DIRECT: dict = {}
+
+
+def direct(model, frame: int, cameras=CAMERA_NAMES):
+    """The model called by hand on the same images: (points seen, labels, confidence, memory, seen)."""
+    key = (id(model), frame, tuple(cameras))
+    if key not in _DIRECT:
+        _DIRECT[key] = _direct(model, frame, cameras)
+    return _DIRECT[key]
+
+
+def _direct(model, frame: int, cameras):
+    k, t, size = rig()
+    idx = [CAMERA_NAMES.index(c) for c in cameras]
+    x, km = prepare_images([render(i, frame, size) for i in idx], [k[i] for i in idx], model.cfg)
+    cams = Cameras.from_numpy(km.numpy(), t[idx], model.cfg.image_size)
+    with torch.inference_mode():
+        mem = model.encode(x[None], cams)
+    pts = box_points(BOX, VOXEL)
+    seen = project_points(torch.as_tensor(pts), cams.intrinsics[0], cams.cam2ego[0], cams.image_size).hit.any(0).numpy()
+    pred = model.predict(mem, pts[seen])
+    return pts[seen], pred.labels.numpy(), pred.confidence.numpy(), mem, seen
+
+
+def test_process_equals_a_direct_model_call_and_drops_free(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics)
+    res = pipe.process(frame_set(0, 5 * S))
+    pts, labels, conf, _, seen = direct(model, 0)
+    free = labels == FREE
+    assert 0 < free.sum() < len(labels)  # the check below means something
+    np.testing.assert_array_equal(res.xyz, pts[~free])
+    np.testing.assert_array_equal(res.label, labels[~free].astype(np.uint8))
+    np.testing.assert_array_equal(res.confidence, conf[~free])
+    assert res.label.dtype == np.uint8 and res.xyz.dtype == np.float32 and res.rgb.shape == (len(res.xyz), 3)
+    assert res.num_pois == len(seen) and res.num_observed == int(seen.sum())
+    assert res.cameras == CAMERA_NAMES and res.missing == () and not res.degraded
+    assert set(res.timings) == {"decode_images", "encode", "decode_points", "pack"}
+    assert res.stamp_ns == 5 * S and pipe.cached_stamps() == [5 * S]
+
+
+def test_jpeg_and_raw_messages_decode_to_the_same_prediction_path(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics, publish_free=True)
+    raw = pipe.process(frame_set(1, 1 * S, payload="raw"))
+    arr = pipe.process(frame_set(1, 2 * S, payload="array"))
+    np.testing.assert_array_equal(raw.label, arr.label)  # bgr8 messages are converted exactly
+    jpg = pipe.process(frame_set(1, 3 * S, payload="jpeg"))
+    assert len(jpg.label) == len(arr.label)  # lossy, so labels may differ a little
+    assert (jpg.label == arr.label).mean() > 0.5
+
+
+def test_publish_free_and_min_confidence(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics, publish_free=True)
+    res = pipe.process(frame_set(0, 1 * S))
+    _, labels, conf, _, seen = direct(model, 0)
+    assert len(res.label) == int(seen.sum()) and (res.label == FREE).sum() == (labels == FREE).sum()
+    t = float(np.median(conf))
+    pipe.configure(min_confidence=t, publish_free=False)
+    res = pipe.process(frame_set(0, 2 * S))
+    keep = (labels != FREE) & (conf >= t)
+    assert 0 < keep.sum() < (labels != FREE).sum()
+    np.testing.assert_array_equal(res.label, labels[keep])
+    assert res.confidence.min() >= t
+
+
+def test_gated_inference_setting_reaches_the_model(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics, publish_free=True, confidence_threshold=1e-6)
+    res = pipe.process(frame_set(0, 1 * S))
+    assert res.work_fraction == pytest.approx(1 / model.cfg.num_layers)  # every point leaves after layer 1
+    pipe.configure(confidence_threshold=None)
+    assert pipe.process(frame_set(0, 2 * S)).work_fraction == 1.0
+    with pytest.raises(ValueError, match="confidence_threshold"):
+        pipe.configure(confidence_threshold=0.0)
+
+
+def test_query_uses_the_nearest_cached_frame_and_the_cache_evicts(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics, cache_frames=2)
+    for i in range(3):
+        pipe.process(frame_set(i, (i + 1) * S))
+    assert pipe.cached_stamps() == [2 * S, 3 * S]  # frame at 1 s evicted
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-15, 15, (300, 3)).astype(np.float32)
+    q[:, 2] = rng.uniform(-1, 3, 300)
+    q[0] = (0.0, 0.0, 30.0)  # straight up: no camera sees it
+    res = pipe.query(q, stamp_ns=int(2.2 * S))
+    assert res.frame_stamp_ns == 2 * S
+    _, _, _, mem, _ = direct(model, 1)
+    seen = project_points(torch.as_tensor(q), mem.cameras.intrinsics[0], mem.cameras.cam2ego[0], mem.cameras.image_size).hit.any(0).numpy()
+    assert not seen[0] and seen.sum() > 100
+    ref = model.predict(mem, q[seen])
+    np.testing.assert_array_equal(res.labels[seen], ref.labels.numpy())
+    np.testing.assert_array_equal(res.confidence[seen], ref.confidence.numpy())
+    assert (res.labels[~seen] == UNOBSERVED).all() and (res.confidence[~seen] == 0).all()
+    np.testing.assert_array_equal(res.observed, seen)
+    assert pipe.query(q, stamp_ns=0).frame_stamp_ns == 3 * S  # 0 = latest
+    assert pipe.query(q, stamp_ns=1 * S).frame_stamp_ns == 2 * S  # nearest, no tolerance
+    with pytest.raises(PipelineError, match="no cached frame within 0.5 s of stamp 1.000000000 s"):
+        pipe.query(q, stamp_ns=1 * S, tolerance_ns=S // 2)
+    pipe.configure(cache_frames=1)
+    assert pipe.cached_stamps() == [3 * S]
+
+
+def test_query_before_any_frame_and_bad_points_fail_cleanly(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics)
+    with pytest.raises(PipelineError, match="no frame has been predicted yet"):
+        pipe.query(np.zeros((1, 3), np.float32))
+    pipe.process(frame_set(0, S))
+    with pytest.raises(PipelineError, match="NaN or Inf"):
+        pipe.query(np.array([[0.0, np.nan, 0.0]], np.float32))
+    with pytest.raises(PipelineError, match=r"\(P, 3\)"):
+        pipe.query(np.zeros((4, 2), np.float32))
+
+
+def test_time_going_back_clears_the_cache(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics)
+    pipe.process(frame_set(0, 100 * S))
+    pipe.process(frame_set(1, 101 * S))
+    pipe.process(frame_set(2, 3 * S))  # the bag looped
+    assert pipe.cached_stamps() == [3 * S]
+
+
+def test_degraded_mode_runs_on_five_cameras_and_publishes_only_what_they_see(model, extrinsics) -> None:
+    five = tuple(c for c in CAMERA_NAMES if c != "CAM_BACK")
+    pipe = new_pipeline(model, extrinsics, publish_free=True)
+    res = pipe.process(frame_set(0, S, cameras=five))
+    assert res.cameras == five and res.missing == ("CAM_BACK",) and res.degraded
+    assert res.camera_errors == {}  # absent from the set, not broken
+    pts, labels, conf, mem, seen5 = direct(model, 0, cameras=five)
+    assert mem.cameras.num_cams == 5
+    np.testing.assert_array_equal(res.xyz, pts)
+    np.testing.assert_array_equal(res.label, labels)
+    # The points only CAM_BACK sees are gone: fewer than with six cameras, none behind the car.
+    _, _, _, _, seen6 = direct(model, 0)
+    assert seen5.sum() < seen6.sum()
+    k, t, size = rig()
+    back = CAMERA_NAMES.index("CAM_BACK")
+    only_back = seen6 & ~seen5
+    hit_back = project_points(box_points(BOX, VOXEL).astype(np.float64), k[back : back + 1], t[back : back + 1], size).hit[0]
+    assert only_back.sum() > 0 and hit_back[only_back].all()
+    cached = pipe.query(box_points(BOX, VOXEL), 0)
+    np.testing.assert_array_equal(cached.observed, seen5)
+
+
+def test_bad_images_and_missing_camera_info_leave_the_camera_out(model, extrinsics) -> None:
+    cams = CAMERA_NAMES
+    pipe = new_pipeline(model, extrinsics, cameras=cams)
+    pipe2 = OccupancyPipeline(model, extrinsics, cams, pois=box_points(BOX, VOXEL))  # no intrinsics at all
+    fs = frame_set(0, S, payload="jpeg")
+    broken = fs.frames["CAM_FRONT_LEFT"].payload
+    broken.data = broken.data[: len(broken.data) // 3]  # truncated JPEG
+    wrong_size = Frame("CAM_BACK_LEFT", S, np.zeros((90, 160, 3), np.uint8))
+    frames = dict(fs.frames, CAM_BACK_LEFT=wrong_size)
+    res = pipe.process(FrameSet(S, frames))
+    assert set(res.camera_errors) == {"CAM_FRONT_LEFT", "CAM_BACK_LEFT"}
+    assert res.camera_errors["CAM_FRONT_LEFT"].startswith("bad image: compressed image")
+    assert "truncated or corrupt" in res.camera_errors["CAM_FRONT_LEFT"]
+    assert res.camera_errors["CAM_BACK_LEFT"] == "bad image: it is 160x90 but its CameraInfo says 320x180"
+    assert set(res.missing) == {"CAM_FRONT_LEFT", "CAM_BACK_LEFT"} and len(res.cameras) == 4
+    with pytest.raises(PipelineError, match="0 usable camera.*CAM_FRONT: no CameraInfo received"):
+        pipe2.process(fs)
+
+
+def test_min_cameras(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics, min_cameras=3)
+    with pytest.raises(PipelineError, match="2 usable camera\\(s\\), need 3"):
+        pipe.process(frame_set(0, S, cameras=("CAM_FRONT", "CAM_BACK")))
+    assert pipe.process(frame_set(0, S, cameras=("CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT"))).cameras == ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK")
+
+
+def test_model_exceptions_fail_the_call_and_the_pipeline_lives_on(model, extrinsics, monkeypatch) -> None:
+    pipe = new_pipeline(model, extrinsics)
+    real_predict, real_encode = model.predict, model.encode
+    calls = {"n": 0}
+
+    def failing_predict(*a, **kw):
+        calls["n"] += 1
+        raise RuntimeError("DefaultCPUAllocator: not enough memory: you tried to allocate 99 GB")
+
+    monkeypatch.setattr(model, "predict", failing_predict)
+    with pytest.raises(PipelineError, match="model.predict failed on .* points: RuntimeError: DefaultCPUAllocator"):
+        pipe.process(frame_set(0, S))
+    with pytest.raises(PipelineError, match="query of .* points failed: RuntimeError"):
+        pipe.query(box_points(BOX, VOXEL), 0)  # the frame was encoded and cached before predict failed
+    monkeypatch.setattr(model, "predict", real_predict)
+    monkeypatch.setattr(model, "encode", lambda *a, **kw: (_ for _ in ()).throw(MemoryError()))
+    with pytest.raises(PipelineError, match="model.encode failed: MemoryError"):
+        pipe.process(frame_set(1, 2 * S))
+    monkeypatch.setattr(model, "encode", real_encode)
+    res = pipe.process(frame_set(0, 3 * S))
+    pts, labels, _, _, _ = direct(model, 0)
+    np.testing.assert_array_equal(res.label, labels[labels != FREE])
+    assert calls["n"] == 2
+
+
+def test_pois_visible_grid_is_built_once_intrinsics_are_known(model, extrinsics) -> None:
+    spec = parse_poi_params(
+        {"pois.mode": "visible_grid", "pois.range": BOX, "pois.voxel_size": VOXEL, "pois.boxes": [], "pois.points": [], "pois.max_points": 10**6}
+    )
+    pipe = OccupancyPipeline(model, extrinsics, CAMERA_NAMES, pois=spec)
+    assert pipe.pois is None
+    k, _, size = rig()
+    pipe.set_intrinsics("CAM_FRONT", k[0], size)
+    front_only = pipe.pois
+    assert front_only is not None and 0 < len(front_only)
+    for i, cam in enumerate(CAMERA_NAMES):
+        pipe.set_intrinsics(cam, k[i], size)
+    assert len(pipe.pois) > len(front_only)
+    assert pipe.set_intrinsics("CAM_FRONT", k[0], size) is False  # unchanged: nothing rebuilt
+
+
+def test_a_query_runs_while_a_frame_is_processed(model, extrinsics) -> None:
+    pipe = new_pipeline(model, extrinsics)
+    pipe.process(frame_set(0, S))
+    q = box_points([0.0, -4.0, 0.0, 8.0, 4.0, 0.8], VOXEL)
+    expected = pipe.query(q, 0).labels
+    errors: list[BaseException] = []
+
+    def worker() -> None:
+        try:
+            pipe.process(frame_set(1, 2 * S))
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    got = pipe.query(q, S)
+    t.join(timeout=60)
+    assert not errors and not t.is_alive()
+    np.testing.assert_array_equal(got.labels, expected)
+    assert got.frame_stamp_ns == S and pipe.cached_stamps() == [S, 2 * S]
