@@ -106,12 +106,14 @@ PRESETS: dict[str, OSPConfig] = {
         pos_feats=128,
         image_size=(736, 1280),
     ),
-    # Runs on two CPU cores: ResNet-18, a narrow decoder and small images.
+    # Runs on two CPU cores: ResNet-18, a narrow decoder and small images. Trained from
+    # scratch (no ImageNet weights reach these machines), so its BatchNorm learns.
     "tiny": OSPConfig(
         name="tiny",
         depth=18,
         fpn_stages=(1, 2, 3),
         num_levels=3,
+        frozen_bn=False,
         frozen_stages=-1,
         embed_dim=64,
         num_heads=4,
