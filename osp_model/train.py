@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         meta = dict(meta_base, step=step)
         save_checkpoint(out / name, model, cfg, meta=meta, optimizer=opt.state_dict(), step=step)
 
-    log = open(out / "train_log.jsonl", "a") if rank == 0 else None
+    log = open(out / "train_log.jsonl", "a", buffering=1) if rank == 0 else None  # line-buffered: followable
     bar = None
     if rank == 0 and not args.no_progress:
         from tqdm import tqdm
