@@ -15,7 +15,7 @@ setup(
     description="OSP point-based 3D semantic occupancy: PyTorch model and ROS 2 Jazzy node",
     license="Apache-2.0",
     packages=find_packages(include=["osp_model", "osp_model.*", "osp_ros", "osp_ros.*", "msg_fixtures", "msg_fixtures.*"]),
-    package_data={"osp_model": ["checkpoints/*.pt"], "msg_fixtures": ["*.yaml"]},
+    package_data={"osp_model": ["checkpoints/*.pt"], "msg_fixtures": ["*.yaml", "*.md", "drive_small/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -17,6 +17,7 @@ occupancy_node:
     # -- synchronisation (ro, except stale_timeout) --
     sync:
       max_time_diff: 0.06                          # s, camera stamp vs anchor stamp
+      max_time_before: 0.01                        # s a camera may fire before the anchor
       wait: 0.0                                    # s of extra stream time for a late camera
       reset_threshold: 1.0                         # s, stamp jump back that resets (bag loop)
       min_cameras: 1                               # degraded mode floor; = number of cameras: off

@@ -248,7 +248,7 @@ def table_backbone_split(ctx: BenchContext) -> Table:
             memory = model.encode(images, cams)
             t_dec = timed(lambda: model.predict(memory, pts), reps, ctx.device, warmup=1)
         t.rows.append([name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", f"{n:,}", f"{t_enc:.2f}", f"{t_dec:.2f}", f"{t_dec / (t_enc + t_dec):.0%}"])
-        del model, memory
+        model = memory = None  # free the large preset before the next
     return t
 
 

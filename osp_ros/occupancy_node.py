@@ -70,14 +70,15 @@ from std_msgs.msg import Header
 
 from osp_interfaces.srv import QueryPoints
 
+from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
 from .conversions import camera_info_to_intrinsics, cloud_to_points, ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from .params import DEFAULTS, check_value, declare_all, default_calibration_file
-from .pipeline import OccupancyPipeline, PipelineError
+from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
-from .sync import FrameSet, LatestSlot, SetCollector
+from .sync import FrameSet, LatestSlot
 
 __all__ = ["OccupancyNode", "StartupError", "main", "run"]
 
@@ -135,64 +136,27 @@ class OccupancyNode(Node):
         except ParameterException as exc:  # e.g. an override of the wrong type in the params file
             raise StartupError(f"bad parameter: {exc}") from None
         self.values = v
-        for name, value in v.items():
-            reason = check_value(name, value)
-            if reason:
-                raise StartupError(reason)
-        cams = [str(c) for c in v["cameras"]]
-        if not cams or len(set(cams)) != len(cams):
-            raise StartupError(f"cameras must be distinct names, got {cams}")
-        if v["anchor_camera"] not in cams:
-            raise StartupError(f"anchor_camera {v['anchor_camera']!r} is not one of cameras {cams}")
-        if v["sync.min_cameras"] > len(cams):
-            raise StartupError(f"sync.min_cameras {v['sync.min_cameras']} is more than the {len(cams)} cameras")
-        for key in ("image_topic_pattern", "info_topic_pattern"):
-            if "{camera}" not in v[key]:
-                raise StartupError(f"{key} {v[key]!r} must contain {{camera}}")
-
-        calib_path = v["calibration_file"] or str(default_calibration_file())
         try:
-            self.extrinsics = YamlExtrinsics(calib_path)
-        except (CalibrationError, OSError) as exc:
-            raise StartupError(f"calibration_file: {exc}") from None
-        self.base_frame = _norm_frame(v["base_frame"])
-        if self.base_frame != self.extrinsics.base_frame:
-            raise StartupError(
-                f"base_frame {self.base_frame!r} differs from the calibration's base_frame "
-                f"{self.extrinsics.base_frame!r} ({calib_path})"
-            )
-        self.cameras: dict[str, _Camera] = {}
-        for cam in cams:
+            assembly.check_values(v)
+            calib_path = v["calibration_file"] or str(default_calibration_file())
             try:
-                frame = self.extrinsics.frame_id(cam)
-            except KeyError as exc:
-                raise StartupError(f"camera {cam}: {exc.args[0]}") from None
-            self.cameras[cam] = _Camera(cam, frame, v["image_topic_pattern"].format(camera=cam), v["info_topic_pattern"].format(camera=cam))
-
-        spec, reason = validate_poi_params({k: v[k] for k in POI_PARAMS})
-        if spec is None:
-            raise StartupError(reason)
-
-        torch.set_num_threads(int(v["model.threads"]))
-        model = self._load_model(v["model.checkpoint"], v["model.device"])
-        self.pipeline = OccupancyPipeline(
-            model,
-            self.extrinsics,
-            cams,
-            pois=spec,
-            confidence_threshold=self._threshold(v["confidence_threshold"]),
-            publish_free=v["publish_free"],
-            min_confidence=v["min_confidence"],
-            cache_frames=v["cache_frames"],
-            min_cameras=v["sync.min_cameras"],
-        )
-        self.collector = SetCollector(
-            cams,
-            v["anchor_camera"],
-            max_time_diff=v["sync.max_time_diff"],
-            wait=v["sync.wait"],
-            reset_threshold=v["sync.reset_threshold"],
-        )
+                self.extrinsics = YamlExtrinsics(calib_path)
+            except (CalibrationError, OSError) as exc:
+                raise assembly.ConfigError(f"calibration_file: {exc}") from None
+            frames = assembly.camera_frames(v, self.extrinsics)
+            self.base_frame = _norm_frame(v["base_frame"])
+            cams = list(frames)
+            self.cameras: dict[str, _Camera] = {
+                cam: _Camera(cam, frames[cam], v["image_topic_pattern"].format(camera=cam), v["info_topic_pattern"].format(camera=cam)) for cam in cams
+            }
+            spec = assembly.poi_spec(v)
+            torch.set_num_threads(int(v["model.threads"]))
+            model, path = assembly.load_checkpoint(v["model.checkpoint"], v["model.device"])
+            self.get_logger().info(f"model {model.cfg.name} from {path} on {v['model.device']} ({model.num_parameters() / 1e6:.1f} M parameters)")
+            self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec)
+            self.collector = assembly.build_collector(v)
+        except assembly.ConfigError as exc:
+            raise StartupError(str(exc)) from None
         self._sync_lock = threading.Lock()
         self._stats_lock = threading.Lock()
         self._slot: LatestSlot[FrameSet] = LatestSlot()
@@ -237,28 +201,6 @@ class OccupancyNode(Node):
             f"anchor {v['anchor_camera']}, PoIs {spec.mode} ({spec.count} points before selection), "
             f"cloud on {self.cloud_pub.topic_name} in {self.base_frame}"
         )
-
-    def _load_model(self, checkpoint: str, device: str):
-        import torch
-
-        from osp_model.checkpoint import CheckpointError, load_model
-        from osp_model.shipped import default_checkpoint
-
-        path = checkpoint or str(default_checkpoint())
-        if device == "cuda" and not torch.cuda.is_available():
-            raise StartupError("model.device is cuda but torch sees no CUDA device")
-        try:
-            model, meta = load_model(path, map_location=device)
-        except CheckpointError as exc:
-            hint = "" if checkpoint else " (model.checkpoint is '', so the shipped model was used; set model.checkpoint)"
-            raise StartupError(f"cannot load the model: {exc}{hint}") from None
-        model = model.to(device).eval()
-        self.get_logger().info(f"model {model.cfg.name} from {path} on {device} ({model.num_parameters() / 1e6:.1f} M parameters)")
-        return model
-
-    @staticmethod
-    def _threshold(value: float) -> Optional[float]:
-        return None if value <= 0.0 else float(value)
 
     # -- inputs -----------------------------------------------------------------------------------
     def _on_image(self, camera: str, msg: Any) -> None:
@@ -363,10 +305,10 @@ class OccupancyNode(Node):
         # A camera without intrinsics yet (its CameraInfo subscription may match later than
         # the image one) would make this frame degraded by accident of discovery order: drop
         # it instead. Cameras that stay without CameraInfo leave the required set (housekeeping).
-        no_info = [c for c in frame_set.cameras if not self.pipeline.has_intrinsics(c)]
-        if no_info:
+        reason = assembly.no_info_reason(self.pipeline, frame_set)
+        if reason:
             with self._stats_lock:
-                self._dropped["no CameraInfo " + ", ".join(no_info)] += 1
+                self._dropped[reason] += 1
             return
         t0 = time.perf_counter()
         try:
@@ -381,8 +323,7 @@ class OccupancyNode(Node):
         for cam, err in result.camera_errors.items():
             if err.startswith("bad image"):
                 self._bad_image(cam, err)
-        header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=self.base_frame)
-        cloud = points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)
+        cloud = assembly.result_to_cloud(result, self.base_frame)
         if not self.context.ok() or self._stop.is_set():
             return
         self.cloud_pub.publish(cloud)
@@ -474,7 +415,7 @@ class OccupancyNode(Node):
                 self.get_logger().info(f"PoIs now {spec.mode}: {spec.count} points before selection")
         if changed & set(_PIPELINE_PARAMS):
             self.pipeline.configure(
-                confidence_threshold=self._threshold(self.values["confidence_threshold"]),
+                confidence_threshold=assembly.confidence_threshold(self.values["confidence_threshold"]),
                 publish_free=self.values["publish_free"],
                 min_confidence=self.values["min_confidence"],
                 cache_frames=self.values["cache_frames"],

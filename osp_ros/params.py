@@ -56,6 +56,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("qos.depth", 5, "History depth of the image and CameraInfo subscriptions.", True, range=(1, 100)),
     # -- synchronisation ------------------------------------------------------------------
     ParamSpec("sync.max_time_diff", 0.06, "Seconds: a camera's frame belongs to an anchor frame when their stamps differ by at most this (the nearest is chosen).", True, range=(0.001, 1.0)),
+    ParamSpec("sync.max_time_before", 0.01, "Seconds a camera's frame may precede the anchor frame and still join its set (cameras of rolling rigs fire after the anchor; see osp_ros/sync.py).", True, range=(0.0, 1.0)),
     ParamSpec("sync.wait", 0.0, "Extra seconds of stream time to wait for a late camera before a set is dropped as incomplete.", True, range=(0.0, 5.0)),
     ParamSpec("sync.reset_threshold", 1.0, "Seconds: a stamp this much older than the newest seen is a clock jump back (bag loop, sim reset); buffers and the cache are reset.", True, range=(0.01, 3600.0)),
     ParamSpec("sync.min_cameras", 1, "Fewest cameras a frame may run with when some are stale or lack CameraInfo (degraded mode); the number of cameras disables degraded mode.", True, range=(1, 64)),

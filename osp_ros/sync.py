@@ -4,8 +4,13 @@ Pure Python (no rclpy): the live node, offline replay and the tests feed it the 
 
 `SetCollector` takes frames `(camera, stamp_ns, payload)` in arrival order. Every frame of
 the *anchor* camera opens a candidate set at its stamp `a`; the set is complete when every
-*required* camera has a frame with `|stamp - a| <= max_time_diff` (the nearest one is
-chosen). A set is decided
+*required* camera has a frame with `-max_time_before <= stamp - a <= max_time_diff` (the
+nearest one is chosen). The window is asymmetric because rolling-shutter rigs fire their
+cameras in sequence: on nuScenes the anchor CAM_FRONT fires first and CAM_FRONT_LEFT ~42 ms
+later, about as far from the anchor as its previous frame (~41 ms before), so a symmetric
+window would pair the previous sweep's image. Choose the first-firing camera as anchor and
+a small `max_time_before` (default 0.01 s); hardware-triggered rigs have equal stamps and
+any window works. A set is decided
 
 - as soon as it is complete and no nearer frame can still come (each camera's chosen frame
   is the one nearest `a` and that camera has already delivered a frame at or after `a`;
@@ -95,6 +100,7 @@ class SetCollector:
         wait: float = 0.0,
         reset_threshold: float = 1.0,
         buffer_size: int = 16,
+        max_time_before: float | None = None,
     ) -> None:
         self.cameras: tuple[str, ...] = tuple(cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
@@ -105,6 +111,10 @@ class SetCollector:
             raise ValueError("need max_time_diff > 0, wait >= 0, reset_threshold > 0, buffer_size >= 1")
         self.anchor = anchor
         self.max_diff_ns = int(round(max_time_diff * _NS))
+        before = max_time_diff if max_time_before is None else max_time_before
+        if before < 0:
+            raise ValueError("need max_time_before >= 0")
+        self.before_ns = int(round(before * _NS))
         self.wait_ns = int(round(wait * _NS))
         self.reset_ns = int(round(reset_threshold * _NS))
         self.buffer_size = buffer_size
@@ -190,8 +200,8 @@ class SetCollector:
     def _nearest(self, camera: str, a: int) -> Optional[Frame]:
         best = None
         for f in self._buf[camera]:
-            d = abs(f.stamp_ns - a)
-            if d <= self.max_diff_ns and (best is None or d < abs(best.stamp_ns - a)):
+            off = f.stamp_ns - a
+            if -self.before_ns <= off <= self.max_diff_ns and (best is None or abs(off) < abs(best.stamp_ns - a)):
                 best = f
         return best
 
@@ -227,8 +237,8 @@ class SetCollector:
         return out
 
     def _prune(self, decided: int) -> None:
-        # Frames that no later anchor can use (it would be beyond max_time_diff of them).
-        horizon = decided - self.max_diff_ns
+        # Frames that no later anchor can use (they would precede it by more than the window).
+        horizon = decided - self.before_ns
         for buf in self._buf.values():
             while buf and buf[0].stamp_ns < horizon:
                 buf.popleft()

@@ -405,7 +405,12 @@ CLOUD_LAYOUT = [
 
 
 def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
-    cloud = graph.checker.clouds[-1]
+    # Under load the first sets may run degraded (a camera's CameraInfo not matched yet when
+    # the start-up grace ends): compare a cloud of a frame all six cameras made.
+    def from_full_rig(m: PointCloud2) -> bool:
+        return m.width == len(graph.ref.process(stamp_to_ns(m.header.stamp))[0].label)
+
+    cloud = graph.checker.wait_for(graph.checker.clouds, from_full_rig, timeout=90.0, start=len(graph.checker.clouds) - 1, what="cloud from all six cameras")
     assert cloud.header.frame_id == "base_link"
     assert _layout(cloud) == CLOUD_LAYOUT
     assert cloud.point_step == 24 and cloud.height == 1 and not cloud.is_bigendian

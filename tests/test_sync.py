@@ -205,3 +205,32 @@ def test_latest_slot_wakes_a_waiting_consumer_and_close_releases_it() -> None:
     slot.close()
     t2.join(timeout=10.0)
     assert not t2.is_alive() and got == ["x", None]
+
+
+def test_rolling_rig_pairs_images_of_the_same_sweep():
+    """nuScenes-like offsets: CAM_FRONT_LEFT fires 42 ms after the anchor, 41 ms after the
+    previous sweep's anchor; the asymmetric window must pick the same sweep's image."""
+    from osp_model.data.world import camera_time_offsets
+    from osp_model.rig import CAMERA_NAMES
+
+    offsets = {c: us * 1000 for c, us in camera_time_offsets().items()}
+    assert offsets["CAM_FRONT_LEFT"] > 40_000_000
+    period = 1_000_000_000 // 12
+    col = SetCollector(CAMERA_NAMES, "CAM_FRONT", max_time_diff=0.06, max_time_before=0.01)
+    sets = []
+    for k in range(10):
+        for cam in sorted(CAMERA_NAMES, key=lambda c: offsets[c]):
+            sets += col.add(cam, 5_000_000_000 + k * period + offsets[cam], payload=k)
+    sets += col.flush()
+    assert len(sets) == 10
+    for s in sets:
+        ks = {f.payload for f in s.frames.values()}
+        assert len(ks) == 1, {c: f.payload for c, f in s.frames.items()}
+    # The symmetric window (the old rule) takes the previous sweep for CAM_FRONT_LEFT.
+    sym = SetCollector(CAMERA_NAMES, "CAM_FRONT", max_time_diff=0.06)
+    out = []
+    for k in range(10):
+        for cam in sorted(CAMERA_NAMES, key=lambda c: offsets[c]):
+            out += sym.add(cam, 5_000_000_000 + k * period + offsets[cam], payload=k)
+    out += sym.flush()
+    assert any(s.frames["CAM_FRONT_LEFT"].payload != s.frames["CAM_FRONT"].payload for s in out)

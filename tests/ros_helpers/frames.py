@@ -10,8 +10,9 @@ from osp_model.rig import CAMERA_NAMES, rig_arrays
 SCALE = 0.2  # nuScenes 1600x900 -> 320x180
 PERIOD_NS = 100_000_000  # 10 Hz
 T0_NS = 1_000_000_000_000  # 1000 s: a sim-time timeline well away from zero
-# Per-camera firing offsets (ms), nuScenes-like: within max_time_diff of the anchor CAM_FRONT.
-OFFSETS_NS = {name: off * 1_000_000 for name, off in zip(CAMERA_NAMES, (0, 8, -8, 25, -17, 17))}
+# Per-camera firing offsets (ms), nuScenes-like: the anchor CAM_FRONT fires first, the others
+# within sync.max_time_diff after it (sync.max_time_before is 10 ms).
+OFFSETS_NS = {name: off * 1_000_000 for name, off in zip(CAMERA_NAMES, (0, 8, 42, 25, 33, 17))}
 
 
 def rig(scale: float = SCALE) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:

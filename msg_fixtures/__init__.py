@@ -1,0 +1,9 @@
+"""Test and demo bags of the synthetic world (see README.md); `make_fixtures` regenerates them."""
+
+from pathlib import Path
+
+FIXTURE_DIR = Path(__file__).resolve().parent
+DRIVE_SMALL = FIXTURE_DIR / "drive_small"
+DRIVE_SMALL_CALIBRATION = FIXTURE_DIR / "drive_small.calibration.yaml"
+
+__all__ = ["DRIVE_SMALL", "DRIVE_SMALL_CALIBRATION", "FIXTURE_DIR"]

@@ -1,0 +1,248 @@
+"""The node's working parts from parameter values: one recipe for the live node and replay.
+
+`osp replay` builds its SetCollector and OccupancyPipeline here, from the same parameter
+values the node declares (a params file read by `load_params_file`, with the node's types
+and checks), and turns each result into the same PointCloud2. The live node
+(`occupancy_node.py`) builds them the same way; these functions are what it does, taken
+out so that both stay one code path.
+
+Nothing here touches rclpy nodes or the clock: the live node adds its threads, staleness
+and logging around these pieces.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any, Optional, Union
+
+import yaml
+
+from .params import DEFAULTS, check_value
+from .poi_params import PARAM_NAMES as POI_PARAMS
+from .poi_params import PoiSpec, validate_poi_params
+from .sync import FrameSet, SetCollector
+
+__all__ = [
+    "ConfigError",
+    "NODE_NAME",
+    "build_collector",
+    "build_pipeline",
+    "camera_frames",
+    "check_values",
+    "confidence_threshold",
+    "load_checkpoint",
+    "load_params_file",
+    "no_info_reason",
+    "poi_spec",
+    "result_to_cloud",
+]
+
+NODE_NAME = "occupancy_node"
+_RCLPY_PARAMS = {"use_sim_time", "start_type_description_service"}  # rclpy's own, not ours
+
+
+class ConfigError(ValueError):
+    """Parameter values, a params file, a calibration or a checkpoint that cannot be used."""
+
+
+# ------------------------------------------------------------------------------------------
+# parameters
+
+
+def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _ros_type(value: Any) -> Optional[str]:
+    """The ROS parameter type a YAML value gets (rcl_yaml_param_parser's rules)."""
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "integer"
+    if isinstance(value, float):
+        return "double"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, (list, tuple)) and value:
+        kinds = {_ros_type(v) for v in value}
+        if len(kinds) == 1 and next(iter(kinds)) in ("bool", "integer", "double", "string"):
+            return next(iter(kinds)) + "_array"
+    return None
+
+
+def load_params_file(path: Union[str, os.PathLike], node_name: str = NODE_NAME) -> tuple[dict[str, Any], list[str]]:
+    """(values, ignored names): DEFAULTS overridden by a ROS 2 params file.
+
+    Sections `/**` (or `**`) apply first, then `<node_name>` (or `/<node_name>`), each's
+    `ros__parameters` flattened to dotted names, as rcl applies them to the node. A value
+    must have its parameter's ROS type (an integer for a double parameter is an error, as
+    in rclpy); names the node does not declare are returned as ignored. Raises ConfigError.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = yaml.safe_load(f)
+    except OSError as exc:
+        raise ConfigError(f"cannot read params file {path}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"params file {path} is not valid YAML: {exc}") from None
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f"params file {path}: expected a mapping of node names to ros__parameters")
+    sections = []
+    for key in ("/**", "**", node_name, "/" + node_name):
+        sec = doc.get(key)
+        if sec is None:
+            continue
+        if not isinstance(sec, Mapping) or not isinstance(sec.get("ros__parameters"), Mapping):
+            raise ConfigError(f"params file {path}: section {key!r} has no ros__parameters mapping")
+        sections.append(sec["ros__parameters"])
+    if not sections:
+        raise ConfigError(f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters (has: {', '.join(map(str, doc))})")
+    values = {k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()}
+    ignored: list[str] = []
+    for sec in sections:
+        for name, value in _flatten(sec).items():
+            if name not in DEFAULTS:
+                if name not in _RCLPY_PARAMS:
+                    ignored.append(name)
+                continue
+            want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
+            if got != want:
+                raise ConfigError(f"bad parameter: {name} is a {want} parameter, {path} gives {value!r} ({got or 'unusable type'})")
+            values[name] = list(value) if isinstance(value, (list, tuple)) else value
+    return values, ignored
+
+
+def check_values(values: Mapping[str, Any]) -> None:
+    """The node's start-up checks of its parameter values; raises ConfigError with the reason."""
+    for name, value in values.items():
+        reason = check_value(name, value)
+        if reason:
+            raise ConfigError(reason)
+    cams = [str(c) for c in values["cameras"]]
+    if not cams or len(set(cams)) != len(cams):
+        raise ConfigError(f"cameras must be distinct names, got {cams}")
+    if values["anchor_camera"] not in cams:
+        raise ConfigError(f"anchor_camera {values['anchor_camera']!r} is not one of cameras {cams}")
+    if values["sync.min_cameras"] > len(cams):
+        raise ConfigError(f"sync.min_cameras {values['sync.min_cameras']} is more than the {len(cams)} cameras")
+    for key in ("image_topic_pattern", "info_topic_pattern"):
+        if "{camera}" not in values[key]:
+            raise ConfigError(f"{key} {values[key]!r} must contain {{camera}}")
+
+
+def poi_spec(values: Mapping[str, Any]) -> PoiSpec:
+    """The validated PoiSpec of the `pois.*` values; raises ConfigError."""
+    spec, reason = validate_poi_params({k: values[k] for k in POI_PARAMS})
+    if spec is None:
+        raise ConfigError(reason)
+    return spec
+
+
+def confidence_threshold(value: float) -> Optional[float]:
+    """The pipeline's threshold of the parameter: 0 (off) -> None."""
+    return None if value <= 0.0 else float(value)
+
+
+def _norm_frame(frame: str) -> str:
+    return str(frame).strip().lstrip("/")
+
+
+def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
+    """{camera: image frame_id}, checking base_frame against the calibration's; ConfigError.
+
+    Extrinsics with `frame_id(name)` (YamlExtrinsics) give the frame; others use the name.
+    """
+    base = _norm_frame(values["base_frame"])
+    if base != extrinsics.base_frame:
+        where = getattr(extrinsics, "path", "the calibration")
+        raise ConfigError(f"base_frame {base!r} differs from the calibration's base_frame {extrinsics.base_frame!r} ({where})")
+    out = {}
+    for cam in values["cameras"]:
+        cam = str(cam)
+        try:
+            if hasattr(extrinsics, "frame_id"):
+                out[cam] = extrinsics.frame_id(cam)
+            else:
+                extrinsics.get(cam)  # KeyError when no transform chain reaches the camera
+                out[cam] = cam
+        except KeyError as exc:
+            raise ConfigError(f"camera {cam}: {exc.args[0] if exc.args else exc}") from None
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# parts
+
+
+def build_collector(values: Mapping[str, Any]) -> SetCollector:
+    """The node's SetCollector for these values."""
+    return SetCollector(
+        [str(c) for c in values["cameras"]],
+        values["anchor_camera"],
+        max_time_diff=values["sync.max_time_diff"],
+        max_time_before=values["sync.max_time_before"],
+        wait=values["sync.wait"],
+        reset_threshold=values["sync.reset_threshold"],
+    )
+
+
+def build_pipeline(values: Mapping[str, Any], model: Any, extrinsics: Any, spec: Optional[PoiSpec] = None):
+    """The node's OccupancyPipeline for these values (spec: from `poi_spec` when None)."""
+    from .pipeline import OccupancyPipeline
+
+    return OccupancyPipeline(
+        model,
+        extrinsics,
+        [str(c) for c in values["cameras"]],
+        pois=spec if spec is not None else poi_spec(values),
+        confidence_threshold=confidence_threshold(values["confidence_threshold"]),
+        publish_free=values["publish_free"],
+        min_confidence=values["min_confidence"],
+        cache_frames=values["cache_frames"],
+        min_cameras=values["sync.min_cameras"],
+    )
+
+
+def load_checkpoint(checkpoint: str, device: str = "cpu") -> tuple[Any, str]:
+    """(model in eval mode on `device`, the path used); '' = the shipped model. ConfigError."""
+    import torch
+
+    from osp_model.checkpoint import CheckpointError, load_model
+    from osp_model.shipped import default_checkpoint
+
+    path = checkpoint or str(default_checkpoint())
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("model.device is cuda but torch sees no CUDA device")
+    try:
+        model, _ = load_model(path, map_location=device)
+    except CheckpointError as exc:
+        hint = "" if checkpoint else " (model.checkpoint is '', so the shipped model was used; set model.checkpoint)"
+        raise ConfigError(f"cannot load the model: {exc}{hint}") from None
+    return model.to(device).eval(), path
+
+
+def no_info_reason(pipeline: Any, frame_set: FrameSet) -> Optional[str]:
+    """The node's drop reason for a set holding a camera without intrinsics yet, else None.
+
+    Such a set would run degraded by accident of discovery (or bag) order, so it is dropped.
+    """
+    no_info = [c for c in frame_set.cameras if not pipeline.has_intrinsics(c)]
+    return "no CameraInfo " + ", ".join(no_info) if no_info else None
+
+
+def result_to_cloud(result: Any, base_frame: str):
+    """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame)."""
+    from std_msgs.msg import Header
+
+    from .conversions import ns_to_stamp, points_to_cloud
+
+    header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=_norm_frame(base_frame))
+    return points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)

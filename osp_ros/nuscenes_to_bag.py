@@ -1,0 +1,250 @@
+"""`osp nuscenes-to-bag`: one nuScenes scene as a rosbag2 MCAP bag in osp's topic layout.
+
+    osp nuscenes-to-bag --dataroot /data/nuscenes --version v1.0-mini --scene scene-0061 \
+        --out bags/scene-0061 [--occ3d-gts /data/occ3d/gts] [--keyframes-only]
+
+Reads the nuScenes JSON tables directly (`<dataroot>/<version>/{scene,sample,sample_data,
+calibrated_sensor,sensor,ego_pose,log}.json`; images under `<dataroot>/samples|sweeps/`),
+so nuscenes-devkit is not needed. Writes, in bag time = the sensor timestamps:
+
+    /{CHANNEL}/image_rect_compressed  sensor_msgs/CompressedImage  the original JPEG bytes,
+                                      unchanged (nuScenes images are already undistorted);
+                                      every camera sample_data of the scene: the 2 Hz
+                                      keyframes and the 12 Hz sweeps (--keyframes-only: 2 Hz)
+    /{CHANNEL}/camera_info            sensor_msgs/CameraInfo  same stamp; K of calibrated_sensor,
+                                      size of the sample_data, plumb_bob with zero D
+    /tf_static                        tf2_msgs/TFMessage  base_link -> CHANNEL of calibrated_sensor
+                                      (latched QoS), once, at the first image stamp
+    /ground_truth/occupancy           with --occ3d-gts DIR: DIR/<scene>/<sample token>/labels.npz
+    /ground_truth/mask_camera           of each keyframe (scheme in osp_ros.bag_io), stamped
+                                      with that sample's CAM_FRONT image
+
+and `<out>.calibration.yaml` beside the bag (the format the node reads), so that
+`osp replay` and the node use the same extrinsics as /tf_static. base_link is the ego
+frame of nuScenes (ego_pose is not published: the node needs none).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Optional
+
+import numpy as np
+
+__all__ = ["NuScenesError", "NuScenesTables", "add_arguments", "convert_scene", "run"]
+
+ANCHOR = "CAM_FRONT"
+BASE_FRAME = "base_link"
+TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")
+
+
+class NuScenesError(RuntimeError):
+    """A data set or scene that cannot be converted; the message says why."""
+
+
+class NuScenesTables:
+    """The nuScenes tables a conversion needs, indexed by token (no devkit)."""
+
+    def __init__(self, dataroot: Path | str, version: str = "v1.0-mini") -> None:
+        self.dataroot = Path(dataroot)
+        folder = self.dataroot / version
+        if not folder.is_dir():
+            raise NuScenesError(f"no table folder {folder} (expected <dataroot>/<version>/*.json)")
+        self.tables: dict[str, dict[str, dict]] = {}
+        for name in TABLES:
+            path = folder / f"{name}.json"
+            if not path.is_file():
+                if name in ("ego_pose", "log"):  # not used for the bag; tolerate their absence
+                    self.tables[name] = {}
+                    continue
+                raise NuScenesError(f"missing table {path}")
+            try:
+                rows = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise NuScenesError(f"cannot read {path}: {exc}") from None
+            self.tables[name] = {r["token"]: r for r in rows}
+
+    def get(self, table: str, token: str) -> dict:
+        try:
+            return self.tables[table][token]
+        except KeyError:
+            raise NuScenesError(f"{table} has no token {token!r}") from None
+
+    def scene(self, name: str) -> dict:
+        for row in self.tables["scene"].values():
+            if row["name"] == name:
+                return row
+        names = sorted(r["name"] for r in self.tables["scene"].values())
+        raise NuScenesError(f"no scene {name!r}; the data set has {', '.join(names) or 'none'}")
+
+    def samples(self, scene: dict) -> list[dict]:
+        """The scene's samples in time order (the first_sample_token -> next chain)."""
+        out, token, seen = [], scene["first_sample_token"], set()
+        while token:
+            if token in seen:
+                raise NuScenesError(f"sample chain of {scene['name']} loops at {token}")
+            seen.add(token)
+            s = self.get("sample", token)
+            out.append(s)
+            token = s.get("next", "")
+        return out
+
+    def channel(self, sample_data: dict) -> tuple[str, str, dict]:
+        """(channel, modality, calibrated_sensor row) of a sample_data row."""
+        cs = self.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
+        sensor = self.get("sensor", cs["sensor_token"])
+        return sensor["channel"], sensor["modality"], cs
+
+
+@dataclass
+class _Image:
+    stamp_ns: int
+    channel: str
+    path: Path
+    size: tuple[int, int]  # (height, width)
+    keyframe: bool
+    sample_token: str
+
+
+def _image_size(sd: dict, path: Path) -> tuple[int, int]:
+    h, w = int(sd.get("height") or 0), int(sd.get("width") or 0)
+    if h > 0 and w > 0:
+        return h, w
+    from PIL import Image
+
+    with Image.open(path) as img:  # reads the header only
+        return img.height, img.width
+
+
+def convert_scene(
+    dataroot: Path | str,
+    scene_name: str,
+    out: Path | str,
+    version: str = "v1.0-mini",
+    occ3d_gts: Optional[Path | str] = None,
+    keyframes_only: bool = False,
+    compress: Optional[bool] = None,
+    progress: bool = False,
+) -> dict[str, int]:
+    """Write the bag (and its calibration file); returns {topic: message count}."""
+    from osp_model.rig import CameraCalibration
+    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_clouds, latched_qos, reliable_qos, static_transforms
+    from osp_ros.calibration import write_calibration_yaml
+    from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
+    from osp_ros.params import DEFAULTS
+    from std_msgs.msg import Header
+
+    out = Path(out)
+    if out.exists():
+        raise NuScenesError(f"{out} exists already; choose a new output path")
+    db = NuScenesTables(dataroot, version)
+    scene = db.scene(scene_name)
+    samples = db.samples(scene)
+    sample_tokens = {s["token"] for s in samples}
+
+    images: list[_Image] = []
+    calib: dict[str, dict] = {}
+    for sd in db.tables["sample_data"].values():
+        if sd.get("sample_token") not in sample_tokens:
+            continue
+        channel, modality, cs = db.channel(sd)
+        if modality != "camera":
+            continue
+        if keyframes_only and not sd.get("is_key_frame"):
+            continue
+        old = calib.setdefault(channel, cs)
+        if old["token"] != cs["token"] and (old["translation"] != cs["translation"] or old["rotation"] != cs["rotation"] or old["camera_intrinsic"] != cs["camera_intrinsic"]):
+            raise NuScenesError(f"{channel} changes calibration within {scene_name} ({old['token']} vs {cs['token']})")
+        path = db.dataroot / sd["filename"]
+        if not path.is_file():
+            raise NuScenesError(f"missing image {path} (sample_data {sd['token']})")
+        images.append(_Image(int(sd["timestamp"]) * 1000, channel, path, _image_size(sd, path), bool(sd.get("is_key_frame")), sd["sample_token"]))
+    if not images:
+        raise NuScenesError(f"scene {scene_name} has no camera sample_data")
+    images.sort(key=lambda im: (im.stamp_ns, im.channel))
+
+    rig = {}
+    for channel, cs in sorted(calib.items()):
+        k = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
+        if k.shape != (3, 3):
+            raise NuScenesError(f"calibrated_sensor {cs['token']} of {channel} has no 3x3 camera_intrinsic")
+        size = next(im.size for im in images if im.channel == channel)
+        rig[channel] = CameraCalibration(channel, k, np.asarray(cs["rotation"], np.float64), np.asarray(cs["translation"], np.float64), size)
+
+    gt_items = []
+    if occ3d_gts is not None:
+        gts = Path(occ3d_gts)
+        anchor = {im.sample_token: im.stamp_ns for im in images if im.keyframe and im.channel == ANCHOR}
+        for s in samples:
+            label_file = gts / scene_name / s["token"] / "labels.npz"
+            if not label_file.is_file():
+                continue
+            stamp = anchor.get(s["token"], int(s["timestamp"]) * 1000)
+            gt_items.append((stamp, label_file))
+        if not gt_items:
+            raise NuScenesError(f"--occ3d-gts {gts}: no {scene_name}/<sample token>/labels.npz for this scene")
+
+    image_topic = DEFAULTS["image_topic_pattern"]
+    info_topic = DEFAULTS["info_topic_pattern"]
+    items: list[tuple[int, int, str, Any]] = [(images[0].stamp_ns, 0, "tf", None)]
+    items += [(stamp, 1, "gt", path) for stamp, path in gt_items]
+    items += [(im.stamp_ns, 2, "image", im) for im in images]
+    items.sort(key=lambda it: (it[0], it[1], it[3].channel if it[2] == "image" else ""))
+
+    compress = bool(gt_items) if compress is None else compress
+    with BagWriter(out, compress=compress) as w:
+        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())
+        if gt_items:
+            w.add_topic(GT_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
+            w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
+        for channel in rig:
+            w.add_topic(info_topic.format(camera=channel), "sensor_msgs/msg/CameraInfo", reliable_qos())
+            w.add_topic(image_topic.format(camera=channel), "sensor_msgs/msg/CompressedImage", reliable_qos())
+        for n, (stamp, _, kind, ref) in enumerate(items):
+            if kind == "tf":
+                w.write_msg("/tf_static", stamp, static_transforms({c: (r.rotation, r.translation) for c, r in rig.items()}, stamp, BASE_FRAME))
+            elif kind == "gt":
+                with np.load(ref) as z:
+                    occ, mask = gt_clouds(z["semantics"], z["mask_camera"], stamp, BASE_FRAME)
+                w.write_msg(GT_TOPIC, stamp, occ)
+                w.write_msg(GT_MASK_TOPIC, stamp, mask)
+            else:
+                im: _Image = ref
+                cam = rig[im.channel]
+                k = cam.intrinsics
+                w.write_msg(info_topic.format(camera=im.channel), stamp, intrinsics_to_camera_info(k, im.size, frame_id=im.channel, stamp=stamp))
+                # A plain record: the bytes go to the bag as they are, without rclpy's per-byte setter.
+                msg = SimpleNamespace(header=Header(stamp=ns_to_stamp(stamp), frame_id=im.channel), format="jpeg",
+                                      data=np.frombuffer(im.path.read_bytes(), np.uint8))
+                w.write_msg(image_topic.format(camera=im.channel), stamp, msg)
+            if progress and (n + 1) % 100 == 0:
+                print(f"{n + 1}/{len(items)} items", file=sys.stderr)
+        counts = dict(w.counts)
+    write_calibration_yaml(out.with_name(out.name + ".calibration.yaml"), rig, base_frame=BASE_FRAME)
+    return counts
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `osp nuscenes-to-bag`."""
+    parser.add_argument("--dataroot", required=True, type=Path, help="nuScenes root (holds <version>/, samples/, sweeps/)")
+    parser.add_argument("--version", default="v1.0-mini", help="table folder under the root (default v1.0-mini)")
+    parser.add_argument("--scene", required=True, help="scene name, e.g. scene-0061")
+    parser.add_argument("--out", required=True, type=Path, help="output rosbag2 folder (must not exist)")
+    parser.add_argument("--occ3d-gts", type=Path, help="Occ3D gts folder (<scene>/<sample token>/labels.npz)")
+    parser.add_argument("--keyframes-only", action="store_true", help="only the 2 Hz keyframe images")
+    parser.add_argument("--compress", action="store_true", default=None, help="zstd MCAP chunks (default: on with --occ3d-gts)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        counts = convert_scene(args.dataroot, args.scene, args.out, args.version, args.occ3d_gts, args.keyframes_only, args.compress, progress=True)
+    except NuScenesError as exc:
+        print(f"osp nuscenes-to-bag: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    return 0

@@ -1,0 +1,196 @@
+"""`osp play BAG`: publish a bag's messages on their recorded topics at the recorded rate.
+
+    osp play msg_fixtures/drive_small --rate 0.5 --loop
+    occupancy_node --ros-args --params-file config/osp.params.yaml -p use_sim_time:=true \
+        -p calibration_file:=msg_fixtures/drive_small.calibration.yaml
+
+Each message goes out as the raw CDR bytes stored in the bag (rclpy's serialized publish:
+exact, and no deserialisation), on a publisher of the recorded type, at bag time scaled by
+`--rate`. /clock (rosgraph_msgs/Clock) carries the bag time: before each message and at
+`--clock-rate` while waiting, so nodes with use_sim_time:=true run on bag time. With
+`--loop` the bag starts over and the clock jumps back (the node's sync resets on that).
+
+QoS: reliable, keep-last (the recorded depth, at least 10); topics whose recorded offered
+QoS is transient_local (/tf_static) are published transient_local, so late subscribers
+still get them. A topic whose message type has no Python package here is skipped with one
+log line (e.g. tf2_msgs, which the PyPI ROS wheels do not ship: /tf_static is then not
+played; the node reads its calibration from the YAML file, so it does not need it).
+
+`--wait-for-subscribers S` waits up to S seconds (wall) until every played topic has a
+subscriber before starting; `--delay S` waits S more seconds. SIGINT/SIGTERM stop playback
+cleanly (exit 0); a missing bag or nothing to play exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+__all__ = ["add_arguments", "message_class", "run"]
+
+CLOCK_TOPIC = "/clock"
+
+
+def message_class(msgtype: str) -> Optional[type]:
+    """The rclpy message class of 'pkg/msg/Name', or None when it cannot be imported."""
+    parts = msgtype.split("/")
+    if len(parts) != 3:
+        return None
+    pkg, kind, name = parts
+    try:
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError):
+        return None
+
+
+def _qos_of(conn: Any):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.interfaces import QosDurability
+
+    profiles = list(getattr(conn.ext, "offered_qos_profiles", []) or [])
+    latched = any(p.durability == QosDurability.TRANSIENT_LOCAL for p in profiles)
+    depth = max([int(p.depth) for p in profiles if int(p.depth) > 0] + [10])
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `osp play`."""
+    parser.add_argument("bag", help="a rosbag2 folder or a bare .mcap")
+    parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0)")
+    parser.add_argument("--loop", action="store_true", help="start over at the end (the clock jumps back)")
+    parser.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics")
+    parser.add_argument("--no-clock", dest="clock", action="store_false", help="do not publish /clock")
+    parser.add_argument("--clock-rate", type=float, default=40.0, help="Hz of /clock while waiting between messages")
+    parser.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
+                        help="wait up to S wall seconds until every played topic has a subscriber")
+    parser.add_argument("--delay", type=float, default=0.0, metavar="S", help="wall seconds to wait before the first message")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Play a bag; returns the exit status (0 also after SIGINT/SIGTERM)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rosgraph_msgs.msg import Clock
+
+    from .bag_io import BagError, open_reader
+    from .conversions import ns_to_stamp
+
+    def log(msg: str) -> None:
+        print(f"osp play: {msg}", file=sys.stderr, flush=True)
+
+    if not args.rate > 0:
+        log("error: --rate must be > 0")
+        return 2
+    try:
+        reader = open_reader(Path(args.bag))
+    except BagError as exc:
+        log(f"error: {exc}")
+        return 2
+    topics = reader.topics
+    chosen = list(topics) if not args.topics else list(dict.fromkeys(args.topics))
+    unknown = [t for t in chosen if t not in topics]
+    if unknown:
+        reader.close()
+        log(f"error: not in the bag: {', '.join(unknown)} (it has {', '.join(sorted(topics))})")
+        return 2
+    if args.clock and CLOCK_TOPIC in chosen:
+        chosen.remove(CLOCK_TOPIC)
+        log("the bag has /clock: publishing the bag time instead of the recorded clock")
+    classes = {}
+    for t in chosen:
+        cls = message_class(topics[t].msgtype or "")
+        if cls is None:
+            log(f"skipping {t}: no Python message package for {topics[t].msgtype} here")
+        else:
+            classes[t] = cls
+    if not classes:
+        reader.close()
+        log("error: nothing to play")
+        return 2
+
+    rclpy.init(args=None)  # its SIGINT/SIGTERM handlers shut the context down: our stop signal
+    node = None
+    sent = 0
+    try:
+        node = rclpy.create_node("osp_play")
+        ctx = node.context
+        pubs = {t: node.create_publisher(classes[t], t, _qos_of(topics[t].connections[0])) for t in classes}
+        clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if args.clock else None
+        conns = [c for c in reader.connections if c.topic in pubs]
+
+        def sleep_until(deadline: float) -> bool:
+            """Sleep in short steps; False when shut down."""
+            while ctx.ok():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return True
+                time.sleep(min(left, 0.02))
+            return False
+
+        if args.wait_for_subscribers > 0:
+            deadline = time.monotonic() + args.wait_for_subscribers
+            while ctx.ok() and time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values()):
+                time.sleep(0.05)
+            lonely = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+            if lonely:
+                log(f"no subscriber after {args.wait_for_subscribers:g} s on {', '.join(lonely)}; playing anyway")
+        if args.delay > 0 and not sleep_until(time.monotonic() + args.delay):
+            return 0
+
+        period = 1.0 / args.clock_rate if args.clock and args.clock_rate > 0 else None
+        passes = 0
+        t_start = time.monotonic()
+        while ctx.ok():
+            passes += 1
+            w0 = time.monotonic()
+            t0 = None
+            for conn, stamp, raw in reader.messages(connections=conns):
+                if t0 is None:
+                    t0 = stamp
+                target = w0 + (stamp - t0) / 1e9 / args.rate
+                while ctx.ok() and time.monotonic() < target:
+                    if period is None:
+                        sleep_until(target)
+                        break
+                    now = time.monotonic()
+                    clock_pub.publish(Clock(clock=ns_to_stamp(t0 + int((now - w0) * args.rate * 1e9))))
+                    sleep_until(min(target, now + period))
+                if not ctx.ok():
+                    break
+                if clock_pub is not None:
+                    clock_pub.publish(Clock(clock=ns_to_stamp(stamp)))
+                pubs[conn.topic].publish(bytes(raw))
+                sent += 1
+            if not args.loop:
+                break
+        if ctx.ok():
+            sleep_until(time.monotonic() + 0.3)  # let reliable deliveries finish before tearing down
+        if ctx.ok():
+            log(f"published {sent} messages on {len(pubs)} topics in {time.monotonic() - t_start:.1f} s ({passes} pass(es))")
+        else:
+            log(f"stopped by a signal after {sent} messages")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        log(f"stopped by a signal after {sent} messages")
+    except Exception:
+        # A signal shuts the context down under our feet; the next rcl call raises: that is a
+        # requested stop, not a failure.
+        if rclpy.ok():
+            raise
+    finally:
+        reader.close()
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,511 @@
+"""`osp replay IN_BAG OUT_BAG`: the occupancy node's sync and inference, offline, over a bag.
+
+    osp replay msg_fixtures/drive_small out/drive_small_occ --eval
+    osp replay run.mcap out/occ --params my.params.yaml --checkpoint model.pt --copy-all
+
+Reads IN_BAG (a rosbag2 folder or a bare .mcap) in bag order and feeds every image and
+CameraInfo of the node's camera topics through the node's own pieces (osp_ros.assembly):
+the SetCollector (header stamps, the node's sync parameters) and the OccupancyPipeline
+(PoIs, thresholds, model). Unlike the live node, which infers only the newest set,
+replay processes *every* complete set, as fast as the CPU allows, and writes OUT_BAG (a
+new rosbag2 MCAP folder) with
+
+    /osp/occupancy   sensor_msgs/PointCloud2, one per complete set, log time and header stamp
+                     = the anchor image's stamp, frame base_frame, the node's fields
+                     (x y z confidence rgb label, point_step 24)
+    --copy TOPIC     input topics copied unchanged (raw CDR, same log times); --copy-all
+
+Parameters come from the same params file the node reads (`--params`, default the
+installed config/osp.params.yaml; the `/**:` section, then the `occupancy_node:` one).
+model.checkpoint and calibration_file there are used unless `--checkpoint` /
+`--calibration` say otherwise; with neither, the calibration is, in this order: the
+file `<IN_BAG>.calibration.yaml` beside the bag, the bag's /tf_static, the installed
+config/calibration_nuscenes.yaml.
+
+What differs from the live node, on purpose: no wall clock, so no staleness and no
+degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in the
+summary; sync.min_cameras still bounds what the pipeline accepts), and no superseding.
+
+`--eval` scores each cloud against the ground truth of the same stamp when the bag has it
+(/ground_truth/occupancy + /ground_truth/mask_camera, scheme in osp_ros.bag_io), Occ3D
+style on the 200x200x16 grid at 0.4 m: the voxels scored are those inside the camera mask
+that hold a PoI of the frame; a PoI voxel without a published point counts as predicted
+free. With the PoIs at the Occ3D grid itself (pois.mode grid, pois.range the Occ3D box,
+pois.voxel_size 0.4) this is the standard camera-mask mIoU; with coarser PoIs it is that
+metric sampled at the PoIs.
+
+Exit status: 0 done; 130 interrupted (Ctrl-C, SIGTERM: the output bag is closed and holds
+every cloud written before); 2 bad input (missing bag, no image topics, bad parameters,
+unreadable checkpoint or calibration), with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import statistics
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import numpy as np
+
+__all__ = ["DEFAULT_TOPIC", "ReplayError", "ReplayStats", "add_arguments", "default_params_file", "resolve_extrinsics", "run"]
+
+DEFAULT_TOPIC = "/osp/occupancy"
+EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
+
+
+class ReplayError(RuntimeError):
+    """Bad input for a replay; the message says what to fix."""
+
+
+class _Interrupted(BaseException):
+    """SIGINT/SIGTERM during a replay (a BaseException, so `except Exception` lets it pass)."""
+
+
+def default_params_file() -> Path:
+    """The installed config/osp.params.yaml (ament share dir, else the source tree)."""
+    from .params import default_calibration_file
+
+    return default_calibration_file().with_name("osp.params.yaml")
+
+
+@dataclass
+class ReplayStats:
+    """What a replay did; `summary()` is the closing report."""
+
+    sets_processed: int = 0  # complete sets handed to the pipeline (or dropped just before)
+    published: int = 0
+    dropped: Counter = field(default_factory=Counter)  # replay's own set drops, by reason
+    bad_images: Counter = field(default_factory=Counter)  # per camera
+    bad_infos: Counter = field(default_factory=Counter)  # per camera
+    latency_s: list = field(default_factory=list)  # pipeline time per published set
+    stamps: list = field(default_factory=list)  # anchor stamps of the published clouds
+    interrupted: bool = False
+    max_sets_reached: bool = False
+    eval_frames: int = 0
+    metric: Any = None
+    sync: Any = None  # the collector's SyncStats, once it exists
+
+    def summary(self) -> str:
+        from .sync import REASON_DUPLICATE, REASON_LATE, SyncStats
+
+        sync = self.sync if self.sync is not None else SyncStats()
+
+        frame_reasons = (REASON_LATE, REASON_DUPLICATE)
+        set_drops = Counter({r: n for r, n in sync.dropped.items() if r not in frame_reasons})
+        set_drops.update(self.dropped)
+        seen = sync.emitted + sum(n for r, n in sync.dropped.items() if r not in frame_reasons)
+        lines = [f"sets: {seen} seen, {self.published} published, {sum(set_drops.values())} dropped"]
+        if set_drops:
+            lines.append("dropped: " + "; ".join(f"{r}: {n}" for r, n in sorted(set_drops.items())))
+        frame_drops = {r: sync.dropped[r] for r in frame_reasons if sync.dropped.get(r)}
+        if frame_drops:
+            lines.append("frames dropped: " + "; ".join(f"{r}: {n}" for r, n in frame_drops.items()))
+        if sync.resets:
+            lines.append(f"sync resets (stamps jumped back): {sync.resets}")
+        if self.bad_images:
+            lines.append("bad images (camera left out of that frame): " + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_images.items())))
+        if self.bad_infos:
+            lines.append("bad CameraInfo (ignored): " + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_infos.items())))
+        if self.latency_s:
+            ms = [1000 * v for v in self.latency_s]
+            lines.append(
+                f"latency per set: median {statistics.median(ms):.0f} ms, mean {statistics.fmean(ms):.0f} ms, "
+                f"max {max(ms):.0f} ms over {len(ms)} sets"
+            )
+        if self.metric is not None:
+            if self.eval_frames:
+                s = self.metric.summary()
+                lines.append(
+                    f"eval: mIoU {s['mIoU']:.2f} %, geometric IoU {s['geometric_IoU']:.2f} % over {self.eval_frames} "
+                    f"frame(s), {s['voxels']} voxels (camera mask at the PoIs)"
+                )
+            else:
+                lines.append("eval: no cloud had ground truth of its stamp; nothing scored")
+        if self.max_sets_reached:
+            lines.append("stopped at --max-sets")
+        if self.interrupted:
+            lines.append(f"interrupted: the output bag is closed and holds the {self.published} cloud(s) written before")
+        return "\n".join(lines)
+
+
+class _Stopper:
+    """SIGINT/SIGTERM -> _Interrupted, deferred while a bag write is in progress."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._critical = 0
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        if not self._critical:
+            raise _Interrupted()
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator["_Stopper"]:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handler)
+        try:
+            yield self
+        finally:
+            for sig, old in self._old.items():
+                signal.signal(sig, old)
+
+    @contextlib.contextmanager
+    def critical(self) -> Iterator[None]:
+        self._critical += 1
+        try:
+            yield
+        finally:
+            self._critical -= 1
+        if self.requested and not self._critical:
+            raise _Interrupted()
+
+
+# ------------------------------------------------------------------------------------------
+# set-up
+
+
+def _sidecar_calibration(bag: Path) -> Optional[Path]:
+    candidates = [bag.with_name(bag.name + ".calibration.yaml")]
+    if bag.is_file():
+        candidates.append(bag.with_suffix(".calibration.yaml"))
+        if bag.parent.name == bag.stem:  # the .mcap inside a rosbag2 folder
+            candidates.append(bag.parent.with_name(bag.parent.name + ".calibration.yaml"))
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: Optional[str]) -> tuple[Any, str]:
+    """(ExtrinsicsSource, where it came from), by the rule in the module docstring."""
+    from .calibration import CalibrationError, StaticTransformExtrinsics, YamlExtrinsics
+    from .params import default_calibration_file
+
+    def yaml_source(path: Any, why: str) -> tuple[Any, str]:
+        try:
+            return YamlExtrinsics(path), f"{path} ({why})"
+        except (CalibrationError, OSError) as exc:
+            raise ReplayError(f"calibration {path}: {exc}") from None
+
+    if explicit:
+        return yaml_source(explicit, "--calibration")
+    if values["calibration_file"]:
+        return yaml_source(values["calibration_file"], "calibration_file of the params file")
+    side = _sidecar_calibration(bag)
+    if side is not None:
+        return yaml_source(side, "beside the bag")
+    tf_conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgcount > 0]
+    if tf_conns:
+        aliases = {}
+        for cam in values["cameras"]:
+            topic = values["image_topic_pattern"].format(camera=cam)
+            conns = [c for c in reader.connections if c.topic == topic]
+            for _, _, raw in reader.messages(connections=conns):
+                frame = reader.deserialize(raw, conns[0].msgtype).header.frame_id
+                aliases[str(cam)] = frame or str(cam)
+                break
+        ext = StaticTransformExtrinsics(values["base_frame"], aliases)
+        try:
+            for conn, _, raw in reader.messages(connections=tf_conns):
+                ext.add(reader.deserialize(raw, conn.msgtype))
+        except CalibrationError as exc:
+            raise ReplayError(f"/tf_static of the bag: {exc}") from None
+        return ext, "/tf_static of the bag"
+    return yaml_source(default_calibration_file(), "default")
+
+
+def _image_type(values: dict) -> str:
+    return "sensor_msgs/msg/CompressedImage" if values["image_transport"] == "compressed" else "sensor_msgs/msg/Image"
+
+
+def _camera_topics(reader: Any, values: dict) -> tuple[dict, dict]:
+    """({image topic: camera}, {info topic: camera}) present in the bag, with checks."""
+    topics = {t: info for t, info in reader.topics.items() if info.msgcount > 0}  # declared but empty: absent
+    want_type = _image_type(values)
+    images, infos = {}, {}
+    for cam in values["cameras"]:
+        cam = str(cam)
+        it = values["image_topic_pattern"].format(camera=cam)
+        nt = values["info_topic_pattern"].format(camera=cam)
+        if it in topics:
+            if topics[it].msgtype != want_type:
+                raise ReplayError(f"{it} has type {topics[it].msgtype}, but image_transport {values['image_transport']!r} wants {want_type}")
+            images[it] = cam
+        if nt in topics:
+            infos[nt] = cam
+    if not images:
+        raise ReplayError(
+            "no image topics of the node's cameras in the bag (looked for "
+            + ", ".join(values["image_topic_pattern"].format(camera=c) for c in values["cameras"])
+            + "; the bag has " + (", ".join(sorted(topics)) or "no topics") + ")"
+        )
+    anchor_topic = values["image_topic_pattern"].format(camera=values["anchor_camera"])
+    if anchor_topic not in images:
+        raise ReplayError(f"the anchor camera's topic {anchor_topic} is not in the bag: no set can open")
+    return images, infos
+
+
+# ------------------------------------------------------------------------------------------
+# evaluation
+
+
+class _Evaluator:
+    """Pairs clouds with the ground truth of their stamp and scores them (module docstring)."""
+
+    def __init__(self) -> None:
+        from osp_model.metrics import OccupancyMetric
+
+        self.metric = OccupancyMetric()
+        self.frames = 0
+        self._gt: dict[int, dict] = {}
+        self._pred: dict[int, tuple] = {}
+        self._poi_mask: Optional[tuple[np.ndarray, np.ndarray]] = None
+
+    def add_gt(self, kind: str, stamp: int, cloud: Any) -> None:
+        from .conversions import cloud_to_points
+
+        self._gt.setdefault(stamp, {})[kind] = cloud_to_points(cloud)
+        self._try(stamp)
+
+    def add_prediction(self, stamp: int, xyz: np.ndarray, label: np.ndarray, pois: Optional[np.ndarray]) -> None:
+        from .bag_io import voxel_mask
+
+        if pois is None:
+            return
+        if self._poi_mask is None or self._poi_mask[0] is not pois:
+            self._poi_mask = (pois, voxel_mask(pois))
+        self._pred[stamp] = (xyz, label, self._poi_mask[1])
+        self._try(stamp)
+
+    def _try(self, stamp: int) -> None:
+        from .bag_io import gt_grid, voxel_labels
+
+        gt = self._gt.get(stamp)
+        if stamp not in self._pred or gt is None or "occ" not in gt or "mask" not in gt:
+            return
+        xyz, label, poi_mask = self._pred.pop(stamp)
+        del self._gt[stamp]
+        sem, mask = gt_grid(gt["occ"]["xyz"], gt["occ"]["label"], gt["mask"]["xyz"])
+        region = mask & poi_mask
+        pred = voxel_labels(xyz, label)
+        self.metric.update(pred[region], sem[region])
+        self.frames += 1
+
+
+# ------------------------------------------------------------------------------------------
+# the replay
+
+
+def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]) -> None:
+    import torch
+
+    from . import assembly
+    from .bag_io import GT_MASK_TOPIC, GT_TOPIC, BagError, BagWriter, open_reader, reliable_qos
+    from .conversions import camera_info_to_intrinsics, stamp_to_ns
+    from .pipeline import PipelineError
+
+    in_bag, out_bag = Path(args.in_bag), Path(args.out_bag)
+    if not in_bag.exists():
+        raise ReplayError(f"no such bag: {in_bag}")
+    if out_bag.exists():
+        raise ReplayError(f"{out_bag} exists already; choose a new output path")
+    params = Path(args.params) if args.params else default_params_file()
+    try:
+        values, ignored = assembly.load_params_file(params)
+        assembly.check_values(values)
+        spec = assembly.poi_spec(values)
+    except assembly.ConfigError as exc:
+        raise ReplayError(f"{params}: {exc}") from None
+    if ignored:
+        log(f"params file {params}: ignoring parameters the node does not declare: {', '.join(ignored)}")
+
+    try:
+        reader = open_reader(in_bag)
+    except BagError as exc:
+        raise ReplayError(str(exc)) from None
+    writer = None
+    try:
+        images, infos = _camera_topics(reader, values)
+        missing = [c for c in values["cameras"] if values["image_topic_pattern"].format(camera=c) not in images]
+        if missing:
+            log(f"no image topic for {', '.join(missing)}: every set will be dropped as missing them")
+        topics = reader.topics
+        copy = list(topics) if args.copy_all else list(dict.fromkeys(args.copy or []))
+        unknown = [t for t in copy if t not in topics]
+        if unknown:
+            raise ReplayError(f"--copy {', '.join(unknown)}: not in the bag (it has {', '.join(sorted(topics))})")
+        if args.topic in copy:
+            raise ReplayError(f"the output topic {args.topic} is also a copied input topic; pick another with --topic")
+        evaluator = None
+        if args.eval:
+            if GT_TOPIC not in topics or GT_MASK_TOPIC not in topics:
+                raise ReplayError(f"--eval needs {GT_TOPIC} and {GT_MASK_TOPIC} in the bag")
+            evaluator = _Evaluator()
+            stats.metric = evaluator.metric
+
+        extrinsics, calib_from = resolve_extrinsics(in_bag, reader, values, args.calibration)
+        try:
+            assembly.camera_frames(values, extrinsics)
+        except assembly.ConfigError as exc:
+            raise ReplayError(f"calibration {calib_from}: {exc}") from None
+        torch.set_num_threads(int(values["model.threads"]))
+        try:
+            model, ckpt = assembly.load_checkpoint(args.checkpoint or values["model.checkpoint"], values["model.device"])
+        except assembly.ConfigError as exc:
+            raise ReplayError(str(exc)) from None
+        pipeline = assembly.build_pipeline(values, model, extrinsics, spec)
+        collector = assembly.build_collector(values)
+        stats.sync = collector.stats
+        base_frame = str(values["base_frame"]).strip().lstrip("/")
+        log(f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; PoIs {spec.mode} ({spec.count} points before selection)")
+
+        try:
+            writer = BagWriter(out_bag, compress=args.compress)
+        except BagError as exc:
+            raise ReplayError(str(exc)) from None
+        writer.add_topic(args.topic, "sensor_msgs/msg/PointCloud2", reliable_qos())
+        for topic in copy:
+            conn = topics[topic].connections[0]
+            ext = conn.ext
+            writer.add_topic(topic, conn.msgtype, getattr(ext, "offered_qos_profiles", None) or reliable_qos(),
+                             msgdef=conn.msgdef.data or None, digest=conn.digest or None)
+
+        gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"} if evaluator else {}
+        wanted = set(images) | set(infos) | set(copy) | set(gt_kind)
+        conns = [c for c in reader.connections if c.topic in wanted]
+        total = sum(c.msgcount for c in conns)
+
+        def process(frame_set: Any) -> None:
+            stats.sets_processed += 1
+            reason = assembly.no_info_reason(pipeline, frame_set)
+            if reason:
+                stats.dropped[reason] += 1
+                return
+            t0 = time.perf_counter()
+            try:
+                result = pipeline.process(frame_set)
+            except PipelineError as exc:
+                stats.dropped[f"failed: {exc}"] += 1
+                return
+            stats.latency_s.append(time.perf_counter() - t0)
+            for cam, err in result.camera_errors.items():
+                if err.startswith("bad image"):
+                    stats.bad_images[cam] += 1
+            cloud = assembly.result_to_cloud(result, base_frame)
+            with stopper.critical():  # the cloud, its count and its line go together or not at all
+                writer.write_msg(args.topic, result.stamp_ns, cloud)
+                stats.published += 1
+                stats.stamps.append(result.stamp_ns)
+                if args.verbose:
+                    print(f"cloud {result.stamp_ns} {len(result.xyz)} points", flush=True)
+            if evaluator is not None:
+                evaluator.add_prediction(result.stamp_ns, result.xyz, result.label, pipeline.pois)
+                stats.eval_frames = evaluator.frames
+
+        def run_sets(sets: list) -> bool:
+            """Process sets; False once --max-sets is reached (the rest is not read)."""
+            for s in sets:
+                process(s)
+                if args.max_sets is not None and stats.sets_processed >= args.max_sets:
+                    stats.max_sets_reached = True
+                    return False
+            return True
+
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="msg", desc="replay", disable=None if args.progress else True, file=sys.stderr, dynamic_ncols=True)
+        try:
+            going = True
+            for conn, logtime, raw in reader.messages(connections=conns):
+                bar.update(1)
+                topic = conn.topic
+                if topic in copy:
+                    with stopper.critical():
+                        writer.write(topic, logtime, raw)
+                if topic in infos:
+                    cam = infos[topic]
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    try:
+                        k, size = camera_info_to_intrinsics(msg)
+                    except ValueError:
+                        stats.bad_infos[cam] += 1
+                        continue
+                    pipeline.set_intrinsics(cam, k, size)
+                elif topic in images:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    try:
+                        stamp = stamp_to_ns(msg.header.stamp)
+                    except ValueError:
+                        stats.bad_images[images[topic]] += 1
+                        continue
+                    going = run_sets(collector.add(images[topic], stamp, msg))
+                    bar.set_postfix(published=stats.published, refresh=False)
+                    if not going:
+                        break
+                elif topic in gt_kind:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    evaluator.add_gt(gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
+                    stats.eval_frames = evaluator.frames
+            if going:
+                run_sets(collector.flush())
+        finally:
+            bar.close()
+    finally:
+        try:
+            if writer is not None:
+                with stopper.critical():
+                    writer.close()
+        finally:
+            reader.close()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `osp replay`."""
+    parser.add_argument("in_bag", help="input bag: a rosbag2 folder or a bare .mcap")
+    parser.add_argument("out_bag", help="output rosbag2 folder (must not exist)")
+    parser.add_argument("--params", help="the node's params file (default: the installed config/osp.params.yaml)")
+    parser.add_argument("--checkpoint", help="model checkpoint (default: model.checkpoint of the params, else the shipped model)")
+    parser.add_argument("--calibration", help="calibration YAML (default: see the module docs: beside the bag, /tf_static, the shipped one)")
+    parser.add_argument("--copy", action="append", metavar="TOPIC", help="also copy this input topic to the output (repeatable)")
+    parser.add_argument("--copy-all", action="store_true", help="copy every input topic")
+    parser.add_argument("--eval", action="store_true", help="score clouds against /ground_truth/* of the same stamp (mIoU)")
+    parser.add_argument("--max-sets", type=int, help="stop after this many complete sets")
+    parser.add_argument("--topic", default=DEFAULT_TOPIC, help=f"output cloud topic (default {DEFAULT_TOPIC})")
+    parser.add_argument("--compress", action="store_true", help="zstd-compress the output's MCAP chunks")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print a line per cloud written")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a replay; returns the exit status (module docstring)."""
+    def log(msg: str) -> None:
+        print(f"osp replay: {msg}", file=sys.stderr, flush=True)
+
+    if args.max_sets is not None and args.max_sets < 1:
+        log("error: --max-sets must be >= 1")
+        return EXIT_BAD_INPUT
+    stats = ReplayStats()
+    stopper = _Stopper()
+    rc = EXIT_OK
+    with stopper.installed():
+        try:
+            try:
+                _replay(args, stopper, stats, log)
+            except _Interrupted:
+                stats.interrupted = True
+                rc = EXIT_INTERRUPTED
+            except ReplayError as exc:
+                log(f"error: {exc}")
+                return EXIT_BAD_INPUT
+            print(f"replay {args.in_bag} -> {args.out_bag} ({args.topic})")
+            print(stats.summary(), flush=True)
+        except _Interrupted:  # a second signal while closing or reporting
+            stats.interrupted = True
+            rc = EXIT_INTERRUPTED
+    return rc

@@ -1,0 +1,251 @@
+"""`osp play` against real subscribers: the fixture's messages on their topics with /clock
+(looping jumps the clock back), and the real occupancy node run on the played bag with
+use_sim_time giving the same clouds as `osp replay` for the stamps it published.
+
+Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable, Optional
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import QosDurability
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CompressedImage, PointCloud2
+from std_msgs.msg import String
+
+from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
+from osp_model.rig import CAMERA_NAMES
+from osp_ros.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
+from osp_ros.cli import main as osp_main
+from osp_ros.conversions import stamp_to_ns
+from osp_ros.play import _qos_of, message_class
+from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
+
+REPO = Path(__file__).resolve().parents[1]
+CAMERA_TOPICS = [f"/{c}/{kind}" for c in CAMERA_NAMES for kind in ("camera_info", "image_rect_compressed")]
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _env(domain: int) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _domain() -> int:
+    return random.Random(os.getpid() ^ time.time_ns()).randint(101, 200)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> Optional[int]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.returncode
+
+
+class Listener:
+    """Subscriptions in this process, spun on a thread of their own."""
+
+    def __init__(self, domain: int, subs: dict[str, tuple[type, QoSProfile]]) -> None:
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node("osp_test_listener", context=self.ctx)
+        self.cond = threading.Condition()
+        self.got: dict[str, list] = {t: [] for t in subs}
+        for topic, (cls, qos) in subs.items():
+            self.node.create_subscription(cls, topic, self._cb(topic), qos)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _cb(self, topic: str) -> Callable[[Any], None]:
+        def cb(msg: Any) -> None:
+            with self.cond:
+                self.got[topic].append((time.monotonic(), msg))
+                self.cond.notify_all()
+        return cb
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:
+                if self.ctx.ok():
+                    raise
+
+    def wait(self, pred: Callable[[], bool], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not pred():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(left)
+        return True
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self.thread.join(timeout=5.0)
+
+
+def test_message_types_and_latched_qos() -> None:
+    assert message_class("sensor_msgs/msg/CompressedImage") is CompressedImage
+    assert message_class("tf2_msgs/msg/TFMessage") is None  # not on PyPI: play skips the topic
+    assert message_class("nonsense") is None
+    with open_reader(DRIVE_SMALL) as reader:
+        by_topic = {c.topic: c for c in reader.connections}
+        assert [p.durability for p in by_topic["/tf_static"].ext.offered_qos_profiles] == [QosDurability.TRANSIENT_LOCAL]
+        assert _qos_of(by_topic["/tf_static"]).durability == DurabilityPolicy.TRANSIENT_LOCAL
+        cam = _qos_of(by_topic["/CAM_FRONT/image_rect_compressed"])
+        assert cam.durability == DurabilityPolicy.VOLATILE and cam.reliability == ReliabilityPolicy.RELIABLE
+
+
+def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
+    domain = _domain()
+    topic = "/CAM_FRONT/image_rect_compressed"
+    bag = {msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec: bytes(msg.data) for _, _, msg in read_bag(DRIVE_SMALL, {topic})}
+    listener = Listener(domain, {topic: (CompressedImage, RELIABLE), "/clock": (Clock, RELIABLE)})
+    log = tmp_path / "play.log"
+    try:
+        with open(log, "wb") as f:
+            proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(DRIVE_SMALL), "--rate", "2", "--loop",
+                                     "--topics", topic, "/tf_static", "--wait-for-subscribers", "20", "--delay", "0.5"],
+                                    cwd=REPO, env=_env(domain), stdout=f, stderr=subprocess.STDOUT)
+        try:
+            ok = listener.wait(lambda: len(listener.got[topic]) >= 30, timeout=120)
+            assert ok, f"{len(listener.got[topic])} images\n{log.read_text()[-3000:]}"
+        finally:
+            rc = _stop(proc)
+    finally:
+        listener.close()
+    text = log.read_text()
+    assert rc == 0, text[-3000:]
+    assert "skipping /tf_static: no Python message package for tf2_msgs/msg/TFMessage" in text
+    images = listener.got[topic]
+    stamps = [stamp_to_ns(m.header.stamp) for _, m in images]
+    assert set(stamps) <= set(bag)
+    for s, (_, m) in zip(stamps, images):
+        assert bytes(m.data) == bag[s]  # the recorded bytes, exactly
+    assert stamps[:18] == sorted(bag)  # the first pass complete and in order
+    assert any(b < a for a, b in zip(stamps, stamps[1:]))  # the loop started over
+    wall = images[17][0] - images[0][0]
+    assert 0.3 < wall / ((max(bag) - min(bag)) / 1e9 / 2)  # paced, not dumped (rate 2)
+    clock = [stamp_to_ns(m.clock) for _, m in listener.got["/clock"]]
+    assert min(clock) >= min(bag) and max(clock) <= max(bag)
+    assert sum(b < a for a, b in zip(clock, clock[1:])) >= 1  # the clock jumps back at a loop
+
+
+def test_latched_topics_reach_late_subscribers(tmp_path: Path) -> None:
+    # tf2_msgs is not importable here, so a latched std_msgs/String stands in for /tf_static.
+    bag = tmp_path / "latched"
+    t0 = 1_533_000_000_000_000_000
+    with BagWriter(bag) as w:
+        w.add_topic("/latched", "std_msgs/msg/String", latched_qos())
+        w.add_topic("/tick", "std_msgs/msg/String", reliable_qos())
+        w.write_msg("/latched", t0, SimpleNamespace(data="static"))
+        for i in range(9):
+            w.write_msg("/tick", t0 + i * 500_000_000, SimpleNamespace(data=str(i)))
+    domain = _domain()
+    log = tmp_path / "play.log"
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(bag)], cwd=REPO, env=_env(domain),
+                                stdout=f, stderr=subprocess.STDOUT)
+    listener = None
+    try:
+        time.sleep(2.5)  # the latched message went out before anyone listened
+        assert proc.poll() is None, log.read_text()
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        listener = Listener(domain, {"/latched": (String, latched), "/tick": (String, RELIABLE)})
+        assert listener.wait(lambda: listener.got["/latched"] and listener.got["/tick"], timeout=30), log.read_text()
+        assert [m.data for _, m in listener.got["/latched"]] == ["static"]
+        assert proc.wait(timeout=60) == 0, log.read_text()
+    finally:
+        if listener is not None:
+            listener.close()
+        _stop(proc)
+    assert "published 10 messages on 2 topics" in log.read_text()
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("play")
+    ckpt = tmp / "tiny_random.pt"
+    make_checkpoint(ckpt)
+    params = write_params(tmp / "osp.params.yaml", ckpt, calibration=DRIVE_SMALL_CALIBRATION)
+    return tmp, ckpt, params
+
+
+def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
+    tmp, _, params = setup
+    out = tmp / "replayed"
+    with redirect_stdout(io.StringIO()), redirect_stderr(io.StringIO()):
+        assert osp_main(["replay", str(DRIVE_SMALL), str(out), "--params", str(params), "--no-progress"]) == 0
+    replayed = clouds_by_stamp(out)
+    assert len(replayed) == 18
+
+    domain = _domain()
+    env = _env(domain)
+    procs = []
+    listener = Listener(domain, {"/occupancy_node/occupancy": (PointCloud2, RELIABLE)})
+    node_log, play_log = tmp / "node.log", tmp / "play.log"
+    got = listener.got["/occupancy_node/occupancy"]
+
+    def logs() -> str:
+        return f"\n--- node ---\n{node_log.read_text(errors='replace')[-3000:]}\n--- play ---\n{play_log.read_text(errors='replace')[-2000:] if play_log.exists() else ''}"
+
+    try:
+        with open(node_log, "wb") as f:
+            node = subprocess.Popen([sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(params),
+                                     "-p", "use_sim_time:=true"], cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+        procs.append(node)
+        deadline = time.monotonic() + 120
+        while "ready:" not in node_log.read_text(errors="replace"):
+            assert node.poll() is None and time.monotonic() < deadline, logs()
+            time.sleep(0.2)
+        with open(play_log, "wb") as f:
+            play = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(DRIVE_SMALL), "--rate", "0.25",
+                                     "--topics", *CAMERA_TOPICS, "--wait-for-subscribers", "30", "--delay", "0.5"],
+                                    cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+        procs.append(play)
+        assert play.wait(timeout=180) == 0, logs()
+        # The node finishes the set in hand; stop waiting once nothing new comes for a while.
+        while listener.wait(lambda n=len(got): len(got) > n, timeout=8.0) and len(got) < 18:
+            pass
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        listener.close()
+    assert got, "the node published no cloud" + logs()
+    for _, cloud in got:
+        stamp = stamp_to_ns(cloud.header.stamp)
+        assert stamp in replayed, f"cloud stamp {stamp} is not an anchor stamp of the bag"  # bag time
+        ref = replayed[stamp]
+        assert cloud.header.frame_id == ref.header.frame_id == "base_link"
+        assert [(f.name, f.offset, f.datatype) for f in cloud.fields] == [(f.name, f.offset, f.datatype) for f in ref.fields]
+        assert cloud.width == ref.width and bytes(cloud.data) == bytes(ref.data)

@@ -1,0 +1,358 @@
+"""`osp replay` on the fixture bag: one cloud per complete set, readable by both MCAP
+readers, equal to the pipeline fed the same frames in this process; drops with reasons,
+--eval, SIGTERM, bad input. A random `tiny` checkpoint and a 20 x 20 m PoI box keep it small.
+
+The helpers at the top are shared with test_play.py.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
+from osp_model.checkpoint import load_model, save_checkpoint
+from osp_model.classes import FREE
+from osp_model.config import get_preset
+from osp_model.geometry import Cameras
+from osp_model.metrics import OccupancyMetric
+from osp_model.model import OSP
+from osp_model.pois import box_points
+from osp_model.preprocess import prepare_images
+from osp_model.rig import CAMERA_NAMES
+from osp_ros.assembly import ConfigError, load_params_file
+from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_grid, open_reader, topic_counts, voxel_labels, voxel_mask
+from osp_ros.calibration import YamlExtrinsics
+from osp_ros.cli import main as osp_main
+from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb, points_to_cloud
+from osp_ros.params import DEFAULTS
+from osp_ros.pipeline import OccupancyPipeline
+from osp_ros.replay import resolve_extrinsics
+from osp_ros.sync import Frame, FrameSet
+
+REPO = Path(__file__).resolve().parents[1]
+BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]
+VOXEL = 0.8
+MAX_DIFF_NS = 60_000_000  # sync.max_time_diff of the params file
+BEFORE_NS = 10_000_000  # sync.max_time_before
+CLOUD_FIELDS = ["x", "y", "z", "confidence", "rgb", "label"]
+
+
+# -- shared helpers -------------------------------------------------------------------------------
+
+
+def read_bag(path: Path, topics: Optional[set] = None) -> list[tuple[str, int, object]]:
+    """[(topic, log time, rosbags message)] in bag order."""
+    with open_reader(path) as reader:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages(connections=conns)]
+
+
+def clouds_by_stamp(path: Path, topic: str = "/osp/occupancy") -> dict[int, object]:
+    out = {}
+    for _, t, msg in read_bag(path, {topic}):
+        assert t == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        out[t] = msg
+    return out
+
+
+def fixture_frames() -> tuple[dict[str, list[tuple[int, object]]], dict[str, object]]:
+    """({camera: [(stamp, CompressedImage)]}, {camera: CameraInfo}) of the fixture bag."""
+    images: dict[str, list] = {c: [] for c in CAMERA_NAMES}
+    infos = {}
+    for topic, t, msg in read_bag(DRIVE_SMALL):
+        cam = topic.split("/")[1]
+        if topic.endswith("/image_rect_compressed"):
+            images[cam].append((t, msg))
+        elif topic.endswith("/camera_info"):
+            infos[cam] = msg
+    return images, infos
+
+
+def nearest_sets(images: dict[str, list], anchor: str = "CAM_FRONT") -> list[FrameSet]:
+    """The sets the documented sync rule gives: per anchor image, each camera's image nearest
+    its stamp within [-max_time_before, +max_time_diff] (written here independently of sync.py)."""
+    out = []
+    for a, msg in images[anchor]:
+        frames = {}
+        for cam in CAMERA_NAMES:
+            inside = [tm for tm in images[cam] if -BEFORE_NS <= tm[0] - a <= MAX_DIFF_NS]
+            if inside:
+                t, m = min(inside, key=lambda tm: abs(tm[0] - a))
+                frames[cam] = Frame(cam, t, m)
+        if len(frames) == len(CAMERA_NAMES):
+            out.append(FrameSet(a, frames))
+    return out
+
+
+def make_checkpoint(path: Path) -> None:
+    """A random tiny model whose free logit is shifted so that about half the box comes out free."""
+    torch.manual_seed(0)
+    model = OSP(get_preset("tiny")).eval()
+    images, infos = fixture_frames()
+    rgb = [compressed_to_rgb(images[c][0][1]) for c in CAMERA_NAMES]
+    ks = [camera_info_to_intrinsics(infos[c])[0] for c in CAMERA_NAMES]
+    cam2ego = np.stack([YamlExtrinsics(DRIVE_SMALL_CALIBRATION).get(c) for c in CAMERA_NAMES])
+    x, km = prepare_images(rgb, ks, model.cfg)
+    with torch.inference_mode():
+        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), cam2ego, model.cfg.image_size))
+        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
+        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
+        model.head.mlp[-1].bias[FREE] += margin.median()
+    save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
+
+
+def write_params(path: Path, checkpoint: Path, calibration: Optional[Path] = None) -> Path:
+    """A params file in the node's format: a PoI box, one torch thread, no degraded mode."""
+    p = {
+        "model": {"checkpoint": str(checkpoint), "threads": 1},
+        "pois": {"mode": "boxes", "boxes": BOX, "voxel_size": VOXEL},
+        "sync": {"min_cameras": 6},
+    }
+    if calibration is not None:
+        p["calibration_file"] = str(calibration)
+    path.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": p}}))
+    return path
+
+
+def filter_bag(src: Path, dst: Path, keep) -> None:
+    """Copy a bag's messages for which keep(topic, log time) is true (raw, same metadata)."""
+    with open_reader(src) as reader, BagWriter(dst) as w:
+        for c in reader.connections:
+            w.add_topic(c.topic, c.msgtype, c.ext.offered_qos_profiles, msgdef=c.msgdef.data, digest=c.digest)
+        for c, t, raw in reader.messages():
+            if keep(c.topic, t):
+                w.write(c.topic, t, raw)
+
+
+def run_replay(capsys, *argv: str) -> SimpleNamespace:
+    rc = osp_main(["replay", *argv, "--no-progress"])
+    cap = capsys.readouterr()
+    return SimpleNamespace(rc=rc, out=cap.out, err=cap.err)
+
+
+# -- fixtures ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory) -> SimpleNamespace:
+    tmp = tmp_path_factory.mktemp("replay")
+    ckpt = tmp / "tiny_random.pt"
+    make_checkpoint(ckpt)
+    return SimpleNamespace(tmp=tmp, ckpt=ckpt, params=write_params(tmp / "osp.params.yaml", ckpt))
+
+
+@pytest.fixture(scope="module")
+def replayed(setup) -> SimpleNamespace:
+    """The fixture replayed once for the module (capsys is per test: capture by hand)."""
+    out = setup.tmp / "out"
+    so, se = io.StringIO(), io.StringIO()
+    with redirect_stdout(so), redirect_stderr(se):
+        rc = osp_main(["replay", str(DRIVE_SMALL), str(out), "--params", str(setup.params), "--eval",
+                       "--copy", "/CAM_FRONT/camera_info", "--no-progress", "-v"])
+    return SimpleNamespace(rc=rc, out_bag=out, stdout=so.getvalue(), stderr=se.getvalue(), clouds=clouds_by_stamp(out))
+
+
+# -- tests ---------------------------------------------------------------------------------------
+
+
+def test_one_cloud_per_set_with_the_node_layout(replayed) -> None:
+    assert replayed.rc == 0, replayed.stderr
+    images, _ = fixture_frames()
+    anchors = [t for t, _ in images["CAM_FRONT"]]
+    assert sorted(replayed.clouds) == anchors  # every set, stamped with its anchor image
+    for cloud in replayed.clouds.values():
+        assert cloud.header.frame_id == "base_link"
+        assert [f.name for f in cloud.fields] == CLOUD_FIELDS and cloud.point_step == 24
+    assert topic_counts(replayed.out_bag) == {
+        "/osp/occupancy": ("sensor_msgs/msg/PointCloud2", 18),
+        "/CAM_FRONT/camera_info": ("sensor_msgs/msg/CameraInfo", 18),
+    }
+    assert "sets: 18 seen, 18 published, 0 dropped" in replayed.stdout
+    assert "latency per set: median" in replayed.stdout and "over 18 sets" in replayed.stdout
+    assert replayed.stdout.count("\ncloud ") + replayed.stdout.startswith("cloud ") == 18
+    assert yaml.safe_load((replayed.out_bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["version"] == 9
+
+
+def test_output_opens_in_mcap_ros2(replayed) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(replayed.out_bag / "out.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        got = {}
+        for _, channel, message, ros in reader.iter_decoded_messages(topics=["/osp/occupancy"]):
+            got[message.log_time] = ros
+    assert sorted(got) == sorted(replayed.clouds)
+    for t, ros in got.items():
+        ref = replayed.clouds[t]
+        assert ros.width == ref.width > 0 and bytes(ros.data) == bytes(ref.data)
+
+
+def test_clouds_equal_the_pipeline_fed_the_same_frames(replayed, setup) -> None:
+    torch.set_num_threads(1)  # as model.threads in the params: the same float paths
+    model, _ = load_model(setup.ckpt)
+    pipe = OccupancyPipeline(model, YamlExtrinsics(DRIVE_SMALL_CALIBRATION), CAMERA_NAMES, pois=box_points(BOX, VOXEL))
+    images, infos = fixture_frames()
+    for cam, info in infos.items():
+        pipe.set_intrinsics(cam, *camera_info_to_intrinsics(info))
+    sets = nearest_sets(images)
+    assert len(sets) == 18
+    free_dropped = 0
+    for fs in sets:
+        res = pipe.process(fs)
+        ref = points_to_cloud(res.xyz, label=res.label, confidence=res.confidence, rgb=res.rgb)
+        cloud = replayed.clouds[fs.stamp_ns]
+        assert bytes(cloud.data) == bytes(ref.data)
+        got = cloud_to_points(cloud)
+        np.testing.assert_array_equal(got["label"], res.label)
+        free_dropped += res.num_observed - len(res.label)
+    assert free_dropped > 0  # free points were left out: the counts mean something
+
+
+def test_eval_prints_the_miou_of_the_ground_truth(replayed) -> None:
+    # The same score computed here from the bag's ground truth and the replay's clouds.
+    gt: dict[int, dict] = {}
+    for topic, t, msg in read_bag(DRIVE_SMALL, {GT_TOPIC, GT_MASK_TOPIC}):
+        gt.setdefault(t, {})[topic] = cloud_to_points(msg)
+    assert len(gt) == 3
+    metric = OccupancyMetric()
+    poi_mask = voxel_mask(box_points(BOX, VOXEL))
+    for t, g in gt.items():
+        sem, mask = gt_grid(g[GT_TOPIC]["xyz"], g[GT_TOPIC]["label"], g[GT_MASK_TOPIC]["xyz"])
+        c = cloud_to_points(replayed.clouds[t])
+        region = mask & poi_mask
+        assert 1000 < region.sum() < poi_mask.sum()
+        metric.update(voxel_labels(c["xyz"], c["label"])[region], sem[region])
+    s = metric.summary()
+    line = next(ln for ln in replayed.stdout.splitlines() if ln.startswith("eval: "))
+    assert line == (f"eval: mIoU {s['mIoU']:.2f} %, geometric IoU {s['geometric_IoU']:.2f} % over 3 frame(s), "
+                    f"{s['voxels']} voxels (camera mask at the PoIs)")
+
+
+def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, capsys) -> None:
+    images, _ = fixture_frames()
+    gap = {t for t, _ in images["CAM_FRONT_RIGHT"][6:12]}  # frames 6..11 of CAM_FRONT_RIGHT
+    bag = setup.tmp / "gap"
+    filter_bag(DRIVE_SMALL, bag, lambda topic, t: not (topic.startswith("/CAM_FRONT_RIGHT/") and t in gap))
+    out = setup.tmp / "gap_out"
+    r = run_replay(capsys, str(bag), str(out), "--params", str(setup.params), "--calibration", str(DRIVE_SMALL_CALIBRATION))
+    assert r.rc == 0, r.err
+    assert "sets: 18 seen, 12 published, 6 dropped" in r.out
+    assert "dropped: missing CAM_FRONT_RIGHT: 6" in r.out
+    clouds = clouds_by_stamp(out)
+    anchors = [t for t, _ in images["CAM_FRONT"]]
+    assert sorted(clouds) == anchors[:6] + anchors[12:]
+    for t, c in clouds.items():  # the sets around the gap are untouched
+        assert bytes(c.data) == bytes(replayed.clouds[t].data)
+
+
+def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
+    out = setup.tmp / "bare_out"
+    r = run_replay(capsys, str(DRIVE_SMALL / "drive_small.mcap"), str(out), "--params", str(setup.params), "--max-sets", "2")
+    assert r.rc == 0, r.err
+    assert "beside the bag" in r.err  # drive_small.calibration.yaml found for the .mcap inside the folder
+    assert "stopped at --max-sets" in r.out and ", 2 published," in r.out
+    clouds = clouds_by_stamp(out)
+    assert len(clouds) == 2
+    for t, c in clouds.items():
+        assert bytes(c.data) == bytes(replayed.clouds[t].data)
+
+
+def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
+    bag = tmp_path / "copy"
+    filter_bag(DRIVE_SMALL, bag, lambda topic, t: True)  # a bag without a calibration file beside it
+    values = dict(DEFAULTS)
+    with open_reader(bag) as reader:
+        ext, where = resolve_extrinsics(bag, reader, values, None)
+    assert where == "/tf_static of the bag"
+    ref = YamlExtrinsics(DRIVE_SMALL_CALIBRATION)
+    for cam in CAMERA_NAMES:
+        np.testing.assert_allclose(ext.get(cam), ref.get(cam), rtol=0, atol=1e-12)
+    nothing = tmp_path / "images_only"
+    filter_bag(DRIVE_SMALL, nothing, lambda topic, t: topic != "/tf_static")
+    with open_reader(nothing) as reader:
+        _, where = resolve_extrinsics(nothing, reader, values, None)
+    assert where.endswith("calibration_nuscenes.yaml (default)")
+
+
+def test_sigterm_leaves_a_closed_bag_with_every_cloud_written(replayed, setup) -> None:
+    out = setup.tmp / "term_out"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
+    proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "replay", str(DRIVE_SMALL), str(out), "--params", str(setup.params),
+                             "--no-progress", "-v"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    written = []
+    try:
+        for line in proc.stdout:
+            if line.startswith("cloud "):
+                written.append(int(line.split()[1]))
+                if len(written) == 3:
+                    proc.send_signal(signal.SIGTERM)
+                    break
+        rest, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    written += [int(ln.split()[1]) for ln in rest.splitlines() if ln.startswith("cloud ")]
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted: the output bag is closed" in rest
+    assert len(written) < 18  # it really stopped early
+    clouds = clouds_by_stamp(out)  # rosbags reads it...
+    assert sorted(clouds) == written  # ...with every cloud written before the signal, no other
+    for t, c in clouds.items():
+        assert bytes(c.data) == bytes(replayed.clouds[t].data)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(out / "term_out.mcap", "rb") as f:  # ... and so does mcap-ros2
+        n = sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert n == len(written)
+
+
+def test_bad_input_exits_2_with_the_reason(setup, tmp_path: Path, capsys) -> None:
+    r = run_replay(capsys, str(tmp_path / "nope"), str(tmp_path / "o1"), "--params", str(setup.params))
+    assert r.rc == 2 and "no such bag" in r.err
+    gt_only = tmp_path / "gt_only"
+    filter_bag(DRIVE_SMALL, gt_only, lambda topic, t: topic.startswith("/ground_truth/"))
+    r = run_replay(capsys, str(gt_only), str(tmp_path / "o2"), "--params", str(setup.params))
+    assert r.rc == 2 and "no image topics of the node's cameras in the bag" in r.err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"PK\x03\x04 not a checkpoint")
+    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o3"), "--params", str(setup.params), "--checkpoint", str(bad))
+    assert r.rc == 2 and "cannot load the model" in r.err and "truncated or not a torch checkpoint" in r.err
+    r = run_replay(capsys, str(DRIVE_SMALL), str(setup.tmp), "--params", str(setup.params))
+    assert r.rc == 2 and "exists already" in r.err
+    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o4"), "--params", str(setup.params), "--copy", "/nope")
+    assert r.rc == 2 and "--copy /nope: not in the bag" in r.err
+    assert not any((tmp_path / f"o{i}").exists() for i in range(1, 5))  # no half-made outputs
+
+
+def test_params_file_rules(tmp_path: Path) -> None:
+    values, ignored = load_params_file(REPO / "config" / "osp.params.yaml")
+    assert values == DEFAULTS and ignored == []
+    f = tmp_path / "p.yaml"
+    f.write_text(yaml.safe_dump({
+        "/**": {"ros__parameters": {"sync": {"max_time_diff": 0.05}, "publish_free": True, "use_sim_time": True}},
+        "occupancy_node": {"ros__parameters": {"sync": {"max_time_diff": 0.04}, "not_ours": 1}},
+    }))
+    values, ignored = load_params_file(f)
+    assert values["sync.max_time_diff"] == 0.04 and values["publish_free"] is True and ignored == ["not_ours"]
+    f.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": {"sync": {"max_time_diff": 1}}}}))
+    with pytest.raises(ConfigError, match="sync.max_time_diff is a double parameter"):
+        load_params_file(f)
+    f.write_text(yaml.safe_dump({"other_node": {"ros__parameters": {}}}))
+    with pytest.raises(ConfigError, match="no 'occupancy_node:' or '/\\*\\*:' section"):
+        load_params_file(f)
