@@ -32,7 +32,8 @@ occupancy_node:
     # -- points of interest (runtime) --
     pois:
       mode: visible_grid                           # grid | visible_grid | boxes | points
-      range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4] # m, base_frame; whole voxels per axis
+      range: [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2] # m, base_frame; whole voxels per axis; this
+                                                   # 0.8 m grid hits every other Occ3D voxel centre
       voxel_size: 0.8                              # m
       boxes: [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2] # 6 numbers per box (mode boxes)
       points: [10.0, 0.0, 0.0]                     # 3 numbers per point (mode points)

@@ -27,7 +27,6 @@ from typing import Any, Optional
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-from osp_model.config import SCENE_RANGE
 from osp_model.rig import CAMERA_NAMES
 
 __all__ = ["DEFAULTS", "PARAMS", "ParamSpec", "check_value", "declare_all", "default_calibration_file", "descriptor", "spec"]
@@ -69,7 +68,11 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("model.threads", 2, "Torch intra-op threads (CPU).", True, range=(1, 256)),
     # -- points of interest (runtime) ----------------------------------------------------------
     ParamSpec("pois.mode", "visible_grid", "Which points are predicted each frame: grid (pois.range at pois.voxel_size), visible_grid (the grid voxels some camera sees), boxes (pois.boxes), points (pois.points).", choices=("grid", "visible_grid", "boxes", "points")),
-    ParamSpec("pois.range", [float(v) for v in SCENE_RANGE], "Grid box [xmin, ymin, zmin, xmax, ymax, zmax], metres in base_frame; a whole number of voxels per axis."),
+    # The default 0.8 m grid is shifted by 0.2 m so that its points are every other voxel
+    # centre of the Occ3D 0.4 m grid: each PoI then samples one Occ3D voxel exactly, and
+    # none sits on a voxel boundary (a plain [-40, 40] grid at 0.8 m puts its points at
+    # z = 0.2, the top face of the ground layer).
+    ParamSpec("pois.range", [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2], "Grid box [xmin, ymin, zmin, xmax, ymax, zmax], metres in base_frame; a whole number of voxels per axis. The default puts the 0.8 m grid's points on every other Occ3D voxel centre."),
     ParamSpec("pois.voxel_size", 0.8, "Grid pitch in metres (grid, visible_grid and boxes).", range=(0.01, 100.0)),
     ParamSpec("pois.boxes", [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2], "Boxes for mode boxes: 6 numbers per box [xmin, ymin, zmin, xmax, ymax, zmax], filled at pois.voxel_size."),
     ParamSpec("pois.points", [10.0, 0.0, 0.0], "Points for mode points: 3 numbers per point (x, y, z), metres in base_frame."),

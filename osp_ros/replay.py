@@ -206,6 +206,8 @@ def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: Optional[
         for cam in values["cameras"]:
             topic = values["image_topic_pattern"].format(camera=cam)
             conns = [c for c in reader.connections if c.topic == topic]
+            if not conns:  # rosbags would read every topic when given none
+                continue
             for _, _, raw in reader.messages(connections=conns):
                 frame = reader.deserialize(raw, conns[0].msgtype).header.frame_id
                 aliases[str(cam)] = frame or str(cam)

@@ -1,0 +1,57 @@
+"""`osp demo` (`make demo`): the main job on the embedded default.
+
+Replays the committed fixture drive (`msg_fixtures/drive_small`) through the node's own
+sync and inference code with the shipped checkpoint and the node's default parameters,
+scores the clouds against the bag's ground truth, and writes
+`out/demo.mcap` (the clouds, the camera streams and the ground truth: one MCAP file both
+rosbags and mcap-ros2-support open), `out/demo_bev.png` and `out/demo_cameras.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from osp_model.rig import CAMERA_NAMES
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--bag", help="input bag (default: the committed fixture drive)")
+    p.add_argument("--checkpoint", help="checkpoint (default: the shipped model)")
+    p.add_argument("--params", help="node params file (default: the installed config/osp.params.yaml)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from msg_fixtures.make_fixtures import DEFAULT_OUT
+
+    from . import render, replay
+    from .bag_io import GT_MASK_TOPIC, GT_TOPIC
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bag = Path(args.bag) if args.bag else Path(DEFAULT_OUT)
+    folder = out / "demo_bag"
+    if folder.exists():
+        shutil.rmtree(folder)
+    copy = [f"/{c}/image_rect_compressed" for c in CAMERA_NAMES] + [f"/{c}/camera_info" for c in CAMERA_NAMES] + [GT_TOPIC, GT_MASK_TOPIC, "/tf_static"]
+    ns = argparse.Namespace(
+        in_bag=str(bag), out_bag=str(folder), params=args.params, checkpoint=args.checkpoint, calibration=None,
+        copy=copy, copy_all=False, eval=True, max_sets=None, topic=replay.DEFAULT_TOPIC, compress=True,
+        progress=sys.stderr.isatty(), verbose=False,
+    )
+    print(f"osp demo: replaying {bag} through the node's pipeline", flush=True)
+    t0 = time.perf_counter()
+    rc = replay.run(ns)
+    if rc != 0:
+        return rc
+    wall = time.perf_counter() - t0
+    mcap = out / "demo.mcap"
+    inner = sorted(folder.glob("*.mcap"))
+    shutil.copyfile(inner[0], mcap)
+    res = render.render_bag(folder, out, prefix="demo", calibration=None)
+    print(f"osp demo: {wall:.1f} s in all; wrote {mcap} (also as the rosbag2 folder {folder}), {res['bev']}, {res['cameras']}")
+    return 0

@@ -1,0 +1,155 @@
+"""`osp render`: pictures of a bag written by `osp replay` (or of any bag with clouds).
+
+For one anchor stamp it writes
+- `<prefix>_bev.png`: the bird's-eye semantic map of the predicted cloud beside the ground
+  truth (`/ground_truth/occupancy` + `/ground_truth/mask_camera`), Occ3D palette, legend;
+- `<prefix>_cameras.png`: the six camera images of that stamp with the predicted points
+  projected into them, coloured by class.
+The stamp is `--stamp` (ns), else the last one that has both a cloud and ground truth,
+else the last cloud.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CLOUD_TOPIC = "/osp/occupancy"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", help="a bag with clouds (rosbag2 folder or bare .mcap), e.g. from osp replay")
+    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--prefix", default="render", help="file name prefix")
+    p.add_argument("--topic", default=CLOUD_TOPIC, help="predicted cloud topic")
+    p.add_argument("--stamp", type=int, help="anchor stamp (ns) to draw")
+    p.add_argument("--calibration", help="calibration YAML (default: beside the bag, else the bag's /tf_static, else the shipped one)")
+    p.add_argument("--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT")
+
+
+def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
+    """(header stamp ns, message) of a topic, in bag order."""
+    from .conversions import stamp_to_ns
+
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:  # rosbags reads every topic when given no connections
+        return []
+    out = []
+    for conn, _, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, conn.msgtype)
+        out.append((stamp_to_ns(msg.header.stamp), msg))
+    return out
+
+
+def bev_from_points(xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), cell: float = 0.4) -> np.ndarray:
+    """(X, Y) label map of points: each column takes its highest point's label.
+
+    Points stand for voxels of their own spacing (0.8 m PoIs cover 2x2 cells of 0.4 m), so
+    each paints a square of that size; the spacing is read off the points' coordinates.
+    """
+    from osp_model.classes import FREE
+
+    nx = int(round((scene_range[3] - scene_range[0]) / cell))
+    ny = int(round((scene_range[4] - scene_range[1]) / cell))
+    bev = np.full((nx, ny), FREE, np.uint8)
+    if len(xyz) == 0:
+        return bev
+    ux = np.unique(np.round(xyz[:, 0], 3))
+    step = float(np.median(np.diff(ux))) if len(ux) > 1 else cell
+    k = max(1, int(round(step / cell)))
+    order = np.argsort(xyz[:, 2])  # low first: higher points paint over
+    # The cell holding the point (a hair of slack for points on a cell edge), then k - 1
+    # more along each axis, (k - 1) // 2 of them before it.
+    i0 = np.floor((xyz[order, 0] - scene_range[0]) / cell + 1e-3).astype(np.int64) - (k - 1) // 2
+    j0 = np.floor((xyz[order, 1] - scene_range[1]) / cell + 1e-3).astype(np.int64) - (k - 1) // 2
+    lab = labels[order]
+    for di in range(k):
+        for dj in range(k):
+            i, j = i0 + di, j0 + dj
+            ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+            bev[i[ok], j[ok]] = lab[ok]
+    return bev
+
+
+def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: str = CLOUD_TOPIC, stamp: int | None = None, calibration: str | None = None, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Write the two pictures for one stamp of a bag; returns what was drawn."""
+    from osp_model.classes import FREE
+    from osp_model.rig import CAMERA_NAMES
+    from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
+
+    from .bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
+    from .conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
+    from .params import DEFAULTS
+    from .replay import resolve_extrinsics
+
+    cameras = tuple(cameras or CAMERA_NAMES)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reader = open_reader(bag)
+    try:
+        clouds = dict(_messages(reader, topic))
+        if not clouds:
+            raise ValueError(f"{bag} has no messages on {topic}")
+        gts = dict(_messages(reader, GT_TOPIC))
+        masks = dict(_messages(reader, GT_MASK_TOPIC))
+        if stamp is None:
+            both = sorted(set(clouds) & set(gts) & set(masks))
+            stamp = both[-1] if both else max(clouds)
+        if stamp not in clouds:
+            raise ValueError(f"no cloud on {topic} with stamp {stamp}")
+        pred = cloud_to_points(clouds[stamp])
+        xyz, labels = pred["xyz"], pred["label"]
+        panels = [("prediction", bev_image(bev_from_points(xyz, labels)))]
+        shown = set(np.unique(labels).tolist())
+        if stamp in gts and stamp in masks:
+            g = cloud_to_points(gts[stamp])
+            sem, mask = gt_grid(g["xyz"], g["label"], cloud_to_points(masks[stamp])["xyz"])
+            panels.append(("ground truth (camera mask)", bev_image(bev_labels(sem, mask))))
+            shown |= set(np.unique(g["label"]).tolist())
+        legend = sorted(c for c in shown if c != FREE)
+        bev_path = out / f"{prefix}_bev.png"
+        side_by_side(panels, legend, title=f"stamp {stamp / 1e9:.3f} s: {len(xyz)} predicted points").save(bev_path)
+
+        values = dict(DEFAULTS)
+        extrinsics, _ = resolve_extrinsics(Path(bag), reader, values, calibration)
+        images, ks, exts, names = [], [], [], []
+        for cam in cameras:
+            imgs = _messages(reader, values["image_topic_pattern"].format(camera=cam))
+            infos = _messages(reader, values["info_topic_pattern"].format(camera=cam))
+            if not imgs or not infos:
+                continue
+            t_img, img = min(imgs, key=lambda tm: abs(tm[0] - stamp))
+            _, info = min(infos, key=lambda tm: abs(tm[0] - t_img))
+            rgb = compressed_to_rgb(img) if hasattr(img, "format") else None
+            if rgb is None:
+                continue
+            k, size = camera_info_to_intrinsics(info)
+            if size != rgb.shape[:2]:
+                k = k.copy()
+                k[0] *= rgb.shape[1] / size[1]
+                k[1] *= rgb.shape[0] / size[0]
+            images.append(rgb)
+            ks.append(k)
+            exts.append(extrinsics.get(cam))
+            names.append(cam)
+        cam_path = None
+        if images:
+            cam_path = out / f"{prefix}_cameras.png"
+            overlay_points(images, names, xyz, labels, np.stack(ks), np.stack(exts)).save(cam_path)
+        return {"stamp": stamp, "points": len(xyz), "bev": bev_path, "cameras": cam_path, "ground_truth": stamp in gts}
+    finally:
+        reader.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        res = render_bag(args.bag, args.out, args.prefix, args.topic, args.stamp, args.calibration, tuple(c for c in args.cameras.split(",") if c))
+    except (ValueError, OSError, RuntimeError) as exc:
+        print(f"osp render: {exc}", file=sys.stderr)
+        return 2
+    print(f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {res['bev']}" + (f" and {res['cameras']}" if res["cameras"] else " (no camera images in the bag)"))
+    return 0

@@ -1,0 +1,57 @@
+"""Pictures from a replayed bag (`osp render`), and the bird's-eye map of a cloud."""
+
+import numpy as np
+from PIL import Image
+
+from osp_model.classes import FREE, PALETTE
+from osp_ros.cli import main as osp_main
+from osp_ros.render import bev_from_points
+from tests.test_replay import make_checkpoint, write_params
+
+from msg_fixtures.make_fixtures import DEFAULT_OUT
+
+
+def test_bev_from_points_paints_each_points_own_cell_size_and_keeps_the_highest():
+    # The node's default PoIs: a 0.8 m grid on every other 0.4 m cell centre, so each point
+    # covers its own 0.4 m cell and the next one along x and y.
+    xyz = np.array([[0.2, 0.2, 0.0], [0.2, 0.2, 0.8], [1.0, 0.2, 0.0], [1.0, 1.0, 0.0]], np.float32)
+    labels = np.array([11, 4, 13, 16], np.uint8)
+    bev = bev_from_points(xyz, labels)
+    i = j = 100  # the cell [0, 0.4) x [0, 0.4)
+    assert bev.shape == (200, 200)
+    assert (bev[i : i + 2, j : j + 2] == 4).all()  # the car above the road wins
+    assert (bev[i + 2 : i + 4, j : j + 2] == 13).all()
+    assert (bev[i + 2 : i + 4, j + 2 : j + 4] == 16).all()
+    assert (bev == FREE).sum() == 200 * 200 - 12
+    # Points of a 0.4 m grid paint one cell each.
+    one = bev_from_points(np.array([[0.2, 0.2, 0.0], [0.6, 0.2, 0.0]], np.float32), np.array([7, 8], np.uint8))
+    assert one[100, 100] == 7 and one[101, 100] == 8 and (one != FREE).sum() == 2
+
+
+def test_render_a_replayed_bag(tmp_path, capsys):
+    ckpt = tmp_path / "m.pt"
+    make_checkpoint(ckpt)
+    params = write_params(tmp_path / "p.yaml", ckpt)
+    out_bag = tmp_path / "replayed"
+    copy = [a for c in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT") for a in ("--copy", f"/{c}/image_rect_compressed", "--copy", f"/{c}/camera_info")]
+    rc = osp_main(["replay", str(DEFAULT_OUT), str(out_bag), "--params", str(params), "--max-sets", "1", "--no-progress", "--copy", "/ground_truth/occupancy", "--copy", "/ground_truth/mask_camera", *copy])
+    assert rc == 0
+    capsys.readouterr()
+    rc = osp_main(["render", str(out_bag), "--out", str(tmp_path / "pics"), "--prefix", "x"])
+    assert rc == 0
+    assert "wrote" in capsys.readouterr().out
+    bev = np.asarray(Image.open(tmp_path / "pics" / "x_bev.png").convert("RGB"))
+    cams = np.asarray(Image.open(tmp_path / "pics" / "x_cameras.png").convert("RGB"))
+    assert bev.shape[1] > 2 * 600  # two 600-pixel panels side by side, and a legend
+    assert cams.shape[:2] == (2 * 162, 3 * 288)
+    colours = {tuple(c) for c in bev.reshape(-1, 3)[:: 7]}
+    # The ground truth's road colour shows in the bird's-eye picture.
+    assert tuple(PALETTE[11]) in colours
+    # Predicted points are drawn on the camera tiles in class colours.
+    pal = {tuple(p) for p in PALETTE[:FREE]}
+    assert sum(tuple(c) in pal for c in cams.reshape(-1, 3)[::3]) > 50
+
+
+def test_render_reports_a_bag_without_clouds(tmp_path, capsys):
+    rc = osp_main(["render", str(DEFAULT_OUT), "--out", str(tmp_path)])
+    assert rc == 2 and "no messages on /osp/occupancy" in capsys.readouterr().err
