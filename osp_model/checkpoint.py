@@ -91,6 +91,42 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
     return model, data.get("meta", {})
 
 
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True) -> Path:
+    """A slim copy for shipping: config, weights (float16 when `half`) and meta only.
+
+    Training state (optimiser, step) is dropped; loading casts float16 weights back to the
+    model's float32 parameters.
+    """
+    data = read_checkpoint(src)
+    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in data["model"].items()}
+    meta = dict(data.get("meta", {}), exported_from=str(src), stored_dtype="float16" if half else "float32")
+    payload = {"format": FORMAT, "version": VERSION, "config": data["config"], "model": state, "meta": meta}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, dst)
+    return dst
+
+
+def add_arguments(p) -> None:
+    p.add_argument("src", help="osp checkpoint (e.g. a training run's final.pt)")
+    p.add_argument("dst", help="slim checkpoint to write")
+    p.add_argument("--float32", action="store_true", help="keep float32 weights (default: float16)")
+
+
+def run(args) -> int:
+    import sys
+
+    try:
+        out = export_checkpoint(args.src, args.dst, half=not args.float32)
+    except CheckpointError as exc:
+        print(f"osp export: {exc}", file=sys.stderr)
+        return 2
+    print(f"osp export: wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
+    return 0
+
+
 # -- key maps ---------------------------------------------------------------------------
 
 def map_torchvision_resnet(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

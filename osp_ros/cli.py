@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world": ("osp_model.data.world", "generate a synthetic Occ3D-format driving data set"),
     "train": ("osp_model.train", "train an OSP model"),
     "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
+    "export": ("osp_model.checkpoint", "write a slim (float16) copy of a checkpoint for shipping"),
     "bench": ("osp_model.bench", "measure how osp's cost grows with its work"),
     "fixtures": ("msg_fixtures.make_fixtures", "render a synthetic drive into a rosbag2 MCAP bag (reproducible)"),
     "replay": ("osp_ros.replay", "run the node's sync and inference offline over a bag, write the clouds to a bag"),

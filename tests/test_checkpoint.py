@@ -161,3 +161,21 @@ def test_torchvision_resnet_keys_map():
     res = OSP(CFG).load_state_dict(mapped, strict=False)
     assert not res.unexpected_keys
     assert all(not k.startswith("backbone.resnet.") for k in res.missing_keys)
+
+
+def test_export_slim_half_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    m = OSP(CFG)
+    full = tmp_path / "full.pt"
+    save_checkpoint(full, m, CFG, meta={"seed": 1}, optimizer={"state": {}, "param_groups": []}, step=7)
+    from osp_model.checkpoint import export_checkpoint
+
+    slim = export_checkpoint(full, tmp_path / "slim.pt")
+    data = read_checkpoint(slim)
+    assert "optimizer" not in data and "step" not in data
+    assert data["meta"]["seed"] == 1 and data["meta"]["stored_dtype"] == "float16"
+    assert all(v.dtype == torch.float16 for v in data["model"].values() if v.is_floating_point())
+    m2, _ = load_model(slim)
+    w, w2 = m.head.mlp[0].weight, m2.head.mlp[0].weight
+    assert w2.dtype == torch.float32 and torch.allclose(w, w2, atol=1e-3) and not torch.equal(w, w2)
+    assert slim.stat().st_size < 0.6 * full.stat().st_size
