@@ -102,6 +102,8 @@ def evaluate(model, dataset, device: torch.device, region=None, band=None, thres
     res["table"] = metric.table()
     for name, m in base_metrics.items():
         res[name] = m.summary()
+    if baselines:
+        res["baseline_tables"] = {"most_frequent_class": int(baselines[0]), "height_layer_majority": [int(v) for v in baselines[1]]}
     return res
 
 
