@@ -53,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--class-weights", default="data", choices=["data", "nuscenes", "none"], help="CE weights from the training split's voxel counts, the nuScenes counts, or none")
+    p.add_argument("--train-region", type=float, metavar="METRES", help="train only on points with |x|, |y| <= region/2 (paper Table 4: 60), then `osp eval --band 60 80`")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
 
     info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
-    dataset = Occ3DDataset(args.data, info, cfg, train=True, num_points=args.points, jitter=args.jitter, seed=args.seed + 1000 * rank)
+    dataset = Occ3DDataset(args.data, info, cfg, train=True, num_points=args.points, jitter=args.jitter, seed=args.seed + 1000 * rank, train_region=args.train_region)
     if args.class_weights == "data":
         freq = split_class_frequencies(dataset) + 1000.0  # a floor keeps absent classes finite
         weights = class_weights(freq)
@@ -181,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     ddp = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
     ddp.train()
 
-    meta_base = {"preset": cfg.name, "seed": args.seed, "data": os.path.abspath(args.data), "info": os.path.basename(info), "world_size": world, "points": args.points, "jitter": args.jitter, "lr": args.lr, "steps_total": args.steps, "command": " ".join(sys.argv)}
+    meta_base = {"preset": cfg.name, "seed": args.seed, "data": os.path.abspath(args.data), "info": os.path.basename(info), "world_size": world, "points": args.points, "jitter": args.jitter, "train_region": args.train_region, "lr": args.lr, "steps_total": args.steps, "command": " ".join(sys.argv)}
 
     def save(name: str) -> None:
         if rank != 0:

@@ -143,3 +143,17 @@ def test_missing_files_name_the_path(split, cfg, tmp_path):
         ds.load_labels(1)
     with pytest.raises(FileNotFoundError, match="no_such_info.json"):
         Occ3DDataset(out, "no_such_info.json", cfg, train=False)
+
+
+def test_train_region_keeps_training_points_inside_the_square(tmp_path):
+    from osp_model.config import get_preset
+    from osp_model.data.occ3d import Occ3DDataset
+    from osp_model.data.world import generate_split
+
+    info = generate_split(tmp_path, "train", num_scenes=1, seed=3, scale=0.1, frames_per_scene=1, keyframes_only=True)
+    cfg = get_preset("tiny").replace(image_size=(64, 128))
+    full = Occ3DDataset(tmp_path, info, cfg, train=True, num_points=4000, jitter=0.0)[0]
+    inner = Occ3DDataset(tmp_path, info, cfg, train=True, num_points=4000, jitter=0.0, train_region=20.0)[0]
+    p_full, p_in = full["points"][full["valid"]], inner["points"][inner["valid"]]
+    assert p_full[:, :2].abs().max() > 20  # without the option points reach far out
+    assert p_in[:, :2].abs().max() <= 10.0 and len(p_in) > 1000

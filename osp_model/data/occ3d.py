@@ -80,6 +80,7 @@ class Occ3DDataset(Dataset):
         seed: int = 0,
         cameras: Sequence[str] = CAMERA_NAMES,
         extrinsics: str = "sensor2ego",
+        train_region: float | None = None,
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -100,6 +101,7 @@ class Occ3DDataset(Dataset):
         self.seed = seed
         self.cameras = tuple(cameras)
         self.extrinsics = extrinsics
+        self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
         self.epoch = 0
         self._mean = np.asarray(config.image_mean, np.float32)
         self._inv_std = 1.0 / np.asarray(config.image_std, np.float32)
@@ -221,11 +223,22 @@ class Occ3DDataset(Dataset):
             sem = gt["semantics"]
             rng = np.random.default_rng([self.seed, self.epoch, index])
             scene_range, voxel = self.grid_of(sem.shape)
-            pts, labels, valid = sample_training_points(sem, gt["mask_camera"], self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel)
+            mask = gt["mask_camera"]
+            if self.train_region is not None:  # paper Table 4: train inside a square, test beyond it
+                mask = mask & _square(sem.shape, scene_range, voxel, self.train_region)
+            pts, labels, valid = sample_training_points(sem, mask, self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel)
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
             item["labels"] = torch.from_numpy(np.asarray(labels, np.int64))
             item["valid"] = torch.from_numpy(np.asarray(valid, bool))
         return item
+
+
+def _square(shape: tuple[int, ...], scene_range: Sequence[float], voxel: float, side: float) -> np.ndarray:
+    """Voxels whose centre lies in the centred square |x|, |y| <= side / 2."""
+    cx = scene_range[0] + (np.arange(shape[0]) + 0.5) * voxel
+    cy = scene_range[1] + (np.arange(shape[1]) + 0.5) * voxel
+    inside = (np.abs(cx)[:, None] <= side / 2) & (np.abs(cy)[None, :] <= side / 2)
+    return np.broadcast_to(inside[:, :, None], shape)
 
 
 def _ego2global(info: dict) -> np.ndarray:
