@@ -20,7 +20,7 @@ from osp_model.data.occ3d import Occ3DDataset
 from osp_model.geometry import rigid_transform, scale_intrinsics
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.cli import main as osp_main
-from tests.test_nuscenes_to_bag import SCENE, T0, write_dataset
+from test_nuscenes_to_bag import SCENE, T0, write_dataset
 
 OTHER = "scene-0103"  # the second scene of write_dataset: one sample, no labels
 

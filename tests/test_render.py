@@ -6,7 +6,7 @@ from PIL import Image
 from osp_model.classes import FREE, PALETTE
 from osp_ros.cli import main as osp_main
 from osp_ros.render import bev_from_points
-from tests.test_replay import make_checkpoint, write_params
+from test_replay import make_checkpoint, write_params
 
 from msg_fixtures.make_fixtures import DEFAULT_OUT
 
