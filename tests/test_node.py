@@ -10,9 +10,6 @@ compiles, the Fast DDS profile is what its comment says.
 from __future__ import annotations
 
 import ast
-import os
-import random
-import signal
 import subprocess
 import sys
 import threading
@@ -41,10 +38,8 @@ from osp_interfaces.srv import QueryPoints
 from osp_model.checkpoint import load_model, save_checkpoint
 from osp_model.classes import FREE
 from osp_model.config import get_preset
-from osp_model.geometry import Cameras
 from osp_model.model import OSP
 from osp_model.pois import box_points
-from osp_model.preprocess import prepare_images
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
@@ -54,6 +49,8 @@ from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
 from ros_helpers import frames
+from ros_helpers.procs import random_domain, ros_env, stop
+from model_helpers import balance_free
 
 REPO = Path(__file__).resolve().parents[1]
 HELPERS = Path(__file__).resolve().parent / "ros_helpers"
@@ -178,25 +175,15 @@ def test_diagnostics_values_and_rate_meter() -> None:
 
 
 def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", OMP_NUM_THREADS="1")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    return env
+    return ros_env(domain)
 
 
 def _domain() -> int:
-    return random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
+    return random_domain(1, 100)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> Optional[int]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.returncode
+    return stop(proc, timeout)
 
 
 def _node_cmd(checkpoint: Path, *extra: str, script: Optional[Path] = None) -> list[str]:
@@ -224,12 +211,7 @@ def make_checkpoint(path: Path) -> None:
     model = OSP(get_preset("tiny")).eval()
     k, t, size = frames.rig()
     imgs = [compressed_to_rgb(frames.jpeg(i, 0, size)) for i in range(6)]
-    x, km = prepare_images(imgs, list(k), model.cfg)
-    with torch.inference_mode():
-        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), t, model.cfg.image_size))
-        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
-        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
-        model.head.mlp[-1].bias[FREE] += margin.median()
+    balance_free(model, imgs, k, t, box_points(BOX, VOXEL))
     save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
 
 

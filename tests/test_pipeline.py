@@ -28,6 +28,7 @@ from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
 from ros_helpers.frames import render, rig
+from model_helpers import balance_free
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-12.0, -12.0, -1.0, 12.0, 12.0, 2.2]
@@ -48,12 +49,7 @@ def make_model(seed: int = 0) -> OSP:
     model = OSP(SMALL).eval()
     k, t, size = rig()
     imgs = [render(i, 0, size) for i in range(6)]
-    x, km = prepare_images(imgs, list(k), model.cfg)
-    with torch.inference_mode():
-        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), t, model.cfg.image_size))
-        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
-        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
-        model.head.mlp[-1].bias[FREE] += margin.median()
+    balance_free(model, imgs, k, t, box_points(BOX, VOXEL))
     return model
 
 

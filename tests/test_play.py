@@ -8,9 +8,6 @@ Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 from __future__ import annotations
 
 import io
-import os
-import random
-import signal
 import subprocess
 import sys
 import threading
@@ -36,6 +33,7 @@ from osp_ros.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import stamp_to_ns
 from osp_ros.play import _qos_of, message_class
+from ros_helpers.procs import random_domain, ros_env, stop
 from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,25 +42,15 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Re
 
 
 def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", OMP_NUM_THREADS="1")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    return env
+    return ros_env(domain)
 
 
 def _domain() -> int:
-    return random.Random(os.getpid() ^ time.time_ns()).randint(101, 200)
+    return random_domain(101, 200)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> Optional[int]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return proc.returncode
+    return stop(proc, timeout)
 
 
 class Listener:

@@ -24,13 +24,10 @@ import yaml
 
 from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
 from osp_model.checkpoint import load_model, save_checkpoint
-from osp_model.classes import FREE
 from osp_model.config import get_preset
-from osp_model.geometry import Cameras
 from osp_model.metrics import OccupancyMetric
 from osp_model.model import OSP
 from osp_model.pois import box_points
-from osp_model.preprocess import prepare_images
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.assembly import ConfigError, load_params_file
 from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_grid, open_reader, topic_counts, voxel_labels, voxel_mask
@@ -41,6 +38,7 @@ from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.replay import resolve_extrinsics
 from osp_ros.sync import Frame, FrameSet
+from model_helpers import balance_free
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]
@@ -105,12 +103,7 @@ def make_checkpoint(path: Path) -> None:
     rgb = [compressed_to_rgb(images[c][0][1]) for c in CAMERA_NAMES]
     ks = [camera_info_to_intrinsics(infos[c])[0] for c in CAMERA_NAMES]
     cam2ego = np.stack([YamlExtrinsics(DRIVE_SMALL_CALIBRATION).get(c) for c in CAMERA_NAMES])
-    x, km = prepare_images(rgb, ks, model.cfg)
-    with torch.inference_mode():
-        mem = model.encode(x[None], Cameras.from_numpy(km.numpy(), cam2ego, model.cfg.image_size))
-        logits = model.decode(mem, torch.as_tensor(box_points(BOX, VOXEL))[None])[-1][0]
-        margin = logits[:, :FREE].max(-1).values - logits[:, FREE]
-        model.head.mlp[-1].bias[FREE] += margin.median()
+    balance_free(model, rgb, ks, cam2ego, box_points(BOX, VOXEL))
     save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
 
 
