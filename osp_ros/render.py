@@ -1,12 +1,16 @@
-"""`osp render`: pictures of a bag written by `osp replay` (or of any bag with clouds).
+"""`osp render`: pictures of a bag written by `osp replay`, or of a data set frame.
 
-For one anchor stamp it writes
+From a bag (`osp render BAG`), for one anchor stamp it writes
 - `<prefix>_bev.png`: the bird's-eye semantic map of the predicted cloud beside the ground
   truth (`/ground_truth/occupancy` + `/ground_truth/mask_camera`), Occ3D palette, legend;
 - `<prefix>_cameras.png`: the six camera images of that stamp with the predicted points
   projected into them, coloured by class.
 The stamp is `--stamp` (ns), else the last one that has both a cloud and ground truth,
 else the last cloud.
+
+From a data set frame (`osp render --data ROOT --info infos_val.json --index 3`) it runs the
+model (`--checkpoint`, default the shipped one) at the frame's camera-visible voxel centres
+of the standard grid and draws the same two pictures against that frame's ground truth.
 """
 
 from __future__ import annotations
@@ -22,7 +26,11 @@ CLOUD_TOPIC = "/osp/occupancy"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("bag", help="a bag with clouds (rosbag2 folder or bare .mcap), e.g. from osp replay")
+    p.add_argument("bag", nargs="?", help="a bag with clouds (rosbag2 folder or bare .mcap), e.g. from osp replay")
+    p.add_argument("--data", help="instead of a bag: a data set root (Occ3D layout)")
+    p.add_argument("--info", default="infos_val.json", help="with --data: the info file")
+    p.add_argument("--index", type=int, default=0, help="with --data: which sample")
+    p.add_argument("--checkpoint", help="with --data: the model (default: the shipped one)")
     p.add_argument("--out", default="out", help="output folder")
     p.add_argument("--prefix", default="render", help="file name prefix")
     p.add_argument("--topic", default=CLOUD_TOPIC, help="predicted cloud topic")
@@ -145,10 +153,58 @@ def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: 
         reader.close()
 
 
+def render_frame(data: str | Path, info: str, index: int, out: str | Path, prefix: str = "render", checkpoint: str | None = None) -> dict[str, Any]:
+    """Run a model on one data set frame and write the two pictures against its ground truth."""
+    import torch
+
+    from osp_model.checkpoint import load_model
+    from osp_model.classes import FREE
+    from osp_model.data.occ3d import Occ3DDataset
+    from osp_model.geometry import Cameras
+    from osp_model.pois import grid_centers
+    from osp_model.preprocess import denormalize
+    from osp_model.rig import CAMERA_NAMES
+    from osp_model.shipped import default_checkpoint
+    from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
+
+    model, _ = load_model(checkpoint or default_checkpoint())
+    ds = Occ3DDataset(data, info, model.cfg, train=False)
+    if not 0 <= index < len(ds):
+        raise ValueError(f"--index {index} outside the {len(ds)} samples of {info}")
+    item = ds[index]
+    sem = item["semantics"].numpy()
+    mask = item["mask_camera"].numpy()
+    idx = np.flatnonzero(mask.reshape(-1))
+    xyz = grid_centers()[idx]
+    cams = Cameras(item["intrinsics"][None], item["cam2ego"][None], tuple(model.cfg.image_size))
+    with torch.inference_mode():
+        pred = model.predict(model.encode(item["images"][None], cams), xyz)
+    labels = pred.labels.numpy().astype(np.uint8)
+    full = np.full(sem.size, FREE, np.uint8)
+    full[idx] = labels
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    shown = sorted(c for c in set(np.unique(labels).tolist()) | set(np.unique(sem[mask]).tolist()) if c != FREE)
+    panels = [("prediction (camera mask)", bev_image(bev_labels(full.reshape(sem.shape), mask))), ("ground truth (camera mask)", bev_image(bev_labels(sem, mask)))]
+    bev_path = out / f"{prefix}_bev.png"
+    side_by_side(panels, shown, title=f"{Path(info).name} sample {index} ({item['token']})").save(bev_path)
+    occ = labels != FREE
+    cam_path = out / f"{prefix}_cameras.png"
+    overlay_points(list(denormalize(item["images"], model.cfg)), list(CAMERA_NAMES), xyz[occ], labels[occ], item["intrinsics"].numpy(), item["cam2ego"].numpy()).save(cam_path)
+    return {"stamp": item["token"], "points": int(occ.sum()), "bev": bev_path, "cameras": cam_path, "ground_truth": True}
+
+
 def run(args: argparse.Namespace) -> int:
+    if (args.bag is None) == (args.data is None):
+        print("osp render: give a bag, or --data (a data set frame), not both", file=sys.stderr)
+        return 2
     try:
+        if args.data is not None:
+            res = render_frame(args.data, args.info, args.index, args.out, args.prefix, args.checkpoint)
+            print(f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {res['bev']} and {res['cameras']}")
+            return 0
         res = render_bag(args.bag, args.out, args.prefix, args.topic, args.stamp, args.calibration, tuple(c for c in args.cameras.split(",") if c))
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError, KeyError) as exc:  # CheckpointError is a RuntimeError
         print(f"osp render: {exc}", file=sys.stderr)
         return 2
     print(f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {res['bev']}" + (f" and {res['cameras']}" if res["cameras"] else " (no camera images in the bag)"))

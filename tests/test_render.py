@@ -55,3 +55,20 @@ def test_render_a_replayed_bag(tmp_path, capsys):
 def test_render_reports_a_bag_without_clouds(tmp_path, capsys):
     rc = osp_main(["render", str(DEFAULT_OUT), "--out", str(tmp_path)])
     assert rc == 2 and "no messages on /osp/occupancy" in capsys.readouterr().err
+
+
+def test_render_a_dataset_frame(tmp_path, capsys):
+    from osp_model.data.world import generate_split
+
+    generate_split(tmp_path / "data", "val", num_scenes=1, seed=9, scale=0.18, frames_per_scene=1, keyframes_only=True)
+    rc = osp_main(["render", "--data", str(tmp_path / "data"), "--info", "infos_val.json", "--index", "0", "--out", str(tmp_path / "pics")])
+    assert rc == 0, capsys.readouterr().err
+    assert "occupied points" in capsys.readouterr().out
+    bev = np.asarray(Image.open(tmp_path / "pics" / "render_bev.png").convert("RGB"))
+    cams = np.asarray(Image.open(tmp_path / "pics" / "render_cameras.png").convert("RGB"))
+    assert cams.shape[:2] == (2 * 160, 3 * 288)  # the model's input size
+    colours = {tuple(c) for c in bev.reshape(-1, 3)}
+    assert tuple(PALETTE[11]) in colours  # road, in both panels
+    rc = osp_main(["render", "--data", str(tmp_path / "data"), "--index", "5", "--info", "infos_val.json", "--out", str(tmp_path)])
+    assert rc == 2 and "outside the 1 samples" in capsys.readouterr().err
+    assert osp_main(["render", "--out", str(tmp_path)]) == 2
