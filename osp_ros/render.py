@@ -86,6 +86,7 @@ def bev_from_points(xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40
 def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: str = CLOUD_TOPIC, stamp: int | None = None, calibration: str | None = None, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Write the two pictures for one stamp of a bag; returns what was drawn."""
     from osp_model.classes import FREE
+    from osp_model.geometry import scale_intrinsics
     from osp_model.rig import CAMERA_NAMES
     from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
 
@@ -137,9 +138,7 @@ def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: 
                 continue
             k, size = camera_info_to_intrinsics(info)
             if size != rgb.shape[:2]:
-                k = k.copy()
-                k[0] *= rgb.shape[1] / size[1]
-                k[1] *= rgb.shape[0] / size[0]
+                k = scale_intrinsics(k, rgb.shape[1] / size[1], rgb.shape[0] / size[0])
             images.append(rgb)
             ks.append(k)
             exts.append(extrinsics.get(cam))

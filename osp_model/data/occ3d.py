@@ -24,7 +24,8 @@ import torch
 from torch.utils.data import Dataset
 
 from ..config import OSPConfig
-from ..geometry import rigid_transform, scale_intrinsics
+from ..geometry import rigid_transform
+from ..preprocess import prepare_images
 from ..rig import CAMERA_NAMES
 
 _ANCHORS = ("samples/", "sweeps/", "gts/")
@@ -103,8 +104,6 @@ class Occ3DDataset(Dataset):
         self.extrinsics = extrinsics
         self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
         self.epoch = 0
-        self._mean = np.asarray(config.image_mean, np.float32)
-        self._inv_std = 1.0 / np.asarray(config.image_std, np.float32)
 
     def __len__(self) -> int:
         return len(self.infos)
@@ -177,37 +176,31 @@ class Occ3DDataset(Dataset):
             return l2e @ rigid_transform(np.asarray(cam["sensor2lidar_rotation"]), cam["sensor2lidar_translation"])
         return rigid_transform(cam["sensor2ego_rotation"], cam["sensor2ego_translation"])
 
-    def _load_image(self, path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+    @staticmethod
+    def _load_image(path: Path) -> np.ndarray:
         from PIL import Image
 
-        h, w = self.config.image_size
         with Image.open(path) as im:
-            im = im.convert("RGB")
-            size = (im.height, im.width)
-            if size != (h, w):
-                im = im.resize((w, h), Image.BILINEAR)
-            arr = np.asarray(im, dtype=np.float32)
-        arr = (arr - self._mean) * self._inv_std
-        return np.ascontiguousarray(arr.transpose(2, 0, 1)), size
+            return np.asarray(im.convert("RGB"))
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         info = self.infos[index]
         token = info.get("token", str(index))
-        h, w = self.config.image_size
-        images, ks, exts = [], [], []
+        rgb, ks, exts = [], [], []
         for name in self.cameras:
             try:
                 cam = info["cams"][name]
             except KeyError:
                 raise KeyError(f"sample {token} has no camera {name}") from None
-            img, (h0, w0) = self._load_image(self._resolve(cam["data_path"], f"image {name} of sample {token}"))
-            images.append(img)
-            ks.append(scale_intrinsics(np.asarray(cam["cam_intrinsic"], np.float64), w / w0, h / h0))
+            rgb.append(self._load_image(self._resolve(cam["data_path"], f"image {name} of sample {token}")))
+            ks.append(np.asarray(cam["cam_intrinsic"], np.float64))
             exts.append(self._cam2ego(info, cam))
+        # The one resize/normalise path of the project, shared with the node and replay.
+        images, intrinsics = prepare_images(rgb, ks, self.config)
         gt = self._load_gt(index)
         item: dict[str, Any] = {
-            "images": torch.from_numpy(np.stack(images)),
-            "intrinsics": torch.from_numpy(np.stack(ks).astype(np.float32)),
+            "images": images,
+            "intrinsics": intrinsics,
             "cam2ego": torch.from_numpy(np.stack(exts).astype(np.float32)),
             "semantics": torch.from_numpy(gt["semantics"].astype(np.int64)),
             "mask_camera": torch.from_numpy(gt["mask_camera"]),
