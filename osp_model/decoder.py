@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from .config import OSPConfig
-from .deformable_attention import ms_deform_attn_hits
+from .deformable_attention import ms_deform_attn_hits, softmax_last
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
 
@@ -105,12 +105,13 @@ class PointCrossAttention(nn.Module):
         nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
         # Offsets and weights depend on the query only: compute them once per reference
         # point, in units of each level's size, then pick the rows of the hit pairs.
-        inv = q_in.new_tensor([[1.0 / w, 1.0 / h] for h, w in level_shapes])  # (L, 2)
-        offsets = self.sampling_offsets(q_in).view(-1, nh, nl, npnt, 2) * inv[None, None, :, None, :]
-        weights = self.attention_weights(q_in).view(-1, nh, nl * npnt).softmax(-1).view(-1, nh, nl, npnt)
-        locs = pairs.uv[:, None, None, None, :] + offsets[pairs.point]
+        # Sampling runs in grid_sample's [-1, 1] coordinates: 2 * (uv + offset) - 1.
+        scale = q_in.new_tensor([[2.0 / w, 2.0 / h] for h, w in level_shapes])  # (L, 2)
+        offsets = self.sampling_offsets(q_in).view(-1, nh, nl, npnt, 2) * scale[None, None, :, None, :]
+        weights = softmax_last(self.attention_weights(q_in).view(-1, nh, nl * npnt)).view(-1, nh, nl, npnt)
+        grids = (2 * pairs.uv - 1)[:, None, None, None, :] + offsets[pairs.point]
         weights = weights[pairs.point]
-        sampled = ms_deform_attn_hits(values, pairs.camera, locs, weights)  # (K, E)
+        sampled = ms_deform_attn_hits(values, pairs.camera, grids, weights, grid_coords=True)  # (K, E)
         owner = torch.div(pairs.point, group, rounding_mode="floor")
         slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)
         count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)

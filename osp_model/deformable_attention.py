@@ -19,6 +19,21 @@ import torch
 import torch.nn.functional as F
 
 
+def softmax_last(x: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last dimension, the same values as `x.softmax(-1)`.
+
+    The attention weights' last dimension is short (levels x points, 12 in `tiny`), where
+    this CPU build's fused softmax is ~6x slower than exp and a sum; without autograd the
+    two run in place.
+    """
+    e = x - x.amax(-1, keepdim=True)
+    if torch.is_grad_enabled() and x.requires_grad:
+        e = e.exp()
+        return e / e.sum(-1, keepdim=True)
+    e = e.exp_()
+    return e.div_(e.sum(-1, keepdim=True))
+
+
 def split_levels(value: torch.Tensor, spatial_shapes: Sequence[Sequence[int]]) -> list[torch.Tensor]:
     """(B, S, H, D) flattened multi-level values -> per level (B, H, D, h, w)."""
     b, s, nh, d = value.shape
@@ -61,6 +76,7 @@ def ms_deform_attn_hits(
     pair_camera: torch.Tensor,
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
+    grid_coords: bool = False,
 ) -> torch.Tensor:
     """Deformable attention for (point, camera) hit pairs only.
 
@@ -68,6 +84,8 @@ def ms_deform_attn_hits(
     pair_camera (K,) camera index of each pair, sorted ascending; sampling_locations
     (K, H, L, P, 2) in [0, 1] on that camera's maps; attention_weights (K, H, L, P).
     Returns (K, H*D), one row per pair, equal to `ms_deform_attn` for that pair.
+    With `grid_coords` the locations are already grid_sample's 2 * loc - 1 (the decoder
+    folds that map into its offsets, which saves a pass over every pair).
     """
     k, nh, nl, npnt, _ = sampling_locations.shape
     num_cams, _, d = values[0].shape[:3]
@@ -76,7 +94,7 @@ def ms_deform_attn_hits(
     if pair_camera.numel() > 1 and bool((pair_camera[1:] < pair_camera[:-1]).any()):
         raise ValueError("pair_camera must be sorted")
     counts = torch.bincount(pair_camera, minlength=num_cams).tolist()
-    grids = (2 * sampling_locations - 1).split(counts, dim=0)
+    grids = (sampling_locations if grid_coords else 2 * sampling_locations - 1).split(counts, dim=0)
     weights = attention_weights.split(counts, dim=0)
     in_place = not (torch.is_grad_enabled() and (attention_weights.requires_grad or values[0].requires_grad or sampling_locations.requires_grad))
     outs = []

@@ -117,8 +117,10 @@ class OSP(nn.Module):
         query = pts.new_zeros(pts.shape[0], self.cfg.embed_dim)
         pos = dec.pos_encoder(pts)
         work = 0
+        pairs = None
         for i in range(num_layers):
-            pairs = make_hit_pairs(pts, frame_idx, memory.cameras)
+            if pairs is None:  # the PoIs' own hits change only when gating lets points leave
+                pairs = make_hit_pairs(pts, frame_idx, memory.cameras)
             query = dec.layer_step(i, query, pts, frame_idx, pos, pairs, memory)
             work += active.numel()
             if i < num_layers - 1 and threshold is None:
@@ -131,6 +133,8 @@ class OSP(nn.Module):
             final[active[leave]] = probs[leave]
             exit_layer[active[leave]] = i
             keep = ~leave
+            if not bool(keep.all()):
+                pairs = None
             active, pts, frame_idx, query, pos = active[keep], pts[keep], frame_idx[keep], query[keep], pos[keep]
             if active.numel() == 0:
                 break

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from osp_model.deformable_attention import ms_deform_attn, ms_deform_attn_hits, split_levels
+from osp_model.deformable_attention import ms_deform_attn, ms_deform_attn_hits, softmax_last, split_levels
 
 
 def _direct(value, shapes, locs, weights):
@@ -108,3 +108,28 @@ def test_hit_path_rejects_unsorted_cameras():
         assert "sorted" in str(exc)
     else:
         raise AssertionError("unsorted pairs were accepted")
+
+
+def test_softmax_last_equals_softmax_with_and_without_autograd() -> None:
+    torch.manual_seed(0)
+    x = torch.randn(257, 4, 12) * 30  # large logits: the max shift must keep exp finite
+    with torch.inference_mode():
+        fast = softmax_last(x.clone())
+    assert torch.allclose(fast, x.softmax(-1), atol=1e-6)
+    a = x.clone().requires_grad_(True)
+    b = x.clone().requires_grad_(True)
+    g = torch.randn_like(x)
+    (softmax_last(a) * g).sum().backward()
+    (b.softmax(-1) * g).sum().backward()
+    assert torch.allclose(a.grad, b.grad, atol=1e-5)
+    assert torch.allclose(fast.sum(-1), torch.ones(257, 4))
+
+
+def test_hits_accept_grid_coordinates() -> None:
+    torch.manual_seed(1)
+    levels = [torch.randn(2, 2, 3, 5, 7), torch.randn(2, 2, 3, 3, 4)]
+    cam = torch.tensor([0, 0, 1])
+    locs = torch.rand(3, 2, 2, 4, 2)
+    w = torch.rand(3, 2, 2, 4)
+    plain = ms_deform_attn_hits(levels, cam, locs, w)
+    assert torch.allclose(ms_deform_attn_hits(levels, cam, 2 * locs - 1, w, grid_coords=True), plain, atol=1e-6)
