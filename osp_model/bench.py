@@ -215,10 +215,11 @@ def table_attention_paths(ctx: BenchContext) -> Table:
 def table_region_queries(ctx: BenchContext) -> Table:
     cfg = get_preset("tiny")
     model, _, _, memory = _model_and_memory(ctx, cfg)
-    t = Table("3. Region queries (standard 0.4 m grid, tiny preset, cached features)", ["region", "PoIs", "decoder time (s)", "time share", "area share", "time share / area share"])
+    voxel = 0.8 if ctx.quick else 0.4  # --quick: every other standard voxel centre per axis
+    t = Table(f"3. Region queries ({voxel} m grid, tiny preset, cached features)", ["region", "PoIs", "decoder time (s)", "time share", "area share", "time share / area share"])
     res = {}
     for side in (20, 40, 80):
-        pts = torch.as_tensor(grid_centers((-side / 2, -side / 2, -1.0, side / 2, side / 2, 5.4), 0.4)).to(ctx.device)
+        pts = torch.as_tensor(grid_centers((-side / 2, -side / 2, -1.0, side / 2, side / 2, 5.4), voxel)).to(ctx.device)
         reps = ctx.repeats if side < 80 else max(1, ctx.repeats // 2)
         res[side] = (pts.shape[0], timed(lambda: model.predict(memory, pts), reps, ctx.device))
     full = res[80][1]
@@ -229,6 +230,8 @@ def table_region_queries(ctx: BenchContext) -> Table:
         t.rows.append([f"{side} x {side} m", f"{n:,}", f"{tm:.3f}", f"{share:.3f}", f"{area:.3f}", f"{share / area:.2f}"])
     t.notes.append(f"worst time share / area share {worst:.2f} (target <= 1.5: {'met' if worst <= 1.5 else 'MISSED'})")
     t.notes.append("points no camera sees (above and right beside the ego) cost only the position encoder and the head, so small regions around the ego are cheaper per point")
+    if ctx.quick:
+        t.notes.append("--quick uses a 0.8 m grid (1/8 of the points of the standard 0.4 m grid); the full run uses 0.4 m")
     return t
 
 
@@ -243,12 +246,107 @@ def table_backbone_split(ctx: BenchContext) -> Table:
         n = 20000 if not (ctx.quick and name == "paper_r101") else 8000
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = ctx.repeats if name == "tiny" else (1 if ctx.quick else max(1, ctx.repeats // 2))
+        warm = 0 if (ctx.quick and name == "paper_r101") else 1  # one r101 pass is ~17 s on 2 cores
+        kept = {}
+
+        def encode():
+            kept["memory"] = model.encode(images, cams)
+
         with torch.inference_mode():
-            t_enc = timed(lambda: model.encode(images, cams), reps, ctx.device, warmup=1)
-            memory = model.encode(images, cams)
+            t_enc = timed(encode, reps, ctx.device, warmup=warm)
+            memory = kept.pop("memory")
             t_dec = timed(lambda: model.predict(memory, pts), reps, ctx.device, warmup=1)
         t.rows.append([name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", f"{n:,}", f"{t_enc:.2f}", f"{t_dec:.2f}", f"{t_dec / (t_enc + t_dec):.0%}"])
         model = memory = None  # free the large preset before the next
+    if ctx.quick:
+        t.notes.append("--quick: paper_r101 at 8,000 PoIs and one backbone pass without warm-up (a pass is ~17 s on 2 cores)")
+    return t
+
+
+def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
+    """The held-out data set: `--data` (its infos_val.json), else a few val-split scenes
+    generated now with the recipe of the shipped model's held-out split (seed 1, scale 0.18)."""
+    from .data.occ3d import Occ3DDataset
+    from .data.scene import KEYFRAME_INTERVAL
+    from .data.world import generate_split
+
+    if ctx.data:
+        return ctx.data, "infos_val.json", f"{ctx.data} (infos_val.json)"
+    scenes = 2
+    per_scene = -(-frames // scenes)
+    generate_split(tmp, "val", num_scenes=scenes, seed=1, scale=0.18, frames_per_scene=per_scene * KEYFRAME_INTERVAL, keyframes_only=True, workers=min(2, os.cpu_count() or 1))
+    return tmp, "infos_val.json", f"{scenes} val-split scenes of the synthetic world (seed 1, scale 0.18), generated for this run"
+
+
+def table_gated_inference(ctx: BenchContext) -> Table:
+    """Point-layer work, time and mIoU of confidence-gated inference against full inference."""
+    import tempfile
+
+    from .checkpoint import load_model
+    from .data.occ3d import Occ3DDataset
+    from .evaluate import encode_item, labels_volume, scored_voxels
+    from .metrics import OccupancyMetric
+    from .pois import grid_shape
+    from .shipped import default_checkpoint
+
+    model, _ = load_model(ctx.checkpoint or default_checkpoint(), map_location=ctx.device)
+    model.eval().to(ctx.device)
+    cfg = model.cfg
+    thresholds = [None, 0.8, 0.9, 0.95]
+    frames = 4 if ctx.quick else 16
+    stride = 4 if ctx.quick else 1
+    with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
+        root, info, source = _held_out_split(ctx, frames, tmp)
+        ds = Occ3DDataset(root, os.path.join(root, info), cfg, train=False)
+        picks = np.unique(np.linspace(0, len(ds) - 1, min(frames, len(ds))).round().astype(int))  # spread over the split
+        centres = grid_centers(cfg.scene_range, 0.4)
+        keep = np.ones(grid_shape(cfg.scene_range, 0.4), bool)
+        metrics = {th: OccupancyMetric() for th in thresholds}
+        t_dec = {th: 0.0 for th in thresholds}
+        work = {th: 0.0 for th in thresholds}
+        t_enc, n_points = 0.0, 0
+        for j, i in enumerate(picks):
+            item = ds[int(i)]
+            mask, sem, idx = scored_voxels(item, keep)
+            if stride > 1:  # every stride-th scored voxel; the same voxels for every threshold
+                mask = np.zeros(mask.size, bool)
+                idx = idx[::stride]
+                mask[idx] = True
+                mask = mask.reshape(sem.shape)
+            pts = torch.as_tensor(centres[idx]).to(ctx.device)
+            t_enc += timed(lambda: encode_item(model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0)
+            memory = encode_item(model, item, ctx.device)
+            n_points += len(idx)
+            for th in thresholds:
+                out = {}
+
+                def run_once():
+                    out["pred"] = model.predict(memory, pts, confidence_threshold=th)
+
+                t_dec[th] += timed(run_once, 1, ctx.device, warmup=1 if j == 0 else 0)
+                pred = out["pred"]
+                work[th] += pred.work_fraction * len(idx)
+                metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
+    full_miou = metrics[None].summary()["mIoU"]
+    t = Table(
+        f"4. Confidence-gated inference ({cfg.name} checkpoint, {len(picks)} held-out frames, camera-visible Occ3D voxels)",
+        ["threshold", "point-layer work", "decoder time ratio", "frame time ratio", "mIoU", "mIoU change"],
+    )
+    for th in thresholds:
+        m = metrics[th].summary()["mIoU"]
+        frame_ratio = (t_enc + t_dec[th]) / (t_enc + t_dec[None])
+        t.rows.append([
+            "full (none)" if th is None else f"{th:g}",
+            f"{work[th] / n_points:.3f}",
+            f"{t_dec[th] / t_dec[None]:.2f}",
+            f"{frame_ratio:.2f}",
+            f"{m:.2f}",
+            "-" if th is None else f"{m - full_miou:+.2f}",
+        ])
+    sub = f", every {stride}th camera-visible voxel (--quick)" if stride > 1 else ""
+    t.notes.append(f"data: {source}; {n_points:,} scored voxels{sub}, about {n_points // max(1, len(picks)):,} PoIs per frame")
+    t.notes.append("point-layer work = decoder layers run per point / layers of full inference; a point leaves after the layer whose max softmax reaches the threshold")
+    t.notes.append("paper (its 'Adaptability of OSP' table): threshold 0.9 gives 0.93x relative computation for -0.33 mIoU (39.41 -> 39.08) on Occ3D-nuScenes; here most camera-visible voxels are confidently free after the first layer, so far more points leave early")
     return t
 
 
@@ -256,6 +354,7 @@ TABLES: dict[str, Callable[[BenchContext], Table]] = {
     "decoder": table_decoder_scaling,
     "attention": table_attention_paths,
     "regions": table_region_queries,
+    "gated": table_gated_inference,
     "backbone": table_backbone_split,
 }
 
@@ -285,6 +384,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("osp bench: --device cuda, but torch sees no CUDA device (this torch is " + torch.__version__ + ")")
+        return 2
     device = torch.device(args.device)
     ctx = BenchContext(device, args.quick, args.repeats or (3 if args.quick else 5), args.checkpoint, args.data)
     names = [n.strip() for n in args.tables.split(",") if n.strip()]

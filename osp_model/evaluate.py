@@ -67,6 +67,26 @@ def trivial_baselines(train_ds, max_frames: int | None = None) -> tuple[int, np.
     return int(counts.argmax()), per_z.argmax(1)
 
 
+def scored_voxels(item: dict, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mask, semantics, flat indices of the scored voxels) of one data set item."""
+    mask = np.asarray(item["mask_camera"], dtype=bool) & keep
+    return mask, np.asarray(item["semantics"]), np.flatnonzero(mask.reshape(-1))
+
+
+def encode_item(model, item: dict, device: torch.device):
+    """DecoderMemory of one data set item's six images."""
+    cams = Cameras(torch.as_tensor(item["intrinsics"])[None].to(device), torch.as_tensor(item["cam2ego"])[None].to(device), tuple(model.cfg.image_size))
+    with torch.inference_mode():
+        return model.encode(torch.as_tensor(item["images"])[None].to(device), cams)
+
+
+def labels_volume(pred_labels: torch.Tensor, idx: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Predictions at the scored voxels into a full volume (free elsewhere)."""
+    full = np.full(int(np.prod(shape)), FREE, np.int64)
+    full[idx] = pred_labels.cpu().numpy()
+    return full.reshape(shape)
+
+
 def evaluate(model, dataset, device: torch.device, region=None, band=None, threshold=None, max_frames=None, chunk_size=16384, baselines=None) -> dict:
     """Score a model (and optional baselines) on a dataset; returns the results dict."""
     cfg = model.cfg
@@ -81,19 +101,13 @@ def evaluate(model, dataset, device: torch.device, region=None, band=None, thres
     model.eval().to(device)
     for i in range(n):
         item = dataset[i]
-        mask = np.asarray(item["mask_camera"], dtype=bool) & keep
-        sem = np.asarray(item["semantics"])
-        idx = np.flatnonzero(mask.reshape(-1))
+        mask, sem, idx = scored_voxels(item, keep)
         t0 = time.perf_counter()
-        with torch.inference_mode():
-            cams = Cameras(torch.as_tensor(item["intrinsics"])[None].to(device), torch.as_tensor(item["cam2ego"])[None].to(device), tuple(cfg.image_size))
-            memory = model.encode(torch.as_tensor(item["images"])[None].to(device), cams)
-            pred = model.predict(memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold)
+        memory = encode_item(model, item, device)
+        pred = model.predict(memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold)
         times.append(time.perf_counter() - t0)
         work.append(pred.work_fraction)
-        full = np.full(sem.size, FREE, np.int64)
-        full[idx] = pred.labels.cpu().numpy()
-        metric.update(full.reshape(sem.shape), sem, mask)
+        metric.update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
         if baselines:
             top, per_z = baselines
             base_metrics["most_frequent_class"].update(np.full(sem.shape, top), sem, mask)

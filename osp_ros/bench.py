@@ -7,6 +7,7 @@ to the same registry before the shared `run` prints and writes the tables.
 from __future__ import annotations
 
 import argparse
+import os
 
 import numpy as np
 
@@ -69,7 +70,74 @@ def table_node_pipeline(ctx: BenchContext) -> Table:
     return t
 
 
-TABLES = dict(_bench.TABLES, node=table_node_pipeline)
+def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
+    """`osp replay` of the fixture drive with these parameter overrides; (wall s, stats)."""
+    import contextlib
+    import io
+    import time
+
+    import yaml
+
+    from msg_fixtures.make_fixtures import DEFAULT_OUT
+
+    from . import replay
+
+    params_file = os.path.join(tmp, f"{name}.params.yaml")
+    with open(params_file, "w") as f:
+        yaml.safe_dump({"occupancy_node": {"ros__parameters": params}}, f)
+    ns = argparse.Namespace(
+        in_bag=str(DEFAULT_OUT), out_bag=os.path.join(tmp, name), params=params_file, checkpoint=ctx.checkpoint, calibration=None,
+        copy=None, copy_all=False, eval=False, max_sets=None, topic=replay.DEFAULT_TOPIC, compress=False, progress=False, verbose=False,
+    )
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc, stats = replay.replay(ns)
+    if rc != 0:
+        raise RuntimeError(f"osp replay failed with exit status {rc}")
+    return time.perf_counter() - t0, stats
+
+
+def table_end_to_end(ctx: BenchContext) -> Table:
+    """`osp replay` of the fixture drive with the shipped model: sets per second, latency per set."""
+    import statistics
+    import tempfile
+
+    import yaml
+
+    from .replay import default_params_file
+
+    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"]["ros__parameters"]
+    cases = [("40 x 40 m grid (config/region_40m.params.yaml)", "region_40m", region)]
+    if not ctx.quick:
+        cases.append(("80 x 80 m visible grid (the default)", "default", {}))
+    t = Table(
+        "7. End to end: `osp replay` of the fixture drive (18 sets of six 288x162 JPEGs), shipped model",
+        ["PoIs", "sets", "sets/s", "sets/s after the first", "latency median (ms)", "p90 (ms)", "max (ms)", "images (ms)", "backbone (ms)", "decoder (ms)", "pack (ms)", "command (s)"],
+    )
+    rates = {}
+    with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
+        for label, name, params in cases:
+            params = dict(params, model={"device": ctx.device.type})
+            wall, st = _replay_once(ctx, params, tmp, name)
+            ms = sorted(1000 * v for v in st.latency_s)
+            p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
+            stage = {k: 1000 * statistics.median(v) for k, v in st.stage_s.items()}
+            rate = st.published / st.loop_s if st.loop_s else 0.0
+            steady = st.steady_rate or 0.0
+            rates[name] = steady
+            t.rows.append([
+                label, f"{st.published}", f"{rate:.2f}", f"{steady:.2f}", f"{statistics.median(ms):.0f}", f"{p90:.0f}", f"{ms[-1]:.0f}",
+                f"{stage.get('decode_images', 0):.0f}", f"{stage.get('encode', 0):.0f}", f"{stage.get('decode_points', 0):.0f}",
+                f"{stage.get('pack', 0):.0f}", f"{wall:.1f}",
+            ])
+    r = rates["region_40m"]
+    t.notes.append(f"20,000 PoIs: {r:.2f} sets/s after the first set (target >= 2 Hz, the nuScenes keyframe rate: {'met' if r >= 2 else 'MISSED'})")
+    t.notes.append("sets/s = clouds written / wall time of the replay loop (bag read, JPEG decode, model, bag write); the first set also pays torch's one-off warm-up (its latency is the max); command = the whole run with imports and model load")
+    t.notes.append("the stage columns are medians per set: images = JPEG decode + resize + normalise, backbone = ResNet-18 + FPN + value maps, decoder = the point decoder at the PoIs the cameras see")
+    return t
+
+
+TABLES = dict(_bench.TABLES, node=table_node_pipeline, replay=table_end_to_end)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -54,7 +54,7 @@ from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 
-__all__ = ["DEFAULT_TOPIC", "ReplayError", "ReplayStats", "add_arguments", "default_params_file", "resolve_extrinsics", "run"]
+__all__ = ["DEFAULT_TOPIC", "ReplayError", "ReplayStats", "add_arguments", "default_params_file", "replay", "resolve_extrinsics", "run"]
 
 DEFAULT_TOPIC = "/osp/occupancy"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
@@ -85,12 +85,21 @@ class ReplayStats:
     bad_images: Counter = field(default_factory=Counter)  # per camera
     bad_infos: Counter = field(default_factory=Counter)  # per camera
     latency_s: list = field(default_factory=list)  # pipeline time per published set
+    stage_s: dict = field(default_factory=dict)  # pipeline stage -> seconds per published set
+    loop_s: float = 0.0  # wall time from the first message read to the last set done
+    first_cloud_s: float = 0.0  # of it, until the first cloud was written (includes warm-up)
     stamps: list = field(default_factory=list)  # anchor stamps of the published clouds
     interrupted: bool = False
     max_sets_reached: bool = False
     eval_frames: int = 0
     metric: Any = None
     sync: Any = None  # the collector's SyncStats, once it exists
+
+    @property
+    def steady_rate(self) -> Optional[float]:
+        """Sets per second after the first cloud (which carries the model's warm-up)."""
+        span = self.loop_s - self.first_cloud_s
+        return (self.published - 1) / span if self.published > 1 and span > 0 else None
 
     def summary(self) -> str:
         from .sync import REASON_DUPLICATE, REASON_LATE, SyncStats
@@ -119,6 +128,11 @@ class ReplayStats:
                 f"latency per set: median {statistics.median(ms):.0f} ms, mean {statistics.fmean(ms):.0f} ms, "
                 f"max {max(ms):.0f} ms over {len(ms)} sets"
             )
+            if self.loop_s > 0:
+                line = f"rate: {self.published / self.loop_s:.2f} sets/s ({self.published} sets in {self.loop_s:.1f} s of replay"
+                if self.steady_rate is not None:
+                    line += f"; {self.steady_rate:.2f} sets/s after the first"
+                lines.append(line + ")")
         if self.metric is not None:
             if self.eval_frames:
                 s = self.metric.summary()
@@ -396,6 +410,8 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
                 stats.dropped[f"failed: {exc}"] += 1
                 return
             stats.latency_s.append(time.perf_counter() - t0)
+            for stage, sec in result.timings.items():
+                stats.stage_s.setdefault(stage, []).append(sec)
             for cam, err in result.camera_errors.items():
                 if err.startswith("bad image"):
                     stats.bad_images[cam] += 1
@@ -404,6 +420,8 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
                 writer.write_msg(args.topic, result.stamp_ns, cloud)
                 stats.published += 1
                 stats.stamps.append(result.stamp_ns)
+                if stats.published == 1:
+                    stats.first_cloud_s = time.perf_counter() - loop_start
                 if args.verbose:
                     print(f"cloud {result.stamp_ns} {len(result.xyz)} points", flush=True)
             if evaluator is not None:
@@ -422,6 +440,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="msg", desc="replay", disable=None if args.progress else True, file=sys.stderr, dynamic_ncols=True)
+        loop_start = time.perf_counter()
         try:
             going = True
             for conn, logtime, raw in reader.messages(connections=conns):
@@ -457,6 +476,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
             if going:
                 run_sets(collector.flush())
         finally:
+            stats.loop_s = time.perf_counter() - loop_start
             bar.close()
     finally:
         try:
@@ -486,13 +506,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run a replay; returns the exit status (module docstring)."""
+    return replay(args)[0]
+
+
+def replay(args: argparse.Namespace) -> tuple[int, ReplayStats]:
+    """Run a replay; returns the exit status and what it did (for `osp bench`)."""
     def log(msg: str) -> None:
         print(f"osp replay: {msg}", file=sys.stderr, flush=True)
 
+    stats = ReplayStats()
     if args.max_sets is not None and args.max_sets < 1:
         log("error: --max-sets must be >= 1")
-        return EXIT_BAD_INPUT
-    stats = ReplayStats()
+        return EXIT_BAD_INPUT, stats
     stopper = _Stopper()
     rc = EXIT_OK
     with stopper.installed():
@@ -504,10 +529,10 @@ def run(args: argparse.Namespace) -> int:
                 rc = EXIT_INTERRUPTED
             except ReplayError as exc:
                 log(f"error: {exc}")
-                return EXIT_BAD_INPUT
+                return EXIT_BAD_INPUT, stats
             print(f"replay {args.in_bag} -> {args.out_bag} ({args.topic})")
             print(stats.summary(), flush=True)
         except _Interrupted:  # a second signal while closing or reporting
             stats.interrupted = True
             rc = EXIT_INTERRUPTED
-    return rc
+    return rc, stats
