@@ -182,8 +182,8 @@ def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
 # parts
 
 
-def build_collector(values: Mapping[str, Any]) -> SetCollector:
-    """The node's SetCollector for these values."""
+def build_collector(values: Mapping[str, Any], drop_log: Optional[int] = 100) -> SetCollector:
+    """The node's SetCollector for these values (drop_log: dropped sets remembered, None: all)."""
     return SetCollector(
         [str(c) for c in values["cameras"]],
         values["anchor_camera"],
@@ -191,6 +191,7 @@ def build_collector(values: Mapping[str, Any]) -> SetCollector:
         max_time_before=values["sync.max_time_before"],
         wait=values["sync.wait"],
         reset_threshold=values["sync.reset_threshold"],
+        drop_log=drop_log,
     )
 
 

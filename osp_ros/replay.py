@@ -82,6 +82,7 @@ class ReplayStats:
     sets_processed: int = 0  # complete sets handed to the pipeline (or dropped just before)
     published: int = 0
     dropped: Counter = field(default_factory=Counter)  # replay's own set drops, by reason
+    dropped_sets: list = field(default_factory=list)  # (anchor stamp, reason) of replay's own drops
     bad_images: Counter = field(default_factory=Counter)  # per camera
     bad_infos: Counter = field(default_factory=Counter)  # per camera
     latency_s: list = field(default_factory=list)  # pipeline time per published set
@@ -94,6 +95,11 @@ class ReplayStats:
     eval_frames: int = 0
     metric: Any = None
     sync: Any = None  # the collector's SyncStats, once it exists
+
+    def all_dropped_sets(self) -> list[tuple[int, str]]:
+        """(anchor stamp, reason) of every dropped set, the collector's and replay's own, by stamp."""
+        sync = list(self.sync.dropped_sets) if self.sync is not None else []
+        return sorted(sync + self.dropped_sets)
 
     @property
     def steady_rate(self) -> Optional[float]:
@@ -113,6 +119,7 @@ class ReplayStats:
         lines = [f"sets: {seen} seen, {self.published} published, {sum(set_drops.values())} dropped"]
         if set_drops:
             lines.append("dropped: " + "; ".join(f"{r}: {n}" for r, n in sorted(set_drops.items())))
+            lines += [f"  dropped set {stamp / 1e9:.6f} s: {reason}" for stamp, reason in self.all_dropped_sets()]
         frame_drops = {r: sync.dropped[r] for r in frame_reasons if sync.dropped.get(r)}
         if frame_drops:
             lines.append("frames dropped: " + "; ".join(f"{r}: {n}" for r, n in frame_drops.items()))
@@ -376,7 +383,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
         pipeline = assembly.build_pipeline(values, model, extrinsics, spec)
-        collector = assembly.build_collector(values)
+        collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         stats.sync = collector.stats
         base_frame = str(values["base_frame"]).strip().lstrip("/")
         log(f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; PoIs {spec.mode} ({spec.count} points before selection)")
@@ -402,12 +409,14 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
             reason = assembly.no_info_reason(pipeline, frame_set)
             if reason:
                 stats.dropped[reason] += 1
+                stats.dropped_sets.append((frame_set.stamp_ns, reason))
                 return
             t0 = time.perf_counter()
             try:
                 result = pipeline.process(frame_set)
             except PipelineError as exc:
                 stats.dropped[f"failed: {exc}"] += 1
+                stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
                 return
             stats.latency_s.append(time.perf_counter() - t0)
             for stage, sec in result.timings.items():

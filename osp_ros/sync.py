@@ -84,6 +84,9 @@ class SyncStats:
     dropped: Counter = field(default_factory=Counter)  # reason -> count
     late: Counter = field(default_factory=Counter)  # per camera
     resets: int = 0
+    # (anchor stamp, reason) of each dropped set, newest last; bounded by the collector's
+    # drop_log (a long-running node keeps the last ones only, a replay all of them).
+    dropped_sets: deque = field(default_factory=deque)
 
     def snapshot(self) -> "SyncStats":
         return SyncStats(Counter(self.frames), self.emitted, Counter(self.dropped), Counter(self.late), self.resets)
@@ -101,6 +104,7 @@ class SetCollector:
         reset_threshold: float = 1.0,
         buffer_size: int = 16,
         max_time_before: float | None = None,
+        drop_log: Optional[int] = 100,
     ) -> None:
         self.cameras: tuple[str, ...] = tuple(cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
@@ -119,7 +123,7 @@ class SetCollector:
         self.reset_ns = int(round(reset_threshold * _NS))
         self.buffer_size = buffer_size
         self._required: tuple[str, ...] = self.cameras
-        self.stats = SyncStats()
+        self.stats = SyncStats(dropped_sets=deque(maxlen=drop_log))
         self._clear()
 
     def _clear(self) -> None:
@@ -186,6 +190,7 @@ class SetCollector:
     def _reset(self) -> None:
         if self._pending:
             self.stats.dropped[REASON_JUMP] += len(self._pending)
+            self.stats.dropped_sets.extend((f.stamp_ns, REASON_JUMP) for f in self._pending)
         self.stats.resets += 1
         self._clear()
 
@@ -228,7 +233,9 @@ class SetCollector:
                 out.append(FrameSet(a, chosen))
                 self.stats.emitted += 1
             elif missing and (window_closed or final):
-                self.stats.dropped["missing " + ", ".join(missing)] += 1
+                reason = "missing " + ", ".join(missing)
+                self.stats.dropped[reason] += 1
+                self.stats.dropped_sets.append((a, reason))
             else:
                 break  # oldest pending set still open; later ones wait behind it
             self._pending.popleft()

@@ -10,6 +10,7 @@ compiles, the Fast DDS profile is what its comment says.
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 import threading
@@ -229,6 +230,54 @@ def test_unloadable_checkpoint_exits_nonzero_with_the_reason(tmp_path: Path) -> 
     assert proc.returncode == 1, proc.stderr[-3000:]
     assert "cannot load the model" in proc.stderr and "truncated or not a torch checkpoint" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoint: Path, monkeypatch) -> None:
+    """In this process: the node's own frame and service callbacks, with the model made to raise."""
+    from osp_ros.conversions import intrinsics_to_camera_info
+    from osp_ros.occupancy_node import OccupancyNode
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=_domain())
+    overrides = [Parameter("model.checkpoint", value=str(checkpoint)), Parameter("model.threads", value=1), Parameter("pois.mode", value="boxes")]
+    node = OccupancyNode(context=ctx, parameter_overrides=overrides)
+    try:
+        k, _, size = frames.rig()
+        for i, cam in enumerate(CAMERA_NAMES):
+            node._on_info(cam, intrinsics_to_camera_info(k[i], size, frame_id=cam))
+
+        def frame_set(i: int) -> FrameSet:
+            return FrameSet(frames.T0_NS + i * frames.PERIOD_NS, {c: Frame(c, frames.stamp(c, i), frames.jpeg(j, i, size)) for j, c in enumerate(CAMERA_NAMES)})
+
+        def oom(*_a, **_k):
+            raise RuntimeError("CUDA out of memory. Tried to allocate 40.00 GiB")
+
+        node._process(frame_set(0))
+        assert node.node_status().frames_processed == 1
+        with monkeypatch.context() as m:
+            m.setattr(node.pipeline.model, "encode", oom)
+            node._process(frame_set(1))  # must not raise
+        st = node.node_status()
+        assert (st.frames_processed, st.frames_failed) == (1, 1)
+        assert "model.encode failed: RuntimeError: CUDA out of memory" in st.last_failure
+        q = _query_points()[:30]
+        with monkeypatch.context() as m:
+            m.setattr(node.pipeline.model, "predict", oom)
+            resp = node._on_query(_query_request(q), QueryPoints.Response())
+        assert not resp.success and resp.message.startswith("query of 27 points failed: RuntimeError: CUDA out of memory"), resp.message
+        assert resp.cloud.width == 0
+        with monkeypatch.context() as m:  # an unexpected error type (a bug) still gets an answer
+            m.setattr(node.pipeline, "query", lambda *a, **k: {}["missing"])
+            resp = node._on_query(_query_request(q), QueryPoints.Response())
+        assert not resp.success and resp.message == "internal error: KeyError: 'missing'"
+        good = node._on_query(_query_request(q), QueryPoints.Response())  # the same request, model working again
+        assert good.success and good.cloud.width == len(q)
+        node._process(frame_set(2))
+        st = node.node_status()
+        assert (st.frames_processed, st.frames_failed, st.queries, st.queries_failed) == (2, 1, 3, 2)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
 
 
 def test_sigterm_before_spin_shuts_down_cleanly(checkpoint: Path) -> None:
@@ -613,6 +662,76 @@ def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -
     assert {kv.key: kv.value for kv in back.values}["used"] == "False"
     assert "running without CAM_BACK: no image on /CAM_BACK/image_rect_compressed for 1 s" in _tail(graph.tmp / "node.log", 100000)
     (graph.control / "stop_CAM_BACK").unlink()
+
+    # CAM_BACK returns: its diagnostics go OK again and the clouds use all six cameras.
+    start_d, start_c = len(ch.diags), len(ch.clouds)
+    ch.wait_for(ch.diags, all_ok, timeout=30.0, start=start_d, what="diagnostics OK after CAM_BACK returned")
+    t_ok = stamp_to_ns(ch.diags[-1].header.stamp)
+    cloud = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_ok, timeout=60.0, start=start_c, what="six-camera cloud")
+    ref6, _ = graph.ref.process(stamp_to_ns(cloud.header.stamp), box=NEW_BOX)
+    assert ref6.missing == ()
+    np.testing.assert_array_equal(cloud_to_points(cloud)["label"], ref6.label)
+    assert "CAM_BACK is back" in _tail(graph.tmp / "node.log", 100000)
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (/proc/<pid>/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> None:
+    ch = graph.checker
+    start_d = len(ch.diags)
+    for cam in CAMERA_NAMES:
+        (graph.control / f"stop_{cam}").touch()
+    try:
+        def error(d: DiagnosticArray) -> bool:
+            summary = _status(d, ": occupancy")
+            return summary is not None and summary.level == DiagnosticStatus.ERROR
+        diag = ch.wait_for(ch.diags, error, timeout=30.0, start=start_d, what="ERROR with every camera stopped")
+        message = _status(diag, ": occupancy").message
+        assert message.startswith("all cameras stale") and all(cam in message for cam in CAMERA_NAMES), message
+        time.sleep(0.5)  # a set already in the worker may still come out
+        clouds, diags = len(ch.clouds), len(ch.diags)
+        cpu0, t0 = _cpu_seconds(graph.node.pid), time.monotonic()
+        time.sleep(3.0)
+        cpu, wall = _cpu_seconds(graph.node.pid) - cpu0, time.monotonic() - t0
+        assert len(ch.clouds) == clouds  # nothing to predict from: no output
+        assert len(ch.diags) > diags and all(error(d) for d in ch.diags[diags:])  # still reporting, still ERROR
+        assert cpu < 0.25 * wall, f"the idle node used {cpu:.2f} s of CPU in {wall:.1f} s"  # a busy loop takes a core
+    finally:
+        for cam in CAMERA_NAMES:
+            (graph.control / f"stop_{cam}").unlink(missing_ok=True)
+    ch.wait_for(ch.clouds, lambda m: True, timeout=60.0, start=clouds, what="cloud after the cameras came back")
+    assert graph.node.poll() is None
+
+
+def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph) -> None:
+    ch = graph.checker
+    last = ch.wait_for(ch.clouds, lambda m: True, timeout=60.0, start=len(ch.clouds), what="cloud before the jump")
+    before = stamp_to_ns(last.header.stamp)
+    assert before > frames.T0_NS + 30 * frames.PERIOD_NS  # the stream has run for a while
+    start_c = len(ch.clouds)
+    (graph.control / "jump_back").touch()  # the rig restarts at frame 0, /clock too (a bag loop)
+    new = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) < before, timeout=60.0, start=start_c, what="cloud of the restarted stream")
+    stamp = stamp_to_ns(new.header.stamp)
+    assert stamp < frames.T0_NS + 20 * frames.PERIOD_NS
+    # Clouds after the jump come from the new frames only, equal to a pipeline fed them fresh.
+    ref, _ = graph.ref.process(stamp, box=NEW_BOX)
+    np.testing.assert_array_equal(cloud_to_points(new)["label"], ref.label)
+    # The old timeline's frames left the cache: a query at the pre-jump stamp is refused...
+    q = _query_points()[:20]
+    old = ch.call(ch.query, _query_request(q, stamp_ns=before))
+    assert not old.success and old.message.startswith("no cached frame within 0.5 s"), old.message
+    # ... and the latest frame is one of the new timeline.
+    latest = ch.call(ch.query, _query_request(q))
+    assert latest.success and stamp_to_ns(latest.frame_stamp) < before
+    log = _tail(graph.tmp / "node.log", 100000)
+    assert "jumped back: sync buffers reset" in log and "Traceback" not in log
+    start_d = len(ch.diags)
+    ch.wait_for(ch.diags, lambda d: True, timeout=10.0, start=start_d, what="diagnostics after the jump")  # timers survive the clock jump
 
 
 def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> None:

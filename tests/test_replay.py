@@ -248,6 +248,9 @@ def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, ca
     clouds = clouds_by_stamp(out)
     anchors = [t for t, _ in images["CAM_FRONT"]]
     assert sorted(clouds) == anchors[:6] + anchors[12:]
+    # Nothing lost silently: every set in is a cloud out or a listed drop with its reason.
+    listed = [ln.strip() for ln in r.out.splitlines() if ln.strip().startswith("dropped set ")]
+    assert listed == [f"dropped set {t / 1e9:.6f} s: missing CAM_FRONT_RIGHT" for t in anchors[6:12]]
     for t, c in clouds.items():  # the sets around the gap are untouched
         assert bytes(c.data) == bytes(replayed.clouds[t].data)
 
@@ -281,8 +284,9 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     assert where.endswith("calibration_nuscenes.yaml (default)")
 
 
-def test_sigterm_leaves_a_closed_bag_with_every_cloud_written(replayed, setup) -> None:
-    out = setup.tmp / "term_out"
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_leaves_a_closed_bag_with_every_cloud_written(replayed, setup, sig) -> None:
+    out = setup.tmp / f"term_out_{sig.name}"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
     proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "replay", str(DRIVE_SMALL), str(out), "--params", str(setup.params),
                              "--no-progress", "-v"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -292,7 +296,7 @@ def test_sigterm_leaves_a_closed_bag_with_every_cloud_written(replayed, setup) -
             if line.startswith("cloud "):
                 written.append(int(line.split()[1]))
                 if len(written) == 3:
-                    proc.send_signal(signal.SIGTERM)
+                    proc.send_signal(sig)
                     break
         rest, err = proc.communicate(timeout=120)
     finally:
@@ -310,7 +314,7 @@ def test_sigterm_leaves_a_closed_bag_with_every_cloud_written(replayed, setup) -
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    with open(out / "term_out.mcap", "rb") as f:  # ... and so does mcap-ros2
+    with open(out / f"{out.name}.mcap", "rb") as f:  # ... and so does mcap-ros2
         n = sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
     assert n == len(written)
 

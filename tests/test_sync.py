@@ -115,6 +115,7 @@ def test_clock_jump_back_resets_everything() -> None:
     assert out == []
     assert col.stats.resets == 1
     assert col.stats.dropped == {"clock jump back": 1}  # the pending 5100 set
+    assert list(col.stats.dropped_sets) == [(5100 * MS, "clock jump back")]
     assert col.stats.late == {}  # not mistaken for late frames
     out = feed(col, [("B", 101), ("C", 100)])
     assert len(out) == 1 and stamps(out[0]) == {"A": 100, "B": 101, "C": 100}
@@ -234,3 +235,18 @@ def test_rolling_rig_pairs_images_of_the_same_sweep():
             out += sym.add(cam, 5_000_000_000 + k * period + offsets[cam], payload=k)
     out += sym.flush()
     assert any(s.frames["CAM_FRONT_LEFT"].payload != s.frames["CAM_FRONT"].payload for s in out)
+
+
+def test_dropped_sets_are_listed_with_stamp_and_reason_up_to_drop_log() -> None:
+    col = collector(drop_log=3)
+    frames = []
+    for i in range(6):  # C never fires: each set is dropped once the next anchor closes its window
+        frames += [("A", 1000 + 100 * i), ("B", 1000 + 100 * i)]
+    feed(col, frames)
+    col.flush()
+    assert col.stats.dropped == {"missing C": 6}
+    assert list(col.stats.dropped_sets) == [((1000 + 100 * i) * MS, "missing C") for i in (3, 4, 5)]  # the newest 3
+    everything = collector(drop_log=None)
+    feed(everything, frames)
+    everything.flush()
+    assert [t // MS for t, _ in everything.stats.dropped_sets] == [1000 + 100 * i for i in range(6)]

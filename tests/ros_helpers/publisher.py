@@ -5,7 +5,8 @@
 
 Frame i has sim time frames.T0_NS + i * PERIOD_NS; each camera stamps it with its firing
 offset. While CONTROL_DIR/stop_<CAMERA> exists that camera is silent (images and
-CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K.
+CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K; a file
+jump_back restarts the stream (and /clock) at frame 0, as a looping bag does, and is removed.
 Prints READY once its publishers exist.
 """
 
@@ -46,6 +47,10 @@ def main() -> int:
     state = {"i": 0}
 
     def tick() -> None:
+        jump = args.control / "jump_back"
+        if jump.exists():
+            jump.unlink()
+            state["i"] = 0
         i = state["i"]
         state["i"] += 1
         clock_pub.publish(Clock(clock=ns_to_stamp(frames.T0_NS + i * frames.PERIOD_NS)))
