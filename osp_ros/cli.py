@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
     "export": ("osp_model.checkpoint", "write a slim (float16) copy of a checkpoint for shipping"),
     "bench": ("osp_ros.bench", "measure how osp's cost grows with its work"),
+    "load": ("osp_ros.load_test", "six camera streams into a node process for a while: RSS, drops, latency"),
     "fixtures": ("msg_fixtures.make_fixtures", "render a synthetic drive into a rosbag2 MCAP bag (reproducible)"),
     "replay": ("osp_ros.replay", "run the node's sync and inference offline over a bag, write the clouds to a bag"),
     "play": ("osp_ros.play", "publish a bag's messages at their recorded rate, with /clock"),

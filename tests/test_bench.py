@@ -1,0 +1,55 @@
+"""`osp bench`: the tables' own consistency (not speed: timings are never asserted)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+import torch
+
+from osp_model import bench
+from osp_model.checkpoint import load_model
+from osp_model.data.occ3d import Occ3DDataset
+from osp_model.data.world import generate_split
+from osp_model.evaluate import evaluate
+from osp_model.shipped import default_checkpoint
+
+
+def _args(**kw) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    ns = p.parse_args([])
+    for k, v in kw.items():
+        setattr(ns, k, v)
+    return ns
+
+
+def test_table_markdown_layout() -> None:
+    t = bench.Table("9. Example", ["a", "b"], rows=[["1", "2"]], notes=["a note"])
+    assert t.markdown() == "### 9. Example\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n- a note\n"
+
+
+def test_unknown_tables_and_a_missing_gpu_are_refused(monkeypatch, capsys, tmp_path: Path) -> None:
+    assert bench.run(_args(tables="decoder,nonsense", out="")) == 2
+    assert "unknown tables ['nonsense']" in capsys.readouterr().out
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert bench.run(_args(device="cuda", out=str(tmp_path / "b.md"))) == 2
+    assert "torch sees no CUDA device" in capsys.readouterr().out
+    assert not (tmp_path / "b.md").exists()
+
+
+def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> None:
+    generate_split(tmp_path, "val", num_scenes=1, seed=1, scale=0.18, frames_per_scene=1, keyframes_only=True)
+    ctx = bench.BenchContext(torch.device("cpu"), quick=False, repeats=1, data=str(tmp_path))
+    table = bench.table_gated_inference(ctx)
+    assert [r[0] for r in table.rows] == ["full (none)", "0.8", "0.9", "0.95"]
+    work = [float(r[1]) for r in table.rows]
+    assert work[0] == 1.0 and 0 < work[1] <= work[2] <= work[3] <= 1.0  # a higher bar lets fewer points leave early
+    model, _ = load_model(default_checkpoint())
+    ds = Occ3DDataset(tmp_path, tmp_path / "infos_val.json", model.cfg, train=False)
+    for row, th in ((table.rows[0], None), (table.rows[2], 0.9)):
+        res = evaluate(model, ds, torch.device("cpu"), threshold=th)
+        assert row[4] == f"{res['model']['mIoU']:.2f}"
+        assert float(row[1]) == pytest.approx(res["work_fraction"], abs=1e-3)
+    assert table.rows[2][5] == f"{float(table.rows[2][4]) - float(table.rows[0][4]):+.2f}"

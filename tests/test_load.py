@@ -1,0 +1,29 @@
+"""`osp load` harness, briefly: three real processes, the figures add up (no time is asserted)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from osp_ros import load_test
+
+
+def test_a_short_load_run_reports_consistent_figures(tmp_path: Path) -> None:
+    params = tmp_path / "small.params.yaml"
+    params.write_text("occupancy_node:\n  ros__parameters:\n    pois:\n      mode: boxes\n    model:\n      threads: 1\n")
+    p = argparse.ArgumentParser()
+    load_test.add_arguments(p)
+    args = p.parse_args(["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup-clouds", "1", "--params", str(params), "--out", ""])
+    res = load_test.measure(args, log=lambda _m: None)
+    assert res["image_size"] == [162, 288] and res["sets_published_by_rig"] > 0
+    assert res["sets_processed"] >= 1 and res["clouds_received"] >= 1
+    # Every complete set is processed or superseded by a newer one; only the set in the
+    # worker and the one waiting in the slot can straddle the window's ends: the node's
+    # queue of pending sets cannot grow.
+    assert abs(res["sets_emitted"] - (res["sets_processed"] + res["sets_superseded"])) <= 2
+    assert res["frames_failed"] == 0 and res["node_tracebacks"] == 0 and res["node_exit"] == 0
+    assert res["rss_start_mib"] > 50 and res["rss_max_mib"] >= res["rss_end_mib"] > 50
+    lat = res["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    md = load_test.report(res, "osp load --seconds 4")
+    assert "| sets processed (clouds published) |" in md and "RSS growth" in md
