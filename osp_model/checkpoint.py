@@ -50,26 +50,48 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    with open(path, "rb") as f:
-        head = f.read(2)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(2)
+    except OSError as exc:  # e.g. no read permission
+        raise CheckpointError(f"cannot read {path}: {exc.strerror or exc}") from None
     # torch.save writes a zip; a bare pickle starts with its protocol byte. Anything else
     # is not a checkpoint at all, whatever the unpickler would say about it.
-    if not zipfile.is_zipfile(path) and head[:1] != b"\x80":
+    if not _is_zip(path) and head[:1] != b"\x80":
         raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         raise CheckpointError(f"refused {path}: it needs arbitrary code to load (only weights and plain values are accepted): {exc}") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError) as exc:
-        raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint ({exc})") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
+    except Exception as exc:  # a damaged file fails deep in torch's zip and unpickling code, with any error type
+        raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint ({type(exc).__name__}: {exc})") from None
+    # Type checks before comparisons: a tensor entry would make `==` elementwise.
+    if not isinstance(data, dict) or not _is(data.get("format"), str, FORMAT):
         raise CheckpointError(f"{path} is not an osp checkpoint (no 'format': 'osp' entry); for other weights use load_external_weights")
-    if data.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {data.get('version')}, this osp reads {VERSION}")
+    if not _is(data.get("version"), int, VERSION):
+        raise CheckpointError(f"{path} has checkpoint version {data.get('version')!r}, this osp reads {VERSION}")
     for key in ("config", "model"):
         if key not in data:
             raise CheckpointError(f"{path} lacks '{key}'")
+    if not isinstance(data["config"], Mapping):
+        raise CheckpointError(f"{path}: bad config: expected a dict of settings, got {type(data['config']).__name__}")
+    model = data["model"]
+    if not isinstance(model, Mapping) or not all(isinstance(k, str) for k in model):
+        raise CheckpointError(f"{path}: 'model' is not a state dict (a dict of parameter names to tensors)")
     return data
+
+
+def _is_zip(path: Path) -> bool:
+    """zipfile.is_zipfile, which raises BadZipFile for some damaged end records."""
+    try:
+        return zipfile.is_zipfile(path)
+    except zipfile.BadZipFile:
+        return False
+
+
+def _is(value: Any, kind: type, expected: Any) -> bool:
+    """value is a `kind` (bool is not an int here) equal to `expected`."""
+    return isinstance(value, kind) and not isinstance(value, bool) and value == expected
 
 
 def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_location: str | torch.device = "cpu"):
@@ -77,16 +99,21 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
     from .model import OSP  # model imports config only; keep checkpoint importable alone
 
     data = read_checkpoint(path, map_location)
+    # The config comes from the file: values of the wrong type or out of range fail in the
+    # dataclass checks or in building the layers, with whatever error type those raise.
     try:
         cfg = OSPConfig.from_dict(data["config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: bad config: {exc}") from None
+    except Exception as exc:
+        raise CheckpointError(f"{path}: bad config: {type(exc).__name__}: {exc}") from None
     if expect_preset is not None and cfg.name != expect_preset:
         raise CheckpointError(f"{path} holds preset {cfg.name!r}, expected {expect_preset!r}")
-    model = OSP(cfg)
+    try:
+        model = OSP(cfg)
+    except Exception as exc:
+        raise CheckpointError(f"{path}: bad config: cannot build preset {cfg.name!r}: {type(exc).__name__}: {exc}") from None
     try:
         model.load_state_dict(data["model"], strict=True)
-    except RuntimeError as exc:
+    except Exception as exc:  # RuntimeError for shape or key mismatches; others for non-tensor values
         raise CheckpointError(f"{path}: weights do not fit preset {cfg.name!r}: {exc}") from None
     return model, data.get("meta", {})
 

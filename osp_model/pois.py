@@ -29,7 +29,10 @@ def grid_shape(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | S
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     if np.any(hi <= lo):
         raise ValueError(f"range must have max > min on each axis, got {list(scene_range)}")
-    n = (hi - lo) / vs
+    with np.errstate(over="ignore"):  # a width beyond float range is Inf, refused just below
+        n = (hi - lo) / vs
+    if np.any(n >= 2**53):  # past exact float integers (and near the end of int64): uncountable
+        raise ValueError(f"range {list(scene_range)} at {voxel_size} m voxels is too large ({n.max():.3g} voxels along an axis)")
     shape = np.round(n).astype(np.int64)
     if np.any(np.abs(n - shape) > 1e-4) or np.any(shape < 1):
         raise ValueError(f"range {list(scene_range)} is not a whole number of {voxel_size} m voxels")

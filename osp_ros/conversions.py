@@ -83,6 +83,8 @@ _POINTFIELD_NAMES = {
     PointField.UINT16: "UINT16", PointField.INT32: "INT32", PointField.UINT32: "UINT32",
     PointField.FLOAT32: "FLOAT32", PointField.FLOAT64: "FLOAT64",
 }
+# Pillow decoders `compressed_to_rgb` uses (image_transport's compressed formats).
+_COMPRESSED_FORMATS = ("JPEG", "PNG")
 _NS = 1_000_000_000
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
@@ -246,7 +248,8 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
 
     The pixel data decides the decoder; `format` (e.g. 'jpeg', 'png', or image_transport's
     'bgr8; jpeg compressed bgr8') is only quoted in errors, since both JPEG and PNG decode
-    to RGB whatever channel order the sender started from.
+    to RGB whatever channel order the sender started from. Other formats, and headers
+    claiming more than Pillow's MAX_IMAGE_PIXELS, are refused (ValueError) undecoded.
     """
     from PIL import Image as PILImage
     from PIL import UnidentifiedImageError
@@ -256,7 +259,14 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
     if buf.size == 0:
         raise ValueError(f"compressed image (format {fmt!r}) has no data")
     try:
-        with PILImage.open(io.BytesIO(buf.tobytes())) as img:
+        # Only the JPEG and PNG decoders: Pillow's other plugins would take arbitrary bytes
+        # (TGA has no magic number) and decode them to a garbage image, or fail in their own ways.
+        with PILImage.open(io.BytesIO(buf.tobytes()), formats=_COMPRESSED_FORMATS) as img:
+            # Pillow only warns between its limit and twice that, then allocates the whole
+            # image (half a GB) for a header of a few bytes: refuse before decoding.
+            limit = PILImage.MAX_IMAGE_PIXELS
+            if limit and img.width * img.height > limit:
+                raise PILImage.DecompressionBombError(f"{img.width}x{img.height} is more than {limit} pixels")
             img.load()  # decodes now, so truncation is reported here
             if img.mode != "RGB":
                 img = img.convert("RGB")
@@ -267,6 +277,8 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
             f"compressed image (format {fmt!r}, {buf.size} bytes starting {head!r}) is not a JPEG/PNG "
             "image Pillow can identify"
         ) from exc
+    except PILImage.DecompressionBombError as exc:  # a header claiming a huge image: not decoded
+        raise ValueError(f"compressed image (format {fmt!r}, {buf.size} bytes) is too large: {exc}") from exc
     except (OSError, SyntaxError) as exc:  # Pillow reports truncated/corrupt streams as these
         raise ValueError(
             f"compressed image (format {fmt!r}, {buf.size} bytes) is truncated or corrupt: {exc}"
@@ -318,7 +330,10 @@ def camera_info_to_intrinsics(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, i
     the published (cropped, binned) images rather than the full sensor.
     """
     who = f"CameraInfo (frame {msg.header.frame_id!r})"
-    k = np.asarray(msg.k, dtype=np.float64).reshape(-1)
+    try:
+        k = np.asarray(msg.k, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):  # e.g. strings in K of a message read from a bag
+        raise ValueError(f"{who}: K must be 9 numbers, got {msg.k!r}") from None
     if k.size != 9:
         raise ValueError(f"{who}: K must have 9 values, got {k.size}")
     if not np.all(np.isfinite(k)):
@@ -342,6 +357,8 @@ def camera_info_to_intrinsics(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, i
         h, w = int(roi.height), int(roi.width)
     bx, by = max(int(msg.binning_x), 1), max(int(msg.binning_y), 1)
     if bx > 1 or by > 1:
+        if h < by or w < bx:
+            raise ValueError(f"{who}: binning {bx}x{by} leaves no pixels of a {w}x{h} image")
         K[0] /= bx
         K[1] /= by
         h, w = h // by, w // bx

@@ -8,8 +8,8 @@ camera   OK     images arrive (age <= stale_timeout) and CameraInfo is valid
                 CameraInfo (the camera is not used), a rejected CameraInfo (the last valid
                 one stays in use), or bad images since the last report
 node     ERROR  every camera stale or silent (nothing can be predicted)
-         WARN   some camera WARN, sets dropped or frames failed since the last report,
-                or the last frame ran degraded (fewer cameras)
+         WARN   some camera WARN, sets dropped, frames failed or callbacks raised since the
+                last report, or the last frame ran degraded (fewer cameras)
          OK     otherwise
 
 The node's message names the cameras at fault, e.g. "stale: CAM_BACK; 3 sets dropped".
@@ -104,6 +104,7 @@ class NodeStatus:
     points_published: int = 0  # in the last cloud
     queries: int = 0
     queries_failed: int = 0
+    callback_errors: int = 0  # callbacks that raised (caught: the node goes on)
 
 
 def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> tuple[int, str]:
@@ -140,6 +141,7 @@ class DiagnosticsBuilder:
         self.hardware_id = hardware_id or node_name
         self._prev_dropped: Counter = Counter()
         self._prev_failed = 0
+        self._prev_callback_errors = 0
         self._prev_bad: dict[str, int] = {}
 
     def build(self, status: NodeStatus, header: Optional[Header] = None) -> DiagnosticArray:
@@ -190,6 +192,10 @@ class DiagnosticsBuilder:
             parts.append(f"{n} set(s) dropped (" + ", ".join(f"{r}: {k}" for r, k in sorted(new_drops.items())) + ")")
         if new_failed:
             parts.append(f"{new_failed} frame(s) failed: {st.last_failure}")
+        new_errors = max(0, st.callback_errors - self._prev_callback_errors)
+        self._prev_callback_errors = st.callback_errors
+        if new_errors:
+            parts.append(f"{new_errors} callback error(s), see the log")
         if st.last_missing:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
         if st.cameras and len(silent) == len(st.cameras):
@@ -214,6 +220,7 @@ class DiagnosticsBuilder:
             _kv("points_published", st.points_published),
             _kv("queries", st.queries),
             _kv("queries_failed", st.queries_failed),
+            _kv("callback_errors", st.callback_errors),
             _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
         ]
         return s

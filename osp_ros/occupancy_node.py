@@ -56,7 +56,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-import numpy as np
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -72,12 +71,13 @@ from osp_interfaces.srv import QueryPoints
 
 from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
-from .conversions import camera_info_to_intrinsics, cloud_to_points, ns_to_stamp, points_to_cloud, stamp_to_ns
+from .conversions import camera_info_to_intrinsics, ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from .params import DEFAULTS, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
+from .query import QueryError, query_points_from_request
 from .sync import FrameSet, LatestSlot
 
 __all__ = ["OccupancyNode", "StartupError", "main", "run"]
@@ -172,6 +172,7 @@ class OccupancyNode(Node):
         self._points_published = 0
         self._queries = 0
         self._queries_failed = 0
+        self._callback_errors = 0
         self._cam_log = {c: self.get_logger().get_child(c) for c in cams}  # own throttle state each
         self._diag = DiagnosticsBuilder(self.get_name())
 
@@ -184,15 +185,15 @@ class OccupancyNode(Node):
         )
         image_type = CompressedImage if v["image_transport"] == "compressed" else Image
         for cam in self.cameras.values():
-            self.create_subscription(image_type, cam.image_topic, lambda m, c=cam.name: self._on_image(c, m), qos, callback_group=sensor_group)
-            self.create_subscription(CameraInfo, cam.info_topic, lambda m, c=cam.name: self._on_info(c, m), qos, callback_group=sensor_group)
+            self.create_subscription(image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), qos, callback_group=sensor_group)
+            self.create_subscription(CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), qos, callback_group=sensor_group)
         self.cloud_pub = self.create_publisher(PointCloud2, "~/occupancy", 5)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(QueryPoints, "~/query_points", self._on_query, callback_group=service_group)
-        self.create_timer(HOUSEKEEPING_PERIOD, self._housekeeping, callback_group=sensor_group)
-        self.create_timer(float(v["diagnostics.period"]), self._publish_diagnostics)
+        self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), callback_group=sensor_group)
+        self.create_timer(float(v["diagnostics.period"]), lambda: self._guarded(self._publish_diagnostics))
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._after_set_parameters)
+        self.add_post_set_parameters_callback(lambda params: self._guarded(self._after_set_parameters, params))
 
         self._worker = threading.Thread(target=self._work, name="osp-inference", daemon=True)
         self._worker.start()
@@ -203,6 +204,18 @@ class OccupancyNode(Node):
         )
 
     # -- inputs -----------------------------------------------------------------------------------
+    def _guarded(self, callback: Any, *args: Any) -> None:
+        """Run a topic or timer callback; an exception (a bug, never bad input: that is handled
+        where it arrives) is logged and counted instead of ending the executor's spin."""
+        try:
+            callback(*args)
+        except Exception as exc:
+            if not self.context.ok():
+                return
+            with self._stats_lock:
+                self._callback_errors += 1
+            self.get_logger().error(f"{callback.__name__} failed: {type(exc).__name__}: {exc}", throttle_duration_sec=LOG_THROTTLE)
+
     def _on_image(self, camera: str, msg: Any) -> None:
         cam = self.cameras[camera]
         try:
@@ -353,25 +366,10 @@ class OccupancyNode(Node):
         return response
 
     def _answer(self, request: QueryPoints.Request, response: QueryPoints.Response) -> tuple[str, bool]:
-        frame = _norm_frame(request.header.frame_id) or _norm_frame(request.points.header.frame_id) or self.base_frame
-        if frame != self.base_frame:
-            return (f"frame_id {frame!r} is not supported: give the points in {self.base_frame!r} "
-                    "(or leave frame_id empty); this node does not transform between frames"), False
-        cloud = request.points
-        n_claimed = int(cloud.width) * int(cloud.height)
-        limit = int(self.values["service.max_points"])
-        if n_claimed > limit:  # before reading: do not even allocate for an oversized request
-            return f"{n_claimed} points requested, service.max_points is {limit}", False
-        if n_claimed == 0:
-            return "no query points (empty cloud)", False
-        try:
-            stamp = stamp_to_ns(request.header.stamp)
-            xyz = cloud_to_points(cloud)["xyz"]
-        except ValueError as exc:
-            return f"malformed request: {exc}", False
-        bad = ~np.isfinite(xyz).all(axis=1)
-        if bad.any():
-            return f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})", False
+        try:  # frame_id, size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
+            xyz, stamp = query_points_from_request(request, self.base_frame, int(self.values["service.max_points"]))
+        except QueryError as exc:
+            return str(exc), False
         tol = int(round(float(self.values["service.stamp_tolerance"]) * 1e9))
         try:
             res = self.pipeline.query(xyz, stamp, tolerance_ns=tol)
@@ -457,6 +455,7 @@ class OccupancyNode(Node):
                 points_published=self._points_published,
                 queries=self._queries,
                 queries_failed=self._queries_failed,
+                callback_errors=self._callback_errors,
             )
 
     def _publish_diagnostics(self) -> None:

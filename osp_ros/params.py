@@ -20,7 +20,9 @@ Semantics worth knowing:
 
 from __future__ import annotations
 
+import array
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -110,16 +112,45 @@ def descriptor(p: ParamSpec) -> ParameterDescriptor:
     return d
 
 
+def _is_number(value: Any, integer: bool) -> bool:
+    """An int (integer=True) or any real number, numpy scalars included; bool is neither."""
+    return isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+
+
+def _type_reason(p: ParamSpec, value: Any) -> str:
+    """'' when `value` has the type of `p`'s default (an int does for a double), else the reason."""
+    d = p.default
+    if isinstance(d, bool):
+        ok, kind = isinstance(value, bool), "a bool"
+    elif isinstance(d, int):
+        ok, kind = _is_number(value, True), "an integer"
+    elif isinstance(d, float):
+        ok, kind = _is_number(value, False), "a number"
+    elif isinstance(d, str):
+        ok, kind = isinstance(value, str), "a string"
+    else:  # a list of strings or of numbers, like its default (rclpy may give array.array or ndarray)
+        strings = bool(d) and isinstance(d[0], str)
+        kind = "a list of strings" if strings else "a list of numbers"
+        ok = isinstance(value, (list, tuple, array.array)) or (hasattr(value, "tolist") and getattr(value, "ndim", 0) == 1)
+        ok = ok and all(isinstance(v, str) if strings else _is_number(v, False) for v in value)
+    return "" if ok else f"{p.name} must be {kind}, got {value!r}"
+
+
 def check_value(name: str, value: Any) -> str:
     """'' when `value` suits parameter `name` (type, choices, range), else the reason."""
     p = _BY_NAME.get(name)
     if p is None:
         return f"unknown parameter {name!r}"
+    reason = _type_reason(p, value)
+    if reason:
+        return reason
     if p.choices is not None and value not in p.choices:
         return f"{name} must be one of {', '.join(p.choices)}, got {value!r}"
-    if p.range is not None and isinstance(value, (int, float)) and not isinstance(value, bool):
+    if p.range is not None and _is_number(value, False):
         lo, hi = p.range
-        if not (math.isfinite(float(value)) and lo <= value <= hi):
+        # No float() of an int: a huge one would overflow; ints compare exactly anyway.
+        finite = _is_number(value, True) or math.isfinite(value)
+        if not (finite and lo <= value <= hi):
             return f"{name} must be in [{lo}, {hi}], got {value}"
     return ""
 

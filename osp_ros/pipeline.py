@@ -193,11 +193,19 @@ class OccupancyPipeline:
                     self._cache.popitem(last=False)
 
     def set_intrinsics(self, camera: str, K: np.ndarray, image_size: tuple[int, int]) -> bool:
-        """Intrinsics of a camera's images (from CameraInfo); returns True when they changed."""
+        """Intrinsics of a camera's images (from CameraInfo); returns True when they changed.
+
+        ValueError for a K that is not a finite (3, 3) matrix with positive focal lengths, or
+        a size that is not positive: kept, they would fail or silently skew every frame later.
+        """
         if camera not in self.camera_names:
             raise ValueError(f"unknown camera {camera!r}; known: {list(self.camera_names)}")
         K = np.asarray(K, np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(f"{camera}: K must be a finite (3, 3) matrix with focal lengths > 0, got {K.tolist()}")
         size = (int(image_size[0]), int(image_size[1]))
+        if size[0] <= 0 or size[1] <= 0:
+            raise ValueError(f"{camera}: image size (height, width) must be positive, got {size}")
         with self._lock:
             old = self._intrinsics.get(camera)
             if old is not None and old[1] == size and np.array_equal(old[0], K):

@@ -106,7 +106,7 @@ def _grid_count(what: str, box: Sequence[float], voxel: float) -> int:
         shape = grid_shape(box, voxel)
     except ValueError as exc:
         raise PoiError(f"{what}: {exc}") from None
-    return int(np.prod(shape))
+    return math.prod(shape)  # Python ints: np.prod would wrap around int64 for a huge grid
 
 
 def parse_poi_params(values: Mapping[str, Any]) -> PoiSpec:
@@ -115,7 +115,7 @@ def parse_poi_params(values: Mapping[str, Any]) -> PoiSpec:
     if missing:
         raise PoiError(f"missing parameter(s) {', '.join(missing)}")
     mode = values["pois.mode"]
-    if mode not in MODES:
+    if not isinstance(mode, str) or mode not in MODES:  # str first: `in` on an array is elementwise
         raise PoiError(f"pois.mode must be one of {', '.join(MODES)}, got {mode!r}")
     max_points = values["pois.max_points"]
     if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:

@@ -275,6 +275,13 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         node._process(frame_set(2))
         st = node.node_status()
         assert (st.frames_processed, st.frames_failed, st.queries, st.queries_failed) == (2, 1, 3, 2)
+        # A callback that raises (a bug) is logged and counted; it must not end the spin.
+        with monkeypatch.context() as m:
+            m.setattr(node.collector, "add", oom)
+            node._guarded(node._on_image, "CAM_FRONT", frames.jpeg(0, 3, size))
+        assert node.node_status().callback_errors == 1
+        summary = DiagnosticsBuilder("occupancy_node").build(node.node_status()).status[-1]
+        assert summary.level == DiagnosticStatus.WARN and "1 callback error(s)" in summary.message
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)

@@ -1,0 +1,58 @@
+"""The ~/query_points request checks, without a node: which points, asked at which stamp.
+
+Pure (message types and numpy, no rclpy graph): `query_points_from_request` makes every check
+the service makes before it asks the pipeline, in the service's order, and raises
+`QueryError` whose message is the service's answer. The node (`OccupancyNode._answer`)
+calls it; the tests call it on generated requests.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .conversions import cloud_to_points, stamp_to_ns
+
+__all__ = ["QueryError", "query_points_from_request"]
+
+
+class QueryError(ValueError):
+    """A query request that cannot be answered; the message is the reason the service gives."""
+
+
+def _norm_frame(frame: Any) -> str:
+    return str(frame).strip().lstrip("/")
+
+
+def query_points_from_request(request: Any, base_frame: str, max_points: int) -> tuple[np.ndarray, int]:
+    """(xyz (N, 3) float32, all finite; stamp in ns) of a QueryPoints request; QueryError.
+
+    The points must be in base_frame: the request header's frame_id, else the points' own
+    header frame_id, else base_frame ('' means base_frame; a leading '/' is ignored). The
+    point count (width * height) is checked against `max_points` before the cloud is read,
+    so an oversized request allocates nothing. Stamp 0 asks the newest frame.
+    """
+    base = _norm_frame(base_frame)
+    frame = _norm_frame(request.header.frame_id) or _norm_frame(request.points.header.frame_id) or base
+    if frame != base:
+        raise QueryError(
+            f"frame_id {frame!r} is not supported: give the points in {base!r} "
+            "(or leave frame_id empty); this node does not transform between frames"
+        )
+    cloud = request.points
+    n_claimed = int(cloud.width) * int(cloud.height)
+    limit = int(max_points)
+    if n_claimed > limit:
+        raise QueryError(f"{n_claimed} points requested, service.max_points is {limit}")
+    if n_claimed == 0:
+        raise QueryError("no query points (empty cloud)")
+    try:
+        stamp = stamp_to_ns(request.header.stamp)
+        xyz = cloud_to_points(cloud)["xyz"]
+    except ValueError as exc:
+        raise QueryError(f"malformed request: {exc}") from None
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise QueryError(f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})")
+    return xyz, stamp
