@@ -9,6 +9,7 @@ per frame set; `decode(memory, points)` runs the decoder and head for any points
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -32,6 +33,10 @@ class Prediction:
     exit_layer: torch.Tensor
     work_fraction: float
     probs: torch.Tensor | None = None
+
+
+class Cancelled(Exception):
+    """`predict` stopped between chunks because its `cancel` callback said so (a shutdown)."""
 
 
 class OSP(nn.Module):
@@ -78,6 +83,7 @@ class OSP(nn.Module):
         chunk_size: int = 16384,
         confidence_threshold: float | None = None,
         return_probs: bool = False,
+        cancel: Callable[[], bool] | None = None,
     ) -> Prediction:
         """Labels and confidence for any number of points of one frame of `memory`.
 
@@ -85,6 +91,7 @@ class OSP(nn.Module):
         With `confidence_threshold`, a point whose max softmax reaches it after a layer
         leaves with that layer's prediction (the paper's gated inference, 0.9); the rest
         go on. A threshold above 1 is full inference; 0 keeps the first layer for all.
+        `cancel`, when given, is asked before each chunk; True raises Cancelled.
         """
         pts = torch.as_tensor(points, dtype=torch.float32).reshape(-1, 3)
         device = memory.values[0][0].device
@@ -97,6 +104,8 @@ class OSP(nn.Module):
         probs_out = torch.empty(n, c, device=device) if return_probs else None
         work = 0
         for start in range(0, n, chunk_size):
+            if cancel is not None and cancel():
+                raise Cancelled(f"cancelled after {start} of {n} points")
             sl = slice(start, min(n, start + chunk_size))
             p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold)
             cf, lb = p[0].max(-1)

@@ -151,16 +151,15 @@ def confidence_threshold(value: float) -> Optional[float]:
     return None if value <= 0.0 else float(value)
 
 
-def _norm_frame(frame: str) -> str:
-    return str(frame).strip().lstrip("/")
-
 
 def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
     """{camera: image frame_id}, checking base_frame against the calibration's; ConfigError.
 
     Extrinsics with `frame_id(name)` (YamlExtrinsics) give the frame; others use the name.
     """
-    base = _norm_frame(values["base_frame"])
+    from .conversions import norm_frame  # lazily: message types need a ROS environment
+
+    base = norm_frame(values["base_frame"])
     if base != extrinsics.base_frame:
         where = getattr(extrinsics, "path", "the calibration")
         raise ConfigError(f"base_frame {base!r} differs from the calibration's base_frame {extrinsics.base_frame!r} ({where})")
@@ -243,7 +242,7 @@ def result_to_cloud(result: Any, base_frame: str):
     """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame)."""
     from std_msgs.msg import Header
 
-    from .conversions import ns_to_stamp, points_to_cloud
+    from .conversions import norm_frame, ns_to_stamp, points_to_cloud
 
-    header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=_norm_frame(base_frame))
+    header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=norm_frame(base_frame))
     return points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)

@@ -3,8 +3,9 @@
     osp load [--seconds 60] [--rate 12] [--scale 1.0] [--params FILE] [--out docs/load_test.md]
 
 Three processes on one machine, as beside a vehicle stack: a publisher of six
-CompressedImage streams (1600x900 JPEGs of the synthetic world at --scale 1, stamped with
-the wall clock and the nuScenes firing offsets) with their CameraInfo at --rate; the
+CompressedImage streams (1600x900 JPEGs of the synthetic world at --scale 1, each camera
+published at its nuScenes firing offset and stamped with the wall clock) with their
+CameraInfo at --rate; the
 `occupancy_node` with the params file (default: the installed config/osp.params.yaml and
 the shipped model); and this process, which subscribes to the clouds and /diagnostics and
 samples the node's RSS and CPU time from /proc.
@@ -109,13 +110,21 @@ def publish(folder: Path, rate: float, control: Path) -> int:
     sent = [0]
     counter = control.with_name("sent")
 
+    # Each camera fires at its own offset in the frame (as the nuScenes rig does, 0-42 ms),
+    # stamped with the time it is published. Twelve large messages sent back to back from
+    # one process lost the first streams of each burst at the receiver (Fast DDS, SHM and
+    # UDP alike), which a real rig of separate drivers firing in turn does not do.
+    streams.sort(key=lambda s: offsets[s[0]])
+
     def tick() -> None:
         if not control.exists():
             return  # wait for the go
-        t0 = time.time_ns()
+        t0 = time.monotonic_ns()
         for cam, img, info, pub_img, pub_info in streams:
-            stamp = ns_to_stamp(t0 + 1000 * offsets[cam])
-            img.header.stamp = info.header.stamp = stamp
+            wait = (t0 + 1000 * offsets[cam] - time.monotonic_ns()) / 1e9
+            if wait > 0:
+                time.sleep(wait)
+            img.header.stamp = info.header.stamp = ns_to_stamp(time.time_ns())
             pub_info.publish(info)
             pub_img.publish(img)
         sent[0] += 1
@@ -153,6 +162,8 @@ class _Watcher:
         self.clouds: list[tuple[float, float, int]] = []  # (receive monotonic, latency s, points)
         self.diag: dict[str, str] = {}
         self.diag_time = 0.0
+        self.reports: list[tuple[float, str]] = []  # (time, the node's inference_ms of its last frame)
+        self.camera_rates: list[tuple[float, str, str]] = []  # (time, camera, rate_hz the node sees)
         self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self._on_cloud, 5)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         self.executor = SingleThreadedExecutor(context=self.ctx)
@@ -174,12 +185,16 @@ class _Watcher:
             self.clouds.append((time.monotonic(), (time.time_ns() - stamp) / 1e9, msg.width * msg.height))
 
     def _on_diag(self, msg: Any) -> None:
+        now = time.monotonic()
         for st in msg.status:
-            if st.name.endswith(": occupancy"):
-                with self.lock:
-                    self.diag = {kv.key: kv.value for kv in st.values}
-                    self.diag["message"] = st.message
-                    self.diag_time = time.monotonic()
+            values = {kv.key: kv.value for kv in st.values}
+            with self.lock:
+                if st.name.endswith(": occupancy"):
+                    self.diag = dict(values, message=st.message)
+                    self.diag_time = now
+                    self.reports.append((now, values.get("inference_ms", "n/a")))
+                elif ": camera " in st.name:
+                    self.camera_rates.append((now, st.name.rsplit(" ", 1)[-1], values.get("rate_hz", "0")))
 
     def fresh_diag(self, after: float, timeout: float = 10.0) -> dict[str, str]:
         deadline = time.monotonic() + timeout
@@ -257,7 +272,8 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             t_start = time.monotonic()
             sent_start = _read_int(tmp / "sent")
             d_start = watcher.fresh_diag(t_start)
-            rss_start, cpu_start = _rss_bytes(node.pid), _cpu_s(node.pid)
+            rss_start, cpu_start, pub_cpu_start = _rss_bytes(node.pid), _cpu_s(node.pid), _cpu_s(pub.pid)
+            own_cpu_start = time.process_time()
             n_start = len(watcher.clouds)
             rss_samples = [(0.0, rss_start)]
             log(f"osp load: {args.warmup_clouds} warm-up clouds; measuring {args.seconds:g} s")
@@ -267,11 +283,17 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
                 if node.poll() is not None:
                     raise RuntimeError("the node died:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
             t_end = time.monotonic()
-            rss_end, cpu_end = _rss_bytes(node.pid), _cpu_s(node.pid)
+            rss_end, cpu_end, pub_cpu_end = _rss_bytes(node.pid), _cpu_s(node.pid), _cpu_s(pub.pid)
+            own_cpu = time.process_time() - own_cpu_start
             sent_end = _read_int(tmp / "sent")
             d_end = watcher.fresh_diag(t_end)
             with watcher.lock:
                 window = [c for c in watcher.clouds[n_start:] if c[0] <= t_end]
+                inference = [float(v) for t, v in watcher.reports if t_start <= t <= t_end and v != "n/a"]
+                rates: dict[str, list[float]] = {}
+                for t, cam, v in watcher.camera_rates:
+                    if t_start <= t <= t_end:
+                        rates.setdefault(cam, []).append(float(v))
             control.unlink()
             time.sleep(0.3)
             pub_rc = _stop(pub)
@@ -293,6 +315,8 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
         "rss_start_mib": rss_start / 2**20, "rss_end_mib": rss_end / 2**20, "rss_growth": rss_end / rss_start - 1,
         "rss_max_mib": max(r for _, r in rss_samples) / 2**20,
         "node_cpu_cores": (cpu_end - cpu_start) / dur,
+        "publisher_cpu_cores": (pub_cpu_end - pub_cpu_start) / dur,
+        "watcher_cpu_cores": own_cpu / dur,
         "sets_emitted": _counter(d_end, "sets_emitted") - _counter(d_start, "sets_emitted"),
         "sets_processed": _counter(d_end, "frames_processed") - _counter(d_start, "frames_processed"),
         "sets_superseded": _counter(d_end, "sets_superseded") - _counter(d_start, "sets_superseded"),
@@ -301,8 +325,11 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
         "clouds_received": len(window),
         "latency_ms": {q: 1000 * _percentile(lat, p) for q, p in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99), ("max", 1.0))} if lat else {},
         "points_per_cloud": statistics.median(c[2] for c in window) if window else 0,
+        "inference_ms_median": statistics.median(inference) if inference else None,
+        "camera_rate_hz": {cam: statistics.median(v) for cam, v in sorted(rates.items())},
         "node_exit": node_rc, "publisher_exit": pub_rc,
         "node_tracebacks": node_text.count("Traceback"),
+        "node_log_tail": node_text[-3000:] if node_rc != 0 or "Traceback" in node_text else "",
     }
     return res
 
@@ -335,7 +362,9 @@ def report(res: dict[str, Any], command: str) -> str:
         f"| frames failed | {res['frames_failed']} |",
         f"| end-to-end latency p50 / p90 / p99 / max (ms) | " + (" / ".join(f"{lat[q]:.0f}" for q in ("p50", "p90", "p99", "max")) if lat else "n/a") + " |",
         f"| points per cloud (median) | {res['points_per_cloud']:.0f} |",
-        f"| node CPU (cores busy, of {os.cpu_count()}) | {res['node_cpu_cores']:.2f} |",
+        f"| node's inference time per set (median of its reports, ms) | " + ("n/a" if res["inference_ms_median"] is None else f"{res['inference_ms_median']:.0f}") + " |",
+        f"| images per second the node took, per camera (median) | " + (", ".join(f"{c} {v:.1f}" for c, v in res["camera_rate_hz"].items()) or "n/a") + " |",
+        f"| CPU cores busy (of {os.cpu_count()}): node / camera publisher / this watcher | {res['node_cpu_cores']:.2f} / {res['publisher_cpu_cores']:.2f} / {res['watcher_cpu_cores']:.2f} |",
         f"| node exit status after SIGINT / tracebacks in its log | {res['node_exit']} / {res['node_tracebacks']} |",
         "",
         "- latency = receive time here - the anchor image's stamp (wall clock): DDS transport, sync, waiting for the worker, inference, publish",

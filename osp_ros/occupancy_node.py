@@ -68,10 +68,11 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 
 from osp_interfaces.srv import QueryPoints
+from osp_model.model import Cancelled
 
 from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
-from .conversions import camera_info_to_intrinsics, ns_to_stamp, points_to_cloud, stamp_to_ns
+from .conversions import camera_info_to_intrinsics, norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from .params import DEFAULTS, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
@@ -85,6 +86,7 @@ __all__ = ["OccupancyNode", "StartupError", "main", "run"]
 NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
+GIL_SWITCH_INTERVAL = 0.0005  # s, see run()
 
 # Runtime parameters the pipeline applies (the rest are read by the node itself).
 _PIPELINE_PARAMS = ("confidence_threshold", "publish_free", "min_confidence", "cache_frames")
@@ -105,9 +107,6 @@ class _Camera:
     bad_images: int = 0
     last_image_error: str = ""
 
-
-def _norm_frame(frame: str) -> str:
-    return str(frame).strip().lstrip("/")
 
 
 class OccupancyNode(Node):
@@ -144,7 +143,7 @@ class OccupancyNode(Node):
             except (CalibrationError, OSError) as exc:
                 raise assembly.ConfigError(f"calibration_file: {exc}") from None
             frames = assembly.camera_frames(v, self.extrinsics)
-            self.base_frame = _norm_frame(v["base_frame"])
+            self.base_frame = norm_frame(v["base_frame"])
             cams = list(frames)
             self.cameras: dict[str, _Camera] = {
                 cam: _Camera(cam, frames[cam], v["image_topic_pattern"].format(camera=cam), v["info_topic_pattern"].format(camera=cam)) for cam in cams
@@ -223,7 +222,7 @@ class OccupancyNode(Node):
         except ValueError as exc:
             self._bad_image(camera, f"bad stamp: {exc}")
             return
-        frame = _norm_frame(msg.header.frame_id)
+        frame = norm_frame(msg.header.frame_id)
         if frame and frame != cam.frame_id:
             self._cam_log[camera].warning(
                 f"images on {cam.image_topic} have frame_id {frame!r}, the calibration says {cam.frame_id!r}; "
@@ -325,7 +324,9 @@ class OccupancyNode(Node):
             return
         t0 = time.perf_counter()
         try:
-            result = self.pipeline.process(frame_set)
+            result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
+        except Cancelled:
+            return  # shutting down: the frame is abandoned, not failed
         except PipelineError as exc:
             with self._stats_lock:
                 self._frames_failed += 1
@@ -463,7 +464,7 @@ class OccupancyNode(Node):
         self.diag_pub.publish(self._diag.build(self.node_status(), header))
 
     # -- shutdown -------------------------------------------------------------------------------------------------
-    def _stop_worker(self, timeout: float = 2.0) -> None:
+    def _stop_worker(self, timeout: float = 10.0) -> None:
         stop = getattr(self, "_stop", None)
         if stop is None:
             return
@@ -473,9 +474,12 @@ class OccupancyNode(Node):
             slot.close()
         worker = getattr(self, "_worker", None)
         if worker is not None and worker.is_alive():
-            # A frame in the model cannot be interrupted; the thread is a daemon, so waiting
-            # a bounded time is enough.
+            # The frame in progress stops at its next point chunk (`cancel`); the backbone
+            # pass cannot be cut short. Exiting with torch still running in the thread can
+            # abort the process ("terminate called without an active exception"), so wait.
             worker.join(timeout)
+            if worker.is_alive():
+                self.get_logger().warning(f"the inference thread is still running after {timeout:g} s; exiting anyway")
 
     def destroy_node(self) -> None:
         self._stop_worker()
@@ -484,6 +488,11 @@ class OccupancyNode(Node):
 
 def run(args: Optional[list[str]] = None) -> int:
     """Start, spin until shutdown; returns the process exit status."""
+    # The inference thread runs hundreds of short torch ops per set, giving up the GIL in each;
+    # with the executor's threads busy on image messages it then waited up to the default
+    # 5 ms switch interval for it every time: `osp load` measured 4.0 s per set at 0.005 s,
+    # 2.6-2.9 s at 0.0005 s (1.6 s without the camera load).
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     rclpy.init(args=args)
     node: Optional[OccupancyNode] = None
     executor: Optional[MultiThreadedExecutor] = None

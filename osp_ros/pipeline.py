@@ -42,7 +42,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -293,8 +293,12 @@ class OccupancyPipeline:
         return project_points(pts, k, t, cameras.image_size).hit.any(0).numpy()
 
     # -- frames ---------------------------------------------------------------------------------
-    def process(self, frame_set: FrameSet) -> FrameResult:
-        """Encode a frame set (cached under its stamp) and predict the current PoIs."""
+    def process(self, frame_set: FrameSet, cancel: Optional[Callable[[], bool]] = None) -> FrameResult:
+        """Encode a frame set (cached under its stamp) and predict the current PoIs.
+
+        `cancel` (e.g. a shutdown flag) is asked between point chunks; True raises
+        osp_model.model.Cancelled, which is not a PipelineError: nothing was wrong.
+        """
         stamp = int(frame_set.stamp_ns)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -356,7 +360,7 @@ class OccupancyPipeline:
         observed = self._observed(points, cameras, used_t)
         pts_obs = points[observed]
         try:
-            pred = self.model.predict(memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold)
+            pred = self.model.predict(memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold, cancel=cancel)
         except _MODEL_ERRORS as exc:
             raise PipelineError(f"frame {stamp}: model.predict failed on {len(pts_obs)} points: {type(exc).__name__}: {exc}") from exc
         t3 = time.perf_counter()

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .conversions import cloud_to_points, stamp_to_ns
+from .conversions import cloud_to_points, norm_frame, stamp_to_ns
 
 __all__ = ["QueryError", "query_points_from_request"]
 
@@ -20,9 +20,6 @@ __all__ = ["QueryError", "query_points_from_request"]
 class QueryError(ValueError):
     """A query request that cannot be answered; the message is the reason the service gives."""
 
-
-def _norm_frame(frame: Any) -> str:
-    return str(frame).strip().lstrip("/")
 
 
 def query_points_from_request(request: Any, base_frame: str, max_points: int) -> tuple[np.ndarray, int]:
@@ -33,8 +30,8 @@ def query_points_from_request(request: Any, base_frame: str, max_points: int) ->
     point count (width * height) is checked against `max_points` before the cloud is read,
     so an oversized request allocates nothing. Stamp 0 asks the newest frame.
     """
-    base = _norm_frame(base_frame)
-    frame = _norm_frame(request.header.frame_id) or _norm_frame(request.points.header.frame_id) or base
+    base = norm_frame(base_frame)
+    frame = norm_frame(request.header.frame_id) or norm_frame(request.points.header.frame_id) or base
     if frame != base:
         raise QueryError(
             f"frame_id {frame!r} is not supported: give the points in {base!r} "

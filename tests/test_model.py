@@ -6,7 +6,7 @@ import torch
 
 from osp_model.config import OSPConfig, get_preset
 from osp_model.geometry import Cameras
-from osp_model.model import OSP
+from osp_model.model import OSP, Cancelled
 from osp_model.pois import box_points, grid_centers
 from osp_model.rig import rig_arrays
 from osp_model.volume import VolumeBaseline, refine_volume
@@ -54,6 +54,20 @@ def test_chunked_predict_equals_one_pass(setup):
     assert torch.allclose(pred.probs, ref, atol=1e-5)
     assert torch.equal(pred.labels, ref.argmax(-1))
     assert pred.work_fraction == 1.0
+
+
+def test_predict_stops_between_chunks_when_cancelled(setup):
+    model, _, _, memory, pts = setup
+    asked = []
+
+    def cancel() -> bool:
+        asked.append(1)
+        return len(asked) > 2  # let two chunks run, stop before the third
+
+    with pytest.raises(Cancelled, match="after 1554 of"):
+        model.predict(memory, pts, chunk_size=777, cancel=cancel)
+    assert len(asked) == 3
+    assert model.predict(memory, pts[:100], cancel=lambda: False).labels.shape == (100,)
 
 
 def test_gated_inference_extremes(setup):
