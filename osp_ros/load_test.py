@@ -10,8 +10,8 @@ CameraInfo at --rate; the
 the shipped model); and this process, which subscribes to the clouds and /diagnostics and
 samples the node's RSS and CPU time from /proc.
 
-The window starts at the node's first cloud (model warm-up done) and lasts --seconds. The
-report: RSS at start and end (and growth), sets the sync emitted, processed, superseded by
+The window starts --warmup seconds after the node's first cloud (torch's first passes and
+the allocator's arenas take tens of sets to settle) and lasts --seconds. The report: RSS at start and end (and growth), sets the sync emitted, processed, superseded by
 a newer set while inference ran (the node keeps only the latest: its queue cannot grow),
 dropped by reason, and the end-to-end latency of every cloud (receive time - anchor stamp:
 transport, sync, waiting, inference, publish). It is a measurement, not a test: nothing
@@ -265,10 +265,15 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             control.touch()
             log(f"osp load: publishing at {args.rate:g} Hz; waiting for the node's first cloud")
             deadline = time.monotonic() + 300
-            while len(watcher.clouds) < args.warmup_clouds:
+            while not watcher.clouds:
                 if node.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the node gave {len(watcher.clouds)} of {args.warmup_clouds} warm-up clouds:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
+                    raise RuntimeError("the node gave no cloud:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
                 time.sleep(0.05)
+            rss_first = _rss_bytes(node.pid)
+            log(f"osp load: first cloud; {args.warmup:g} s of warm-up")
+            time.sleep(args.warmup)  # the allocator's arenas fill over the first tens of sets
+            if node.poll() is not None:
+                raise RuntimeError("the node died:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
             t_start = time.monotonic()
             sent_start = _read_int(tmp / "sent")
             d_start = watcher.fresh_diag(t_start)
@@ -276,7 +281,7 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             own_cpu_start = time.process_time()
             n_start = len(watcher.clouds)
             rss_samples = [(0.0, rss_start)]
-            log(f"osp load: {args.warmup_clouds} warm-up clouds; measuring {args.seconds:g} s")
+            log(f"osp load: measuring {args.seconds:g} s")
             while (now := time.monotonic()) - t_start < args.seconds:
                 time.sleep(min(1.0, max(0.0, args.seconds - (now - t_start))))
                 rss_samples.append((time.monotonic() - t_start, _rss_bytes(node.pid)))
@@ -311,9 +316,11 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     dur = t_end - t_start
     res = {
         "seconds": dur, "rate_hz": args.rate, "image_size": [int(900 * args.scale), int(1600 * args.scale)], "transport": args.transport,
-        "params": str(params), "sets_published_by_rig": sent_end - sent_start, "warmup_clouds": args.warmup_clouds,
+        "params": str(params), "sets_published_by_rig": sent_end - sent_start, "warmup_s": args.warmup,
+        "rss_first_cloud_mib": rss_first / 2**20,
         "rss_start_mib": rss_start / 2**20, "rss_end_mib": rss_end / 2**20, "rss_growth": rss_end / rss_start - 1,
         "rss_max_mib": max(r for _, r in rss_samples) / 2**20,
+        "rss_mib_by_second": [[round(t, 1), round(r / 2**20, 1)] for t, r in rss_samples],
         "node_cpu_cores": (cpu_end - cpu_start) / dur,
         "publisher_cpu_cores": (pub_cpu_end - pub_cpu_start) / dur,
         "watcher_cpu_cores": own_cpu / dur,
@@ -348,11 +355,12 @@ def report(res: dict[str, Any], command: str) -> str:
         f"Command: `{command}`",
         "",
         f"Six {res['image_size'][1]}x{res['image_size'][0]} JPEG streams with CameraInfo at {res['rate_hz']:g} Hz into one `occupancy_node` "
-        f"process ({res['transport']} transport, params {Path(res['params']).name}) for {res['seconds']:.0f} s, from its cloud number {res['warmup_clouds']} on.",
+        f"process ({res['transport']} transport, params {Path(res['params']).name}) for {res['seconds']:.0f} s, after {res['warmup_s']:g} s of warm-up from its first cloud.",
         "",
         "| figure | value |",
         "|---|---|",
-        f"| node RSS at start / end / max (MiB) | {res['rss_start_mib']:.0f} / {res['rss_end_mib']:.0f} / {res['rss_max_mib']:.0f} |",
+        f"| node RSS at the first cloud (MiB) | {res['rss_first_cloud_mib']:.0f} |",
+        f"| node RSS at start / end / max of the window (MiB) | {res['rss_start_mib']:.0f} / {res['rss_end_mib']:.0f} / {res['rss_max_mib']:.0f} |",
         f"| RSS growth over the window | {100 * res['rss_growth']:+.1f}% (target < 5%: {'met' if res['rss_growth'] < 0.05 else 'MISSED'}) |",
         f"| sets published by the rig | {res['sets_published_by_rig']} |",
         f"| complete sets from the sync | {res['sets_emitted']} |",
@@ -381,21 +389,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", help="model checkpoint (default: the params' model.checkpoint)")
     p.add_argument("--transport", choices=["shm", "udp"], default="shm", help="shm: config/fastdds_shm.xml (the README's advice); udp: Fast DDS defaults")
     p.add_argument("--seed", type=int, default=3, help="scene of the synthetic frame")
-    p.add_argument("--warmup-clouds", type=int, default=3, help="the window starts at this cloud (torch's first passes allocate)")
+    p.add_argument("--warmup", type=float, default=60.0, help="seconds after the first cloud before the window starts (RSS settles)")
     p.add_argument("--out", default="docs/load_test.md", help="markdown report ('' to skip)")
     p.add_argument("--json", help="also write the figures as JSON here")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seconds <= 0 or args.rate <= 0 or args.scale <= 0 or args.warmup_clouds < 1:
-        print("osp load: --seconds, --rate and --scale must be > 0, --warmup-clouds >= 1", file=sys.stderr)
+    if args.seconds <= 0 or args.rate <= 0 or args.scale <= 0 or args.warmup < 0:
+        print("osp load: --seconds, --rate and --scale must be > 0, --warmup >= 0", file=sys.stderr)
         return 2
     try:
         res = measure(args, log=lambda m: print(m, file=sys.stderr, flush=True))
     except RuntimeError as exc:
         print(f"osp load: {exc}", file=sys.stderr)
         return 1
-    cmd = "osp load" + "".join(f" --{k} {v}" for k, v in (("seconds", f"{args.seconds:g}"), ("rate", f"{args.rate:g}"), ("scale", f"{args.scale:g}"), ("transport", args.transport)))
+    cmd = "osp load" + "".join(f" --{k} {v}" for k, v in (("seconds", f"{args.seconds:g}"), ("warmup", f"{args.warmup:g}"), ("rate", f"{args.rate:g}"), ("scale", f"{args.scale:g}"), ("transport", args.transport)))
     if args.params:
         cmd += f" --params {args.params}"
     md = report(res, cmd)

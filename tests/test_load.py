@@ -13,7 +13,7 @@ def test_a_short_load_run_reports_consistent_figures(tmp_path: Path) -> None:
     params.write_text("occupancy_node:\n  ros__parameters:\n    pois:\n      mode: boxes\n    model:\n      threads: 1\n")
     p = argparse.ArgumentParser()
     load_test.add_arguments(p)
-    args = p.parse_args(["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup-clouds", "1", "--params", str(params), "--out", ""])
+    args = p.parse_args(["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup", "0", "--params", str(params), "--out", ""])
     res = load_test.measure(args, log=lambda _m: None)
     assert res["image_size"] == [162, 288] and res["sets_published_by_rig"] > 0
     assert res["sets_processed"] >= 1 and res["clouds_received"] >= 1

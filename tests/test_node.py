@@ -700,14 +700,23 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
         diag = ch.wait_for(ch.diags, error, timeout=30.0, start=start_d, what="ERROR with every camera stopped")
         message = _status(diag, ": occupancy").message
         assert message.startswith("all cameras stale") and all(cam in message for cam in CAMERA_NAMES), message
-        time.sleep(0.5)  # a set already in the worker may still come out
+        def processed(d: DiagnosticArray) -> str:
+            return {kv.key: kv.value for kv in _status(d, ": occupancy").values}["frames_processed"]
+
+        # A set already in the worker may still come out: wait for two reports that agree.
+        n = len(ch.diags)
+        ch.wait_for(ch.diags, lambda d: processed(d) == processed(ch.diags[n - 1]), timeout=20.0, start=n, what="a settled frame count")
         clouds, diags = len(ch.clouds), len(ch.diags)
-        cpu0, t0 = _cpu_seconds(graph.node.pid), time.monotonic()
-        time.sleep(3.0)
-        cpu, wall = _cpu_seconds(graph.node.pid) - cpu0, time.monotonic() - t0
+        shares = []
+        for _ in range(2):  # a busy loop takes a core in every window; a stray GC pass does not
+            cpu0, t0 = _cpu_seconds(graph.node.pid), time.monotonic()
+            time.sleep(3.0)
+            shares.append((_cpu_seconds(graph.node.pid) - cpu0) / (time.monotonic() - t0))
+            if shares[-1] < 0.25:
+                break
         assert len(ch.clouds) == clouds  # nothing to predict from: no output
         assert len(ch.diags) > diags and all(error(d) for d in ch.diags[diags:])  # still reporting, still ERROR
-        assert cpu < 0.25 * wall, f"the idle node used {cpu:.2f} s of CPU in {wall:.1f} s"  # a busy loop takes a core
+        assert min(shares) < 0.25, f"the idle node kept {shares} of a core busy"
     finally:
         for cam in CAMERA_NAMES:
             (graph.control / f"stop_{cam}").unlink(missing_ok=True)
