@@ -49,6 +49,7 @@ during start-up, before spinning (rclpy then fails on the shut-down context).
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -87,6 +88,7 @@ NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
 GIL_SWITCH_INTERVAL = 0.0005  # s, see run()
+MALLOC_ARENAS = 2  # see _limit_malloc_arenas()
 
 # Runtime parameters the pipeline applies (the rest are read by the node itself).
 _PIPELINE_PARAMS = ("confidence_threshold", "publish_free", "min_confidence", "cache_frames")
@@ -486,6 +488,23 @@ class OccupancyNode(Node):
         super().destroy_node()
 
 
+def _limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> None:
+    """glibc gives each thread that allocates its own heap arena; with the executor's
+    threads and the worker taking image messages and JPEG buffers, RSS then crept up for
+    about a minute under load (`osp load`: 490 MiB at the first cloud, 570 -> 597 MiB,
+    +4.7 %, in the window after a minute); with two arenas 461 MiB, 526 -> 527 MiB, +0.2 %,
+    at the same speed. A MALLOC_ARENA_MAX in the environment wins; elsewhere than glibc
+    this does nothing."""
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-8, arenas)  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        pass
+
+
 def run(args: Optional[list[str]] = None) -> int:
     """Start, spin until shutdown; returns the process exit status."""
     # The inference thread runs hundreds of short torch ops per set, giving up the GIL in each;
@@ -493,6 +512,7 @@ def run(args: Optional[list[str]] = None) -> int:
     # 5 ms switch interval for it every time: `osp load` measured 4.0 s per set at 0.005 s,
     # 2.6-2.9 s at 0.0005 s (1.6 s without the camera load).
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
+    _limit_malloc_arenas()
     rclpy.init(args=args)
     node: Optional[OccupancyNode] = None
     executor: Optional[MultiThreadedExecutor] = None
