@@ -57,18 +57,24 @@ class BenchContext:
 
 def timed(fn: Callable[[], object], repeats: int, device: torch.device, warmup: int = 1) -> float:
     """Median wall time of fn over repeats, after warm-up calls."""
+    return timed_result(fn, repeats, device, warmup)[0]
+
+
+def timed_result(fn: Callable[[], object], repeats: int, device: torch.device, warmup: int = 1) -> tuple[float, object]:
+    """(median wall time of fn over repeats after warm-up calls, fn's last result)."""
     for _ in range(warmup):
         fn()
     ts = []
+    out = None
     for _ in range(repeats):
         if device.type == "cuda":
             torch.cuda.synchronize()
         t = time.perf_counter()
-        fn()
+        out = fn()
         if device.type == "cuda":
             torch.cuda.synchronize()
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return statistics.median(ts), out
 
 
 class PeakMemory:
@@ -247,14 +253,8 @@ def table_backbone_split(ctx: BenchContext) -> Table:
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = ctx.repeats if name == "tiny" else (1 if ctx.quick else max(1, ctx.repeats // 2))
         warm = 0 if (ctx.quick and name == "paper_r101") else 1  # one r101 pass is ~17 s on 2 cores
-        kept = {}
-
-        def encode():
-            kept["memory"] = model.encode(images, cams)
-
         with torch.inference_mode():
-            t_enc = timed(encode, reps, ctx.device, warmup=warm)
-            memory = kept.pop("memory")
+            t_enc, memory = timed_result(lambda: model.encode(images, cams), reps, ctx.device, warmup=warm)
             t_dec = timed(lambda: model.predict(memory, pts), reps, ctx.device, warmup=1)
         t.rows.append([name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", f"{n:,}", f"{t_enc:.2f}", f"{t_dec:.2f}", f"{t_dec / (t_enc + t_dec):.0%}"])
         model = memory = None  # free the large preset before the next
@@ -314,17 +314,12 @@ def table_gated_inference(ctx: BenchContext) -> Table:
                 mask[idx] = True
                 mask = mask.reshape(sem.shape)
             pts = torch.as_tensor(centres[idx]).to(ctx.device)
-            t_enc += timed(lambda: encode_item(model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0)
-            memory = encode_item(model, item, ctx.device)
+            t, memory = timed_result(lambda: encode_item(model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0)
+            t_enc += t
             n_points += len(idx)
             for th in thresholds:
-                out = {}
-
-                def run_once():
-                    out["pred"] = model.predict(memory, pts, confidence_threshold=th)
-
-                t_dec[th] += timed(run_once, 1, ctx.device, warmup=1 if j == 0 else 0)
-                pred = out["pred"]
+                t, pred = timed_result(lambda: model.predict(memory, pts, confidence_threshold=th), 1, ctx.device, warmup=1 if j == 0 else 0)
+                t_dec[th] += t
                 work[th] += pred.work_fraction * len(idx)
                 metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
     full_miou = metrics[None].summary()["mIoU"]

@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "cpu_seconds", "measure", "report", "run"]
 
 NODE = "/occupancy_node"
 
@@ -47,7 +47,8 @@ def _rss_bytes(pid: int) -> int:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
-def _cpu_s(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (/proc/<pid>/stat)."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -277,7 +278,7 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             t_start = time.monotonic()
             sent_start = _read_int(tmp / "sent")
             d_start = watcher.fresh_diag(t_start)
-            rss_start, cpu_start, pub_cpu_start = _rss_bytes(node.pid), _cpu_s(node.pid), _cpu_s(pub.pid)
+            rss_start, cpu_start, pub_cpu_start = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
             own_cpu_start = time.process_time()
             n_start = len(watcher.clouds)
             rss_samples = [(0.0, rss_start)]
@@ -288,7 +289,7 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
                 if node.poll() is not None:
                     raise RuntimeError("the node died:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
             t_end = time.monotonic()
-            rss_end, cpu_end, pub_cpu_end = _rss_bytes(node.pid), _cpu_s(node.pid), _cpu_s(pub.pid)
+            rss_end, cpu_end, pub_cpu_end = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
             own_cpu = time.process_time() - own_cpu_start
             sent_end = _read_int(tmp / "sent")
             d_end = watcher.fresh_diag(t_end)

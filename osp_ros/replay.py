@@ -81,8 +81,7 @@ class ReplayStats:
 
     sets_processed: int = 0  # complete sets handed to the pipeline (or dropped just before)
     published: int = 0
-    dropped: Counter = field(default_factory=Counter)  # replay's own set drops, by reason
-    dropped_sets: list = field(default_factory=list)  # (anchor stamp, reason) of replay's own drops
+    dropped_sets: list = field(default_factory=list)  # (anchor stamp, reason) of replay's own set drops
     bad_images: Counter = field(default_factory=Counter)  # per camera
     bad_infos: Counter = field(default_factory=Counter)  # per camera
     latency_s: list = field(default_factory=list)  # pipeline time per published set
@@ -95,6 +94,11 @@ class ReplayStats:
     eval_frames: int = 0
     metric: Any = None
     sync: Any = None  # the collector's SyncStats, once it exists
+
+    @property
+    def dropped(self) -> Counter:
+        """Replay's own set drops, by reason."""
+        return Counter(reason for _, reason in self.dropped_sets)
 
     def all_dropped_sets(self) -> list[tuple[int, str]]:
         """(anchor stamp, reason) of every dropped set, the collector's and replay's own, by stamp."""
@@ -408,14 +412,12 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
             stats.sets_processed += 1
             reason = assembly.no_info_reason(pipeline, frame_set)
             if reason:
-                stats.dropped[reason] += 1
                 stats.dropped_sets.append((frame_set.stamp_ns, reason))
                 return
             t0 = time.perf_counter()
             try:
                 result = pipeline.process(frame_set)
             except PipelineError as exc:
-                stats.dropped[f"failed: {exc}"] += 1
                 stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
                 return
             stats.latency_s.append(time.perf_counter() - t0)

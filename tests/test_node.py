@@ -10,7 +10,6 @@ compiles, the Fast DDS profile is what its comment says.
 from __future__ import annotations
 
 import ast
-import os
 import subprocess
 import sys
 import threading
@@ -45,6 +44,7 @@ from osp_model.rig import CAMERA_NAMES
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
 from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
+from osp_ros.load_test import cpu_seconds
 from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
@@ -681,13 +681,6 @@ def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -
     assert "CAM_BACK is back" in _tail(graph.tmp / "node.log", 100000)
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far (/proc/<pid>/stat)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> None:
     ch = graph.checker
     start_d = len(ch.diags)
@@ -709,9 +702,9 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
         clouds, diags = len(ch.clouds), len(ch.diags)
         shares = []
         for _ in range(2):  # a busy loop takes a core in every window; a stray GC pass does not
-            cpu0, t0 = _cpu_seconds(graph.node.pid), time.monotonic()
+            cpu0, t0 = cpu_seconds(graph.node.pid), time.monotonic()
             time.sleep(3.0)
-            shares.append((_cpu_seconds(graph.node.pid) - cpu0) / (time.monotonic() - t0))
+            shares.append((cpu_seconds(graph.node.pid) - cpu0) / (time.monotonic() - t0))
             if shares[-1] < 0.25:
                 break
         assert len(ch.clouds) == clouds  # nothing to predict from: no output
