@@ -16,11 +16,11 @@ def _direct(value, shapes, locs, weights):
     for bi in range(b):
         for qi in range(q):
             for h in range(nh):
-                for l in range(nl):
-                    hh, ww = shapes[l]
+                for lv in range(nl):
+                    hh, ww = shapes[lv]
                     for p in range(npnt):
-                        x = locs[bi, qi, h, l, p, 0].item() * ww - 0.5
-                        y = locs[bi, qi, h, l, p, 1].item() * hh - 0.5
+                        x = locs[bi, qi, h, lv, p, 0].item() * ww - 0.5
+                        y = locs[bi, qi, h, lv, p, 1].item() * hh - 0.5
                         x0, y0 = math.floor(x), math.floor(y)
                         acc = torch.zeros(d, dtype=value.dtype)
                         for dx in (0, 1):
@@ -28,8 +28,8 @@ def _direct(value, shapes, locs, weights):
                                 xi, yi = x0 + dx, y0 + dy
                                 wgt = (1 - abs(x - xi)) * (1 - abs(y - yi))
                                 if 0 <= xi < ww and 0 <= yi < hh:
-                                    acc = acc + wgt * levels[l][bi, h, :, yi, xi]
-                        out[bi, qi, h] += weights[bi, qi, h, l, p] * acc
+                                    acc = acc + wgt * levels[lv][bi, h, :, yi, xi]
+                        out[bi, qi, h] += weights[bi, qi, h, lv, p] * acc
     return out.reshape(b, q, nh * d)
 
 
@@ -39,7 +39,9 @@ def _inputs(b=2, q=5, nh=2, d=3, shapes=((4, 6), (2, 3)), npnt=2, dtype=torch.fl
     value = torch.randn(b, s, nh, d, generator=g, dtype=dtype)
     # Some locations fall outside [0, 1] to exercise the zero padding.
     locs = torch.rand(b, q, nh, len(shapes), npnt, 2, generator=g, dtype=dtype) * 1.2 - 0.1
-    weights = torch.rand(b, q, nh, len(shapes) * npnt, generator=g, dtype=dtype).softmax(-1).view(b, q, nh, len(shapes), npnt)
+    weights = (
+        torch.rand(b, q, nh, len(shapes) * npnt, generator=g, dtype=dtype).softmax(-1).view(b, q, nh, len(shapes), npnt)
+    )
     return value, shapes, locs, weights
 
 
@@ -59,7 +61,9 @@ def test_reference_gradcheck():
     value.requires_grad_(True)
     locs.requires_grad_(True)
     weights.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda v, l, w: ms_deform_attn(v, shapes, l, w), (value, locs, weights), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(
+        lambda v, loc, w: ms_deform_attn(v, shapes, loc, w), (value, locs, weights), eps=1e-6, atol=1e-5
+    )
 
 
 def test_hit_path_equals_reference_on_hit_pairs():
@@ -82,18 +86,18 @@ def test_hit_path_gradients_match_reference():
     query = torch.tensor([0, 3, 1, 1, 2])
     for path in ("ref", "hits"):
         v = value.clone().requires_grad_(True)
-        l = locs[cam, query].clone().requires_grad_(True)
+        loc = locs[cam, query].clone().requires_grad_(True)
         if path == "ref":
-            full_l = locs.clone()
-            full_l[cam, query] = l
-            out = ms_deform_attn(v, shapes, full_l, weights)[cam, query]
+            full_loc = locs.clone()
+            full_loc[cam, query] = loc
+            out = ms_deform_attn(v, shapes, full_loc, weights)[cam, query]
         else:
-            out = ms_deform_attn_hits(split_levels(v, shapes), cam, l, weights[cam, query])
+            out = ms_deform_attn_hits(split_levels(v, shapes), cam, loc, weights[cam, query])
         out.square().sum().backward()
         if path == "ref":
-            g_ref = (v.grad.clone(), l.grad.clone())
+            g_ref = (v.grad.clone(), loc.grad.clone())
         else:
-            g_hit = (v.grad.clone(), l.grad.clone())
+            g_hit = (v.grad.clone(), loc.grad.clone())
     assert torch.allclose(g_ref[0], g_hit[0], atol=1e-10)
     assert torch.allclose(g_ref[1], g_hit[1], atol=1e-10)
 
@@ -111,18 +115,30 @@ def test_hit_path_rejects_unsorted_cameras():
 
 
 def test_softmax_last_equals_softmax_with_and_without_autograd() -> None:
+    # Both sides are compared with the float64 softmax, not with each other: torch's own
+    # float32 softmax takes vectorised or scalar exp paths depending on the thread split and
+    # alignment. The bound is float32's resolution: exp(x - max) of logits up to |x| ~ 100
+    # is exact to ~|x| ulp relative, i.e. ~1e-5 for the tiny probabilities, while a wrong
+    # axis or a missing max shift is off by O(0.1) or gives NaN.
     torch.manual_seed(0)
     x = torch.randn(257, 4, 12) * 30  # large logits: the max shift must keep exp finite
+    ref = x.double().softmax(-1)
+    eps = torch.finfo(torch.float32).eps
+    tol = 16 * eps  # absolute, on probabilities in [0, 1]
     with torch.inference_mode():
         fast = softmax_last(x.clone())
-    assert torch.allclose(fast, x.softmax(-1), atol=1e-6)
+    assert torch.isfinite(fast).all()
+    assert (fast.double() - ref).abs().max() <= tol
+    assert (x.softmax(-1).double() - ref).abs().max() <= tol  # the two agree through the reference
+    assert (fast.double().sum(-1) - 1).abs().max() <= tol
     a = x.clone().requires_grad_(True)
-    b = x.clone().requires_grad_(True)
+    b = x.double().requires_grad_(True)
     g = torch.randn_like(x)
     (softmax_last(a) * g).sum().backward()
-    (b.softmax(-1) * g).sum().backward()
-    assert torch.allclose(a.grad, b.grad, atol=1e-5)
-    assert torch.allclose(fast.sum(-1), torch.ones(257, 4))
+    (b.softmax(-1) * g.double()).sum().backward()
+    # d/dx_i = p_i (g_i - sum_j p_j g_j): float32 error ~ eps times the size of its terms.
+    bound = 16 * eps * (g.abs().amax(-1, keepdim=True).double() + 1)
+    assert ((a.grad.double() - b.grad).abs() <= bound).all()
 
 
 def test_hits_accept_grid_coordinates() -> None:

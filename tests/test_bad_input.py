@@ -60,6 +60,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointField
 from std_msgs.msg import Header
+from test_pipeline import BOX, REPO, SMALL, VOXEL, make_model, new_pipeline
 
 from osp_interfaces.srv import QueryPoints
 from osp_model.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
@@ -82,11 +83,16 @@ from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
 from osp_ros.poi_params import MODES, PARAM_NAMES, PoiError, parse_poi_params, validate_poi_params
 from osp_ros.query import QueryError, query_points_from_request
 from osp_ros.sync import Frame, FrameSet
-from ros_helpers.frames import render, rig
-from test_pipeline import BOX, REPO, SMALL, VOXEL, make_model, new_pipeline
+
+from helpers.frames import render, rig
 
 # deadline=None: examples that run the model take tens of ms on two shared cores.
-CASES = dict(deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+CASES = dict(
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 S = 1_000_000_000
 BASE = "base_link"
 
@@ -94,7 +100,11 @@ BASE = "base_link"
 
 any_float = st.floats(allow_nan=True, allow_infinity=True)
 junk_scalar = st.one_of(st.none(), st.booleans(), st.integers(), any_float, st.text(max_size=6), st.binary(max_size=4))
-junk = st.recursive(junk_scalar, lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=3), inner, max_size=3)), max_leaves=6)
+junk = st.recursive(
+    junk_scalar,
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=3), inner, max_size=3)),
+    max_leaves=6,
+)
 
 
 def _raises(kind: type, call, *args, **kw) -> BaseException:
@@ -122,7 +132,9 @@ def raw_images(draw) -> Image:
     step = draw(st.one_of(st.just(w * ch), st.integers(0, w * ch + 6)))
     n = draw(st.one_of(st.just(h * step), st.integers(0, h * step + 12)))
     data = draw(st.binary(min_size=n, max_size=n))
-    return Image(height=h, width=w, encoding=enc, step=step, is_bigendian=draw(st.integers(0, 1)), data=array.array("B", data))
+    return Image(
+        height=h, width=w, encoding=enc, step=step, is_bigendian=draw(st.integers(0, 1)), data=array.array("B", data)
+    )
 
 
 @settings(max_examples=250, **CASES)
@@ -148,8 +160,13 @@ def test_raw_image_fields(msg: Image) -> None:
         return
     out = image_to_rgb(msg)
     rows = np.array([list(data[r * step : r * step + w * ch]) for r in range(h)], np.uint8).reshape(h, w, ch)
-    expect = {"rgb8": rows, "rgba8": rows[..., :3], "bgr8": rows[..., ::-1], "bgra8": rows[..., 2::-1],
-              "mono8": np.repeat(rows, 3, axis=2)}[enc]
+    expect = {
+        "rgb8": rows,
+        "rgba8": rows[..., :3],
+        "bgr8": rows[..., ::-1],
+        "bgra8": rows[..., 2::-1],
+        "mono8": np.repeat(rows, 3, axis=2),
+    }[enc]
     assert out.dtype == np.uint8 and out.shape == (h, w, 3)
     np.testing.assert_array_equal(out, expect)
 
@@ -158,7 +175,16 @@ _IMG = np.random.default_rng(0).integers(0, 256, (12, 16, 3)).astype(np.uint8)
 _ENCODED = {fmt: bytes(rgb_to_compressed_msg(_IMG, fmt).data) for fmt in ("jpeg", "png")}
 _MAGIC = {"jpeg": b"\xff\xd8", "png": b"\x89PNG\r\n\x1a\n"}
 # Headers of formats Pillow knows but a CompressedImage does not carry (JPEG/PNG only).
-_OTHER_MAGIC = [b"BM", b"GIF89a", b"II*\x00", b"MM\x00*", b"P6\n16 12\n255\n", b"\x00\x00\x01\x00", b"RIFF\x00\x00\x00\x00WEBP", b"\x0a\x05\x01\x08"]
+_OTHER_MAGIC = [
+    b"BM",
+    b"GIF89a",
+    b"II*\x00",
+    b"MM\x00*",
+    b"P6\n16 12\n255\n",
+    b"\x00\x00\x01\x00",
+    b"RIFF\x00\x00\x00\x00WEBP",
+    b"\x0a\x05\x01\x08",
+]
 
 
 def _compressed(data: bytes, fmt: str = "jpeg") -> CompressedImage:
@@ -174,12 +200,14 @@ def _png_with_size(width: int, height: int) -> bytes:
 
 @pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # Pillow's, before the refusal
 @settings(max_examples=150, **CASES)
-@given(st.one_of(
-    st.binary(max_size=200),
-    st.tuples(st.sampled_from(_OTHER_MAGIC), st.binary(max_size=200)).map(b"".join),
-    st.tuples(st.sampled_from(list(_MAGIC.values())), st.binary(max_size=200)).map(b"".join),
-    st.tuples(st.integers(1, 2**31 - 1), st.integers(1, 2**31 - 1)).map(lambda s: _png_with_size(*s)),
-))
+@given(
+    st.one_of(
+        st.binary(max_size=200),
+        st.tuples(st.sampled_from(_OTHER_MAGIC), st.binary(max_size=200)).map(b"".join),
+        st.tuples(st.sampled_from(list(_MAGIC.values())), st.binary(max_size=200)).map(b"".join),
+        st.tuples(st.integers(1, 2**31 - 1), st.integers(1, 2**31 - 1)).map(lambda s: _png_with_size(*s)),
+    )
+)
 @example(b"\x00\x00\x02" + bytes(9) + b"\x02\x00\x02\x00\x18\x00" + bytes(12))  # a 2x2 TGA: no magic number
 @example(_png_with_size(12000, 9000))  # 108 Mpx: Pillow would only warn, then allocate it
 def test_compressed_random_bytes(data: bytes) -> None:
@@ -193,7 +221,11 @@ def test_compressed_random_bytes(data: bytes) -> None:
         text = str(exc)
         if not data:
             assert "has no data" in text
-        elif data.startswith(_MAGIC["png"]) and data[12:16] == b"IHDR" and math.prod(struct.unpack(">II", data[16:24])) > 89478485:
+        elif (
+            data.startswith(_MAGIC["png"])
+            and data[12:16] == b"IHDR"
+            and math.prod(struct.unpack(">II", data[16:24])) > 89478485
+        ):
             assert "too large" in text  # refused before the pixels are allocated
         elif not data.startswith(tuple(_MAGIC.values())):
             assert "is not a JPEG/PNG image" in text  # never decoded by another Pillow plugin
@@ -235,8 +267,12 @@ def test_compressed_damaged_jpeg_png(fmt: str, cut, flips) -> None:
 
 # ------------------------------------------------------------------------------- camera info
 
-_bad_focal = st.one_of(st.sampled_from([0.0, -0.0, -1.0, float("nan"), float("inf"), -float("inf")]), st.floats(max_value=0.0))
-_bad_rows = st.sampled_from([(0.0, 0.0, 0.0), (1.0, 0.0, 1.0), (0.0, 0.0, 2.0), (float("nan"), 0.0, 1.0), (0.0, float("inf"), 1.0)])
+_bad_focal = st.one_of(
+    st.sampled_from([0.0, -0.0, -1.0, float("nan"), float("inf"), -float("inf")]), st.floats(max_value=0.0)
+)
+_bad_rows = st.sampled_from(
+    [(0.0, 0.0, 0.0), (1.0, 0.0, 1.0), (0.0, 0.0, 2.0), (float("nan"), 0.0, 1.0), (0.0, float("inf"), 1.0)]
+)
 
 
 @st.composite
@@ -258,14 +294,20 @@ def camera_infos(draw) -> CameraInfo:
     k = [fx, skew, draw(st.floats(-1e4, 1e4)), k10, fy, draw(st.floats(-1e4, 1e4)), *bottom]
     if defect == "zeros":
         k = [0.0] * 9  # an uncalibrated camera
-    msg = CameraInfo(height=draw(st.one_of(st.integers(1, 2000), st.just(0))), width=draw(st.one_of(st.integers(1, 2000), st.just(0))))
+    msg = CameraInfo(
+        height=draw(st.one_of(st.integers(1, 2000), st.just(0))),
+        width=draw(st.one_of(st.integers(1, 2000), st.just(0))),
+    )
     msg.header.frame_id = draw(st.sampled_from(["CAM_FRONT", "", "cam/x"]))
     msg.k = k
     # D, R and P are not read (K describes the rectified images the node gets): NaN there is harmless.
     msg.d = draw(st.lists(any_float, max_size=8))
     msg.r = draw(st.lists(any_float, min_size=9, max_size=9))
     msg.p = draw(st.lists(any_float, min_size=12, max_size=12))
-    msg.binning_x, msg.binning_y = draw(st.sampled_from([0, 1, 2, 4, 5000, 2**32 - 1])), draw(st.sampled_from([0, 1, 2, 4, 5000]))
+    msg.binning_x, msg.binning_y = (
+        draw(st.sampled_from([0, 1, 2, 4, 5000, 2**32 - 1])),
+        draw(st.sampled_from([0, 1, 2, 4, 5000])),
+    )
     if draw(st.booleans()):  # a region of interest, inside the image or overhanging it by up to 2 pixels
         msg.roi.x_offset, msg.roi.y_offset = draw(st.integers(0, msg.width)), draw(st.integers(0, msg.height))
         msg.roi.width = draw(st.integers(0, msg.width - msg.roi.x_offset + 2))
@@ -319,15 +361,25 @@ def test_camera_info_fields(msg: CameraInfo) -> None:
 
 
 @settings(max_examples=60, **CASES)
-@given(st.one_of(
-    st.lists(st.floats(1.0, 100.0), max_size=20).filter(lambda k: len(k) != 9),
-    st.lists(st.one_of(st.floats(1.0, 100.0), st.sampled_from(["fx", "", "1,0"]), st.just({})), min_size=9, max_size=9)
-    .filter(lambda k: any(not isinstance(v, float) for v in k)),
-))
+@given(
+    st.one_of(
+        st.lists(st.floats(1.0, 100.0), max_size=20).filter(lambda k: len(k) != 9),
+        st.lists(
+            st.one_of(st.floats(1.0, 100.0), st.sampled_from(["fx", "", "1,0"]), st.just({})), min_size=9, max_size=9
+        ).filter(lambda k: any(not isinstance(v, float) for v in k)),
+    )
+)
 def test_camera_info_from_a_bag_with_a_bad_k(k: list) -> None:
     """Messages read from bags (rosbags, mcap) carry K as any-length arrays: ValueError 'K'."""
-    msg = SimpleNamespace(header=SimpleNamespace(frame_id="CAM_FRONT"), k=k, height=900, width=1600,
-                          roi=SimpleNamespace(x_offset=0, y_offset=0, width=0, height=0), binning_x=0, binning_y=0)
+    msg = SimpleNamespace(
+        header=SimpleNamespace(frame_id="CAM_FRONT"),
+        k=k,
+        height=900,
+        width=1600,
+        roi=SimpleNamespace(x_offset=0, y_offset=0, width=0, height=0),
+        binning_x=0,
+        binning_y=0,
+    )
     exc = _raises(ValueError, camera_info_to_intrinsics, msg)
     _names_one_of(str(exc), ["K must have 9 values", "K must be 9 numbers"])
 
@@ -372,7 +424,23 @@ def reference(model, extrinsics) -> dict:
 def bad_payloads(draw, cam: str):
     """(payload, words its camera error must contain)."""
     h, w = _SIZE
-    kind = draw(st.sampled_from(["size_raw", "size_array", "size_png", "array", "encoding", "step", "data", "jpeg_cut", "garbage", "empty", "object"]))
+    kind = draw(
+        st.sampled_from(
+            [
+                "size_raw",
+                "size_array",
+                "size_png",
+                "array",
+                "encoding",
+                "step",
+                "data",
+                "jpeg_cut",
+                "garbage",
+                "empty",
+                "object",
+            ]
+        )
+    )
     if kind.startswith("size"):
         sh, sw = draw(st.tuples(st.integers(1, 24), st.integers(1, 24)))
         payload = render(CAMERA_NAMES.index(cam), 0, (sh, sw))
@@ -382,7 +450,17 @@ def bad_payloads(draw, cam: str):
             payload = rgb_to_compressed_msg(payload, "png")
         return payload, [f"bad image: it is {sw}x{sh} but its CameraInfo says {w}x{h}"]
     if kind == "array":
-        shape, dtype = draw(st.sampled_from([((h, w), np.uint8), ((h, w, 4), np.uint8), ((h, w, 3), np.float32), ((h, w, 3), np.uint16), ((3,), np.uint8)]))
+        shape, dtype = draw(
+            st.sampled_from(
+                [
+                    ((h, w), np.uint8),
+                    ((h, w, 4), np.uint8),
+                    ((h, w, 3), np.float32),
+                    ((h, w, 3), np.uint16),
+                    ((3,), np.uint8),
+                ]
+            )
+        )
         return np.zeros(shape, dtype), ["image array must be (H, W, 3) uint8"]
     msg = rgb_to_image_msg(_good_rgb(cam))
     if kind == "encoding":
@@ -437,13 +515,21 @@ def test_pipeline_leaves_out_bad_cameras(frame_pipes, reference, data) -> None:
         else:
             kind = data.draw(st.sampled_from(["array", "rgb8", "bgr8", "png"]))  # all lossless
             rgb = _good_rgb(cam)
-            frames[cam] = Frame(cam, stamp, rgb if kind == "array" else rgb_to_compressed_msg(rgb, "png") if kind == "png"
-                                else rgb_to_image_msg(rgb, encoding=kind))
+            frames[cam] = Frame(
+                cam,
+                stamp,
+                rgb
+                if kind == "array"
+                else rgb_to_compressed_msg(rgb, "png")
+                if kind == "png"
+                else rgb_to_image_msg(rgb, encoding=kind),
+            )
         if not has_info:
             expect_err[cam] = ["no CameraInfo received"]
     usable = tuple(c for c in present if c not in expect_err)
     assert assembly.no_info_reason(pipe, FrameSet(stamp, frames)) == (
-        "no CameraInfo CAM_BACK" if which == "front_info_only" and "CAM_BACK" in present else None)
+        "no CameraInfo CAM_BACK" if which == "front_info_only" and "CAM_BACK" in present else None
+    )
     if not usable:
         exc = _raises(PipelineError, pipe.process, FrameSet(stamp, frames))
         assert "0 usable camera(s), need 1" in str(exc)
@@ -470,7 +556,9 @@ def intrinsics(draw):
     kind = draw(st.sampled_from(["entry", "shape", "size"]))
     size = _SIZE
     if kind == "entry":  # any entry set to anything: only a finite K with fx, fy > 0 is kept
-        k[draw(st.integers(0, 2)), draw(st.integers(0, 2))] = draw(st.one_of(st.sampled_from([0.0, -1.0, float("nan"), float("inf")]), st.floats()))
+        k[draw(st.integers(0, 2)), draw(st.integers(0, 2))] = draw(
+            st.one_of(st.sampled_from([0.0, -1.0, float("nan"), float("inf")]), st.floats())
+        )
     elif kind == "shape":
         k = np.ones(draw(st.sampled_from([(2, 2), (9,), (3, 4), (0,), (3, 3, 1), (1, 3, 3)])))
     else:
@@ -499,18 +587,41 @@ def test_set_intrinsics_rejects_unusable_k(frame_pipes, reference, case) -> None
 
 # ------------------------------------------------------------------------------ query service
 
-_FOREIGN = st.one_of(st.sampled_from(["map", "odom", "CAM_FRONT", "base_link2", "base link", "//base_linkx"]), st.text(min_size=1, max_size=8)) \
-    .filter(lambda f: f.strip().lstrip("/") not in ("", BASE))
+_FOREIGN = st.one_of(
+    st.sampled_from(["map", "odom", "CAM_FRONT", "base_link2", "base link", "//base_linkx"]),
+    st.text(min_size=1, max_size=8),
+).filter(lambda f: f.strip().lstrip("/") not in ("", BASE))
 _SAME = st.sampled_from(["", BASE, "/" + BASE, f" {BASE} ", " "])
-_MUTATIONS = ["none", "frame", "points_frame", "cap", "height_cap", "empty", "nan", "drop_field", "datatype", "count",
-              "step_small", "offset", "row_step", "truncate", "grow_width", "grow_height", "dup", "bigendian", "stamp"]
+_MUTATIONS = [
+    "none",
+    "frame",
+    "points_frame",
+    "cap",
+    "height_cap",
+    "empty",
+    "nan",
+    "drop_field",
+    "datatype",
+    "count",
+    "step_small",
+    "offset",
+    "row_step",
+    "truncate",
+    "grow_width",
+    "grow_height",
+    "dup",
+    "bigendian",
+    "stamp",
+]
 
 
 @st.composite
 def query_cases(draw):
     """(request, max_points, expected message or None, the points asked)."""
     n = draw(st.integers(1, 12))
-    xyz = np.asarray(draw(st.lists(st.floats(-1e6, 1e6, width=32), min_size=3 * n, max_size=3 * n)), np.float32).reshape(n, 3)
+    xyz = np.asarray(
+        draw(st.lists(st.floats(-1e6, 1e6, width=32), min_size=3 * n, max_size=3 * n)), np.float32
+    ).reshape(n, 3)
     mutation = draw(st.sampled_from(_MUTATIONS))
     if mutation == "nan":
         rows = draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=n, unique=True))
@@ -560,7 +671,11 @@ def query_cases(draw):
     elif mutation == "datatype":
         f = cloud.fields[draw(st.integers(0, 2))]
         f.datatype = draw(st.integers(0, 255).filter(lambda d: d != PointField.FLOAT32))
-        expect = f"field {f.name!r} must be FLOAT32" if 1 <= f.datatype <= 8 else f"field {f.name!r} has unknown datatype {f.datatype}"
+        expect = (
+            f"field {f.name!r} must be FLOAT32"
+            if 1 <= f.datatype <= 8
+            else f"field {f.name!r} has unknown datatype {f.datatype}"
+        )
     elif mutation == "count":
         f = cloud.fields[draw(st.integers(0, 2))]
         f.count = draw(st.integers(2, 16))
@@ -632,20 +747,38 @@ _DATATYPES = st.sampled_from([PointField.FLOAT32] * 4 + [0, 1, 2, 6, 8, 9, 200])
 def random_clouds(draw):
     if draw(st.sampled_from([True, True, False])):  # mostly x, y, z FLOAT32 anywhere, so reading gets tested
         offsets = draw(st.permutations([0, 4, 8, 12, 16]))
-        fields = [PointField(name=c, offset=o, datatype=PointField.FLOAT32, count=1) for c, o in zip("xyz", offsets)]
+        fields = [
+            PointField(name=c, offset=o, datatype=PointField.FLOAT32, count=1)
+            for c, o in zip("xyz", offsets, strict=False)
+        ]
         if draw(st.booleans()):  # a field that is not read, of any datatype
-            fields.append(PointField(name=draw(st.sampled_from(["intensity", "ring"])), offset=offsets[3], datatype=draw(_DATATYPES), count=1))
+            fields.append(
+                PointField(
+                    name=draw(st.sampled_from(["intensity", "ring"])),
+                    offset=offsets[3],
+                    datatype=draw(_DATATYPES),
+                    count=1,
+                )
+            )
         fields = draw(st.permutations(fields))
         step = draw(st.one_of(st.just(max(offsets[:3]) + 4 + draw(st.integers(0, 8))), st.integers(0, 28)))
     else:  # anything: names repeated or missing, any offsets, datatypes and counts
-        fields = [PointField(name=draw(st.sampled_from(_LAYOUT_NAMES)), offset=draw(st.integers(0, 24)), datatype=draw(_DATATYPES),
-                             count=draw(st.sampled_from([1, 1, 1, 0, 2])))
-                  for _ in range(draw(st.integers(0, 6)))]
+        fields = [
+            PointField(
+                name=draw(st.sampled_from(_LAYOUT_NAMES)),
+                offset=draw(st.integers(0, 24)),
+                datatype=draw(_DATATYPES),
+                count=draw(st.sampled_from([1, 1, 1, 0, 2])),
+            )
+            for _ in range(draw(st.integers(0, 6)))
+        ]
         step = draw(st.integers(0, 28))
     w, h = draw(st.integers(1, 6)), draw(st.integers(1, 3))
     if draw(st.sampled_from([False] * 9 + [True])):  # now and then an empty cloud
         w, h = (0, h) if draw(st.booleans()) else (w, 0)
-    row_step = draw(st.one_of(st.just(w * step), st.just(w * step + draw(st.integers(1, 9))), st.integers(0, 6 * 28 + 8)))
+    row_step = draw(
+        st.one_of(st.just(w * step), st.just(w * step + draw(st.integers(1, 9))), st.integers(0, 6 * 28 + 8))
+    )
     need = (h - 1) * row_step + w * step if w * h else 0
     n_bytes = draw(st.one_of(st.just(need), st.just(need + draw(st.integers(1, 9))), st.integers(0, 600)))
     data = draw(st.binary(min_size=n_bytes, max_size=n_bytes))
@@ -667,8 +800,12 @@ def test_query_request_random_layout(cloud) -> None:
     w, h, step, row_step, data = cloud.width, cloud.height, cloud.point_step, cloud.row_step, bytes(cloud.data)
     names = [f.name for f in cloud.fields]
     by = {f.name: f for f in cloud.fields}
-    well_formed = not cloud.is_bigendian and len(set(names)) == len(names) and all(c in by for c in "xyz") and all(
-        by[c].datatype == PointField.FLOAT32 and by[c].count <= 1 and by[c].offset + 4 <= step for c in "xyz")
+    well_formed = (
+        not cloud.is_bigendian
+        and len(set(names)) == len(names)
+        and all(c in by for c in "xyz")
+        and all(by[c].datatype == PointField.FLOAT32 and by[c].count <= 1 and by[c].offset + 4 <= step for c in "xyz")
+    )
     n = w * h
     if n == 0:
         assert str(_raises(QueryError, query_points_from_request, req, BASE, 1000)) == "no query points (empty cloud)"
@@ -678,12 +815,21 @@ def test_query_request_random_layout(cloud) -> None:
         text = str(_raises(QueryError, query_points_from_request, req, BASE, 1000))
         assert text.startswith("malformed request: ") and "PointCloud2" in text
         return
-    expect = np.array([[struct.unpack_from("<f", data, r * row_step + c * step + by[a].offset)[0] for a in "xyz"]
-                       for r in range(h) for c in range(w)], np.float32)
+    expect = np.array(
+        [
+            [struct.unpack_from("<f", data, r * row_step + c * step + by[a].offset)[0] for a in "xyz"]
+            for r in range(h)
+            for c in range(w)
+        ],
+        np.float32,
+    )
     bad = ~np.isfinite(expect).all(axis=1)
     if bad.any():
         exc = _raises(QueryError, query_points_from_request, req, BASE, 1000)
-        assert str(exc) == f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})"
+        assert (
+            str(exc)
+            == f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})"
+        )
         return
     got, stamp = query_points_from_request(req, BASE, 1000)
     np.testing.assert_array_equal(got, expect)
@@ -734,10 +880,28 @@ def test_pipeline_query_stamps_and_points(query_pipe, stamp, tolerance, coords) 
 
 # -------------------------------------------------------------------------------- parameters
 
-_GOOD_POIS = {"pois.mode": "grid", "pois.range": [-4.0, -4.0, -1.0, 4.0, 4.0, 2.2], "pois.voxel_size": 0.8,
-              "pois.boxes": [0.0, 0.0, 0.0, 1.6, 0.8, 0.8], "pois.points": [1.0, 2.0, 3.0], "pois.max_points": 10**6}
-_not_number = st.one_of(st.none(), st.booleans(), st.text(max_size=5), st.lists(st.floats(0.1, 1), max_size=2), st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))
-_bad_item = st.one_of(st.text(max_size=3), st.none(), st.booleans(), st.lists(st.floats(0, 1), max_size=2), st.sampled_from([float("nan"), float("inf"), -float("inf")]))
+_GOOD_POIS = {
+    "pois.mode": "grid",
+    "pois.range": [-4.0, -4.0, -1.0, 4.0, 4.0, 2.2],
+    "pois.voxel_size": 0.8,
+    "pois.boxes": [0.0, 0.0, 0.0, 1.6, 0.8, 0.8],
+    "pois.points": [1.0, 2.0, 3.0],
+    "pois.max_points": 10**6,
+}
+_not_number = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.text(max_size=5),
+    st.lists(st.floats(0.1, 1), max_size=2),
+    st.dictionaries(st.text(max_size=2), st.integers(), max_size=2),
+)
+_bad_item = st.one_of(
+    st.text(max_size=3),
+    st.none(),
+    st.booleans(),
+    st.lists(st.floats(0, 1), max_size=2),
+    st.sampled_from([float("nan"), float("inf"), -float("inf")]),
+)
 
 
 def _bad_list(multiple: int):
@@ -745,7 +909,8 @@ def _bad_list(multiple: int):
     or non-finite item, or not a list at all."""
     wrong_len = st.lists(st.floats(-10, 10), max_size=20).filter(lambda v: len(v) % multiple != 0)
     bad_item = st.tuples(st.lists(st.floats(-10, 10), max_size=11), _bad_item, st.integers(0, 11)).map(
-        lambda t: t[0][: t[2]] + [t[1]] + t[0][t[2] :])
+        lambda t: t[0][: t[2]] + [t[1]] + t[0][t[2] :]
+    )
     not_list = st.one_of(st.none(), st.text(max_size=6), st.integers(), st.floats(), st.booleans())
     return st.one_of(wrong_len, bad_item, not_list)
 
@@ -756,21 +921,49 @@ def bad_poi_values(draw):
     values = dict(_GOOD_POIS, **{"pois.mode": draw(st.sampled_from(MODES))})
     name = draw(st.sampled_from(PARAM_NAMES + ("geometry", "empty")))
     if name == "pois.mode":
-        values[name] = draw(st.one_of(st.text(max_size=12).filter(lambda m: m not in MODES), _not_number, st.sampled_from(
-            ["Grid", "grid ", "box", b"grid", ["grid"], ("grid",), np.array(["grid"]), np.array(["grid", "points"]), None, 0, True])))
+        values[name] = draw(
+            st.one_of(
+                st.text(max_size=12).filter(lambda m: m not in MODES),
+                _not_number,
+                st.sampled_from(
+                    [
+                        "Grid",
+                        "grid ",
+                        "box",
+                        b"grid",
+                        ["grid"],
+                        ("grid",),
+                        np.array(["grid"]),
+                        np.array(["grid", "points"]),
+                        None,
+                        0,
+                        True,
+                    ]
+                ),
+            )
+        )
     elif name == "pois.max_points":
-        values[name] = draw(st.one_of(st.integers(max_value=0), st.floats(), st.booleans(), st.text(max_size=4), st.none()))
+        values[name] = draw(
+            st.one_of(st.integers(max_value=0), st.floats(), st.booleans(), st.text(max_size=4), st.none())
+        )
     elif name == "pois.voxel_size":
-        values[name] = draw(st.one_of(st.floats(max_value=0.0), st.sampled_from([float("nan"), float("inf")]), _not_number))
+        values[name] = draw(
+            st.one_of(st.floats(max_value=0.0), st.sampled_from([float("nan"), float("inf")]), _not_number)
+        )
     elif name in ("pois.range", "pois.boxes", "pois.points"):
-        values[name] = draw(_bad_list(3 if name == "pois.points" else 6)) if name != "pois.range" else draw(
-            st.one_of(_bad_list(6), st.lists(st.floats(-10, 10), min_size=12, max_size=12)))
+        values[name] = (
+            draw(_bad_list(3 if name == "pois.points" else 6))
+            if name != "pois.range"
+            else draw(st.one_of(_bad_list(6), st.lists(st.floats(-10, 10), min_size=12, max_size=12)))
+        )
     elif name == "geometry":  # well-typed numbers that make no grid or box of whole voxels
         which = draw(st.sampled_from(["pois.range", "pois.boxes"]))
         values["pois.mode"] = draw(st.sampled_from(["grid", "visible_grid"])) if which == "pois.range" else "boxes"
         lo = draw(st.lists(st.floats(-10, 10), min_size=3, max_size=3))
-        size = draw(st.lists(st.one_of(st.floats(-5, 0), st.floats(0.01, 0.79), st.floats(0.81, 1.59)), min_size=3, max_size=3))
-        values[which] = lo + [a + s for a, s in zip(lo, size)]
+        size = draw(
+            st.lists(st.one_of(st.floats(-5, 0), st.floats(0.01, 0.79), st.floats(0.81, 1.59)), min_size=3, max_size=3)
+        )
+        values[which] = lo + [a + s for a, s in zip(lo, size, strict=False)]
         name = which
     else:  # an empty set for the mode that uses it
         values["pois.mode"] = draw(st.sampled_from(["boxes", "points"]))
@@ -798,15 +991,23 @@ def counted_pois(draw):
     """(values, exact point count), grids of up to 2**66 points."""
     mode = draw(st.sampled_from(MODES))
     voxel = draw(st.sampled_from([0.125, 0.25, 0.5, 1.0, 2.0]))  # exact binary fractions: exact ranges
-    axis = st.one_of(st.integers(1, 60), st.integers(1, 2**22), st.integers(2**21, 2**22))  # the last: past 2**63 in all
+    axis = st.one_of(
+        st.integers(1, 60), st.integers(1, 2**22), st.integers(2**21, 2**22)
+    )  # the last: past 2**63 in all
 
     def box() -> tuple[list[float], int]:
         lo = [draw(st.integers(-400, 400)) * voxel for _ in range(3)]
         dims = [draw(axis) for _ in range(3)]
-        return lo + [a + d * voxel for a, d in zip(lo, dims)], math.prod(dims)
+        return lo + [a + d * voxel for a, d in zip(lo, dims, strict=False)], math.prod(dims)
 
-    values = dict(_GOOD_POIS, **{"pois.mode": mode, "pois.voxel_size": voxel,
-                                 "pois.max_points": draw(st.one_of(st.integers(1, 10**7), st.integers(1, 2**63)))})
+    values = dict(
+        _GOOD_POIS,
+        **{
+            "pois.mode": mode,
+            "pois.voxel_size": voxel,
+            "pois.max_points": draw(st.one_of(st.integers(1, 10**7), st.integers(1, 2**63))),
+        },
+    )
     if mode in ("grid", "visible_grid"):
         values["pois.range"], count = box()
     elif mode == "boxes":
@@ -821,7 +1022,9 @@ def counted_pois(draw):
 
 @settings(max_examples=150, **CASES)
 @given(counted_pois())
-@example((dict(_GOOD_POIS, **{"pois.range": [0.0, 0.0, 0.0, 2.0**19, 2.0**19, 2.0**19], "pois.voxel_size": 0.125}), 2**66))  # 0 in int64
+@example(
+    (dict(_GOOD_POIS, **{"pois.range": [0.0, 0.0, 0.0, 2.0**19, 2.0**19, 2.0**19], "pois.voxel_size": 0.125}), 2**66)
+)  # 0 in int64
 def test_poi_counts_and_max_points(case) -> None:
     """A grid, boxes or points with more points than pois.max_points: PoiError with the exact
     count and the cap (no integer wrap-around for huge grids); at or below it: the count."""
@@ -835,9 +1038,13 @@ def test_poi_counts_and_max_points(case) -> None:
 
 
 @settings(max_examples=30, **CASES)
-@given(st.one_of(st.integers(53, 1023).map(lambda e: [0.0, 0.0, 0.0, 2.0**e, 1.0, 1.0]),
-                 st.just([-1e308, 0.0, 0.0, 1e308, 1.0, 1.0])),
-       st.sampled_from(["grid", "visible_grid", "boxes"]))
+@given(
+    st.one_of(
+        st.integers(53, 1023).map(lambda e: [0.0, 0.0, 0.0, 2.0**e, 1.0, 1.0]),
+        st.just([-1e308, 0.0, 0.0, 1e308, 1.0, 1.0]),
+    ),
+    st.sampled_from(["grid", "visible_grid", "boxes"]),
+)
 def test_poi_uncountable_grid(span: list, mode: str) -> None:
     """A range of 2**53 voxels or more along an axis (past whole floats and near the end of
     int64, or an Inf width): PoiError 'too large' naming the parameter, not a cast overflow."""
@@ -857,7 +1064,11 @@ def _value_ok(name: str, value) -> bool:
     if isinstance(d, (int, float)):
         if type(value) not in ((int,) if isinstance(d, int) else (int, float)):
             return False
-        return p.range is None or (math.isfinite(value) if isinstance(value, float) else True) and p.range[0] <= value <= p.range[1]
+        return (
+            p.range is None
+            or (math.isfinite(value) if isinstance(value, float) else True)
+            and p.range[0] <= value <= p.range[1]
+        )
     if isinstance(d, str):
         return type(value) is str and (p.choices is None or value in p.choices)
     kinds = (str,) if isinstance(d[0], str) else (int, float)
@@ -865,7 +1076,11 @@ def _value_ok(name: str, value) -> bool:
 
 
 _check_values = st.one_of(
-    junk, st.integers(), st.integers(-(10**400), 10**400), st.floats(), st.lists(st.one_of(st.floats(), st.integers(), st.text(max_size=3)), max_size=6),
+    junk,
+    st.integers(),
+    st.integers(-(10**400), 10**400),
+    st.floats(),
+    st.lists(st.one_of(st.floats(), st.integers(), st.text(max_size=3)), max_size=6),
     st.sampled_from(["compressed", "raw", "cpu", "cuda", "best_effort", "grid", "visible_grid"]),
     st.sampled_from([p.default for p in PARAMS]),
 )
@@ -893,7 +1108,9 @@ _set_values = {
     "pois.mode": st.one_of(st.sampled_from(MODES), st.sampled_from(["voxels", ""])),
     "pois.boxes": st.one_of(st.just([-10.0, -4.0, -1.0, -2.0, 4.0, 1.4]), st.lists(st.floats(-20, 20), max_size=13)),
     "pois.points": st.one_of(st.just([10.0, 0.0, 0.0]), st.lists(st.floats(-20, 20), max_size=7)),
-    "pois.range": st.one_of(st.just([-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]), st.lists(st.floats(-50, 50), min_size=5, max_size=7)),
+    "pois.range": st.one_of(
+        st.just([-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]), st.lists(st.floats(-50, 50), min_size=5, max_size=7)
+    ),
     "pois.max_points": st.one_of(st.integers(1, 10**7), st.integers(-5, 0), st.just(10**8)),
     "min_confidence": st.one_of(st.floats(0, 1), st.floats(1.0001, 10), st.just(float("nan"))),
     "cache_frames": st.integers(-3, 200),
@@ -904,8 +1121,11 @@ _set_values = {
 
 
 @settings(max_examples=100, **CASES)
-@given(st.dictionaries(st.sampled_from(sorted(_set_values)), st.none(), min_size=1, max_size=3).flatmap(
-    lambda d: st.fixed_dictionaries({k: _set_values[k] for k in d})))
+@given(
+    st.dictionaries(st.sampled_from(sorted(_set_values)), st.none(), min_size=1, max_size=3).flatmap(
+        lambda d: st.fixed_dictionaries({k: _set_values[k] for k in d})
+    )
+)
 def test_on_set_parameters(changes: dict) -> None:
     """The node's set-parameters callback (no graph: called on a stand-in holding the values):
     a change set is accepted exactly when every value passes check_value and the merged PoI
@@ -935,8 +1155,11 @@ def ckpt_dir(tmp_path_factory) -> dict:
     d = tmp_path_factory.mktemp("ckpt")
     zip_path, legacy_path, real = d / "small.pt", d / "legacy.pt", d / "real.pt"
     save_checkpoint(zip_path, torch.nn.Linear(3, 2), SMALL, meta={"seed": 1})
-    torch.save({"format": "osp", "version": 1, "config": SMALL.to_dict(), "model": torch.nn.Linear(3, 2).state_dict()},
-               legacy_path, _use_new_zipfile_serialization=False)
+    torch.save(
+        {"format": "osp", "version": 1, "config": SMALL.to_dict(), "model": torch.nn.Linear(3, 2).state_dict()},
+        legacy_path,
+        _use_new_zipfile_serialization=False,
+    )
     torch.manual_seed(0)
     from osp_model.model import OSP
 
@@ -944,8 +1167,16 @@ def ckpt_dir(tmp_path_factory) -> dict:
     return {"dir": d, "seeds": [zip_path.read_bytes(), legacy_path.read_bytes()], "real": real, "n": itertools.count()}
 
 
-_CKPT_REASONS = ["truncated or not a torch checkpoint", "refused", "is not an osp checkpoint", "has checkpoint version", "lacks '",
-                 "bad config", "'model' is not a state dict", "weights do not fit"]
+_CKPT_REASONS = [
+    "truncated or not a torch checkpoint",
+    "refused",
+    "is not an osp checkpoint",
+    "has checkpoint version",
+    "lacks '",
+    "bad config",
+    "'model' is not a state dict",
+    "weights do not fit",
+]
 
 
 def _fresh(ckpt_dir: dict, suffix: str = ".pt") -> Path:
@@ -953,8 +1184,12 @@ def _fresh(ckpt_dir: dict, suffix: str = ".pt") -> Path:
 
 
 @settings(max_examples=100, **CASES)
-@given(st.integers(0, 1), st.one_of(st.none(), st.floats(0, 0.9999)), st.lists(st.tuples(st.floats(0, 0.9999), st.integers(0, 255)), max_size=6),
-       st.binary(max_size=16))
+@given(
+    st.integers(0, 1),
+    st.one_of(st.none(), st.floats(0, 0.9999)),
+    st.lists(st.tuples(st.floats(0, 0.9999), st.integers(0, 255)), max_size=6),
+    st.binary(max_size=16),
+)
 def test_checkpoint_damaged(ckpt_dir, seed: int, cut, flips, tail: bytes) -> None:
     """Checkpoints cut short, with bytes overwritten or junk appended (zip and legacy torch
     formats): CheckpointError with a reason, from read_checkpoint, load_model and, as
@@ -978,15 +1213,31 @@ def test_checkpoint_damaged(ckpt_dir, seed: int, cut, flips, tail: bytes) -> Non
     _names_one_of(str(_raises(assembly.ConfigError, assembly.load_checkpoint, str(path))), ["cannot load the model: "])
 
 
-_plain = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(), st.text(max_size=4),
-                                st.sampled_from([torch.zeros(2), torch.ones(1, dtype=torch.int64)])),
-                      lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.one_of(st.text(max_size=3), st.integers(0, 3)), inner, max_size=3)),
-                      max_leaves=5)
+_plain = st.recursive(
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-5, 5),
+        st.floats(),
+        st.text(max_size=4),
+        st.sampled_from([torch.zeros(2), torch.ones(1, dtype=torch.int64)]),
+    ),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=3),
+        st.dictionaries(st.one_of(st.text(max_size=3), st.integers(0, 3)), inner, max_size=3),
+    ),
+    max_leaves=5,
+)
 # Config fields whose bad values the dataclass checks catch, before any layer is built.
-_checked_fields = {"depth": st.one_of(st.integers(-3, 200), _plain), "fpn_stages": st.one_of(st.lists(st.integers(-2, 6), max_size=4), _plain),
-                   "num_levels": st.integers(-3, 2), "num_heads": st.sampled_from([0, 3, 5, 7]),
-                   "image_size": st.one_of(st.lists(st.integers(1, 100), min_size=2, max_size=2), _plain),
-                   "resnet_style": st.one_of(st.text(max_size=5), _plain), "scene_range": st.lists(st.floats(), max_size=5)}
+_checked_fields = {
+    "depth": st.one_of(st.integers(-3, 200), _plain),
+    "fpn_stages": st.one_of(st.lists(st.integers(-2, 6), max_size=4), _plain),
+    "num_levels": st.integers(-3, 2),
+    "num_heads": st.sampled_from([0, 3, 5, 7]),
+    "image_size": st.one_of(st.lists(st.integers(1, 100), min_size=2, max_size=2), _plain),
+    "resnet_style": st.one_of(st.text(max_size=5), _plain),
+    "scene_range": st.lists(st.floats(), max_size=5),
+}
 
 
 @st.composite
@@ -1000,7 +1251,11 @@ def checkpoint_contents(draw):
         if draw(st.booleans()):
             del good[key]
         else:
-            good[key] = draw(_plain.filter(lambda v: not (key == "model" and isinstance(v, dict) and all(isinstance(k, str) for k in v))))
+            good[key] = draw(
+                _plain.filter(
+                    lambda v: not (key == "model" and isinstance(v, dict) and all(isinstance(k, str) for k in v))
+                )
+            )
         return good
     field = draw(st.sampled_from(sorted(_checked_fields) + ["unknown"]))
     good["config"] = dict(good["config"])
@@ -1025,11 +1280,13 @@ def test_checkpoint_random_contents(ckpt_dir, content) -> None:
 
 
 def _marker_call(kind: str, marker: Path):
-    return {"exec": (exec, (f"open({str(marker)!r}, 'w').write('pwned')",)),
-            "eval": (eval, (f"open({str(marker)!r}, 'w')",)),
-            "system": (os.system, (f"touch {marker}",)),
-            "open": (open, (str(marker), "w")),
-            "touch": (Path.touch, (marker,))}[kind]
+    return {
+        "exec": (exec, (f"open({str(marker)!r}, 'w').write('pwned')",)),
+        "eval": (eval, (f"open({str(marker)!r}, 'w')",)),
+        "system": (os.system, (f"touch {marker}",)),
+        "open": (open, (str(marker), "w")),
+        "touch": (Path.touch, (marker,)),
+    }[kind]
 
 
 class _Evil:
@@ -1042,8 +1299,12 @@ class _Evil:
 
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")  # torch's, for protocols 3 to 5
 @settings(max_examples=40, **CASES)
-@given(st.sampled_from(["exec", "eval", "system", "open", "touch"]), st.sampled_from(["zip", "legacy", "pickle"]),
-       st.integers(0, 5), st.sampled_from(["top", "meta", "model", "config", "deep"]))
+@given(
+    st.sampled_from(["exec", "eval", "system", "open", "touch"]),
+    st.sampled_from(["zip", "legacy", "pickle"]),
+    st.integers(0, 5),
+    st.sampled_from(["top", "meta", "model", "config", "deep"]),
+)
 def test_checkpoint_pickle_with_code(ckpt_dir, call: str, how: str, protocol: int, where: str) -> None:
     """A file whose unpickling would call code (exec, eval, os.system, open, Path.touch; at
     the top or nested; torch zip, legacy torch, or plain pickle of any protocol) is refused
@@ -1086,7 +1347,11 @@ def test_checkpoint_missing_path(ckpt_dir, name: str) -> None:
 
 
 @settings(max_examples=30, **CASES)
-@given(st.one_of(st.sampled_from(["tiny", "paper_r101", "test_small ", "TEST_SMALL", ""]), st.text(max_size=10)).filter(lambda p: p != SMALL.name))
+@given(
+    st.one_of(st.sampled_from(["tiny", "paper_r101", "test_small ", "TEST_SMALL", ""]), st.text(max_size=10)).filter(
+        lambda p: p != SMALL.name
+    )
+)
 def test_checkpoint_wrong_preset(ckpt_dir, preset: str) -> None:
     """A checkpoint of preset test_small loaded where another preset is expected:
     CheckpointError naming both (before any model is built)."""
@@ -1100,4 +1365,6 @@ def test_a_good_checkpoint_loads_after_the_bad_ones(ckpt_dir) -> None:
     model, _ = load_model(ckpt_dir["real"], expect_preset=SMALL.name)
     node_model, path = assembly.load_checkpoint(str(ckpt_dir["real"]))
     assert path == str(ckpt_dir["real"]) and model.cfg == node_model.cfg == SMALL
-    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), node_model.state_dict().values()))
+    assert all(
+        torch.equal(a, b) for a, b in zip(model.state_dict().values(), node_model.state_dict().values(), strict=False)
+    )

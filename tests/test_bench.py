@@ -15,6 +15,8 @@ from osp_model.data.world import generate_split
 from osp_model.evaluate import evaluate
 from osp_model.shipped import default_checkpoint
 
+pytestmark = [pytest.mark.slow]
+
 
 def _args(**kw) -> argparse.Namespace:
     p = argparse.ArgumentParser()

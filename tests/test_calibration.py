@@ -85,19 +85,34 @@ def test_get_returns_a_copy_and_geometry_is_right() -> None:
 @pytest.mark.parametrize(
     "old, new, match",
     [
-        ("rotation: [1.0, 0.0, 0.0, 0.0]", "rotation: [1.1, 0.0, 0.0, 0.0]", "camera CAM_A: rotation is not a unit quaternion \\(norm 1.1\\)"),
+        (
+            "rotation: [1.0, 0.0, 0.0, 0.0]",
+            "rotation: [1.1, 0.0, 0.0, 0.0]",
+            "camera CAM_A: rotation is not a unit quaternion \\(norm 1.1\\)",
+        ),
         ("rotation: [1.0, 0.0, 0.0, 0.0]", "rotation: [.nan, 0.0, 0.0, 0.0]", "camera CAM_A: rotation has non-finite"),
-        ("rotation: [1.0, 0.0, 0.0, 0.0]", "rotation: [1.0, 0.0, 0.0]", "camera CAM_A: rotation must be a list of 4 numbers"),
+        (
+            "rotation: [1.0, 0.0, 0.0, 0.0]",
+            "rotation: [1.0, 0.0, 0.0]",
+            "camera CAM_A: rotation must be a list of 4 numbers",
+        ),
         ("    rotation: [1.0, 0.0, 0.0, 0.0]\n", "", "camera CAM_A: missing key 'rotation'"),
         ("    translation: [0, 0, 1.5e-1]\n", "", "camera CAM_B: missing key 'translation'"),
         ("translation: [1.0, 2.0, 3.0]", "translation: [1.0, two, 3.0]", "camera CAM_A: translation must be numbers"),
-        ("translation: [1.0, 2.0, 3.0]", "translaton: [1.0, 2.0, 3.0]", "camera CAM_A: unknown key\\(s\\) \\['translaton'\\]"),
+        (
+            "translation: [1.0, 2.0, 3.0]",
+            "translaton: [1.0, 2.0, 3.0]",
+            "camera CAM_A: unknown key\\(s\\) \\['translaton'\\]",
+        ),
         ("frame_id: cam_a_optical", "frame_id: CAM_B", "camera CAM_B: frame_id 'CAM_B' is also used by camera CAM_A"),
         ("base_frame: base_link\n", "", "missing key 'base_frame'"),
         ("base_frame: base_link", "base_frame: ''", "base_frame must be a non-empty string"),
         ("cameras:", "cams:", "missing key 'cameras'"),
-        ("    frame_id: cam_a_optical\n", "    frame_id: cam_a_optical\n    image_size: [900, 1600]\n",
-         "camera CAM_A: camera_intrinsic and image_size go together"),
+        (
+            "    frame_id: cam_a_optical\n",
+            "    frame_id: cam_a_optical\n    image_size: [900, 1600]\n",
+            "camera CAM_A: camera_intrinsic and image_size go together",
+        ),
         ("base_frame: base_link", "base_frame: [unclosed", "not valid YAML"),
     ],
 )
@@ -157,7 +172,9 @@ def test_static_transform_chain_and_tfmessage() -> None:
     optical = rigid_transform(np.array([0.5, -0.5, 0.5, -0.5]), [0.0, 0.05, 0.0])
     src = StaticTransformExtrinsics("/base_link")
     # A TFMessage-like batch, child before parent, with ROS 1 style leading slashes.
-    src.add(SimpleNamespace(transforms=[_tf("cam_link", "/cam_optical", optical), _tf("/base_link", "cam_link", mount)]))
+    src.add(
+        SimpleNamespace(transforms=[_tf("cam_link", "/cam_optical", optical), _tf("/base_link", "cam_link", mount)])
+    )
     np.testing.assert_allclose(src.get("cam_optical"), mount @ optical, atol=1e-12)
     p_cam = np.array([0.0, 0.0, 2.0, 1.0])  # 2 m along the optical axis
     np.testing.assert_allclose(src.get("cam_optical") @ p_cam, mount @ (optical @ p_cam), atol=1e-12)

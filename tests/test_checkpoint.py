@@ -17,7 +17,17 @@ from osp_model.checkpoint import (
 from osp_model.config import OSPConfig
 from osp_model.model import OSP
 
-CFG = OSPConfig(name="ckpt_test", depth=18, num_levels=4, embed_dim=32, num_heads=2, num_points=2, ffn_dim=64, pos_feats=8, image_size=(64, 96))
+CFG = OSPConfig(
+    name="ckpt_test",
+    depth=18,
+    num_levels=4,
+    embed_dim=32,
+    num_heads=2,
+    num_points=2,
+    ffn_dim=64,
+    pos_feats=8,
+    image_size=(64, 96),
+)
 
 
 def test_round_trip(tmp_path):
@@ -28,7 +38,7 @@ def test_round_trip(tmp_path):
     m2, meta = load_model(path)
     assert meta == {"seed": 3, "steps": 10}
     assert m2.cfg == CFG
-    for (k, v), (k2, v2) in zip(m.state_dict().items(), m2.state_dict().items()):
+    for (k, v), (k2, v2) in zip(m.state_dict().items(), m2.state_dict().items(), strict=False):
         assert k == k2 and torch.equal(v, v2)
     with pytest.raises(CheckpointError, match="expected 'tiny'"):
         load_model(path, expect_preset="tiny")
@@ -72,7 +82,15 @@ def test_pickle_with_code_is_refused(tmp_path):
 def test_wrong_shapes_for_preset_are_refused(tmp_path):
     m = OSP(CFG)
     path = tmp_path / "m.pt"
-    torch.save({"format": "osp", "version": 1, "config": CFG.replace(embed_dim=64, ffn_dim=128).to_dict(), "model": m.state_dict()}, path)
+    torch.save(
+        {
+            "format": "osp",
+            "version": 1,
+            "config": CFG.replace(embed_dim=64, ffn_dim=128).to_dict(),
+            "model": m.state_dict(),
+        },
+        path,
+    )
     with pytest.raises(CheckpointError, match="do not fit"):
         load_model(path)
 
@@ -85,7 +103,9 @@ def _official_state_dict(cfg: OSPConfig) -> dict:
         if k.startswith("backbone.resnet."):
             sd["img_backbone." + k[len("backbone.resnet.") :]] = torch.randn_like(v.float()).to(v.dtype)
             if k.endswith("running_var"):
-                sd["img_backbone." + k[len("backbone.resnet.") : -len("running_var")] + "num_batches_tracked"] = torch.tensor(0)
+                sd["img_backbone." + k[len("backbone.resnet.") : -len("running_var")] + "num_batches_tracked"] = (
+                    torch.tensor(0)
+                )
     e, f = cfg.embed_dim, cfg.ffn_dim
     for i, c in enumerate((128, 256, 512)):
         sd[f"img_neck.lateral_convs.{i}.conv.weight"] = torch.randn(e, c, 1, 1)
@@ -151,7 +171,9 @@ def test_official_key_map_loads_strict(tmp_path):
 
 def test_torchvision_resnet_keys_map():
     m = OSP(CFG)
-    tv = {k[len("backbone.resnet.") :]: v.clone() for k, v in m.state_dict().items() if k.startswith("backbone.resnet.")}
+    tv = {
+        k[len("backbone.resnet.") :]: v.clone() for k, v in m.state_dict().items() if k.startswith("backbone.resnet.")
+    }
     tv["fc.weight"] = torch.zeros(1000, 512)
     tv["fc.bias"] = torch.zeros(1000)
     for k in [k for k in tv if k.endswith("running_mean")]:

@@ -266,8 +266,14 @@ def test_cloud_full_layout_exact_bytes() -> None:
     hdr = Header(frame_id="base_link", stamp=Time(sec=12, nanosec=34))
     msg = cv.points_to_cloud(xyz, hdr, label=label, confidence=conf, rgb=rgb)
     F, U8 = PointField.FLOAT32, PointField.UINT8
-    assert _fields(msg) == [("x", 0, F, 1), ("y", 4, F, 1), ("z", 8, F, 1),
-                            ("confidence", 12, F, 1), ("rgb", 16, F, 1), ("label", 20, U8, 1)]
+    assert _fields(msg) == [
+        ("x", 0, F, 1),
+        ("y", 4, F, 1),
+        ("z", 8, F, 1),
+        ("confidence", 12, F, 1),
+        ("rgb", 16, F, 1),
+        ("label", 20, U8, 1),
+    ]
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 2, 24, 48)
     assert msg.is_bigendian is False and msg.is_dense is True
     assert msg.header.frame_id == "base_link" and msg.header.stamp.sec == 12
@@ -278,7 +284,7 @@ def test_cloud_full_layout_exact_bytes() -> None:
         assert (x, y, z) == tuple(float(v) for v in xyz[i]) and c == float(conf[i])
         r, g, b = (int(v) for v in rgb[i])
         assert rgb_bits == (r << 16) | (g << 8) | b and lab == label[i]
-        assert data[24 * i + 21: 24 * i + 24] == b"\0\0\0"  # padding is zeroed
+        assert data[24 * i + 21 : 24 * i + 24] == b"\0\0\0"  # padding is zeroed
     out = cv.cloud_to_points(msg)
     assert set(out) == {"xyz", "label", "confidence", "rgb"}
     np.testing.assert_array_equal(out["xyz"], xyz)
@@ -328,12 +334,14 @@ def test_cloud_packed_rgb_float_convention() -> None:
 def test_read_cloud_with_unusual_layout() -> None:
     """Organised 2x5 cloud, shuffled offsets, extra fields, padded rows, UINT32 rgb."""
     h, w, step, row_pad = 2, 5, 32, 8
-    dt = np.dtype({
-        "names": ["intensity", "z", "ring", "x", "y", "label", "rgb"],
-        "formats": ["<f4", "<f4", "<u2", "<f4", "<f4", "u1", "<u4"],
-        "offsets": [0, 4, 8, 12, 20, 24, 28],
-        "itemsize": step,
-    })
+    dt = np.dtype(
+        {
+            "names": ["intensity", "z", "ring", "x", "y", "label", "rgb"],
+            "formats": ["<f4", "<f4", "<u2", "<f4", "<f4", "u1", "<u4"],
+            "offsets": [0, 4, 8, 12, 20, 24, 28],
+            "itemsize": step,
+        }
+    )
     rng = np.random.default_rng(8)
     rec = np.zeros((h, w), dt)
     rec["x"], rec["y"], rec["z"] = (rng.normal(size=(h, w)).astype(np.float32) for _ in range(3))
@@ -342,8 +350,9 @@ def test_read_cloud_with_unusual_layout() -> None:
     rec["rgb"] = 0x00102030
     rows = np.zeros((h, w * step + row_pad), np.uint8)
     rows[:, : w * step] = rec.view(np.uint8).reshape(h, w * step)
-    msg = PointCloud2(height=h, width=w, is_bigendian=False, point_step=step,
-                      row_step=w * step + row_pad, is_dense=True)
+    msg = PointCloud2(
+        height=h, width=w, is_bigendian=False, point_step=step, row_step=w * step + row_pad, is_dense=True
+    )
     pf = PointField
     msg.fields = [
         pf(name="intensity", offset=0, datatype=pf.FLOAT32, count=1),

@@ -30,7 +30,9 @@ def test_sine_encoding_known_values():
     y, x, z = enc[0:4], enc[4:8], enc[8:12]  # official order: y, x, z
     d1 = t ** (2 / f)  # frequency of features 2 and 3
     assert torch.allclose(y, torch.tensor([0.0, 1.0, 0.0, 1.0]), atol=1e-6)
-    assert torch.allclose(x, torch.tensor([1.0, 0.0, math.sin(math.pi / 2 / d1), math.cos(math.pi / 2 / d1)]), atol=1e-6)
+    assert torch.allclose(
+        x, torch.tensor([1.0, 0.0, math.sin(math.pi / 2 / d1), math.cos(math.pi / 2 / d1)]), atol=1e-6
+    )
     assert torch.allclose(z, torch.tensor([0.0, -1.0, math.sin(math.pi / d1), math.cos(math.pi / d1)]), atol=1e-6)
 
 

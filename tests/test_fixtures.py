@@ -20,6 +20,8 @@ from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb
 
+pytestmark = [pytest.mark.slow]
+
 MCAP = DRIVE_SMALL / "drive_small.mcap"
 FRAMES = 18
 KEYFRAMES = (0, 6, 12)
@@ -27,7 +29,11 @@ SIZE = (162, 288)
 
 
 def expected_topics() -> dict[str, tuple[str, int]]:
-    out = {"/tf_static": ("tf2_msgs/msg/TFMessage", 1), GT_TOPIC: ("sensor_msgs/msg/PointCloud2", 3), GT_MASK_TOPIC: ("sensor_msgs/msg/PointCloud2", 3)}
+    out = {
+        "/tf_static": ("tf2_msgs/msg/TFMessage", 1),
+        GT_TOPIC: ("sensor_msgs/msg/PointCloud2", 3),
+        GT_MASK_TOPIC: ("sensor_msgs/msg/PointCloud2", 3),
+    }
     for cam in CAMERA_NAMES:
         out[f"/{cam}/image_rect_compressed"] = ("sensor_msgs/msg/CompressedImage", FRAMES)
         out[f"/{cam}/camera_info"] = ("sensor_msgs/msg/CameraInfo", FRAMES)
@@ -80,7 +86,9 @@ def test_rosbags_reads_the_expected_messages() -> None:
                 assert t == stamp(cam, frame) and msg.header.frame_id == cam
                 assert (msg.height, msg.width) == SIZE and msg.distortion_model == "plumb_bob"
                 np.testing.assert_array_equal(msg.d, np.zeros(5))
-                np.testing.assert_allclose(msg.k.reshape(3, 3), NUSCENES_RIG[cam].scaled(0.18).intrinsics, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(
+                    msg.k.reshape(3, 3), NUSCENES_RIG[cam].scaled(0.18).intrinsics, rtol=0, atol=1e-12
+                )
             else:
                 frame = seen[conn.topic]
                 assert t == stamp(cam, frame) and msg.header.frame_id == cam and msg.format == "jpeg"
@@ -105,7 +113,7 @@ def test_mcap_ros2_reads_the_same_bag() -> None:
         tf_channel = next(c for c in summary.channels.values() if c.topic == "/tf_static")
         assert yaml.safe_load(tf_channel.metadata["offered_qos_profiles"])[0]["durability"] == "transient_local"
         decoded: Counter = Counter()
-        for schema, channel, message, ros in reader.iter_decoded_messages():
+        for _schema, channel, _message, ros in reader.iter_decoded_messages():
             decoded[channel.topic] += 1
             if channel.topic == "/tf_static":
                 assert sorted(t.child_frame_id for t in ros.transforms) == sorted(CAMERA_NAMES)

@@ -83,7 +83,9 @@ def test_nuscenes_rig_sees_the_ground_around_the_ego():
         in_seam = ((deg > 125) & (deg < 140)) | ((deg > 220) & (deg < 235))
         assert np.all(near_front | in_seam), (r, deg[~(near_front | in_seam)])
     # Each camera sees its own direction 15 m out.
-    for i, name in enumerate(["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]):
+    for i, name in enumerate(
+        ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+    ):
         z = NUSCENES_RIG[name].cam2ego[:3, 2]
         p = NUSCENES_RIG[name].translation + 15 * z
         assert project_points(p[None], k, t, hw).hit[i, 0], name

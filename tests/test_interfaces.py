@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -12,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytestmark = [pytest.mark.ros]
 
 pytest.importorskip("rclpy", reason="needs rclpy")
 
@@ -27,6 +28,9 @@ from builtin_interfaces.msg import Time  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
 
 from osp_ros.conversions import cloud_to_points, points_to_cloud, stamp_to_ns  # noqa: E402
+
+from helpers.procs import stop  # noqa: E402
+from helpers.timing import scaled  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -79,16 +83,6 @@ def test_query_points_fields() -> None:
     }
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-
-
 def test_query_points_cross_process_round_trip(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import rclpy
     from rclpy.context import Context
@@ -111,32 +105,33 @@ def test_query_points_cross_process_round_trip(tmp_path: Path, monkeypatch: pyte
 
     err = tmp_path / "server.err"
     with open(err, "wb") as err_f:
-        proc = subprocess.Popen([sys.executable, "-c", SERVER, service], cwd=REPO, env=env,
-                                stdout=subprocess.DEVNULL, stderr=err_f)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", SERVER, service], cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err_f
+        )
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = None
     try:
         node = rclpy.create_node("osp_test_query_client", context=ctx)
         client = node.create_client(QueryPoints, service)
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + scaled(30.0)
         while not client.wait_for_service(timeout_sec=0.5):
             assert proc.poll() is None, f"server exited with {proc.returncode}: {err.read_text()[-2000:]}"
-            assert time.monotonic() < deadline, f"service {service} did not appear in 30 s"
+            assert time.monotonic() < deadline, f"service {service} did not appear in {scaled(30.0):g} s"
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
         t0 = time.perf_counter()
         future = client.call_async(req)
-        executor.spin_until_future_complete(future, timeout_sec=30.0)
+        executor.spin_until_future_complete(future, timeout_sec=scaled(30.0))
         elapsed = time.perf_counter() - t0
-        assert future.done(), f"no response in 30 s; server stderr: {err.read_text()[-2000:]}"
+        assert future.done(), f"no response in {scaled(30.0):g} s; server stderr: {err.read_text()[-2000:]}"
         resp = future.result()
         executor.shutdown(timeout_sec=1.0)
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        _stop(proc)
+        stop(proc)
 
     assert resp.success, resp.message
     assert resp.message == f"{n} points"

@@ -5,15 +5,23 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import pytest
+
 from osp_ros import load_test
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 def test_a_short_load_run_reports_consistent_figures(tmp_path: Path) -> None:
     params = tmp_path / "small.params.yaml"
-    params.write_text("occupancy_node:\n  ros__parameters:\n    pois:\n      mode: boxes\n    model:\n      threads: 1\n")
+    params.write_text(
+        "occupancy_node:\n  ros__parameters:\n    pois:\n      mode: boxes\n    model:\n      threads: 1\n"
+    )
     p = argparse.ArgumentParser()
     load_test.add_arguments(p)
-    args = p.parse_args(["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup", "0", "--params", str(params), "--out", ""])
+    args = p.parse_args(
+        ["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup", "0", "--params", str(params), "--out", ""]
+    )
     res = load_test.measure(args, log=lambda _m: None)
     assert res["image_size"] == [162, 288] and res["sets_published_by_rig"] > 0
     assert res["sets_processed"] >= 1 and res["clouds_received"] >= 1

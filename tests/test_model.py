@@ -11,7 +11,19 @@ from osp_model.pois import box_points, grid_centers
 from osp_model.rig import rig_arrays
 from osp_model.volume import VolumeBaseline, refine_volume
 
-SMALL = OSPConfig(name="test_small", depth=18, num_levels=3, embed_dim=32, num_heads=2, num_points=2, ffn_dim=64, pos_feats=8, image_size=(64, 128), dropout=0.0, frozen_stages=-1)
+SMALL = OSPConfig(
+    name="test_small",
+    depth=18,
+    num_levels=3,
+    embed_dim=32,
+    num_heads=2,
+    num_points=2,
+    ffn_dim=64,
+    pos_feats=8,
+    image_size=(64, 128),
+    dropout=0.0,
+    frozen_stages=-1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +123,14 @@ def test_gradients_reach_every_trainable_part(setup):
         outs = model(images, cams, pts[None, ::7])
         sum(o.logsumexp(-1).mean() for o in outs).backward()
         opt.step() if _ == 0 else None
-    for name in ("decoder.group_offsets.weight", "decoder.layers.0.attn.sampling_offsets.weight", "decoder.layers.2.attn.value_proj.weight", "backbone.resnet.layer1.0.conv1.weight", "backbone.fpn.lateral.0.weight", "decoder.pos_encoder.mlp.0.weight"):
+    for name in (
+        "decoder.group_offsets.weight",
+        "decoder.layers.0.attn.sampling_offsets.weight",
+        "decoder.layers.2.attn.value_proj.weight",
+        "backbone.resnet.layer1.0.conv1.weight",
+        "backbone.fpn.lateral.0.weight",
+        "decoder.pos_encoder.mlp.0.weight",
+    ):
         g = dict(model.named_parameters())[name].grad
         assert g is not None and g.abs().sum() > 0, name
 
@@ -162,6 +181,7 @@ def test_volume_baseline_and_plugin(setup):
     assert conf[ref.refined].max() <= np.sort(conf)[n - 1] + 1e-7
 
 
+@pytest.mark.slow
 def test_training_step_lowers_loss_on_fixed_batch(setup):
     from osp_model.losses import class_weights, occupancy_loss
 

@@ -15,22 +15,22 @@ import sys
 import threading
 import time
 import xml.etree.ElementTree as ET
-from types import SimpleNamespace
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Optional
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
+import rclpy
 import torch
 import yaml
-
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter, parameter_value_to_python
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter, parameter_value_to_python
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -49,12 +49,16 @@ from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
-from ros_helpers import frames
-from ros_helpers.procs import random_domain, ros_env, stop
-from model_helpers import balance_free
+
+from helpers import frames
+from helpers.model import balance_free
+from helpers.procs import random_domain, ros_env, stop
+from helpers.timing import scaled, wait_for_text
+
+pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[1]
-HELPERS = Path(__file__).resolve().parent / "ros_helpers"
+HELPERS = Path(__file__).resolve().parent / "helpers"
 BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]  # the node's default pois.boxes: 20 x 20 m at 0.8 m
 VOXEL = 0.8
 SERVICE_MAX = 5000
@@ -96,7 +100,10 @@ def test_fastdds_profile_has_shm_and_udp_without_builtin_transports() -> None:
     assert "FASTDDS_DEFAULT_PROFILES_FILE" in text.split("<dds")[0]  # usage in the top comment
     ns = {"d": "http://www.eprosima.com"}
     root = ET.fromstring(text)
-    descs = {d.findtext("d:transport_id", namespaces=ns): d for d in root.iter("{http://www.eprosima.com}transport_descriptor")}
+    descs = {
+        d.findtext("d:transport_id", namespaces=ns): d
+        for d in root.iter("{http://www.eprosima.com}transport_descriptor")
+    }
     types = {tid: d.findtext("d:type", namespaces=ns) for tid, d in descs.items()}
     assert sorted(types.values()) == ["SHM", "UDPv4"]
     shm = next(d for d in descs.values() if d.findtext("d:type", namespaces=ns) == "SHM")
@@ -126,40 +133,72 @@ def test_diagnostics_levels_and_messages() -> None:
     assert lv["occupancy"] == (DiagnosticStatus.OK, "ok, 7 frames")
     assert lv["camera CAM_BACK"] == (DiagnosticStatus.OK, "ok, 10.0 Hz")
 
-    st = NodeStatus(_cams(CAM_BACK=dict(age_s=3.5), CAM_FRONT_LEFT=dict(has_info=False, info_error="K is all zeros")),
-                    stale_timeout=1.0, dropped={"missing CAM_BACK": 4}, last_missing=("CAM_BACK", "CAM_FRONT_LEFT"))
+    st = NodeStatus(
+        _cams(CAM_BACK=dict(age_s=3.5), CAM_FRONT_LEFT=dict(has_info=False, info_error="K is all zeros")),
+        stale_timeout=1.0,
+        dropped={"missing CAM_BACK": 4},
+        last_missing=("CAM_BACK", "CAM_FRONT_LEFT"),
+    )
     lv = _levels(b.build(st))
     assert lv["camera CAM_BACK"] == (DiagnosticStatus.WARN, "stale: no image for 3.5 s")
-    assert lv["camera CAM_FRONT_LEFT"] == (DiagnosticStatus.WARN, "no valid CameraInfo (K is all zeros): camera not used")
+    assert lv["camera CAM_FRONT_LEFT"] == (
+        DiagnosticStatus.WARN,
+        "no valid CameraInfo (K is all zeros): camera not used",
+    )
     assert lv["occupancy"] == (
         DiagnosticStatus.WARN,
         "stale: CAM_BACK; no CameraInfo: CAM_FRONT_LEFT; 4 set(s) dropped (missing CAM_BACK: 4); "
         "degraded, last frame without CAM_BACK, CAM_FRONT_LEFT",
     )
     # Drops and bad images count as news once; the next report with the same totals is OK.
-    st2 = NodeStatus(_cams(CAM_FRONT=dict(bad_images=2, last_image_error="bad image: truncated")), stale_timeout=1.0,
-                     dropped={"missing CAM_BACK": 4}, frames_failed=0)
+    st2 = NodeStatus(
+        _cams(CAM_FRONT=dict(bad_images=2, last_image_error="bad image: truncated")),
+        stale_timeout=1.0,
+        dropped={"missing CAM_BACK": 4},
+        frames_failed=0,
+    )
     lv = _levels(b.build(st2))
     assert lv["camera CAM_FRONT"] == (DiagnosticStatus.WARN, "2 bad image(s): bad image: truncated")
     assert lv["occupancy"] == (DiagnosticStatus.WARN, "bad input: CAM_FRONT")
     lv = _levels(b.build(st2))
     assert lv["camera CAM_FRONT"][0] == DiagnosticStatus.OK and lv["occupancy"][0] == DiagnosticStatus.OK
-    lv = _levels(b.build(NodeStatus(_cams(CAM_FRONT=dict(info_error="K is all zeros")), stale_timeout=1.0,
-                                    frames_failed=1, last_failure="model.predict failed")))
-    assert lv["camera CAM_FRONT"] == (DiagnosticStatus.WARN, "bad CameraInfo (K is all zeros): using the last valid one")
+    lv = _levels(
+        b.build(
+            NodeStatus(
+                _cams(CAM_FRONT=dict(info_error="K is all zeros")),
+                stale_timeout=1.0,
+                frames_failed=1,
+                last_failure="model.predict failed",
+            )
+        )
+    )
+    assert lv["camera CAM_FRONT"] == (
+        DiagnosticStatus.WARN,
+        "bad CameraInfo (K is all zeros): using the last valid one",
+    )
     assert "1 frame(s) failed: model.predict failed" in lv["occupancy"][1]
 
     silent = {c: dict(age_s=None) for c in CAMERA_NAMES}
     silent["CAM_FRONT"] = dict(age_s=5.0)
     lv = _levels(b.build(NodeStatus(_cams(**silent), stale_timeout=1.0)))
-    assert lv["occupancy"][0] == DiagnosticStatus.ERROR and lv["occupancy"][1].startswith("all cameras stale; stale: CAM_FRONT, ")
+    assert lv["occupancy"][0] == DiagnosticStatus.ERROR and lv["occupancy"][1].startswith(
+        "all cameras stale; stale: CAM_FRONT, "
+    )
     assert lv["camera CAM_BACK"] == (DiagnosticStatus.WARN, "no image received")
 
 
 def test_diagnostics_values_and_rate_meter() -> None:
-    arr = DiagnosticsBuilder("n").build(NodeStatus(_cams(), stale_timeout=1.0, inference_s=0.5, end_to_end_s=0.75,
-                                                   dropped={"late": 2, "missing CAM_BACK": 1}, superseded=3),
-                                        Header(frame_id="x"))
+    arr = DiagnosticsBuilder("n").build(
+        NodeStatus(
+            _cams(),
+            stale_timeout=1.0,
+            inference_s=0.5,
+            end_to_end_s=0.75,
+            dropped={"late": 2, "missing CAM_BACK": 1},
+            superseded=3,
+        ),
+        Header(frame_id="x"),
+    )
     values = {kv.key: kv.value for kv in arr.status[-1].values}
     assert values["inference_ms"] == "500.0" and values["end_to_end_ms"] == "750.0"
     assert values["dropped_total"] == "3" and values["dropped[late]"] == "2" and values["sets_superseded"] == "3"
@@ -183,21 +222,30 @@ def _domain() -> int:
     return random_domain(1, 100)
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> Optional[int]:
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
     return stop(proc, timeout)
 
 
-def _node_cmd(checkpoint: Path, *extra: str, script: Optional[Path] = None) -> list[str]:
+def _node_cmd(checkpoint: Path, *extra: str, script: Path | None = None) -> list[str]:
     head = [sys.executable, str(script)] if script else [sys.executable, "-m", "osp_ros.occupancy_node"]
     return head + [
-        "--ros-args", "--params-file", str(REPO / "config" / "osp.params.yaml"),
-        "-p", f"model.checkpoint:={checkpoint}",
-        "-p", "model.threads:=1",
-        "-p", "pois.mode:=boxes",
-        "-p", "use_sim_time:=true",
-        "-p", f"service.max_points:={SERVICE_MAX}",
-        "-p", "cache_frames:=30",
-        "-p", "stale_timeout:=1.0",
+        "--ros-args",
+        "--params-file",
+        str(REPO / "config" / "osp.params.yaml"),
+        "-p",
+        f"model.checkpoint:={checkpoint}",
+        "-p",
+        "model.threads:=1",
+        "-p",
+        "pois.mode:=boxes",
+        "-p",
+        "use_sim_time:=true",
+        "-p",
+        f"service.max_points:={SERVICE_MAX}",
+        "-p",
+        "cache_frames:=30",
+        "-p",
+        "stale_timeout:=1.0",
         *extra,
     ]
 
@@ -226,7 +274,9 @@ def checkpoint(tmp_path_factory) -> Path:
 def test_unloadable_checkpoint_exits_nonzero_with_the_reason(tmp_path: Path) -> None:
     bad = tmp_path / "truncated.pt"
     bad.write_bytes(b"PK\x03\x04 not really a checkpoint")
-    proc = subprocess.run(_node_cmd(bad), env=_env(_domain()), cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        _node_cmd(bad), env=_env(_domain()), cwd=REPO, capture_output=True, text=True, timeout=scaled(120)
+    )
     assert proc.returncode == 1, proc.stderr[-3000:]
     assert "cannot load the model" in proc.stderr and "truncated or not a torch checkpoint" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -239,7 +289,11 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=_domain())
-    overrides = [Parameter("model.checkpoint", value=str(checkpoint)), Parameter("model.threads", value=1), Parameter("pois.mode", value="boxes")]
+    overrides = [
+        Parameter("model.checkpoint", value=str(checkpoint)),
+        Parameter("model.threads", value=1),
+        Parameter("pois.mode", value="boxes"),
+    ]
     node = OccupancyNode(context=ctx, parameter_overrides=overrides)
     try:
         k, _, size = frames.rig()
@@ -247,7 +301,10 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
             node._on_info(cam, intrinsics_to_camera_info(k[i], size, frame_id=cam))
 
         def frame_set(i: int) -> FrameSet:
-            return FrameSet(frames.T0_NS + i * frames.PERIOD_NS, {c: Frame(c, frames.stamp(c, i), frames.jpeg(j, i, size)) for j, c in enumerate(CAMERA_NAMES)})
+            return FrameSet(
+                frames.T0_NS + i * frames.PERIOD_NS,
+                {c: Frame(c, frames.stamp(c, i), frames.jpeg(j, i, size)) for j, c in enumerate(CAMERA_NAMES)},
+            )
 
         def oom(*_a, **_k):
             raise RuntimeError("CUDA out of memory. Tried to allocate 40.00 GiB")
@@ -264,7 +321,9 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         with monkeypatch.context() as m:
             m.setattr(node.pipeline.model, "predict", oom)
             resp = node._on_query(_query_request(q), QueryPoints.Response())
-        assert not resp.success and resp.message.startswith("query of 27 points failed: RuntimeError: CUDA out of memory"), resp.message
+        assert not resp.success and resp.message.startswith(
+            "query of 27 points failed: RuntimeError: CUDA out of memory"
+        ), resp.message
         assert resp.cloud.width == 0
         with monkeypatch.context() as m:  # an unexpected error type (a bug) still gets an answer
             m.setattr(node.pipeline, "query", lambda *a, **k: {}["missing"])
@@ -288,8 +347,14 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
 
 
 def test_sigterm_before_spin_shuts_down_cleanly(checkpoint: Path) -> None:
-    proc = subprocess.run(_node_cmd(checkpoint, script=HELPERS / "early_sigterm.py"), env=_env(_domain()), cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        _node_cmd(checkpoint, script=HELPERS / "early_sigterm.py"),
+        env=_env(_domain()),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=scaled(120),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
     assert "ready:" not in proc.stderr  # it really stopped during start-up
@@ -331,11 +396,15 @@ class Checker:
             with self._cond:
                 store.append(msg)
                 self._cond.notify_all()
+
         return cb
 
-    def wait_for(self, store: list, pred: Callable[[Any], bool], timeout: float, start: int = 0, what: str = "message") -> Any:
+    def wait_for(
+        self, store: list, pred: Callable[[Any], bool], timeout: float, start: int = 0, what: str = "message"
+    ) -> Any:
         """The first message in store[start:] (arrived or arriving) that satisfies pred."""
-        deadline = time.monotonic() + timeout
+        limit = scaled(timeout)
+        deadline = time.monotonic() + limit
         i = start
         with self._cond:
             while True:
@@ -344,24 +413,25 @@ class Checker:
                         return store[i]
                     i += 1
                 left = deadline - time.monotonic()
-                assert left > 0, f"no {what} within {timeout} s ({len(store)} received)"
+                assert left > 0, f"no {what} within {limit:g} s ({len(store)} received)"
                 self._cond.wait(left)
 
     def call(self, client, request, timeout: float = 30.0):
-        deadline = time.monotonic() + timeout
+        limit = scaled(timeout)
+        deadline = time.monotonic() + limit
         while not client.wait_for_service(timeout_sec=0.2):
             assert time.monotonic() < deadline, f"{client.srv_name} not available"
         done = threading.Event()
         future = client.call_async(request)
         future.add_done_callback(lambda _f: done.set())
-        assert done.wait(max(0.1, deadline - time.monotonic())), f"{client.srv_name}: no response in {timeout} s"
+        assert done.wait(max(0.1, deadline - time.monotonic())), f"{client.srv_name}: no response in {limit:g} s"
         return future.result()
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=scaled(5.0))
 
 
 class Reference:
@@ -390,7 +460,9 @@ class Reference:
         """(FrameResult, pipeline) of the rig's frame at an anchor stamp, from `cameras` only."""
         i = frames.frame_index(stamp_ns)
         _, _, size = frames.rig()
-        fs = FrameSet(stamp_ns, {c: Frame(c, frames.stamp(c, i), frames.jpeg(CAMERA_NAMES.index(c), i, size)) for c in cameras})
+        fs = FrameSet(
+            stamp_ns, {c: Frame(c, frames.stamp(c, i), frames.jpeg(CAMERA_NAMES.index(c), i, size)) for c in cameras}
+        )
         pipe = self.pipeline(box)
         return pipe.process(fs), pipe
 
@@ -406,15 +478,23 @@ def graph(tmp_path_factory, checkpoint: Path):
     checker = None
     try:
         with open(tmp / "publisher.log", "wb") as log:
-            pub = subprocess.Popen([sys.executable, str(HELPERS / "publisher.py"), str(control)], env=env, cwd=REPO,
-                                   stdout=log, stderr=subprocess.STDOUT)
+            pub = subprocess.Popen(
+                [sys.executable, str(HELPERS / "publisher.py"), str(control)],
+                env=env,
+                cwd=REPO,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         procs.append(pub)
         with open(tmp / "node.log", "wb") as log:
             node = subprocess.Popen(_node_cmd(checkpoint), env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         procs.append(node)
         checker = Checker(domain)
         g = SimpleNamespace(checker=checker, node=node, pub=pub, control=control, tmp=tmp)
-        g.log = lambda: f"\n--- node log ---\n{_tail(tmp / 'node.log')}\n--- publisher log ---\n{_tail(tmp / 'publisher.log', 1000)}"
+        g.log = lambda: (
+            f"\n--- node log ---\n{_tail(tmp / 'node.log')}\n--- publisher log "
+            f"---\n{_tail(tmp / 'publisher.log', 1000)}"
+        )
         g.ref = Reference(checkpoint)
         try:
             checker.wait_for(checker.clouds, lambda m: True, timeout=90.0, what="first cloud")
@@ -448,7 +528,13 @@ def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
     def from_full_rig(m: PointCloud2) -> bool:
         return m.width == len(graph.ref.process(stamp_to_ns(m.header.stamp))[0].label)
 
-    cloud = graph.checker.wait_for(graph.checker.clouds, from_full_rig, timeout=90.0, start=len(graph.checker.clouds) - 1, what="cloud from all six cameras")
+    cloud = graph.checker.wait_for(
+        graph.checker.clouds,
+        from_full_rig,
+        timeout=90.0,
+        start=len(graph.checker.clouds) - 1,
+        what="cloud from all six cameras",
+    )
     assert cloud.header.frame_id == "base_link"
     assert _layout(cloud) == CLOUD_LAYOUT
     assert cloud.point_step == 24 and cloud.height == 1 and not cloud.is_bigendian
@@ -497,7 +583,10 @@ def test_query_service_answers_from_the_cache(graph) -> None:
     assert out["label"][0] == 255 and out["confidence"][0] == 0.0
     unseen = int((~ref.observed).sum())
     assert 0 < unseen < len(q)
-    assert resp.message == f"{len(q)} points from frame {latest / 1e9:.9f} s; {unseen} seen by no camera of that frame (label 255, confidence 0)"
+    assert (
+        resp.message == f"{len(q)} points from frame {latest / 1e9:.9f} s; {unseen} seen by no camera of that frame "
+        "(label 255, confidence 0)"
+    )
     # A stamp near an earlier cloud's frame picks that frame.
     first = stamp_to_ns(ch.clouds[0].header.stamp)  # cache_frames 30 keeps it
     resp2 = ch.call(ch.query, _query_request(q[:50], first + 30_000_000, frame_id=""))
@@ -528,7 +617,10 @@ def test_query_service_rejects_hostile_requests_with_a_reason(graph) -> None:
     nan[3, 1] = np.nan
     nan[7, 2] = np.inf
     assert ask(_query_request(nan)) == "2 query point(s) have NaN/Inf coordinates (first at index 3)"
-    assert ask(_query_request(np.zeros((SERVICE_MAX + 1, 3)))) == f"{SERVICE_MAX + 1} points requested, service.max_points is {SERVICE_MAX}"
+    assert (
+        ask(_query_request(np.zeros((SERVICE_MAX + 1, 3))))
+        == f"{SERVICE_MAX + 1} points requested, service.max_points is {SERVICE_MAX}"
+    )
     req = _query_request(good)
     req.points = _cloud_with([("x", 0), ("y", 4)], 8, 10)
     assert "lacks field(s) z" in ask(req)
@@ -587,8 +679,13 @@ def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> N
 
     # The frame in flight when the change landed may still use the old box; later ones follow.
     cloud = ch.wait_for(ch.clouds, in_new_box, timeout=60.0, start=start, what="cloud in the new box")
-    later = ch.wait_for(ch.clouds, lambda m: m is not cloud and stamp_to_ns(m.header.stamp) > stamp_to_ns(cloud.header.stamp),
-                        timeout=60.0, start=start, what="next cloud")
+    later = ch.wait_for(
+        ch.clouds,
+        lambda m: m is not cloud and stamp_to_ns(m.header.stamp) > stamp_to_ns(cloud.header.stamp),
+        timeout=60.0,
+        start=start,
+        what="next cloud",
+    )
     assert in_new_box(later)
     ref, _ = graph.ref.process(stamp_to_ns(later.header.stamp), box=NEW_BOX)
     got = cloud_to_points(later)
@@ -600,8 +697,16 @@ def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> N
     small = [-8.0, -8.0, -1.0, 8.0, 8.0, 2.2]
     r1, r2 = _set(ch, {"pois.range": small, "pois.mode": "visible_grid"})  # range first: never a huge grid
     assert r1.successful and r2.successful, (r1.reason, r2.reason)
-    spec = parse_poi_params({"pois.mode": "visible_grid", "pois.range": small, "pois.voxel_size": VOXEL,
-                             "pois.boxes": NEW_BOX, "pois.points": [10.0, 0.0, 0.0], "pois.max_points": 200000})
+    spec = parse_poi_params(
+        {
+            "pois.mode": "visible_grid",
+            "pois.range": small,
+            "pois.voxel_size": VOXEL,
+            "pois.boxes": NEW_BOX,
+            "pois.points": [10.0, 0.0, 0.0],
+            "pois.max_points": 200000,
+        }
+    )
 
     def in_small(m: PointCloud2) -> bool:
         xyz = cloud_to_points(m)["xyz"]
@@ -609,8 +714,13 @@ def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> N
 
     start = len(ch.clouds)
     first = ch.wait_for(ch.clouds, in_small, timeout=60.0, start=start, what="visible_grid cloud")
-    vg = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > stamp_to_ns(first.header.stamp), timeout=60.0,
-                     start=start, what="next visible_grid cloud")
+    vg = ch.wait_for(
+        ch.clouds,
+        lambda m: stamp_to_ns(m.header.stamp) > stamp_to_ns(first.header.stamp),
+        timeout=60.0,
+        start=start,
+        what="next visible_grid cloud",
+    )
     ref, pipe = graph.ref.process(stamp_to_ns(vg.header.stamp), box=spec)
     assert ref.num_pois == len(pipe.pois) < 20 * 20 * 4  # the invisible voxels were left out
     np.testing.assert_array_equal(cloud_to_points(vg)["xyz"], ref.xyz)
@@ -622,24 +732,36 @@ def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> N
     ch.wait_for(ch.clouds, in_new_box, timeout=60.0, start=start, what="cloud back in the box")
 
 
-def _status(diag: DiagnosticArray, suffix: str) -> Optional[DiagnosticStatus]:
+def _status(diag: DiagnosticArray, suffix: str) -> DiagnosticStatus | None:
     return next((s for s in diag.status if s.name.endswith(suffix)), None)
 
 
 def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -> None:
     ch = graph.checker
-    def all_ok(d: DiagnosticArray) -> bool:
-        return all((st := _status(d, f": camera {cam}")) is not None and st.level == DiagnosticStatus.OK for cam in CAMERA_NAMES)
 
-    ok = ch.wait_for(ch.diags, all_ok, timeout=10.0, start=max(0, len(ch.diags) - 1), what="diagnostics with every camera OK")
+    def all_ok(d: DiagnosticArray) -> bool:
+        return all(
+            (st := _status(d, f": camera {cam}")) is not None and st.level == DiagnosticStatus.OK
+            for cam in CAMERA_NAMES
+        )
+
+    ok = ch.wait_for(
+        ch.diags, all_ok, timeout=10.0, start=max(0, len(ch.diags) - 1), what="diagnostics with every camera OK"
+    )
     assert _status(ok, ": camera CAM_BACK").message.startswith("ok, ")  # e.g. "ok, 10.0 Hz"
     start = len(ch.diags)
     (graph.control / "stop_CAM_BACK").touch()
 
     def warns_back(d: DiagnosticArray) -> bool:
         summary, back = _status(d, ": occupancy"), _status(d, ": camera CAM_BACK")
-        return (summary is not None and summary.level == DiagnosticStatus.WARN and "stale: CAM_BACK" in summary.message
-                and back is not None and back.level == DiagnosticStatus.WARN and back.message.startswith("stale"))
+        return (
+            summary is not None
+            and summary.level == DiagnosticStatus.WARN
+            and "stale: CAM_BACK" in summary.message
+            and back is not None
+            and back.level == DiagnosticStatus.WARN
+            and back.message.startswith("stale")
+        )
 
     try:
         diag = ch.wait_for(ch.diags, warns_back, timeout=30.0, start=start, what="WARN naming CAM_BACK")
@@ -653,8 +775,13 @@ def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -
             assert _status(diag, f": camera {cam}").level == DiagnosticStatus.OK
 
     # The node keeps publishing, from the five cameras it has.
-    cloud = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_diag + 500_000_000, timeout=60.0,
-                        start=0, what="degraded cloud")
+    cloud = ch.wait_for(
+        ch.clouds,
+        lambda m: stamp_to_ns(m.header.stamp) > t_diag + 500_000_000,
+        timeout=60.0,
+        start=0,
+        what="degraded cloud",
+    )
     stamp = stamp_to_ns(cloud.header.stamp)
     five = tuple(c for c in CAMERA_NAMES if c != "CAM_BACK")
     ref5, _ = graph.ref.process(stamp, box=NEW_BOX, cameras=five)
@@ -663,22 +790,33 @@ def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -
     got = cloud_to_points(cloud)
     np.testing.assert_array_equal(got["xyz"], ref5.xyz)
     np.testing.assert_array_equal(got["label"], ref5.label)
-    later = ch.wait_for(ch.diags, lambda d: "degraded, last frame without CAM_BACK" in _status(d, ": occupancy").message,
-                        timeout=30.0, start=start, what="degraded note")
+    later = ch.wait_for(
+        ch.diags,
+        lambda d: "degraded, last frame without CAM_BACK" in _status(d, ": occupancy").message,
+        timeout=30.0,
+        start=start,
+        what="degraded note",
+    )
     back = _status(later, ": camera CAM_BACK")
     assert {kv.key: kv.value for kv in back.values}["used"] == "False"
-    assert "running without CAM_BACK: no image on /CAM_BACK/image_rect_compressed for 1 s" in _tail(graph.tmp / "node.log", 100000)
+    wait_for_text(
+        graph.tmp / "node.log",
+        "running without CAM_BACK: no image on /CAM_BACK/image_rect_compressed for 1 s",
+        timeout=10.0,
+    )
     (graph.control / "stop_CAM_BACK").unlink()
 
     # CAM_BACK returns: its diagnostics go OK again and the clouds use all six cameras.
     start_d, start_c = len(ch.diags), len(ch.clouds)
     ch.wait_for(ch.diags, all_ok, timeout=30.0, start=start_d, what="diagnostics OK after CAM_BACK returned")
     t_ok = stamp_to_ns(ch.diags[-1].header.stamp)
-    cloud = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_ok, timeout=60.0, start=start_c, what="six-camera cloud")
+    cloud = ch.wait_for(
+        ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_ok, timeout=60.0, start=start_c, what="six-camera cloud"
+    )
     ref6, _ = graph.ref.process(stamp_to_ns(cloud.header.stamp), box=NEW_BOX)
     assert ref6.missing == ()
     np.testing.assert_array_equal(cloud_to_points(cloud)["label"], ref6.label)
-    assert "CAM_BACK is back" in _tail(graph.tmp / "node.log", 100000)
+    wait_for_text(graph.tmp / "node.log", "CAM_BACK is back", timeout=10.0)
 
 
 def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> None:
@@ -687,18 +825,27 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
     for cam in CAMERA_NAMES:
         (graph.control / f"stop_{cam}").touch()
     try:
+
         def error(d: DiagnosticArray) -> bool:
             summary = _status(d, ": occupancy")
             return summary is not None and summary.level == DiagnosticStatus.ERROR
+
         diag = ch.wait_for(ch.diags, error, timeout=30.0, start=start_d, what="ERROR with every camera stopped")
         message = _status(diag, ": occupancy").message
         assert message.startswith("all cameras stale") and all(cam in message for cam in CAMERA_NAMES), message
+
         def processed(d: DiagnosticArray) -> str:
             return {kv.key: kv.value for kv in _status(d, ": occupancy").values}["frames_processed"]
 
         # A set already in the worker may still come out: wait for two reports that agree.
         n = len(ch.diags)
-        ch.wait_for(ch.diags, lambda d: processed(d) == processed(ch.diags[n - 1]), timeout=20.0, start=n, what="a settled frame count")
+        ch.wait_for(
+            ch.diags,
+            lambda d: processed(d) == processed(ch.diags[n - 1]),
+            timeout=20.0,
+            start=n,
+            what="a settled frame count",
+        )
         clouds, diags = len(ch.clouds), len(ch.diags)
         shares = []
         for _ in range(2):  # a busy loop takes a core in every window; a stray GC pass does not
@@ -724,7 +871,13 @@ def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph) -> None:
     assert before > frames.T0_NS + 30 * frames.PERIOD_NS  # the stream has run for a while
     start_c = len(ch.clouds)
     (graph.control / "jump_back").touch()  # the rig restarts at frame 0, /clock too (a bag loop)
-    new = ch.wait_for(ch.clouds, lambda m: stamp_to_ns(m.header.stamp) < before, timeout=60.0, start=start_c, what="cloud of the restarted stream")
+    new = ch.wait_for(
+        ch.clouds,
+        lambda m: stamp_to_ns(m.header.stamp) < before,
+        timeout=60.0,
+        start=start_c,
+        what="cloud of the restarted stream",
+    )
     stamp = stamp_to_ns(new.header.stamp)
     assert stamp < frames.T0_NS + 20 * frames.PERIOD_NS
     # Clouds after the jump come from the new frames only, equal to a pipeline fed them fresh.
@@ -737,10 +890,12 @@ def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph) -> None:
     # ... and the latest frame is one of the new timeline.
     latest = ch.call(ch.query, _query_request(q))
     assert latest.success and stamp_to_ns(latest.frame_stamp) < before
-    log = _tail(graph.tmp / "node.log", 100000)
-    assert "jumped back: sync buffers reset" in log and "Traceback" not in log
+    log = wait_for_text(graph.tmp / "node.log", "jumped back: sync buffers reset", timeout=10.0)
+    assert "Traceback" not in log
     start_d = len(ch.diags)
-    ch.wait_for(ch.diags, lambda d: True, timeout=10.0, start=start_d, what="diagnostics after the jump")  # timers survive the clock jump
+    ch.wait_for(
+        ch.diags, lambda d: True, timeout=10.0, start=start_d, what="diagnostics after the jump"
+    )  # timers survive the clock jump
 
 
 def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> None:
@@ -749,15 +904,24 @@ def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> 
     (graph.control / "corrupt_CAM_FRONT_LEFT").touch()
     (graph.control / "badinfo_CAM_FRONT_RIGHT").touch()
     try:
+
         def reported(d: DiagnosticArray) -> bool:
             left, right = _status(d, ": camera CAM_FRONT_LEFT"), _status(d, ": camera CAM_FRONT_RIGHT")
-            return (left.level == DiagnosticStatus.WARN and "bad image(s): bad image: compressed image" in left.message
-                    and right.level == DiagnosticStatus.WARN and "bad CameraInfo" in right.message
-                    and "K is all zeros" in right.message)
+            return (
+                left.level == DiagnosticStatus.WARN
+                and "bad image(s): bad image: compressed image" in left.message
+                and right.level == DiagnosticStatus.WARN
+                and "bad CameraInfo" in right.message
+                and "K is all zeros" in right.message
+            )
 
         diag = ch.wait_for(ch.diags, reported, timeout=30.0, start=start_d, what="bad input WARN")
         summary = _status(diag, ": occupancy")
-        assert summary.level == DiagnosticStatus.WARN and "CAM_FRONT_LEFT" in summary.message and "CAM_FRONT_RIGHT" in summary.message
+        assert (
+            summary.level == DiagnosticStatus.WARN
+            and "CAM_FRONT_LEFT" in summary.message
+            and "CAM_FRONT_RIGHT" in summary.message
+        )
         left = {kv.key: kv.value for kv in _status(diag, ": camera CAM_FRONT_LEFT").values}
         assert int(left["bad_images"]) > 0 and "truncated or corrupt" in left["last_image_error"]
         ch.wait_for(ch.clouds, lambda m: True, timeout=60.0, start=start_c, what="cloud despite bad input")
@@ -765,7 +929,9 @@ def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> 
         (graph.control / "corrupt_CAM_FRONT_LEFT").unlink()
         (graph.control / "badinfo_CAM_FRONT_RIGHT").unlink()
     assert graph.node.poll() is None
-    assert "truncated or corrupt" in _tail(graph.tmp / "node.log", 100000)  # logged with the reason
+    # Logged with the reason: the node writes the line, this process reads the file, and on a
+    # loaded machine the diagnostics above can arrive first.
+    wait_for_text(graph.tmp / "node.log", "truncated or corrupt", timeout=10.0)
 
 
 def test_sigterm_stops_the_node_cleanly(graph) -> None:

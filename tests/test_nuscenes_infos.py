@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_nuscenes_to_bag import SCENE, T0, write_dataset
 
 from osp_model.config import get_preset
 from osp_model.data.nuscenes_infos import GENERATOR, MissingFileError, SplitError, build_infos, split_scenes
@@ -20,7 +21,8 @@ from osp_model.data.occ3d import Occ3DDataset
 from osp_model.geometry import rigid_transform, scale_intrinsics
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.cli import main as osp_main
-from test_nuscenes_to_bag import SCENE, T0, write_dataset
+
+from helpers.timing import scaled
 
 OTHER = "scene-0103"  # the second scene of write_dataset: one sample, no labels
 
@@ -29,7 +31,10 @@ def _moving_pose(t_us: int) -> dict:
     """A car driving and turning: poses 50 ms apart differ by ~0.5 m and ~0.6 degrees."""
     dt = (t_us - T0) / 1e6
     yaw = 0.3 + 0.2 * dt
-    return {"translation": [400.0 + 9.0 * dt, 1100.0 + 4.0 * dt, 0.05 * dt], "rotation": [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]}
+    return {
+        "translation": [400.0 + 9.0 * dt, 1100.0 + 4.0 * dt, 0.05 * dt],
+        "rotation": [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +46,10 @@ def dataset(tmp_path_factory):
         row.update(_moving_pose(row["timestamp"]))
     (root / "v1.0-mini" / "ego_pose.json").write_text(json.dumps(poses))
     (root / "v1.0-trainval").symlink_to("v1.0-mini")  # the same tables under the other version name
-    tables = {n: {r["token"]: r for r in json.loads((root / "v1.0-mini" / f"{n}.json").read_text())}
-              for n in ("sample_data", "calibrated_sensor", "sensor", "ego_pose")}
+    tables = {
+        n: {r["token"]: r for r in json.loads((root / "v1.0-mini" / f"{n}.json").read_text())}
+        for n in ("sample_data", "calibrated_sensor", "sensor", "ego_pose")
+    }
     return root, info, tables
 
 
@@ -51,7 +58,11 @@ def _key_data(tables: dict, sample_token: str, channel: str) -> tuple[dict, dict
     from the raw tables."""
     for sd in tables["sample_data"].values():
         cs = tables["calibrated_sensor"][sd["calibrated_sensor_token"]]
-        if sd["sample_token"] == sample_token and sd["is_key_frame"] and tables["sensor"][cs["sensor_token"]]["channel"] == channel:
+        if (
+            sd["sample_token"] == sample_token
+            and sd["is_key_frame"]
+            and tables["sensor"][cs["sensor_token"]]["channel"] == channel
+        ):
             return sd, cs, tables["ego_pose"][sd["ego_pose_token"]]
     raise AssertionError(f"no {channel} keyframe for {sample_token}")
 
@@ -59,8 +70,22 @@ def _key_data(tables: dict, sample_token: str, channel: str) -> tuple[dict, dict
 def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
     root, info, tables = dataset
     out = tmp_path / "infos.json"
-    rc = osp_main(["nuscenes-infos", "--dataroot", str(root), "--version", "v1.0-mini", "--split", SCENE,
-                   "--occ3d-root", str(root), "--out", str(out), "--skip-missing"])
+    rc = osp_main(
+        [
+            "nuscenes-infos",
+            "--dataroot",
+            str(root),
+            "--version",
+            "v1.0-mini",
+            "--split",
+            SCENE,
+            "--occ3d-root",
+            str(root),
+            "--out",
+            str(out),
+            "--skip-missing",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0
     assert "skipped 1 samples" in err and "1 labels.npz, 0 images" in err  # the third sample has no labels
@@ -69,7 +94,13 @@ def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
     tokens = [tok for tok, _ in info["samples"]]
     assert [i["token"] for i in data["infos"]] == tokens[:2]
     first = data["infos"][0]
-    assert (first["scene_name"], first["frame_idx"], first["timestamp"], first["prev"], first["next"]) == (SCENE, 0, T0, "", tokens[1])
+    assert (first["scene_name"], first["frame_idx"], first["timestamp"], first["prev"], first["next"]) == (
+        SCENE,
+        0,
+        T0,
+        "",
+        tokens[1],
+    )
     assert first["occ_gt_path"] == f"gts/{SCENE}/{tokens[0]}/labels.npz"
     assert first["cams"]["CAM_FRONT"]["data_path"].startswith("samples/CAM_FRONT/")
 
@@ -93,7 +124,10 @@ def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
         np.testing.assert_allclose(item["cam2ego"][c].numpy(), cam2ego, atol=1e-6)
         # A world point seen by the camera at its own exposure must land where the lidar-frame
         # extrinsics put it: global -> keyframe lidar -> camera via sensor2lidar.
-        s2l = rigid_transform(np.asarray(ds.infos[0]["cams"][cam]["sensor2lidar_rotation"]), ds.infos[0]["cams"][cam]["sensor2lidar_translation"])
+        s2l = rigid_transform(
+            np.asarray(ds.infos[0]["cams"][cam]["sensor2lidar_rotation"]),
+            ds.infos[0]["cams"][cam]["sensor2lidar_translation"],
+        )
         x = np.array([412.0, 1093.0, 1.5, 1.0])
         want = np.linalg.inv(rigid_transform(pose["rotation"], pose["translation"]) @ cam2ego) @ x
         got = np.linalg.inv(s2l) @ np.linalg.inv(ego2global @ lidar2ego) @ x
@@ -110,7 +144,9 @@ def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
 def test_missing_labels_error_names_the_file(dataset, tmp_path, capsys) -> None:
     root, info, _ = dataset
     out = tmp_path / "infos.json"
-    rc = osp_main(["nuscenes-infos", "--dataroot", str(root), "--version", "v1.0-mini", "--split", "all", "--out", str(out)])
+    rc = osp_main(
+        ["nuscenes-infos", "--dataroot", str(root), "--version", "v1.0-mini", "--split", "all", "--out", str(out)]
+    )
     err = capsys.readouterr().err
     third = info["samples"][2][0]
     assert rc == 2 and str(root / "gts" / SCENE / third / "labels.npz") in err and "--skip-missing" in err
@@ -140,7 +176,9 @@ def test_official_split_without_devkit(dataset, tmp_path, capsys, monkeypatch) -
     root, _, _ = dataset
     monkeypatch.setitem(sys.modules, "nuscenes", None)  # makes `import nuscenes...` fail
     out = tmp_path / "infos.json"
-    rc = osp_main(["nuscenes-infos", "--dataroot", str(root), "--version", "v1.0-mini", "--split", "train", "--out", str(out)])
+    rc = osp_main(
+        ["nuscenes-infos", "--dataroot", str(root), "--version", "v1.0-mini", "--split", "train", "--out", str(out)]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "nuscenes-devkit" in err and "--split all" in err
     assert not out.exists()
@@ -151,7 +189,11 @@ def test_official_split_with_devkit(dataset, monkeypatch) -> None:
     splits = types.ModuleType("nuscenes.utils.splits")
     splits.train, splits.val = [OTHER], [SCENE]  # not the real lists: tells the two apart
     splits.mini_train, splits.mini_val = [SCENE], [OTHER]
-    for name, mod in (("nuscenes", types.ModuleType("nuscenes")), ("nuscenes.utils", types.ModuleType("nuscenes.utils")), ("nuscenes.utils.splits", splits)):
+    for name, mod in (
+        ("nuscenes", types.ModuleType("nuscenes")),
+        ("nuscenes.utils", types.ModuleType("nuscenes.utils")),
+        ("nuscenes.utils.splits", splits),
+    ):
         monkeypatch.setitem(sys.modules, name, mod)
     have = [SCENE, OTHER]
     assert split_scenes("train", "v1.0-trainval", have) == [OTHER]
@@ -174,10 +216,19 @@ def test_explicit_scene_names(dataset) -> None:
 def test_no_ros_import(dataset, tmp_path) -> None:
     """The builder lives in osp_model: using it must not pull ROS in."""
     root, _, _ = dataset
-    code = ("import sys; from osp_model.data.nuscenes_infos import build_infos; "
-            f"d, _ = build_infos({str(root)!r}, 'v1.0-mini', {SCENE!r}, skip_missing=True); assert d['infos']; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosbags', 'std_msgs', 'sensor_msgs')]; "
-            "assert not bad, bad")
+    code = (
+        "import sys; from osp_model.data.nuscenes_infos import build_infos; "
+        f"d, _ = build_infos({str(root)!r}, 'v1.0-mini', {SCENE!r}, skip_missing=True); assert d['infos']; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosbags', 'std_msgs', 'sensor_msgs')]; "
+        "assert not bad, bad"
+    )
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    res = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parents[1],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=scaled(120),
+    )
     assert res.returncode == 0, res.stderr

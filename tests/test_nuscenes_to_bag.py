@@ -41,30 +41,60 @@ def _jpeg(seed: int) -> bytes:
 
 def write_dataset(root: Path, with_occ: bool = True) -> dict:
     """The tiny data set; returns what the checks need."""
-    tables: dict[str, list] = {n: [] for n in ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")}
-    tables["log"].append({"token": _token("log"), "logfile": "n015-2018-07-24-11-22-45+0800", "vehicle": "n015",
-                          "date_captured": "2018-07-24", "location": "singapore-onenorth"})
+    tables: dict[str, list] = {
+        n: [] for n in ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")
+    }
+    tables["log"].append(
+        {
+            "token": _token("log"),
+            "logfile": "n015-2018-07-24-11-22-45+0800",
+            "vehicle": "n015",
+            "date_captured": "2018-07-24",
+            "location": "singapore-onenorth",
+        }
+    )
     sensors = {c: _token("sensor", c) for c in (*CAMERA_NAMES, "LIDAR_TOP")}
     for name, tok in sensors.items():
-        tables["sensor"].append({"token": tok, "channel": name, "modality": "lidar" if name == "LIDAR_TOP" else "camera"})
+        tables["sensor"].append(
+            {"token": tok, "channel": name, "modality": "lidar" if name == "LIDAR_TOP" else "camera"}
+        )
         rig = NUSCENES_RIG.get(name)
-        tables["calibrated_sensor"].append({
-            "token": _token("cs", name), "sensor_token": tok,
-            "translation": rig.translation.tolist() if rig else [0.94, 0.0, 1.84],
-            "rotation": rig.rotation.tolist() if rig else [0.7071, 0.0, 0.0, 0.7071],
-            "camera_intrinsic": rig.intrinsics.tolist() if rig else [],
-        })
+        tables["calibrated_sensor"].append(
+            {
+                "token": _token("cs", name),
+                "sensor_token": tok,
+                "translation": rig.translation.tolist() if rig else [0.94, 0.0, 1.84],
+                "rotation": rig.rotation.tolist() if rig else [0.7071, 0.0, 0.0, 0.7071],
+                "camera_intrinsic": rig.intrinsics.tolist() if rig else [],
+            }
+        )
     offsets = camera_time_offsets()
     files: dict[str, bytes] = {}
     info = {"images": {c: [] for c in CAMERA_NAMES}, "samples": [], "gt": {}}
     for scene, n_samples, t0 in ((SCENE, 3, T0), ("scene-0103", 1, T0 + 3_600_000_000)):
         s_tokens = [_token(scene, "sample", i) for i in range(n_samples)]
-        tables["scene"].append({"token": _token(scene), "log_token": _token("log"), "nbr_samples": n_samples, "name": scene,
-                                "description": "test", "first_sample_token": s_tokens[0], "last_sample_token": s_tokens[-1]})
+        tables["scene"].append(
+            {
+                "token": _token(scene),
+                "log_token": _token("log"),
+                "nbr_samples": n_samples,
+                "name": scene,
+                "description": "test",
+                "first_sample_token": s_tokens[0],
+                "last_sample_token": s_tokens[-1],
+            }
+        )
         for i, tok in enumerate(s_tokens):
             ts = t0 + i * SAMPLE_PERIOD
-            tables["sample"].append({"token": tok, "timestamp": ts, "scene_token": _token(scene),
-                                     "prev": s_tokens[i - 1] if i else "", "next": s_tokens[i + 1] if i + 1 < n_samples else ""})
+            tables["sample"].append(
+                {
+                    "token": tok,
+                    "timestamp": ts,
+                    "scene_token": _token(scene),
+                    "prev": s_tokens[i - 1] if i else "",
+                    "next": s_tokens[i + 1] if i + 1 < n_samples else "",
+                }
+            )
             if scene == SCENE:
                 info["samples"].append((tok, ts))
             # keyframe + (between keyframes) one sweep per camera; the lidar keyframe has no file
@@ -76,13 +106,30 @@ def write_dataset(root: Path, with_occ: bool = True) -> dict:
                     fmt = "pcd" if cam == "LIDAR_TOP" else "jpg"
                     fname = f"{folder}/{cam}/{scene}__{cam}__{t_cam}.{fmt}"
                     sd_tok = _token("sd", scene, cam, t_cam)
-                    tables["ego_pose"].append({"token": sd_tok, "timestamp": t_cam, "translation": [400.0, 1100.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]})
-                    tables["sample_data"].append({
-                        "token": sd_tok, "sample_token": tok, "ego_pose_token": sd_tok, "calibrated_sensor_token": _token("cs", cam),
-                        "timestamp": t_cam, "fileformat": fmt, "is_key_frame": key,
-                        "height": 0 if cam == "LIDAR_TOP" else 900, "width": 0 if cam == "LIDAR_TOP" else 1600,
-                        "filename": fname, "prev": "", "next": "",
-                    })
+                    tables["ego_pose"].append(
+                        {
+                            "token": sd_tok,
+                            "timestamp": t_cam,
+                            "translation": [400.0, 1100.0, 0.0],
+                            "rotation": [1.0, 0.0, 0.0, 0.0],
+                        }
+                    )
+                    tables["sample_data"].append(
+                        {
+                            "token": sd_tok,
+                            "sample_token": tok,
+                            "ego_pose_token": sd_tok,
+                            "calibrated_sensor_token": _token("cs", cam),
+                            "timestamp": t_cam,
+                            "fileformat": fmt,
+                            "is_key_frame": key,
+                            "height": 0 if cam == "LIDAR_TOP" else 900,
+                            "width": 0 if cam == "LIDAR_TOP" else 1600,
+                            "filename": fname,
+                            "prev": "",
+                            "next": "",
+                        }
+                    )
                     if cam != "LIDAR_TOP":
                         files[fname] = _jpeg(len(files))
                         if scene == SCENE:
@@ -102,7 +149,9 @@ def write_dataset(root: Path, with_occ: bool = True) -> dict:
             mask = rng.random((200, 200, 16)) < 0.3
             d = root / "gts" / SCENE / tok
             d.mkdir(parents=True)
-            np.savez_compressed(d / "labels.npz", semantics=sem, mask_camera=mask.astype(np.uint8), mask_lidar=mask.astype(np.uint8))
+            np.savez_compressed(
+                d / "labels.npz", semantics=sem, mask_camera=mask.astype(np.uint8), mask_lidar=mask.astype(np.uint8)
+            )
             info["gt"][tok] = (sem, mask)
     return info
 
@@ -112,16 +161,30 @@ def converted(tmp_path_factory):
     root = tmp_path_factory.mktemp("nuscenes")
     info = write_dataset(root / "data")
     out = root / "bags" / SCENE
-    rc = osp_main(["nuscenes-to-bag", "--dataroot", str(root / "data"), "--scene", SCENE, "--out", str(out),
-                   "--occ3d-gts", str(root / "data" / "gts")])
+    rc = osp_main(
+        [
+            "nuscenes-to-bag",
+            "--dataroot",
+            str(root / "data"),
+            "--scene",
+            SCENE,
+            "--out",
+            str(out),
+            "--occ3d-gts",
+            str(root / "data" / "gts"),
+        ]
+    )
     return root, info, out, rc
 
 
 def test_topics_and_counts(converted) -> None:
     _, _, out, rc = converted
     assert rc == 0
-    want = {"/tf_static": ("tf2_msgs/msg/TFMessage", 1), GT_TOPIC: ("sensor_msgs/msg/PointCloud2", 2),
-            GT_MASK_TOPIC: ("sensor_msgs/msg/PointCloud2", 2)}
+    want = {
+        "/tf_static": ("tf2_msgs/msg/TFMessage", 1),
+        GT_TOPIC: ("sensor_msgs/msg/PointCloud2", 2),
+        GT_MASK_TOPIC: ("sensor_msgs/msg/PointCloud2", 2),
+    }
     for cam in CAMERA_NAMES:  # 3 keyframes + 2 sweeps of scene-0061 only; no lidar
         want[f"/{cam}/image_rect_compressed"] = ("sensor_msgs/msg/CompressedImage", 5)
         want[f"/{cam}/camera_info"] = ("sensor_msgs/msg/CameraInfo", 5)
@@ -130,7 +193,9 @@ def test_topics_and_counts(converted) -> None:
     from mcap_ros2.decoder import DecoderFactory
 
     with open(out / f"{SCENE}.mcap", "rb") as f:
-        counts = Counter(ch.topic for _, ch, _, _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+        counts = Counter(
+            ch.topic for _, ch, _, _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+        )
     assert dict(counts) == {t: n for t, (_, n) in want.items()}
 
 
@@ -204,15 +269,47 @@ def test_occ3d_labels_become_the_ground_truth_clouds(converted) -> None:
 def test_keyframes_only_and_errors(tmp_path: Path, capsys) -> None:
     write_dataset(tmp_path / "data", with_occ=False)
     out = tmp_path / "key"
-    assert osp_main(["nuscenes-to-bag", "--dataroot", str(tmp_path / "data"), "--scene", SCENE, "--out", str(out), "--keyframes-only"]) == 0
+    assert (
+        osp_main(
+            [
+                "nuscenes-to-bag",
+                "--dataroot",
+                str(tmp_path / "data"),
+                "--scene",
+                SCENE,
+                "--out",
+                str(out),
+                "--keyframes-only",
+            ]
+        )
+        == 0
+    )
     counts = topic_counts(out)
     assert counts["/CAM_BACK/image_rect_compressed"][1] == 3 and GT_TOPIC not in counts
-    assert osp_main(["nuscenes-to-bag", "--dataroot", str(tmp_path / "data"), "--scene", "scene-9999", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        osp_main(
+            [
+                "nuscenes-to-bag",
+                "--dataroot",
+                str(tmp_path / "data"),
+                "--scene",
+                "scene-9999",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 2
+    )
     assert "no scene 'scene-9999'; the data set has scene-0061, scene-0103" in capsys.readouterr().err
     assert osp_main(["nuscenes-to-bag", "--dataroot", str(tmp_path / "data"), "--scene", SCENE, "--out", str(out)]) == 2
     assert "exists already" in capsys.readouterr().err
     next((tmp_path / "data" / "sweeps" / "CAM_BACK").iterdir()).unlink()
-    assert osp_main(["nuscenes-to-bag", "--dataroot", str(tmp_path / "data"), "--scene", SCENE, "--out", str(tmp_path / "y")]) == 2
+    assert (
+        osp_main(
+            ["nuscenes-to-bag", "--dataroot", str(tmp_path / "data"), "--scene", SCENE, "--out", str(tmp_path / "y")]
+        )
+        == 2
+    )
     assert "missing image" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
@@ -224,7 +321,9 @@ def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
     ckpt = root / "tiny.pt"
     make_checkpoint(ckpt)
     params = write_params(root / "p.yaml", ckpt)
-    rc = osp_main(["replay", str(out), str(root / "occ"), "--params", str(params), "--max-sets", "2", "--eval", "--no-progress"])
+    rc = osp_main(
+        ["replay", str(out), str(root / "occ"), "--params", str(params), "--max-sets", "2", "--eval", "--no-progress"]
+    )
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     assert f"{SCENE}.calibration.yaml (beside the bag)" in cap.err

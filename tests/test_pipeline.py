@@ -27,8 +27,10 @@ from osp_ros.conversions import rgb_to_compressed_msg, rgb_to_image_msg
 from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
-from ros_helpers.frames import render, rig
-from model_helpers import balance_free
+
+from helpers.frames import render, rig
+from helpers.model import balance_free
+from helpers.timing import scaled
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-12.0, -12.0, -1.0, 12.0, 12.0, 2.2]
@@ -36,8 +38,17 @@ VOXEL = 0.8
 S = 1_000_000_000
 
 SMALL = OSPConfig(
-    name="test_small", depth=18, num_levels=3, embed_dim=32, num_heads=2, num_points=2, ffn_dim=64,
-    pos_feats=8, image_size=(64, 128), dropout=0.0, frozen_stages=-1,
+    name="test_small",
+    depth=18,
+    num_levels=3,
+    embed_dim=32,
+    num_heads=2,
+    num_points=2,
+    ffn_dim=64,
+    pos_feats=8,
+    image_size=(64, 128),
+    dropout=0.0,
+    frozen_stages=-1,
 )
 
 torch.set_num_threads(2)
@@ -174,7 +185,11 @@ def test_query_uses_the_nearest_cached_frame_and_the_cache_evicts(model, extrins
     res = pipe.query(q, stamp_ns=int(2.2 * S))
     assert res.frame_stamp_ns == 2 * S
     _, _, _, mem, _ = direct(model, 1)
-    seen = project_points(torch.as_tensor(q), mem.cameras.intrinsics[0], mem.cameras.cam2ego[0], mem.cameras.image_size).hit.any(0).numpy()
+    seen = (
+        project_points(torch.as_tensor(q), mem.cameras.intrinsics[0], mem.cameras.cam2ego[0], mem.cameras.image_size)
+        .hit.any(0)
+        .numpy()
+    )
     assert not seen[0] and seen.sum() > 100
     ref = model.predict(mem, q[seen])
     np.testing.assert_array_equal(res.labels[seen], ref.labels.numpy())
@@ -224,7 +239,9 @@ def test_degraded_mode_runs_on_five_cameras_and_publishes_only_what_they_see(mod
     k, t, size = rig()
     back = CAMERA_NAMES.index("CAM_BACK")
     only_back = seen6 & ~seen5
-    hit_back = project_points(box_points(BOX, VOXEL).astype(np.float64), k[back : back + 1], t[back : back + 1], size).hit[0]
+    hit_back = project_points(
+        box_points(BOX, VOXEL).astype(np.float64), k[back : back + 1], t[back : back + 1], size
+    ).hit[0]
     assert only_back.sum() > 0 and hit_back[only_back].all()
     cached = pipe.query(box_points(BOX, VOXEL), 0)
     np.testing.assert_array_equal(cached.observed, seen5)
@@ -253,7 +270,11 @@ def test_min_cameras(model, extrinsics) -> None:
     pipe = new_pipeline(model, extrinsics, min_cameras=3)
     with pytest.raises(PipelineError, match="2 usable camera\\(s\\), need 3"):
         pipe.process(frame_set(0, S, cameras=("CAM_FRONT", "CAM_BACK")))
-    assert pipe.process(frame_set(0, S, cameras=("CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT"))).cameras == ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK")
+    assert pipe.process(frame_set(0, S, cameras=("CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT"))).cameras == (
+        "CAM_FRONT",
+        "CAM_FRONT_LEFT",
+        "CAM_BACK",
+    )
 
 
 def test_model_exceptions_fail_the_call_and_the_pipeline_lives_on(model, extrinsics, monkeypatch) -> None:
@@ -283,7 +304,14 @@ def test_model_exceptions_fail_the_call_and_the_pipeline_lives_on(model, extrins
 
 def test_pois_visible_grid_is_built_once_intrinsics_are_known(model, extrinsics) -> None:
     spec = parse_poi_params(
-        {"pois.mode": "visible_grid", "pois.range": BOX, "pois.voxel_size": VOXEL, "pois.boxes": [], "pois.points": [], "pois.max_points": 10**6}
+        {
+            "pois.mode": "visible_grid",
+            "pois.range": BOX,
+            "pois.voxel_size": VOXEL,
+            "pois.boxes": [],
+            "pois.points": [],
+            "pois.max_points": 10**6,
+        }
     )
     pipe = OccupancyPipeline(model, extrinsics, CAMERA_NAMES, pois=spec)
     assert pipe.pois is None
@@ -313,7 +341,7 @@ def test_a_query_runs_while_a_frame_is_processed(model, extrinsics) -> None:
     t = threading.Thread(target=worker)
     t.start()
     got = pipe.query(q, S)
-    t.join(timeout=60)
+    t.join(timeout=scaled(60))
     assert not errors and not t.is_alive()
     np.testing.assert_array_equal(got.labels, expected)
     assert got.frame_stamp_ns == S and pipe.cached_stamps() == [S, 2 * S]

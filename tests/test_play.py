@@ -12,10 +12,12 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
+from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Callable, Optional
+from typing import Any
 
 import pytest
 import rclpy
@@ -26,6 +28,7 @@ from rosbags.interfaces import QosDurability
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, PointCloud2
 from std_msgs.msg import String
+from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
 
 from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
 from osp_model.rig import CAMERA_NAMES
@@ -33,8 +36,11 @@ from osp_ros.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import stamp_to_ns
 from osp_ros.play import _qos_of, message_class
-from ros_helpers.procs import random_domain, ros_env, stop
-from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
+
+from helpers.procs import random_domain, ros_env, stop
+from helpers.timing import read_text, scaled, wait_until
+
+pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERA_TOPICS = [f"/{c}/{kind}" for c in CAMERA_NAMES for kind in ("camera_info", "image_rect_compressed")]
@@ -49,7 +55,11 @@ def _domain() -> int:
     return random_domain(101, 200)
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> Optional[int]:
+def _more_than(items: list, n: int) -> bool:
+    return len(items) > n
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     return stop(proc, timeout)
 
 
@@ -74,6 +84,7 @@ class Listener:
             with self.cond:
                 self.got[topic].append((time.monotonic(), msg))
                 self.cond.notify_all()
+
         return cb
 
     def _spin(self) -> None:
@@ -85,7 +96,8 @@ class Listener:
                     raise
 
     def wait(self, pred: Callable[[], bool], timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
+        """Whether pred came true within scaled(timeout)."""
+        deadline = time.monotonic() + scaled(timeout)
         with self.cond:
             while not pred():
                 left = deadline - time.monotonic()
@@ -98,7 +110,7 @@ class Listener:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(timeout=5.0)
+        self.thread.join(timeout=scaled(5.0))
 
 
 def test_message_types_and_latched_qos() -> None:
@@ -107,7 +119,9 @@ def test_message_types_and_latched_qos() -> None:
     assert message_class("nonsense") is None
     with open_reader(DRIVE_SMALL) as reader:
         by_topic = {c.topic: c for c in reader.connections}
-        assert [p.durability for p in by_topic["/tf_static"].ext.offered_qos_profiles] == [QosDurability.TRANSIENT_LOCAL]
+        assert [p.durability for p in by_topic["/tf_static"].ext.offered_qos_profiles] == [
+            QosDurability.TRANSIENT_LOCAL
+        ]
         assert _qos_of(by_topic["/tf_static"]).durability == DurabilityPolicy.TRANSIENT_LOCAL
         cam = _qos_of(by_topic["/CAM_FRONT/image_rect_compressed"])
         assert cam.durability == DurabilityPolicy.VOLATILE and cam.reliability == ReliabilityPolicy.RELIABLE
@@ -116,14 +130,37 @@ def test_message_types_and_latched_qos() -> None:
 def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
     domain = _domain()
     topic = "/CAM_FRONT/image_rect_compressed"
-    bag = {msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec: bytes(msg.data) for _, _, msg in read_bag(DRIVE_SMALL, {topic})}
+    bag = {
+        msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec: bytes(msg.data)
+        for _, _, msg in read_bag(DRIVE_SMALL, {topic})
+    }
     listener = Listener(domain, {topic: (CompressedImage, RELIABLE), "/clock": (Clock, RELIABLE)})
     log = tmp_path / "play.log"
     try:
         with open(log, "wb") as f:
-            proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(DRIVE_SMALL), "--rate", "2", "--loop",
-                                     "--topics", topic, "/tf_static", "--wait-for-subscribers", "20", "--delay", "0.5"],
-                                    cwd=REPO, env=_env(domain), stdout=f, stderr=subprocess.STDOUT)
+            proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "osp_ros.cli",
+                    "play",
+                    str(DRIVE_SMALL),
+                    "--rate",
+                    "2",
+                    "--loop",
+                    "--topics",
+                    topic,
+                    "/tf_static",
+                    "--wait-for-subscribers",
+                    str(scaled(20)),
+                    "--delay",
+                    "0.5",
+                ],
+                cwd=REPO,
+                env=_env(domain),
+                stdout=f,
+                stderr=subprocess.STDOUT,
+            )
         try:
             ok = listener.wait(lambda: len(listener.got[topic]) >= 30, timeout=120)
             assert ok, f"{len(listener.got[topic])} images\n{log.read_text()[-3000:]}"
@@ -137,15 +174,15 @@ def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
     images = listener.got[topic]
     stamps = [stamp_to_ns(m.header.stamp) for _, m in images]
     assert set(stamps) <= set(bag)
-    for s, (_, m) in zip(stamps, images):
+    for s, (_, m) in zip(stamps, images, strict=False):
         assert bytes(m.data) == bag[s]  # the recorded bytes, exactly
     assert stamps[:18] == sorted(bag)  # the first pass complete and in order
-    assert any(b < a for a, b in zip(stamps, stamps[1:]))  # the loop started over
+    assert any(b < a for a, b in zip(stamps, stamps[1:], strict=False))  # the loop started over
     wall = images[17][0] - images[0][0]
     assert 0.3 < wall / ((max(bag) - min(bag)) / 1e9 / 2)  # paced, not dumped (rate 2)
     clock = [stamp_to_ns(m.clock) for _, m in listener.got["/clock"]]
     assert min(clock) >= min(bag) and max(clock) <= max(bag)
-    assert sum(b < a for a, b in zip(clock, clock[1:])) >= 1  # the clock jumps back at a loop
+    assert sum(b < a for a, b in zip(clock, clock[1:], strict=False)) >= 1  # the clock jumps back at a loop
 
 
 def test_latched_topics_reach_late_subscribers(tmp_path: Path) -> None:
@@ -161,18 +198,27 @@ def test_latched_topics_reach_late_subscribers(tmp_path: Path) -> None:
     domain = _domain()
     log = tmp_path / "play.log"
     with open(log, "wb") as f:
-        proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(bag)], cwd=REPO, env=_env(domain),
-                                stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "osp_ros.cli", "play", str(bag)],
+            cwd=REPO,
+            env=_env(domain),
+            stdout=f,
+            stderr=subprocess.STDOUT,
+        )
     listener = None
     try:
         time.sleep(2.5)  # the latched message went out before anyone listened
         assert proc.poll() is None, log.read_text()
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        latched = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         listener = Listener(domain, {"/latched": (String, latched), "/tick": (String, RELIABLE)})
         assert listener.wait(lambda: listener.got["/latched"] and listener.got["/tick"], timeout=30), log.read_text()
         assert [m.data for _, m in listener.got["/latched"]] == ["static"]
-        assert proc.wait(timeout=60) == 0, log.read_text()
+        assert proc.wait(timeout=scaled(60)) == 0, log.read_text()
     finally:
         if listener is not None:
             listener.close()
@@ -205,25 +251,55 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
     got = listener.got["/occupancy_node/occupancy"]
 
     def logs() -> str:
-        return f"\n--- node ---\n{node_log.read_text(errors='replace')[-3000:]}\n--- play ---\n{play_log.read_text(errors='replace')[-2000:] if play_log.exists() else ''}"
+        return f"\n--- node ---\n{read_text(node_log)[-3000:]}\n--- play ---\n{read_text(play_log)[-2000:]}"
 
     try:
         with open(node_log, "wb") as f:
-            node = subprocess.Popen([sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(params),
-                                     "-p", "use_sim_time:=true"], cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+            node = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "osp_ros.occupancy_node",
+                    "--ros-args",
+                    "--params-file",
+                    str(params),
+                    "-p",
+                    "use_sim_time:=true",
+                ],
+                cwd=REPO,
+                env=env,
+                stdout=f,
+                stderr=subprocess.STDOUT,
+            )
         procs.append(node)
-        deadline = time.monotonic() + 120
-        while "ready:" not in node_log.read_text(errors="replace"):
-            assert node.poll() is None and time.monotonic() < deadline, logs()
-            time.sleep(0.2)
+        wait_until(lambda: "ready:" in read_text(node_log) or node.poll() is not None, timeout=120, what="node ready")
+        assert node.poll() is None, logs()
         with open(play_log, "wb") as f:
-            play = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "play", str(DRIVE_SMALL), "--rate", "0.25",
-                                     "--topics", *CAMERA_TOPICS, "--wait-for-subscribers", "30", "--delay", "0.5"],
-                                    cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+            play = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "osp_ros.cli",
+                    "play",
+                    str(DRIVE_SMALL),
+                    "--rate",
+                    "0.25",
+                    "--topics",
+                    *CAMERA_TOPICS,
+                    "--wait-for-subscribers",
+                    str(scaled(30)),
+                    "--delay",
+                    "0.5",
+                ],
+                cwd=REPO,
+                env=env,
+                stdout=f,
+                stderr=subprocess.STDOUT,
+            )
         procs.append(play)
-        assert play.wait(timeout=180) == 0, logs()
+        assert play.wait(timeout=scaled(180)) == 0, logs()
         # The node finishes the set in hand; stop waiting once nothing new comes for a while.
-        while listener.wait(lambda n=len(got): len(got) > n, timeout=8.0) and len(got) < 18:
+        while len(got) < 18 and listener.wait(partial(_more_than, got, len(got)), timeout=8.0):
             pass
     finally:
         for p in reversed(procs):
@@ -235,5 +311,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
         assert stamp in replayed, f"cloud stamp {stamp} is not an anchor stamp of the bag"  # bag time
         ref = replayed[stamp]
         assert cloud.header.frame_id == ref.header.frame_id == "base_link"
-        assert [(f.name, f.offset, f.datatype) for f in cloud.fields] == [(f.name, f.offset, f.datatype) for f in ref.fields]
+        assert [(f.name, f.offset, f.datatype) for f in cloud.fields] == [
+            (f.name, f.offset, f.datatype) for f in ref.fields
+        ]
         assert cloud.width == ref.width and bytes(cloud.data) == bytes(ref.data)

@@ -47,7 +47,9 @@ def test_grid_mode() -> None:
 
 
 def test_boxes_mode_concatenates_boxes() -> None:
-    spec = parse_poi_params(params(mode="boxes", boxes=[0.0, 0.0, 0.0, 1.6, 0.8, 0.8, 10.0, 10.0, 0.0, 10.8, 10.8, 0.8]))
+    spec = parse_poi_params(
+        params(mode="boxes", boxes=[0.0, 0.0, 0.0, 1.6, 0.8, 0.8, 10.0, 10.0, 0.0, 10.8, 10.8, 0.8])
+    )
     pts = spec.build()
     ref = np.concatenate([box_points([0, 0, 0, 1.6, 0.8, 0.8], 0.8), box_points([10, 10, 0, 10.8, 10.8, 0.8], 0.8)])
     np.testing.assert_array_equal(pts, ref)
@@ -125,7 +127,9 @@ def test_max_points_cap_rejects_big_grids_with_the_count() -> None:
         "above pois.max_points 200000"
     )
     # visible_grid is capped on the whole grid (the projection work) too.
-    assert "640000 points" in reason(mode="visible_grid", range=[-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size=0.4, max_points=200000)
+    assert "640000 points" in reason(
+        mode="visible_grid", range=[-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size=0.4, max_points=200000
+    )
     assert reason(mode="boxes", boxes=[0.0, 0.0, 0.0, 8.0, 8.0, 8.0], max_points=999) == (
         "pois.boxes at 0.8 m give 1000 points, above pois.max_points 999"
     )

@@ -26,7 +26,9 @@ def test_occ3d_standard_grid():
     assert np.allclose(g[-1], [39.8, 39.8, 5.2])
     # Row i*Y*Z + j*Z + k is voxel [i, j, k].
     i, j, k = 17, 150, 9
-    assert np.allclose(g[i * 200 * 16 + j * 16 + k], [-40 + 0.4 * i + 0.2, -40 + 0.4 * j + 0.2, -1 + 0.4 * k + 0.2], atol=1e-5)
+    assert np.allclose(
+        g[i * 200 * 16 + j * 16 + k], [-40 + 0.4 * i + 0.2, -40 + 0.4 * j + 0.2, -1 + 0.4 * k + 0.2], atol=1e-5
+    )
     idx, inside = points_to_voxel_index(g[[0, 12345, 639999]])
     assert inside.all() and np.array_equal(idx[1], np.unravel_index(12345, (200, 200, 16)))
 

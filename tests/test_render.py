@@ -1,14 +1,16 @@
 """Pictures from a replayed bag (`osp render`), and the bird's-eye map of a cloud."""
 
 import numpy as np
+import pytest
 from PIL import Image
-
-from osp_model.classes import FREE, PALETTE
-from osp_ros.cli import main as osp_main
-from osp_ros.render import bev_from_points
 from test_replay import make_checkpoint, write_params
 
 from msg_fixtures.make_fixtures import DEFAULT_OUT
+from osp_model.classes import FREE, PALETTE
+from osp_ros.cli import main as osp_main
+from osp_ros.render import bev_from_points
+
+pytestmark = [pytest.mark.slow]
 
 
 def test_bev_from_points_paints_each_points_own_cell_size_and_keeps_the_highest():
@@ -33,8 +35,28 @@ def test_render_a_replayed_bag(tmp_path, capsys):
     make_checkpoint(ckpt)
     params = write_params(tmp_path / "p.yaml", ckpt)
     out_bag = tmp_path / "replayed"
-    copy = [a for c in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT") for a in ("--copy", f"/{c}/image_rect_compressed", "--copy", f"/{c}/camera_info")]
-    rc = osp_main(["replay", str(DEFAULT_OUT), str(out_bag), "--params", str(params), "--max-sets", "1", "--no-progress", "--copy", "/ground_truth/occupancy", "--copy", "/ground_truth/mask_camera", *copy])
+    copy = [
+        a
+        for c in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+        for a in ("--copy", f"/{c}/image_rect_compressed", "--copy", f"/{c}/camera_info")
+    ]
+    rc = osp_main(
+        [
+            "replay",
+            str(DEFAULT_OUT),
+            str(out_bag),
+            "--params",
+            str(params),
+            "--max-sets",
+            "1",
+            "--no-progress",
+            "--copy",
+            "/ground_truth/occupancy",
+            "--copy",
+            "/ground_truth/mask_camera",
+            *copy,
+        ]
+    )
     assert rc == 0
     capsys.readouterr()
     rc = osp_main(["render", str(out_bag), "--out", str(tmp_path / "pics"), "--prefix", "x"])
@@ -44,7 +66,7 @@ def test_render_a_replayed_bag(tmp_path, capsys):
     cams = np.asarray(Image.open(tmp_path / "pics" / "x_cameras.png").convert("RGB"))
     assert bev.shape[1] > 2 * 600  # two 600-pixel panels side by side, and a legend
     assert cams.shape[:2] == (2 * 162, 3 * 288)
-    colours = {tuple(c) for c in bev.reshape(-1, 3)[:: 7]}
+    colours = {tuple(c) for c in bev.reshape(-1, 3)[::7]}
     # The ground truth's road colour shows in the bird's-eye picture.
     assert tuple(PALETTE[11]) in colours
     # Predicted points are drawn on the camera tiles in class colours.
@@ -61,7 +83,19 @@ def test_render_a_dataset_frame(tmp_path, capsys):
     from osp_model.data.world import generate_split
 
     generate_split(tmp_path / "data", "val", num_scenes=1, seed=9, scale=0.18, frames_per_scene=1, keyframes_only=True)
-    rc = osp_main(["render", "--data", str(tmp_path / "data"), "--info", "infos_val.json", "--index", "0", "--out", str(tmp_path / "pics")])
+    rc = osp_main(
+        [
+            "render",
+            "--data",
+            str(tmp_path / "data"),
+            "--info",
+            "infos_val.json",
+            "--index",
+            "0",
+            "--out",
+            str(tmp_path / "pics"),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     assert "occupied points" in capsys.readouterr().out
     bev = np.asarray(Image.open(tmp_path / "pics" / "render_bev.png").convert("RGB"))
@@ -69,6 +103,8 @@ def test_render_a_dataset_frame(tmp_path, capsys):
     assert cams.shape[:2] == (2 * 160, 3 * 288)  # the model's input size
     colours = {tuple(c) for c in bev.reshape(-1, 3)}
     assert tuple(PALETTE[11]) in colours  # road, in both panels
-    rc = osp_main(["render", "--data", str(tmp_path / "data"), "--index", "5", "--info", "infos_val.json", "--out", str(tmp_path)])
+    rc = osp_main(
+        ["render", "--data", str(tmp_path / "data"), "--index", "5", "--info", "infos_val.json", "--out", str(tmp_path)]
+    )
     assert rc == 2 and "outside the 1 samples" in capsys.readouterr().err
     assert osp_main(["render", "--out", str(tmp_path)]) == 2

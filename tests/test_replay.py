@@ -15,7 +15,6 @@ import sys
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Optional
 
 import numpy as np
 import pytest
@@ -30,7 +29,16 @@ from osp_model.model import OSP
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.assembly import ConfigError, load_params_file
-from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_grid, open_reader, topic_counts, voxel_labels, voxel_mask
+from osp_ros.bag_io import (
+    GT_MASK_TOPIC,
+    GT_TOPIC,
+    BagWriter,
+    gt_grid,
+    open_reader,
+    topic_counts,
+    voxel_labels,
+    voxel_mask,
+)
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb, points_to_cloud
@@ -38,7 +46,11 @@ from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.replay import resolve_extrinsics
 from osp_ros.sync import Frame, FrameSet
-from model_helpers import balance_free
+
+from helpers.model import balance_free
+from helpers.timing import scaled
+
+pytestmark = [pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]
@@ -51,7 +63,7 @@ CLOUD_FIELDS = ["x", "y", "z", "confidence", "rgb", "label"]
 # -- shared helpers -------------------------------------------------------------------------------
 
 
-def read_bag(path: Path, topics: Optional[set] = None) -> list[tuple[str, int, object]]:
+def read_bag(path: Path, topics: set | None = None) -> list[tuple[str, int, object]]:
     """[(topic, log time, rosbags message)] in bag order."""
     with open_reader(path) as reader:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
@@ -83,7 +95,7 @@ def nearest_sets(images: dict[str, list], anchor: str = "CAM_FRONT") -> list[Fra
     """The sets the documented sync rule gives: per anchor image, each camera's image nearest
     its stamp within [-max_time_before, +max_time_diff] (written here independently of sync.py)."""
     out = []
-    for a, msg in images[anchor]:
+    for a, _msg in images[anchor]:
         frames = {}
         for cam in CAMERA_NAMES:
             inside = [tm for tm in images[cam] if -BEFORE_NS <= tm[0] - a <= MAX_DIFF_NS]
@@ -107,7 +119,7 @@ def make_checkpoint(path: Path) -> None:
     save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
 
 
-def write_params(path: Path, checkpoint: Path, calibration: Optional[Path] = None) -> Path:
+def write_params(path: Path, checkpoint: Path, calibration: Path | None = None) -> Path:
     """A params file in the node's format: a PoI box, one torch thread, no degraded mode."""
     p = {
         "model": {"checkpoint": str(checkpoint), "threads": 1},
@@ -153,8 +165,20 @@ def replayed(setup) -> SimpleNamespace:
     out = setup.tmp / "out"
     so, se = io.StringIO(), io.StringIO()
     with redirect_stdout(so), redirect_stderr(se):
-        rc = osp_main(["replay", str(DRIVE_SMALL), str(out), "--params", str(setup.params), "--eval",
-                       "--copy", "/CAM_FRONT/camera_info", "--no-progress", "-v"])
+        rc = osp_main(
+            [
+                "replay",
+                str(DRIVE_SMALL),
+                str(out),
+                "--params",
+                str(setup.params),
+                "--eval",
+                "--copy",
+                "/CAM_FRONT/camera_info",
+                "--no-progress",
+                "-v",
+            ]
+        )
     return SimpleNamespace(rc=rc, out_bag=out, stdout=so.getvalue(), stderr=se.getvalue(), clouds=clouds_by_stamp(out))
 
 
@@ -176,7 +200,9 @@ def test_one_cloud_per_set_with_the_node_layout(replayed) -> None:
     assert "sets: 18 seen, 18 published, 0 dropped" in replayed.stdout
     assert "latency per set: median" in replayed.stdout and "over 18 sets" in replayed.stdout
     assert replayed.stdout.count("\ncloud ") + replayed.stdout.startswith("cloud ") == 18
-    assert yaml.safe_load((replayed.out_bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["version"] == 9
+    assert (
+        yaml.safe_load((replayed.out_bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["version"] == 9
+    )
 
 
 def test_output_opens_in_mcap_ros2(replayed) -> None:
@@ -186,7 +212,7 @@ def test_output_opens_in_mcap_ros2(replayed) -> None:
     with open(replayed.out_bag / "out.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         got = {}
-        for _, channel, message, ros in reader.iter_decoded_messages(topics=["/osp/occupancy"]):
+        for _, _channel, message, ros in reader.iter_decoded_messages(topics=["/osp/occupancy"]):
             got[message.log_time] = ros
     assert sorted(got) == sorted(replayed.clouds)
     for t, ros in got.items():
@@ -231,8 +257,10 @@ def test_eval_prints_the_miou_of_the_ground_truth(replayed) -> None:
         metric.update(voxel_labels(c["xyz"], c["label"])[region], sem[region])
     s = metric.summary()
     line = next(ln for ln in replayed.stdout.splitlines() if ln.startswith("eval: "))
-    assert line == (f"eval: mIoU {s['mIoU']:.2f} %, geometric IoU {s['geometric_IoU']:.2f} % over 3 frame(s), "
-                    f"{s['voxels']} voxels (camera mask at the PoIs)")
+    assert line == (
+        f"eval: mIoU {s['mIoU']:.2f} %, geometric IoU {s['geometric_IoU']:.2f} % over 3 frame(s), "
+        f"{s['voxels']} voxels (camera mask at the PoIs)"
+    )
 
 
 def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, capsys) -> None:
@@ -241,7 +269,9 @@ def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, ca
     bag = setup.tmp / "gap"
     filter_bag(DRIVE_SMALL, bag, lambda topic, t: not (topic.startswith("/CAM_FRONT_RIGHT/") and t in gap))
     out = setup.tmp / "gap_out"
-    r = run_replay(capsys, str(bag), str(out), "--params", str(setup.params), "--calibration", str(DRIVE_SMALL_CALIBRATION))
+    r = run_replay(
+        capsys, str(bag), str(out), "--params", str(setup.params), "--calibration", str(DRIVE_SMALL_CALIBRATION)
+    )
     assert r.rc == 0, r.err
     assert "sets: 18 seen, 12 published, 6 dropped" in r.out
     assert "dropped: missing CAM_FRONT_RIGHT: 6" in r.out
@@ -257,7 +287,9 @@ def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, ca
 
 def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
     out = setup.tmp / "bare_out"
-    r = run_replay(capsys, str(DRIVE_SMALL / "drive_small.mcap"), str(out), "--params", str(setup.params), "--max-sets", "2")
+    r = run_replay(
+        capsys, str(DRIVE_SMALL / "drive_small.mcap"), str(out), "--params", str(setup.params), "--max-sets", "2"
+    )
     assert r.rc == 0, r.err
     assert "beside the bag" in r.err  # drive_small.calibration.yaml found for the .mcap inside the folder
     assert "stopped at --max-sets" in r.out and ", 2 published," in r.out
@@ -287,9 +319,30 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_leaves_a_closed_bag_with_every_cloud_written(replayed, setup, sig) -> None:
     out = setup.tmp / f"term_out_{sig.name}"
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
-    proc = subprocess.Popen([sys.executable, "-m", "osp_ros.cli", "replay", str(DRIVE_SMALL), str(out), "--params", str(setup.params),
-                             "--no-progress", "-v"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "osp_ros.cli",
+            "replay",
+            str(DRIVE_SMALL),
+            str(out),
+            "--params",
+            str(setup.params),
+            "--no-progress",
+            "-v",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     written = []
     try:
         for line in proc.stdout:
@@ -298,7 +351,7 @@ def test_a_signal_leaves_a_closed_bag_with_every_cloud_written(replayed, setup, 
                 if len(written) == 3:
                     proc.send_signal(sig)
                     break
-        rest, err = proc.communicate(timeout=120)
+        rest, err = proc.communicate(timeout=scaled(120))
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -328,7 +381,9 @@ def test_bad_input_exits_2_with_the_reason(setup, tmp_path: Path, capsys) -> Non
     assert r.rc == 2 and "no image topics of the node's cameras in the bag" in r.err
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"PK\x03\x04 not a checkpoint")
-    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o3"), "--params", str(setup.params), "--checkpoint", str(bad))
+    r = run_replay(
+        capsys, str(DRIVE_SMALL), str(tmp_path / "o3"), "--params", str(setup.params), "--checkpoint", str(bad)
+    )
     assert r.rc == 2 and "cannot load the model" in r.err and "truncated or not a torch checkpoint" in r.err
     r = run_replay(capsys, str(DRIVE_SMALL), str(setup.tmp), "--params", str(setup.params))
     assert r.rc == 2 and "exists already" in r.err
@@ -341,10 +396,16 @@ def test_params_file_rules(tmp_path: Path) -> None:
     values, ignored = load_params_file(REPO / "config" / "osp.params.yaml")
     assert values == DEFAULTS and ignored == []
     f = tmp_path / "p.yaml"
-    f.write_text(yaml.safe_dump({
-        "/**": {"ros__parameters": {"sync": {"max_time_diff": 0.05}, "publish_free": True, "use_sim_time": True}},
-        "occupancy_node": {"ros__parameters": {"sync": {"max_time_diff": 0.04}, "not_ours": 1}},
-    }))
+    f.write_text(
+        yaml.safe_dump(
+            {
+                "/**": {
+                    "ros__parameters": {"sync": {"max_time_diff": 0.05}, "publish_free": True, "use_sim_time": True}
+                },
+                "occupancy_node": {"ros__parameters": {"sync": {"max_time_diff": 0.04}, "not_ours": 1}},
+            }
+        )
+    )
     values, ignored = load_params_file(f)
     assert values["sync.max_time_diff"] == 0.04 and values["publish_free"] is True and ignored == ["not_ours"]
     f.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": {"sync": {"max_time_diff": 1}}}}))

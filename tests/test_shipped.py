@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from osp_model.checkpoint import load_model
@@ -14,6 +15,8 @@ from osp_model.metrics import OccupancyMetric
 from osp_model.pois import grid_centers
 from osp_model.preprocess import prepare_images
 from osp_model.shipped import default_checkpoint
+
+pytestmark = [pytest.mark.slow]
 
 EVAL_JSON = Path(__file__).resolve().parents[1] / "docs" / "shipped_model_eval.json"
 

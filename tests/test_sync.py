@@ -8,6 +8,8 @@ import pytest
 
 from osp_ros.sync import LatestSlot, SetCollector
 
+from helpers.timing import scaled
+
 MS = 1_000_000
 CAMS = ("A", "B", "C")
 
@@ -199,12 +201,12 @@ def test_latest_slot_wakes_a_waiting_consumer_and_close_releases_it() -> None:
     t = threading.Thread(target=lambda: got.append(slot.take(timeout=10.0)))
     t.start()
     slot.put("x")
-    t.join(timeout=10.0)
+    t.join(timeout=scaled(10.0))
     assert got == ["x"]
     t2 = threading.Thread(target=lambda: got.append(slot.take(timeout=10.0)))
     t2.start()
     slot.close()
-    t2.join(timeout=10.0)
+    t2.join(timeout=scaled(10.0))
     assert not t2.is_alive() and got == ["x", None]
 
 

@@ -10,7 +10,24 @@ import pytest
 
 from osp_model.checkpoint import load_model, read_checkpoint
 
-SMALL = ["--set", "embed_dim=32", "--set", "num_heads=2", "--set", "num_points=2", "--set", "ffn_dim=64", "--set", "pos_feats=8", "--set", "image_size=[64,128]"]
+from helpers.timing import scaled
+
+pytestmark = [pytest.mark.slow]
+
+SMALL = [
+    "--set",
+    "embed_dim=32",
+    "--set",
+    "num_heads=2",
+    "--set",
+    "num_points=2",
+    "--set",
+    "ffn_dim=64",
+    "--set",
+    "pos_feats=8",
+    "--set",
+    "image_size=[64,128]",
+]
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +43,9 @@ def world(tmp_path_factory):
 def _osp(*args, env_extra=None, timeout=600):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     env.update(env_extra or {})
-    return subprocess.run([sys.executable, "-m", "osp_ros.cli", *args], capture_output=True, text=True, env=env, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "osp_ros.cli", *args], capture_output=True, text=True, env=env, timeout=scaled(timeout)
+    )
 
 
 def _losses(out):
@@ -36,7 +55,27 @@ def _losses(out):
 
 def test_short_training_lowers_the_loss_and_resumes(world, tmp_path):
     out = tmp_path / "run"
-    common = ["train", "--data", str(world), "--info", "infos_train.json", "--out", str(out), "--points", "2000", "--lr", "2e-3", "--backbone-lr-mult", "1", "--warmup-steps", "5", "--no-progress", "--ckpt-every", "10", *SMALL]
+    common = [
+        "train",
+        "--data",
+        str(world),
+        "--info",
+        "infos_train.json",
+        "--out",
+        str(out),
+        "--points",
+        "2000",
+        "--lr",
+        "2e-3",
+        "--backbone-lr-mult",
+        "1",
+        "--warmup-steps",
+        "5",
+        "--no-progress",
+        "--ckpt-every",
+        "10",
+        *SMALL,
+    ]
     r = _osp(*common, "--steps", "40")
     assert r.returncode == 0, r.stderr[-2000:]
     losses = _losses(out)
@@ -58,9 +97,31 @@ def test_short_training_lowers_the_loss_and_resumes(world, tmp_path):
 
 def test_ddp_two_processes_on_cpu(world, tmp_path):
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port", str(29500 + os.getpid() % 1000), "-m", "osp_ros.cli", "train", "--data", str(world), "--out", str(out), "--steps", "4", "--points", "500", "--no-progress", "--warmup-steps", "1", *SMALL]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--master_port",
+        str(29500 + os.getpid() % 1000),
+        "-m",
+        "osp_ros.cli",
+        "train",
+        "--data",
+        str(world),
+        "--out",
+        str(out),
+        "--steps",
+        "4",
+        "--points",
+        "500",
+        "--no-progress",
+        "--warmup-steps",
+        "1",
+        *SMALL,
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=scaled(600))
     assert r.returncode == 0, r.stderr[-3000:]
     ck = read_checkpoint(out / "final.pt")
     assert ck["meta"]["world_size"] == 2 and ck["step"] == 4
@@ -69,10 +130,24 @@ def test_ddp_two_processes_on_cpu(world, tmp_path):
 
 def test_eval_reports_miou_baselines_and_json(world, tmp_path):
     out = tmp_path / "run"
-    r = _osp("train", "--data", str(world), "--out", str(out), "--steps", "3", "--points", "500", "--no-progress", *SMALL)
+    r = _osp(
+        "train", "--data", str(world), "--out", str(out), "--steps", "3", "--points", "500", "--no-progress", *SMALL
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     js = tmp_path / "eval.json"
-    r = _osp("eval", "--checkpoint", str(out / "final.pt"), "--data", str(world), "--info", "infos_val.json", "--train-info", "infos_train.json", "--json", str(js))
+    r = _osp(
+        "eval",
+        "--checkpoint",
+        str(out / "final.pt"),
+        "--data",
+        str(world),
+        "--info",
+        "infos_val.json",
+        "--train-info",
+        "infos_train.json",
+        "--json",
+        str(js),
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(js.read_text())
     assert res["frames"] == 2
@@ -82,9 +157,21 @@ def test_eval_reports_miou_baselines_and_json(world, tmp_path):
         assert res[name]["voxels"] == res["model"]["voxels"]
     assert "mIoU" in r.stdout and "baseline height_layer_majority" in r.stdout
     # A region restricts the scored voxels.
-    r = _osp("eval", "--checkpoint", str(out / "final.pt"), "--data", str(world), "--info", "infos_val.json", "--region", "20", "--json", "-")
+    r = _osp(
+        "eval",
+        "--checkpoint",
+        str(out / "final.pt"),
+        "--data",
+        str(world),
+        "--info",
+        "infos_val.json",
+        "--region",
+        "20",
+        "--json",
+        "-",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
-    reg = json.loads(r.stdout[r.stdout.index("{"):])
+    reg = json.loads(r.stdout[r.stdout.index("{") :])
     assert 0 < reg["model"]["voxels"] < res["model"]["voxels"]
 
 

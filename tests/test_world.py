@@ -44,6 +44,7 @@ def _npz(path):
 # --------------------------------------------------------------------------- determinism
 
 
+@pytest.mark.slow
 def test_same_seed_same_bits_across_worker_counts(split, tmp_path):
     out, info = split
     info2 = generate_split(tmp_path, "mini", num_scenes=2, seed=7, scale=SCALE, frames_per_scene=FRAMES, workers=2)
@@ -131,7 +132,10 @@ def _inside_some_frustum(points, margin):
 def test_mask_camera_only_inside_camera_frustums(frame):
     _, fr = frame
     gt = fr.gt
-    centres = np.stack(np.meshgrid(*[gt.grid.lo[a] + (np.arange(n) + 0.5) * 0.4 for a, n in enumerate(gt.grid.dims)], indexing="ij"), -1).reshape(-1, 3)
+    centres = np.stack(
+        np.meshgrid(*[gt.grid.lo[a] + (np.arange(n) + 0.5) * 0.4 for a, n in enumerate(gt.grid.dims)], indexing="ij"),
+        -1,
+    ).reshape(-1, 3)
     half_diag = 0.2 * np.sqrt(3) + 1e-6
     in_view = _inside_some_frustum(centres, half_diag)
     vis = gt.mask_camera.reshape(-1)
@@ -145,7 +149,14 @@ def test_masks_stop_at_the_first_occupied_voxel(frame):
     gt = fr.gt
     occ = gt.semantics != FREE
     inner = occ.copy()
-    inner[1:-1, 1:-1, 1:-1] &= occ[:-2, 1:-1, 1:-1] & occ[2:, 1:-1, 1:-1] & occ[1:-1, :-2, 1:-1] & occ[1:-1, 2:, 1:-1] & occ[1:-1, 1:-1, :-2] & occ[1:-1, 1:-1, 2:]
+    inner[1:-1, 1:-1, 1:-1] &= (
+        occ[:-2, 1:-1, 1:-1]
+        & occ[2:, 1:-1, 1:-1]
+        & occ[1:-1, :-2, 1:-1]
+        & occ[1:-1, 2:, 1:-1]
+        & occ[1:-1, 1:-1, :-2]
+        & occ[1:-1, 1:-1, 2:]
+    )
     inner[[0, -1]] = inner[:, [0, -1]] = False
     inner[:, :, [0, -1]] = False
     assert inner.sum() > 1000  # building interiors
@@ -156,6 +167,7 @@ def test_masks_stop_at_the_first_occupied_voxel(frame):
     assert gt.mask_lidar.mean() > 0.03 and np.mean(gt.mask_lidar != gt.mask_camera) > 0.02
 
 
+@pytest.mark.slow
 def test_wider_extent_contains_the_occ3d_box():
     scene = make_scene(11, 1)
     a, b = ground_truth(scene, 0), ground_truth(scene, 0, extent=160.0)
@@ -202,8 +214,21 @@ def test_written_layout(split):
     assert max(offsets.values()) < 50_000
     l2e = None
     for s in infos:
-        for key in ("token", "scene_name", "scene_token", "frame_idx", "timestamp", "prev", "next", "ego2global_translation",
-                    "ego2global_rotation", "lidar2ego_translation", "lidar2ego_rotation", "occ_gt_path", "cams"):
+        for key in (
+            "token",
+            "scene_name",
+            "scene_token",
+            "frame_idx",
+            "timestamp",
+            "prev",
+            "next",
+            "ego2global_translation",
+            "ego2global_rotation",
+            "lidar2ego_translation",
+            "lidar2ego_rotation",
+            "occ_gt_path",
+            "cams",
+        ):
             assert key in s, key
         assert s["occ_gt_path"] == f"gts/{s['scene_name']}/{s['token']}/labels.npz"
         gt = _npz(out / s["occ_gt_path"])
@@ -248,7 +273,25 @@ def test_written_layout(split):
 def test_cli_keyframes_only(tmp_path):
     from osp_ros.cli import main
 
-    rc = main(["world", "--out", str(tmp_path), "--scenes", "1", "--frames-per-scene", "1", "--scale", "0.1", "--seed", "3", "--split", "x", "--keyframes-only", "--save-maps"])
+    rc = main(
+        [
+            "world",
+            "--out",
+            str(tmp_path),
+            "--scenes",
+            "1",
+            "--frames-per-scene",
+            "1",
+            "--scale",
+            "0.1",
+            "--seed",
+            "3",
+            "--split",
+            "x",
+            "--keyframes-only",
+            "--save-maps",
+        ]
+    )
     assert rc == 0
     infos = json.loads((tmp_path / "infos_x.json").read_text())["infos"]
     assert len(infos) == 1 and not (tmp_path / "sweeps").exists()
@@ -277,7 +320,10 @@ def test_screen_rectangles_never_cut_off_a_primitive(monkeypatch):
     prims = scene.primitives_at(0).transformed(np.linalg.inv(ego))
     fast = R.render(prims, scene.road, ego, 0.06)
     _, h, w, _ = fast.images.shape
-    full = lambda p, k, t, hw: np.broadcast_to(np.array([0, 0, w, h]), (len(k), len(p), 4))
+
+    def full(p, k, t, hw):
+        return np.broadcast_to(np.array([0, 0, w, h]), (len(k), len(p), 4))
+
     monkeypatch.setattr(R, "_screen_rects", full)
     slow = R.render(prims, scene.road, ego, 0.06)
     assert np.array_equal(fast.prim, slow.prim) and np.array_equal(fast.images, slow.images)

@@ -1,7 +1,7 @@
 """Runs the occupancy node's main with a SIGTERM sent to itself at the start of the node's
 set-up, i.e. after rclpy.init() and before spin(): the shutdown must still be clean (exit 0).
 
-    python tests/ros_helpers/early_sigterm.py --ros-args -p ...
+    python tests/helpers/early_sigterm.py --ros-args -p ...
 """
 
 from __future__ import annotations

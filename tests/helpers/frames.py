@@ -12,7 +12,7 @@ PERIOD_NS = 100_000_000  # 10 Hz
 T0_NS = 1_000_000_000_000  # 1000 s: a sim-time timeline well away from zero
 # Per-camera firing offsets (ms), nuScenes-like: the anchor CAM_FRONT fires first, the others
 # within sync.max_time_diff after it (sync.max_time_before is 10 ms).
-OFFSETS_NS = {name: off * 1_000_000 for name, off in zip(CAMERA_NAMES, (0, 8, 42, 25, 33, 17))}
+OFFSETS_NS = {name: off * 1_000_000 for name, off in zip(CAMERA_NAMES, (0, 8, 42, 25, 33, 17), strict=False)}
 
 
 def rig(scale: float = SCALE) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:

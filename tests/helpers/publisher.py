@@ -1,7 +1,7 @@
 """A fake six-camera rig for the node tests: JPEG CompressedImage + CameraInfo per camera and
 /clock (sim time), paced by the wall clock.
 
-    python tests/ros_helpers/publisher.py CONTROL_DIR [--period 0.1]
+    python tests/helpers/publisher.py CONTROL_DIR [--period 0.1]
 
 Frame i has sim time frames.T0_NS + i * PERIOD_NS; each camera stamps it with its firing
 offset. While CONTROL_DIR/stop_<CAMERA> exists that camera is silent (images and
@@ -25,7 +25,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
 
 from osp_model.rig import CAMERA_NAMES  # noqa: E402
 from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp  # noqa: E402
-from ros_helpers import frames  # noqa: E402
+
+from helpers import frames  # noqa: E402
 
 
 def main() -> int:

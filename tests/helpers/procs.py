@@ -8,7 +8,8 @@ import signal
 import subprocess
 import time
 from pathlib import Path
-from typing import Optional
+
+from .timing import scaled
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -26,13 +27,13 @@ def random_domain(lo: int, hi: int) -> int:
     return random.Random(os.getpid() ^ time.time_ns()).randint(lo, hi)
 
 
-def stop(proc: subprocess.Popen, timeout: float = 10.0) -> Optional[int]:
-    """SIGTERM, then SIGKILL after `timeout`; returns the exit status."""
+def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
+    """SIGTERM, then SIGKILL after scaled(`timeout`); returns the exit status."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
-            proc.wait(timeout=timeout)
+            proc.wait(timeout=scaled(timeout))
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait(timeout=5)
+            proc.wait(timeout=scaled(5))
     return proc.returncode

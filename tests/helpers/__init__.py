@@ -1,0 +1,1 @@
+"""Test helpers: deterministic camera frames, ROS processes, random models, waiting."""

@@ -1,1 +1,0 @@
-"""Helpers for the ROS tests: deterministic camera frames and the publisher process."""
