@@ -4,11 +4,11 @@ PY := .venv/bin/python
 STAMP := .venv/.osp-setup
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup interfaces demo test clean-venv
+.PHONY: setup interfaces demo test test-fast lint fmt clean-venv
 
 setup: $(STAMP)
 
-$(STAMP): setup.py package.xml scripts/setup_venv.sh
+$(STAMP): setup.py pyproject.toml package.xml scripts/setup_venv.sh
 	bash scripts/setup_venv.sh .venv
 	touch $(STAMP)
 
@@ -21,6 +21,19 @@ demo: interfaces
 
 test: interfaces
 	$(PY) -m pytest -q tests
+
+# The model, data, conversions and sync without ROS processes or long runs (under a minute).
+test-fast: interfaces
+	$(PY) -m pytest -q tests -m "not ros and not slow"
+
+# One tool for both (settings in pyproject.toml): ruff's formatter and its linter.
+lint: $(STAMP)
+	$(PY) -m ruff format --check .
+	$(PY) -m ruff check .
+
+fmt: $(STAMP)
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
 
 clean-venv:
 	rm -rf .venv

@@ -14,7 +14,9 @@ setup(
     version="0.1.0",
     description="OSP point-based 3D semantic occupancy: PyTorch model and ROS 2 Jazzy node",
     license="Apache-2.0",
-    packages=find_packages(include=["osp_model", "osp_model.*", "osp_ros", "osp_ros.*", "msg_fixtures", "msg_fixtures.*"]),
+    packages=find_packages(
+        include=["osp_model", "osp_model.*", "osp_ros", "osp_ros.*", "msg_fixtures", "msg_fixtures.*"]
+    ),
     package_data={"osp_model": ["checkpoints/*.pt"], "msg_fixtures": ["*.yaml", "*.md", "drive_small/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
@@ -35,7 +37,7 @@ setup(
             "ros-jazzy-rmw-fastrtps-cpp",
         ],
         "bags": ["mcap", "mcap-ros2-support", "rosbags"],
-        "test": ["pytest", "hypothesis"],
+        "test": ["pytest", "hypothesis", "ruff==0.17.7"],
         "nuscenes": ["nuscenes-devkit"],
     },
     entry_points={

@@ -13,11 +13,12 @@ camera drivers or the bag player need the same FASTDDS_DEFAULT_PROFILES_FILE to 
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from launch import LaunchDescription
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -25,8 +26,14 @@ def generate_launch_description() -> LaunchDescription:
     params_file = LaunchConfiguration("params_file")
     return LaunchDescription(
         [
-            DeclareLaunchArgument("params_file", default_value=os.path.join(share, "config", "osp.params.yaml"), description="node parameters (ROS params file)"),
-            DeclareLaunchArgument("use_sim_time", default_value="false", description="use /clock (bag playback, simulation)"),
+            DeclareLaunchArgument(
+                "params_file",
+                default_value=os.path.join(share, "config", "osp.params.yaml"),
+                description="node parameters (ROS params file)",
+            ),
+            DeclareLaunchArgument(
+                "use_sim_time", default_value="false", description="use /clock (bag playback, simulation)"
+            ),
             DeclareLaunchArgument("shm", default_value="false", description="use the Fast DDS shared-memory profile"),
             SetEnvironmentVariable(
                 "FASTDDS_DEFAULT_PROFILES_FILE",

@@ -31,7 +31,6 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import Optional
 
 __all__ = ["DEFAULT_OUT", "calibration_path", "make_fixture"]
 
@@ -56,7 +55,15 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
     from osp_model.data.scene import FRAME_RATE, make_scene
     from osp_model.data.world import camera_time_offsets, frame_timestamp, is_keyframe, render_frame
     from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
-    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_clouds, latched_qos, reliable_qos, static_transforms
+    from osp_ros.bag_io import (
+        GT_MASK_TOPIC,
+        GT_TOPIC,
+        BagWriter,
+        gt_clouds,
+        latched_qos,
+        reliable_qos,
+        static_transforms,
+    )
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, rgb_to_compressed_msg
     from osp_ros.params import DEFAULTS
 
@@ -81,7 +88,9 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
             items = []  # (stamp, order, topic, message): written sorted, info before its image
             if f == 0:
                 tf = static_transforms(
-                    {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}, anchor_ns, BASE_FRAME
+                    {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES},
+                    anchor_ns,
+                    BASE_FRAME,
                 )
                 items.append((anchor_ns, 0, "/tf_static", tf))
             if is_keyframe(f):
@@ -91,7 +100,9 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
             for ci, cam in enumerate(CAMERA_NAMES):
                 stamp = (frame.timestamp + offsets_us[cam]) * 1000
                 info = intrinsics_to_camera_info(frame.intrinsics[ci], size, frame_id=cam, stamp=stamp)
-                img = rgb_to_compressed_msg(frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=cam))
+                img = rgb_to_compressed_msg(
+                    frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=cam)
+                )
                 items += [(stamp, 3 + 2 * ci, info_topic[cam], info), (stamp, 4 + 2 * ci, image_topic[cam], img)]
             for stamp, _, topic, msg in sorted(items, key=lambda it: (it[0], it[1])):
                 w.write_msg(topic, stamp, msg)
@@ -123,7 +134,9 @@ def make_fixture(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         _write_bag(tmp / out.name, seconds, scale, seed, progress)
-        write_calibration_yaml(tmp / calib.name, {c: NUSCENES_RIG[c].scaled(scale) for c in CAMERA_NAMES}, base_frame=BASE_FRAME)
+        write_calibration_yaml(
+            tmp / calib.name, {c: NUSCENES_RIG[c].scaled(scale) for c in CAMERA_NAMES}, base_frame=BASE_FRAME
+        )
         if out.exists():
             shutil.rmtree(out)
         if calib.exists():
@@ -156,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """`python -m msg_fixtures.make_fixtures`."""
     parser = argparse.ArgumentParser(prog="python -m msg_fixtures.make_fixtures", description=__doc__.split("\n\n")[0])
     add_arguments(parser)

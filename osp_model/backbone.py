@@ -9,7 +9,7 @@ convs, extra levels by stride-2 3x3 convs on the last output (with ReLU before t
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -27,10 +27,14 @@ class FrozenBatchNorm2d(nn.Module):
         self.register_buffer("running_mean", torch.zeros(num_features))
         self.register_buffer("running_var", torch.ones(num_features))
 
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
         # BN checkpoints carry a step counter that frozen statistics have no use for.
         state_dict.pop(prefix + "num_batches_tracked", None)
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         scale = self.weight * (self.running_var + self.eps).rsqrt()
@@ -93,7 +97,14 @@ RESNET_SPECS = {
 class ResNet(nn.Module):
     """ResNet returning the outputs of the requested stages (0..3 = C2..C5)."""
 
-    def __init__(self, depth: int, out_stages: Sequence[int] = (1, 2, 3), frozen_bn: bool = True, frozen_stages: int = -1, style: str = "pytorch"):
+    def __init__(
+        self,
+        depth: int,
+        out_stages: Sequence[int] = (1, 2, 3),
+        frozen_bn: bool = True,
+        frozen_stages: int = -1,
+        style: str = "pytorch",
+    ):
         super().__init__()
         block, layers = RESNET_SPECS[depth]
         norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
@@ -104,7 +115,7 @@ class ResNet(nn.Module):
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         inplanes = 64
         self.out_channels = []
-        for i, (planes, n) in enumerate(zip((64, 128, 256, 512), layers)):
+        for i, (planes, n) in enumerate(zip((64, 128, 256, 512), layers, strict=False)):
             blocks = []
             for j in range(n):
                 blocks.append(block(inplanes, planes, (1 if i == 0 else 2) if j == 0 else 1, norm, style))
@@ -152,7 +163,7 @@ class FPN(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        lat = [conv(f) for conv, f in zip(self.lateral, feats)]
+        lat = [conv(f) for conv, f in zip(self.lateral, feats, strict=False)]
         for i in range(len(lat) - 1, 0, -1):
             lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[-2:], mode="nearest")
         outs = [self.output[i](lat[i]) for i in range(self.num_ins)]
@@ -164,7 +175,16 @@ class FPN(nn.Module):
 class ImageBackbone(nn.Module):
     """ResNet + FPN: (B, 3, H, W) -> list of (B, C, H / s, W / s), strides 8, 16, 32, 64 ..."""
 
-    def __init__(self, depth: int, fpn_stages: Sequence[int], num_levels: int, out_channels: int, frozen_bn: bool = True, frozen_stages: int = -1, style: str = "pytorch"):
+    def __init__(
+        self,
+        depth: int,
+        fpn_stages: Sequence[int],
+        num_levels: int,
+        out_channels: int,
+        frozen_bn: bool = True,
+        frozen_stages: int = -1,
+        style: str = "pytorch",
+    ):
         super().__init__()
         self.resnet = ResNet(depth, fpn_stages, frozen_bn, frozen_stages, style)
         self.fpn = FPN(self.resnet.out_channels, out_channels, num_levels)

@@ -15,9 +15,10 @@ import platform
 import statistics
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -158,14 +159,17 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
     cfg = get_preset("tiny")
     model, _, _, memory = _model_and_memory(ctx, cfg)
     sizes = [2000, 8000, 32000, 128000]
-    t = Table("1. Decoder scaling (tiny preset, cached image features, visible PoIs)", ["PoIs", "time (s)", "ms per 1k PoIs", "peak memory (MiB)"])
+    t = Table(
+        "1. Decoder scaling (tiny preset, cached image features, visible PoIs)",
+        ["PoIs", "time (s)", "ms per 1k PoIs", "peak memory (MiB)"],
+    )
     times = {}
     for n in sizes:
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = max(1, ctx.repeats if n <= 32000 else ctx.repeats // 2)
         with PeakMemory(ctx.device) as pm:
             model.predict(memory, pts, chunk_size=16384)
-        times[n] = timed(lambda: model.predict(memory, pts, chunk_size=16384), reps, ctx.device, warmup=0)
+        times[n] = timed(partial(model.predict, memory, pts, chunk_size=16384), reps, ctx.device, warmup=0)
         t.rows.append([f"{n:,}", f"{times[n]:.3f}", f"{1000 * times[n] / n * 1000:.2f}", f"{pm.peak / 2**20:.0f}"])
     ratio = times[128000] / (64 * times[2000])
     verdict = "met" if ratio <= 1.3 else "MISSED"
@@ -185,7 +189,10 @@ def table_attention_paths(ctx: BenchContext) -> Table:
     shapes = [(h // s, w // s) for s in (8, 16, 32, 64)[:nl]]
     num_cams = 6
     value = torch.randn(num_cams, sum(a * b for a, b in shapes), nh, d, device=ctx.device)
-    levels = [v.permute(0, 2, 3, 1).reshape(num_cams, nh, d, a, b).contiguous() for v, (a, b) in zip(value.split([a * b for a, b in shapes], 1), shapes)]
+    levels = [
+        v.permute(0, 2, 3, 1).reshape(num_cams, nh, d, a, b).contiguous()
+        for v, (a, b) in zip(value.split([a * b for a, b in shapes], 1), shapes, strict=False)
+    ]
     from .geometry import project_points
 
     proj = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], (h, w))
@@ -210,11 +217,15 @@ def table_attention_paths(ctx: BenchContext) -> Table:
         diff = (reference() - hits()).abs().max().item()
         t_ref = timed(reference, ctx.repeats, ctx.device)
         t_hit = timed(hits, ctx.repeats, ctx.device)
-    t = Table("2. Attention paths (8,000 points, six cameras, tiny preset sizes)", ["path", "time (ms)", "pairs sampled"])
+    t = Table(
+        "2. Attention paths (8,000 points, six cameras, tiny preset sizes)", ["path", "time (ms)", "pairs sampled"]
+    )
     t.rows.append(["reference, all cameras", f"{1000 * t_ref:.1f}", f"{num_cams * n_pts:,}"])
     t.rows.append(["hit pairs only", f"{1000 * t_hit:.1f}", f"{pairs.point.numel():,}"])
     speedup = t_ref / t_hit
-    t.notes.append(f"speed-up {speedup:.2f}x (target >= 2x: {'met' if speedup >= 2 else 'MISSED'}); max |difference| {diff:.2e}")
+    t.notes.append(
+        f"speed-up {speedup:.2f}x (target >= 2x: {'met' if speedup >= 2 else 'MISSED'}); max |difference| {diff:.2e}"
+    )
     return t
 
 
@@ -222,27 +233,40 @@ def table_region_queries(ctx: BenchContext) -> Table:
     cfg = get_preset("tiny")
     model, _, _, memory = _model_and_memory(ctx, cfg)
     voxel = 0.8 if ctx.quick else 0.4  # --quick: every other standard voxel centre per axis
-    t = Table(f"3. Region queries ({voxel} m grid, tiny preset, cached features)", ["region", "PoIs", "decoder time (s)", "time share", "area share", "time share / area share"])
+    t = Table(
+        f"3. Region queries ({voxel} m grid, tiny preset, cached features)",
+        ["region", "PoIs", "decoder time (s)", "time share", "area share", "time share / area share"],
+    )
     res = {}
     for side in (20, 40, 80):
         pts = torch.as_tensor(grid_centers((-side / 2, -side / 2, -1.0, side / 2, side / 2, 5.4), voxel)).to(ctx.device)
         reps = ctx.repeats if side < 80 else max(1, ctx.repeats // 2)
-        res[side] = (pts.shape[0], timed(lambda: model.predict(memory, pts), reps, ctx.device))
+        res[side] = (pts.shape[0], timed(partial(model.predict, memory, pts), reps, ctx.device))
     full = res[80][1]
     worst = 0.0
     for side, (n, tm) in res.items():
         share, area = tm / full, (side / 80) ** 2
         worst = max(worst, share / area)
-        t.rows.append([f"{side} x {side} m", f"{n:,}", f"{tm:.3f}", f"{share:.3f}", f"{area:.3f}", f"{share / area:.2f}"])
+        t.rows.append(
+            [f"{side} x {side} m", f"{n:,}", f"{tm:.3f}", f"{share:.3f}", f"{area:.3f}", f"{share / area:.2f}"]
+        )
     t.notes.append(f"worst time share / area share {worst:.2f} (target <= 1.5: {'met' if worst <= 1.5 else 'MISSED'})")
-    t.notes.append("points no camera sees (above and right beside the ego) cost only the position encoder and the head, so small regions around the ego are cheaper per point")
+    t.notes.append(
+        "points no camera sees (above and right beside the ego) cost only the position encoder and the "
+        "head, so small regions around the ego are cheaper per point"
+    )
     if ctx.quick:
-        t.notes.append("--quick uses a 0.8 m grid (1/8 of the points of the standard 0.4 m grid); the full run uses 0.4 m")
+        t.notes.append(
+            "--quick uses a 0.8 m grid (1/8 of the points of the standard 0.4 m grid); the full run uses 0.4 m"
+        )
     return t
 
 
 def table_backbone_split(ctx: BenchContext) -> Table:
-    t = Table("5. Backbone vs decoder split of one frame (six images, random weights)", ["preset", "input", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"])
+    t = Table(
+        "5. Backbone vs decoder split of one frame (six images, random weights)",
+        ["preset", "input", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"],
+    )
     for name in ("tiny", "paper_r101"):
         cfg = get_preset(name)
         torch.manual_seed(0)
@@ -254,19 +278,29 @@ def table_backbone_split(ctx: BenchContext) -> Table:
         reps = ctx.repeats if name == "tiny" else (1 if ctx.quick else max(1, ctx.repeats // 2))
         warm = 0 if (ctx.quick and name == "paper_r101") else 1  # one r101 pass is ~17 s on 2 cores
         with torch.inference_mode():
-            t_enc, memory = timed_result(lambda: model.encode(images, cams), reps, ctx.device, warmup=warm)
-            t_dec = timed(lambda: model.predict(memory, pts), reps, ctx.device, warmup=1)
-        t.rows.append([name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", f"{n:,}", f"{t_enc:.2f}", f"{t_dec:.2f}", f"{t_dec / (t_enc + t_dec):.0%}"])
+            t_enc, memory = timed_result(partial(model.encode, images, cams), reps, ctx.device, warmup=warm)
+            t_dec = timed(partial(model.predict, memory, pts), reps, ctx.device, warmup=1)
+        t.rows.append(
+            [
+                name,
+                f"{cfg.image_size[1]}x{cfg.image_size[0]}",
+                f"{n:,}",
+                f"{t_enc:.2f}",
+                f"{t_dec:.2f}",
+                f"{t_dec / (t_enc + t_dec):.0%}",
+            ]
+        )
         model = memory = None  # free the large preset before the next
     if ctx.quick:
-        t.notes.append("--quick: paper_r101 at 8,000 PoIs and one backbone pass without warm-up (a pass is ~17 s on 2 cores)")
+        t.notes.append(
+            "--quick: paper_r101 at 8,000 PoIs and one backbone pass without warm-up (a pass is ~17 s on 2 cores)"
+        )
     return t
 
 
 def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
     """The held-out data set: `--data` (its infos_val.json), else a few val-split scenes
     generated now with the recipe of the shipped model's held-out split (seed 1, scale 0.18)."""
-    from .data.occ3d import Occ3DDataset
     from .data.scene import KEYFRAME_INTERVAL
     from .data.world import generate_split
 
@@ -274,8 +308,21 @@ def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
         return ctx.data, "infos_val.json", f"{ctx.data} (infos_val.json)"
     scenes = 2
     per_scene = -(-frames // scenes)
-    generate_split(tmp, "val", num_scenes=scenes, seed=1, scale=0.18, frames_per_scene=per_scene * KEYFRAME_INTERVAL, keyframes_only=True, workers=min(2, os.cpu_count() or 1))
-    return tmp, "infos_val.json", f"{scenes} val-split scenes of the synthetic world (seed 1, scale 0.18), generated for this run"
+    generate_split(
+        tmp,
+        "val",
+        num_scenes=scenes,
+        seed=1,
+        scale=0.18,
+        frames_per_scene=per_scene * KEYFRAME_INTERVAL,
+        keyframes_only=True,
+        workers=min(2, os.cpu_count() or 1),
+    )
+    return (
+        tmp,
+        "infos_val.json",
+        f"{scenes} val-split scenes of the synthetic world (seed 1, scale 0.18), generated for this run",
+    )
 
 
 def table_gated_inference(ctx: BenchContext) -> Table:
@@ -298,7 +345,9 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
         root, info, source = _held_out_split(ctx, frames, tmp)
         ds = Occ3DDataset(root, os.path.join(root, info), cfg, train=False)
-        picks = np.unique(np.linspace(0, len(ds) - 1, min(frames, len(ds))).round().astype(int))  # spread over the split
+        picks = np.unique(
+            np.linspace(0, len(ds) - 1, min(frames, len(ds))).round().astype(int)
+        )  # spread over the split
         centres = grid_centers(cfg.scene_range, 0.4)
         keep = np.ones(grid_shape(cfg.scene_range, 0.4), bool)
         metrics = {th: OccupancyMetric() for th in thresholds}
@@ -314,34 +363,53 @@ def table_gated_inference(ctx: BenchContext) -> Table:
                 mask[idx] = True
                 mask = mask.reshape(sem.shape)
             pts = torch.as_tensor(centres[idx]).to(ctx.device)
-            t, memory = timed_result(lambda: encode_item(model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0)
+            t, memory = timed_result(
+                partial(encode_item, model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0
+            )
             t_enc += t
             n_points += len(idx)
             for th in thresholds:
-                t, pred = timed_result(lambda: model.predict(memory, pts, confidence_threshold=th), 1, ctx.device, warmup=1 if j == 0 else 0)
+                t, pred = timed_result(
+                    partial(model.predict, memory, pts, confidence_threshold=th),
+                    1,
+                    ctx.device,
+                    warmup=1 if j == 0 else 0,
+                )
                 t_dec[th] += t
                 work[th] += pred.work_fraction * len(idx)
                 metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
     full_miou = metrics[None].summary()["mIoU"]
     t = Table(
-        f"4. Confidence-gated inference ({cfg.name} checkpoint, {len(picks)} held-out frames, camera-visible Occ3D voxels)",
+        f"4. Confidence-gated inference ({cfg.name} checkpoint, {len(picks)} held-out frames, camera-visible "
+        "Occ3D voxels)",
         ["threshold", "point-layer work", "decoder time ratio", "frame time ratio", "mIoU", "mIoU change"],
     )
     for th in thresholds:
         m = metrics[th].summary()["mIoU"]
         frame_ratio = (t_enc + t_dec[th]) / (t_enc + t_dec[None])
-        t.rows.append([
-            "full (none)" if th is None else f"{th:g}",
-            f"{work[th] / n_points:.3f}",
-            f"{t_dec[th] / t_dec[None]:.2f}",
-            f"{frame_ratio:.2f}",
-            f"{m:.2f}",
-            "-" if th is None else f"{m - full_miou:+.2f}",
-        ])
+        t.rows.append(
+            [
+                "full (none)" if th is None else f"{th:g}",
+                f"{work[th] / n_points:.3f}",
+                f"{t_dec[th] / t_dec[None]:.2f}",
+                f"{frame_ratio:.2f}",
+                f"{m:.2f}",
+                "-" if th is None else f"{m - full_miou:+.2f}",
+            ]
+        )
     sub = f", every {stride}th camera-visible voxel (--quick)" if stride > 1 else ""
-    t.notes.append(f"data: {source}; {n_points:,} scored voxels{sub}, about {n_points // max(1, len(picks)):,} PoIs per frame")
-    t.notes.append("point-layer work = decoder layers run per point / layers of full inference; a point leaves after the layer whose max softmax reaches the threshold")
-    t.notes.append("paper (its 'Adaptability of OSP' table): threshold 0.9 gives 0.93x relative computation for -0.33 mIoU (39.41 -> 39.08) on Occ3D-nuScenes; here most camera-visible voxels are confidently free after the first layer, so far more points leave early")
+    t.notes.append(
+        f"data: {source}; {n_points:,} scored voxels{sub}, about {n_points // max(1, len(picks)):,} PoIs per frame"
+    )
+    t.notes.append(
+        "point-layer work = decoder layers run per point / layers of full inference; a point leaves after "
+        "the layer whose max softmax reaches the threshold"
+    )
+    t.notes.append(
+        "paper (its 'Adaptability of OSP' table): threshold 0.9 gives 0.93x relative computation for -0.33 "
+        "mIoU (39.41 -> 39.08) on Occ3D-nuScenes; here most camera-visible voxels are confidently free "
+        "after the first layer, so far more points leave early"
+    )
     return t
 
 
@@ -389,7 +457,11 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         print(f"osp bench: unknown tables {unknown}; known: {list(TABLES)}")
         return 2
-    parts = [f"Machine: {machine_line(device)}.", f"Command: `osp bench {'--quick ' if args.quick else ''}--device {args.device} --tables {','.join(names)}`", ""]
+    parts = [
+        f"Machine: {machine_line(device)}.",
+        f"Command: `osp bench {'--quick ' if args.quick else ''}--device {args.device} --tables {','.join(names)}`",
+        "",
+    ]
     for name in names:
         table = TABLES[name](ctx)
         md = table.markdown()

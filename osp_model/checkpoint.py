@@ -19,8 +19,9 @@ import os
 import pickle
 import re
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 
@@ -34,9 +35,17 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used, with the reason in the message."""
 
 
-def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, cfg: OSPConfig, meta: Mapping[str, Any] | None = None, **extra: Any) -> None:
+def save_checkpoint(
+    path: str | os.PathLike, model: torch.nn.Module, cfg: OSPConfig, meta: Mapping[str, Any] | None = None, **extra: Any
+) -> None:
     """Write atomically (temp file + rename) so a crash never leaves half a checkpoint."""
-    payload = {"format": FORMAT, "version": VERSION, "config": cfg.to_dict(), "model": model.state_dict(), "meta": dict(meta or {})}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": cfg.to_dict(),
+        "model": model.state_dict(),
+        "meta": dict(meta or {}),
+    }
     payload.update(extra)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -62,12 +71,18 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise CheckpointError(f"refused {path}: it needs arbitrary code to load (only weights and plain values are accepted): {exc}") from None
+        raise CheckpointError(
+            f"refused {path}: it needs arbitrary code to load (only weights and plain values are accepted): {exc}"
+        ) from None
     except Exception as exc:  # a damaged file fails deep in torch's zip and unpickling code, with any error type
-        raise CheckpointError(f"cannot read {path}: truncated or not a torch checkpoint ({type(exc).__name__}: {exc})") from None
+        raise CheckpointError(
+            f"cannot read {path}: truncated or not a torch checkpoint ({type(exc).__name__}: {exc})"
+        ) from None
     # Type checks before comparisons: a tensor entry would make `==` elementwise.
     if not isinstance(data, dict) or not _is(data.get("format"), str, FORMAT):
-        raise CheckpointError(f"{path} is not an osp checkpoint (no 'format': 'osp' entry); for other weights use load_external_weights")
+        raise CheckpointError(
+            f"{path} is not an osp checkpoint (no 'format': 'osp' entry); for other weights use load_external_weights"
+        )
     if not _is(data.get("version"), int, VERSION):
         raise CheckpointError(f"{path} has checkpoint version {data.get('version')!r}, this osp reads {VERSION}")
     for key in ("config", "model"):
@@ -110,7 +125,9 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
     try:
         model = OSP(cfg)
     except Exception as exc:
-        raise CheckpointError(f"{path}: bad config: cannot build preset {cfg.name!r}: {type(exc).__name__}: {exc}") from None
+        raise CheckpointError(
+            f"{path}: bad config: cannot build preset {cfg.name!r}: {type(exc).__name__}: {exc}"
+        ) from None
     try:
         model.load_state_dict(data["model"], strict=True)
     except Exception as exc:  # RuntimeError for shape or key mismatches; others for non-tensor values
@@ -156,6 +173,7 @@ def run(args) -> int:
 
 # -- key maps ---------------------------------------------------------------------------
 
+
 def map_torchvision_resnet(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """torchvision ResNet keys -> ours (the classifier `fc.*` is dropped)."""
     return {"backbone.resnet." + k: v for k, v in state.items() if not k.startswith("fc.")}
@@ -171,11 +189,20 @@ _OFFICIAL_RULES: list[tuple[str, str]] = [
         r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.deformable_attention\.(sampling_offsets|attention_weights|value_proj)\.(weight|bias)$",
         r"decoder.layers.\1.attn.\2.\3",
     ),
-    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.output_proj\.(weight|bias)$", r"decoder.layers.\1.attn.output_proj.\2"),
+    (
+        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.output_proj\.(weight|bias)$",
+        r"decoder.layers.\1.attn.output_proj.\2",
+    ),
     (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.0\.(weight|bias)$", r"decoder.layers.\1.norm1.\2"),
     (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.1\.(weight|bias)$", r"decoder.layers.\1.norm2.\2"),
-    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.0\.0\.(weight|bias)$", r"decoder.layers.\1.ffn.0.\2"),
-    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.1\.(weight|bias)$", r"decoder.layers.\1.ffn.3.\2"),
+    (
+        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.0\.0\.(weight|bias)$",
+        r"decoder.layers.\1.ffn.0.\2",
+    ),
+    (
+        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.1\.(weight|bias)$",
+        r"decoder.layers.\1.ffn.3.\2",
+    ),
     (r"^pts_bbox_head\.transformer\.point_predicter\.(\d+)\.(weight|bias)$", r"head.mlp.\1.\2"),
 ]
 
@@ -208,7 +235,9 @@ def map_official_osp(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch
     return out, skipped
 
 
-def load_external_weights(model: torch.nn.Module, path: str | os.PathLike, kind: str, strict: bool = False) -> list[str]:
+def load_external_weights(
+    model: torch.nn.Module, path: str | os.PathLike, kind: str, strict: bool = False
+) -> list[str]:
     """Load torchvision (`kind='torchvision'`) or official OSP (`kind='official'`) weights.
 
     The file is read with weights_only=True; an mmcv checkpoint's `state_dict` entry is used

@@ -77,7 +77,7 @@ class OSPConfig:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "OSPConfig":
+    def from_dict(cls, d: dict[str, Any]) -> OSPConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(d) - set(names)
         if unknown:
@@ -85,7 +85,7 @@ class OSPConfig:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**kw)
 
-    def replace(self, **changes: Any) -> "OSPConfig":
+    def replace(self, **changes: Any) -> OSPConfig:
         return dataclasses.replace(self, **changes)
 
 

@@ -126,7 +126,13 @@ class DecoderLayer(nn.Module):
         e = cfg.embed_dim
         self.attn = PointCrossAttention(e, cfg.num_heads, cfg.num_levels, cfg.num_points, cfg.dropout)
         self.norm1 = nn.LayerNorm(e)
-        self.ffn = nn.Sequential(nn.Linear(e, cfg.ffn_dim), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.ffn_dim, e), nn.Dropout(cfg.dropout))
+        self.ffn = nn.Sequential(
+            nn.Linear(e, cfg.ffn_dim),
+            nn.ReLU(inplace=True),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.ffn_dim, e),
+            nn.Dropout(cfg.dropout),
+        )
         self.norm2 = nn.LayerNorm(e)
 
     def forward(self, query, query_pos, pairs, group, values, level_shapes) -> torch.Tensor:
@@ -165,7 +171,9 @@ class PointDecoder(nn.Module):
             grid = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
             reps = -(-cfg.gpca_points // 27)
             with torch.no_grad():
-                self.group_offsets.bias.copy_(grid.repeat(reps, 1)[: cfg.gpca_points].reshape(-1) * abs(cfg.gpca_offset_init))
+                self.group_offsets.bias.copy_(
+                    grid.repeat(reps, 1)[: cfg.gpca_points].reshape(-1) * abs(cfg.gpca_offset_init)
+                )
 
     def _attention_modules(self) -> list[DecoderLayer]:
         mods = list(self.layers)
@@ -183,7 +191,16 @@ class PointDecoder(nn.Module):
             return memory.values[len(self.layers) + layer]
         return memory.values[layer]
 
-    def layer_step(self, i: int, query: torch.Tensor, points: torch.Tensor, frame: torch.Tensor, pos: torch.Tensor, pairs: HitPairs, memory: DecoderMemory) -> torch.Tensor:
+    def layer_step(
+        self,
+        i: int,
+        query: torch.Tensor,
+        points: torch.Tensor,
+        frame: torch.Tensor,
+        pos: torch.Tensor,
+        pairs: HitPairs,
+        memory: DecoderMemory,
+    ) -> torch.Tensor:
         """One decoder layer (PCA then GPCA) for flat points; returns the new queries."""
         shapes = memory.level_shapes
         query = self.layers[i](query, pos, pairs, 1, self._values_of(memory, i, False), shapes)
@@ -207,4 +224,3 @@ class PointDecoder(nn.Module):
             query = self.layer_step(i, query, points, frame, pos, pairs, memory)
             outs.append(query)
         return outs
-

@@ -13,7 +13,7 @@ outside the map and align_corners=False (a location 0 is the left edge of pixel 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +41,7 @@ def split_levels(value: torch.Tensor, spatial_shapes: Sequence[Sequence[int]]) -
     if sum(sizes) != s:
         raise ValueError(f"value has {s} keys but spatial shapes give {sum(sizes)}")
     out = []
-    for v, (h, w) in zip(value.split(sizes, dim=1), spatial_shapes):
+    for v, (h, w) in zip(value.split(sizes, dim=1), spatial_shapes, strict=False):
         out.append(v.permute(0, 2, 3, 1).reshape(b, nh, d, int(h), int(w)))
     return out
 
@@ -63,7 +63,9 @@ def ms_deform_attn(
     sampled = []
     for lvl, v in enumerate(split_levels(value, spatial_shapes)):
         g = grids[:, :, :, lvl].permute(0, 2, 1, 3, 4).reshape(b * nh, q, npnt, 2)
-        s = F.grid_sample(v.reshape(b * nh, d, *v.shape[-2:]), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        s = F.grid_sample(
+            v.reshape(b * nh, d, *v.shape[-2:]), g, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
         sampled.append(s)  # (B*H, D, Q, P)
     sampled = torch.stack(sampled, dim=-2).flatten(-2)  # (B*H, D, Q, L*P)
     w = attention_weights.permute(0, 2, 1, 3, 4).reshape(b * nh, 1, q, nl * npnt)
@@ -96,7 +98,10 @@ def ms_deform_attn_hits(
     counts = torch.bincount(pair_camera, minlength=num_cams).tolist()
     grids = (sampling_locations if grid_coords else 2 * sampling_locations - 1).split(counts, dim=0)
     weights = attention_weights.split(counts, dim=0)
-    in_place = not (torch.is_grad_enabled() and (attention_weights.requires_grad or values[0].requires_grad or sampling_locations.requires_grad))
+    in_place = not (
+        torch.is_grad_enabled()
+        and (attention_weights.requires_grad or values[0].requires_grad or sampling_locations.requires_grad)
+    )
     outs = []
     for cam, kc in enumerate(counts):
         if kc == 0:
@@ -107,7 +112,9 @@ def ms_deform_attn_hits(
         w_all = weights[cam].permute(1, 2, 3, 0)[:, None]  # (H, 1, L, P, Kc)
         acc = None
         for lvl in range(nl):
-            s = F.grid_sample(values[lvl][cam], g_all[:, lvl], mode="bilinear", padding_mode="zeros", align_corners=False)
+            s = F.grid_sample(
+                values[lvl][cam], g_all[:, lvl], mode="bilinear", padding_mode="zeros", align_corners=False
+            )
             s = (s.mul_(w_all[:, :, lvl]) if in_place else s * w_all[:, :, lvl]).sum(2)  # (H, D, Kc)
             acc = s if acc is None else acc + s
         outs.append(acc.permute(2, 0, 1).reshape(kc, nh * d))

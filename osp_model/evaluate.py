@@ -14,7 +14,7 @@ import json
 import os
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -32,7 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--info", default="infos_val.json", help="info file of the split to score")
     p.add_argument("--train-info", help="training split info file: enables the trivial baselines")
     p.add_argument("--region", type=float, help="score only |x|, |y| <= region/2 (metres)")
-    p.add_argument("--band", type=float, nargs=2, metavar=("INNER", "OUTER"), help="score only inner/2 < max(|x|,|y|) <= outer/2")
+    p.add_argument(
+        "--band", type=float, nargs=2, metavar=("INNER", "OUTER"), help="score only inner/2 < max(|x|,|y|) <= outer/2"
+    )
     p.add_argument("--confidence-threshold", type=float, help="gated inference threshold (e.g. 0.9)")
     p.add_argument("--max-frames", type=int, help="score the first N frames only")
     p.add_argument("--chunk-size", type=int, default=16384)
@@ -40,7 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
 
 
-def region_mask(shape: tuple[int, int, int], scene_range: Sequence[float], voxel_size: float, region: float | None = None, band: Sequence[float] | None = None) -> np.ndarray:
+def region_mask(
+    shape: tuple[int, int, int],
+    scene_range: Sequence[float],
+    voxel_size: float,
+    region: float | None = None,
+    band: Sequence[float] | None = None,
+) -> np.ndarray:
     """Voxels to score: a centred square region and/or a square distance band."""
     centres = grid_centers(scene_range, voxel_size).reshape(*shape, 3)
     cheb = np.maximum(np.abs(centres[..., 0]), np.abs(centres[..., 1]))
@@ -75,7 +83,11 @@ def scored_voxels(item: dict, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray,
 
 def encode_item(model, item: dict, device: torch.device):
     """DecoderMemory of one data set item's six images."""
-    cams = Cameras(torch.as_tensor(item["intrinsics"])[None].to(device), torch.as_tensor(item["cam2ego"])[None].to(device), tuple(model.cfg.image_size))
+    cams = Cameras(
+        torch.as_tensor(item["intrinsics"])[None].to(device),
+        torch.as_tensor(item["cam2ego"])[None].to(device),
+        tuple(model.cfg.image_size),
+    )
     with torch.inference_mode():
         return model.encode(torch.as_tensor(item["images"])[None].to(device), cams)
 
@@ -87,7 +99,17 @@ def labels_volume(pred_labels: torch.Tensor, idx: np.ndarray, shape: tuple[int, 
     return full.reshape(shape)
 
 
-def evaluate(model, dataset, device: torch.device, region=None, band=None, threshold=None, max_frames=None, chunk_size=16384, baselines=None) -> dict:
+def evaluate(
+    model,
+    dataset,
+    device: torch.device,
+    region=None,
+    band=None,
+    threshold=None,
+    max_frames=None,
+    chunk_size=16384,
+    baselines=None,
+) -> dict:
     """Score a model (and optional baselines) on a dataset; returns the results dict."""
     cfg = model.cfg
     voxel = 0.4
@@ -95,7 +117,9 @@ def evaluate(model, dataset, device: torch.device, region=None, band=None, thres
     keep = region_mask(shape, cfg.scene_range, voxel, region, band)
     centres = grid_centers(cfg.scene_range, voxel)
     metric = OccupancyMetric()
-    base_metrics = {"most_frequent_class": OccupancyMetric(), "height_layer_majority": OccupancyMetric()} if baselines else {}
+    base_metrics = (
+        {"most_frequent_class": OccupancyMetric(), "height_layer_majority": OccupancyMetric()} if baselines else {}
+    )
     n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
     work, times = [], []
     model.eval().to(device)
@@ -112,12 +136,23 @@ def evaluate(model, dataset, device: torch.device, region=None, band=None, thres
             top, per_z = baselines
             base_metrics["most_frequent_class"].update(np.full(sem.shape, top), sem, mask)
             base_metrics["height_layer_majority"].update(np.broadcast_to(per_z[None, None, :], sem.shape), sem, mask)
-    res = {"frames": n, "model": metric.summary(), "work_fraction": float(np.mean(work)) if work else 1.0, "seconds_per_frame": float(np.median(times)) if times else 0.0, "region": region, "band": band, "confidence_threshold": threshold}
+    res = {
+        "frames": n,
+        "model": metric.summary(),
+        "work_fraction": float(np.mean(work)) if work else 1.0,
+        "seconds_per_frame": float(np.median(times)) if times else 0.0,
+        "region": region,
+        "band": band,
+        "confidence_threshold": threshold,
+    }
     res["table"] = metric.table()
     for name, m in base_metrics.items():
         res[name] = m.summary()
     if baselines:
-        res["baseline_tables"] = {"most_frequent_class": int(baselines[0]), "height_layer_majority": [int(v) for v in baselines[1]]}
+        res["baseline_tables"] = {
+            "most_frequent_class": int(baselines[0]),
+            "height_layer_majority": [int(v) for v in baselines[1]],
+        }
     return res
 
 
@@ -137,10 +172,24 @@ def run(args: argparse.Namespace) -> int:
     if args.train_info:
         tinfo = args.train_info if os.path.isabs(args.train_info) else os.path.join(args.data, args.train_info)
         baselines = trivial_baselines(Occ3DDataset(args.data, tinfo, model.cfg, train=False))
-    res = evaluate(model, ds, torch.device(args.device), args.region, args.band, args.confidence_threshold, args.max_frames, args.chunk_size, baselines)
+    res = evaluate(
+        model,
+        ds,
+        torch.device(args.device),
+        args.region,
+        args.band,
+        args.confidence_threshold,
+        args.max_frames,
+        args.chunk_size,
+        baselines,
+    )
     res["checkpoint"] = str(ckpt)
     print(res["table"])
-    print(f"frames {res['frames']}  mIoU {res['model']['mIoU']:.2f}  geometric IoU {res['model']['geometric_IoU']:.2f}  work {res['work_fraction']:.3f}  {res['seconds_per_frame']:.2f} s/frame")
+    print(
+        f"frames {res['frames']}  mIoU {res['model']['mIoU']:.2f}  geometric IoU "
+        f"{res['model']['geometric_IoU']:.2f}  work {res['work_fraction']:.3f}  "
+        f"{res['seconds_per_frame']:.2f} s/frame"
+    )
     for name in ("most_frequent_class", "height_layer_majority"):
         if name in res:
             print(f"baseline {name}: mIoU {res[name]['mIoU']:.2f}  geometric IoU {res[name]['geometric_IoU']:.2f}")

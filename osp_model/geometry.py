@@ -11,12 +11,12 @@ world generator and the tests all call it.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Union
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-Array = Union[np.ndarray, torch.Tensor]
+Array = np.ndarray | torch.Tensor
 
 DEPTH_EPS = 1e-5
 
@@ -157,11 +157,11 @@ class Cameras(NamedTuple):
     def num_cams(self) -> int:
         return int(self.intrinsics.shape[1])
 
-    def to(self, device: torch.device | str) -> "Cameras":
+    def to(self, device: torch.device | str) -> Cameras:
         return Cameras(self.intrinsics.to(device), self.cam2ego.to(device), self.image_size)
 
     @staticmethod
-    def from_numpy(intrinsics: np.ndarray, cam2ego: np.ndarray, image_size: tuple[int, int]) -> "Cameras":
+    def from_numpy(intrinsics: np.ndarray, cam2ego: np.ndarray, image_size: tuple[int, int]) -> Cameras:
         """From one frame's (N,3,3) / (N,4,4) arrays or a batch's (B,N,...) arrays."""
         k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32)
         t = torch.as_tensor(np.asarray(cam2ego), dtype=torch.float32)

@@ -34,7 +34,7 @@ class OccupancyMetric:
         idx = gt[keep] * self.num_classes + pred[keep]
         self.confusion += np.bincount(idx, minlength=self.num_classes**2).reshape(self.num_classes, self.num_classes)
 
-    def merge(self, other: "OccupancyMetric") -> None:
+    def merge(self, other: OccupancyMetric) -> None:
         self.confusion += other.confusion
 
     def per_class_iou(self) -> np.ndarray:

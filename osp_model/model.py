@@ -8,8 +8,8 @@ per frame set; `decode(memory, points)` runs the decoder and head for any points
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -43,7 +43,9 @@ class OSP(nn.Module):
     def __init__(self, cfg: OSPConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = ImageBackbone(cfg.depth, cfg.fpn_stages, cfg.num_levels, cfg.embed_dim, cfg.frozen_bn, cfg.frozen_stages, cfg.resnet_style)
+        self.backbone = ImageBackbone(
+            cfg.depth, cfg.fpn_stages, cfg.num_levels, cfg.embed_dim, cfg.frozen_bn, cfg.frozen_stages, cfg.resnet_style
+        )
         self.decoder = PointDecoder(cfg)
         self.head = PointHead(cfg.embed_dim, cfg.num_classes)
 

@@ -11,7 +11,7 @@ All functions are numpy in, numpy out (float32 points (P, 3) in the ego frame, m
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -21,7 +21,9 @@ from .geometry import project_points
 OCC3D_VOXEL_SIZE = 0.4
 
 
-def grid_shape(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE) -> tuple[int, int, int]:
+def grid_shape(
+    scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE
+) -> tuple[int, int, int]:
     """Number of voxels along x, y, z (rounded: a range must be a whole number of voxels)."""
     vs = np.broadcast_to(np.asarray(voxel_size, dtype=np.float64), (3,))
     lo, hi = np.asarray(scene_range[:3], np.float64), np.asarray(scene_range[3:], np.float64)
@@ -32,14 +34,18 @@ def grid_shape(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | S
     with np.errstate(over="ignore"):  # a width beyond float range is Inf, refused just below
         n = (hi - lo) / vs
     if np.any(n >= 2**53):  # past exact float integers (and near the end of int64): uncountable
-        raise ValueError(f"range {list(scene_range)} at {voxel_size} m voxels is too large ({n.max():.3g} voxels along an axis)")
+        raise ValueError(
+            f"range {list(scene_range)} at {voxel_size} m voxels is too large ({n.max():.3g} voxels along an axis)"
+        )
     shape = np.round(n).astype(np.int64)
     if np.any(np.abs(n - shape) > 1e-4) or np.any(shape < 1):
         raise ValueError(f"range {list(scene_range)} is not a whole number of {voxel_size} m voxels")
     return int(shape[0]), int(shape[1]), int(shape[2])
 
 
-def grid_centers(scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE) -> np.ndarray:
+def grid_centers(
+    scene_range: Sequence[float] = SCENE_RANGE, voxel_size: float | Sequence[float] = OCC3D_VOXEL_SIZE
+) -> np.ndarray:
     """Voxel centres (X*Y*Z, 3), x-major so that row i*Y*Z + j*Z + k is voxel [i, j, k]."""
     nx, ny, nz = grid_shape(scene_range, voxel_size)
     vs = np.broadcast_to(np.asarray(voxel_size, dtype=np.float64), (3,))
@@ -127,7 +133,9 @@ def sample_training_points(
     return centres.astype(np.float32), labels, valid
 
 
-def _index_to_centre(flat: np.ndarray, shape: tuple[int, ...], scene_range: Sequence[float], voxel_size: float) -> np.ndarray:
+def _index_to_centre(
+    flat: np.ndarray, shape: tuple[int, ...], scene_range: Sequence[float], voxel_size: float
+) -> np.ndarray:
     ijk = np.stack(np.unravel_index(flat, shape), axis=-1).astype(np.float64)
     return np.asarray(scene_range[:3], np.float64) + (ijk + 0.5) * voxel_size
 

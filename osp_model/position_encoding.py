@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -40,7 +40,9 @@ class PositionEncoder(nn.Module):
         self.num_feats = num_feats
         self.temperature = temperature
         self.scene_range = tuple(float(v) for v in scene_range)
-        self.mlp = nn.Sequential(nn.Linear(3 * num_feats, embed_dim), nn.ReLU(inplace=True), nn.Linear(embed_dim, embed_dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(3 * num_feats, embed_dim), nn.ReLU(inplace=True), nn.Linear(embed_dim, embed_dim)
+        )
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         norm = normalize_points(points, self.scene_range)

@@ -6,7 +6,7 @@ frame gives the same tensor whichever way it arrived.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ def prepare_images(
     inv_std = 1.0 / np.asarray(cfg.image_std, np.float32)
     out = np.empty((len(images), 3, h, w), np.float32)
     ks = np.empty((len(images), 3, 3), np.float32)
-    for i, (img, k) in enumerate(zip(images, intrinsics)):
+    for i, (img, k) in enumerate(zip(images, intrinsics, strict=False)):
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ValueError(f"image {i}: expected (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
         small = resize_rgb(img, (h, w))

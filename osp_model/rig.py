@@ -38,7 +38,7 @@ class CameraCalibration:
     def cam2ego(self) -> np.ndarray:
         return rigid_transform(self.rotation, self.translation)
 
-    def scaled(self, scale: float) -> "CameraCalibration":
+    def scaled(self, scale: float) -> CameraCalibration:
         """The same camera with images resized by `scale` (rounded to whole pixels)."""
         h, w = self.image_size
         nh, nw = int(round(h * scale)), int(round(w * scale))
@@ -90,7 +90,9 @@ NUSCENES_RIG: dict[str, CameraCalibration] = {
 }
 
 
-def rig_arrays(scale: float = 1.0, names: tuple[str, ...] = CAMERA_NAMES) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+def rig_arrays(
+    scale: float = 1.0, names: tuple[str, ...] = CAMERA_NAMES
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """(intrinsics (N,3,3), cam2ego (N,4,4), image_size) of the rig at an image scale."""
     cams = [NUSCENES_RIG[n].scaled(scale) for n in names]
     return (

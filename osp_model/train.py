@@ -52,9 +52,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--class-weights", default="data", choices=["data", "nuscenes", "none"], help="CE weights from the training split's voxel counts, the nuScenes counts, or none")
-    p.add_argument("--train-region", type=float, metavar="METRES", help="train only on points with |x|, |y| <= region/2 (paper Table 4: 60), then `osp eval --band 60 80`")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)")
+    p.add_argument(
+        "--class-weights",
+        default="data",
+        choices=["data", "nuscenes", "none"],
+        help="CE weights from the training split's voxel counts, the nuScenes counts, or none",
+    )
+    p.add_argument(
+        "--train-region",
+        type=float,
+        metavar="METRES",
+        help="train only on points with |x|, |y| <= region/2 (paper Table 4: 60), then `osp eval --band 60 80`",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -83,7 +99,9 @@ def batch_to_device(batch: dict, device: torch.device, image_size: tuple[int, in
     return images, cams, batch["points"].to(device), batch["labels"].to(device)
 
 
-def training_loss(outs: list[torch.Tensor], labels: torch.Tensor, weights: torch.Tensor | None, cfg: OSPConfig) -> torch.Tensor:
+def training_loss(
+    outs: list[torch.Tensor], labels: torch.Tensor, weights: torch.Tensor | None, cfg: OSPConfig
+) -> torch.Tensor:
     """Final layer's loss plus aux_loss_weight times each intermediate layer's."""
     loss = occupancy_loss(outs[-1], labels, weights, cfg.dice_weight)
     if cfg.aux_loss_weight > 0:
@@ -148,7 +166,16 @@ def run(args: argparse.Namespace) -> int:
     cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
 
     info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
-    dataset = Occ3DDataset(args.data, info, cfg, train=True, num_points=args.points, jitter=args.jitter, seed=args.seed + 1000 * rank, train_region=args.train_region)
+    dataset = Occ3DDataset(
+        args.data,
+        info,
+        cfg,
+        train=True,
+        num_points=args.points,
+        jitter=args.jitter,
+        seed=args.seed + 1000 * rank,
+        train_region=args.train_region,
+    )
     if args.class_weights == "data":
         freq = split_class_frequencies(dataset) + 1000.0  # a floor keeps absent classes finite
         weights = class_weights(freq)
@@ -166,7 +193,14 @@ def run(args: argparse.Namespace) -> int:
             sampler.set_epoch(epoch)
         else:
             sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
-        return DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers, collate_fn=collate, drop_last=True)
+        return DataLoader(
+            dataset,
+            batch_size=args.batch_size,
+            sampler=sampler,
+            num_workers=args.workers,
+            collate_fn=collate,
+            drop_last=True,
+        )
 
     model = OSP(cfg).to(device)
     if args.init and not state:
@@ -179,10 +213,26 @@ def run(args: argparse.Namespace) -> int:
         if "optimizer" in state:
             opt.load_state_dict(state["optimizer"])
         step = int(state.get("step", 0))
-    ddp = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
+    ddp = (
+        DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
+        if world > 1
+        else model
+    )
     ddp.train()
 
-    meta_base = {"preset": cfg.name, "seed": args.seed, "data": os.path.abspath(args.data), "info": os.path.basename(info), "world_size": world, "points": args.points, "jitter": args.jitter, "train_region": args.train_region, "lr": args.lr, "steps_total": args.steps, "command": " ".join(sys.argv)}
+    meta_base = {
+        "preset": cfg.name,
+        "seed": args.seed,
+        "data": os.path.abspath(args.data),
+        "info": os.path.basename(info),
+        "world_size": world,
+        "points": args.points,
+        "jitter": args.jitter,
+        "train_region": args.train_region,
+        "lr": args.lr,
+        "steps_total": args.steps,
+        "command": " ".join(sys.argv),
+    }
 
     def save(name: str) -> None:
         if rank != 0:
@@ -219,7 +269,18 @@ def run(args: argparse.Namespace) -> int:
                 lv = float(loss.detach())
                 ema = lv if ema is None else 0.98 * ema + 0.02 * lv
                 if rank == 0:
-                    log.write(json.dumps({"step": step, "loss": lv, "lr": opt.param_groups[1]["lr"], "grad_norm": float(gnorm), "time": time.time() - t0}) + "\n")
+                    log.write(
+                        json.dumps(
+                            {
+                                "step": step,
+                                "loss": lv,
+                                "lr": opt.param_groups[1]["lr"],
+                                "grad_norm": float(gnorm),
+                                "time": time.time() - t0,
+                            }
+                        )
+                        + "\n"
+                    )
                     if bar is not None:
                         bar.set_postfix(loss=f"{ema:.3f}", lr=f"{opt.param_groups[1]['lr']:.2e}")
                         bar.update(1)
@@ -240,7 +301,10 @@ def run(args: argparse.Namespace) -> int:
     save("final.pt")
     if rank == 0:
         rate = step / max(1e-9, time.time() - t0)
-        print(f"trained {step} steps ({rate:.2f} steps/s, world size {world}); final loss (EMA) {ema:.4f}; wrote {out / 'final.pt'}")
+        print(
+            f"trained {step} steps ({rate:.2f} steps/s, world size {world}); final loss (EMA) {ema:.4f}; "
+            f"wrote {out / 'final.pt'}"
+        )
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()

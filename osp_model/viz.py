@@ -5,7 +5,7 @@ Pure numpy + Pillow, used by `osp render` and the demo.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -29,7 +29,9 @@ def bev_labels(semantics: np.ndarray, mask: np.ndarray | None = None) -> np.ndar
     return np.where(any_occ, lab, FREE)
 
 
-def points_to_grid(xyz: np.ndarray, labels: np.ndarray, scene_range: Sequence[float], voxel: float, shape: tuple[int, int, int]) -> np.ndarray:
+def points_to_grid(
+    xyz: np.ndarray, labels: np.ndarray, scene_range: Sequence[float], voxel: float, shape: tuple[int, int, int]
+) -> np.ndarray:
     """Scatter labelled points into an (X, Y, Z) label grid (FREE elsewhere)."""
     grid = np.full(shape, FREE, np.uint8)
     idx = np.floor((np.asarray(xyz) - np.asarray(scene_range[:3])) / voxel).astype(np.int64)
@@ -46,7 +48,9 @@ def bev_image(labels2d: np.ndarray, scale: int = 3) -> Image.Image:
     img = Image.fromarray(rgb).resize((rgb.shape[1] * scale, rgb.shape[0] * scale), Image.NEAREST)
     d = ImageDraw.Draw(img)
     cx, cy = img.width / 2, img.height / 2
-    d.polygon([(cx, cy - 3 * scale), (cx - 2 * scale, cy + 2 * scale), (cx + 2 * scale, cy + 2 * scale)], fill=(255, 255, 255))
+    d.polygon(
+        [(cx, cy - 3 * scale), (cx - 2 * scale, cy + 2 * scale), (cx + 2 * scale, cy + 2 * scale)], fill=(255, 255, 255)
+    )
     return img
 
 
@@ -61,7 +65,9 @@ def legend(classes: Sequence[int], width: int = 190, row: int = 16) -> Image.Ima
     return img
 
 
-def side_by_side(panels: Sequence[tuple[str, Image.Image]], classes: Sequence[int] | None = None, title: str = "") -> Image.Image:
+def side_by_side(
+    panels: Sequence[tuple[str, Image.Image]], classes: Sequence[int] | None = None, title: str = ""
+) -> Image.Image:
     """Titled panels in a row plus a legend of the classes shown."""
     font = ImageFont.load_default()
     head = 22 if title else 0
@@ -101,10 +107,12 @@ def overlay_points(
         sel = rng.choice(len(xyz), max_points, replace=False)
         xyz, labels = xyz[sel], labels[sel]
     h, w = images[0].shape[:2]
-    proj = project_points(np.asarray(xyz, np.float64), np.asarray(intrinsics, np.float64), np.asarray(cam2ego, np.float64), (h, w))
+    proj = project_points(
+        np.asarray(xyz, np.float64), np.asarray(intrinsics, np.float64), np.asarray(cam2ego, np.float64), (h, w)
+    )
     tiles = []
     font = ImageFont.load_default()
-    for i, (img, name) in enumerate(zip(images, names)):
+    for i, (img, name) in enumerate(zip(images, names, strict=False)):
         tile = Image.fromarray(np.ascontiguousarray(img))
         d = ImageDraw.Draw(tile)
         hit = np.flatnonzero(proj.hit[i])
@@ -116,7 +124,12 @@ def overlay_points(
         d.text((4, 2), name, fill=(255, 255, 255), font=font)
         tiles.append(tile)
     # nuScenes viewing order: front-left, front, front-right / back-left, back, back-right.
-    order = [names.index(n) if n in names else i for i, n in enumerate(("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))][: len(tiles)]
+    order = [
+        names.index(n) if n in names else i
+        for i, n in enumerate(
+            ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+        )
+    ][: len(tiles)]
     grid = Image.new("RGB", (3 * w, ((len(tiles) + 2) // 3) * h), BACKGROUND)
     for k, i in enumerate(order):
         grid.paste(tiles[i], ((k % 3) * w, (k // 3) * h))

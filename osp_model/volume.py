@@ -32,7 +32,9 @@ class VolumeBaseline(nn.Module):
         self.cfg = cfg
         self.coarse = coarse
         self.voxel_size = voxel_size
-        self.backbone = ImageBackbone(cfg.depth, cfg.fpn_stages, cfg.num_levels, cfg.embed_dim, cfg.frozen_bn, cfg.frozen_stages, cfg.resnet_style)
+        self.backbone = ImageBackbone(
+            cfg.depth, cfg.fpn_stages, cfg.num_levels, cfg.embed_dim, cfg.frozen_bn, cfg.frozen_stages, cfg.resnet_style
+        )
         self.head = nn.Sequential(
             nn.Conv3d(cfg.embed_dim, hidden, 3, padding=1),
             nn.BatchNorm3d(hidden),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from typing import Any, Optional, Union
+from typing import Any
 
 import yaml
 
@@ -60,7 +60,7 @@ def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _ros_type(value: Any) -> Optional[str]:
+def _ros_type(value: Any) -> str | None:
     """The ROS parameter type a YAML value gets (rcl_yaml_param_parser's rules)."""
     if isinstance(value, bool):
         return "bool"
@@ -77,7 +77,7 @@ def _ros_type(value: Any) -> Optional[str]:
     return None
 
 
-def load_params_file(path: Union[str, os.PathLike], node_name: str = NODE_NAME) -> tuple[dict[str, Any], list[str]]:
+def load_params_file(path: str | os.PathLike, node_name: str = NODE_NAME) -> tuple[dict[str, Any], list[str]]:
     """(values, ignored names): DEFAULTS overridden by a ROS 2 params file.
 
     Sections `/**` (or `**`) apply first, then `<node_name>` (or `/<node_name>`), each's
@@ -104,7 +104,10 @@ def load_params_file(path: Union[str, os.PathLike], node_name: str = NODE_NAME) 
             raise ConfigError(f"params file {path}: section {key!r} has no ros__parameters mapping")
         sections.append(sec["ros__parameters"])
     if not sections:
-        raise ConfigError(f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters (has: {', '.join(map(str, doc))})")
+        raise ConfigError(
+            f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters (has: "
+            f"{', '.join(map(str, doc))})"
+        )
     values = {k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()}
     ignored: list[str] = []
     for sec in sections:
@@ -115,7 +118,9 @@ def load_params_file(path: Union[str, os.PathLike], node_name: str = NODE_NAME) 
                 continue
             want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
             if got != want:
-                raise ConfigError(f"bad parameter: {name} is a {want} parameter, {path} gives {value!r} ({got or 'unusable type'})")
+                raise ConfigError(
+                    f"bad parameter: {name} is a {want} parameter, {path} gives {value!r} ({got or 'unusable type'})"
+                )
             values[name] = list(value) if isinstance(value, (list, tuple)) else value
     return values, ignored
 
@@ -146,10 +151,9 @@ def poi_spec(values: Mapping[str, Any]) -> PoiSpec:
     return spec
 
 
-def confidence_threshold(value: float) -> Optional[float]:
+def confidence_threshold(value: float) -> float | None:
     """The pipeline's threshold of the parameter: 0 (off) -> None."""
     return None if value <= 0.0 else float(value)
-
 
 
 def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
@@ -162,7 +166,9 @@ def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
     base = norm_frame(values["base_frame"])
     if base != extrinsics.base_frame:
         where = getattr(extrinsics, "path", "the calibration")
-        raise ConfigError(f"base_frame {base!r} differs from the calibration's base_frame {extrinsics.base_frame!r} ({where})")
+        raise ConfigError(
+            f"base_frame {base!r} differs from the calibration's base_frame {extrinsics.base_frame!r} ({where})"
+        )
     out = {}
     for cam in values["cameras"]:
         cam = str(cam)
@@ -181,7 +187,7 @@ def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
 # parts
 
 
-def build_collector(values: Mapping[str, Any], drop_log: Optional[int] = 100) -> SetCollector:
+def build_collector(values: Mapping[str, Any], drop_log: int | None = 100) -> SetCollector:
     """The node's SetCollector for these values (drop_log: dropped sets remembered, None: all)."""
     return SetCollector(
         [str(c) for c in values["cameras"]],
@@ -194,7 +200,7 @@ def build_collector(values: Mapping[str, Any], drop_log: Optional[int] = 100) ->
     )
 
 
-def build_pipeline(values: Mapping[str, Any], model: Any, extrinsics: Any, spec: Optional[PoiSpec] = None):
+def build_pipeline(values: Mapping[str, Any], model: Any, extrinsics: Any, spec: PoiSpec | None = None):
     """The node's OccupancyPipeline for these values (spec: from `poi_spec` when None)."""
     from .pipeline import OccupancyPipeline
 
@@ -229,7 +235,7 @@ def load_checkpoint(checkpoint: str, device: str = "cpu") -> tuple[Any, str]:
     return model.to(device).eval(), path
 
 
-def no_info_reason(pipeline: Any, frame_set: FrameSet) -> Optional[str]:
+def no_info_reason(pipeline: Any, frame_set: FrameSet) -> str | None:
     """The node's drop reason for a set holding a camera without intrinsics yet, else None.
 
     Such a set would run degraded by accident of discovery (or bag) order, so it is dropped.

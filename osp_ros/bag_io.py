@@ -34,7 +34,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 import numpy as np
 
@@ -70,9 +70,20 @@ _FREE = 17
 _INFINITE = (9223372036, 854775807)
 
 _DTYPES = {
-    "bool": np.bool_, "byte": np.uint8, "octet": np.uint8, "char": np.uint8, "uint8": np.uint8,
-    "int8": np.int8, "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32,
-    "int64": np.int64, "uint64": np.uint64, "float32": np.float32, "float64": np.float64,
+    "bool": np.bool_,
+    "byte": np.uint8,
+    "octet": np.uint8,
+    "char": np.uint8,
+    "uint8": np.uint8,
+    "int8": np.int8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
 }
 
 _TYPESTORE = None
@@ -199,7 +210,7 @@ class BagWriter:
     `path` must not exist (rosbags never overwrites); the MCAP file inside is named after it.
     """
 
-    def __init__(self, path: Union[str, os.PathLike], compress: bool = False) -> None:
+    def __init__(self, path: str | os.PathLike, compress: bool = False) -> None:
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer, WriterError
 
         self.path = Path(path)
@@ -221,7 +232,14 @@ class BagWriter:
     def mcap_path(self) -> Path:
         return self.path / f"{self.path.name}.mcap"
 
-    def add_topic(self, topic: str, msgtype: str, qos: Optional[list] = None, msgdef: Optional[str] = None, digest: Optional[str] = None) -> None:
+    def add_topic(
+        self,
+        topic: str,
+        msgtype: str,
+        qos: list | None = None,
+        msgdef: str | None = None,
+        digest: str | None = None,
+    ) -> None:
         """Declare a topic. Without msgdef/digest the Jazzy typestore provides them."""
         if topic in self._conns:
             raise BagError(f"topic {topic} added twice")
@@ -237,7 +255,7 @@ class BagWriter:
     def has_topic(self, topic: str) -> bool:
         return topic in self._conns
 
-    def write(self, topic: str, timestamp_ns: int, raw: Union[bytes, memoryview]) -> None:
+    def write(self, topic: str, timestamp_ns: int, raw: bytes | memoryview) -> None:
         """Write CDR bytes on a declared topic at a log time (ns)."""
         self._writer.write(self._conns[topic], int(timestamp_ns), raw)
         self.counts[topic] += 1
@@ -252,7 +270,7 @@ class BagWriter:
             self._open = False
             self._writer.close()
 
-    def __enter__(self) -> "BagWriter":
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -281,7 +299,7 @@ def _reader_class():
     return _READER_CLASS
 
 
-def open_reader(path: Union[str, os.PathLike]):
+def open_reader(path: str | os.PathLike):
     """An opened rosbags AnyReader on a rosbag2 folder or a bare .mcap (close it, or use `with`)."""
     from rosbags.highlevel import AnyReaderError
 
@@ -301,7 +319,7 @@ def open_reader(path: Union[str, os.PathLike]):
     return reader
 
 
-def topic_counts(path: Union[str, os.PathLike]) -> dict[str, tuple[str, int]]:
+def topic_counts(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
     """{topic: (message type, message count)} of a bag."""
     reader = open_reader(path)
     try:
@@ -318,7 +336,9 @@ def _centres(ijk: np.ndarray) -> np.ndarray:
     return (np.asarray(OCC3D_RANGE[:3]) + (ijk + 0.5) * OCC3D_VOXEL).astype(np.float32)
 
 
-def gt_clouds(semantics: np.ndarray, mask_camera: np.ndarray, stamp_ns: int, frame_id: str = "base_link") -> tuple[Any, Any]:
+def gt_clouds(
+    semantics: np.ndarray, mask_camera: np.ndarray, stamp_ns: int, frame_id: str = "base_link"
+) -> tuple[Any, Any]:
     """(occupancy cloud, mask cloud) rclpy PointCloud2 of Occ3D arrays (200, 200, 16)."""
     from std_msgs.msg import Header
 
@@ -371,7 +391,9 @@ def voxel_mask(xyz: np.ndarray) -> np.ndarray:
     return grid
 
 
-def static_transforms(cameras: Mapping[str, tuple[Sequence[float], Sequence[float]]], stamp_ns: int, base_frame: str = "base_link") -> Any:
+def static_transforms(
+    cameras: Mapping[str, tuple[Sequence[float], Sequence[float]]], stamp_ns: int, base_frame: str = "base_link"
+) -> Any:
     """rosbags tf2_msgs/TFMessage of base_frame -> camera transforms, as on /tf_static.
 
     cameras: {child frame: (rotation (w, x, y, z), translation (x, y, z))}, camera -> base.
@@ -382,12 +404,16 @@ def static_transforms(cameras: Mapping[str, tuple[Sequence[float], Sequence[floa
     out = []
     for frame, (q, tr) in cameras.items():
         w, x, y, z = (float(v) for v in q)
-        out.append(t["geometry_msgs/msg/TransformStamped"](
-            header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=base_frame),
-            child_frame_id=frame,
-            transform=t["geometry_msgs/msg/Transform"](
-                translation=t["geometry_msgs/msg/Vector3"](x=float(tr[0]), y=float(tr[1]), z=float(tr[2])),
-                rotation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w),
-            ),
-        ))
+        out.append(
+            t["geometry_msgs/msg/TransformStamped"](
+                header=t["std_msgs/msg/Header"](
+                    stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=base_frame
+                ),
+                child_frame_id=frame,
+                transform=t["geometry_msgs/msg/Transform"](
+                    translation=t["geometry_msgs/msg/Vector3"](x=float(tr[0]), y=float(tr[1]), z=float(tr[2])),
+                    rotation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w),
+                ),
+            )
+        )
     return t["tf2_msgs/msg/TFMessage"](transforms=out)

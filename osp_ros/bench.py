@@ -8,11 +8,23 @@ from __future__ import annotations
 
 import argparse
 import os
+from functools import partial
 
 import numpy as np
 
 from osp_model import bench as _bench
-from osp_model.bench import BenchContext, Table, rig_cameras, timed
+from osp_model.bench import BenchContext, Table, rig_cameras, timed, timed_result
+
+
+def _model_step(model, rgb, intrinsics, cams, pts, device):
+    """One frame as the node runs it: preprocess, encode, predict."""
+    import torch
+
+    from osp_model.preprocess import prepare_images
+
+    x, _ = prepare_images(rgb, list(intrinsics), model.cfg)
+    with torch.inference_mode():
+        return model.predict(model.encode(x[None].to(device), cams), pts)
 
 
 def table_node_pipeline(ctx: BenchContext) -> Table:
@@ -26,7 +38,6 @@ def table_node_pipeline(ctx: BenchContext) -> Table:
     from osp_model.data.scene import make_scene
     from osp_model.data.world import render_frame
     from osp_model.model import OSP
-    from osp_model.preprocess import prepare_images
 
     from .conversions import compressed_to_rgb, label_colors, points_to_cloud, rgb_to_compressed_msg
 
@@ -41,29 +52,46 @@ def table_node_pipeline(ctx: BenchContext) -> Table:
     rclpy.init(context=context)
     node = rclpy.create_node("osp_bench", context=context)
     pub = node.create_publisher(PointCloud2, "~/bench_cloud", 1)
-    t = Table("6. Node pipeline overhead (tiny preset, six 800x450 JPEGs, no subscriber)", ["PoIs", "model (s)", "decode (ms)", "pack (ms)", "publish (ms)", "overhead / model"])
+    t = Table(
+        "6. Node pipeline overhead (tiny preset, six 800x450 JPEGs, no subscriber)",
+        ["PoIs", "model (s)", "decode (ms)", "pack (ms)", "publish (ms)", "overhead / model"],
+    )
     try:
         decode = timed(lambda: [compressed_to_rgb(m) for m in msgs], ctx.repeats, ctx.device)
         rgb = [compressed_to_rgb(m) for m in msgs]
         for n in (20_000, 200_000):
             pts = _bench._visible_points(cfg, n)
 
-            def model_step():
-                x, _ = prepare_images(rgb, list(frame.intrinsics), cfg)
-                with torch.inference_mode():
-                    return model.predict(model.encode(x[None].to(ctx.device), cams), pts)
-
-            t_model = timed(model_step, max(1, ctx.repeats // 2) if n > 50_000 else ctx.repeats, ctx.device)
+            t_model = timed(
+                partial(_model_step, model, rgb, frame.intrinsics, cams, pts, ctx.device),
+                max(1, ctx.repeats // 2) if n > 50_000 else ctx.repeats,
+                ctx.device,
+            )
             labels = rng.integers(0, 17, n).astype(np.uint8)
             conf = rng.random(n).astype(np.float32)
             xyz = pts.numpy()
-            pack = timed(lambda: points_to_cloud(xyz, Header(frame_id="base_link"), label=labels, confidence=conf, rgb=label_colors(labels)), ctx.repeats, ctx.device)
-            cloud = points_to_cloud(xyz, Header(frame_id="base_link"), label=labels, confidence=conf, rgb=label_colors(labels))
-            publish = timed(lambda: pub.publish(cloud), ctx.repeats, ctx.device)
+            cloud_args = (xyz, Header(frame_id="base_link"))
+            cloud_kw = dict(label=labels, confidence=conf, rgb=label_colors(labels))
+            pack, cloud = timed_result(partial(points_to_cloud, *cloud_args, **cloud_kw), ctx.repeats, ctx.device)
+            publish = timed(partial(pub.publish, cloud), ctx.repeats, ctx.device)
             share = (decode + pack + publish) / t_model
-            t.rows.append([f"{n:,}", f"{t_model:.2f}", f"{1000 * decode:.1f}", f"{1000 * pack:.1f}", f"{1000 * publish:.1f}", f"{share:.1%}"])
-            t.notes.append(f"{n:,} PoIs: overhead {share:.1%} of model time (target <= 5%: {'met' if share <= 0.05 else 'MISSED'})")
-        t.notes.append("model = preprocess + backbone + decoder at the PoIs; publish has no subscriber (serialisation and the DDS write)")
+            t.rows.append(
+                [
+                    f"{n:,}",
+                    f"{t_model:.2f}",
+                    f"{1000 * decode:.1f}",
+                    f"{1000 * pack:.1f}",
+                    f"{1000 * publish:.1f}",
+                    f"{share:.1%}",
+                ]
+            )
+            t.notes.append(
+                f"{n:,} PoIs: overhead {share:.1%} of model time (target <= 5%: {'met' if share <= 0.05 else 'MISSED'})"
+            )
+        t.notes.append(
+            "model = preprocess + backbone + decoder at the PoIs; publish has no subscriber (serialisation "
+            "and the DDS write)"
+        )
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
@@ -86,8 +114,19 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
     with open(params_file, "w") as f:
         yaml.safe_dump({"occupancy_node": {"ros__parameters": params}}, f)
     ns = argparse.Namespace(
-        in_bag=str(DEFAULT_OUT), out_bag=os.path.join(tmp, name), params=params_file, checkpoint=ctx.checkpoint, calibration=None,
-        copy=None, copy_all=False, eval=False, max_sets=None, topic=replay.DEFAULT_TOPIC, compress=False, progress=False, verbose=False,
+        in_bag=str(DEFAULT_OUT),
+        out_bag=os.path.join(tmp, name),
+        params=params_file,
+        checkpoint=ctx.checkpoint,
+        calibration=None,
+        copy=None,
+        copy_all=False,
+        eval=False,
+        max_sets=None,
+        topic=replay.DEFAULT_TOPIC,
+        compress=False,
+        progress=False,
+        verbose=False,
     )
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
@@ -106,13 +145,28 @@ def table_end_to_end(ctx: BenchContext) -> Table:
 
     from .replay import default_params_file
 
-    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"]["ros__parameters"]
+    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
+        "ros__parameters"
+    ]
     cases = [("40 x 40 m grid (config/region_40m.params.yaml)", "region_40m", region)]
     if not ctx.quick:
         cases.append(("80 x 80 m visible grid (the default)", "default", {}))
     t = Table(
         "7. End to end: `osp replay` of the fixture drive (18 sets of six 288x162 JPEGs), shipped model",
-        ["PoIs", "sets", "sets/s", "sets/s after the first", "latency median (ms)", "p90 (ms)", "max (ms)", "images (ms)", "backbone (ms)", "decoder (ms)", "pack (ms)", "command (s)"],
+        [
+            "PoIs",
+            "sets",
+            "sets/s",
+            "sets/s after the first",
+            "latency median (ms)",
+            "p90 (ms)",
+            "max (ms)",
+            "images (ms)",
+            "backbone (ms)",
+            "decoder (ms)",
+            "pack (ms)",
+            "command (s)",
+        ],
     )
     rates = {}
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
@@ -125,15 +179,36 @@ def table_end_to_end(ctx: BenchContext) -> Table:
             rate = st.published / st.loop_s if st.loop_s else 0.0
             steady = st.steady_rate or 0.0
             rates[name] = steady
-            t.rows.append([
-                label, f"{st.published}", f"{rate:.2f}", f"{steady:.2f}", f"{statistics.median(ms):.0f}", f"{p90:.0f}", f"{ms[-1]:.0f}",
-                f"{stage.get('decode_images', 0):.0f}", f"{stage.get('encode', 0):.0f}", f"{stage.get('decode_points', 0):.0f}",
-                f"{stage.get('pack', 0):.0f}", f"{wall:.1f}",
-            ])
+            t.rows.append(
+                [
+                    label,
+                    f"{st.published}",
+                    f"{rate:.2f}",
+                    f"{steady:.2f}",
+                    f"{statistics.median(ms):.0f}",
+                    f"{p90:.0f}",
+                    f"{ms[-1]:.0f}",
+                    f"{stage.get('decode_images', 0):.0f}",
+                    f"{stage.get('encode', 0):.0f}",
+                    f"{stage.get('decode_points', 0):.0f}",
+                    f"{stage.get('pack', 0):.0f}",
+                    f"{wall:.1f}",
+                ]
+            )
     r = rates["region_40m"]
-    t.notes.append(f"20,000 PoIs: {r:.2f} sets/s after the first set (target >= 2 Hz, the nuScenes keyframe rate: {'met' if r >= 2 else 'MISSED'})")
-    t.notes.append("sets/s = clouds written / wall time of the replay loop (bag read, JPEG decode, model, bag write); the first set also pays torch's one-off warm-up (its latency is the max); command = the whole run with imports and model load")
-    t.notes.append("the stage columns are medians per set: images = JPEG decode + resize + normalise, backbone = ResNet-18 + FPN + value maps, decoder = the point decoder at the PoIs the cameras see")
+    t.notes.append(
+        f"20,000 PoIs: {r:.2f} sets/s after the first set (target >= 2 Hz, the nuScenes keyframe rate: "
+        f"{'met' if r >= 2 else 'MISSED'})"
+    )
+    t.notes.append(
+        "sets/s = clouds written / wall time of the replay loop (bag read, JPEG decode, model, bag write); "
+        "the first set also pays torch's one-off warm-up (its latency is the max); command = the whole run "
+        "with imports and model load"
+    )
+    t.notes.append(
+        "the stage columns are medians per set: images = JPEG decode + resize + normalise, backbone = "
+        "ResNet-18 + FPN + value maps, decoder = the point decoder at the PoIs the cameras see"
+    )
     return t
 
 

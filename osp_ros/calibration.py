@@ -33,7 +33,7 @@ import math
 import os
 import sys
 from collections.abc import Iterable, Mapping
-from typing import Any, Optional, Union
+from typing import Any
 
 import numpy as np
 import yaml
@@ -111,7 +111,7 @@ class YamlExtrinsics(ExtrinsicsSource):
 
     _CAMERA_KEYS = {"frame_id", "translation", "rotation", "camera_intrinsic", "image_size"}
 
-    def __init__(self, path: Union[str, os.PathLike]) -> None:
+    def __init__(self, path: str | os.PathLike) -> None:
         self.path = os.fspath(path)
         try:
             with open(self.path, encoding="utf-8") as f:
@@ -121,7 +121,7 @@ class YamlExtrinsics(ExtrinsicsSource):
         self._load(doc)
 
     @classmethod
-    def from_string(cls, text: str, source: str = "<string>") -> "YamlExtrinsics":
+    def from_string(cls, text: str, source: str = "<string>") -> YamlExtrinsics:
         """Parse calibration YAML text; `source` names it in errors."""
         self = cls.__new__(cls)
         self.path = source
@@ -162,7 +162,9 @@ class YamlExtrinsics(ExtrinsicsSource):
                 raise CalibrationError(f"{where}: expected a mapping, got {cam!r}")
             unknown = set(cam) - self._CAMERA_KEYS
             if unknown:
-                raise CalibrationError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(self._CAMERA_KEYS)}")
+                raise CalibrationError(
+                    f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(self._CAMERA_KEYS)}"
+                )
             for key in ("translation", "rotation"):
                 if key not in cam:
                     raise CalibrationError(f"{where}: missing key {key!r}")
@@ -182,7 +184,9 @@ class YamlExtrinsics(ExtrinsicsSource):
                     raise CalibrationError(f"{where}: camera_intrinsic must be 3 rows of 3 numbers, got {rows!r}")
                 k = np.stack([_vector(r, 3, f"{where}: camera_intrinsic") for r in rows])
                 if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], (0, 0, 1)):
-                    raise CalibrationError(f"{where}: camera_intrinsic must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+                    raise CalibrationError(
+                        f"{where}: camera_intrinsic must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0"
+                    )
                 size = _vector(cam["image_size"], 2, f"{where}: image_size")
                 if np.any(size <= 0) or np.any(size != np.round(size)):
                     raise CalibrationError(f"{where}: image_size must be two positive integers [height, width]")
@@ -215,8 +219,7 @@ class YamlExtrinsics(ExtrinsicsSource):
         if camera in self._cam2base:
             return camera
         raise KeyError(
-            f"no camera with frame_id or name {camera!r} in {self.path}; "
-            f"known frame_ids: {', '.join(self._by_frame)}"
+            f"no camera with frame_id or name {camera!r} in {self.path}; known frame_ids: {', '.join(self._by_frame)}"
         )
 
     def get(self, camera: str) -> np.ndarray:
@@ -230,7 +233,7 @@ class YamlExtrinsics(ExtrinsicsSource):
         """(3,) metres, camera -> base."""
         return self._translation[self._name(camera)].copy()
 
-    def intrinsics(self, camera: str) -> Optional[tuple[np.ndarray, tuple[int, int]]]:
+    def intrinsics(self, camera: str) -> tuple[np.ndarray, tuple[int, int]] | None:
         """(K, (height, width)) when the file has them for this camera, else None."""
         entry = self._intrinsics.get(self._name(camera))
         return None if entry is None else (entry[0].copy(), entry[1])
@@ -245,7 +248,7 @@ class StaticTransformExtrinsics(ExtrinsicsSource):
     the earlier one, as tf2 does for static transforms.
     """
 
-    def __init__(self, base_frame: str, aliases: Optional[Mapping[str, str]] = None) -> None:
+    def __init__(self, base_frame: str, aliases: Mapping[str, str] | None = None) -> None:
         if not str(base_frame).strip():
             raise CalibrationError("base_frame must be a non-empty string")
         self._base = _norm_frame(base_frame)
@@ -320,10 +323,10 @@ def _flow(values: Iterable[float]) -> str:
 
 
 def write_calibration_yaml(
-    path: Union[str, os.PathLike],
+    path: str | os.PathLike,
     rig: Mapping[str, Any],
     base_frame: str = "base_link",
-    frame_ids: Optional[Mapping[str, str]] = None,
+    frame_ids: Mapping[str, str] | None = None,
     with_intrinsics: bool = True,
 ) -> None:
     """Write a calibration file for `rig` (camera name -> osp_model.rig.CameraCalibration-like
@@ -357,7 +360,7 @@ def write_calibration_yaml(
         f.write(text)
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """`python -m osp_ros.calibration OUT.yaml`: write the nuScenes rig's calibration."""
     from osp_model.rig import NUSCENES_RIG
 

@@ -24,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("osp_ros.render", "pictures (bird's-eye map, cameras) of a bag's clouds"),
     "demo": ("osp_ros.demo", "the main job on the embedded default: replay the fixture drive, score it, draw it"),
     "nuscenes-to-bag": ("osp_ros.nuscenes_to_bag", "convert one nuScenes scene (JSON tables) to a rosbag2 MCAP bag"),
-    "nuscenes-infos": ("osp_model.data.nuscenes_infos", "Occ3D-nuScenes info files for the loader from the nuScenes tables"),
+    "nuscenes-infos": (
+        "osp_model.data.nuscenes_infos",
+        "Occ3D-nuScenes info files for the loader from the nuScenes tables",
+    ),
 }
 
 

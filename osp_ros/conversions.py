@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import array
 import io
-from typing import Any, Optional, Union
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -79,16 +79,21 @@ _POINTFIELD_DTYPES: dict[int, np.dtype] = {
     PointField.FLOAT64: np.dtype("<f8"),
 }
 _POINTFIELD_NAMES = {
-    PointField.INT8: "INT8", PointField.UINT8: "UINT8", PointField.INT16: "INT16",
-    PointField.UINT16: "UINT16", PointField.INT32: "INT32", PointField.UINT32: "UINT32",
-    PointField.FLOAT32: "FLOAT32", PointField.FLOAT64: "FLOAT64",
+    PointField.INT8: "INT8",
+    PointField.UINT8: "UINT8",
+    PointField.INT16: "INT16",
+    PointField.UINT16: "UINT16",
+    PointField.INT32: "INT32",
+    PointField.UINT32: "UINT32",
+    PointField.FLOAT32: "FLOAT32",
+    PointField.FLOAT64: "FLOAT64",
 }
 # Pillow decoders `compressed_to_rgb` uses (image_transport's compressed formats).
 _COMPRESSED_FORMATS = ("JPEG", "PNG")
 _NS = 1_000_000_000
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
-StampLike = Union[Time, int, None]
+StampLike = Time | int | None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -114,7 +119,7 @@ def _u8_array(arr: np.ndarray) -> array.array:
     return out
 
 
-def _header(header: Optional[Header]) -> Header:
+def _header(header: Header | None) -> Header:
     if header is None:
         return Header()
     if not isinstance(header, Header):
@@ -171,9 +176,7 @@ def image_to_rgb(msg: Image) -> np.ndarray:
     """
     enc = str(msg.encoding).strip().lower()
     if enc not in IMAGE_ENCODINGS:
-        raise ValueError(
-            f"unsupported image encoding {msg.encoding!r}; supported: {', '.join(IMAGE_ENCODINGS)}"
-        )
+        raise ValueError(f"unsupported image encoding {msg.encoding!r}; supported: {', '.join(IMAGE_ENCODINGS)}")
     ch = IMAGE_ENCODINGS[enc]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     if h <= 0 or w <= 0:
@@ -198,9 +201,9 @@ def image_to_rgb(msg: Image) -> np.ndarray:
 
 def rgb_to_image_msg(
     rgb: np.ndarray,
-    header: Optional[Header] = None,
+    header: Header | None = None,
     encoding: str = "rgb8",
-    step: Optional[int] = None,
+    step: int | None = None,
 ) -> Image:
     """sensor_msgs/Image of an (H, W, 3) uint8 RGB array (or (H, W) grey for mono8).
 
@@ -285,9 +288,7 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
     except PILImage.DecompressionBombError as exc:  # a header claiming a huge image: not decoded
         raise ValueError(f"compressed image (format {fmt!r}, {buf.size} bytes) is too large: {exc}") from exc
     except (OSError, SyntaxError) as exc:  # Pillow reports truncated/corrupt streams as these
-        raise ValueError(
-            f"compressed image (format {fmt!r}, {buf.size} bytes) is truncated or corrupt: {exc}"
-        ) from exc
+        raise ValueError(f"compressed image (format {fmt!r}, {buf.size} bytes) is truncated or corrupt: {exc}") from exc
     return out
 
 
@@ -295,7 +296,7 @@ def rgb_to_compressed_msg(
     rgb: np.ndarray,
     format: str = "jpeg",
     quality: int = 90,
-    header: Optional[Header] = None,
+    header: Header | None = None,
 ) -> CompressedImage:
     """sensor_msgs/CompressedImage of an (H, W, 3) uint8 RGB array; format 'jpeg' or 'png'."""
     from PIL import Image as PILImage
@@ -435,10 +436,10 @@ def _cloud_layout(label: bool, confidence: bool, rgb: bool) -> tuple[list[tuple[
 
 def points_to_cloud(
     xyz: np.ndarray,
-    header: Optional[Header] = None,
-    label: Optional[np.ndarray] = None,
-    confidence: Optional[np.ndarray] = None,
-    rgb: Optional[np.ndarray] = None,
+    header: Header | None = None,
+    label: np.ndarray | None = None,
+    confidence: np.ndarray | None = None,
+    rgb: np.ndarray | None = None,
 ) -> PointCloud2:
     """Unorganised sensor_msgs/PointCloud2 (height 1) of (N, 3) points and optional per-point
     label (N,) uint8, confidence (N,) float32 and rgb (N, 3) uint8; layout in the module doc."""
@@ -520,9 +521,7 @@ def cloud_to_points(msg: PointCloud2) -> dict[str, np.ndarray]:
         by_name[f.name] = f
     missing = [c for c in "xyz" if c not in by_name]
     if missing:
-        raise ValueError(
-            f"PointCloud2 lacks field(s) {', '.join(missing)}; has {', '.join(by_name) or 'none'}"
-        )
+        raise ValueError(f"PointCloud2 lacks field(s) {', '.join(missing)}; has {', '.join(by_name) or 'none'}")
     use = {}
     for name in ("x", "y", "z") + _KNOWN_EXTRAS:
         f = by_name.get(name)
@@ -532,11 +531,11 @@ def cloud_to_points(msg: PointCloud2) -> dict[str, np.ndarray]:
         if dt is None:
             raise ValueError(f"PointCloud2 field {name!r} has unknown datatype {f.datatype}")
         if name in "xyz" and int(f.datatype) != PointField.FLOAT32:
-            raise ValueError(
-                f"PointCloud2 field {name!r} must be FLOAT32, got {_POINTFIELD_NAMES[int(f.datatype)]}"
-            )
+            raise ValueError(f"PointCloud2 field {name!r} must be FLOAT32, got {_POINTFIELD_NAMES[int(f.datatype)]}")
         if name == "rgb" and dt.itemsize != 4:
-            raise ValueError(f"PointCloud2 field 'rgb' must be a 4-byte packed colour, got {_POINTFIELD_NAMES[int(f.datatype)]}")
+            raise ValueError(
+                f"PointCloud2 field 'rgb' must be a 4-byte packed colour, got {_POINTFIELD_NAMES[int(f.datatype)]}"
+            )
         if int(f.count) > 1:
             raise ValueError(f"PointCloud2 field {name!r} has count {f.count}; only scalar fields are read")
         if int(f.offset) < 0 or int(f.offset) + dt.itemsize > step:

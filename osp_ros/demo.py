@@ -37,11 +37,25 @@ def run(args: argparse.Namespace) -> int:
     folder = out / "demo_bag"
     if folder.exists():
         shutil.rmtree(folder)
-    copy = [f"/{c}/image_rect_compressed" for c in CAMERA_NAMES] + [f"/{c}/camera_info" for c in CAMERA_NAMES] + [GT_TOPIC, GT_MASK_TOPIC, "/tf_static"]
+    copy = (
+        [f"/{c}/image_rect_compressed" for c in CAMERA_NAMES]
+        + [f"/{c}/camera_info" for c in CAMERA_NAMES]
+        + [GT_TOPIC, GT_MASK_TOPIC, "/tf_static"]
+    )
     ns = argparse.Namespace(
-        in_bag=str(bag), out_bag=str(folder), params=args.params, checkpoint=args.checkpoint, calibration=None,
-        copy=copy, copy_all=False, eval=True, max_sets=None, topic=replay.DEFAULT_TOPIC, compress=True,
-        progress=sys.stderr.isatty(), verbose=False,
+        in_bag=str(bag),
+        out_bag=str(folder),
+        params=args.params,
+        checkpoint=args.checkpoint,
+        calibration=None,
+        copy=copy,
+        copy_all=False,
+        eval=True,
+        max_sets=None,
+        topic=replay.DEFAULT_TOPIC,
+        compress=True,
+        progress=sys.stderr.isatty(),
+        verbose=False,
     )
     print(f"osp demo: replaying {bag} through the node's pipeline", flush=True)
     t0 = time.perf_counter()
@@ -53,5 +67,8 @@ def run(args: argparse.Namespace) -> int:
     inner = sorted(folder.glob("*.mcap"))
     shutil.copyfile(inner[0], mcap)
     res = render.render_bag(folder, out, prefix="demo", calibration=None)
-    print(f"osp demo: {wall:.1f} s in all; wrote {mcap} (also as the rosbag2 folder {folder}), {res['bev']}, {res['cameras']}")
+    print(
+        f"osp demo: {wall:.1f} s in all; wrote {mcap} (also as the rosbag2 folder {folder}), {res['bev']}, "
+        f"{res['cameras']}"
+    )
     return 0

@@ -21,8 +21,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Mapping, Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
@@ -39,10 +39,10 @@ class RateMeter:
         self.window = float(window)
         self._times: deque[float] = deque()
         self._lock = threading.Lock()
-        self.last: Optional[float] = None
+        self.last: float | None = None
         self.count = 0
 
-    def tick(self, now: Optional[float] = None) -> None:
+    def tick(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         with self._lock:
             self._times.append(now)
@@ -54,7 +54,7 @@ class RateMeter:
         while self._times and self._times[0] < now - self.window:
             self._times.popleft()
 
-    def rate(self, now: Optional[float] = None) -> float:
+    def rate(self, now: float | None = None) -> float:
         now = time.monotonic() if now is None else now
         with self._lock:
             self._trim(now)
@@ -65,7 +65,7 @@ class RateMeter:
             # stream that stopped reads 0 once its last events leave the window.
             return (n - 1) / max(self._times[-1] - self._times[0], 1e-9)
 
-    def age(self, now: Optional[float] = None) -> Optional[float]:
+    def age(self, now: float | None = None) -> float | None:
         """Seconds since the last event; None when there was none."""
         now = time.monotonic() if now is None else now
         return None if self.last is None else now - self.last
@@ -77,7 +77,7 @@ class CameraStatus:
 
     name: str
     rate_hz: float
-    age_s: Optional[float]  # since the last image arrived; None: never
+    age_s: float | None  # since the last image arrived; None: never
     has_info: bool
     info_error: str = ""  # why the last CameraInfo was rejected
     bad_images: int = 0  # since start
@@ -98,8 +98,8 @@ class NodeStatus:
     frames_processed: int = 0
     frames_failed: int = 0
     last_failure: str = ""
-    inference_s: Optional[float] = None  # last frame, pipeline.process
-    end_to_end_s: Optional[float] = None  # last frame, publish time - anchor stamp
+    inference_s: float | None = None  # last frame, pipeline.process
+    end_to_end_s: float | None = None  # last frame, publish time - anchor stamp
     last_missing: Sequence[str] = ()  # cameras the last published frame ran without
     points_published: int = 0  # in the last cloud
     queries: int = 0
@@ -115,7 +115,9 @@ def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> t
     elif cam.age_s > stale_timeout:
         problems.append(f"stale: no image for {cam.age_s:.1f} s")
     if not cam.has_info:
-        problems.append("no valid CameraInfo" + (f" ({cam.info_error})" if cam.info_error else "") + ": camera not used")
+        problems.append(
+            "no valid CameraInfo" + (f" ({cam.info_error})" if cam.info_error else "") + ": camera not used"
+        )
     elif cam.info_error:
         problems.append(f"bad CameraInfo ({cam.info_error}): using the last valid one")
     if new_bad:
@@ -129,7 +131,7 @@ def _kv(key: str, value: object) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
-def _ms(v: Optional[float]) -> str:
+def _ms(v: float | None) -> str:
     return "n/a" if v is None else f"{v * 1e3:.1f}"
 
 
@@ -144,7 +146,7 @@ class DiagnosticsBuilder:
         self._prev_callback_errors = 0
         self._prev_bad: dict[str, int] = {}
 
-    def build(self, status: NodeStatus, header: Optional[Header] = None) -> DiagnosticArray:
+    def build(self, status: NodeStatus, header: Header | None = None) -> DiagnosticArray:
         """The DiagnosticArray of one report (the header carries the node's clock stamp)."""
         out = DiagnosticArray()
         out.header = header if header is not None else Header()
@@ -158,7 +160,9 @@ class DiagnosticsBuilder:
                 silent.append(cam.name)
             if level != OK:
                 cam_problems[cam.name] = msg
-            s = DiagnosticStatus(level=level, name=f"{self.node_name}: camera {cam.name}", message=msg, hardware_id=self.hardware_id)
+            s = DiagnosticStatus(
+                level=level, name=f"{self.node_name}: camera {cam.name}", message=msg, hardware_id=self.hardware_id
+            )
             s.values = [
                 _kv("rate_hz", f"{cam.rate_hz:.2f}"),
                 _kv("age_s", "never" if cam.age_s is None else f"{cam.age_s:.3f}"),
@@ -206,7 +210,9 @@ class DiagnosticsBuilder:
         else:
             level = OK
         msg = "; ".join(parts) if parts else f"ok, {st.frames_processed} frames"
-        s = DiagnosticStatus(level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id)
+        s = DiagnosticStatus(
+            level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
+        )
         s.values = [
             _kv("frames_processed", st.frames_processed),
             _kv("frames_failed", st.frames_failed),

@@ -10,12 +10,13 @@ CameraInfo at --rate; the
 the shipped model); and this process, which subscribes to the clouds and /diagnostics and
 samples the node's RSS and CPU time from /proc.
 
-The window starts --warmup seconds after the node's first cloud (torch's first passes and
-the allocator's arenas take tens of sets to settle) and lasts --seconds. The report: RSS at start and end (and growth), sets the sync emitted, processed, superseded by
-a newer set while inference ran (the node keeps only the latest: its queue cannot grow),
-dropped by reason, and the end-to-end latency of every cloud (receive time - anchor stamp:
-transport, sync, waiting, inference, publish). It is a measurement, not a test: nothing
-here asserts a time; the figures go to stdout and --out.
+The window starts --warmup seconds after the node's first cloud (torch's first passes and the
+allocator's arenas take tens of sets to settle) and lasts --seconds. The report: RSS at start
+and end (and growth), sets the sync emitted, processed, superseded by a newer set while
+inference ran (the node keeps only the latest: its queue cannot grow), dropped by reason, and
+the end-to-end latency of every cloud (receive time - anchor stamp: transport, sync, waiting,
+inference, publish). It is a measurement, not a test: nothing here asserts a time; the figures
+go to stdout and --out.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 __all__ = ["add_arguments", "cpu_seconds", "measure", "report", "run"]
 
@@ -106,8 +107,15 @@ def publish(folder: Path, rate: float, control: Path) -> int:
         img = CompressedImage(format="jpeg", data=(folder / f"{cam}.jpg").read_bytes())
         img.header.frame_id = cam
         info = intrinsics_to_camera_info(np.asarray(k).reshape(3, 3), size, frame_id=cam)
-        streams.append((cam, img, info, node.create_publisher(CompressedImage, f"/{cam}/image_rect_compressed", qos_profile_sensor_data),
-                        node.create_publisher(CameraInfo, f"/{cam}/camera_info", qos_profile_sensor_data)))
+        streams.append(
+            (
+                cam,
+                img,
+                info,
+                node.create_publisher(CompressedImage, f"/{cam}/image_rect_compressed", qos_profile_sensor_data),
+                node.create_publisher(CameraInfo, f"/{cam}/camera_info", qos_profile_sensor_data),
+            )
+        )
     sent = [0]
     counter = control.with_name("sent")
 
@@ -215,7 +223,7 @@ class _Watcher:
         self.thread.join(timeout=5.0)
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> Optional[int]:
+def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
@@ -259,8 +267,13 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
                 node_cmd += ["-p", f"model.checkpoint:={args.checkpoint}"]
             node = subprocess.Popen(node_cmd, env=env, cwd=repo, stdout=node_log, stderr=subprocess.STDOUT)
             procs.append(node)
-            pub = subprocess.Popen([sys.executable, "-m", "osp_ros.load_test", str(tmp), str(args.rate), str(control)], env=env, cwd=repo,
-                                   stdout=pub_log, stderr=subprocess.STDOUT)
+            pub = subprocess.Popen(
+                [sys.executable, "-m", "osp_ros.load_test", str(tmp), str(args.rate), str(control)],
+                env=env,
+                cwd=repo,
+                stdout=pub_log,
+                stderr=subprocess.STDOUT,
+            )
             procs.append(pub)
             watcher = _Watcher(domain)
             control.touch()
@@ -268,7 +281,9 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             deadline = time.monotonic() + 300
             while not watcher.clouds:
                 if node.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("the node gave no cloud:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
+                    raise RuntimeError(
+                        "the node gave no cloud:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:]
+                    )
                 time.sleep(0.05)
             rss_first = _rss_bytes(node.pid)
             log(f"osp load: first cloud; {args.warmup:g} s of warm-up")
@@ -313,13 +328,22 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             node_log.close()
             pub_log.close()
     lat = sorted(c[1] for c in window)
-    dropped = {k[len("dropped["):-1]: _counter(d_end, k) - _counter(d_start, k) for k in d_end if k.startswith("dropped[")}
+    dropped = {
+        k[len("dropped[") : -1]: _counter(d_end, k) - _counter(d_start, k) for k in d_end if k.startswith("dropped[")
+    }
     dur = t_end - t_start
     res = {
-        "seconds": dur, "rate_hz": args.rate, "image_size": [int(900 * args.scale), int(1600 * args.scale)], "transport": args.transport,
-        "params": str(params), "sets_published_by_rig": sent_end - sent_start, "warmup_s": args.warmup,
+        "seconds": dur,
+        "rate_hz": args.rate,
+        "image_size": [int(900 * args.scale), int(1600 * args.scale)],
+        "transport": args.transport,
+        "params": str(params),
+        "sets_published_by_rig": sent_end - sent_start,
+        "warmup_s": args.warmup,
         "rss_first_cloud_mib": rss_first / 2**20,
-        "rss_start_mib": rss_start / 2**20, "rss_end_mib": rss_end / 2**20, "rss_growth": rss_end / rss_start - 1,
+        "rss_start_mib": rss_start / 2**20,
+        "rss_end_mib": rss_end / 2**20,
+        "rss_growth": rss_end / rss_start - 1,
         "rss_max_mib": max(r for _, r in rss_samples) / 2**20,
         "rss_mib_by_second": [[round(t, 1), round(r / 2**20, 1)] for t, r in rss_samples],
         "node_cpu_cores": (cpu_end - cpu_start) / dur,
@@ -331,11 +355,16 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
         "frames_failed": _counter(d_end, "frames_failed") - _counter(d_start, "frames_failed"),
         "dropped": {k: v for k, v in dropped.items() if v},
         "clouds_received": len(window),
-        "latency_ms": {q: 1000 * _percentile(lat, p) for q, p in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99), ("max", 1.0))} if lat else {},
+        "latency_ms": {
+            q: 1000 * _percentile(lat, p) for q, p in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99), ("max", 1.0))
+        }
+        if lat
+        else {},
         "points_per_cloud": statistics.median(c[2] for c in window) if window else 0,
         "inference_ms_median": statistics.median(inference) if inference else None,
         "camera_rate_hz": {cam: statistics.median(v) for cam, v in sorted(rates.items())},
-        "node_exit": node_rc, "publisher_exit": pub_rc,
+        "node_exit": node_rc,
+        "publisher_exit": pub_rc,
         "node_tracebacks": node_text.count("Traceback"),
         "node_log_tail": node_text[-3000:] if node_rc != 0 or "Traceback" in node_text else "",
     }
@@ -344,9 +373,9 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
 
 def report(res: dict[str, Any], command: str) -> str:
     """The markdown report of `measure`'s figures."""
-    from osp_model.bench import machine_line
-
     import torch
+
+    from osp_model.bench import machine_line
 
     lat = res["latency_ms"]
     lines = [
@@ -355,29 +384,44 @@ def report(res: dict[str, Any], command: str) -> str:
         f"Machine: {machine_line(torch.device('cpu'))}.",
         f"Command: `{command}`",
         "",
-        f"Six {res['image_size'][1]}x{res['image_size'][0]} JPEG streams with CameraInfo at {res['rate_hz']:g} Hz into one `occupancy_node` "
-        f"process ({res['transport']} transport, params {Path(res['params']).name}) for {res['seconds']:.0f} s, after {res['warmup_s']:g} s of warm-up from its first cloud.",
+        f"Six {res['image_size'][1]}x{res['image_size'][0]} JPEG streams with CameraInfo at "
+        f"{res['rate_hz']:g} Hz into one `occupancy_node` "
+        f"process ({res['transport']} transport, params {Path(res['params']).name}) for {res['seconds']:.0f} "
+        f"s, after {res['warmup_s']:g} s of warm-up from its first cloud.",
         "",
         "| figure | value |",
         "|---|---|",
         f"| node RSS at the first cloud (MiB) | {res['rss_first_cloud_mib']:.0f} |",
-        f"| node RSS at start / end / max of the window (MiB) | {res['rss_start_mib']:.0f} / {res['rss_end_mib']:.0f} / {res['rss_max_mib']:.0f} |",
-        f"| RSS growth over the window | {100 * res['rss_growth']:+.1f}% (target < 5%: {'met' if res['rss_growth'] < 0.05 else 'MISSED'}) |",
+        f"| node RSS at start / end / max of the window (MiB) | {res['rss_start_mib']:.0f} / "
+        f"{res['rss_end_mib']:.0f} / {res['rss_max_mib']:.0f} |",
+        f"| RSS growth over the window | {100 * res['rss_growth']:+.1f}% (target < 5%: "
+        f"{'met' if res['rss_growth'] < 0.05 else 'MISSED'}) |",
         f"| sets published by the rig | {res['sets_published_by_rig']} |",
         f"| complete sets from the sync | {res['sets_emitted']} |",
         f"| sets processed (clouds published) | {res['sets_processed']} ({res['clouds_received']} received here) |",
         f"| sets superseded while the model ran (latest only) | {res['sets_superseded']} |",
-        f"| sets dropped by the sync | {sum(res['dropped'].values())}" + (" (" + ", ".join(f"{k}: {v}" for k, v in sorted(res['dropped'].items())) + ")" if res["dropped"] else "") + " |",
+        f"| sets dropped by the sync | {sum(res['dropped'].values())}"
+        + (" (" + ", ".join(f"{k}: {v}" for k, v in sorted(res["dropped"].items())) + ")" if res["dropped"] else "")
+        + " |",
         f"| frames failed | {res['frames_failed']} |",
-        f"| end-to-end latency p50 / p90 / p99 / max (ms) | " + (" / ".join(f"{lat[q]:.0f}" for q in ("p50", "p90", "p99", "max")) if lat else "n/a") + " |",
+        "| end-to-end latency p50 / p90 / p99 / max (ms) | "
+        + (" / ".join(f"{lat[q]:.0f}" for q in ("p50", "p90", "p99", "max")) if lat else "n/a")
+        + " |",
         f"| points per cloud (median) | {res['points_per_cloud']:.0f} |",
-        f"| node's inference time per set (median of its reports, ms) | " + ("n/a" if res["inference_ms_median"] is None else f"{res['inference_ms_median']:.0f}") + " |",
-        f"| images per second the node took, per camera (median) | " + (", ".join(f"{c} {v:.1f}" for c, v in res["camera_rate_hz"].items()) or "n/a") + " |",
-        f"| CPU cores busy (of {os.cpu_count()}): node / camera publisher / this watcher | {res['node_cpu_cores']:.2f} / {res['publisher_cpu_cores']:.2f} / {res['watcher_cpu_cores']:.2f} |",
+        "| node's inference time per set (median of its reports, ms) | "
+        + ("n/a" if res["inference_ms_median"] is None else f"{res['inference_ms_median']:.0f}")
+        + " |",
+        "| images per second the node took, per camera (median) | "
+        + (", ".join(f"{c} {v:.1f}" for c, v in res["camera_rate_hz"].items()) or "n/a")
+        + " |",
+        f"| CPU cores busy (of {os.cpu_count()}): node / camera publisher / this watcher | "
+        f"{res['node_cpu_cores']:.2f} / {res['publisher_cpu_cores']:.2f} / {res['watcher_cpu_cores']:.2f} |",
         f"| node exit status after SIGINT / tracebacks in its log | {res['node_exit']} / {res['node_tracebacks']} |",
         "",
-        "- latency = receive time here - the anchor image's stamp (wall clock): DDS transport, sync, waiting for the worker, inference, publish",
-        "- processed + superseded = complete sets (one may be in flight at the end): the node holds one pending set, so its queue cannot grow",
+        "- latency = receive time here - the anchor image's stamp (wall clock): DDS transport, sync, "
+        "waiting for the worker, inference, publish",
+        "- processed + superseded = complete sets (one may be in flight at the end): the node holds one "
+        "pending set, so its queue cannot grow",
     ]
     return "\n".join(lines) + "\n"
 
@@ -388,9 +432,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", type=float, default=1.0, help="image scale of the 1600x900 rig")
     p.add_argument("--params", help="node params file (default: the installed config/osp.params.yaml)")
     p.add_argument("--checkpoint", help="model checkpoint (default: the params' model.checkpoint)")
-    p.add_argument("--transport", choices=["shm", "udp"], default="shm", help="shm: config/fastdds_shm.xml (the README's advice); udp: Fast DDS defaults")
+    p.add_argument(
+        "--transport",
+        choices=["shm", "udp"],
+        default="shm",
+        help="shm: config/fastdds_shm.xml (the README's advice); udp: Fast DDS defaults",
+    )
     p.add_argument("--seed", type=int, default=3, help="scene of the synthetic frame")
-    p.add_argument("--warmup", type=float, default=60.0, help="seconds after the first cloud before the window starts (RSS settles)")
+    p.add_argument(
+        "--warmup",
+        type=float,
+        default=60.0,
+        help="seconds after the first cloud before the window starts (RSS settles)",
+    )
     p.add_argument("--out", default="docs/load_test.md", help="markdown report ('' to skip)")
     p.add_argument("--json", help="also write the figures as JSON here")
 
@@ -404,7 +458,16 @@ def run(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         print(f"osp load: {exc}", file=sys.stderr)
         return 1
-    cmd = "osp load" + "".join(f" --{k} {v}" for k, v in (("seconds", f"{args.seconds:g}"), ("warmup", f"{args.warmup:g}"), ("rate", f"{args.rate:g}"), ("scale", f"{args.scale:g}"), ("transport", args.transport)))
+    cmd = "osp load" + "".join(
+        f" --{k} {v}"
+        for k, v in (
+            ("seconds", f"{args.seconds:g}"),
+            ("warmup", f"{args.warmup:g}"),
+            ("rate", f"{args.rate:g}"),
+            ("scale", f"{args.scale:g}"),
+            ("transport", args.transport),
+        )
+    )
     if args.params:
         cmd += f" --params {args.params}"
     md = report(res, cmd)

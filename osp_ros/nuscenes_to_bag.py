@@ -32,7 +32,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -126,18 +126,27 @@ def convert_scene(
     scene_name: str,
     out: Path | str,
     version: str = "v1.0-mini",
-    occ3d_gts: Optional[Path | str] = None,
+    occ3d_gts: Path | str | None = None,
     keyframes_only: bool = False,
-    compress: Optional[bool] = None,
+    compress: bool | None = None,
     progress: bool = False,
 ) -> dict[str, int]:
     """Write the bag (and its calibration file); returns {topic: message count}."""
+    from std_msgs.msg import Header
+
     from osp_model.rig import CameraCalibration
-    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, BagWriter, gt_clouds, latched_qos, reliable_qos, static_transforms
+    from osp_ros.bag_io import (
+        GT_MASK_TOPIC,
+        GT_TOPIC,
+        BagWriter,
+        gt_clouds,
+        latched_qos,
+        reliable_qos,
+        static_transforms,
+    )
     from osp_ros.calibration import write_calibration_yaml
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
     from osp_ros.params import DEFAULTS
-    from std_msgs.msg import Header
 
     out = Path(out)
     if out.exists():
@@ -158,12 +167,25 @@ def convert_scene(
         if keyframes_only and not sd.get("is_key_frame"):
             continue
         old = calib.setdefault(channel, cs)
-        if old["token"] != cs["token"] and (old["translation"] != cs["translation"] or old["rotation"] != cs["rotation"] or old["camera_intrinsic"] != cs["camera_intrinsic"]):
+        if old["token"] != cs["token"] and (
+            old["translation"] != cs["translation"]
+            or old["rotation"] != cs["rotation"]
+            or old["camera_intrinsic"] != cs["camera_intrinsic"]
+        ):
             raise NuScenesError(f"{channel} changes calibration within {scene_name} ({old['token']} vs {cs['token']})")
         path = db.dataroot / sd["filename"]
         if not path.is_file():
             raise NuScenesError(f"missing image {path} (sample_data {sd['token']})")
-        images.append(_Image(int(sd["timestamp"]) * 1000, channel, path, _image_size(sd, path), bool(sd.get("is_key_frame")), sd["sample_token"]))
+        images.append(
+            _Image(
+                int(sd["timestamp"]) * 1000,
+                channel,
+                path,
+                _image_size(sd, path),
+                bool(sd.get("is_key_frame")),
+                sd["sample_token"],
+            )
+        )
     if not images:
         raise NuScenesError(f"scene {scene_name} has no camera sample_data")
     images.sort(key=lambda im: (im.stamp_ns, im.channel))
@@ -174,7 +196,9 @@ def convert_scene(
         if k.shape != (3, 3):
             raise NuScenesError(f"calibrated_sensor {cs['token']} of {channel} has no 3x3 camera_intrinsic")
         size = next(im.size for im in images if im.channel == channel)
-        rig[channel] = CameraCalibration(channel, k, np.asarray(cs["rotation"], np.float64), np.asarray(cs["translation"], np.float64), size)
+        rig[channel] = CameraCalibration(
+            channel, k, np.asarray(cs["rotation"], np.float64), np.asarray(cs["translation"], np.float64), size
+        )
 
     gt_items = []
     if occ3d_gts is not None:
@@ -207,7 +231,11 @@ def convert_scene(
             w.add_topic(image_topic.format(camera=channel), "sensor_msgs/msg/CompressedImage", reliable_qos())
         for n, (stamp, _, kind, ref) in enumerate(items):
             if kind == "tf":
-                w.write_msg("/tf_static", stamp, static_transforms({c: (r.rotation, r.translation) for c, r in rig.items()}, stamp, BASE_FRAME))
+                w.write_msg(
+                    "/tf_static",
+                    stamp,
+                    static_transforms({c: (r.rotation, r.translation) for c, r in rig.items()}, stamp, BASE_FRAME),
+                )
             elif kind == "gt":
                 with np.load(ref) as z:
                     occ, mask = gt_clouds(z["semantics"], z["mask_camera"], stamp, BASE_FRAME)
@@ -217,10 +245,17 @@ def convert_scene(
                 im: _Image = ref
                 cam = rig[im.channel]
                 k = cam.intrinsics
-                w.write_msg(info_topic.format(camera=im.channel), stamp, intrinsics_to_camera_info(k, im.size, frame_id=im.channel, stamp=stamp))
+                w.write_msg(
+                    info_topic.format(camera=im.channel),
+                    stamp,
+                    intrinsics_to_camera_info(k, im.size, frame_id=im.channel, stamp=stamp),
+                )
                 # A plain record: the bytes go to the bag as they are, without rclpy's per-byte setter.
-                msg = SimpleNamespace(header=Header(stamp=ns_to_stamp(stamp), frame_id=im.channel), format="jpeg",
-                                      data=np.frombuffer(im.path.read_bytes(), np.uint8))
+                msg = SimpleNamespace(
+                    header=Header(stamp=ns_to_stamp(stamp), frame_id=im.channel),
+                    format="jpeg",
+                    data=np.frombuffer(im.path.read_bytes(), np.uint8),
+                )
                 w.write_msg(image_topic.format(camera=im.channel), stamp, msg)
             if progress and (n + 1) % 100 == 0:
                 print(f"{n + 1}/{len(items)} items", file=sys.stderr)
@@ -231,18 +266,31 @@ def convert_scene(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `osp nuscenes-to-bag`."""
-    parser.add_argument("--dataroot", required=True, type=Path, help="nuScenes root (holds <version>/, samples/, sweeps/)")
+    parser.add_argument(
+        "--dataroot", required=True, type=Path, help="nuScenes root (holds <version>/, samples/, sweeps/)"
+    )
     parser.add_argument("--version", default="v1.0-mini", help="table folder under the root (default v1.0-mini)")
     parser.add_argument("--scene", required=True, help="scene name, e.g. scene-0061")
     parser.add_argument("--out", required=True, type=Path, help="output rosbag2 folder (must not exist)")
     parser.add_argument("--occ3d-gts", type=Path, help="Occ3D gts folder (<scene>/<sample token>/labels.npz)")
     parser.add_argument("--keyframes-only", action="store_true", help="only the 2 Hz keyframe images")
-    parser.add_argument("--compress", action="store_true", default=None, help="zstd MCAP chunks (default: on with --occ3d-gts)")
+    parser.add_argument(
+        "--compress", action="store_true", default=None, help="zstd MCAP chunks (default: on with --occ3d-gts)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        counts = convert_scene(args.dataroot, args.scene, args.out, args.version, args.occ3d_gts, args.keyframes_only, args.compress, progress=True)
+        counts = convert_scene(
+            args.dataroot,
+            args.scene,
+            args.out,
+            args.version,
+            args.occ3d_gts,
+            args.keyframes_only,
+            args.compress,
+            progress=True,
+        )
     except NuScenesError as exc:
         print(f"osp nuscenes-to-bag: error: {exc}", file=sys.stderr)
         return 2

@@ -55,16 +55,16 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.msg import SetParametersResult
-from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 
@@ -110,7 +110,6 @@ class _Camera:
     last_image_error: str = ""
 
 
-
 class OccupancyNode(Node):
     """Wires sync, pipeline, diagnostics and parameters to ROS topics, a service and timers."""
 
@@ -131,7 +130,7 @@ class OccupancyNode(Node):
 
         self._start = time.monotonic()
         self._stop = threading.Event()
-        self._worker: Optional[threading.Thread] = None
+        self._worker: threading.Thread | None = None
         try:
             v = declare_all(self)
         except ParameterException as exc:  # e.g. an override of the wrong type in the params file
@@ -148,12 +147,21 @@ class OccupancyNode(Node):
             self.base_frame = norm_frame(v["base_frame"])
             cams = list(frames)
             self.cameras: dict[str, _Camera] = {
-                cam: _Camera(cam, frames[cam], v["image_topic_pattern"].format(camera=cam), v["info_topic_pattern"].format(camera=cam)) for cam in cams
+                cam: _Camera(
+                    cam,
+                    frames[cam],
+                    v["image_topic_pattern"].format(camera=cam),
+                    v["info_topic_pattern"].format(camera=cam),
+                )
+                for cam in cams
             }
             spec = assembly.poi_spec(v)
             torch.set_num_threads(int(v["model.threads"]))
             model, path = assembly.load_checkpoint(v["model.checkpoint"], v["model.device"])
-            self.get_logger().info(f"model {model.cfg.name} from {path} on {v['model.device']} ({model.num_parameters() / 1e6:.1f} M parameters)")
+            self.get_logger().info(
+                f"model {model.cfg.name} from {path} on {v['model.device']} "
+                f"({model.num_parameters() / 1e6:.1f} M parameters)"
+            )
             self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec)
             self.collector = assembly.build_collector(v)
         except assembly.ConfigError as exc:
@@ -167,8 +175,8 @@ class OccupancyNode(Node):
         self._frames_processed = 0
         self._frames_failed = 0
         self._last_failure = ""
-        self._inference_s: Optional[float] = None
-        self._e2e_s: Optional[float] = None
+        self._inference_s: float | None = None
+        self._e2e_s: float | None = None
         self._last_missing: tuple[str, ...] = ()
         self._points_published = 0
         self._queries = 0
@@ -182,12 +190,26 @@ class OccupancyNode(Node):
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=int(v["qos.depth"]),
-            reliability=ReliabilityPolicy.BEST_EFFORT if v["qos.reliability"] == "best_effort" else ReliabilityPolicy.RELIABLE,
+            reliability=ReliabilityPolicy.BEST_EFFORT
+            if v["qos.reliability"] == "best_effort"
+            else ReliabilityPolicy.RELIABLE,
         )
         image_type = CompressedImage if v["image_transport"] == "compressed" else Image
         for cam in self.cameras.values():
-            self.create_subscription(image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), qos, callback_group=sensor_group)
-            self.create_subscription(CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), qos, callback_group=sensor_group)
+            self.create_subscription(
+                image_type,
+                cam.image_topic,
+                lambda m, c=cam.name: self._guarded(self._on_image, c, m),
+                qos,
+                callback_group=sensor_group,
+            )
+            self.create_subscription(
+                CameraInfo,
+                cam.info_topic,
+                lambda m, c=cam.name: self._guarded(self._on_info, c, m),
+                qos,
+                callback_group=sensor_group,
+            )
         self.cloud_pub = self.create_publisher(PointCloud2, "~/occupancy", 5)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(QueryPoints, "~/query_points", self._on_query, callback_group=service_group)
@@ -215,7 +237,9 @@ class OccupancyNode(Node):
                 return
             with self._stats_lock:
                 self._callback_errors += 1
-            self.get_logger().error(f"{callback.__name__} failed: {type(exc).__name__}: {exc}", throttle_duration_sec=LOG_THROTTLE)
+            self.get_logger().error(
+                f"{callback.__name__} failed: {type(exc).__name__}: {exc}", throttle_duration_sec=LOG_THROTTLE
+            )
 
     def _on_image(self, camera: str, msg: Any) -> None:
         cam = self.cameras[camera]
@@ -238,7 +262,9 @@ class OccupancyNode(Node):
             resets = self.collector.stats.resets
         if resets != self._resets_seen:
             self._resets_seen = resets
-            self.get_logger().warning(f"stamp {stamp / 1e9:.3f} s of {camera} jumped back: sync buffers reset (bag loop or sim restart?)")
+            self.get_logger().warning(
+                f"stamp {stamp / 1e9:.3f} s of {camera} jumped back: sync buffers reset (bag loop or sim restart?)"
+            )
         for s in sets:
             self._slot.put(s)
 
@@ -275,7 +301,9 @@ class OccupancyNode(Node):
         for cam in self.cameras.values():
             why = []
             if not self.pipeline.has_intrinsics(cam.name):
-                why.append(f"no valid CameraInfo on {cam.info_topic}" + (f" ({cam.info_error})" if cam.info_error else ""))
+                why.append(
+                    f"no valid CameraInfo on {cam.info_topic}" + (f" ({cam.info_error})" if cam.info_error else "")
+                )
             if self._stale(cam, now):
                 why.append(f"no image on {cam.image_topic} for {float(self.values['stale_timeout']):g} s")
             if why:
@@ -313,7 +341,10 @@ class OccupancyNode(Node):
                 with self._stats_lock:
                     self._frames_failed += 1
                     self._last_failure = f"{type(exc).__name__}: {exc}"
-                self.get_logger().error(f"frame {frame_set.stamp_ns / 1e9:.3f} s failed: {type(exc).__name__}: {exc}", throttle_duration_sec=LOG_THROTTLE)
+                self.get_logger().error(
+                    f"frame {frame_set.stamp_ns / 1e9:.3f} s failed: {type(exc).__name__}: {exc}",
+                    throttle_duration_sec=LOG_THROTTLE,
+                )
 
     def _process(self, frame_set: FrameSet) -> None:
         # A camera without intrinsics yet (its CameraInfo subscription may match later than
@@ -380,7 +411,9 @@ class OccupancyNode(Node):
             return str(exc), False
         stamp_msg = ns_to_stamp(res.frame_stamp_ns)
         response.frame_stamp = stamp_msg
-        response.cloud = points_to_cloud(xyz, Header(stamp=stamp_msg, frame_id=self.base_frame), label=res.labels, confidence=res.confidence)
+        response.cloud = points_to_cloud(
+            xyz, Header(stamp=stamp_msg, frame_id=self.base_frame), label=res.labels, confidence=res.confidence
+        )
         unseen = int((~res.observed).sum())
         msg = f"{len(xyz)} points from frame {res.frame_stamp_ns / 1e9:.9f} s"
         if unseen:
@@ -408,7 +441,9 @@ class OccupancyNode(Node):
         for p in params:
             if p.name in DEFAULTS:
                 value = p.value
-                self.values[p.name] = list(value) if hasattr(value, "tolist") or isinstance(value, (list, tuple)) else value
+                self.values[p.name] = (
+                    list(value) if hasattr(value, "tolist") or isinstance(value, (list, tuple)) else value
+                )
         if changed & set(POI_PARAMS):
             spec, reason = validate_poi_params({n: self.values[n] for n in POI_PARAMS})
             if spec is not None:  # validated just before; a race cannot make it fail
@@ -505,7 +540,7 @@ def _limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> None:
         pass
 
 
-def run(args: Optional[list[str]] = None) -> int:
+def run(args: list[str] | None = None) -> int:
     """Start, spin until shutdown; returns the process exit status."""
     # The inference thread runs hundreds of short torch ops per set, giving up the GIL in each;
     # with the executor's threads busy on image messages it then waited up to the default
@@ -514,8 +549,8 @@ def run(args: Optional[list[str]] = None) -> int:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     _limit_malloc_arenas()
     rclpy.init(args=args)
-    node: Optional[OccupancyNode] = None
-    executor: Optional[MultiThreadedExecutor] = None
+    node: OccupancyNode | None = None
+    executor: MultiThreadedExecutor | None = None
     rc = 0
     try:
         node = OccupancyNode()
@@ -542,7 +577,7 @@ def run(args: Optional[list[str]] = None) -> int:
     return rc
 
 
-def main(args: Optional[list[str]] = None) -> None:
+def main(args: list[str] | None = None) -> None:
     """Console-script entry point (`occupancy_node`)."""
     sys.exit(run(args))
 

@@ -25,13 +25,22 @@ import math
 import numbers
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from osp_model.rig import CAMERA_NAMES
 
-__all__ = ["DEFAULTS", "PARAMS", "ParamSpec", "check_value", "declare_all", "default_calibration_file", "descriptor", "spec"]
+__all__ = [
+    "DEFAULTS",
+    "PARAMS",
+    "ParamSpec",
+    "check_value",
+    "declare_all",
+    "default_calibration_file",
+    "descriptor",
+    "spec",
+]
 
 
 @dataclass(frozen=True)
@@ -42,50 +51,171 @@ class ParamSpec:
     default: Any
     description: str
     read_only: bool = False
-    range: Optional[tuple[float, float]] = None  # inclusive, for numbers
-    choices: Optional[tuple[str, ...]] = None  # for strings
+    range: tuple[float, float] | None = None  # inclusive, for numbers
+    choices: tuple[str, ...] | None = None  # for strings
 
 
 PARAMS: tuple[ParamSpec, ...] = (
     # -- inputs -------------------------------------------------------------------------
-    ParamSpec("cameras", list(CAMERA_NAMES), "Camera names, in the order the model sees them; each needs an entry in calibration_file.", True),
-    ParamSpec("anchor_camera", "CAM_FRONT", "The camera whose frames open a synchronised set; the cloud carries its image stamp.", True),
-    ParamSpec("image_topic_pattern", "/{camera}/image_rect_compressed", "Image topic of a camera; {camera} is replaced by its name.", True),
-    ParamSpec("info_topic_pattern", "/{camera}/camera_info", "CameraInfo topic of a camera; {camera} is replaced by its name.", True),
-    ParamSpec("image_transport", "compressed", "Message type on the image topics: compressed (sensor_msgs/CompressedImage, JPEG/PNG) or raw (sensor_msgs/Image).", True, choices=("compressed", "raw")),
-    ParamSpec("qos.reliability", "best_effort", "Reliability of the image and CameraInfo subscriptions (best_effort = SensorDataQoS; reliable for bags and lossless links).", True, choices=("best_effort", "reliable")),
+    ParamSpec(
+        "cameras",
+        list(CAMERA_NAMES),
+        "Camera names, in the order the model sees them; each needs an entry in calibration_file.",
+        True,
+    ),
+    ParamSpec(
+        "anchor_camera",
+        "CAM_FRONT",
+        "The camera whose frames open a synchronised set; the cloud carries its image stamp.",
+        True,
+    ),
+    ParamSpec(
+        "image_topic_pattern",
+        "/{camera}/image_rect_compressed",
+        "Image topic of a camera; {camera} is replaced by its name.",
+        True,
+    ),
+    ParamSpec(
+        "info_topic_pattern",
+        "/{camera}/camera_info",
+        "CameraInfo topic of a camera; {camera} is replaced by its name.",
+        True,
+    ),
+    ParamSpec(
+        "image_transport",
+        "compressed",
+        "Message type on the image topics: compressed (sensor_msgs/CompressedImage, JPEG/PNG) or raw "
+        "(sensor_msgs/Image).",
+        True,
+        choices=("compressed", "raw"),
+    ),
+    ParamSpec(
+        "qos.reliability",
+        "best_effort",
+        "Reliability of the image and CameraInfo subscriptions (best_effort = SensorDataQoS; reliable for "
+        "bags and lossless links).",
+        True,
+        choices=("best_effort", "reliable"),
+    ),
     ParamSpec("qos.depth", 5, "History depth of the image and CameraInfo subscriptions.", True, range=(1, 100)),
     # -- synchronisation ------------------------------------------------------------------
-    ParamSpec("sync.max_time_diff", 0.06, "Seconds: a camera's frame belongs to an anchor frame when their stamps differ by at most this (the nearest is chosen).", True, range=(0.001, 1.0)),
-    ParamSpec("sync.max_time_before", 0.01, "Seconds a camera's frame may precede the anchor frame and still join its set (cameras of rolling rigs fire after the anchor; see osp_ros/sync.py).", True, range=(0.0, 1.0)),
-    ParamSpec("sync.wait", 0.0, "Extra seconds of stream time to wait for a late camera before a set is dropped as incomplete.", True, range=(0.0, 5.0)),
-    ParamSpec("sync.reset_threshold", 1.0, "Seconds: a stamp this much older than the newest seen is a clock jump back (bag loop, sim reset); buffers and the cache are reset.", True, range=(0.01, 3600.0)),
-    ParamSpec("sync.min_cameras", 1, "Fewest cameras a frame may run with when some are stale or lack CameraInfo (degraded mode); the number of cameras disables degraded mode.", True, range=(1, 64)),
-    ParamSpec("stale_timeout", 1.0, "Seconds without an image after which a camera is stale: WARN in diagnostics, and frames run without it (degraded mode).", False, range=(0.05, 3600.0)),
+    ParamSpec(
+        "sync.max_time_diff",
+        0.06,
+        "Seconds: a camera's frame belongs to an anchor frame when their stamps differ by at most this (the "
+        "nearest is chosen).",
+        True,
+        range=(0.001, 1.0),
+    ),
+    ParamSpec(
+        "sync.max_time_before",
+        0.01,
+        "Seconds a camera's frame may precede the anchor frame and still join its set (cameras of rolling "
+        "rigs fire after the anchor; see osp_ros/sync.py).",
+        True,
+        range=(0.0, 1.0),
+    ),
+    ParamSpec(
+        "sync.wait",
+        0.0,
+        "Extra seconds of stream time to wait for a late camera before a set is dropped as incomplete.",
+        True,
+        range=(0.0, 5.0),
+    ),
+    ParamSpec(
+        "sync.reset_threshold",
+        1.0,
+        "Seconds: a stamp this much older than the newest seen is a clock jump back (bag loop, sim reset); "
+        "buffers and the cache are reset.",
+        True,
+        range=(0.01, 3600.0),
+    ),
+    ParamSpec(
+        "sync.min_cameras",
+        1,
+        "Fewest cameras a frame may run with when some are stale or lack CameraInfo (degraded mode); the "
+        "number of cameras disables degraded mode.",
+        True,
+        range=(1, 64),
+    ),
+    ParamSpec(
+        "stale_timeout",
+        1.0,
+        "Seconds without an image after which a camera is stale: WARN in diagnostics, and frames run "
+        "without it (degraded mode).",
+        False,
+        range=(0.05, 3600.0),
+    ),
     # -- calibration and model ---------------------------------------------------------------
-    ParamSpec("calibration_file", "", "Camera-to-base extrinsics YAML (osp_ros/calibration.py format); '' = the installed config/calibration_nuscenes.yaml.", True),
-    ParamSpec("base_frame", "base_link", "Frame of the published cloud and of query points; must be the calibration's base_frame.", True),
+    ParamSpec(
+        "calibration_file",
+        "",
+        "Camera-to-base extrinsics YAML (osp_ros/calibration.py format); '' = the installed "
+        "config/calibration_nuscenes.yaml.",
+        True,
+    ),
+    ParamSpec(
+        "base_frame",
+        "base_link",
+        "Frame of the published cloud and of query points; must be the calibration's base_frame.",
+        True,
+    ),
     ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
     ParamSpec("model.device", "cpu", "Torch device for the model: cpu or cuda.", True, choices=("cpu", "cuda")),
     ParamSpec("model.threads", 2, "Torch intra-op threads (CPU).", True, range=(1, 256)),
     # -- points of interest (runtime) ----------------------------------------------------------
-    ParamSpec("pois.mode", "visible_grid", "Which points are predicted each frame: grid (pois.range at pois.voxel_size), visible_grid (the grid voxels some camera sees), boxes (pois.boxes), points (pois.points).", choices=("grid", "visible_grid", "boxes", "points")),
+    ParamSpec(
+        "pois.mode",
+        "visible_grid",
+        "Which points are predicted each frame: grid (pois.range at pois.voxel_size), visible_grid (the "
+        "grid voxels some camera sees), boxes (pois.boxes), points (pois.points).",
+        choices=("grid", "visible_grid", "boxes", "points"),
+    ),
     # The default 0.8 m grid is shifted by 0.2 m so that its points are every other voxel
     # centre of the Occ3D 0.4 m grid: each PoI then samples one Occ3D voxel exactly, and
     # none sits on a voxel boundary (a plain [-40, 40] grid at 0.8 m puts its points at
     # z = 0.2, the top face of the ground layer).
-    ParamSpec("pois.range", [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2], "Grid box [xmin, ymin, zmin, xmax, ymax, zmax], metres in base_frame; a whole number of voxels per axis. The default puts the 0.8 m grid's points on every other Occ3D voxel centre."),
+    ParamSpec(
+        "pois.range",
+        [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2],
+        "Grid box [xmin, ymin, zmin, xmax, ymax, zmax], metres in base_frame; a whole number of voxels per "
+        "axis. The default puts the 0.8 m grid's points on every other Occ3D voxel centre.",
+    ),
     ParamSpec("pois.voxel_size", 0.8, "Grid pitch in metres (grid, visible_grid and boxes).", range=(0.01, 100.0)),
-    ParamSpec("pois.boxes", [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2], "Boxes for mode boxes: 6 numbers per box [xmin, ymin, zmin, xmax, ymax, zmax], filled at pois.voxel_size."),
-    ParamSpec("pois.points", [10.0, 0.0, 0.0], "Points for mode points: 3 numbers per point (x, y, z), metres in base_frame."),
-    ParamSpec("pois.max_points", 200000, "Safety cap: PoI settings giving more points than this are rejected.", range=(1, 10_000_000)),
+    ParamSpec(
+        "pois.boxes",
+        [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2],
+        "Boxes for mode boxes: 6 numbers per box [xmin, ymin, zmin, xmax, ymax, zmax], filled at pois.voxel_size.",
+    ),
+    ParamSpec(
+        "pois.points", [10.0, 0.0, 0.0], "Points for mode points: 3 numbers per point (x, y, z), metres in base_frame."
+    ),
+    ParamSpec(
+        "pois.max_points",
+        200000,
+        "Safety cap: PoI settings giving more points than this are rejected.",
+        range=(1, 10_000_000),
+    ),
     # -- output (runtime) -------------------------------------------------------------------------
-    ParamSpec("confidence_threshold", 0.0, "Gated inference: 0 = off (full inference); in (0, 1] a point leaves the decoder after the first layer whose max softmax reaches it (paper: 0.9).", range=(0.0, 1.0)),
+    ParamSpec(
+        "confidence_threshold",
+        0.0,
+        "Gated inference: 0 = off (full inference); in (0, 1] a point leaves the decoder after the first "
+        "layer whose max softmax reaches it (paper: 0.9).",
+        range=(0.0, 1.0),
+    ),
     ParamSpec("publish_free", False, "Publish points predicted free (class 17) too."),
     ParamSpec("min_confidence", 0.0, "Published points with a lower confidence are dropped.", range=(0.0, 1.0)),
     ParamSpec("cache_frames", 3, "Encoded frames kept for ~/query_points.", range=(1, 100)),
-    ParamSpec("service.max_points", 100000, "Most points one ~/query_points request may ask for.", range=(1, 10_000_000)),
-    ParamSpec("service.stamp_tolerance", 0.5, "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).", range=(0.0, 3600.0)),
+    ParamSpec(
+        "service.max_points", 100000, "Most points one ~/query_points request may ask for.", range=(1, 10_000_000)
+    ),
+    ParamSpec(
+        "service.stamp_tolerance",
+        0.5,
+        "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).",
+        range=(0.0, 3600.0),
+    ),
     ParamSpec("diagnostics.period", 1.0, "Seconds between /diagnostics reports.", True, range=(0.05, 60.0)),
 )
 
@@ -131,7 +261,9 @@ def _type_reason(p: ParamSpec, value: Any) -> str:
     else:  # a list of strings or of numbers, like its default (rclpy may give array.array or ndarray)
         strings = bool(d) and isinstance(d[0], str)
         kind = "a list of strings" if strings else "a list of numbers"
-        ok = isinstance(value, (list, tuple, array.array)) or (hasattr(value, "tolist") and getattr(value, "ndim", 0) == 1)
+        ok = isinstance(value, (list, tuple, array.array)) or (
+            hasattr(value, "tolist") and getattr(value, "ndim", 0) == 1
+        )
         ok = ok and all(isinstance(v, str) if strings else _is_number(v, False) for v in value)
     return "" if ok else f"{p.name} must be {kind}, got {value!r}"
 

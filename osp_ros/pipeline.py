@@ -41,8 +41,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -128,8 +129,8 @@ class OccupancyPipeline:
         model: torch.nn.Module,
         extrinsics: ExtrinsicsSource,
         camera_names: Sequence[str],
-        pois: Union[PoiSpec, np.ndarray, None] = None,
-        confidence_threshold: Optional[float] = None,
+        pois: PoiSpec | np.ndarray | None = None,
+        confidence_threshold: float | None = None,
         publish_free: bool = False,
         min_confidence: float = 0.0,
         cache_frames: int = 3,
@@ -151,9 +152,9 @@ class OccupancyPipeline:
         self._intrinsics: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._cam2base: dict[str, np.ndarray] = {}
         self._geometry_version = 0
-        self._cache: "OrderedDict[int, _Cached]" = OrderedDict()
-        self._spec: Optional[PoiSpec] = None
-        self._points: Optional[np.ndarray] = None
+        self._cache: OrderedDict[int, _Cached] = OrderedDict()
+        self._spec: PoiSpec | None = None
+        self._points: np.ndarray | None = None
         self._points_version = -1  # geometry version the built points belong to
         self._observed_cache: dict[tuple, np.ndarray] = {}
         self.configure(
@@ -169,9 +170,9 @@ class OccupancyPipeline:
     def configure(
         self,
         confidence_threshold: Any = _KEEP,
-        publish_free: Optional[bool] = None,
-        min_confidence: Optional[float] = None,
-        cache_frames: Optional[int] = None,
+        publish_free: bool | None = None,
+        min_confidence: float | None = None,
+        cache_frames: int | None = None,
     ) -> None:
         """Change settings; arguments left out keep their value. confidence_threshold=None: off."""
         with self._lock:
@@ -218,7 +219,7 @@ class OccupancyPipeline:
     def has_intrinsics(self, camera: str) -> bool:
         return camera in self._intrinsics
 
-    def set_pois(self, pois: Union[PoiSpec, np.ndarray]) -> None:
+    def set_pois(self, pois: PoiSpec | np.ndarray) -> None:
         """New PoIs: a PoiSpec (built now, or lazily once intrinsics are known) or a (P, 3) array."""
         if isinstance(pois, PoiSpec):
             spec, points = pois, None
@@ -235,7 +236,7 @@ class OccupancyPipeline:
             self._observed_cache.clear()
 
     @property
-    def pois(self) -> Optional[np.ndarray]:
+    def pois(self) -> np.ndarray | None:
         """The current PoIs, or None while a visible_grid waits for intrinsics."""
         try:
             return self._current_points()
@@ -293,7 +294,7 @@ class OccupancyPipeline:
         return project_points(pts, k, t, cameras.image_size).hit.any(0).numpy()
 
     # -- frames ---------------------------------------------------------------------------------
-    def process(self, frame_set: FrameSet, cancel: Optional[Callable[[], bool]] = None) -> FrameResult:
+    def process(self, frame_set: FrameSet, cancel: Callable[[], bool] | None = None) -> FrameResult:
         """Encode a frame set (cached under its stamp) and predict the current PoIs.
 
         `cancel` (e.g. a shutdown flag) is asked between point chunks; True raises
@@ -324,8 +325,7 @@ class OccupancyPipeline:
                 continue
             if rgb.shape[:2] != intr[1]:
                 errors[cam] = (
-                    f"bad image: it is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo says "
-                    f"{intr[1][1]}x{intr[1][0]}"
+                    f"bad image: it is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo says {intr[1][1]}x{intr[1][0]}"
                 )
                 continue
             images.append(rgb)
@@ -360,9 +360,13 @@ class OccupancyPipeline:
         observed = self._observed(points, cameras, used_t)
         pts_obs = points[observed]
         try:
-            pred = self.model.predict(memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold, cancel=cancel)
+            pred = self.model.predict(
+                memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold, cancel=cancel
+            )
         except _MODEL_ERRORS as exc:
-            raise PipelineError(f"frame {stamp}: model.predict failed on {len(pts_obs)} points: {type(exc).__name__}: {exc}") from exc
+            raise PipelineError(
+                f"frame {stamp}: model.predict failed on {len(pts_obs)} points: {type(exc).__name__}: {exc}"
+            ) from exc
         t3 = time.perf_counter()
         timings["decode_points"] = t3 - t2
 
@@ -404,7 +408,7 @@ class OccupancyPipeline:
         return hit
 
     # -- queries --------------------------------------------------------------------------------
-    def query(self, points: np.ndarray, stamp_ns: int = 0, tolerance_ns: Optional[int] = None) -> QueryResult:
+    def query(self, points: np.ndarray, stamp_ns: int = 0, tolerance_ns: int | None = None) -> QueryResult:
         """Labels and confidence at any points (P, 3), from a cached frame (decoder only).
 
         stamp_ns 0 asks the newest frame; otherwise the cached frame nearest the stamp, which
@@ -435,9 +439,13 @@ class OccupancyPipeline:
         conf = np.zeros(len(pts), np.float32)
         if observed.any():
             try:
-                pred = self.model.predict(entry.memory, pts[observed], chunk_size=self.chunk_size, confidence_threshold=threshold)
+                pred = self.model.predict(
+                    entry.memory, pts[observed], chunk_size=self.chunk_size, confidence_threshold=threshold
+                )
             except _MODEL_ERRORS as exc:
-                raise PipelineError(f"query of {int(observed.sum())} points failed: {type(exc).__name__}: {exc}") from exc
+                raise PipelineError(
+                    f"query of {int(observed.sum())} points failed: {type(exc).__name__}: {exc}"
+                ) from exc
             labels[observed] = pred.labels.cpu().numpy().astype(np.uint8)
             conf[observed] = pred.confidence.cpu().numpy()
         return QueryResult(labels, conf, entry.stamp_ns, observed)

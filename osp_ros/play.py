@@ -28,14 +28,14 @@ import importlib
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 __all__ = ["add_arguments", "message_class", "run"]
 
 CLOCK_TOPIC = "/clock"
 
 
-def message_class(msgtype: str) -> Optional[type]:
+def message_class(msgtype: str) -> type | None:
     """The rclpy message class of 'pkg/msg/Name', or None when it cannot be imported."""
     parts = msgtype.split("/")
     if len(parts) != 3:
@@ -70,9 +70,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics")
     parser.add_argument("--no-clock", dest="clock", action="store_false", help="do not publish /clock")
     parser.add_argument("--clock-rate", type=float, default=40.0, help="Hz of /clock while waiting between messages")
-    parser.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
-                        help="wait up to S wall seconds until every played topic has a subscriber")
-    parser.add_argument("--delay", type=float, default=0.0, metavar="S", help="wall seconds to wait before the first message")
+    parser.add_argument(
+        "--wait-for-subscribers",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S wall seconds until every played topic has a subscriber",
+    )
+    parser.add_argument(
+        "--delay", type=float, default=0.0, metavar="S", help="wall seconds to wait before the first message"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -138,7 +145,9 @@ def run(args: argparse.Namespace) -> int:
 
         if args.wait_for_subscribers > 0:
             deadline = time.monotonic() + args.wait_for_subscribers
-            while ctx.ok() and time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values()):
+            while (
+                ctx.ok() and time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values())
+            ):
                 time.sleep(0.05)
             lonely = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
             if lonely:
@@ -175,7 +184,10 @@ def run(args: argparse.Namespace) -> int:
         if ctx.ok():
             sleep_until(time.monotonic() + 0.3)  # let reliable deliveries finish before tearing down
         if ctx.ok():
-            log(f"published {sent} messages on {len(pubs)} topics in {time.monotonic() - t_start:.1f} s ({passes} pass(es))")
+            log(
+                f"published {sent} messages on {len(pubs)} topics in {time.monotonic() - t_start:.1f} s "
+                f"({passes} pass(es))"
+            )
         else:
             log(f"stopped by a signal after {sent} messages")
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -20,8 +20,9 @@ they are known (`needs_calibration`).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -62,7 +63,7 @@ class PoiSpec:
     def needs_calibration(self) -> bool:
         return self.mode == "visible_grid"
 
-    def build(self, cameras: Optional[Sequence[CameraGeometry]] = None) -> np.ndarray:
+    def build(self, cameras: Sequence[CameraGeometry] | None = None) -> np.ndarray:
         """The PoIs. visible_grid needs `cameras` (every camera whose frustum counts)."""
         if self.mode == "grid":
             return grid_centers(self.range, self.voxel_size)
@@ -158,7 +159,7 @@ def parse_poi_params(values: Mapping[str, Any]) -> PoiSpec:
     return PoiSpec(mode, rng, voxel, boxes, points, max_points, count)
 
 
-def validate_poi_params(values: Mapping[str, Any]) -> tuple[Optional[PoiSpec], str]:
+def validate_poi_params(values: Mapping[str, Any]) -> tuple[PoiSpec | None, str]:
     """(spec, '') when the values are usable, else (None, the reason)."""
     try:
         return parse_poi_params(values), ""

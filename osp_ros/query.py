@@ -21,7 +21,6 @@ class QueryError(ValueError):
     """A query request that cannot be answered; the message is the reason the service gives."""
 
 
-
 def query_points_from_request(request: Any, base_frame: str, max_points: int) -> tuple[np.ndarray, int]:
     """(xyz (N, 3) float32, all finite; stamp in ns) of a QueryPoints request; QueryError.
 
@@ -51,5 +50,7 @@ def query_points_from_request(request: Any, base_frame: str, max_points: int) ->
         raise QueryError(f"malformed request: {exc}") from None
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
-        raise QueryError(f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})")
+        raise QueryError(
+            f"{int(bad.sum())} query point(s) have NaN/Inf coordinates (first at index {int(np.argmax(bad))})"
+        )
     return xyz, stamp

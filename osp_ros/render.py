@@ -35,8 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", default="render", help="file name prefix")
     p.add_argument("--topic", default=CLOUD_TOPIC, help="predicted cloud topic")
     p.add_argument("--stamp", type=int, help="anchor stamp (ns) to draw")
-    p.add_argument("--calibration", help="calibration YAML (default: beside the bag, else the bag's /tf_static, else the shipped one)")
-    p.add_argument("--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT")
+    p.add_argument(
+        "--calibration",
+        help="calibration YAML (default: beside the bag, else the bag's /tf_static, else the shipped one)",
+    )
+    p.add_argument(
+        "--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT"
+    )
 
 
 def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
@@ -53,7 +58,9 @@ def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
     return out
 
 
-def bev_from_points(xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), cell: float = 0.4) -> np.ndarray:
+def bev_from_points(
+    xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), cell: float = 0.4
+) -> np.ndarray:
     """(X, Y) label map of points: each column takes its highest point's label.
 
     Points stand for voxels of their own spacing (0.8 m PoIs cover 2x2 cells of 0.4 m), so
@@ -83,7 +90,15 @@ def bev_from_points(xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40
     return bev
 
 
-def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: str = CLOUD_TOPIC, stamp: int | None = None, calibration: str | None = None, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
+def render_bag(
+    bag: str | Path,
+    out: str | Path,
+    prefix: str = "render",
+    topic: str = CLOUD_TOPIC,
+    stamp: int | None = None,
+    calibration: str | None = None,
+    cameras: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
     """Write the two pictures for one stamp of a bag; returns what was drawn."""
     from osp_model.classes import FREE
     from osp_model.geometry import scale_intrinsics
@@ -152,7 +167,9 @@ def render_bag(bag: str | Path, out: str | Path, prefix: str = "render", topic: 
         reader.close()
 
 
-def render_frame(data: str | Path, info: str, index: int, out: str | Path, prefix: str = "render", checkpoint: str | None = None) -> dict[str, Any]:
+def render_frame(
+    data: str | Path, info: str, index: int, out: str | Path, prefix: str = "render", checkpoint: str | None = None
+) -> dict[str, Any]:
     """Run a model on one data set frame and write the two pictures against its ground truth."""
     import torch
 
@@ -184,13 +201,29 @@ def render_frame(data: str | Path, info: str, index: int, out: str | Path, prefi
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shown = sorted(c for c in set(np.unique(labels).tolist()) | set(np.unique(sem[mask]).tolist()) if c != FREE)
-    panels = [("prediction (camera mask)", bev_image(bev_labels(full.reshape(sem.shape), mask))), ("ground truth (camera mask)", bev_image(bev_labels(sem, mask)))]
+    panels = [
+        ("prediction (camera mask)", bev_image(bev_labels(full.reshape(sem.shape), mask))),
+        ("ground truth (camera mask)", bev_image(bev_labels(sem, mask))),
+    ]
     bev_path = out / f"{prefix}_bev.png"
     side_by_side(panels, shown, title=f"{Path(info).name} sample {index} ({item['token']})").save(bev_path)
     occ = labels != FREE
     cam_path = out / f"{prefix}_cameras.png"
-    overlay_points(list(denormalize(item["images"], model.cfg)), list(CAMERA_NAMES), xyz[occ], labels[occ], item["intrinsics"].numpy(), item["cam2ego"].numpy()).save(cam_path)
-    return {"stamp": item["token"], "points": int(occ.sum()), "bev": bev_path, "cameras": cam_path, "ground_truth": True}
+    overlay_points(
+        list(denormalize(item["images"], model.cfg)),
+        list(CAMERA_NAMES),
+        xyz[occ],
+        labels[occ],
+        item["intrinsics"].numpy(),
+        item["cam2ego"].numpy(),
+    ).save(cam_path)
+    return {
+        "stamp": item["token"],
+        "points": int(occ.sum()),
+        "bev": bev_path,
+        "cameras": cam_path,
+        "ground_truth": True,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -200,11 +233,25 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.data is not None:
             res = render_frame(args.data, args.info, args.index, args.out, args.prefix, args.checkpoint)
-            print(f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {res['bev']} and {res['cameras']}")
+            print(
+                f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {res['bev']} "
+                f"and {res['cameras']}"
+            )
             return 0
-        res = render_bag(args.bag, args.out, args.prefix, args.topic, args.stamp, args.calibration, tuple(c for c in args.cameras.split(",") if c))
+        res = render_bag(
+            args.bag,
+            args.out,
+            args.prefix,
+            args.topic,
+            args.stamp,
+            args.calibration,
+            tuple(c for c in args.cameras.split(",") if c),
+        )
     except (ValueError, OSError, RuntimeError, KeyError) as exc:  # CheckpointError is a RuntimeError
         print(f"osp render: {exc}", file=sys.stderr)
         return 2
-    print(f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {res['bev']}" + (f" and {res['cameras']}" if res["cameras"] else " (no camera images in the bag)"))
+    print(
+        f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {res['bev']}"
+        + (f" and {res['cameras']}" if res["cameras"] else " (no camera images in the bag)")
+    )
     return 0

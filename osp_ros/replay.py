@@ -48,13 +48,23 @@ import statistics
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_TOPIC", "ReplayError", "ReplayStats", "add_arguments", "default_params_file", "replay", "resolve_extrinsics", "run"]
+__all__ = [
+    "DEFAULT_TOPIC",
+    "ReplayError",
+    "ReplayStats",
+    "add_arguments",
+    "default_params_file",
+    "replay",
+    "resolve_extrinsics",
+    "run",
+]
 
 DEFAULT_TOPIC = "/osp/occupancy"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
@@ -106,7 +116,7 @@ class ReplayStats:
         return sorted(sync + self.dropped_sets)
 
     @property
-    def steady_rate(self) -> Optional[float]:
+    def steady_rate(self) -> float | None:
         """Sets per second after the first cloud (which carries the model's warm-up)."""
         span = self.loop_s - self.first_cloud_s
         return (self.published - 1) / span if self.published > 1 and span > 0 else None
@@ -130,9 +140,14 @@ class ReplayStats:
         if sync.resets:
             lines.append(f"sync resets (stamps jumped back): {sync.resets}")
         if self.bad_images:
-            lines.append("bad images (camera left out of that frame): " + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_images.items())))
+            lines.append(
+                "bad images (camera left out of that frame): "
+                + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_images.items()))
+            )
         if self.bad_infos:
-            lines.append("bad CameraInfo (ignored): " + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_infos.items())))
+            lines.append(
+                "bad CameraInfo (ignored): " + "; ".join(f"{c}: {n}" for c, n in sorted(self.bad_infos.items()))
+            )
         if self.latency_s:
             ms = [1000 * v for v in self.latency_s]
             lines.append(
@@ -140,7 +155,8 @@ class ReplayStats:
                 f"max {max(ms):.0f} ms over {len(ms)} sets"
             )
             if self.loop_s > 0:
-                line = f"rate: {self.published / self.loop_s:.2f} sets/s ({self.published} sets in {self.loop_s:.1f} s of replay"
+                rate = self.published / self.loop_s
+                line = f"rate: {rate:.2f} sets/s ({self.published} sets in {self.loop_s:.1f} s of replay"
                 if self.steady_rate is not None:
                     line += f"; {self.steady_rate:.2f} sets/s after the first"
                 lines.append(line + ")")
@@ -156,7 +172,9 @@ class ReplayStats:
         if self.max_sets_reached:
             lines.append("stopped at --max-sets")
         if self.interrupted:
-            lines.append(f"interrupted: the output bag is closed and holds the {self.published} cloud(s) written before")
+            lines.append(
+                f"interrupted: the output bag is closed and holds the {self.published} cloud(s) written before"
+            )
         return "\n".join(lines)
 
 
@@ -174,7 +192,7 @@ class _Stopper:
             raise _Interrupted()
 
     @contextlib.contextmanager
-    def installed(self) -> Iterator["_Stopper"]:
+    def installed(self) -> Iterator[_Stopper]:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._old[sig] = signal.signal(sig, self._handler)
         try:
@@ -198,7 +216,7 @@ class _Stopper:
 # set-up
 
 
-def _sidecar_calibration(bag: Path) -> Optional[Path]:
+def _sidecar_calibration(bag: Path) -> Path | None:
     candidates = [bag.with_name(bag.name + ".calibration.yaml")]
     if bag.is_file():
         candidates.append(bag.with_suffix(".calibration.yaml"))
@@ -207,7 +225,7 @@ def _sidecar_calibration(bag: Path) -> Optional[Path]:
     return next((c for c in candidates if c.is_file()), None)
 
 
-def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: Optional[str]) -> tuple[Any, str]:
+def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: str | None) -> tuple[Any, str]:
     """(ExtrinsicsSource, where it came from), by the rule in the module docstring."""
     from .calibration import CalibrationError, StaticTransformExtrinsics, YamlExtrinsics
     from .params import default_calibration_file
@@ -262,7 +280,10 @@ def _camera_topics(reader: Any, values: dict) -> tuple[dict, dict]:
         nt = values["info_topic_pattern"].format(camera=cam)
         if it in topics:
             if topics[it].msgtype != want_type:
-                raise ReplayError(f"{it} has type {topics[it].msgtype}, but image_transport {values['image_transport']!r} wants {want_type}")
+                raise ReplayError(
+                    f"{it} has type {topics[it].msgtype}, but image_transport {values['image_transport']!r} "
+                    f"wants {want_type}"
+                )
             images[it] = cam
         if nt in topics:
             infos[nt] = cam
@@ -270,7 +291,9 @@ def _camera_topics(reader: Any, values: dict) -> tuple[dict, dict]:
         raise ReplayError(
             "no image topics of the node's cameras in the bag (looked for "
             + ", ".join(values["image_topic_pattern"].format(camera=c) for c in values["cameras"])
-            + "; the bag has " + (", ".join(sorted(topics)) or "no topics") + ")"
+            + "; the bag has "
+            + (", ".join(sorted(topics)) or "no topics")
+            + ")"
         )
     anchor_topic = values["image_topic_pattern"].format(camera=values["anchor_camera"])
     if anchor_topic not in images:
@@ -292,7 +315,7 @@ class _Evaluator:
         self.frames = 0
         self._gt: dict[int, dict] = {}
         self._pred: dict[int, tuple] = {}
-        self._poi_mask: Optional[tuple[np.ndarray, np.ndarray]] = None
+        self._poi_mask: tuple[np.ndarray, np.ndarray] | None = None
 
     def add_gt(self, kind: str, stamp: int, cloud: Any) -> None:
         from .conversions import cloud_to_points
@@ -300,7 +323,7 @@ class _Evaluator:
         self._gt.setdefault(stamp, {})[kind] = cloud_to_points(cloud)
         self._try(stamp)
 
-    def add_prediction(self, stamp: int, xyz: np.ndarray, label: np.ndarray, pois: Optional[np.ndarray]) -> None:
+    def add_prediction(self, stamp: int, xyz: np.ndarray, label: np.ndarray, pois: np.ndarray | None) -> None:
         from .bag_io import voxel_mask
 
         if pois is None:
@@ -383,14 +406,19 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
             raise ReplayError(f"calibration {calib_from}: {exc}") from None
         torch.set_num_threads(int(values["model.threads"]))
         try:
-            model, ckpt = assembly.load_checkpoint(args.checkpoint or values["model.checkpoint"], values["model.device"])
+            model, ckpt = assembly.load_checkpoint(
+                args.checkpoint or values["model.checkpoint"], values["model.device"]
+            )
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
         pipeline = assembly.build_pipeline(values, model, extrinsics, spec)
         collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         stats.sync = collector.stats
         base_frame = str(values["base_frame"]).strip().lstrip("/")
-        log(f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; PoIs {spec.mode} ({spec.count} points before selection)")
+        log(
+            f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; PoIs {spec.mode} ({spec.count} "
+            "points before selection)"
+        )
 
         try:
             writer = BagWriter(out_bag, compress=args.compress)
@@ -400,8 +428,13 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
         for topic in copy:
             conn = topics[topic].connections[0]
             ext = conn.ext
-            writer.add_topic(topic, conn.msgtype, getattr(ext, "offered_qos_profiles", None) or reliable_qos(),
-                             msgdef=conn.msgdef.data or None, digest=conn.digest or None)
+            writer.add_topic(
+                topic,
+                conn.msgtype,
+                getattr(ext, "offered_qos_profiles", None) or reliable_qos(),
+                msgdef=conn.msgdef.data or None,
+                digest=conn.digest or None,
+            )
 
         gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"} if evaluator else {}
         wanted = set(images) | set(infos) | set(copy) | set(gt_kind)
@@ -450,7 +483,14 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
 
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="msg", desc="replay", disable=None if args.progress else True, file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(
+            total=total,
+            unit="msg",
+            desc="replay",
+            disable=None if args.progress else True,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
         loop_start = time.perf_counter()
         try:
             going = True
@@ -503,11 +543,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("in_bag", help="input bag: a rosbag2 folder or a bare .mcap")
     parser.add_argument("out_bag", help="output rosbag2 folder (must not exist)")
     parser.add_argument("--params", help="the node's params file (default: the installed config/osp.params.yaml)")
-    parser.add_argument("--checkpoint", help="model checkpoint (default: model.checkpoint of the params, else the shipped model)")
-    parser.add_argument("--calibration", help="calibration YAML (default: see the module docs: beside the bag, /tf_static, the shipped one)")
-    parser.add_argument("--copy", action="append", metavar="TOPIC", help="also copy this input topic to the output (repeatable)")
+    parser.add_argument(
+        "--checkpoint", help="model checkpoint (default: model.checkpoint of the params, else the shipped model)"
+    )
+    parser.add_argument(
+        "--calibration",
+        help="calibration YAML (default: see the module docs: beside the bag, /tf_static, the shipped one)",
+    )
+    parser.add_argument(
+        "--copy", action="append", metavar="TOPIC", help="also copy this input topic to the output (repeatable)"
+    )
     parser.add_argument("--copy-all", action="store_true", help="copy every input topic")
-    parser.add_argument("--eval", action="store_true", help="score clouds against /ground_truth/* of the same stamp (mIoU)")
+    parser.add_argument(
+        "--eval", action="store_true", help="score clouds against /ground_truth/* of the same stamp (mIoU)"
+    )
     parser.add_argument("--max-sets", type=int, help="stop after this many complete sets")
     parser.add_argument("--topic", default=DEFAULT_TOPIC, help=f"output cloud topic (default {DEFAULT_TOPIC})")
     parser.add_argument("--compress", action="store_true", help="zstd-compress the output's MCAP chunks")
@@ -522,6 +571,7 @@ def run(args: argparse.Namespace) -> int:
 
 def replay(args: argparse.Namespace) -> tuple[int, ReplayStats]:
     """Run a replay; returns the exit status and what it did (for `osp bench`)."""
+
     def log(msg: str) -> None:
         print(f"osp replay: {msg}", file=sys.stderr, flush=True)
 

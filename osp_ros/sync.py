@@ -37,8 +37,9 @@ from __future__ import annotations
 
 import threading
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Generic, Iterable, Optional, TypeVar
+from typing import Any, Generic, TypeVar
 
 __all__ = ["Frame", "FrameSet", "LatestSlot", "SetCollector", "SyncStats"]
 
@@ -88,7 +89,7 @@ class SyncStats:
     # drop_log (a long-running node keeps the last ones only, a replay all of them).
     dropped_sets: deque = field(default_factory=deque)
 
-    def snapshot(self) -> "SyncStats":
+    def snapshot(self) -> SyncStats:
         return SyncStats(Counter(self.frames), self.emitted, Counter(self.dropped), Counter(self.late), self.resets)
 
 
@@ -104,7 +105,7 @@ class SetCollector:
         reset_threshold: float = 1.0,
         buffer_size: int = 16,
         max_time_before: float | None = None,
-        drop_log: Optional[int] = 100,
+        drop_log: int | None = 100,
     ) -> None:
         self.cameras: tuple[str, ...] = tuple(cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
@@ -129,8 +130,8 @@ class SetCollector:
     def _clear(self) -> None:
         self._buf: dict[str, deque[Frame]] = {c: deque(maxlen=self.buffer_size) for c in self.cameras}
         self._pending: deque[Frame] = deque()  # undecided anchor frames, stamp order
-        self._newest: Optional[int] = None  # newest stamp seen from any camera
-        self._decided: Optional[int] = None  # stamp of the newest decided anchor
+        self._newest: int | None = None  # newest stamp seen from any camera
+        self._decided: int | None = None  # stamp of the newest decided anchor
 
     # -- configuration -------------------------------------------------------------------
     @property
@@ -167,7 +168,7 @@ class SetCollector:
         if buf and stamp_ns < buf[-1].stamp_ns:
             items = sorted([*buf, frame], key=lambda f: f.stamp_ns)
             buf.clear()
-            buf.extend(items[-self.buffer_size:])
+            buf.extend(items[-self.buffer_size :])
         else:
             buf.append(frame)
         self.stats.frames[camera] += 1
@@ -202,7 +203,7 @@ class SetCollector:
         # It arrived after a set later than it was decided: its own set is gone.
         return frame.stamp_ns < self._decided
 
-    def _nearest(self, camera: str, a: int) -> Optional[Frame]:
+    def _nearest(self, camera: str, a: int) -> Frame | None:
         best = None
         for f in self._buf[camera]:
             off = f.stamp_ns - a
@@ -228,7 +229,9 @@ class SetCollector:
                 if cam != self.anchor and self._buf[cam][-1].stamp_ns < a:
                     settled = False
             newer_anchor = len(self._pending) > 1
-            window_closed = (newer_anchor and self._newest > a + self.max_diff_ns + self.wait_ns) or len(self._pending) > self.buffer_size
+            window_closed = (newer_anchor and self._newest > a + self.max_diff_ns + self.wait_ns) or len(
+                self._pending
+            ) > self.buffer_size
             if not missing and (settled or window_closed or final):
                 out.append(FrameSet(a, chosen))
                 self.stats.emitted += 1
@@ -259,7 +262,7 @@ class LatestSlot(Generic[T]):
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._item: Optional[T] = None
+        self._item: T | None = None
         self._has = False
         self._closed = False
         self.superseded = 0
@@ -274,7 +277,7 @@ class LatestSlot(Generic[T]):
             self._cond.notify()
             return replaced
 
-    def take(self, timeout: Optional[float] = None) -> Optional[T]:
+    def take(self, timeout: float | None = None) -> T | None:
         """The newest item (removing it), waiting up to `timeout` s; None on timeout or close."""
         with self._cond:
             if not self._has and not self._closed:
