@@ -147,12 +147,18 @@ class ResNet(nn.Module):
 
 
 class FPN(nn.Module):
-    """Feature pyramid with `num_outs` levels of `out_channels` each."""
+    """Feature pyramid with `num_outs` levels of `out_channels` each.
 
-    def __init__(self, in_channels: Sequence[int], out_channels: int, num_outs: int):
+    Extra levels (num_outs > inputs) are stride-2 3x3 convs on the previous output, with a ReLU
+    before each; `relu_first_extra=False` leaves it out before the first one, as mmdet's FPN
+    with add_extra_convs="on_output" and relu_before_extra_convs=True does.
+    """
+
+    def __init__(self, in_channels: Sequence[int], out_channels: int, num_outs: int, relu_first_extra: bool = True):
         super().__init__()
         self.num_ins = len(in_channels)
         self.num_outs = num_outs
+        self.relu_first_extra = relu_first_extra
         self.lateral = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
         self.output = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in in_channels)
         for _ in range(num_outs - self.num_ins):
@@ -163,12 +169,13 @@ class FPN(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, feats: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        lat = [conv(f) for conv, f in zip(self.lateral, feats, strict=False)]
+        lat = [conv(f) for conv, f in zip(self.lateral, feats, strict=True)]
         for i in range(len(lat) - 1, 0, -1):
             lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[-2:], mode="nearest")
         outs = [self.output[i](lat[i]) for i in range(self.num_ins)]
         for i in range(self.num_ins, self.num_outs):
-            outs.append(self.output[i](F.relu(outs[-1])))
+            src = outs[-1] if (i == self.num_ins and not self.relu_first_extra) else F.relu(outs[-1])
+            outs.append(self.output[i](src))
         return outs
 
 
@@ -184,10 +191,27 @@ class ImageBackbone(nn.Module):
         frozen_bn: bool = True,
         frozen_stages: int = -1,
         style: str = "pytorch",
+        relu_first_extra: bool = True,
     ):
         super().__init__()
         self.resnet = ResNet(depth, fpn_stages, frozen_bn, frozen_stages, style)
-        self.fpn = FPN(self.resnet.out_channels, out_channels, num_levels)
+        self.fpn = FPN(self.resnet.out_channels, out_channels, num_levels, relu_first_extra)
+
+    @classmethod
+    def from_config(cls, cfg) -> ImageBackbone:
+        """The backbone an OSPConfig describes."""
+        if any(cfg.dcn_stages):
+            raise NotImplementedError("dcn_stages: modulated deformable convolution is not built yet")
+        return cls(
+            cfg.depth,
+            cfg.fpn_stages,
+            cfg.num_levels,
+            cfg.embed_dim,
+            cfg.frozen_bn,
+            cfg.frozen_stages,
+            cfg.resnet_style,
+            cfg.fpn_relu_first_extra,
+        )
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         return self.fpn(self.resnet(images))

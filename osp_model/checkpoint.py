@@ -184,6 +184,7 @@ _OFFICIAL_RULES: list[tuple[str, str]] = [
     (r"^img_neck\.lateral_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.lateral.\1.\2"),
     (r"^img_neck\.fpn_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.output.\1.\2"),
     (r"^pts_bbox_head\.query_embedding\.(\d+)\.(weight|bias)$", r"decoder.pos_encoder.mlp.\1.\2"),
+    (r"^pts_bbox_head\.transformer\.(cams_embeds|level_embeds)$", r"decoder.\1"),
     (r"^pts_bbox_head\.transformer\.encoder\.sampling_offsets_3d\.(weight|bias)$", r"decoder.group_offsets.\1"),
     (
         r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.deformable_attention\.(sampling_offsets|attention_weights|value_proj)\.(weight|bias)$",
@@ -209,7 +210,7 @@ _OFFICIAL_RULES: list[tuple[str, str]] = [
 # Parts of the official model that OSP's point path does not use (its BEV branch and DCN
 # offsets of the ResNet); they are reported, not loaded.
 _OFFICIAL_UNUSED = re.compile(
-    r"^(pts_bbox_head\.(bev_embedding|positional_encoding|feat_adapt_pos3d|feat_position_encoder|transformer\.(predicter|decoder|level_embeds|cams_embeds|can_bus_mlp|reference_points)).*"
+    r"^(pts_bbox_head\.(bev_embedding|positional_encoding|feat_adapt_pos3d|feat_position_encoder|transformer\.(predicter|decoder|can_bus_mlp|reference_points)).*"
     r"|img_backbone\..*conv_offset.*|.*num_batches_tracked)$"
 )
 

@@ -164,6 +164,10 @@ class PointDecoder(nn.Module):
         if cfg.use_gpca and not cfg.gpca_shared:
             self.group_layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_layers))
         self.group_offsets = nn.Linear(cfg.embed_dim, cfg.gpca_points * 3) if cfg.use_gpca else None
+        # Added to the image features before every attention's value_proj (official: normal init).
+        self.cams_embeds = nn.Parameter(torch.randn(cfg.num_cams, cfg.embed_dim)) if cfg.camera_embeds else None
+        num_level_embeds = cfg.num_level_embeds or cfg.num_levels
+        self.level_embeds = nn.Parameter(torch.randn(num_level_embeds, cfg.embed_dim)) if cfg.level_embeds else None
         if self.group_offsets is not None:
             nn.init.zeros_(self.group_offsets.weight)
             # The first M offsets of the 3x3x3 neighbourhood, |init| metres apart (M=1: -1 m each).
@@ -181,9 +185,29 @@ class PointDecoder(nn.Module):
             mods += list(self.group_layers)
         return mods
 
+    def embed_features(self, levels: list[torch.Tensor], cameras: Cameras) -> list[torch.Tensor]:
+        """Image features per level (B*N, E, h, w) plus each camera's and each level's embedding."""
+        if self.cams_embeds is None and self.level_embeds is None:
+            return levels
+        add = levels[0].new_zeros(levels[0].shape[0], levels[0].shape[1])
+        if self.cams_embeds is not None:
+            slots = cameras.slot_index()
+            if bool((slots < 0).any()) or bool((slots >= self.cams_embeds.shape[0]).any()):
+                raise ValueError(
+                    f"camera slots {slots.tolist()}: the model has camera embeddings for {self.cams_embeds.shape[0]}"
+                    " cameras (its training rig's order)"
+                )
+            add = add + self.cams_embeds[slots].repeat(cameras.batch, 1)
+        out = []
+        for lvl, f in enumerate(levels):
+            a = add if self.level_embeds is None else add + self.level_embeds[lvl]
+            out.append(f + a[:, :, None, None])
+        return out
+
     def prepare(self, levels: list[torch.Tensor], cameras: Cameras) -> DecoderMemory:
         """Value maps of every attention module from image features per level (B*N, E, h, w)."""
-        values = [m.attn.project_values(levels) for m in self._attention_modules()]
+        feats = self.embed_features(levels, cameras)
+        values = [m.attn.project_values(feats) for m in self._attention_modules()]
         return DecoderMemory(values, [tuple(f.shape[-2:]) for f in levels], cameras)
 
     def _values_of(self, memory: DecoderMemory, layer: int, group: bool) -> list[torch.Tensor]:

@@ -11,6 +11,7 @@ world generator and the tests all call it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -142,12 +143,15 @@ class Cameras(NamedTuple):
     """The camera set of a batch as the model wants it.
 
     intrinsics (B, N, 3, 3) for images of `image_size` (height, width) as fed to the
-    network; cam2ego (B, N, 4, 4).
+    network; cam2ego (B, N, 4, 4); slots (N,) int64, each camera's index in the model's camera
+    order (which camera embedding it gets), or None for 0..N-1 (all cameras, in that order).
+    A frame without some cameras (degraded mode) passes the slots of the ones it has.
     """
 
     intrinsics: torch.Tensor
     cam2ego: torch.Tensor
     image_size: tuple[int, int]
+    slots: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -157,14 +161,26 @@ class Cameras(NamedTuple):
     def num_cams(self) -> int:
         return int(self.intrinsics.shape[1])
 
+    def slot_index(self) -> torch.Tensor:
+        """(N,) the slots, 0..N-1 when none were given."""
+        if self.slots is None:
+            return torch.arange(self.num_cams, device=self.intrinsics.device)
+        return self.slots
+
     def to(self, device: torch.device | str) -> Cameras:
-        return Cameras(self.intrinsics.to(device), self.cam2ego.to(device), self.image_size)
+        slots = None if self.slots is None else self.slots.to(device)
+        return Cameras(self.intrinsics.to(device), self.cam2ego.to(device), self.image_size, slots)
 
     @staticmethod
-    def from_numpy(intrinsics: np.ndarray, cam2ego: np.ndarray, image_size: tuple[int, int]) -> Cameras:
+    def from_numpy(
+        intrinsics: np.ndarray, cam2ego: np.ndarray, image_size: tuple[int, int], slots: Sequence[int] | None = None
+    ) -> Cameras:
         """From one frame's (N,3,3) / (N,4,4) arrays or a batch's (B,N,...) arrays."""
         k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float32)
         t = torch.as_tensor(np.asarray(cam2ego), dtype=torch.float32)
         if k.dim() == 3:
             k, t = k[None], t[None]
-        return Cameras(k, t, (int(image_size[0]), int(image_size[1])))
+        sl = None if slots is None else torch.as_tensor(list(slots), dtype=torch.long)
+        if sl is not None and sl.shape != (k.shape[1],):
+            raise ValueError(f"{k.shape[1]} cameras but {tuple(sl.shape)} slots")
+        return Cameras(k, t, (int(image_size[0]), int(image_size[1])), sl)

@@ -43,9 +43,7 @@ class OSP(nn.Module):
     def __init__(self, cfg: OSPConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = ImageBackbone(
-            cfg.depth, cfg.fpn_stages, cfg.num_levels, cfg.embed_dim, cfg.frozen_bn, cfg.frozen_stages, cfg.resnet_style
-        )
+        self.backbone = ImageBackbone.from_config(cfg)
         self.decoder = PointDecoder(cfg)
         self.head = PointHead(cfg.embed_dim, cfg.num_classes)
 

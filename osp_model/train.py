@@ -22,6 +22,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
+from .augment import grid_mask
 from .checkpoint import read_checkpoint, save_checkpoint
 from .config import OSPConfig, get_preset
 from .geometry import Cameras
@@ -39,10 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=int, default=8000, help="training PoIs per sample (K)")
     p.add_argument("--jitter", type=float, default=0.19, help="uniform PoI jitter, metres (paper text: 0.1)")
     p.add_argument("--lr", type=float, default=2e-4)
-    p.add_argument("--backbone-lr-mult", type=float, default=0.1)
+    p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
+    p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--grad-clip", type=float, default=35.0)
-    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--warmup-steps", type=int, default=500, help="linear warm-up steps (official: 500 iterations)")
     p.add_argument("--warmup-ratio", type=float, default=1.0 / 3)
     p.add_argument("--min-lr-ratio", type=float, default=1e-3)
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
@@ -82,14 +84,17 @@ def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
 
 
-def param_groups(model: OSP, lr: float, backbone_mult: float, weight_decay: float) -> list[dict]:
-    backbone, rest = [], []
+def param_groups(model: OSP, lr: float, backbone_mult: float, neck_mult: float, weight_decay: float) -> list[dict]:
+    """AdamW groups: the ResNet at lr * backbone_mult, the FPN at lr * neck_mult, the rest at lr
+    (the official paramwise_cfg slows `img_backbone` only). The last group is the decoder's."""
+    groups: dict[str, list] = {"backbone.resnet.": [], "backbone.fpn.": [], "": []}
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (backbone if name.startswith("backbone.") else rest).append(p)
+            groups[next(k for k in groups if name.startswith(k))].append(p)
+    mults = {"backbone.resnet.": backbone_mult, "backbone.fpn.": neck_mult, "": 1.0}
     return [
-        {"params": backbone, "lr": lr * backbone_mult, "base_lr": lr * backbone_mult, "weight_decay": weight_decay},
-        {"params": rest, "lr": lr, "base_lr": lr, "weight_decay": weight_decay},
+        {"params": ps, "lr": lr * mults[k], "base_lr": lr * mults[k], "weight_decay": weight_decay, "name": k or "rest"}
+        for k, ps in groups.items()
     ]
 
 
@@ -206,7 +211,9 @@ def run(args: argparse.Namespace) -> int:
     if args.init and not state:
         init = read_checkpoint(args.init)
         model.load_state_dict(init["model"], strict=True)
-    opt = torch.optim.AdamW(param_groups(model, args.lr, args.backbone_lr_mult, args.weight_decay))
+    backbone_mult = cfg.backbone_lr_mult if args.backbone_lr_mult is None else args.backbone_lr_mult
+    neck_mult = cfg.neck_lr_mult if args.neck_lr_mult is None else args.neck_lr_mult
+    opt = torch.optim.AdamW(param_groups(model, args.lr, backbone_mult, neck_mult, args.weight_decay))
     step = 0
     if state:
         model.load_state_dict(state["model"], strict=True)
@@ -259,6 +266,8 @@ def run(args: argparse.Namespace) -> int:
                 for g in opt.param_groups:
                     g["lr"] = g["base_lr"] * f
                 images, cams, points, labels = batch_to_device(batch, device, cfg.image_size)
+                if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
+                    images = grid_mask(images, np.random.default_rng([args.seed, rank, step]), cfg.grid_mask_prob)
                 outs = ddp(images, cams, points)
                 loss = training_loss(outs, labels, weights.to(device) if weights is not None else None, cfg)
                 opt.zero_grad(set_to_none=True)
@@ -274,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
                             {
                                 "step": step,
                                 "loss": lv,
-                                "lr": opt.param_groups[1]["lr"],
+                                "lr": opt.param_groups[-1]["lr"],
                                 "grad_norm": float(gnorm),
                                 "time": time.time() - t0,
                             }
@@ -282,7 +291,7 @@ def run(args: argparse.Namespace) -> int:
                         + "\n"
                     )
                     if bar is not None:
-                        bar.set_postfix(loss=f"{ema:.3f}", lr=f"{opt.param_groups[1]['lr']:.2e}")
+                        bar.set_postfix(loss=f"{ema:.3f}", lr=f"{opt.param_groups[-1]['lr']:.2e}")
                         bar.update(1)
                     if args.ckpt_every and step % args.ckpt_every == 0:
                         save("last.pt")

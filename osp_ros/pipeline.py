@@ -336,7 +336,9 @@ class OccupancyPipeline:
             why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
             raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
         x, k_model = prepare_images(images, ks, self.cfg)
-        cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size)
+        # Camera embeddings follow the configured camera order (the training rig's, by default).
+        slots = [self.camera_names.index(c) for c in used]
+        cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size, slots)
         t1 = time.perf_counter()
         timings["decode_images"] = t1 - t0
         try:

@@ -42,11 +42,65 @@ def setup():
 
 def test_presets_build():
     tiny = get_preset("tiny")
-    paper = get_preset("paper_r101")
-    assert paper.depth == 101 and paper.num_levels == 4 and paper.embed_dim == 256 and paper.num_points == 8
-    assert paper.num_layers == 3 and paper.num_heads == 8 and paper.image_size == (736, 1280)
     m = OSP(tiny)
     assert 5e6 < m.num_parameters() < 2e7
+    osp_py, full = get_preset("official_r101"), get_preset("official_r101_full")
+    assert get_preset("paper_r101") == full  # the old name
+    for cfg in (osp_py, full):
+        assert (cfg.depth, cfg.resnet_style, cfg.frozen_stages, cfg.frozen_bn) == (101, "caffe", 1, True)
+        assert (cfg.embed_dim, cfg.num_heads, cfg.num_points, cfg.num_layers, cfg.ffn_dim) == (256, 8, 8, 3, 512)
+        # The eight points of the official recipe, each a field with the official value.
+        assert cfg.image_bgr and cfg.image_mean == (103.530, 116.280, 123.675) and cfg.image_std == (1.0, 1.0, 1.0)
+        assert cfg.dcn_stages == (False, False, True, True)
+        assert cfg.camera_embeds and cfg.level_embeds and cfg.num_level_embeds == 4 and cfg.num_cams == 6
+        assert cfg.extrinsics == "sensor2lidar"
+        assert cfg.grid_mask_prob == 0.7 and cfg.photometric_distortion
+        assert (cfg.backbone_lr_mult, cfg.neck_lr_mult) == (0.1, 1.0)
+        assert cfg.resize == "fit_pad" and not cfg.resize_antialias and not cfg.fpn_relu_first_extra
+        assert cfg.aux_loss_weight == 0.0
+    assert (osp_py.fpn_stages, osp_py.num_levels, osp_py.image_size) == ((2, 3), 2, (736, 1280))
+    assert (full.fpn_stages, full.num_levels, full.image_size) == ((1, 2, 3), 4, (928, 1600))
+
+
+def test_camera_embeddings_follow_the_slots_of_a_degraded_frame():
+    """A frame without camera 2 gets the embeddings of the cameras it has, not of 0..4."""
+    cfg = SMALL.replace(camera_embeds=True, level_embeds=True, num_level_embeds=4)
+    torch.manual_seed(0)
+    model = OSP(cfg).eval()
+    k, t, _ = rig_arrays(128 / 1600)
+    feats = [torch.randn(6, cfg.embed_dim, 8, 16), torch.randn(6, cfg.embed_dim, 4, 8)]
+    full = model.decoder.embed_features(feats, Cameras.from_numpy(k, t, cfg.image_size))
+    keep = [0, 1, 3, 4, 5]
+    part = [f[keep] for f in feats]
+    slotted = model.decoder.embed_features(part, Cameras.from_numpy(k[keep], t[keep], cfg.image_size, keep))
+    unslotted = model.decoder.embed_features(part, Cameras.from_numpy(k[keep], t[keep], cfg.image_size))
+    for lvl in range(2):
+        assert torch.equal(slotted[lvl], full[lvl][keep])
+        assert not torch.allclose(unslotted[lvl][2:], full[lvl][keep][2:])  # cameras 3..5 got 2..4's
+        delta = full[lvl] - feats[lvl]  # camera + level embedding, constant over the map
+        want = model.decoder.cams_embeds + model.decoder.level_embeds[lvl]
+        assert torch.allclose(delta[:, :, 0, 0], want, atol=1e-6) and torch.allclose(
+            delta.std((2, 3)), torch.zeros(6, 32), atol=1e-6
+        )
+    with pytest.raises(ValueError, match="camera embeddings for 6 cameras"):
+        model.decoder.embed_features(feats, Cameras.from_numpy(k, t, cfg.image_size, [0, 1, 2, 3, 4, 6]))
+
+
+def test_fpn_extra_level_relu_as_mmdet():
+    """mmdet's FPN (on_output, relu_before_extra_convs) feeds the first extra conv without ReLU."""
+    from osp_model.backbone import FPN
+
+    torch.manual_seed(0)
+    feats = [torch.randn(1, 8, 16, 16), torch.randn(1, 16, 8, 8)]
+    ours = FPN([8, 16], 4, 4, relu_first_extra=False)
+    old = FPN([8, 16], 4, 4, relu_first_extra=True)
+    old.load_state_dict(ours.state_dict())
+    a, b = ours(feats), old(feats)
+    assert [tuple(x.shape[-2:]) for x in a] == [(16, 16), (8, 8), (4, 4), (2, 2)]
+    torch.testing.assert_close(a[2], ours.output[2](a[1]))  # no ReLU before the first extra
+    torch.testing.assert_close(a[3], ours.output[3](torch.relu(a[2])))  # ReLU before the next
+    torch.testing.assert_close(b[2], old.output[2](torch.relu(b[1])))
+    assert not torch.allclose(a[2], b[2])
 
 
 def test_forward_shapes_and_per_layer_logits(setup):
@@ -201,3 +255,17 @@ def test_training_step_lowers_loss_on_fixed_batch(setup):
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.6 * losses[0], losses
+
+
+def test_param_groups_slow_the_resnet_only_as_the_official_recipe():
+    from osp_model.train import param_groups
+
+    model = OSP(SMALL)
+    groups = {g["name"]: g for g in param_groups(model, 2e-4, 0.1, 1.0, 0.01)}
+    names = {id(p): n for n, p in model.named_parameters()}
+    assert {names[id(p)].split(".")[1] for p in groups["backbone.resnet."]["params"]} == {"resnet"}
+    assert {names[id(p)].split(".")[1] for p in groups["backbone.fpn."]["params"]} == {"fpn"}
+    assert all(not names[id(p)].startswith("backbone.") for p in groups["rest"]["params"])
+    assert sum(len(g["params"]) for g in groups.values()) == sum(p.requires_grad for p in model.parameters())
+    assert groups["backbone.resnet."]["lr"] == pytest.approx(2e-5) and groups["backbone.fpn."]["lr"] == 2e-4
+    assert groups["rest"]["lr"] == 2e-4 and all(g["weight_decay"] == 0.01 for g in groups.values())

@@ -31,14 +31,24 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
 from ..geometry import rigid_transform
 from ..rig import CAMERA_NAMES
 
-__all__ = ["GENERATOR", "InfoSummary", "MissingFileError", "SplitError", "build_infos", "split_scenes", "write_infos", "add_arguments", "run"]
+__all__ = [
+    "GENERATOR",
+    "InfoSummary",
+    "MissingFileError",
+    "SplitError",
+    "build_infos",
+    "split_scenes",
+    "write_infos",
+    "add_arguments",
+    "run",
+]
 
 GENERATOR = "osp nuscenes-infos"
 LIDAR = "LIDAR_TOP"
@@ -125,7 +135,7 @@ def build_infos(
     dataroot: Path | str,
     version: str = "v1.0-trainval",
     split: str = "all",
-    occ3d_root: Optional[Path | str] = None,
+    occ3d_root: Path | str | None = None,
     skip_missing: bool = False,
 ) -> tuple[dict[str, Any], InfoSummary]:
     """({'infos': [...], 'metadata': {...}}, summary) for the scenes of `split`.
@@ -174,12 +184,18 @@ def build_infos(
                 raise NuScenesError(f"sample {token} of {name} has no keyframe sample_data for {', '.join(lacking)}")
             gt_rel = f"gts/{name}/{token}/labels.npz"
             missing = [(occ3d_root / gt_rel, "gt")] if not (occ3d_root / gt_rel).is_file() else []
-            missing += [(dataroot / data[c][0]["filename"], "image") for c in CAMERA_NAMES if not (dataroot / data[c][0]["filename"]).is_file()]
+            missing += [
+                (dataroot / data[c][0]["filename"], "image")
+                for c in CAMERA_NAMES
+                if not (dataroot / data[c][0]["filename"]).is_file()
+            ]
             if missing:
                 if not skip_missing:
                     path, kind = missing[0]
                     what = "ground truth" if kind == "gt" else "image"
-                    raise MissingFileError(f"missing {what} {path} (sample {token} of {name}); --skip-missing leaves such samples out")
+                    raise MissingFileError(
+                        f"missing {what} {path} (sample {token} of {name}); --skip-missing leaves such samples out"
+                    )
                 for path, kind in missing:
                     summary.note_missing(path, kind)
                 summary.skipped_samples += 1
@@ -210,21 +226,23 @@ def build_infos(
                     "sensor2lidar_rotation": s2l[:3, :3].tolist(),
                     "sensor2lidar_translation": _floats(s2l[:3, 3]),
                 }
-            infos.append({
-                "token": token,
-                "scene_name": name,
-                "scene_token": scene["token"],
-                "frame_idx": idx,
-                "timestamp": int(sample["timestamp"]),
-                "prev": sample.get("prev", ""),
-                "next": sample.get("next", ""),
-                "ego2global_translation": _floats(pose["translation"]),
-                "ego2global_rotation": _floats(pose["rotation"]),
-                "lidar2ego_translation": _floats(lidar_cs["translation"]),
-                "lidar2ego_rotation": _floats(lidar_cs["rotation"]),
-                "occ_gt_path": gt_rel,
-                "cams": cams,
-            })
+            infos.append(
+                {
+                    "token": token,
+                    "scene_name": name,
+                    "scene_token": scene["token"],
+                    "frame_idx": idx,
+                    "timestamp": int(sample["timestamp"]),
+                    "prev": sample.get("prev", ""),
+                    "next": sample.get("next", ""),
+                    "ego2global_translation": _floats(pose["translation"]),
+                    "ego2global_rotation": _floats(pose["rotation"]),
+                    "lidar2ego_translation": _floats(lidar_cs["translation"]),
+                    "lidar2ego_rotation": _floats(lidar_cs["rotation"]),
+                    "occ_gt_path": gt_rel,
+                    "cams": cams,
+                }
+            )
     summary.samples = len(infos)
     metadata = {
         "version": version,
@@ -252,11 +270,21 @@ def write_infos(data: dict[str, Any], out: Path | str) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `osp nuscenes-infos`."""
     parser.add_argument("--dataroot", required=True, type=Path, help="nuScenes root (holds <version>/, samples/)")
-    parser.add_argument("--version", default="v1.0-trainval", help="table folder under the root (default v1.0-trainval)")
-    parser.add_argument("--split", default="all", help="train, val (need nuscenes-devkit), all, or scene names: scene-0061,scene-0103")
-    parser.add_argument("--occ3d-root", type=Path, help="folder holding Occ3D's gts/<scene>/<token>/labels.npz (default: --dataroot)")
+    parser.add_argument(
+        "--version", default="v1.0-trainval", help="table folder under the root (default v1.0-trainval)"
+    )
+    parser.add_argument(
+        "--split", default="all", help="train, val (need nuscenes-devkit), all, or scene names: scene-0061,scene-0103"
+    )
+    parser.add_argument(
+        "--occ3d-root", type=Path, help="folder holding Occ3D's gts/<scene>/<token>/labels.npz (default: --dataroot)"
+    )
     parser.add_argument("--out", required=True, type=Path, help="info file to write (.json)")
-    parser.add_argument("--skip-missing", action="store_true", help="leave out samples whose image or labels.npz is missing (default: error)")
+    parser.add_argument(
+        "--skip-missing",
+        action="store_true",
+        help="leave out samples whose image or labels.npz is missing (default: error)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -269,18 +297,26 @@ def run(args: argparse.Namespace) -> int:
     try:
         data, summary = build_infos(args.dataroot, args.version, args.split, occ3d_root, args.skip_missing)
         if not data["infos"]:  # the loader refuses an empty info file: write none
-            raise MissingFileError(f"no samples left to write ({summary.skipped_samples} skipped for missing files, "
-                                   f"e.g. {summary.missing_examples[0] if summary.missing_examples else '-'})")
+            raise MissingFileError(
+                f"no samples left to write ({summary.skipped_samples} skipped for missing files, "
+                f"e.g. {summary.missing_examples[0] if summary.missing_examples else '-'})"
+            )
         out = write_infos(data, args.out)
     except (NuScenesError, SplitError, MissingFileError, ValueError) as exc:
         print(f"osp nuscenes-infos: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {summary.samples} samples of {summary.scenes} scenes to {out}")
     if summary.skipped_samples:
-        print(f"warning: skipped {summary.skipped_samples} samples with missing files "
-              f"({summary.missing_gts} labels.npz, {summary.missing_images} images), e.g. {summary.missing_examples[0]}", file=sys.stderr)
+        print(
+            f"warning: skipped {summary.skipped_samples} samples with missing files "
+            f"({summary.missing_gts} labels.npz, {summary.missing_images} images), e.g. {summary.missing_examples[0]}",
+            file=sys.stderr,
+        )
     if (Path(args.dataroot) / "gts").resolve() != (Path(occ3d_root) / "gts").resolve():
         # The loader resolves images and ground truth against one data root.
-        print(f"note: the loader reads gts/ under its data root: link {Path(args.dataroot) / 'gts'} -> "
-              f"{Path(occ3d_root) / 'gts'} and pass --data {args.dataroot}", file=sys.stderr)
+        print(
+            f"note: the loader reads gts/ under its data root: link {Path(args.dataroot) / 'gts'} -> "
+            f"{Path(occ3d_root) / 'gts'} and pass --data {args.dataroot}",
+            file=sys.stderr,
+        )
     return 0

@@ -16,8 +16,9 @@ from __future__ import annotations
 import json
 import os
 import pickle
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,17 +58,17 @@ def load_infos(path: str | os.PathLike) -> dict[str, Any]:
 class Occ3DDataset(Dataset):
     """Six images, calibration and Occ3D ground truth per keyframe.
 
-    Items: `images` float32 (6,3,H,W) resized to config.image_size and normalised with
-    config.image_mean/std (RGB); `intrinsics` float32 (6,3,3) at that size; `cam2ego`
+    Items: `images` float32 (6,3,H,W) as `preprocess.prepare_images` makes them for the
+    config (size, resize mode, channel order, mean/std); `intrinsics` float32 (6,3,3) at that size; `cam2ego`
     float32 (6,4,4); `semantics` int64 (X,Y,Z); `mask_camera`, `mask_lidar` bool (X,Y,Z);
     `token`, `scene_name`, `timestamp`, `ego2global` float64 (4,4); and when `train`,
     `points` float32 (K,3), `labels` int64 (K,), `valid` bool (K,) from
     `pois.sample_training_points`, drawn with an RNG seeded by (seed, epoch, index).
 
-    `extrinsics="sensor2lidar"` builds cam2ego as lidar2ego @ sensor2lidar instead of
-    sensor2ego: on real nuScenes that folds in the ego motion between each camera's
-    exposure and the keyframe (the synthetic world renders all cameras at the keyframe
-    instant, so there both are the same).
+    `extrinsics` (default: the config's) "sensor2lidar" builds cam2ego as lidar2ego @
+    sensor2lidar instead of sensor2ego: that folds in the ego motion between each camera's
+    exposure and the keyframe, as the official lidar2img does. With `train` and the config's
+    `photometric_distortion`, each view is distorted (RNG seeded by (seed, epoch, index)).
     """
 
     def __init__(
@@ -80,7 +81,7 @@ class Occ3DDataset(Dataset):
         jitter: float = 0.19,
         seed: int = 0,
         cameras: Sequence[str] = CAMERA_NAMES,
-        extrinsics: str = "sensor2ego",
+        extrinsics: str | None = None,
         train_region: float | None = None,
     ):
         self.root = Path(root)
@@ -93,6 +94,7 @@ class Occ3DDataset(Dataset):
         self.metadata: dict = dict(data["metadata"])
         if not self.infos:
             raise ValueError(f"{info}: no samples")
+        extrinsics = config.extrinsics if extrinsics is None else extrinsics
         if extrinsics not in ("sensor2ego", "sensor2lidar"):
             raise ValueError("extrinsics must be 'sensor2ego' or 'sensor2lidar'")
         self.config = config
@@ -148,7 +150,9 @@ class Occ3DDataset(Dataset):
         scene_range = tuple(float(v) for v in self.metadata.get("scene_range", self.config.scene_range))
         sizes = [(scene_range[a + 3] - scene_range[a]) / shape[a] for a in range(3)]
         if max(sizes) - min(sizes) > 1e-6:
-            raise ValueError(f"ground truth of shape {tuple(shape)} does not fit scene range {list(scene_range)} with cubic voxels")
+            raise ValueError(
+                f"ground truth of shape {tuple(shape)} does not fit scene range {list(scene_range)} with cubic voxels"
+            )
         return scene_range, float(sizes[0])
 
     # ----- loading
@@ -195,6 +199,11 @@ class Occ3DDataset(Dataset):
             rgb.append(self._load_image(self._resolve(cam["data_path"], f"image {name} of sample {token}")))
             ks.append(np.asarray(cam["cam_intrinsic"], np.float64))
             exts.append(self._cam2ego(info, cam))
+        if self.train and self.config.photometric_distortion:
+            from ..augment import photometric_distortion
+
+            aug = np.random.default_rng([self.seed, self.epoch, index, 1])
+            rgb = [photometric_distortion(img, aug) for img in rgb]
         # The one resize/normalise path of the project, shared with the node and replay.
         images, intrinsics = prepare_images(rgb, ks, self.config)
         gt = self._load_gt(index)
@@ -219,7 +228,9 @@ class Occ3DDataset(Dataset):
             mask = gt["mask_camera"]
             if self.train_region is not None:  # paper Table 4: train inside a square, test beyond it
                 mask = mask & _square(sem.shape, scene_range, voxel, self.train_region)
-            pts, labels, valid = sample_training_points(sem, mask, self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel)
+            pts, labels, valid = sample_training_points(
+                sem, mask, self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel
+            )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
             item["labels"] = torch.from_numpy(np.asarray(labels, np.int64))
             item["valid"] = torch.from_numpy(np.asarray(valid, bool))

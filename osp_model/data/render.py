@@ -59,7 +59,7 @@ class Rig:
     names: tuple[str, ...] = CAMERA_NAMES
 
     @classmethod
-    def nuscenes(cls, scale: float = 1.0) -> "Rig":
+    def nuscenes(cls, scale: float = 1.0) -> Rig:
         k, t, hw = rig_arrays(scale)
         return cls(k, t, hw)
 
@@ -96,7 +96,7 @@ def camera_rays(intrinsics: np.ndarray, cam2ego: np.ndarray, image_size: tuple[i
     uu, vv = np.meshgrid(np.arange(0.5 * stride, w, stride), np.arange(0.5 * stride, h, stride))
     pix = np.stack([uu, vv, np.ones_like(uu)], 0).reshape(3, -1)
     dirs, coss = [], []
-    for k, t in zip(intrinsics, cam2ego):
+    for k, t in zip(intrinsics, cam2ego, strict=False):
         cam = np.linalg.solve(k, pix)
         cam /= np.linalg.norm(cam, axis=0, keepdims=True)
         dirs.append((t[:3, :3] @ cam).reshape(3, *uu.shape))
@@ -112,7 +112,11 @@ def _as_u32(v: np.ndarray | int) -> np.ndarray:
 
 def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray | int, seed: np.ndarray | int) -> np.ndarray:
     """Deterministic hash of integer lattice coordinates to [0, 1) (float32)."""
-    h = (_as_u32(ix) * np.uint32(0x8DA6B343)) ^ (_as_u32(iy) * np.uint32(0xD8163841)) ^ (_as_u32(iz) * np.uint32(0xCB1AB31F))
+    h = (
+        (_as_u32(ix) * np.uint32(0x8DA6B343))
+        ^ (_as_u32(iy) * np.uint32(0xD8163841))
+        ^ (_as_u32(iz) * np.uint32(0xCB1AB31F))
+    )
     h ^= np.asarray(seed).astype(np.uint32)
     h ^= h >> np.uint32(16)
     h *= np.uint32(0x7FEB352D)
@@ -136,7 +140,9 @@ def _value_noise2(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
 def _cell_noise3(x: np.ndarray, y: np.ndarray, z: np.ndarray, cell: float, seed: np.ndarray) -> np.ndarray:
     """Blocky 3D noise in [0, 1): one hashed value per `cell`-sized cube."""
     k = np.float32(1.0 / cell)
-    return _hash(np.floor(x * k).astype(np.int32), np.floor(y * k).astype(np.int32), np.floor(z * k).astype(np.int32), seed)
+    return _hash(
+        np.floor(x * k).astype(np.int32), np.floor(y * k).astype(np.int32), np.floor(z * k).astype(np.int32), seed
+    )
 
 
 # --------------------------------------------------------------------------- ray hits
@@ -199,9 +205,17 @@ def _screen_rects(prims: Primitives, rig_k: np.ndarray, rig_t: np.ndarray, image
     h, w = image_size
     c, s = np.cos(prims.yaw), np.sin(prims.yaw)
     loc = _CORNER_SIGNS[None] * prims.half[:, None, :]  # (P, 8, 3)
-    corners = np.stack(
-        [c[:, None] * loc[..., 0] - s[:, None] * loc[..., 1], s[:, None] * loc[..., 0] + c[:, None] * loc[..., 1], loc[..., 2]], -1
-    ) + prims.center[:, None, :]
+    corners = (
+        np.stack(
+            [
+                c[:, None] * loc[..., 0] - s[:, None] * loc[..., 1],
+                s[:, None] * loc[..., 0] + c[:, None] * loc[..., 1],
+                loc[..., 2],
+            ],
+            -1,
+        )
+        + prims.center[:, None, :]
+    )
     proj = project_points(corners.reshape(-1, 3), rig_k, rig_t, image_size)
     uv = proj.uv.reshape(n, p, 8, 2)
     z = proj.depth.reshape(n, p, 8)
@@ -254,14 +268,14 @@ def render(prims: Primitives, road: Road, ego2global: np.ndarray, scale: float) 
     if len(sub):
         rects = _screen_rects(sub, rig.intrinsics, rig.cam2ego, rig.image_size)
         cy, sy = np.cos(sub.yaw), np.sin(sub.yaw)
-        for cam, j in zip(*np.nonzero((rects[..., 2] > rects[..., 0]) & (rects[..., 3] > rects[..., 1]))):
+        for cam, j in zip(*np.nonzero((rects[..., 2] > rects[..., 0]) & (rects[..., 3] > rects[..., 1])), strict=False):
             u0, v0, u1, v1 = rects[cam, j]
             hx, hy, hz = sub.half[j]
             rel = origins[cam] - sub.center[j]
             o = np.array([(cy[j] * rel[0] + sy[j] * rel[1]) / hx, (-sy[j] * rel[0] + cy[j] * rel[1]) / hy, rel[2] / hz])
             ddx, ddy, ddz = dirs[cam, 0, v0:v1, u0:u1], dirs[cam, 1, v0:v1, u0:u1], dirs[cam, 2, v0:v1, u0:u1]
-            lx = (np.float32(cy[j] / hx) * ddx + np.float32(sy[j] / hx) * ddy)
-            ly = (np.float32(-sy[j] / hy) * ddx + np.float32(cy[j] / hy) * ddy)
+            lx = np.float32(cy[j] / hx) * ddx + np.float32(sy[j] / hx) * ddy
+            ly = np.float32(-sy[j] / hy) * ddx + np.float32(cy[j] / hy) * ddy
             t = _hit_primitive(int(sub.kind[j]), o, lx, ly, ddz * np.float32(1 / hz))
             tb = tbuf[cam, v0:v1, u0:u1]
             closer = t < tb
@@ -323,7 +337,9 @@ def _shade_objects(prims, origins, dirs, t, p, idx, hw, sun, classes, colors) ->
         return
     cam = idx // hw
     j = p[idx]
-    table = np.concatenate([np.cos(prims.yaw)[:, None], np.sin(prims.yaw)[:, None], prims.center, prims.half, prims.color], 1).astype(np.float32)
+    table = np.concatenate(
+        [np.cos(prims.yaw)[:, None], np.sin(prims.yaw)[:, None], prims.center, prims.half, prims.color], 1
+    ).astype(np.float32)
     g = table[j]
     c, s = g[:, 0], g[:, 1]
     hx, hy, hz = g[:, 5], g[:, 6], g[:, 7]
@@ -387,7 +403,9 @@ def _shade_objects(prims, origins, dirs, t, p, idx, hw, sun, classes, colors) ->
 # --------------------------------------------------------------------------- voxel rays
 
 
-def traverse(origins: np.ndarray, dirs: np.ndarray, occupied: np.ndarray, grid: VoxelGrid, max_dist: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+def traverse(
+    origins: np.ndarray, dirs: np.ndarray, occupied: np.ndarray, grid: VoxelGrid, max_dist: float = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """Walk rays through a voxel grid until they leave it, pass `max_dist`, or enter an
     occupied voxel; all rays advance together, one voxel boundary per iteration.
 
@@ -473,7 +491,9 @@ def mask_camera_rays(angle_step: float = 0.006) -> tuple[np.ndarray, np.ndarray]
 
 
 LIDAR_TRANSLATION = np.array([0.94, 0.0, 1.84])
-LIDAR_ROTATION = np.array([math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4)])  # wxyz, x right, y forward, as nuScenes
+LIDAR_ROTATION = np.array(
+    [math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4)]
+)  # wxyz, x right, y forward, as nuScenes
 LIDAR_BEAMS = 32
 LIDAR_ELEVATION = (-30.67, 10.67)
 LIDAR_RANGE = 70.0

@@ -93,11 +93,11 @@ class Primitives:
     def __len__(self) -> int:
         return int(self.kind.shape[0])
 
-    def take(self, idx: np.ndarray) -> "Primitives":
+    def take(self, idx: np.ndarray) -> Primitives:
         """The primitives at `idx` (indices or a bool mask)."""
         return Primitives(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
-    def transformed(self, transform: np.ndarray) -> "Primitives":
+    def transformed(self, transform: np.ndarray) -> Primitives:
         """Primitives in another frame; `transform` (4, 4) must rotate about z only."""
         r = transform[:3, :3]
         if abs(r[2, 2] - 1.0) > 1e-9:
@@ -127,11 +127,11 @@ class Road:
 
     def center_y(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
-        return sum(a * np.sin(w * x + p) for a, w, p in zip(self.amps, self.freqs, self.phases))
+        return sum(a * np.sin(w * x + p) for a, w, p in zip(self.amps, self.freqs, self.phases, strict=False))
 
     def slope(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
-        return sum(a * w * np.cos(w * x + p) for a, w, p in zip(self.amps, self.freqs, self.phases))
+        return sum(a * w * np.cos(w * x + p) for a, w, p in zip(self.amps, self.freqs, self.phases, strict=False))
 
     def heading(self, x: np.ndarray) -> np.ndarray:
         return np.arctan(self.slope(x))
@@ -165,7 +165,7 @@ class Road:
         """Distance along x to the nearest cross street's edge (negative inside it)."""
         x = np.asarray(x, dtype=np.float64)
         out = np.full(x.shape, np.inf)
-        for xc, hc in zip(self.cross_x, self.cross_half):
+        for xc, hc in zip(self.cross_x, self.cross_half, strict=False):
             out = np.minimum(out, np.abs(x - xc) - hc)
         return out
 
@@ -204,7 +204,7 @@ class VoxelGrid:
     dims: tuple[int, int, int]
 
     @classmethod
-    def occ3d(cls, extent: float = 80.0) -> "VoxelGrid":
+    def occ3d(cls, extent: float = 80.0) -> VoxelGrid:
         """The Occ3D-nuScenes grid, or a wider square one (extent 160: 400x400x16)."""
         n = int(round(extent / 0.4))
         if abs(n * 0.4 - extent) > 1e-6:
@@ -213,7 +213,7 @@ class VoxelGrid:
 
     @property
     def hi(self) -> tuple[float, float, float]:
-        return tuple(lo + n * self.voxel_size for lo, n in zip(self.lo, self.dims))  # type: ignore[return-value]
+        return tuple(lo + n * self.voxel_size for lo, n in zip(self.lo, self.dims, strict=False))  # type: ignore[return-value]
 
     @property
     def scene_range(self) -> tuple[float, ...]:
@@ -271,7 +271,9 @@ class Scene:
         pose = self.object_poses(frame)[self.part_object]
         c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
         off = self.parts.center
-        center = np.stack([pose[:, 0] + c * off[:, 0] - s * off[:, 1], pose[:, 1] + s * off[:, 0] + c * off[:, 1], off[:, 2]], axis=1)
+        center = np.stack(
+            [pose[:, 0] + c * off[:, 0] - s * off[:, 1], pose[:, 1] + s * off[:, 0] + c * off[:, 1], off[:, 2]], axis=1
+        )
         p = self.parts
         return Primitives(p.kind, center, p.half, pose[:, 2] + p.yaw, p.cls, p.color, p.pattern, p.seed)
 
@@ -320,13 +322,26 @@ class _Builder:
         """An object at lateral offset d; it follows the road if vx != 0."""
         if vx == 0.0:
             px, py = self.road.point(x, d)
-            return self.static_object(float(px), float(py), float(self.road.heading(x)) + yaw + (math.pi if flip else 0.0))
+            return self.static_object(
+                float(px), float(py), float(self.road.heading(x)) + yaw + (math.pi if flip else 0.0)
+            )
         self.static.append((0.0, 0.0, 0.0))
         self.track.append((x, d, vx, 1.0 if flip else 0.0))
         self.moving.append(True)
         return len(self.static) - 1
 
-    def part(self, obj: int, kind: int, off, half, cls: int, color=None, pattern: int = PAT_PLAIN, yaw: float = 0.0, jitter: float = 0.12) -> None:
+    def part(
+        self,
+        obj: int,
+        kind: int,
+        off,
+        half,
+        cls: int,
+        color=None,
+        pattern: int = PAT_PLAIN,
+        yaw: float = 0.0,
+        jitter: float = 0.12,
+    ) -> None:
         base = CLASS_COLORS[cls] if color is None else np.asarray(color, np.float32)
         col = np.clip(base * self.rng.uniform(1 - jitter, 1 + jitter, 3), 0.0, 1.0)
         seed = int(self.rng.integers(0, 2**31))
@@ -339,7 +354,9 @@ class _Builder:
     def cylinder(self, obj: int, x: float, y: float, z0: float, z1: float, r: float, cls: int, **kw) -> None:
         self.part(obj, KIND_CYLINDER, (x, y, (z0 + z1) / 2), (r, r, (z1 - z0) / 2), cls, **kw)
 
-    def ellipsoid(self, obj: int, x: float, y: float, z: float, rx: float, ry: float, rz: float, cls: int, **kw) -> None:
+    def ellipsoid(
+        self, obj: int, x: float, y: float, z: float, rx: float, ry: float, rz: float, cls: int, **kw
+    ) -> None:
         self.part(obj, KIND_ELLIPSOID, (x, y, z), (rx, ry, rz), cls, **kw)
 
     # ----- object templates (local frame: x forward, y left, z up from the ground)
@@ -350,14 +367,28 @@ class _Builder:
         col = CAR_COLORS[r.integers(len(CAR_COLORS))]
         self.box(obj, 0, 0, 0.15, 0.95, length / 2, w / 2, C["car"], color=col, pattern=PAT_VEHICLE)
         cab = length * r.uniform(0.45, 0.58)
-        self.box(obj, -0.08 * length, 0, 0.95, h, cab / 2, w / 2 - 0.1, C["car"], color=(0.16, 0.20, 0.26), pattern=PAT_GLASS, jitter=0.05)
+        self.box(
+            obj,
+            -0.08 * length,
+            0,
+            0.95,
+            h,
+            cab / 2,
+            w / 2 - 0.1,
+            C["car"],
+            color=(0.16, 0.20, 0.26),
+            pattern=PAT_GLASS,
+            jitter=0.05,
+        )
 
     def truck(self, obj: int, length: float, trailer: bool = False) -> None:
         """A rigid truck, or a tractor pulling a trailer (`length` covers both)."""
         r = self.rng
         cab_col = CAR_COLORS[r.integers(len(CAR_COLORS))] * 0.5 + CLASS_COLORS[C["truck"]] * 0.5
         cab_l = 2.3
-        self.box(obj, length / 2 - cab_l / 2, 0, 0.35, 3.1, cab_l / 2, 1.22, C["truck"], color=cab_col, pattern=PAT_VEHICLE)
+        self.box(
+            obj, length / 2 - cab_l / 2, 0, 0.35, 3.1, cab_l / 2, 1.22, C["truck"], color=cab_col, pattern=PAT_VEHICLE
+        )
         body_l = length - cab_l - 0.3
         x_body = length / 2 - cab_l - 0.3 - body_l / 2
         if trailer:
@@ -438,7 +469,17 @@ class _Builder:
     def sign(self, obj: int) -> None:
         k = C["manmade"]
         self.cylinder(obj, 0, 0, 0.0, 2.8, 0.05, k, color=(0.5, 0.5, 0.52))
-        self.box(obj, 0, 0, 2.1, 2.8, 0.04, 0.35, k, color=(0.15, 0.35, 0.75) if self.rng.random() < 0.5 else (0.85, 0.15, 0.1))
+        self.box(
+            obj,
+            0,
+            0,
+            2.1,
+            2.8,
+            0.04,
+            0.35,
+            k,
+            color=(0.15, 0.35, 0.75) if self.rng.random() < 0.5 else (0.85, 0.15, 0.1),
+        )
 
     def tree(self, obj: int, scale: float = 1.0, street: bool = False) -> None:
         """A trunk and an ellipsoid crown; street trees are pruned high and narrow, so
@@ -446,10 +487,22 @@ class _Builder:
         r = self.rng
         k = C["vegetation"]
         trunk_h = r.uniform(2.6, 3.4) if street else r.uniform(1.8, 3.2) * scale
-        self.cylinder(obj, 0, 0, 0.0, trunk_h + 0.5, r.uniform(0.14, 0.22 if street else 0.28), k, color=(0.36, 0.25, 0.15), jitter=0.1)
+        self.cylinder(
+            obj,
+            0,
+            0,
+            0.0,
+            trunk_h + 0.5,
+            r.uniform(0.14, 0.22 if street else 0.28),
+            k,
+            color=(0.36, 0.25, 0.15),
+            jitter=0.1,
+        )
         rxy = r.uniform(1.0, 1.3) if street else r.uniform(1.4, 3.0) * scale
         rz = r.uniform(1.0, 1.5) if street else r.uniform(1.2, 2.6) * scale
-        self.ellipsoid(obj, 0, 0, trunk_h + rz * 0.8, rxy, rxy * r.uniform(0.85, 1.0), rz, k, pattern=PAT_FOLIAGE, jitter=0.2)
+        self.ellipsoid(
+            obj, 0, 0, trunk_h + rz * 0.8, rxy, rxy * r.uniform(0.85, 1.0), rz, k, pattern=PAT_FOLIAGE, jitter=0.2
+        )
 
 
 def _make_road(rng: np.random.Generator, x_lo: float, x_hi: float, ego_x: float) -> Road:
@@ -473,7 +526,18 @@ def _make_road(rng: np.random.Generator, x_lo: float, x_hi: float, ego_x: float)
         if all(abs(x - c) > 60 for c in cross):
             cross.append(float(x))
     cross_half = tuple(float(rng.uniform(4.0, 7.0)) for _ in cross)
-    road = Road(tuple(amps), tuple(freqs), tuple(phases), float(rng.uniform(3.2, 3.7)), lanes, median, parking, sidewalk, tuple(cross), cross_half)
+    road = Road(
+        tuple(amps),
+        tuple(freqs),
+        tuple(phases),
+        float(rng.uniform(3.2, 3.7)),
+        lanes,
+        median,
+        parking,
+        sidewalk,
+        tuple(cross),
+        cross_half,
+    )
     # other_flat plazas (parking lots, squares); one near the ego start when nothing else
     # in the layout is other_flat, so every scene shows every ground class.
     plazas = []
@@ -506,14 +570,19 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
     b = _Builder(rng, road)
     w = road.half_width
 
-    blocked = {s: [(xc - hc - 6.0, xc + hc + 6.0) for xc, hc in zip(road.cross_x, road.cross_half)] for s in (-1, 1)}
+    blocked = {
+        s: [(xc - hc - 6.0, xc + hc + 6.0) for xc, hc in zip(road.cross_x, road.cross_half, strict=False)]
+        for s in (-1, 1)
+    }
     for x0, x1, side, _ in road.plazas:
         blocked[side].append((x0 - 2.0, x1 + 2.0))
 
     # ---- a construction site behind one sidewalk, near the ego start: cones, barriers,
     # an excavator. Sites stand where buildings would otherwise be.
     if rng.random() < 0.9:
-        spots = [(float(x), int(sd)) for x in rng.permutation(np.arange(-30.0, 21.0, 5.0)) for sd in rng.permutation([-1, 1])]
+        spots = [
+            (float(x), int(sd)) for x in rng.permutation(np.arange(-30.0, 21.0, 5.0)) for sd in rng.permutation([-1, 1])
+        ]
         free = [(x, sd) for x, sd in spots if _free_interval(blocked[sd], ego_x0 + x - 2, ego_x0 + x + 22)]
         if free:
             x0, side = ego_x0 + free[0][0], free[0][1]
@@ -541,13 +610,44 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
                 height = rng.uniform(4.0, 22.0) if rng.random() < 0.85 else rng.uniform(22.0, 40.0)
                 o = b.road_object(x + width / 2, side * (e2 + setback + depth / 2))
                 col = CLASS_COLORS[C["manmade"]] * rng.uniform(0.7, 1.15, 3)
-                b.box(o, 0, 0, 0.0, height, width / 2, depth / 2, C["manmade"], color=np.clip(col, 0, 1), pattern=PAT_FACADE)
+                b.box(
+                    o,
+                    0,
+                    0,
+                    0.0,
+                    height,
+                    width / 2,
+                    depth / 2,
+                    C["manmade"],
+                    color=np.clip(col, 0, 1),
+                    pattern=PAT_FACADE,
+                )
                 if setback > 2.0 and rng.random() < 0.5:
                     ho = b.road_object(x + width / 2, side * (e2 + 0.9))
                     if wall:
-                        b.box(ho, 0, 0, 0.0, rng.uniform(1.0, 2.2), width / 2 - 0.3, 0.2, C["manmade"], color=(0.62, 0.6, 0.57))
+                        b.box(
+                            ho,
+                            0,
+                            0,
+                            0.0,
+                            rng.uniform(1.0, 2.2),
+                            width / 2 - 0.3,
+                            0.2,
+                            C["manmade"],
+                            color=(0.62, 0.6, 0.57),
+                        )
                     else:
-                        b.box(ho, 0, 0, 0.0, rng.uniform(0.7, 1.5), width / 2 - 0.5, 0.5, C["vegetation"], pattern=PAT_FOLIAGE)
+                        b.box(
+                            ho,
+                            0,
+                            0,
+                            0.0,
+                            rng.uniform(0.7, 1.5),
+                            width / 2 - 0.5,
+                            0.5,
+                            C["vegetation"],
+                            pattern=PAT_FOLIAGE,
+                        )
             elif rng.random() < 0.5:
                 # open ground behind the sidewalk: a tree on the terrain, if there is room
                 xt = x + rng.uniform(0.0, width)
@@ -581,7 +681,9 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
         x = ego_x0 + rng.uniform(-15.0, 25.0)
         for k in range(int(rng.integers(1, 4))):
             xk = x + 2.0 * k
-            if road.crossing_distance(np.array([xk - 1, xk + 1])).min() > 1.5 and b.reserve(side, xk, e1 + 0.7, 0.95, 0.45):
+            if road.crossing_distance(np.array([xk - 1, xk + 1])).min() > 1.5 and b.reserve(
+                side, xk, e1 + 0.7, 0.95, 0.45
+            ):
                 b.bicycle(b.road_object(xk, side * (e1 + 0.7), yaw=float(rng.uniform(-0.25, 0.25))), ridden=False)
         x = ego_x0 + rng.uniform(-20.0, 30.0)
         if road.crossing_distance(np.array([x - 1.2, x + 1.2])).min() > 1.5 and b.reserve(side, x, e1 + 0.7, 1.1, 0.55):
@@ -609,8 +711,13 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
             b.trailer(o, length)
 
     lengths = {
-        "car": (4.0, 4.9), "truck": (6.5, 9.0), "semi": (13.0, 16.0), "bus": (10.0, 12.5),
-        "motorcycle": (2.0, 2.0), "construction": (3.5, 4.5), "trailer": (7.0, 11.0),
+        "car": (4.0, 4.9),
+        "truck": (6.5, 9.0),
+        "semi": (13.0, 16.0),
+        "bus": (10.0, 12.5),
+        "motorcycle": (2.0, 2.0),
+        "construction": (3.5, 4.5),
+        "trailer": (7.0, 11.0),
     }
     moving_kinds = ["car", "truck", "semi", "bus", "motorcycle", "construction"]
     moving_p = [0.72, 0.09, 0.05, 0.06, 0.07, 0.01]
@@ -649,7 +756,9 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
                 x = cursor + length / 2
             if is_ego and x - length / 2 < ego_x0 + 14.0 and x + length / 2 > ego_x0 - 12.0:
                 x = ego_x0 + 14.0 + length / 2  # keep the ego's own gap free
-            if not (vx == 0.0 and road.crossing_distance(np.array([x]))[0] < 2.0):  # stopped traffic keeps junctions clear
+            if not (
+                vx == 0.0 and road.crossing_distance(np.array([x]))[0] < 2.0
+            ):  # stopped traffic keeps junctions clear
                 vehicle(kind, b.road_object(x, d, vx=vx, flip=side > 0), length)
             cursor = x + length / 2 + rng.uniform(6.0, 35.0)
         if cyclists:
@@ -684,7 +793,7 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
     # ---- pedestrians: walkers in two slots per sidewalk (one speed per slot), standers
     for side in (-1, 1):
         _, e1, e2 = road.edges(side)
-        for slot, sign in zip(WALK_LANES, (1.0, -1.0)):
+        for slot, sign in zip(WALK_LANES, (1.0, -1.0), strict=False):
             v = float(rng.uniform(0.8, 1.6)) * sign
             x = x_lo - abs(v) * duration
             while x < x_hi + abs(v) * duration:
@@ -696,7 +805,7 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
                 b.pedestrian(b.road_object(x, side * (e2 - 0.3)))
 
     # ---- cross-street traffic waits before the junction
-    for xc, hc in zip(road.cross_x, road.cross_half):
+    for xc, hc in zip(road.cross_x, road.cross_half, strict=False):
         for side in (-1, 1):
             _, _, e2 = road.edges(side)
             yc = float(road.center_y(xc))
@@ -708,7 +817,7 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
                 b.car(b.static_object(xc + lane_off, y, -side * math.pi / 2), length)
                 y += side * (length / 2 + rng.uniform(1.5, 4.0))
 
-    parts = list(zip(*b.parts))
+    parts = list(zip(*b.parts, strict=False))
     prims = Primitives(
         kind=np.array(parts[1], dtype=np.int8),
         center=np.array(parts[2], dtype=np.float64),
@@ -736,7 +845,9 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
 # --------------------------------------------------------------------------- voxelisation
 
 
-def voxelize(prims: Primitives, road: Road, ego2global: np.ndarray, grid: VoxelGrid, sub: int = 2, grow: float = VOXEL_GROW) -> np.ndarray:
+def voxelize(
+    prims: Primitives, road: Road, ego2global: np.ndarray, grid: VoxelGrid, sub: int = 2, grow: float = VOXEL_GROW
+) -> np.ndarray:
     """Occ3D semantics (X, Y, Z) uint8 of primitives given in the ego frame.
 
     Each voxel is sampled at sub^3 points. The ground fills the samples below z = 0 of the
@@ -770,7 +881,9 @@ def voxelize(prims: Primitives, road: Road, ego2global: np.ndarray, grid: VoxelG
     half = prims.half
     big = half + grow
     c, s = np.cos(prims.yaw), np.sin(prims.yaw)
-    ext = np.stack([np.abs(c) * big[:, 0] + np.abs(s) * big[:, 1], np.abs(s) * big[:, 0] + np.abs(c) * big[:, 1], big[:, 2]], 1)
+    ext = np.stack(
+        [np.abs(c) * big[:, 0] + np.abs(s) * big[:, 1], np.abs(s) * big[:, 0] + np.abs(c) * big[:, 1], big[:, 2]], 1
+    )
     i0 = np.ceil((prims.center - ext - lo) / ds - 0.5).astype(np.int64)
     i1 = np.floor((prims.center + ext - lo) / ds - 0.5).astype(np.int64) + 1
     i0 = np.maximum(i0, [0, 0, k_obj])

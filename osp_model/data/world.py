@@ -91,6 +91,7 @@ def camera_time_offsets() -> dict[str, int]:
     """Microsecond offsets of each camera's exposure from the frame time: as in nuScenes,
     the cameras fire as the roof lidar, turning clockwise at 20 Hz, sweeps past them
     (CAM_FRONT at 0, then FRONT_RIGHT, BACK_RIGHT, BACK, BACK_LEFT, FRONT_LEFT)."""
+
     def yaw(name: str) -> float:
         axis = NUSCENES_RIG[name].cam2ego[:3, 2]
         return math.atan2(axis[1], axis[0])
@@ -114,7 +115,9 @@ def ground_truth(scene: Scene, frame: int, extent: float = 80.0, lidar_azimuths:
     return GroundTruth(semantics, mask_camera, mask_lidar, grid)
 
 
-def visible_occupied(occupied: np.ndarray, grid: VoxelGrid, inset: tuple[float, float, float] = (0.05, 0.05, 1e-4)) -> np.ndarray:
+def visible_occupied(
+    occupied: np.ndarray, grid: VoxelGrid, inset: tuple[float, float, float] = (0.05, 0.05, 1e-4)
+) -> np.ndarray:
     """Occupied voxels some camera sees: nothing occupied lies between it and the voxel.
 
     Camera rays at a fixed angular step meet the ground only every few metres far away
@@ -143,7 +146,14 @@ def visible_occupied(occupied: np.ndarray, grid: VoxelGrid, inset: tuple[float, 
     return out.reshape(occupied.shape)
 
 
-def render_frame(scene: Scene, frame: int, scale: float = 0.5, with_gt: bool | None = None, extent: float = 80.0, scene_index: int = 0) -> Frame:
+def render_frame(
+    scene: Scene,
+    frame: int,
+    scale: float = 0.5,
+    with_gt: bool | None = None,
+    extent: float = 80.0,
+    scene_index: int = 0,
+) -> Frame:
     """Render one frame of a scene by the six cameras at `scale` (0.5: 450x800).
 
     Ground truth is computed for keyframes unless `with_gt` says otherwise.
@@ -156,7 +166,18 @@ def render_frame(scene: Scene, frame: int, scale: float = 0.5, with_gt: bool | N
     rig = _render.Rig.nuscenes(scale)
     key = is_keyframe(frame)
     gt = ground_truth(scene, frame, extent) if (key if with_gt is None else with_gt) else None
-    return Frame(frame, frame_timestamp(scene_index, frame), key, ego2global, result.images, result.classes, result.depth, rig.intrinsics, rig.cam2ego, gt)
+    return Frame(
+        frame,
+        frame_timestamp(scene_index, frame),
+        key,
+        ego2global,
+        result.images,
+        result.classes,
+        result.depth,
+        rig.intrinsics,
+        rig.cam2ego,
+        gt,
+    )
 
 
 # --------------------------------------------------------------------------- writer
@@ -241,10 +262,18 @@ def _write_scene(job: _Job) -> list[dict]:
             }
         e_t, e_r = _pose_fields(frame.ego2global)
         if not key:
-            sweeps.append({
-                "frame_idx": f, "timestamp": frame.timestamp, "ego2global_translation": e_t, "ego2global_rotation": e_r,
-                "cams": {k: {kk: v[kk] for kk in ("data_path", "sample_data_token", "timestamp")} for k, v in cams.items()},
-            })
+            sweeps.append(
+                {
+                    "frame_idx": f,
+                    "timestamp": frame.timestamp,
+                    "ego2global_translation": e_t,
+                    "ego2global_rotation": e_r,
+                    "cams": {
+                        k: {kk: v[kk] for kk in ("data_path", "sample_data_token", "timestamp")}
+                        for k, v in cams.items()
+                    },
+                }
+            )
             continue
         token = sample_tokens[f]
         gt_rel = f"gts/{name}/{token}/labels.npz"
@@ -257,26 +286,32 @@ def _write_scene(job: _Job) -> list[dict]:
             mask_camera=frame.gt.mask_camera.astype(np.uint8),
         )
         if job.save_maps:
-            np.savez_compressed(gt_dir / "maps.npz", classes=frame.classes, depth=np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float16))
+            np.savez_compressed(
+                gt_dir / "maps.npz",
+                classes=frame.classes,
+                depth=np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float16),
+            )
         k = keyframes.index(f)
         l_t, l_r = _pose_fields(lidar2ego)
-        infos.append({
-            "token": token,
-            "scene_name": name,
-            "scene_token": scene_token,
-            "frame_idx": k,
-            "frame_index_12hz": f,
-            "timestamp": frame.timestamp,
-            "prev": sample_tokens[keyframes[k - 1]] if k > 0 else "",
-            "next": sample_tokens[keyframes[k + 1]] if k + 1 < len(keyframes) else "",
-            "ego2global_translation": e_t,
-            "ego2global_rotation": e_r,
-            "lidar2ego_translation": l_t,
-            "lidar2ego_rotation": l_r,
-            "occ_gt_path": gt_rel,
-            "cams": cams,
-            "sweeps": sweeps,
-        })
+        infos.append(
+            {
+                "token": token,
+                "scene_name": name,
+                "scene_token": scene_token,
+                "frame_idx": k,
+                "frame_index_12hz": f,
+                "timestamp": frame.timestamp,
+                "prev": sample_tokens[keyframes[k - 1]] if k > 0 else "",
+                "next": sample_tokens[keyframes[k + 1]] if k + 1 < len(keyframes) else "",
+                "ego2global_translation": e_t,
+                "ego2global_rotation": e_r,
+                "lidar2ego_translation": l_t,
+                "lidar2ego_rotation": l_r,
+                "occ_gt_path": gt_rel,
+                "cams": cams,
+                "sweeps": sweeps,
+            }
+        )
         sweeps = []
     return infos
 
@@ -311,7 +346,10 @@ def generate_split(
         raise ValueError("need at least one scene of at least one frame")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [_Job(str(out), split, seed, i, frames_per_scene, scale, extent, keyframes_only, save_maps, jpeg_quality) for i in range(num_scenes)]
+    jobs = [
+        _Job(str(out), split, seed, i, frames_per_scene, scale, extent, keyframes_only, save_maps, jpeg_quality)
+        for i in range(num_scenes)
+    ]
     t0 = time.time()
     if workers <= 1 or num_scenes == 1:
         results = []
@@ -348,7 +386,12 @@ def generate_split(
         "grid_shape": list(grid.dims),
         "jpeg_quality": jpeg_quality,
         "save_maps": save_maps,
-        "lidar": {"translation": _render.LIDAR_TRANSLATION.tolist(), "beams": _render.LIDAR_BEAMS, "elevation_deg": list(_render.LIDAR_ELEVATION), "range": _render.LIDAR_RANGE},
+        "lidar": {
+            "translation": _render.LIDAR_TRANSLATION.tolist(),
+            "beams": _render.LIDAR_BEAMS,
+            "elevation_deg": list(_render.LIDAR_ELEVATION),
+            "range": _render.LIDAR_RANGE,
+        },
         "class_names": list(CLASS_NAMES),
     }
     info_path = out / f"infos_{split}.json"
@@ -365,11 +408,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output root (Occ3D-nuScenes layout)")
     parser.add_argument("--split", default="train", help="split name: writes infos_<split>.json")
     parser.add_argument("--scenes", type=int, default=4, help="number of scenes")
-    parser.add_argument("--frames-per-scene", type=int, default=120, help="12 Hz frames per scene (every 6th is a keyframe)")
+    parser.add_argument(
+        "--frames-per-scene", type=int, default=120, help="12 Hz frames per scene (every 6th is a keyframe)"
+    )
     parser.add_argument("--scale", type=float, default=0.5, help="image scale of the 1600x900 rig (0.5: 800x450)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (output does not depend on it)")
-    parser.add_argument("--extent", type=float, default=80.0, choices=(80.0, 160.0), help="ground-truth box side in metres")
+    parser.add_argument(
+        "--extent", type=float, default=80.0, choices=(80.0, 160.0), help="ground-truth box side in metres"
+    )
     parser.add_argument("--keyframes-only", action="store_true", help="skip the non-keyframe sweeps")
     parser.add_argument("--save-maps", action="store_true", help="also store per-pixel class and depth maps")
     parser.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY)
@@ -378,8 +425,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     path = generate_split(
-        args.out, args.split, args.scenes, args.seed, args.scale, args.frames_per_scene, args.extent,
-        args.workers, args.keyframes_only, args.save_maps, args.jpeg_quality, progress=True,
+        args.out,
+        args.split,
+        args.scenes,
+        args.seed,
+        args.scale,
+        args.frames_per_scene,
+        args.extent,
+        args.workers,
+        args.keyframes_only,
+        args.save_maps,
+        args.jpeg_quality,
+        progress=True,
     )
     n = len(json.loads(path.read_text())["infos"])
     print(f"wrote {n} samples of {args.scenes} scenes to {path} in {time.time() - t0:.1f} s")
