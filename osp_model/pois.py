@@ -102,23 +102,32 @@ def sample_training_points(
     rng: np.random.Generator | None = None,
     scene_range: Sequence[float] = SCENE_RANGE,
     voxel_size: float = OCC3D_VOXEL_SIZE,
+    balance: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
-    When fewer than K voxels are visible, the rest is padded with invisible voxels marked
-    invalid (valid=False) so that batches keep one shape; their labels are 255 (ignored).
-    The jitter is uniform in [-jitter, +jitter] per axis (official code: 0.19 m; the paper's
-    text says 0.1 m); the label stays the voxel's, as a jittered point is still inside it
-    when jitter < voxel_size / 2.
+    A fraction `balance` of the K is drawn class by class: each class present among the
+    visible voxels gets an equal share (fewer when it has fewer voxels; the rest goes to the
+    uniform draw), so a pedestrian's dozen voxels are seen every step, not once in a few
+    hundred. The other points are drawn uniformly from the visible voxels (the official
+    sampling, balance = 0). When fewer than K voxels are visible, the rest is padded with
+    invisible voxels marked invalid (valid=False) so that batches keep one shape; their labels
+    are 255 (ignored). The jitter is uniform in [-jitter, +jitter] per axis (official code:
+    0.19 m; the paper's text says 0.1 m); the label stays the voxel's, as a jittered point is
+    still inside it when jitter < voxel_size / 2.
     Returns points (K, 3) float32, labels (K,) int64, valid (K,) bool.
     """
     rng = np.random.default_rng() if rng is None else rng
     if semantics.shape != mask_camera.shape:
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
+    if not 0.0 <= balance <= 1.0:
+        raise ValueError(f"balance must be in [0, 1], got {balance}")
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
-        chosen = rng.choice(vis, size=num_points, replace=False)
+        balanced = _class_balanced(vis, flat_sem[vis], int(round(balance * num_points)), rng)
+        uniform = rng.choice(vis, size=num_points - len(balanced), replace=False)
+        chosen = np.concatenate([balanced, uniform])
         valid = np.ones(num_points, dtype=bool)
     else:
         invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
@@ -131,6 +140,23 @@ def sample_training_points(
     labels = flat_sem[chosen].astype(np.int64)
     labels[~valid] = 255
     return centres.astype(np.float32), labels, valid
+
+
+def _class_balanced(voxels: np.ndarray, labels: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Up to `count` of `voxels`, an equal share per label present (without replacement)."""
+    if count <= 0:
+        return voxels[:0]
+    classes, sizes = np.unique(labels, return_counts=True)
+    order = np.argsort(sizes)  # the smallest classes first: what they cannot fill goes to the next
+    picked = []
+    left = count
+    for i, c in enumerate(classes[order]):
+        share = left // (len(classes) - i)
+        members = voxels[labels == c]
+        take = min(share, len(members))
+        picked.append(rng.choice(members, size=take, replace=False))
+        left -= take
+    return np.concatenate(picked)
 
 
 def _index_to_centre(

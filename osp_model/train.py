@@ -39,6 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=1, help="samples per step and process")
     p.add_argument("--points", type=int, default=8000, help="training PoIs per sample (K)")
     p.add_argument("--jitter", type=float, default=0.19, help="uniform PoI jitter, metres (paper text: 0.1)")
+    p.add_argument(
+        "--balance",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn class by class (0: uniform over visible voxels, as official)",
+    )
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
     p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
@@ -180,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
         jitter=args.jitter,
         seed=args.seed + 1000 * rank,
         train_region=args.train_region,
+        balance=args.balance,
     )
     if args.class_weights == "data":
         freq = split_class_frequencies(dataset) + 1000.0  # a floor keeps absent classes finite
@@ -236,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
         "points": args.points,
         "jitter": args.jitter,
         "train_region": args.train_region,
+        "balance": args.balance,
         "lr": args.lr,
         "steps_total": args.steps,
         "command": " ".join(sys.argv),

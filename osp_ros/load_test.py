@@ -318,7 +318,7 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
             control.unlink()
             time.sleep(0.3)
             pub_rc = _stop(pub)
-            node_rc = _stop(node)
+            node_rc = _stop(node, timeout=30.0)  # its shutdown may wait 10 s for the frame in progress
             node_text = (tmp / "node.log").read_text(errors="replace")
         finally:
             if watcher is not None:

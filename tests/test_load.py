@@ -9,6 +9,8 @@ import pytest
 
 from osp_ros import load_test
 
+from helpers.timing import scaled
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
@@ -20,9 +22,11 @@ def test_a_short_load_run_reports_consistent_figures(tmp_path: Path) -> None:
     p = argparse.ArgumentParser()
     load_test.add_arguments(p)
     args = p.parse_args(
-        ["--seconds", "4", "--rate", "6", "--scale", "0.18", "--warmup", "0", "--params", str(params), "--out", ""]
+        ["--seconds", f"{scaled(4):g}", "--rate", "6", "--scale", "0.18", "--warmup", "0", "--params", str(params)]
+        + ["--out", ""]
     )
     res = load_test.measure(args, log=lambda _m: None)
+    print(res)  # shown when an assertion below fails
     assert res["image_size"] == [162, 288] and res["sets_published_by_rig"] > 0
     assert res["sets_processed"] >= 1 and res["clouds_received"] >= 1
     # Every complete set is processed or superseded by a newer one; only the set in the

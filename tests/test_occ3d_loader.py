@@ -11,6 +11,7 @@ from PIL import Image
 from osp_model.config import get_preset
 from osp_model.data.occ3d import Occ3DDataset, collate, load_infos
 from osp_model.data.world import generate_split
+from osp_model.geometry import rigid_transform
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
 
 SCALE = 0.1  # written at 90 x 160; the tiny preset reads 160 x 288
@@ -71,9 +72,14 @@ def test_normalisation_and_intrinsics_scaling(split, cfg):
     # RGB order: the per-channel means of the normalised images differ (sky is blue).
     back = item["images"].numpy() * std[None, :, None, None] + mean[None, :, None, None]
     assert back[:, 2].mean() > back[:, 0].mean()
-    # sensor2lidar composes to the same extrinsics on this data.
+    # sensor2lidar: each camera at its exposure (its own ego pose) in the keyframe's ego frame.
     alt = Occ3DDataset(out, info, cfg, train=False, extrinsics="sensor2lidar")[0]
-    assert torch.allclose(alt["cam2ego"], item["cam2ego"], atol=1e-5)
+    e2g = rigid_transform(s["ego2global_rotation"], s["ego2global_translation"])
+    for c, name in enumerate(CAMERA_NAMES):
+        cam = s["cams"][name]
+        cam_e2g = rigid_transform(cam["ego2global_rotation"], cam["ego2global_translation"])
+        want = np.linalg.inv(e2g) @ cam_e2g @ NUSCENES_RIG[name].cam2ego
+        np.testing.assert_allclose(alt["cam2ego"][c].numpy(), want, atol=1e-5)
 
 
 def test_training_points_carry_their_voxel_labels(split, cfg):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from osp_model.classes import FREE
 from osp_model.pois import (
     box_points,
     grid_centers,
@@ -102,3 +103,26 @@ def test_adaptive_low_confidence_selection():
     assert select_low_confidence(conf, fraction=0.0).tolist() == []
     with pytest.raises(ValueError):
         select_low_confidence(conf)
+
+
+def test_balanced_training_points_cover_every_visible_class():
+    """Half the points class by class: a 12-voxel class is drawn whole every time instead of
+    about once in three draws, and the uniform half keeps the scene's proportions."""
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[:, :, 0] = 11  # road
+    sem[50:52, 60:62, 1:4] = 7  # a 12-voxel pedestrian
+    mask = np.zeros(sem.shape, bool)
+    mask[:, :, :8] = True
+    plain = [sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(s))[1] for s in range(20)]
+    bal = [sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(s), balance=0.5)[1] for s in range(20)]
+    assert np.mean([(lb == 7).sum() for lb in plain]) < 1.0
+    assert all((lb == 7).sum() >= 12 for lb in bal)  # its share exceeds its size: all of it
+    for lb in bal:
+        counts = np.bincount(lb, minlength=18)
+        assert counts[11] > 300 and counts[FREE] > 300 and len(lb) == 2000
+    # balance 0 is the plain uniform draw, draw for draw.
+    a = sample_training_points(sem, mask, 500, 0.1, np.random.default_rng(3))
+    b = sample_training_points(sem, mask, 500, 0.1, np.random.default_rng(3), balance=0.0)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    with pytest.raises(ValueError, match="balance"):
+        sample_training_points(sem, mask, 10, balance=1.5)

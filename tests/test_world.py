@@ -1,12 +1,13 @@
 """The synthetic world: determinism, ground-truth consistency, classes, the written layout."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from osp_model.classes import FREE
+from osp_model.classes import CLASS_NAMES, FREE
 from osp_model.data import render as R
 from osp_model.data.scene import GROUND_CLASSES, KEYFRAME_INTERVAL, VoxelGrid, make_scene
 from osp_model.data.world import (
@@ -20,6 +21,7 @@ from osp_model.geometry import project_points, quaternion_to_matrix, rigid_trans
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG, rig_arrays
 
 SCALE = 0.1  # 90 x 160 images
+C_DRIVEABLE = CLASS_NAMES.index("driveable_surface")
 FRAMES = 7  # keyframes 0 and 6, sweeps 1..5
 
 
@@ -32,8 +34,9 @@ def split(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frame():
+    """All six cameras at the frame instant: surfaces in the image are where the ground truth is."""
     scene = make_scene(scene_seed(0, "train", 3), num_frames=1)
-    return scene, render_frame(scene, 0, scale=0.15)
+    return scene, render_frame(scene, 0, scale=0.15, exposure=False)
 
 
 def _npz(path):
@@ -78,6 +81,52 @@ def _pixel_hits(fr, scale):
     cam = np.repeat(np.arange(n), h * w)
     dist = np.where(np.isfinite(fr.depth), fr.depth / cos, np.inf).reshape(-1)
     return origins[cam], dirs, dist, fr.classes.reshape(-1)
+
+
+def _moving_ego_scene(speed: float = 15.0, frame: int = 12):
+    """A scene whose ego passes its usual place at `frame` at `speed`, every object parked
+    where it is then: only the ego moves."""
+    scene = make_scene(scene_seed(0, "train", 3), num_frames=frame + 1)
+    x0, d, v = scene.ego_track
+    t = scene.time(frame)
+    return dataclasses.replace(
+        scene,
+        ego_track=(x0 + (v - speed) * t, d, speed),
+        obj_moving=np.zeros_like(scene.obj_moving),
+        obj_pose=scene.object_poses(frame),
+    )
+
+
+def test_cameras_expose_at_their_own_time_and_cam2frame_places_them():
+    """With the ego at 15 m/s the later cameras see the world from up to 0.6 m further on:
+    surface points land in ground-truth voxels with cam2frame (the sensor2lidar of the infos),
+    and visibly less often with the calibrated rig alone."""
+    scene = _moving_ego_scene()
+    fr = render_frame(scene, 12, scale=0.15)
+    offsets = camera_time_offsets()
+    late = CAMERA_NAMES.index("CAM_FRONT_LEFT")
+    moved = np.linalg.norm(fr.cam_ego2global[:, :3, 3] - fr.ego2global[None, :3, 3], axis=1)
+    np.testing.assert_allclose(moved, [15.0 * offsets[c] * 1e-6 for c in CAMERA_NAMES], rtol=0.02, atol=1e-6)
+    np.testing.assert_allclose(fr.cam2frame[0], fr.cam2ego[0], atol=1e-9)  # CAM_FRONT fires at the frame instant
+    _, dirs, origins, cos = R._pixel_rays(0.15)
+    n, h, w = fr.classes.shape
+    occupied = fr.gt.semantics != FREE
+    hits = {}
+    for name, rig_to_frame in (
+        ("cam2frame", fr.cam2frame @ np.linalg.inv(fr.cam2ego)),
+        ("rig", np.eye(4)[None].repeat(n, 0)),
+    ):
+        sl = slice(late * h * w, (late + 1) * h * w)
+        dist = np.where(np.isfinite(fr.depth[late]), fr.depth[late] / cos[late], np.inf).reshape(-1)
+        fin = np.isfinite(dist) & (fr.classes[late].reshape(-1) != C_DRIVEABLE)  # objects and buildings
+        m = rig_to_frame[late]
+        pts = (origins[late] + dist[fin, None] * dirs[sl][fin]) @ m[:3, :3].T + m[:3, 3]
+        idx, inside = fr.gt.grid.index(pts)
+        hits[name] = float(np.mean(occupied[tuple(idx[inside].T)]))
+    assert hits["cam2frame"] > 0.99 and hits["rig"] < hits["cam2frame"] - 0.05, hits
+    still = render_frame(scene, 12, scale=0.15, exposure=False)
+    np.testing.assert_allclose(still.cam2frame, still.cam2ego, atol=1e-9)
+    assert not np.array_equal(still.images[late], fr.images[late]) and np.array_equal(still.images[0], fr.images[0])
 
 
 def test_pixel_class_matches_voxel_of_its_surface(frame):
@@ -250,7 +299,10 @@ def test_written_layout(split):
             s2e = rigid_transform(c["sensor2ego_rotation"], c["sensor2ego_translation"])
             assert np.allclose(s2e, NUSCENES_RIG[name].cam2ego, atol=1e-9)
             s2l = rigid_transform(np.asarray(c["sensor2lidar_rotation"]), c["sensor2lidar_translation"])
-            assert np.allclose(l2e @ s2l, s2e, atol=1e-9)
+            # The camera at its exposure (its own ego pose) in the keyframe's ego frame.
+            e2g = rigid_transform(s["ego2global_rotation"], s["ego2global_translation"])
+            cam_e2g = rigid_transform(c["ego2global_rotation"], c["ego2global_translation"])
+            assert np.allclose(l2e @ s2l, np.linalg.inv(e2g) @ cam_e2g @ s2e, atol=1e-9)
     # Keyframe chains, 2 Hz timestamps, sweeps in between.
     by_scene = {}
     for s in infos:

@@ -83,6 +83,7 @@ class Occ3DDataset(Dataset):
         cameras: Sequence[str] = CAMERA_NAMES,
         extrinsics: str | None = None,
         train_region: float | None = None,
+        balance: float = 0.0,
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -105,6 +106,7 @@ class Occ3DDataset(Dataset):
         self.cameras = tuple(cameras)
         self.extrinsics = extrinsics
         self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
+        self.balance = balance  # fraction of the training points drawn class by class
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -229,7 +231,7 @@ class Occ3DDataset(Dataset):
             if self.train_region is not None:  # paper Table 4: train inside a square, test beyond it
                 mask = mask & _square(sem.shape, scene_range, voxel, self.train_region)
             pts, labels, valid = sample_training_points(
-                sem, mask, self.num_points, self.jitter, rng, scene_range=scene_range, voxel_size=voxel
+                sem, mask, self.num_points, self.jitter, rng, scene_range, voxel, balance=self.balance
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
             item["labels"] = torch.from_numpy(np.asarray(labels, np.int64))

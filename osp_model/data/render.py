@@ -16,6 +16,7 @@ iteration, used for the camera and lidar visibility masks and by the tests.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -244,11 +245,20 @@ def _screen_rects(prims: Primitives, rig_k: np.ndarray, rig_t: np.ndarray, image
     return rect
 
 
-def render(prims: Primitives, road: Road, ego2global: np.ndarray, scale: float) -> RenderResult:
+def render(
+    prims: Primitives, road: Road, ego2global: np.ndarray, scale: float, cameras: Sequence[int] | None = None
+) -> RenderResult:
     """Render the nuScenes rig at `scale` (0.5: 450x800) seeing `prims` (ego frame) on the
-    ground of `road`; `ego2global` places the ego in the world (ground classes, sun)."""
+    ground of `road`; `ego2global` places the ego in the world (ground classes, sun).
+    `cameras` (indices into the rig) renders only those, in that order."""
     rig = Rig.nuscenes(scale)
     dirs, flat_dirs, origins, cosang = _pixel_rays(float(scale))
+    if cameras is not None:
+        sel = list(cameras)
+        hw = dirs.shape[2] * dirs.shape[3]
+        flat_dirs = flat_dirs.reshape(dirs.shape[0], hw, 3)[sel].reshape(-1, 3)
+        dirs, origins, cosang = dirs[sel], origins[sel], cosang[sel]
+        rig = Rig(rig.intrinsics[sel], rig.cam2ego[sel], rig.image_size, tuple(rig.names[i] for i in sel))
     n, _, h, w = dirs.shape
     tbuf = np.full((n, h, w), np.inf, np.float32)
     pbuf = np.full((n, h, w), -2, np.int32)

@@ -241,10 +241,10 @@ class Scene:
     ego_track: tuple[float, float, float]  # (x0, d, vx)
     info: dict = field(default_factory=dict)
 
-    def time(self, frame: int) -> float:
+    def time(self, frame: float) -> float:
         return frame / FRAME_RATE
 
-    def ego_pose(self, frame: int) -> np.ndarray:
+    def ego_pose(self, frame: float) -> np.ndarray:
         """ego2global (4, 4) at a frame: the ego's rear axle on its lane's centreline."""
         x0, d, vx = self.ego_track
         x = x0 + vx * self.time(frame)
@@ -255,7 +255,7 @@ class Scene:
         t[0, 3], t[1, 3] = float(px), float(py)
         return t
 
-    def object_poses(self, frame: int) -> np.ndarray:
+    def object_poses(self, frame: float) -> np.ndarray:
         """(O, 3) world poses (x, y, yaw) of all objects at a frame."""
         pose = self.obj_pose.copy()
         m = self.obj_moving
@@ -266,7 +266,7 @@ class Scene:
             pose[m] = np.stack([px, py, self.road.heading(x) + flip * math.pi], axis=1)
         return pose
 
-    def primitives_at(self, frame: int) -> Primitives:
+    def primitives_at(self, frame: float) -> Primitives:
         """All primitives at a frame, in the world frame."""
         pose = self.object_poses(frame)[self.part_object]
         c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])

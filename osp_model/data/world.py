@@ -11,9 +11,12 @@ frame is a keyframe (a 2 Hz sample) with Occ3D ground truth in the ego frame of 
 Every ray marks the voxels it crosses until it stops or leaves the grid (rays into the sky
 included), so "visible" means "observed, free or occupied".
 
-All cameras of a frame see the world at the frame's instant; their timestamps carry
-nuScenes-like firing offsets (within 50 ms) as metadata only, so the calibration in the
-infos is exact for the images.
+Each camera sees the world at its own exposure: the cameras fire one after another as in
+nuScenes (`camera_time_offsets`, within 50 ms of the frame instant, which is the keyframe's
+lidar time), with the ego and the objects moved on to that instant. So the calibrated
+sensor2ego is exact only in the camera's own ego frame; the infos' `sensor2lidar_*` place
+each camera, at its exposure, in the frame's lidar frame (as nuScenes' infos do), and each
+camera entry carries its own `ego2global_*`.
 
 Layout under the output root (as Occ3D-nuScenes):
     samples/<CAM>/<scene>__<CAM>__<timestamp>.jpg       keyframe images
@@ -67,15 +70,22 @@ class Frame:
     """One 12 Hz frame: six images and what produced them."""
 
     index: int
-    timestamp: int  # microseconds
+    timestamp: int  # microseconds, the frame instant (the keyframe's lidar time)
     is_keyframe: bool
-    ego2global: np.ndarray  # (4, 4)
+    ego2global: np.ndarray  # (4, 4) at the frame instant
     images: np.ndarray  # (6, H, W, 3) uint8 RGB
     classes: np.ndarray  # (6, H, W) uint8, per-pixel class of the surface seen (17 = sky)
     depth: np.ndarray  # (6, H, W) float32 along the optical axis, inf = sky
     intrinsics: np.ndarray  # (6, 3, 3) at the image size
-    cam2ego: np.ndarray  # (6, 4, 4)
+    cam2ego: np.ndarray  # (6, 4, 4) the calibrated rig (sensor2ego, each in its own ego frame)
     gt: GroundTruth | None
+    cam_ego2global: np.ndarray | None = None  # (6, 4, 4) the ego at each camera's exposure
+    cam2frame: np.ndarray | None = None  # (6, 4, 4) each camera at its exposure, in the frame's ego frame
+
+    def camera_times_us(self) -> np.ndarray:
+        """(6,) microsecond stamps of the exposures."""
+        offsets = camera_time_offsets()
+        return np.array([self.timestamp + offsets[c] for c in CAMERA_NAMES], np.int64)
 
 
 def is_keyframe(frame: int) -> bool:
@@ -153,30 +163,34 @@ def render_frame(
     with_gt: bool | None = None,
     extent: float = 80.0,
     scene_index: int = 0,
+    exposure: bool = True,
 ) -> Frame:
     """Render one frame of a scene by the six cameras at `scale` (0.5: 450x800).
 
-    Ground truth is computed for keyframes unless `with_gt` says otherwise.
+    With `exposure` each camera sees the world at its own firing time (the ego and the
+    objects moved on by its offset); without, all at the frame instant. Ground truth (in the
+    frame instant's ego frame) is computed for keyframes unless `with_gt` says otherwise.
     """
     if not 0 <= frame < scene.num_frames:
         raise ValueError(f"frame {frame} outside the scene's {scene.num_frames} frames")
     ego2global = scene.ego_pose(frame)
-    prims = scene.primitives_at(frame).transformed(np.linalg.inv(ego2global))
-    result = _render.render(prims, scene.road, ego2global, scale)
     rig = _render.Rig.nuscenes(scale)
+    offsets = camera_time_offsets()
+    parts, poses = [], []
+    for c, name in enumerate(CAMERA_NAMES):
+        at = frame + (offsets[name] * 1e-6 * FRAME_RATE if exposure else 0.0)  # a fractional frame index
+        pose = scene.ego_pose(at)
+        prims = scene.primitives_at(at).transformed(np.linalg.inv(pose))
+        parts.append(_render.render(prims, scene.road, pose, scale, cameras=[c]))
+        poses.append(pose)
+    images, classes, depth = (np.concatenate([getattr(r, k) for r in parts]) for k in ("images", "classes", "depth"))
+    cam_e2g = np.stack(poses)
+    cam2frame = np.linalg.inv(ego2global)[None] @ cam_e2g @ rig.cam2ego
     key = is_keyframe(frame)
     gt = ground_truth(scene, frame, extent) if (key if with_gt is None else with_gt) else None
+    stamp = frame_timestamp(scene_index, frame)
     return Frame(
-        frame,
-        frame_timestamp(scene_index, frame),
-        key,
-        ego2global,
-        result.images,
-        result.classes,
-        result.depth,
-        rig.intrinsics,
-        rig.cam2ego,
-        gt,
+        frame, stamp, key, ego2global, images, classes, depth, rig.intrinsics, rig.cam2ego, gt, cam_e2g, cam2frame
     )
 
 
@@ -248,7 +262,8 @@ def _write_scene(job: _Job) -> list[dict]:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(_jpeg(frame.images[c], job.jpeg_quality))
             s2e = rig.cam2ego[c]
-            s2l = ego2lidar @ s2e
+            s2l = ego2lidar @ frame.cam2frame[c]  # the camera at its exposure, in the frame's lidar frame
+            c_t, c_r = _pose_fields(frame.cam_ego2global[c])
             cams[cam] = {
                 "data_path": rel,
                 "type": cam,
@@ -259,6 +274,8 @@ def _write_scene(job: _Job) -> list[dict]:
                 "sensor2ego_rotation": [float(v) for v in matrix_to_quaternion(s2e[:3, :3])],
                 "sensor2lidar_rotation": s2l[:3, :3].tolist(),
                 "sensor2lidar_translation": [float(v) for v in s2l[:3, 3]],
+                "ego2global_translation": c_t,
+                "ego2global_rotation": c_r,
             }
         e_t, e_r = _pose_fields(frame.ego2global)
         if not key:
