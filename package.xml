@@ -7,19 +7,32 @@
   <maintainer email="osp@example.com">osp team</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key is a Jazzy package or a rosdep key that exists; tests/test_packaging.py checks
+       them against the code's imports. The bag tools' rosbags and mcap have no rosdep key: pip. -->
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
-  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>osp_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-pil</exec_depend>
-  <!-- PyTorch has no rosdep key that gives a CPU build; install it with pip (see README). -->
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- The distribution's CPU build; for a CUDA build install torch with pip instead (README). -->
+  <exec_depend>python3-torch</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-catkin-pkg</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
