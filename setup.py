@@ -23,7 +23,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
-        ("lib/" + package_name, ["scripts/occupancy_node"]),
+        ("lib/" + package_name, ["scripts/occupancy_node", "scripts/occupancy_lifecycle_node"]),
     ],
     python_requires=">=3.10",
     # torch is left to the user (pip install torch==<a CPU or CUDA build>): a bare "torch"
@@ -37,13 +37,14 @@ setup(
             "ros-jazzy-rmw-fastrtps-cpp",
         ],
         "bags": ["mcap", "mcap-ros2-support", "rosbags"],
-        "test": ["pytest", "hypothesis", "ruff==0.17.7"],
+        "test": ["pytest", "hypothesis", "catkin_pkg", "ruff==0.17.7"],
         "nuscenes": ["nuscenes-devkit"],
     },
     entry_points={
         "console_scripts": [
             "osp = osp_ros.cli:main",
             "occupancy_node = osp_ros.occupancy_node:main",
+            "occupancy_lifecycle_node = osp_ros.lifecycle_node:main",
         ],
     },
     zip_safe=True,

@@ -1,17 +1,23 @@
 # Parameters of the osp occupancy node, with their defaults (osp_ros/params.py is the
 # reference: a test keeps this file equal to it). Use with
 #   occupancy_node --ros-args --params-file config/osp.params.yaml
+# "/**:" applies to the node whatever its name and namespace (a launch file's namespace too).
 # "(ro)" = read-only: fixed at start-up. The others can change at run time
 # (`ros2 param set /occupancy_node pois.mode boxes`); a bad value is rejected with the reason.
-occupancy_node:
+# Inputs are the private topics ~/input/<camera>/image[/compressed] and ~/input/<camera>/camera_info:
+# remap them (README: topics and remaps). QoS per topic: qos_overrides.<topic>.subscription.reliability
+# and .depth, e.g. (the topic as resolved, after remapping):
+#   qos_overrides:
+#     /CAM_FRONT/image_rect_compressed:
+#       subscription: {reliability: reliable, depth: 10}
+/**:
   ros__parameters:
     # -- inputs (ro) --
     cameras: [CAM_FRONT, CAM_FRONT_RIGHT, CAM_FRONT_LEFT, CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT]
     anchor_camera: CAM_FRONT                       # its frames open a set; the cloud has its stamp
-    image_topic_pattern: "/{camera}/image_rect_compressed"
-    info_topic_pattern: "/{camera}/camera_info"
     image_transport: compressed                    # compressed (CompressedImage) | raw (Image)
-    qos:
+    images_rectified: true                         # true: project with P; false: K, undistort with D
+    qos:                                           # deprecated: the default of every qos_overrides
       reliability: best_effort                     # best_effort (SensorDataQoS) | reliable
       depth: 5
     # -- synchronisation (ro, except stale_timeout) --
@@ -23,8 +29,10 @@ occupancy_node:
       min_cameras: 1                               # degraded mode floor; = number of cameras: off
     stale_timeout: 1.0                             # s without images: camera stale, WARN, not used
     # -- calibration and model (ro) --
+    extrinsics_source: auto                        # tf (/tf_static) | yaml (calibration_file) | auto
+    extrinsics_wait: 2.0                           # s auto waits for /tf_static to reach every camera
     calibration_file: ""                           # "" = installed config/calibration_nuscenes.yaml
-    base_frame: base_link                          # must be the calibration's base_frame
+    base_frame: base_link                          # the calibration's base_frame / the TF target frame
     model:
       checkpoint: ""                               # "" = the shipped model
       device: cpu                                  # cpu | cuda
@@ -46,5 +54,8 @@ occupancy_node:
     service:
       max_points: 100000
       stamp_tolerance: 0.5                         # s between a query stamp and a cached frame
+    lazy: false                                    # no inference without a cloud subscriber or query
+    lazy_timeout: 5.0                              # s after a query that lazy mode keeps inferring
     diagnostics:
       period: 1.0                                  # s (ro)
+      max_processing_time: 1.0                     # s per frame before WARN; 0 = no budget

@@ -2,7 +2,7 @@
 # mode, so points no camera sees are counted but not predicted). Every other parameter keeps
 # its default (config/osp.params.yaml). `osp bench` table 7 replays the fixture with it:
 #   osp replay msg_fixtures/drive_small out/region_40m --params config/region_40m.params.yaml
-occupancy_node:
+/**:
   ros__parameters:
     pois:
       mode: grid

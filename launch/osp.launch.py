@@ -1,52 +1,111 @@
-"""Launch the osp occupancy node with its parameters file (needs a full ROS 2 install:
-launch and launch_ros are not on PyPI).
+"""Launch the osp occupancy node (needs a full ROS 2 install: launch and launch_ros are not on PyPI).
 
-    ros2 launch osp_ros osp.launch.py
-    ros2 launch osp_ros osp.launch.py params_file:=/path/my.params.yaml use_sim_time:=true shm:=true
+    ros2 launch osp_ros osp.launch.py inputs:=nuscenes use_sim_time:=true
+    ros2 launch osp_ros osp.launch.py namespace:=perception inputs:=autoware \
+        params_file:=/path/my.params.yaml shm:=true
+    ros2 launch osp_ros osp.launch.py lifecycle:=true     # then: ros2 lifecycle set ... configure
 
-The checkpoint, cameras, topics and PoIs are set in the params file.
-
-`shm:=true` points Fast DDS at config/fastdds_shm.xml (shared memory for large images); the
-camera drivers or the bag player need the same FASTDDS_DEFAULT_PROFILES_FILE to benefit.
+Arguments:
+    namespace     the node's namespace ('' = none); its private topics, services and the
+                  cloud move under it, and the params file's `/**:` section still applies
+    node_name     default occupancy_node
+    params_file   default the installed config/osp.params.yaml
+    inputs        remap preset of the camera inputs (osp_ros/topics.py): none (the private
+                  ~/input/<camera>/... names), nuscenes, autoware; the cameras are the
+                  params file's `cameras`
+    remaps_file   optional YAML mapping {from: to} of further remap rules (they win over the
+                  preset's), e.g. {"~/input/CAM_FRONT/image": /front/image_rect}
+    use_sim_time  use /clock (bag playback, simulation)
+    lifecycle     start the managed node (occupancy_lifecycle_node) instead of the plain one
+    shm           point Fast DDS at config/fastdds_shm.xml (shared memory for large images;
+                  the camera drivers or the bag player need the same FASTDDS_DEFAULT_PROFILES_FILE)
 """
 
 import os
 
+import yaml
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
 
 from launch import LaunchDescription
+
+ARGUMENTS = {
+    "namespace": ("", "the node's namespace ('' = none)"),
+    "node_name": ("occupancy_node", "the node's name"),
+    "inputs": ("none", "remap preset of the camera inputs: none, nuscenes, autoware"),
+    "remaps_file": ("", "YAML {from: to} of further remap rules (win over the preset)"),
+    "use_sim_time": ("false", "use /clock (bag playback, simulation)"),
+    "lifecycle": ("false", "start the managed (lifecycle) node"),
+    "shm": ("false", "use the Fast DDS shared-memory profile"),
+}
+
+
+def _cameras(params_file: str) -> list[str]:
+    """The params file's `cameras` (its `/**:` section, else any node's), else the defaults."""
+    from osp_ros.params import DEFAULTS
+
+    with open(params_file, encoding="utf-8") as f:
+        doc = yaml.safe_load(f) or {}
+    for section in doc.values():
+        cams = ((section or {}).get("ros__parameters") or {}).get("cameras")
+        if cams:
+            return [str(c) for c in cams]
+    return list(DEFAULTS["cameras"])
+
+
+def _remaps(preset: str, remaps_file: str, cameras: list[str]) -> list[tuple[str, str]]:
+    from osp_ros.topics import preset_remaps
+
+    extra: list[tuple[str, str]] = []
+    if remaps_file:
+        with open(remaps_file, encoding="utf-8") as f:
+            extra = [(str(a), str(b)) for a, b in (yaml.safe_load(f) or {}).items()]
+    return extra + preset_remaps(preset, cameras)
+
+
+def _node(context, *_args, **_kwargs):
+    def arg(name: str) -> str:
+        return LaunchConfiguration(name).perform(context)
+
+    params_file = arg("params_file")
+    remaps = _remaps(arg("inputs"), arg("remaps_file"), _cameras(params_file))
+    lifecycle = arg("lifecycle").lower() in ("true", "1", "yes")
+    kind = LifecycleNode if lifecycle else Node
+    return [
+        kind(
+            package="osp_ros",
+            executable="occupancy_lifecycle_node" if lifecycle else "occupancy_node",
+            name=arg("node_name"),
+            namespace=arg("namespace"),
+            output="screen",
+            emulate_tty=True,
+            parameters=[params_file, {"use_sim_time": arg("use_sim_time").lower() in ("true", "1", "yes")}],
+            remappings=remaps,
+        )
+    ]
 
 
 def generate_launch_description() -> LaunchDescription:
     share = get_package_share_directory("osp_ros")
-    params_file = LaunchConfiguration("params_file")
+    declared = [
+        DeclareLaunchArgument(
+            "params_file",
+            default_value=os.path.join(share, "config", "osp.params.yaml"),
+            description="node parameters (ROS params file, `/**:` section)",
+        )
+    ]
+    declared += [DeclareLaunchArgument(n, default_value=d, description=h) for n, (d, h) in ARGUMENTS.items()]
     return LaunchDescription(
         [
-            DeclareLaunchArgument(
-                "params_file",
-                default_value=os.path.join(share, "config", "osp.params.yaml"),
-                description="node parameters (ROS params file)",
-            ),
-            DeclareLaunchArgument(
-                "use_sim_time", default_value="false", description="use /clock (bag playback, simulation)"
-            ),
-            DeclareLaunchArgument("shm", default_value="false", description="use the Fast DDS shared-memory profile"),
+            *declared,
             SetEnvironmentVariable(
                 "FASTDDS_DEFAULT_PROFILES_FILE",
                 os.path.join(share, "config", "fastdds_shm.xml"),
                 condition=IfCondition(LaunchConfiguration("shm")),
             ),
-            Node(
-                package="osp_ros",
-                executable="occupancy_node",
-                name="occupancy_node",
-                output="screen",
-                emulate_tty=True,
-                parameters=[params_file, {"use_sim_time": LaunchConfiguration("use_sim_time")}],
-            ),
+            OpaqueFunction(function=_node),
         ]
     )

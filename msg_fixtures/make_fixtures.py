@@ -65,15 +65,17 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
         static_transforms,
     )
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, rgb_to_compressed_msg
-    from osp_ros.params import DEFAULTS
+    from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
     num_frames = int(round(seconds * FRAME_RATE))
     if num_frames < 1:
         raise ValueError(f"--seconds {seconds} gives no frame at {FRAME_RATE:g} Hz")
     scene = make_scene(seed, num_frames)
     offsets_us = camera_time_offsets()
-    image_topic = {c: DEFAULTS["image_topic_pattern"].format(camera=c) for c in CAMERA_NAMES}
-    info_topic = {c: DEFAULTS["info_topic_pattern"].format(camera=c) for c in CAMERA_NAMES}
+    # nuScenes bag names (the Foxglove converter's): the node takes them through the `nuscenes`
+    # remap preset (osp_ros/topics.py), as it would a real converted nuScenes bag.
+    image_topic = {c: nuscenes_image_topic(c) for c in CAMERA_NAMES}
+    info_topic = {c: nuscenes_info_topic(c) for c in CAMERA_NAMES}
 
     with BagWriter(bag, compress=True) as w:
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())

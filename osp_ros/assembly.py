@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from .params import DEFAULTS, check_value
+from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
@@ -33,13 +33,15 @@ __all__ = [
     "confidence_threshold",
     "load_checkpoint",
     "load_params_file",
+    "no_extrinsics_reason",
     "no_info_reason",
     "poi_spec",
     "result_to_cloud",
 ]
 
 NODE_NAME = "occupancy_node"
-_RCLPY_PARAMS = {"use_sim_time", "start_type_description_service"}  # rclpy's own, not ours
+_RCLPY_PARAMS = {"use_sim_time", "start_type_description_service", CLASS_NAMES_PARAM}  # not ours to set
+_RCLPY_PREFIXES = ("qos_overrides.",)  # rclpy's QoSOverridingOptions parameters
 
 
 class ConfigError(ValueError):
@@ -112,8 +114,10 @@ def load_params_file(path: str | os.PathLike, node_name: str = NODE_NAME) -> tup
     ignored: list[str] = []
     for sec in sections:
         for name, value in _flatten(sec).items():
+            if name in REMOVED:
+                raise ConfigError(f"params file {path}: {name} was removed: {REMOVED[name]}")
             if name not in DEFAULTS:
-                if name not in _RCLPY_PARAMS:
+                if name not in _RCLPY_PARAMS and not name.startswith(_RCLPY_PREFIXES):
                     ignored.append(name)
                 continue
             want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
@@ -138,9 +142,9 @@ def check_values(values: Mapping[str, Any]) -> None:
         raise ConfigError(f"anchor_camera {values['anchor_camera']!r} is not one of cameras {cams}")
     if values["sync.min_cameras"] > len(cams):
         raise ConfigError(f"sync.min_cameras {values['sync.min_cameras']} is more than the {len(cams)} cameras")
-    for key in ("image_topic_pattern", "info_topic_pattern"):
-        if "{camera}" not in values[key]:
-            raise ConfigError(f"{key} {values[key]!r} must contain {{camera}}")
+    bad = [c for c in cams if not c or not all(ch.isalnum() or ch == "_" for ch in c) or c[0].isdigit()]
+    if bad:  # each name is a topic name token (~/input/<camera>/...)
+        raise ConfigError(f"camera names must be letters, digits and '_' (not first a digit), got {bad}")
 
 
 def poi_spec(values: Mapping[str, Any]) -> PoiSpec:
@@ -242,6 +246,15 @@ def no_info_reason(pipeline: Any, frame_set: FrameSet) -> str | None:
     """
     no_info = [c for c in frame_set.cameras if not pipeline.has_intrinsics(c)]
     return "no CameraInfo " + ", ".join(no_info) if no_info else None
+
+
+def no_extrinsics_reason(pipeline: Any, frame_set: FrameSet) -> str | None:
+    """The drop reason for a set holding a camera whose extrinsics are not known yet, else None.
+
+    (extrinsics_source auto still deciding, or /tf_static not reaching the camera's frame.)
+    """
+    missing = [c for c in frame_set.cameras if c not in pipeline.extrinsics]
+    return "no extrinsics " + ", ".join(missing) if missing else None
 
 
 def result_to_cloud(result: Any, base_frame: str):

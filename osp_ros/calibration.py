@@ -19,8 +19,9 @@ by its image frame_id or its name, or raises KeyError. Two sources implement it:
     a missing key or a non-finite value is an error naming the camera and the key.
 
 `StaticTransformExtrinsics(base_frame)` is fed geometry_msgs/TransformStamped messages as
-found on /tf_static (header.frame_id = parent, child_frame_id = child) and composes chains
-such as base_link -> camera_link -> camera_optical_frame, without tf2.
+found on /tf_static (header.frame_id = parent, child_frame_id = child) and looks camera
+frames up through chains such as base_link -> camera_link -> camera_optical_frame, in a
+`transforms.TransformBuffer` (no tf2 needed).
 
 `write_calibration_yaml(path, rig)` writes the format above, e.g. from osp_model.rig; run
 `python -m osp_ros.calibration config/calibration_nuscenes.yaml` to regenerate the shipped file.
@@ -242,40 +243,45 @@ class YamlExtrinsics(ExtrinsicsSource):
 class StaticTransformExtrinsics(ExtrinsicsSource):
     """Extrinsics from static transforms (geometry_msgs/TransformStamped, as on /tf_static).
 
-    Each transform is parent (header.frame_id) -> child (child_frame_id); `get` composes the
-    chain from a camera frame up to `base_frame`. `aliases` maps camera names to frame_ids so
-    that cameras can also be asked for by name. A later transform for the same child replaces
-    the earlier one, as tf2 does for static transforms.
+    A `transforms.TransformBuffer` holds the tree; `get(camera)` looks the camera's frame up
+    in `base_frame` (through any chain, e.g. base_link -> camera_link -> camera_optical_frame).
+    `aliases` maps camera names to frame ids (the node sets them from each CameraInfo's
+    header.frame_id) so that cameras can be asked for by name.
     """
 
     def __init__(self, base_frame: str, aliases: Mapping[str, str] | None = None) -> None:
+        from .transforms import TransformBuffer
+
         if not str(base_frame).strip():
             raise CalibrationError("base_frame must be a non-empty string")
         self._base = _norm_frame(base_frame)
         self._aliases = {str(k): _norm_frame(v) for k, v in (aliases or {}).items()}
-        self._parent: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, child2parent)
+        self.buffer = TransformBuffer()
 
     @property
     def base_frame(self) -> str:
         return self._base
 
-    def add(self, msg: Any) -> None:
-        """Add one TransformStamped, or every transform of a TFMessage-like (`.transforms`)."""
-        if hasattr(msg, "transforms"):
-            self.add_all(msg.transforms)
-            return
-        parent = _norm_frame(msg.header.frame_id)
-        child = _norm_frame(msg.child_frame_id)
-        where = f"transform {parent!r} -> {child!r}"
-        if not parent or not child:
-            raise CalibrationError(f"{where}: header.frame_id and child_frame_id must be set")
-        if parent == child:
-            raise CalibrationError(f"{where}: a frame cannot be its own parent")
-        tr, rot = msg.transform.translation, msg.transform.rotation
-        t = _vector([tr.x, tr.y, tr.z], 3, f"{where}: translation")
-        # geometry_msgs quaternions are (x, y, z, w); osp_model.geometry takes (w, x, y, z).
-        q = _unit_quaternion(_vector([rot.w, rot.x, rot.y, rot.z], 4, f"{where}: rotation"), f"{where}: rotation")
-        self._parent[child] = (parent, rigid_transform(q, t))
+    def set_alias(self, camera: str, frame: str) -> bool:
+        """Name `frame` as the frame of camera `camera`; True when that changed it."""
+        frame = _norm_frame(frame)
+        changed = self._aliases.get(camera) != frame
+        self._aliases[camera] = frame
+        return changed
+
+    def alias(self, camera: str) -> str | None:
+        """The frame id named for a camera, or None."""
+        return self._aliases.get(camera)
+
+    def add(self, msg: Any) -> int:
+        """Add one TransformStamped, or every transform of a TFMessage-like (`.transforms`);
+        returns how many changed the tree. CalibrationError for a transform that cannot be used."""
+        from .transforms import TransformError
+
+        try:
+            return self.buffer.add(msg)
+        except TransformError as exc:
+            raise CalibrationError(str(exc)) from None
 
     def add_all(self, msgs: Iterable[Any]) -> None:
         """Add several TransformStamped."""
@@ -285,26 +291,11 @@ class StaticTransformExtrinsics(ExtrinsicsSource):
     @property
     def frames(self) -> tuple[str, ...]:
         """Every child frame received so far (connected to base_frame or not)."""
-        return tuple(self._parent)
+        return self.buffer.frames
 
     def get(self, camera: str) -> np.ndarray:
         frame = self._aliases.get(camera, _norm_frame(camera))
-        out = np.eye(4)
-        seen = {frame}
-        node = frame
-        while node != self._base:
-            link = self._parent.get(node)
-            if link is None:
-                raise KeyError(
-                    f"no static transform chain from {frame!r} to {self._base!r} "
-                    f"(stops at {node!r}; known child frames: {', '.join(self._parent) or 'none'})"
-                )
-            node, t = link
-            if node in seen:
-                raise KeyError(f"static transforms from {frame!r} form a cycle at {node!r}")
-            seen.add(node)
-            out = t @ out
-        return out
+        return self.buffer.lookup(self._base, frame)
 
 
 def _num(v: float) -> str:

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fixtures": ("msg_fixtures.make_fixtures", "render a synthetic drive into a rosbag2 MCAP bag (reproducible)"),
     "replay": ("osp_ros.replay", "run the node's sync and inference offline over a bag, write the clouds to a bag"),
     "play": ("osp_ros.play", "publish a bag's messages at their recorded rate, with /clock"),
+    "remaps": ("osp_ros.topics", "the node's input remap rules of a preset (nuscenes, autoware), as --ros-args"),
     "render": ("osp_ros.render", "pictures (bird's-eye map, cameras) of a bag's clouds"),
     "demo": ("osp_ros.demo", "the main job on the embedded default: replay the fixture drive, score it, draw it"),
     "nuscenes-to-bag": ("osp_ros.nuscenes_to_bag", "convert one nuScenes scene (JSON tables) to a rosbag2 MCAP bag"),

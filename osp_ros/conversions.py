@@ -13,21 +13,21 @@ Images
 
 PointCloud2 layout written by `points_to_cloud` (little-endian, height 1, is_dense True
 unless some point is NaN/Inf)
-    Fields sit at natural 4-byte alignment, 4-byte fields first and the 1-byte label last,
-    and `point_step` is rounded up to a multiple of 4 so every point starts aligned.
-    `msg.fields` lists them in offset order; absent optional fields take no space:
+    Every field is 4 bytes at a 4-byte offset; `msg.fields` lists them in offset order and
+    absent optional fields take no space:
 
         name        type     offset
         x           FLOAT32  0
         y           FLOAT32  4
         z           FLOAT32  8
-        confidence  FLOAT32  next 4-byte slot, if given
-        rgb         FLOAT32  next 4-byte slot, if given (packed 0x00RRGGBB, PCL/RViz style)
-        label       UINT8    next byte, if given, then padding to a multiple of 4
+        confidence  FLOAT32  next slot, if given
+        rgb         FLOAT32  next slot, if given (packed 0x00RRGGBB, PCL/RViz style)
+        label       UINT32   next slot, if given (the class index; PCL's PointXYZL and
+                             PointXYZRGBL declare label uint32, so pcl::fromROSMsg maps it)
 
     e.g. all three extras: x0 y4 z8 confidence12 rgb16 label20, point_step 24;
     label and confidence only: x0 y4 z8 confidence12 label16, point_step 20;
-    label only: x0 y4 z8 label12, point_step 16. Padding bytes are zero.
+    label only: x0 y4 z8 label12, point_step 16 (PointXYZL's fields).
 
     `cloud_to_points` reads any cloud with FLOAT32 x, y, z (any offsets, point_step,
     row_step, height), returning x, y, z as one (N, 3) float32 array plus the known extras
@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import array
 import io
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -47,8 +47,12 @@ from std_msgs.msg import Header
 
 from osp_model.classes import PALETTE
 
+if TYPE_CHECKING:
+    from tf2_msgs.msg import TFMessage
+
 __all__ = [
     "IMAGE_ENCODINGS",
+    "camera_info_distortion",
     "camera_info_to_intrinsics",
     "cloud_to_points",
     "compressed_to_rgb",
@@ -61,6 +65,7 @@ __all__ = [
     "rgb_to_compressed_msg",
     "rgb_to_image_msg",
     "stamp_to_ns",
+    "static_tf_message",
     "unpack_rgb",
 ]
 
@@ -328,29 +333,56 @@ def rgb_to_compressed_msg(
 # camera info
 
 
-def camera_info_to_intrinsics(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, int]]:
-    """(K (3, 3) float64, (height, width)) of the images a sensor_msgs/CameraInfo describes.
+def _projection(msg: CameraInfo, rectified: bool, who: str) -> np.ndarray:
+    """The 3x3 projection of the images: P's left block (rectified) or K (raw), validated."""
+    name = "P" if rectified else "K"
+    raw = msg.p if rectified else msg.k
+    try:
+        m = np.asarray(raw, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):  # e.g. strings in K of a message read from a bag
+        raise ValueError(f"{who}: {name} must be {12 if rectified else 9} numbers, got {raw!r}") from None
+    size = 12 if rectified else 9
+    if m.size != size:
+        raise ValueError(f"{who}: {name} must have {size} values, got {m.size}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{who}: {name} has non-finite values: {m.tolist()}")
+    if not np.any(m):
+        hint = " (no rectified projection: for raw images set images_rectified: false)" if rectified else ""
+        raise ValueError(f"{who}: {name} is all zeros (an uncalibrated camera){hint}")
+    if rectified:
+        P = m.reshape(3, 4)
+        if np.any(P[:, 3] != 0.0):
+            raise ValueError(
+                f"{who}: P has a translation column {P[:, 3].tolist()} (the second camera of a stereo pair); "
+                "only P = [K' | 0] is supported"
+            )
+        K = P[:, :3].copy()
+    else:
+        K = m.reshape(3, 3).copy()
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"{who}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]} in {name}")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or not np.isclose(K[1, 0], 0.0):
+        layout = (
+            "[[fx, s, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0]]" if rectified else "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
+        )
+        raise ValueError(f"{who}: {name} must be row-major {layout}, got {m.reshape(3, -1).tolist()}")
+    return K
 
-    K is validated: 9 finite values, fx, fy > 0, last row (0, 0, 1). Binning and a region
-    of interest, when set, are applied as image_geometry does: K and the size then describe
-    the published (cropped, binned) images rather than the full sensor.
+
+def camera_info_to_intrinsics(msg: CameraInfo, rectified: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
+    """(3x3 projection float64, (height, width)) of the images a sensor_msgs/CameraInfo describes.
+
+    rectified=True (the node's `images_rectified`): the images are rectified, so the
+    projection is P's left 3x3 block (image_geometry's projection for rectified images; P
+    must be [K' | 0], a stereo pair's translated P is refused). rectified=False: raw images,
+    projected with K; their distortion is `camera_info_distortion`'s business.
+
+    The matrix is validated: finite, not all zero, fx, fy > 0, last row (0, 0, 1). Binning and
+    a region of interest, when set, are applied as image_geometry does: the matrix and the
+    size then describe the published (cropped, binned) images rather than the full sensor.
     """
     who = f"CameraInfo (frame {msg.header.frame_id!r})"
-    try:
-        k = np.asarray(msg.k, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):  # e.g. strings in K of a message read from a bag
-        raise ValueError(f"{who}: K must be 9 numbers, got {msg.k!r}") from None
-    if k.size != 9:
-        raise ValueError(f"{who}: K must have 9 values, got {k.size}")
-    if not np.all(np.isfinite(k)):
-        raise ValueError(f"{who}: K has non-finite values: {k.tolist()}")
-    K = k.reshape(3, 3).copy()
-    if not np.any(K):
-        raise ValueError(f"{who}: K is all zeros (an uncalibrated camera)")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{who}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or not np.isclose(K[1, 0], 0.0):
-        raise ValueError(f"{who}: K must be row-major [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    K = _projection(msg, rectified, who)
     h, w = int(msg.height), int(msg.width)
     if h <= 0 or w <= 0:
         raise ValueError(f"{who}: image size must be positive, got height={h}, width={w}")
@@ -369,6 +401,18 @@ def camera_info_to_intrinsics(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, i
         K[1] /= by
         h, w = h // by, w // bx
     return K, (h, w)
+
+
+def camera_info_distortion(msg: CameraInfo) -> tuple[str, np.ndarray]:
+    """(distortion_model, D float64) of a CameraInfo; ValueError for non-numbers or NaN/Inf."""
+    who = f"CameraInfo (frame {msg.header.frame_id!r})"
+    try:
+        d = np.asarray(msg.d, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{who}: D must be numbers, got {msg.d!r}") from None
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"{who}: D has non-finite values: {d.tolist()}")
+    return str(msg.distortion_model).strip().lower(), d
 
 
 def intrinsics_to_camera_info(
@@ -429,9 +473,9 @@ def _cloud_layout(label: bool, confidence: bool, rgb: bool) -> tuple[list[tuple[
             fields.append((name, PointField.FLOAT32, off))
             off += 4
     if label:
-        fields.append(("label", PointField.UINT8, off))
-        off += 1
-    return fields, (off + 3) // 4 * 4
+        fields.append(("label", PointField.UINT32, off))
+        off += 4
+    return fields, off
 
 
 def points_to_cloud(
@@ -442,7 +486,8 @@ def points_to_cloud(
     rgb: np.ndarray | None = None,
 ) -> PointCloud2:
     """Unorganised sensor_msgs/PointCloud2 (height 1) of (N, 3) points and optional per-point
-    label (N,) uint8, confidence (N,) float32 and rgb (N, 3) uint8; layout in the module doc."""
+    label (N,) integers in [0, 2**32), confidence (N,) float32 and rgb (N, 3) uint8; layout in
+    the module doc (label is written as UINT32)."""
     pts = np.asarray(xyz)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"xyz must be (N, 3), got shape {pts.shape}")
@@ -453,11 +498,11 @@ def points_to_cloud(
         label = np.asarray(label)
         if label.shape != (n,):
             raise ValueError(f"label must be ({n},), got shape {label.shape}")
-        if label.dtype != np.uint8:
+        if label.dtype != np.uint32:
             if not np.issubdtype(label.dtype, np.integer):
-                raise ValueError(f"label must be an integer array (uint8), got {label.dtype}")
-            if n and (label.min() < 0 or label.max() > 255):
-                raise ValueError(f"label values must be in [0, 255], got [{label.min()}, {label.max()}]")
+                raise ValueError(f"label must be an integer array, got {label.dtype}")
+            if n and (int(label.min()) < 0 or int(label.max()) > 2**32 - 1):
+                raise ValueError(f"label values must be in [0, 2**32), got [{label.min()}, {label.max()}]")
     if confidence is not None:
         confidence = np.asarray(confidence)
         if confidence.shape != (n,):
@@ -595,3 +640,30 @@ def label_colors(labels: np.ndarray) -> np.ndarray:
     if lab.size and (lab.min() < 0 or lab.max() >= len(PALETTE)):
         raise ValueError(f"labels must be in [0, {len(PALETTE) - 1}], got [{lab.min()}, {lab.max()}]")
     return PALETTE[lab]
+
+
+# ---------------------------------------------------------------------------------------------
+# transforms
+
+
+def static_tf_message(
+    cameras: dict[str, tuple[Any, Any]], stamp: StampLike = None, base_frame: str = "base_link"
+) -> TFMessage:
+    """tf2_msgs/TFMessage of base_frame -> camera transforms, as /tf_static carries them.
+
+    cameras: {child frame: (rotation (w, x, y, z), translation (x, y, z))}, camera -> base.
+    """
+    from geometry_msgs.msg import TransformStamped
+    from tf2_msgs.msg import TFMessage
+
+    out = TFMessage()
+    for frame, (q, t) in cameras.items():
+        w, x, y, z = (float(v) for v in q)
+        msg = TransformStamped()
+        msg.header = Header(stamp=_time(stamp), frame_id=base_frame)
+        msg.child_frame_id = frame
+        tr, rot = msg.transform.translation, msg.transform.rotation
+        tr.x, tr.y, tr.z = (float(v) for v in t)
+        rot.x, rot.y, rot.z, rot.w = x, y, z, w
+        out.transforms.append(msg)
+    return out

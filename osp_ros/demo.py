@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
 
     from . import render, replay
     from .bag_io import GT_MASK_TOPIC, GT_TOPIC
+    from .topics import nuscenes_image_topic, nuscenes_info_topic
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -38,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
     if folder.exists():
         shutil.rmtree(folder)
     copy = (
-        [f"/{c}/image_rect_compressed" for c in CAMERA_NAMES]
-        + [f"/{c}/camera_info" for c in CAMERA_NAMES]
+        [nuscenes_image_topic(c) for c in CAMERA_NAMES]
+        + [nuscenes_info_topic(c) for c in CAMERA_NAMES]
         + [GT_TOPIC, GT_MASK_TOPIC, "/tf_static"]
     )
     ns = argparse.Namespace(
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         params=args.params,
         checkpoint=args.checkpoint,
         calibration=None,
+        inputs="auto",
+        remap=None,
         copy=copy,
         copy_all=False,
         eval=True,

@@ -3,14 +3,16 @@
 One DiagnosticStatus per camera (`<node>: camera <NAME>`) and one for the whole node
 (`<node>: occupancy`). Levels:
 
-camera   OK     images arrive (age <= stale_timeout) and CameraInfo is valid
+camera   OK     images arrive (age <= stale_timeout), CameraInfo is valid, extrinsics known
          WARN   no image yet, stale (no image for more than stale_timeout), no valid
                 CameraInfo (the camera is not used), a rejected CameraInfo (the last valid
-                one stays in use), or bad images since the last report
+                one stays in use), no extrinsics (TF does not reach its frame), or bad
+                images since the last report
 node     ERROR  every camera stale or silent (nothing can be predicted)
          WARN   some camera WARN, sets dropped, frames failed or callbacks raised since the
-                last report, or the last frame ran degraded (fewer cameras)
-         OK     otherwise
+                last report, a frame over the processing budget since the last report
+                (naming its time), or the last frame ran degraded (fewer cameras)
+         OK     otherwise (also while lazy mode idles: "idle (lazy ...)")
 
 The node's message names the cameras at fault, e.g. "stale: CAM_BACK; 3 sets dropped".
 Counters since start, per-reason drops, latencies and rates go into the values.
@@ -83,6 +85,7 @@ class CameraStatus:
     bad_images: int = 0  # since start
     last_image_error: str = ""
     used: bool = True  # part of the sets the node waits for (False: degraded without it)
+    extrinsics_error: str = ""  # why its extrinsics are unknown ('' = known)
 
 
 @dataclass
@@ -99,6 +102,13 @@ class NodeStatus:
     frames_failed: int = 0
     last_failure: str = ""
     inference_s: float | None = None  # last frame, pipeline.process
+    processing_s: float | None = None  # last frame, set taken -> cloud published
+    max_processing_time: float = 0.0  # the budget (0 = none)
+    slow_frames: int = 0  # frames over the budget, since start
+    last_slow_s: float | None = None  # the time of the last of them
+    skipped_lazy: int = 0  # sets lazy mode skipped, since start
+    lazy_idle: bool = False  # lazy mode skipped the last set
+    extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
     end_to_end_s: float | None = None  # last frame, publish time - anchor stamp
     last_missing: Sequence[str] = ()  # cameras the last published frame ran without
     points_published: int = 0  # in the last cloud
@@ -120,6 +130,8 @@ def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> t
         )
     elif cam.info_error:
         problems.append(f"bad CameraInfo ({cam.info_error}): using the last valid one")
+    if cam.extrinsics_error:
+        problems.append(f"no extrinsics ({cam.extrinsics_error}): camera not used")
     if new_bad:
         problems.append(f"{new_bad} bad image(s): {cam.last_image_error}")
     if problems:
@@ -144,6 +156,7 @@ class DiagnosticsBuilder:
         self._prev_dropped: Counter = Counter()
         self._prev_failed = 0
         self._prev_callback_errors = 0
+        self._prev_slow = 0
         self._prev_bad: dict[str, int] = {}
 
     def build(self, status: NodeStatus, header: Header | None = None) -> DiagnosticArray:
@@ -170,6 +183,7 @@ class DiagnosticsBuilder:
                 _kv("bad_images", cam.bad_images),
                 _kv("last_image_error", cam.last_image_error or "none"),
                 _kv("used", cam.used),
+                _kv("extrinsics", cam.extrinsics_error or "ok"),
             ]
             out.status.append(s)
         out.status.append(self._summary(status, silent, cam_problems))
@@ -200,6 +214,13 @@ class DiagnosticsBuilder:
         self._prev_callback_errors = st.callback_errors
         if new_errors:
             parts.append(f"{new_errors} callback error(s), see the log")
+        new_slow = max(0, st.slow_frames - self._prev_slow)
+        self._prev_slow = st.slow_frames
+        if new_slow and st.last_slow_s is not None:
+            parts.append(
+                f"{new_slow} frame(s) over diagnostics.max_processing_time {st.max_processing_time:g} s "
+                f"(last {st.last_slow_s:.3f} s)"
+            )
         if st.last_missing:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
         if st.cameras and len(silent) == len(st.cameras):
@@ -209,7 +230,12 @@ class DiagnosticsBuilder:
             level = WARN
         else:
             level = OK
-        msg = "; ".join(parts) if parts else f"ok, {st.frames_processed} frames"
+        if parts:
+            msg = "; ".join(parts)
+        elif st.lazy_idle:
+            msg = f"idle (lazy: no cloud subscriber, no query), {st.frames_processed} frames"
+        else:
+            msg = f"ok, {st.frames_processed} frames"
         s = DiagnosticStatus(
             level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
         )
@@ -222,6 +248,11 @@ class DiagnosticsBuilder:
             _kv("dropped_total", sum(dropped.values())),
             *[_kv(f"dropped[{r}]", k) for r, k in sorted(dropped.items())],
             _kv("inference_ms", _ms(st.inference_s)),
+            _kv("processing_ms", _ms(st.processing_s)),
+            _kv("max_processing_time_s", f"{st.max_processing_time:g}"),
+            _kv("slow_frames", st.slow_frames),
+            _kv("sets_skipped_lazy", st.skipped_lazy),
+            _kv("extrinsics", st.extrinsics or "n/a"),
             _kv("end_to_end_ms", _ms(st.end_to_end_s)),
             _kv("points_published", st.points_published),
             _kv("queries", st.queries),

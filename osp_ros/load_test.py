@@ -96,6 +96,7 @@ def publish(folder: Path, rate: float, control: Path) -> int:
     from osp_model.data.world import camera_time_offsets
 
     from .conversions import intrinsics_to_camera_info, ns_to_stamp
+    from .topics import nuscenes_image_topic, nuscenes_info_topic
 
     meta = json.loads((folder / "frames.json").read_text())
     size = tuple(meta["size"])
@@ -112,8 +113,8 @@ def publish(folder: Path, rate: float, control: Path) -> int:
                 cam,
                 img,
                 info,
-                node.create_publisher(CompressedImage, f"/{cam}/image_rect_compressed", qos_profile_sensor_data),
-                node.create_publisher(CameraInfo, f"/{cam}/camera_info", qos_profile_sensor_data),
+                node.create_publisher(CompressedImage, nuscenes_image_topic(cam), qos_profile_sensor_data),
+                node.create_publisher(CameraInfo, nuscenes_info_topic(cam), qos_profile_sensor_data),
             )
         )
     sent = [0]
@@ -243,7 +244,10 @@ def _counter(diag: dict[str, str], key: str) -> int:
 
 def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     """Run the three processes; returns the figures (see the module docstring)."""
+    from osp_model.rig import CAMERA_NAMES
+
     from .replay import default_params_file
+    from .topics import preset_remaps, remap_args
 
     repo = Path(__file__).resolve().parents[1]
     domain = random.Random(os.getpid() ^ time.time_ns()).randint(150, 230)
@@ -262,7 +266,10 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
         node_log = open(tmp / "node.log", "wb")
         pub_log = open(tmp / "publisher.log", "wb")
         try:
+            # The publisher uses the nuScenes bag names; the node's inputs are remapped to them.
+            remaps = remap_args(preset_remaps("nuscenes", list(CAMERA_NAMES)))
             node_cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(params)]
+            node_cmd += remaps
             if args.checkpoint:
                 node_cmd += ["-p", f"model.checkpoint:={args.checkpoint}"]
             node = subprocess.Popen(node_cmd, env=env, cwd=repo, stdout=node_log, stderr=subprocess.STDOUT)

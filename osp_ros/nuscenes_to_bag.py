@@ -146,7 +146,7 @@ def convert_scene(
     )
     from osp_ros.calibration import write_calibration_yaml
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
-    from osp_ros.params import DEFAULTS
+    from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
     out = Path(out)
     if out.exists():
@@ -213,8 +213,6 @@ def convert_scene(
         if not gt_items:
             raise NuScenesError(f"--occ3d-gts {gts}: no {scene_name}/<sample token>/labels.npz for this scene")
 
-    image_topic = DEFAULTS["image_topic_pattern"]
-    info_topic = DEFAULTS["info_topic_pattern"]
     items: list[tuple[int, int, str, Any]] = [(images[0].stamp_ns, 0, "tf", None)]
     items += [(stamp, 1, "gt", path) for stamp, path in gt_items]
     items += [(im.stamp_ns, 2, "image", im) for im in images]
@@ -227,8 +225,8 @@ def convert_scene(
             w.add_topic(GT_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
             w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
         for channel in rig:
-            w.add_topic(info_topic.format(camera=channel), "sensor_msgs/msg/CameraInfo", reliable_qos())
-            w.add_topic(image_topic.format(camera=channel), "sensor_msgs/msg/CompressedImage", reliable_qos())
+            w.add_topic(nuscenes_info_topic(channel), "sensor_msgs/msg/CameraInfo", reliable_qos())
+            w.add_topic(nuscenes_image_topic(channel), "sensor_msgs/msg/CompressedImage", reliable_qos())
         for n, (stamp, _, kind, ref) in enumerate(items):
             if kind == "tf":
                 w.write_msg(
@@ -246,7 +244,7 @@ def convert_scene(
                 cam = rig[im.channel]
                 k = cam.intrinsics
                 w.write_msg(
-                    info_topic.format(camera=im.channel),
+                    nuscenes_info_topic(im.channel),
                     stamp,
                     intrinsics_to_camera_info(k, im.size, frame_id=im.channel, stamp=stamp),
                 )
@@ -256,7 +254,7 @@ def convert_scene(
                     format="jpeg",
                     data=np.frombuffer(im.path.read_bytes(), np.uint8),
                 )
-                w.write_msg(image_topic.format(camera=im.channel), stamp, msg)
+                w.write_msg(nuscenes_image_topic(im.channel), stamp, msg)
             if progress and (n + 1) % 100 == 0:
                 print(f"{n + 1}/{len(items)} items", file=sys.stderr)
         counts = dict(w.counts)

@@ -1,50 +1,70 @@
 """The occupancy node: six camera streams in, a semantic occupancy PointCloud2 out.
 
-    python -m osp_ros.occupancy_node --ros-args --params-file config/osp.params.yaml
-    occupancy_node --ros-args -p model.checkpoint:=/path/model.pt
+    occupancy_node --ros-args --params-file config/osp.params.yaml $(osp remaps nuscenes)
+    ros2 run osp_ros occupancy_node --ros-args -r __ns:=/perception -p model.checkpoint:=/path/model.pt
 
-Topics and services (node name `occupancy_node`):
-    subscribes  <image_topic_pattern> per camera (CompressedImage or Image, `image_transport`)
-                <info_topic_pattern> per camera (CameraInfo)
+Topics and services (node name `occupancy_node`; private names follow its namespace):
+    subscribes  ~/input/<camera>/image/compressed   CompressedImage (image_transport compressed)
+                ~/input/<camera>/image              Image (image_transport raw)
+                ~/input/<camera>/camera_info        CameraInfo (P for rectified images, K + D raw)
+                  (remap them; remapping the base .../image moves the other two with it:
+                  osp_ros/topics.py)
+                /tf_static                          tf2_msgs/TFMessage, transient local (extrinsics)
     publishes   ~/occupancy   sensor_msgs/PointCloud2 in base_frame, stamped with the anchor
-                              image's stamp; fields x y z confidence rgb label
-                              (osp_ros.conversions layout, point_step 24)
+                              image's stamp; fields x y z confidence rgb label (label uint32,
+                              osp_ros.conversions layout, point_step 24)
                 /diagnostics  diagnostic_msgs/DiagnosticArray every diagnostics.period
     serves      ~/query_points  osp_interfaces/srv/QueryPoints
+    QoS         qos_overrides.<resolved topic>.subscription.{reliability,depth,history} per input
+                and qos_overrides.<cloud topic>.publisher.* (rclpy's QoSOverridingOptions);
+                the deprecated qos.reliability / qos.depth give the subscriptions' defaults.
 
-Data flow (one module per stage; this class only wires them):
+Data flow (one module per stage; these classes only wire them):
     image callback -> sync.SetCollector (stamp bookkeeping only: the payload is the message,
     decoded later) -> complete set -> sync.LatestSlot -> worker thread ->
     pipeline.OccupancyPipeline.process -> conversions.points_to_cloud -> publish.
+    Extrinsics: /tf_static and each CameraInfo's frame_id -> extrinsics.NodeExtrinsics (tf,
+    yaml or auto, decided in housekeeping and logged) -> the pipeline looks them up per frame.
+
+Two node kinds share this work (`_OccupancyCore`): `OccupancyNode` configures and activates
+itself at construction; `lifecycle_node.OccupancyLifecycleNode` is a managed node whose
+configure transition declares the parameters and loads the model, and whose activate
+transition creates the subscriptions, the service, the timers and the inference thread
+(deactivate undoes that; cleanup drops the model).
 
 Threading: a MultiThreadedExecutor runs three callback groups (mutually exclusive each):
-camera subscriptions + housekeeping; the query service; diagnostics and parameter services
-(the default group). Inference runs in a plain worker thread that takes only the newest set
-(older unprocessed sets are counted as superseded), so callbacks never wait for the model.
-The service calls the pipeline directly; the pipeline has no model lock (see pipeline.py),
-so a query is answered while a frame is being inferred instead of waiting for it.
+camera and TF subscriptions + housekeeping; the query service; diagnostics and parameter
+services (the default group). Inference runs in a plain worker thread that takes only the
+newest set (older unprocessed sets are counted as superseded), so callbacks never wait for
+the model. The service calls the pipeline directly; the pipeline has no model lock (see
+pipeline.py), so a query is answered while a frame is being inferred instead of waiting for it.
 
-Degraded mode: after a start-up grace of stale_timeout, a camera that is stale (no image
-for stale_timeout) or has no valid CameraInfo is taken out of the set the collector waits
-for, as long as at least sync.min_cameras remain; frames then run with the cameras present
-and points that none of them sees are not published (pipeline.py). Diagnostics go WARN
-naming the camera, and the node logs once when a camera leaves or returns. Before that
-decision a set holding a camera whose CameraInfo has not arrived yet is dropped (reason
-"no CameraInfo CAM_X"), not run degraded: at start-up the CameraInfo subscriptions may
-match later than the image ones. A camera whose image cannot be decoded (or has another
-size than its CameraInfo says) is left out of that one frame, counted and logged.
+Sets that cannot run yet are dropped with the reason, never run by accident of discovery
+order: "no CameraInfo CAM_X" (its CameraInfo subscription matched later than the image one)
+and "no extrinsics CAM_X" (extrinsics_source auto still waiting, or /tf_static does not
+reach the camera's frame yet). Degraded mode: after a start-up grace of stale_timeout, a
+camera that is stale (no image for stale_timeout), has no valid CameraInfo or no extrinsics
+is taken out of the set the collector waits for, as long as at least sync.min_cameras
+remain; frames then run with the cameras present and points that none of them sees are not
+published (pipeline.py). Diagnostics go WARN naming the camera, and the node logs once when a
+camera leaves or returns. A camera whose image cannot be decoded (or has another size than
+its CameraInfo says) is left out of that one frame, counted and logged.
+
+`lazy`: while the cloud has no subscriber and no query came within lazy_timeout, complete
+sets are skipped before inference (counted, "idle" in diagnostics). A frame that took longer
+than diagnostics.max_processing_time (set taken to cloud published) makes the next report
+WARN with the time.
 
 Query service rules: points in base_frame only (request header.frame_id, or the points'
-own header frame_id when that is empty; '' means base_frame; a leading '/' is ignored):
-there is no tf2 here to transform other frames. Empty, NaN/Inf, malformed (missing
-x/y/z, bad point_step/row_step/data size) or too large (> service.max_points) requests,
-and a stamp with no cached frame within service.stamp_tolerance, get success=false and
-the reason; the callback never raises. Points no camera of the chosen frame sees come back
-with label 255 and confidence 0.
+own header frame_id when that is empty; '' means base_frame; a leading '/' is ignored).
+Empty, NaN/Inf, malformed (missing x/y/z, bad point_step/row_step/data size) or too large
+(> service.max_points) requests, and a stamp with no cached frame within
+service.stamp_tolerance, get success=false and the reason; the callback never raises. Points
+no camera of the chosen frame sees come back with label 255 and confidence 0.
 
-Start-up errors (bad parameters, calibration, checkpoint) are logged and the process exits
-with status 1. SIGINT/SIGTERM shut down cleanly with status 0, also when the signal arrives
-during start-up, before spinning (rclpy then fails on the shut-down context).
+Start-up errors (bad parameters or QoS overrides, calibration, checkpoint) are logged and the
+process exits with status 1. SIGINT/SIGTERM shut down cleanly with status 0, also when the
+signal arrives during start-up, before spinning (rclpy then fails on the shut-down context).
 """
 
 from __future__ import annotations
@@ -64,34 +84,52 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
+from tf2_msgs.msg import TFMessage
 
 from osp_interfaces.srv import QueryPoints
 from osp_model.model import Cancelled
 
 from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
-from .conversions import camera_info_to_intrinsics, norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
+from .conversions import (
+    camera_info_distortion,
+    camera_info_to_intrinsics,
+    norm_frame,
+    ns_to_stamp,
+    points_to_cloud,
+    stamp_to_ns,
+)
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
-from .params import DEFAULTS, check_value, declare_all, default_calibration_file
+from .extrinsics import NodeExtrinsics
+from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
 from .query import QueryError, query_points_from_request
 from .sync import FrameSet, LatestSlot
+from .topics import CLOUD_NAME, QUERY_NAME, camera_topics
 
-__all__ = ["OccupancyNode", "StartupError", "main", "run"]
+__all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
 NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
 GIL_SWITCH_INTERVAL = 0.0005  # s, see run()
 MALLOC_ARENAS = 2  # see _limit_malloc_arenas()
+TF_STATIC_QOS = QoSProfile(  # what tf2_ros' static listener asks for: latched, reliable
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 # Runtime parameters the pipeline applies (the rest are read by the node itself).
 _PIPELINE_PARAMS = ("confidence_threshold", "publish_free", "min_confidence", "cache_frames")
+_QOS_ERRORS = (InvalidQosOverridesError, ParameterException, RuntimeError, ValueError, TypeError, KeyError)
 
 
 class StartupError(RuntimeError):
@@ -101,7 +139,6 @@ class StartupError(RuntimeError):
 @dataclass
 class _Camera:
     name: str
-    frame_id: str
     image_topic: str
     info_topic: str
     rate: RateMeter = field(default_factory=RateMeter)
@@ -110,62 +147,112 @@ class _Camera:
     last_image_error: str = ""
 
 
-class OccupancyNode(Node):
-    """Wires sync, pipeline, diagnostics and parameters to ROS topics, a service and timers."""
+class _OccupancyCore:
+    """The node's work, shared by OccupancyNode and the lifecycle node; `self` is the rclpy node."""
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        try:
-            self._setup()
-        except BaseException:
-            try:
-                self.destroy_node()
-            except Exception:  # the context may be gone already (a signal during start-up)
-                pass
-            raise
-
-    # -- set-up ---------------------------------------------------------------------------------
-    def _setup(self) -> None:
-        import torch
-
+    # -- configure --------------------------------------------------------------------------
+    def _init_core(self) -> None:
         self._start = time.monotonic()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        try:
-            v = declare_all(self)
-        except ParameterException as exc:  # e.g. an override of the wrong type in the params file
-            raise StartupError(f"bad parameter: {exc}") from None
+        self._entities: list[tuple[str, Any]] = []  # what activate created: (kind, handle)
+        self._declared: dict[str, Any] | None = None
+        self.pipeline = None
+        self.cloud_pub = None
+        self.diag_pub = None
+
+    def _declare(self) -> dict[str, Any]:
+        """Declare the parameters (once per node) and return their current values."""
+        if self._declared is None:
+            overrides = getattr(self, "_parameter_overrides", {})  # rclpy has no public accessor
+            for name, why in REMOVED.items():
+                if name in overrides:
+                    raise StartupError(f"parameter {name} was removed: {why}")
+            try:
+                self._declared = declare_all(self)
+            except ParameterException as exc:  # e.g. an override of the wrong type in the params file
+                raise StartupError(f"bad parameter: {exc}") from None
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self.add_post_set_parameters_callback(lambda params: self._guarded(self._after_set_parameters, params))
+            return self._declared
+        return {p: self._value(self.get_parameter(p).value) for p in DEFAULTS}
+
+    @staticmethod
+    def _value(value: Any) -> Any:
+        return list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+
+    def _configure(self) -> None:
+        """Parameters, extrinsics, model, pipeline, sync and publishers; no inputs yet."""
+        import torch
+
+        v = self._declare()
         self.values = v
         try:
             assembly.check_values(v)
-            calib_path = v["calibration_file"] or str(default_calibration_file())
-            try:
-                self.extrinsics = YamlExtrinsics(calib_path)
-            except (CalibrationError, OSError) as exc:
-                raise assembly.ConfigError(f"calibration_file: {exc}") from None
-            frames = assembly.camera_frames(v, self.extrinsics)
             self.base_frame = norm_frame(v["base_frame"])
-            cams = list(frames)
-            self.cameras: dict[str, _Camera] = {
-                cam: _Camera(
-                    cam,
-                    frames[cam],
-                    v["image_topic_pattern"].format(camera=cam),
-                    v["info_topic_pattern"].format(camera=cam),
-                )
-                for cam in cams
-            }
+            self.extrinsics = self._build_extrinsics(v)
+            self.cameras = self._resolve_cameras(v)
             spec = assembly.poi_spec(v)
             torch.set_num_threads(int(v["model.threads"]))
             model, path = assembly.load_checkpoint(v["model.checkpoint"], v["model.device"])
-            self.get_logger().info(
-                f"model {model.cfg.name} from {path} on {v['model.device']} "
-                f"({model.num_parameters() / 1e6:.1f} M parameters)"
-            )
             self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec)
             self.collector = assembly.build_collector(v)
         except assembly.ConfigError as exc:
             raise StartupError(str(exc)) from None
+        self.get_logger().info(
+            f"model {model.cfg.name} from {path} on {v['model.device']} ({model.num_parameters() / 1e6:.1f} M "
+            f"parameters); PoIs {spec.mode} ({spec.count} points before selection)"
+        )
+        self._reset_stats()
+        self._diag = DiagnosticsBuilder(self.get_name())
+        try:
+            self.cloud_pub = self._create_cloud_publisher(
+                PointCloud2,
+                CLOUD_NAME,
+                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE),
+                qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+            )
+        except _QOS_ERRORS as exc:
+            raise StartupError(f"qos_overrides of {self.resolve_topic_name(CLOUD_NAME)}: {exc}") from None
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _create_cloud_publisher(self, *args: Any, **kwargs: Any) -> Any:
+        return self.create_publisher(*args, **kwargs)
+
+    def _build_extrinsics(self, v: dict[str, Any]) -> NodeExtrinsics:
+        mode, cams = v["extrinsics_source"], [str(c) for c in v["cameras"]]
+        yaml_ext = None
+        if mode != "tf":
+            path = v["calibration_file"] or str(default_calibration_file())
+            try:
+                yaml_ext = YamlExtrinsics(path)
+                assembly.camera_frames(v, yaml_ext)  # base_frame and every camera in the file
+            except (CalibrationError, OSError, assembly.ConfigError) as exc:
+                if mode == "yaml":
+                    raise assembly.ConfigError(f"calibration_file: {exc}") from None
+                self.get_logger().warning(f"extrinsics_source auto: no calibration_file to fall back on ({exc})")
+                yaml_ext = None
+        ext = NodeExtrinsics(mode, self.base_frame, cams, yaml_ext, float(v["extrinsics_wait"]))
+        if mode == "yaml":
+            self.get_logger().info(f"extrinsics from {yaml_ext.path} (extrinsics_source yaml)")
+        elif mode == "tf":
+            self.get_logger().info(f"extrinsics from /tf_static in {self.base_frame} (extrinsics_source tf)")
+        return ext
+
+    def _resolve_cameras(self, v: dict[str, Any]) -> dict[str, _Camera]:
+        def resolve(name: str) -> str:
+            return self.resolve_topic_name(name)
+
+        def expand(name: str) -> str:
+            return self.resolve_topic_name(name, only_expand=True)
+
+        out = {}
+        for cam in v["cameras"]:
+            ct = camera_topics(str(cam), v["image_transport"], resolve, expand)
+            out[str(cam)] = _Camera(str(cam), ct.image, ct.info)
+        return out
+
+    def _reset_stats(self) -> None:
         self._sync_lock = threading.Lock()
         self._stats_lock = threading.Lock()
         self._slot: LatestSlot[FrameSet] = LatestSlot()
@@ -176,55 +263,95 @@ class OccupancyNode(Node):
         self._frames_failed = 0
         self._last_failure = ""
         self._inference_s: float | None = None
+        self._processing_s: float | None = None
+        self._slow_frames = 0
+        self._last_slow_s: float | None = None
+        self._skipped_lazy = 0
+        self._lazy_idle = False
+        self._last_query = -float("inf")
         self._e2e_s: float | None = None
         self._last_missing: tuple[str, ...] = ()
         self._points_published = 0
         self._queries = 0
         self._queries_failed = 0
         self._callback_errors = 0
-        self._cam_log = {c: self.get_logger().get_child(c) for c in cams}  # own throttle state each
-        self._diag = DiagnosticsBuilder(self.get_name())
+        self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
-        sensor_group = MutuallyExclusiveCallbackGroup()
-        service_group = MutuallyExclusiveCallbackGroup()
-        qos = QoSProfile(
+    # -- activate / deactivate ---------------------------------------------------------------------
+    def _camera_qos(self) -> QoSProfile:
+        v = self.values
+        reliable = v["qos.reliability"] == "reliable"
+        return QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=int(v["qos.depth"]),
-            reliability=ReliabilityPolicy.BEST_EFFORT
-            if v["qos.reliability"] == "best_effort"
-            else ReliabilityPolicy.RELIABLE,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         )
+
+    def _subscribe(self, msg_type: Any, topic: str, callback: Any, group: Any) -> None:
+        try:
+            sub = self.create_subscription(
+                msg_type,
+                topic,
+                callback,
+                self._camera_qos(),  # a fresh profile: the overrides are applied to it in place
+                callback_group=group,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+            )
+        except _QOS_ERRORS as exc:
+            raise StartupError(f"qos_overrides of {topic}: {exc}") from None
+        self._entities.append(("subscription", sub))
+
+    def _activate(self) -> None:
+        """Subscriptions, service, timers and the inference thread."""
+        v = self.values
+        self._start = time.monotonic()  # the start-up grace counts from here
+        self._stop = threading.Event()
+        self._slot = LatestSlot()
+        sensors, service = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         image_type = CompressedImage if v["image_transport"] == "compressed" else Image
         for cam in self.cameras.values():
-            self.create_subscription(
-                image_type,
-                cam.image_topic,
-                lambda m, c=cam.name: self._guarded(self._on_image, c, m),
-                qos,
-                callback_group=sensor_group,
+            self._subscribe(
+                image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), sensors
             )
-            self.create_subscription(
-                CameraInfo,
-                cam.info_topic,
-                lambda m, c=cam.name: self._guarded(self._on_info, c, m),
-                qos,
-                callback_group=sensor_group,
+            self._subscribe(
+                CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
-        self.cloud_pub = self.create_publisher(PointCloud2, "~/occupancy", 5)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_service(QueryPoints, "~/query_points", self._on_query, callback_group=service_group)
-        self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), callback_group=sensor_group)
-        self.create_timer(float(v["diagnostics.period"]), lambda: self._guarded(self._publish_diagnostics))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(lambda params: self._guarded(self._after_set_parameters, params))
-
+        if v["extrinsics_source"] != "yaml":
+            cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
+            sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
+            self._entities.append(("subscription", sub))
+        self._entities += [
+            ("service", self.create_service(QueryPoints, QUERY_NAME, self._on_query, callback_group=service)),
+            ("timer", self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), sensors)),
+            ("timer", self.create_timer(float(v["diagnostics.period"]), lambda: self._guarded(self._diagnose))),
+        ]
         self._worker = threading.Thread(target=self._work, name="osp-inference", daemon=True)
         self._worker.start()
+        first = self.cameras[next(iter(self.cameras))]
         self.get_logger().info(
-            f"ready: {len(cams)} cameras ({v['image_transport']}, e.g. {self.cameras[cams[0]].image_topic}), "
-            f"anchor {v['anchor_camera']}, PoIs {spec.mode} ({spec.count} points before selection), "
-            f"cloud on {self.cloud_pub.topic_name} in {self.base_frame}"
+            f"ready: {len(self.cameras)} cameras ({v['image_transport']}, e.g. {first.image_topic} and "
+            f"{first.info_topic}), anchor {v['anchor_camera']}, cloud on {self.cloud_pub.topic_name} in "
+            f"{self.base_frame}"
         )
+
+    def _deactivate(self) -> None:
+        """Undo `_activate`: no inputs, no service, no timers, the worker stopped."""
+        for kind, handle in reversed(self._entities):
+            getattr(self, f"destroy_{kind}")(handle)
+        self._entities = []
+        self._stop_worker()
+
+    def _cleanup(self) -> None:
+        """Drop the model and the publishers (what `_configure` made)."""
+        self.pipeline = None
+        self.collector = None
+        for pub in (self.cloud_pub, self.diag_pub):
+            if pub is not None:
+                self._destroy_publisher(pub)
+        self.cloud_pub = self.diag_pub = None
+
+    def _destroy_publisher(self, pub: Any) -> None:
+        self.destroy_publisher(pub)
 
     # -- inputs -----------------------------------------------------------------------------------
     def _guarded(self, callback: Any, *args: Any) -> None:
@@ -248,15 +375,14 @@ class OccupancyNode(Node):
         except ValueError as exc:
             self._bad_image(camera, f"bad stamp: {exc}")
             return
-        frame = norm_frame(msg.header.frame_id)
-        if frame and frame != cam.frame_id:
+        frame, known = norm_frame(msg.header.frame_id), self.extrinsics.frame_of(camera)
+        if frame and known and frame != known:
             self._cam_log[camera].warning(
-                f"images on {cam.image_topic} have frame_id {frame!r}, the calibration says {cam.frame_id!r}; "
-                "using the calibration of camera " + camera,
+                f"images on {cam.image_topic} have frame_id {frame!r}, its CameraInfo or calibration says "
+                f"{known!r}; using the extrinsics of {known!r}",
                 throttle_duration_sec=LOG_THROTTLE,
             )
-        now = time.monotonic()
-        cam.rate.tick(now)
+        cam.rate.tick(time.monotonic())
         with self._sync_lock:
             sets = self.collector.add(camera, stamp, msg)
             resets = self.collector.stats.resets
@@ -270,15 +396,30 @@ class OccupancyNode(Node):
 
     def _on_info(self, camera: str, msg: CameraInfo) -> None:
         cam = self.cameras[camera]
+        rectified = bool(self.values["images_rectified"])
         try:
-            k, size = camera_info_to_intrinsics(msg)
+            k, size = camera_info_to_intrinsics(msg, rectified)
+            distortion = None if rectified else camera_info_distortion(msg)
+            changed = self.pipeline.set_intrinsics(camera, k, size, distortion)
         except ValueError as exc:
             cam.info_error = str(exc)
             self._cam_log[camera].warning(f"{cam.info_topic}: {exc}", throttle_duration_sec=LOG_THROTTLE)
             return
         cam.info_error = ""
-        if self.pipeline.set_intrinsics(camera, k, size):
-            self.get_logger().debug(f"{camera}: intrinsics for {size[1]}x{size[0]} images")
+        frame = norm_frame(msg.header.frame_id)
+        if frame and self.extrinsics.set_camera_frame(camera, frame):
+            self.get_logger().debug(f"{camera}: frame {frame!r}")
+        if changed:
+            how = "undistorted with D" if self.pipeline.undistorts(camera) else ("P" if rectified else "K")
+            self.get_logger().debug(f"{camera}: intrinsics ({how}) for {size[1]}x{size[0]} images")
+
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        try:
+            self.extrinsics.add_tf(msg)
+        except CalibrationError as exc:
+            self.get_logger().warning(
+                f"/tf_static: {exc}; that transform is ignored", throttle_duration_sec=LOG_THROTTLE
+            )
 
     def _bad_image(self, camera: str, reason: str) -> None:
         cam = self.cameras[camera]
@@ -292,11 +433,8 @@ class OccupancyNode(Node):
         timeout = float(self.values["stale_timeout"])
         return (age is None and now - self._start > timeout) or (age is not None and age > timeout)
 
-    def _housekeeping(self) -> None:
-        """Which cameras a set needs: the fresh ones with CameraInfo, once the grace is over."""
-        now = time.monotonic()
-        if now - self._start <= float(self.values["stale_timeout"]):
-            return  # start-up grace: every camera gets its chance to appear
+    def _unusable(self, now: float) -> dict[str, str]:
+        """{camera: why} of the cameras a set cannot wait for."""
         bad = {}
         for cam in self.cameras.values():
             why = []
@@ -304,10 +442,23 @@ class OccupancyNode(Node):
                 why.append(
                     f"no valid CameraInfo on {cam.info_topic}" + (f" ({cam.info_error})" if cam.info_error else "")
                 )
+            elif self.extrinsics.reason(cam.name):
+                why.append(f"no extrinsics ({self.extrinsics.reason(cam.name)})")
             if self._stale(cam, now):
                 why.append(f"no image on {cam.image_topic} for {float(self.values['stale_timeout']):g} s")
             if why:
                 bad[cam.name] = " and ".join(why)
+        return bad
+
+    def _housekeeping(self) -> None:
+        """The extrinsics source (auto), and which cameras a set needs once the grace is over."""
+        now = time.monotonic()
+        line = self.extrinsics.decide(now - self._start)
+        if line:
+            self.get_logger().info(line)
+        if now - self._start <= float(self.values["stale_timeout"]):
+            return  # start-up grace: every camera gets its chance to appear
+        bad = self._unusable(now)
         for name, why in bad.items():
             self._cam_log[name].warning(f"{why}: the camera is not used", throttle_duration_sec=LOG_THROTTLE)
         usable = [c for c in self.cameras if c not in bad]
@@ -329,8 +480,9 @@ class OccupancyNode(Node):
 
     # -- inference ------------------------------------------------------------------------------------
     def _work(self) -> None:
-        while not self._stop.is_set():
-            frame_set = self._slot.take(timeout=0.5)
+        stop, slot = self._stop, self._slot  # this activation's: a later one makes new ones
+        while not stop.is_set():
+            frame_set = slot.take(timeout=0.5)
             if frame_set is None:
                 continue
             try:
@@ -346,16 +498,29 @@ class OccupancyNode(Node):
                     throttle_duration_sec=LOG_THROTTLE,
                 )
 
+    def _in_demand(self) -> bool:
+        """lazy: someone takes the cloud, or a query came within lazy_timeout."""
+        if self.cloud_pub.get_subscription_count() > 0:
+            return True
+        return time.monotonic() - self._last_query <= float(self.values["lazy_timeout"])
+
     def _process(self, frame_set: FrameSet) -> None:
-        # A camera without intrinsics yet (its CameraInfo subscription may match later than
-        # the image one) would make this frame degraded by accident of discovery order: drop
-        # it instead. Cameras that stay without CameraInfo leave the required set (housekeeping).
-        reason = assembly.no_info_reason(self.pipeline, frame_set)
+        t0 = time.perf_counter()
+        # A set holding a camera without CameraInfo or extrinsics yet would run degraded by
+        # accident of discovery order: drop it (housekeeping takes such cameras out later).
+        reason = assembly.no_info_reason(self.pipeline, frame_set) or assembly.no_extrinsics_reason(
+            self.pipeline, frame_set
+        )
         if reason:
             with self._stats_lock:
                 self._dropped[reason] += 1
             return
-        t0 = time.perf_counter()
+        idle = bool(self.values["lazy"]) and not self._in_demand()
+        with self._stats_lock:
+            self._lazy_idle = idle
+            self._skipped_lazy += idle
+        if idle:
+            return
         try:
             result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
         except Cancelled:
@@ -374,10 +539,17 @@ class OccupancyNode(Node):
         if not self.context.ok() or self._stop.is_set():
             return
         self.cloud_pub.publish(cloud)
+        self._frame_done(result, infer, time.perf_counter() - t0)
+
+    def _frame_done(self, result: Any, infer: float, processing: float) -> None:
         now_ns = self.get_clock().now().nanoseconds
+        budget = float(self.values["diagnostics.max_processing_time"])
         with self._stats_lock:
             self._frames_processed += 1
-            self._inference_s = infer
+            self._inference_s, self._processing_s = infer, processing
+            if budget > 0 and processing > budget:
+                self._slow_frames += 1
+                self._last_slow_s = processing
             # Under sim time without /clock the clock reads 0: no latency to report then.
             self._e2e_s = (now_ns - result.stamp_ns) / 1e9 if now_ns > 0 else None
             self._last_missing = result.missing
@@ -385,6 +557,7 @@ class OccupancyNode(Node):
 
     # -- service ----------------------------------------------------------------------------------------
     def _on_query(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
+        self._last_query = time.monotonic()  # lazy mode: a query keeps frames coming
         try:
             message, ok = self._answer(request, response)
         except Exception as exc:  # a service callback must answer, never raise
@@ -425,7 +598,7 @@ class OccupancyNode(Node):
         changes = {p.name: p.value for p in params}
         for name, value in changes.items():
             if name not in DEFAULTS:
-                continue  # use_sim_time and others rclpy owns
+                continue  # use_sim_time, qos_overrides.* and others rclpy owns
             reason = check_value(name, value)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
@@ -437,13 +610,12 @@ class OccupancyNode(Node):
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list) -> None:
+        if self.pipeline is None:  # a lifecycle node not configured: the values are read at configure
+            return
         changed = {p.name for p in params}
         for p in params:
             if p.name in DEFAULTS:
-                value = p.value
-                self.values[p.name] = (
-                    list(value) if hasattr(value, "tolist") or isinstance(value, (list, tuple)) else value
-                )
+                self.values[p.name] = self._value(p.value)
         if changed & set(POI_PARAMS):
             spec, reason = validate_poi_params({n: self.values[n] for n in POI_PARAMS})
             if spec is not None:  # validated just before; a race cannot make it fail
@@ -458,27 +630,28 @@ class OccupancyNode(Node):
             )
 
     # -- diagnostics ------------------------------------------------------------------------------------------
+    def _camera_status(self, c: _Camera, now: float) -> CameraStatus:
+        return CameraStatus(
+            name=c.name,
+            rate_hz=c.rate.rate(now),
+            age_s=c.rate.age(now),
+            has_info=self.pipeline.has_intrinsics(c.name),
+            info_error=c.info_error,
+            bad_images=c.bad_images,
+            last_image_error=c.last_image_error,
+            used=c.name not in self._excluded,
+            # Only once a source is decided: before that every camera waits alike (the summary says so).
+            extrinsics_error=(self.extrinsics.reason(c.name) or "") if self.extrinsics.choice else "",
+        )
+
     def node_status(self) -> NodeStatus:
         """A snapshot of the node's counters (what /diagnostics reports)."""
         now = time.monotonic()
         with self._sync_lock:
             sync = self.collector.stats.snapshot()
         with self._stats_lock:
-            cams = [
-                CameraStatus(
-                    name=c.name,
-                    rate_hz=c.rate.rate(now),
-                    age_s=c.rate.age(now),
-                    has_info=self.pipeline.has_intrinsics(c.name),
-                    info_error=c.info_error,
-                    bad_images=c.bad_images,
-                    last_image_error=c.last_image_error,
-                    used=c.name not in self._excluded,
-                )
-                for c in self.cameras.values()
-            ]
             return NodeStatus(
-                cameras=cams,
+                cameras=[self._camera_status(c, now) for c in self.cameras.values()],
                 stale_timeout=float(self.values["stale_timeout"]),
                 sets_emitted=sync.emitted,
                 dropped=dict(sync.dropped + self._dropped),
@@ -488,6 +661,13 @@ class OccupancyNode(Node):
                 frames_failed=self._frames_failed,
                 last_failure=self._last_failure,
                 inference_s=self._inference_s,
+                processing_s=self._processing_s,
+                max_processing_time=float(self.values["diagnostics.max_processing_time"]),
+                slow_frames=self._slow_frames,
+                last_slow_s=self._last_slow_s,
+                skipped_lazy=self._skipped_lazy,
+                lazy_idle=self._lazy_idle,
+                extrinsics=self.extrinsics.choice or "waiting for /tf_static",
                 end_to_end_s=self._e2e_s,
                 last_missing=self._last_missing,
                 points_published=self._points_published,
@@ -496,7 +676,7 @@ class OccupancyNode(Node):
                 callback_errors=self._callback_errors,
             )
 
-    def _publish_diagnostics(self) -> None:
+    def _diagnose(self) -> None:
         header = Header(stamp=self.get_clock().now().to_msg())
         self.diag_pub.publish(self._diag.build(self.node_status(), header))
 
@@ -517,6 +697,26 @@ class OccupancyNode(Node):
             worker.join(timeout)
             if worker.is_alive():
                 self.get_logger().warning(f"the inference thread is still running after {timeout:g} s; exiting anyway")
+
+
+class OccupancyNode(_OccupancyCore, Node):
+    """The plain node: configured and active from construction until it is destroyed."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        Node.__init__(self, NODE_NAME, **kwargs)
+        self._init_core()
+        try:
+            self._setup()
+        except BaseException:
+            try:
+                self.destroy_node()
+            except Exception:  # the context may be gone already (a signal during start-up)
+                pass
+            raise
+
+    def _setup(self) -> None:
+        self._configure()
+        self._activate()
 
     def destroy_node(self) -> None:
         self._stop_worker()
@@ -540,8 +740,8 @@ def _limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> None:
         pass
 
 
-def run(args: list[str] | None = None) -> int:
-    """Start, spin until shutdown; returns the process exit status."""
+def run(args: list[str] | None = None, node_class: type | None = None) -> int:
+    """Start a node (default OccupancyNode), spin until shutdown; returns the exit status."""
     # The inference thread runs hundreds of short torch ops per set, giving up the GIL in each;
     # with the executor's threads busy on image messages it then waited up to the default
     # 5 ms switch interval for it every time: `osp load` measured 4.0 s per set at 0.005 s,
@@ -549,11 +749,11 @@ def run(args: list[str] | None = None) -> int:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     _limit_malloc_arenas()
     rclpy.init(args=args)
-    node: OccupancyNode | None = None
+    node: Any = None
     executor: MultiThreadedExecutor | None = None
     rc = 0
     try:
-        node = OccupancyNode()
+        node = (node_class or OccupancyNode)()
         executor = MultiThreadedExecutor(num_threads=4)
         executor.add_node(node)
         executor.spin()

@@ -12,8 +12,14 @@ Semantics worth knowing:
 - `min_confidence`: published points below it are dropped (0.0 keeps all).
 - `calibration_file` '' = the installed config/calibration_nuscenes.yaml;
   `model.checkpoint` '' = the shipped model (osp_model.shipped).
-- `base_frame` must be the calibration's base frame; the cloud is published in it and the
-  query service accepts points in it (or with an empty frame_id).
+- `base_frame` must be the calibration's base frame (yaml) or the TF frame the cameras'
+  frames are looked up in (tf); the cloud is published in it and the query service accepts
+  points in it (or with an empty frame_id).
+- `extrinsics_source`: auto (default) takes /tf_static when it reaches every camera's frame
+  (named by its CameraInfo header.frame_id) within `extrinsics_wait`, else calibration_file.
+- `images_rectified`: true projects with CameraInfo P; false with K, undistorting with D.
+- `class_names` is declared read-only beside these (the model's classes, index = label; its
+  value cannot be overridden): consumers read it with `ros2 param get`.
 - `sync.min_cameras`: the fewest cameras a frame may run with when cameras are stale or
   lack CameraInfo (degraded mode); set it to the number of cameras to disable degraded mode.
 """
@@ -29,11 +35,14 @@ from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
+from osp_model.classes import CLASS_NAMES
 from osp_model.rig import CAMERA_NAMES
 
 __all__ = [
+    "CLASS_NAMES_PARAM",
     "DEFAULTS",
     "PARAMS",
+    "REMOVED",
     "ParamSpec",
     "check_value",
     "declare_all",
@@ -60,7 +69,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "cameras",
         list(CAMERA_NAMES),
-        "Camera names, in the order the model sees them; each needs an entry in calibration_file.",
+        "Camera names, in the order the model sees them; each has the inputs ~/input/<camera>/image[/compressed] "
+        "and ~/input/<camera>/camera_info (remap them, see osp_ros/topics.py).",
         True,
     ),
     ParamSpec(
@@ -70,34 +80,36 @@ PARAMS: tuple[ParamSpec, ...] = (
         True,
     ),
     ParamSpec(
-        "image_topic_pattern",
-        "/{camera}/image_rect_compressed",
-        "Image topic of a camera; {camera} is replaced by its name.",
-        True,
-    ),
-    ParamSpec(
-        "info_topic_pattern",
-        "/{camera}/camera_info",
-        "CameraInfo topic of a camera; {camera} is replaced by its name.",
-        True,
-    ),
-    ParamSpec(
         "image_transport",
         "compressed",
-        "Message type on the image topics: compressed (sensor_msgs/CompressedImage, JPEG/PNG) or raw "
-        "(sensor_msgs/Image).",
+        "Message type on the image topics: compressed (sensor_msgs/CompressedImage, JPEG/PNG, on "
+        "<base>/compressed) or raw (sensor_msgs/Image, on the base topic).",
         True,
         choices=("compressed", "raw"),
     ),
     ParamSpec(
+        "images_rectified",
+        True,
+        "The images are rectified: project with CameraInfo P (image_proc's image_rect). false: raw images, "
+        "projected with K and undistorted with D (plumb_bob, rational_polynomial).",
+        True,
+    ),
+    ParamSpec(
         "qos.reliability",
         "best_effort",
-        "Reliability of the image and CameraInfo subscriptions (best_effort = SensorDataQoS; reliable for "
-        "bags and lossless links).",
+        "Deprecated (use qos_overrides.<topic>.subscription.reliability): default reliability of the image and "
+        "CameraInfo subscriptions (best_effort = SensorDataQoS; reliable for bags and lossless links).",
         True,
         choices=("best_effort", "reliable"),
     ),
-    ParamSpec("qos.depth", 5, "History depth of the image and CameraInfo subscriptions.", True, range=(1, 100)),
+    ParamSpec(
+        "qos.depth",
+        5,
+        "Deprecated (use qos_overrides.<topic>.subscription.depth): default history depth of the image and "
+        "CameraInfo subscriptions.",
+        True,
+        range=(1, 100),
+    ),
     # -- synchronisation ------------------------------------------------------------------
     ParamSpec(
         "sync.max_time_diff",
@@ -148,16 +160,34 @@ PARAMS: tuple[ParamSpec, ...] = (
     ),
     # -- calibration and model ---------------------------------------------------------------
     ParamSpec(
+        "extrinsics_source",
+        "auto",
+        "Where camera -> base_frame extrinsics come from: tf (/tf_static, each camera's frame = its CameraInfo "
+        "frame_id), yaml (calibration_file), auto (tf when /tf_static reaches every camera's frame within "
+        "extrinsics_wait, else yaml; the log says which).",
+        True,
+        choices=("auto", "tf", "yaml"),
+    ),
+    ParamSpec(
+        "extrinsics_wait",
+        2.0,
+        "Seconds extrinsics_source auto waits for /tf_static to reach every camera's frame before it uses "
+        "calibration_file.",
+        True,
+        range=(0.0, 3600.0),
+    ),
+    ParamSpec(
         "calibration_file",
         "",
-        "Camera-to-base extrinsics YAML (osp_ros/calibration.py format); '' = the installed "
-        "config/calibration_nuscenes.yaml.",
+        "Camera-to-base extrinsics YAML (osp_ros/calibration.py format) for extrinsics_source yaml or auto; "
+        "'' = the installed config/calibration_nuscenes.yaml.",
         True,
     ),
     ParamSpec(
         "base_frame",
         "base_link",
-        "Frame of the published cloud and of query points; must be the calibration's base_frame.",
+        "Frame of the published cloud and of query points; the calibration's base_frame, or the TF frame the "
+        "camera frames are looked up in.",
         True,
     ),
     ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
@@ -216,7 +246,26 @@ PARAMS: tuple[ParamSpec, ...] = (
         "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).",
         range=(0.0, 3600.0),
     ),
+    ParamSpec(
+        "lazy",
+        False,
+        "Skip inference while the cloud has no subscriber and no ~/query_points request came within "
+        "lazy_timeout (skipped sets are counted in diagnostics).",
+    ),
+    ParamSpec(
+        "lazy_timeout",
+        5.0,
+        "Seconds after a query during which lazy mode keeps inferring (so the cache has the latest frames).",
+        range=(0.0, 3600.0),
+    ),
     ParamSpec("diagnostics.period", 1.0, "Seconds between /diagnostics reports.", True, range=(0.05, 60.0)),
+    ParamSpec(
+        "diagnostics.max_processing_time",
+        1.0,
+        "Seconds: diagnostics go WARN, naming the time, when a frame took longer from set to published cloud "
+        "(0 = no budget).",
+        range=(0.0, 3600.0),
+    ),
 )
 
 DEFAULTS: dict[str, Any] = {p.name: p.default for p in PARAMS}
@@ -287,12 +336,30 @@ def check_value(name: str, value: Any) -> str:
     return ""
 
 
+CLASS_NAMES_PARAM = "class_names"
+# Parameters the node used to have; a params file that still sets one fails at start-up.
+REMOVED = {
+    "image_topic_pattern": "remap ~/input/<camera>/image[/compressed] instead (README: topics and remaps)",
+    "info_topic_pattern": "remap ~/input/<camera>/camera_info instead (README: topics and remaps)",
+}
+
+
 def declare_all(node: Any) -> dict[str, Any]:
-    """Declare every parameter on an rclpy node; returns their values (after overrides)."""
+    """Declare every parameter on an rclpy node, and the read-only `class_names` (the model's
+    classes, whatever a params file says); returns the values of PARAMS (after overrides)."""
     out = {}
     for p in PARAMS:
         value = node.declare_parameter(p.name, p.default, descriptor(p)).value
         out[p.name] = list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+    node.declare_parameter(
+        CLASS_NAMES_PARAM,
+        list(CLASS_NAMES),
+        ParameterDescriptor(
+            description="The model's class names, index = the cloud's label (Occ3D; 255 = unobserved in queries).",
+            read_only=True,
+        ),
+        ignore_override=True,
+    )
     return out
 
 

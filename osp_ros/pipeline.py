@@ -6,9 +6,11 @@ The live node, offline replay and the tests drive it the same way.
 Frames
     `process(frame_set)` takes a `sync.FrameSet` whose payloads are sensor_msgs Image or
     CompressedImage messages (or rosbags/mcap objects with the same fields, or (H, W, 3)
-    uint8 RGB arrays). Each camera needs its intrinsics (`set_intrinsics`, from CameraInfo)
-    and extrinsics (the `ExtrinsicsSource`, looked up once per camera and kept). An image
-    must have the size its CameraInfo states.
+    uint8 RGB arrays). Each camera needs its intrinsics (`set_intrinsics`, from CameraInfo:
+    the projection of its images, and for raw images their distortion, undone before use)
+    and extrinsics (the `ExtrinsicsSource`, looked up each frame: a changed transform, e.g.
+    a new /tf_static, takes effect at once and invalidates what depends on the geometry).
+    An image must have the size its CameraInfo states.
 
 Degraded mode (a camera missing, stale, without CameraInfo, or with an undecodable image)
     The frame runs with the cameras it has: `model.encode` sees N < 6 images (the Cameras
@@ -52,6 +54,7 @@ from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
 from osp_model.preprocess import prepare_images
 
+from . import undistort
 from .calibration import ExtrinsicsSource
 from .conversions import compressed_to_rgb, image_to_rgb, label_colors
 from .poi_params import CameraGeometry, PoiError, PoiSpec
@@ -148,8 +151,9 @@ class OccupancyPipeline:
         self.min_cameras = min_cameras
         self.chunk_size = int(chunk_size)
         self.device = next(model.parameters()).device
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # RLock: _extrinsic runs both with and without it held
         self._intrinsics: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
+        self._undistort: dict[str, tuple] = {}  # camera -> undistort.undistort_map of raw images
         self._cam2base: dict[str, np.ndarray] = {}
         self._geometry_version = 0
         self._cache: OrderedDict[int, _Cached] = OrderedDict()
@@ -193,11 +197,20 @@ class OccupancyPipeline:
                 while len(self._cache) > self.cache_frames:
                     self._cache.popitem(last=False)
 
-    def set_intrinsics(self, camera: str, K: np.ndarray, image_size: tuple[int, int]) -> bool:
+    def set_intrinsics(
+        self,
+        camera: str,
+        K: np.ndarray,
+        image_size: tuple[int, int],
+        distortion: tuple[str, np.ndarray] | None = None,
+    ) -> bool:
         """Intrinsics of a camera's images (from CameraInfo); returns True when they changed.
 
-        ValueError for a K that is not a finite (3, 3) matrix with positive focal lengths, or
-        a size that is not positive: kept, they would fail or silently skew every frame later.
+        `distortion` (model, D) of raw images: with a non-zero D each image is undistorted to
+        the pinhole image of K before it is used (osp_ros/undistort.py). ValueError for a K
+        that is not a finite (3, 3) matrix with positive focal lengths, a size that is not
+        positive or an unsupported distortion: kept, they would fail or silently skew every
+        frame later.
         """
         if camera not in self.camera_names:
             raise ValueError(f"unknown camera {camera!r}; known: {list(self.camera_names)}")
@@ -207,17 +220,39 @@ class OccupancyPipeline:
         size = (int(image_size[0]), int(image_size[1]))
         if size[0] <= 0 or size[1] <= 0:
             raise ValueError(f"{camera}: image size (height, width) must be positive, got {size}")
+        key = None
+        if distortion is not None and undistort.needs_undistortion(*distortion):
+            key = (distortion[0], tuple(np.asarray(distortion[1], np.float64).tolist()))
         with self._lock:
             old = self._intrinsics.get(camera)
-            if old is not None and old[1] == size and np.array_equal(old[0], K):
+            if old is not None and old[1] == size and np.array_equal(old[0], K) and self._dist_key(camera) == key:
                 return False
+        maps = None if key is None else undistort.undistort_map(K, key[0], key[1], size)  # ValueError: unsupported
+        with self._lock:
+            if maps is None:
+                self._undistort.pop(camera, None)
+            else:
+                self._undistort[camera] = (key, maps)
             self._intrinsics[camera] = (K.copy(), size)
             self._geometry_version += 1
             self._observed_cache.clear()
             return True
 
+    def _dist_key(self, camera: str) -> tuple | None:
+        entry = self._undistort.get(camera)
+        return None if entry is None else entry[0]
+
     def has_intrinsics(self, camera: str) -> bool:
         return camera in self._intrinsics
+
+    def intrinsics(self, camera: str) -> tuple[np.ndarray, tuple[int, int]] | None:
+        """(K, (height, width)) the camera's images are projected with, or None."""
+        entry = self._intrinsics.get(camera)
+        return None if entry is None else (entry[0].copy(), entry[1])
+
+    def undistorts(self, camera: str) -> bool:
+        """Whether the camera's images are undistorted before use (raw images, non-zero D)."""
+        return camera in self._undistort
 
     def set_pois(self, pois: PoiSpec | np.ndarray) -> None:
         """New PoIs: a PoiSpec (built now, or lazily once intrinsics are known) or a (P, 3) array."""
@@ -254,11 +289,16 @@ class OccupancyPipeline:
 
     # -- geometry -----------------------------------------------------------------------------
     def _extrinsic(self, camera: str) -> np.ndarray:
-        t = self._cam2base.get(camera)
-        if t is None:
-            t = np.asarray(self.extrinsics.get(camera), np.float64)  # KeyError when unknown
-            self._cam2base[camera] = t
-        return t
+        # Looked up every time (a few 4x4 products): /tf_static may replace a transform.
+        t = np.asarray(self.extrinsics.get(camera), np.float64)  # KeyError when unknown
+        old = self._cam2base.get(camera)
+        if old is None or not np.array_equal(old, t):
+            with self._lock:
+                self._cam2base[camera] = t
+                if old is not None:  # PoIs and observed masks depend on the geometry
+                    self._geometry_version += 1
+                    self._observed_cache.clear()
+        return self._cam2base[camera]
 
     def _current_points(self) -> np.ndarray:
         with self._lock:
@@ -318,15 +358,9 @@ class OccupancyPipeline:
             except KeyError as exc:
                 errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
                 continue
-            try:
-                rgb = payload_to_rgb(frame.payload)
-            except ValueError as exc:
-                errors[cam] = f"bad image: {exc}"
-                continue
-            if rgb.shape[:2] != intr[1]:
-                errors[cam] = (
-                    f"bad image: it is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo says {intr[1][1]}x{intr[1][0]}"
-                )
+            rgb, err = self._image(cam, frame.payload, intr[1])
+            if err:
+                errors[cam] = err
                 continue
             images.append(rgb)
             ks.append(intr[0])
@@ -392,6 +426,19 @@ class OccupancyPipeline:
         )
         timings["pack"] = time.perf_counter() - t3
         return result
+
+    def _image(self, camera: str, payload: Any, size: tuple[int, int]) -> tuple[np.ndarray | None, str]:
+        """(RGB, '') of a camera's payload, undistorted when its images are raw; (None, reason)."""
+        try:
+            rgb = payload_to_rgb(payload)
+        except ValueError as exc:
+            return None, f"bad image: {exc}"
+        if rgb.shape[:2] != size:
+            return None, f"bad image: it is {rgb.shape[1]}x{rgb.shape[0]} but its CameraInfo says {size[1]}x{size[0]}"
+        entry = self._undistort.get(camera)
+        if entry is not None:
+            rgb = undistort.remap(rgb, entry[1])
+        return rgb, ""
 
     def _observed(self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...]) -> np.ndarray:
         # The mask depends on the PoIs and the camera geometry only: cache it per camera subset.

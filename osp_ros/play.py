@@ -1,8 +1,7 @@
 """`osp play BAG`: publish a bag's messages on their recorded topics at the recorded rate.
 
     osp play msg_fixtures/drive_small --rate 0.5 --loop
-    occupancy_node --ros-args --params-file config/osp.params.yaml -p use_sim_time:=true \
-        -p calibration_file:=msg_fixtures/drive_small.calibration.yaml
+    occupancy_node --ros-args --params-file config/osp.params.yaml -p use_sim_time:=true $(osp remaps nuscenes)
 
 Each message goes out as the raw CDR bytes stored in the bag (rclpy's serialized publish:
 exact, and no deserialisation), on a publisher of the recorded type, at bag time scaled by
@@ -12,9 +11,13 @@ exact, and no deserialisation), on a publisher of the recorded type, at bag time
 
 QoS: reliable, keep-last (the recorded depth, at least 10); topics whose recorded offered
 QoS is transient_local (/tf_static) are published transient_local, so late subscribers
-still get them. A topic whose message type has no Python package here is skipped with one
-log line (e.g. tf2_msgs, which the PyPI ROS wheels do not ship: /tf_static is then not
-played; the node reads its calibration from the YAML file, so it does not need it).
+still get them: the node takes its extrinsics from the played /tf_static (tf2_msgs comes
+with a ROS install, and scripts/build_interfaces.sh builds it into a PyPI-wheel venv). A
+topic whose message type has no Python package here is skipped with one log line.
+
+The node's inputs are private topics (~/input/<camera>/...): remap them to the bag's names,
+e.g. `occupancy_node --ros-args $(osp remaps nuscenes)` for osp's fixture and
+`osp nuscenes-to-bag` bags.
 
 `--wait-for-subscribers S` waits up to S seconds (wall) until every played topic has a
 subscriber before starting; `--delay S` waits S more seconds. SIGINT/SIGTERM stop playback

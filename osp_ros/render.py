@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-CLOUD_TOPIC = "/osp/occupancy"
+CLOUD_TOPIC = "/occupancy_node/occupancy"  # what osp replay writes (the live node's topic)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,6 +42,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT"
     )
+
+
+def _bag_resolver(reader: Any, values: dict) -> tuple[Any, Any]:
+    """(resolve, expand) of the remap preset the bag's camera topics match (replay's --inputs auto)."""
+    from .replay import input_remapper
+
+    remapper = input_remapper(reader, values, "auto", [])
+    return remapper.resolve, remapper.expand
 
 
 def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
@@ -109,6 +117,7 @@ def render_bag(
     from .conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
     from .params import DEFAULTS
     from .replay import resolve_extrinsics
+    from .topics import camera_topics
 
     cameras = tuple(cameras or CAMERA_NAMES)
     out = Path(out)
@@ -139,11 +148,12 @@ def render_bag(
         side_by_side(panels, legend, title=f"stamp {stamp / 1e9:.3f} s: {len(xyz)} predicted points").save(bev_path)
 
         values = dict(DEFAULTS)
-        extrinsics, _ = resolve_extrinsics(Path(bag), reader, values, calibration)
+        cam_topics = {c: camera_topics(c, "compressed", *_bag_resolver(reader, values)) for c in cameras}
+        extrinsics, _ = resolve_extrinsics(Path(bag), reader, values, calibration, cam_topics)
         images, ks, exts, names = [], [], [], []
         for cam in cameras:
-            imgs = _messages(reader, values["image_topic_pattern"].format(camera=cam))
-            infos = _messages(reader, values["info_topic_pattern"].format(camera=cam))
+            imgs = _messages(reader, cam_topics[cam].image)
+            infos = _messages(reader, cam_topics[cam].info)
             if not imgs or not infos:
                 continue
             t_img, img = min(imgs, key=lambda tm: abs(tm[0] - stamp))

@@ -4,23 +4,31 @@
     osp replay run.mcap out/occ --params my.params.yaml --checkpoint model.pt --copy-all
 
 Reads IN_BAG (a rosbag2 folder or a bare .mcap) in bag order and feeds every image and
-CameraInfo of the node's camera topics through the node's own pieces (osp_ros.assembly):
+CameraInfo of the node's camera inputs through the node's own pieces (osp_ros.assembly):
 the SetCollector (header stamps, the node's sync parameters) and the OccupancyPipeline
 (PoIs, thresholds, model). Unlike the live node, which infers only the newest set,
 replay processes *every* complete set, as fast as the CPU allows, and writes OUT_BAG (a
 new rosbag2 MCAP folder) with
 
-    /osp/occupancy   sensor_msgs/PointCloud2, one per complete set, log time and header stamp
-                     = the anchor image's stamp, frame base_frame, the node's fields
-                     (x y z confidence rgb label, point_step 24)
+    /occupancy_node/occupancy   sensor_msgs/PointCloud2 (the live node's topic), one per
+                     complete set, log time and header stamp = the anchor image's stamp, frame
+                     base_frame, the node's fields (x y z confidence rgb label, point_step 24)
     --copy TOPIC     input topics copied unchanged (raw CDR, same log times); --copy-all
+
+Which bag topics are a camera's inputs: the node's own rule (osp_ros/topics.py) under remap
+rules, `--remap FROM:=TO` (as `--ros-args -r` gives them to the node) after those of
+`--inputs PRESET` (nuscenes, autoware, none); `--inputs auto` (the default) takes the first
+preset whose anchor camera image topic is in the bag.
 
 Parameters come from the same params file the node reads (`--params`, default the
 installed config/osp.params.yaml; the `/**:` section, then the `occupancy_node:` one).
 model.checkpoint and calibration_file there are used unless `--checkpoint` /
-`--calibration` say otherwise; with neither, the calibration is, in this order: the
-file `<IN_BAG>.calibration.yaml` beside the bag, the bag's /tf_static, the installed
-config/calibration_nuscenes.yaml.
+`--calibration` say otherwise. Extrinsics follow the node's `extrinsics_source`: tf takes
+the bag's /tf_static (each camera's frame = the frame_id of its first CameraInfo, else of its
+first image); yaml takes `--calibration`, else calibration_file, else the file
+`<IN_BAG>.calibration.yaml` beside the bag, else the installed
+config/calibration_nuscenes.yaml; auto (the default) takes /tf_static when it reaches every
+camera's frame, else the yaml choice. `--calibration` always means yaml.
 
 What differs from the live node, on purpose: no wall clock, so no staleness and no
 degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in the
@@ -66,7 +74,7 @@ __all__ = [
     "run",
 ]
 
-DEFAULT_TOPIC = "/osp/occupancy"
+DEFAULT_TOPIC = "/occupancy_node/occupancy"  # the live node's ~/occupancy under its default name
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 
 
@@ -225,9 +233,49 @@ def _sidecar_calibration(bag: Path) -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
-def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: str | None) -> tuple[Any, str]:
-    """(ExtrinsicsSource, where it came from), by the rule in the module docstring."""
-    from .calibration import CalibrationError, StaticTransformExtrinsics, YamlExtrinsics
+def _first_frame_ids(reader: Any, topics: dict[str, Any]) -> dict[str, str]:
+    """{camera: frame_id} of its first CameraInfo, else of its first image (the node's rule)."""
+    out: dict[str, str] = {}
+    for cam, ct in topics.items():
+        for topic in (ct.info, ct.image):
+            conns = [c for c in reader.connections if c.topic == topic]
+            if not conns:  # rosbags would read every topic when given none
+                continue
+            for _, _, raw in reader.messages(connections=conns):
+                frame = str(reader.deserialize(raw, conns[0].msgtype).header.frame_id).strip().lstrip("/")
+                if frame:
+                    out[cam] = frame
+                break
+            if cam in out:
+                break
+    return out
+
+
+def _bag_tf(reader: Any, values: dict, frames: dict[str, str]) -> Any | None:
+    """StaticTransformExtrinsics of the bag's /tf_static (None without one)."""
+    from .calibration import CalibrationError, StaticTransformExtrinsics
+
+    tf_conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgcount > 0]
+    if not tf_conns:
+        return None
+    ext = StaticTransformExtrinsics(values["base_frame"], frames)
+    try:
+        for conn, _, raw in reader.messages(connections=tf_conns):
+            ext.add(reader.deserialize(raw, conn.msgtype))
+    except CalibrationError as exc:
+        raise ReplayError(f"/tf_static of the bag: {exc}") from None
+    return ext
+
+
+def resolve_extrinsics(
+    bag: Path, reader: Any, values: dict, explicit: str | None, topics: dict[str, Any] | None = None
+) -> tuple[Any, str]:
+    """(ExtrinsicsSource, where it came from), by the rule in the module docstring.
+
+    `topics` ({camera: CameraTopics}) name the inputs whose frame_ids the TF lookup uses;
+    default: the inputs `--inputs auto` finds in the bag.
+    """
+    from .calibration import CalibrationError, YamlExtrinsics
     from .params import default_calibration_file
 
     def yaml_source(path: Any, why: str) -> tuple[Any, str]:
@@ -236,69 +284,87 @@ def resolve_extrinsics(bag: Path, reader: Any, values: dict, explicit: str | Non
         except (CalibrationError, OSError) as exc:
             raise ReplayError(f"calibration {path}: {exc}") from None
 
+    def yaml_choice(note: str = "") -> tuple[Any, str]:
+        if values["calibration_file"]:
+            return yaml_source(values["calibration_file"], "calibration_file of the params file" + note)
+        side = _sidecar_calibration(bag)
+        if side is not None:
+            return yaml_source(side, "beside the bag" + note)
+        return yaml_source(default_calibration_file(), "default" + note)
+
+    mode = values["extrinsics_source"]
     if explicit:
         return yaml_source(explicit, "--calibration")
-    if values["calibration_file"]:
-        return yaml_source(values["calibration_file"], "calibration_file of the params file")
-    side = _sidecar_calibration(bag)
-    if side is not None:
-        return yaml_source(side, "beside the bag")
-    tf_conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgcount > 0]
-    if tf_conns:
-        aliases = {}
-        for cam in values["cameras"]:
-            topic = values["image_topic_pattern"].format(camera=cam)
-            conns = [c for c in reader.connections if c.topic == topic]
-            if not conns:  # rosbags would read every topic when given none
-                continue
-            for _, _, raw in reader.messages(connections=conns):
-                frame = reader.deserialize(raw, conns[0].msgtype).header.frame_id
-                aliases[str(cam)] = frame or str(cam)
-                break
-        ext = StaticTransformExtrinsics(values["base_frame"], aliases)
-        try:
-            for conn, _, raw in reader.messages(connections=tf_conns):
-                ext.add(reader.deserialize(raw, conn.msgtype))
-        except CalibrationError as exc:
-            raise ReplayError(f"/tf_static of the bag: {exc}") from None
-        return ext, "/tf_static of the bag"
-    return yaml_source(default_calibration_file(), "default")
+    if mode == "yaml":
+        return yaml_choice()
+    if topics is None:
+        topics = _camera_topics(reader, values, input_remapper(reader, values, "auto", []))
+    cams = [str(c) for c in values["cameras"]]
+    tf = _bag_tf(reader, values, _first_frame_ids(reader, topics))
+    if mode == "tf":
+        if tf is None:
+            raise ReplayError("extrinsics_source is tf but the bag has no /tf_static")
+        return tf, "/tf_static of the bag"
+    lacking = cams if tf is None else [c for c in cams if c not in tf]
+    if not lacking:
+        return tf, "/tf_static of the bag"
+    why = "no /tf_static" if tf is None else "/tf_static does not reach " + ", ".join(lacking)
+    return yaml_choice(f"; {why}")
 
 
 def _image_type(values: dict) -> str:
     return "sensor_msgs/msg/CompressedImage" if values["image_transport"] == "compressed" else "sensor_msgs/msg/Image"
 
 
-def _camera_topics(reader: Any, values: dict) -> tuple[dict, dict]:
-    """({image topic: camera}, {info topic: camera}) present in the bag, with checks."""
+def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) -> Any:
+    """The Remapper of `--inputs` and `--remap` (module docstring); ReplayError for bad rules."""
+    from .topics import Remapper, camera_topics, parse_remap, preset_remaps
+
+    try:
+        explicit = [parse_remap(r) for r in remaps]
+    except ValueError as exc:
+        raise ReplayError(f"--remap: {exc}") from None
+    cams = [str(c) for c in values["cameras"]]
+    if inputs != "auto":
+        return Remapper(explicit + preset_remaps(inputs, cams))
+    present = {t for t, info in reader.topics.items() if info.msgcount > 0}
+    anchor = str(values["anchor_camera"])
+    for preset in ("nuscenes", "autoware", "none"):
+        remapper = Remapper(explicit + preset_remaps(preset, cams))
+        ct = camera_topics(anchor, values["image_transport"], remapper.resolve, remapper.expand)
+        if ct.image in present:
+            return remapper
+    return Remapper(explicit)  # nothing matches: _camera_topics names what it looked for
+
+
+def _camera_topics(reader: Any, values: dict, remapper: Any) -> dict[str, Any]:
+    """{camera: CameraTopics} of the cameras, with checks against the bag's topics."""
+    from .topics import camera_topics
+
     topics = {t: info for t, info in reader.topics.items() if info.msgcount > 0}  # declared but empty: absent
     want_type = _image_type(values)
-    images, infos = {}, {}
+    out = {}
     for cam in values["cameras"]:
         cam = str(cam)
-        it = values["image_topic_pattern"].format(camera=cam)
-        nt = values["info_topic_pattern"].format(camera=cam)
-        if it in topics:
-            if topics[it].msgtype != want_type:
-                raise ReplayError(
-                    f"{it} has type {topics[it].msgtype}, but image_transport {values['image_transport']!r} "
-                    f"wants {want_type}"
-                )
-            images[it] = cam
-        if nt in topics:
-            infos[nt] = cam
-    if not images:
+        ct = camera_topics(cam, values["image_transport"], remapper.resolve, remapper.expand)
+        out[cam] = ct
+        if ct.image in topics and topics[ct.image].msgtype != want_type:
+            raise ReplayError(
+                f"{ct.image} has type {topics[ct.image].msgtype}, but image_transport {values['image_transport']!r} "
+                f"wants {want_type}"
+            )
+    if not any(ct.image in topics for ct in out.values()):
         raise ReplayError(
             "no image topics of the node's cameras in the bag (looked for "
-            + ", ".join(values["image_topic_pattern"].format(camera=c) for c in values["cameras"])
+            + ", ".join(ct.image for ct in out.values())
             + "; the bag has "
             + (", ".join(sorted(topics)) or "no topics")
-            + ")"
+            + "; see --inputs and --remap)"
         )
-    anchor_topic = values["image_topic_pattern"].format(camera=values["anchor_camera"])
-    if anchor_topic not in images:
-        raise ReplayError(f"the anchor camera's topic {anchor_topic} is not in the bag: no set can open")
-    return images, infos
+    anchor = out[str(values["anchor_camera"])]
+    if anchor.image not in topics:
+        raise ReplayError(f"the anchor camera's topic {anchor.image} is not in the bag: no set can open")
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -381,8 +447,11 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
         raise ReplayError(str(exc)) from None
     writer = None
     try:
-        images, infos = _camera_topics(reader, values)
-        missing = [c for c in values["cameras"] if values["image_topic_pattern"].format(camera=c) not in images]
+        cam_topics = _camera_topics(reader, values, input_remapper(reader, values, args.inputs, args.remap or []))
+        present = set(reader.topics)
+        images = {ct.image: cam for cam, ct in cam_topics.items() if ct.image in present}
+        infos = {ct.info: cam for cam, ct in cam_topics.items() if ct.info in present}
+        missing = [c for c, ct in cam_topics.items() if ct.image not in present]
         if missing:
             log(f"no image topic for {', '.join(missing)}: every set will be dropped as missing them")
         topics = reader.topics
@@ -399,7 +468,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
             evaluator = _Evaluator()
             stats.metric = evaluator.metric
 
-        extrinsics, calib_from = resolve_extrinsics(in_bag, reader, values, args.calibration)
+        extrinsics, calib_from = resolve_extrinsics(in_bag, reader, values, args.calibration, cam_topics)
         try:
             assembly.camera_frames(values, extrinsics)
         except assembly.ConfigError as exc:
@@ -548,7 +617,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--calibration",
-        help="calibration YAML (default: see the module docs: beside the bag, /tf_static, the shipped one)",
+        help="calibration YAML (default: extrinsics_source of the params: /tf_static of the bag or a YAML file)",
+    )
+    parser.add_argument(
+        "--inputs",
+        default="auto",
+        choices=("auto", "nuscenes", "autoware", "none"),
+        help="remap preset naming the bag's camera topics (default auto: the one the bag matches)",
+    )
+    parser.add_argument(
+        "--remap",
+        action="append",
+        metavar="FROM:=TO",
+        help="a remap rule of the node's inputs, e.g. ~/input/CAM_FRONT/image:=/front/image (repeatable)",
     )
     parser.add_argument(
         "--copy", action="append", metavar="TOPIC", help="also copy this input topic to the output (repeatable)"

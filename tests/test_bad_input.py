@@ -276,8 +276,9 @@ _bad_rows = st.sampled_from(
 
 
 @st.composite
-def camera_infos(draw) -> CameraInfo:
-    """A calibrated K (fx, fy > 0, any principal point and skew) with at most one defect."""
+def camera_infos(draw) -> tuple[CameraInfo, bool]:
+    """(CameraInfo, rectified): a calibrated K (fx, fy > 0, any principal point and skew) with at
+    most one defect, in P (rectified) or K."""
     fx, fy = draw(st.floats(1e-6, 1e6)), draw(st.floats(1e-6, 1e6))
     skew, k10, bottom = draw(st.sampled_from([0.0, 0.5, -2.0])), 0.0, (0.0, 0.0, 1.0)
     defect = draw(st.sampled_from(["none"] * 4 + ["fx", "fy", "both", "k10", "skew", "row", "zeros"]))
@@ -299,11 +300,18 @@ def camera_infos(draw) -> CameraInfo:
         width=draw(st.one_of(st.integers(1, 2000), st.just(0))),
     )
     msg.header.frame_id = draw(st.sampled_from(["CAM_FRONT", "", "cam/x"]))
-    msg.k = k
-    # D, R and P are not read (K describes the rectified images the node gets): NaN there is harmless.
+    # The matrix read is P = [k | 0] (rectified images, the default) or K (raw): the drawn k
+    # goes there, garbage into the other one, and into D and R (not read here): harmless.
+    rectified = draw(st.booleans())
+    garbage = st.lists(any_float, min_size=12 if not rectified else 9, max_size=12 if not rectified else 9)
+    if rectified:
+        msg.p = [*k[0:3], 0.0, *k[3:6], 0.0, *k[6:9], 0.0]
+        msg.k = draw(garbage)
+    else:
+        msg.k = k
+        msg.p = draw(garbage)
     msg.d = draw(st.lists(any_float, max_size=8))
     msg.r = draw(st.lists(any_float, min_size=9, max_size=9))
-    msg.p = draw(st.lists(any_float, min_size=12, max_size=12))
     msg.binning_x, msg.binning_y = (
         draw(st.sampled_from([0, 1, 2, 4, 5000, 2**32 - 1])),
         draw(st.sampled_from([0, 1, 2, 4, 5000])),
@@ -312,17 +320,18 @@ def camera_infos(draw) -> CameraInfo:
         msg.roi.x_offset, msg.roi.y_offset = draw(st.integers(0, msg.width)), draw(st.integers(0, msg.height))
         msg.roi.width = draw(st.integers(0, msg.width - msg.roi.x_offset + 2))
         msg.roi.height = draw(st.integers(0, msg.height - msg.roi.y_offset + 2))
-    return msg
+    return msg, rectified
 
 
 @settings(max_examples=200, **CASES)
 @given(camera_infos())
-@example(CameraInfo(height=900, width=1600, k=[1000.0, 0, 800, 0, 1000.0, 450, 0, 0, 1], binning_x=2000))
-def test_camera_info_fields(msg: CameraInfo) -> None:
+@example((CameraInfo(height=900, width=1600, k=[1000.0, 0, 800, 0, 1000.0, 450, 0, 0, 1], binning_x=2000), False))
+def test_camera_info_fields(case: tuple[CameraInfo, bool]) -> None:
     """Zero, negative, NaN or Inf focal lengths, a wrong last row, all zeros, zero size, an
-    ROI outside the image, binning to nothing: ValueError naming it and the frame; else K and
-    the size of the (cropped, binned) images."""
-    K = np.asarray(msg.k, np.float64).reshape(3, 3)
+    ROI outside the image, binning to nothing: ValueError naming it and the frame; else P's
+    (or K's, for raw images) 3x3 and the size of the (cropped, binned) images."""
+    msg, rectified = case
+    K = np.asarray(msg.p, np.float64).reshape(3, 4)[:, :3] if rectified else np.asarray(msg.k, np.float64).reshape(3, 3)
     h, w = msg.height, msg.width
     problems = []
     if not np.all(np.isfinite(K)):
@@ -345,11 +354,11 @@ def test_camera_info_fields(msg: CameraInfo) -> None:
     if ch < by or cw < bx:
         problems.append("leaves no pixels")
     if problems:
-        exc = _raises(ValueError, camera_info_to_intrinsics, msg)
+        exc = _raises(ValueError, camera_info_to_intrinsics, msg, rectified)
         _names_one_of(str(exc), problems)
         assert f"frame {msg.header.frame_id!r}" in str(exc)
         return
-    k_out, size = camera_info_to_intrinsics(msg)
+    k_out, size = camera_info_to_intrinsics(msg, rectified)
     assert size == (ch // by, cw // bx) and min(size) > 0
     expect = K.copy()
     if crop:
@@ -380,7 +389,7 @@ def test_camera_info_from_a_bag_with_a_bad_k(k: list) -> None:
         binning_x=0,
         binning_y=0,
     )
-    exc = _raises(ValueError, camera_info_to_intrinsics, msg)
+    exc = _raises(ValueError, camera_info_to_intrinsics, msg, False)
     _names_one_of(str(exc), ["K must have 9 values", "K must be 9 numbers"])
 
 

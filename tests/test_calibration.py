@@ -186,11 +186,13 @@ def test_static_transform_errors() -> None:
     pytest.importorskip("geometry_msgs.msg")
     src = StaticTransformExtrinsics("base_link")
     src.add(_tf("odom", "cam", np.eye(4)))
-    with pytest.raises(KeyError, match="no static transform chain from 'cam' to 'base_link' \\(stops at 'odom'"):
+    with pytest.raises(
+        KeyError, match="no transform between 'cam' and 'base_link' \\(from 'cam' the tree reaches 'odom'"
+    ):
         src.get("cam")
     assert "cam" not in src
     src.add(_tf("cam", "odom", np.eye(4)))
-    with pytest.raises(KeyError, match="cycle"):
+    with pytest.raises(KeyError, match="form a loop"):
         src.get("cam")
     bad = _tf("base_link", "cam2", np.eye(4))
     bad.transform.rotation.w = 2.0

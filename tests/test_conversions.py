@@ -217,10 +217,16 @@ def test_camera_info_roi_and_binning() -> None:
     np.testing.assert_allclose(k, [[500.0, 0, 350], [0, 500.0, 200], [0, 0, 1]])
 
 
-def _info_with(k: list[float], h: int = 900, w: int = 1600) -> CameraInfo:
+def _info_with(k: list[float], h: int = 900, w: int = 1600, rectified: bool = True) -> CameraInfo:
+    """A CameraInfo whose matrix the reader uses (P = [k | 0] or K) is `k`; the other is garbage."""
     msg = CameraInfo(height=h, width=w)
     msg.header.frame_id = "CAM_X"
-    msg.k = np.asarray(k, dtype=np.float64)
+    k3 = np.asarray(k, dtype=np.float64).reshape(3, 3)
+    other = np.full(12 if not rectified else 9, np.nan)
+    if rectified:
+        msg.p, msg.k = np.concatenate([k3, np.zeros((3, 1))], axis=1).reshape(-1), other
+    else:
+        msg.k, msg.p = k3.reshape(-1), other
     return msg
 
 
@@ -239,9 +245,33 @@ GOOD_K = [1000.0, 0.0, 800.0, 0.0, 1000.0, 450.0, 0.0, 0.0, 1.0]
         (GOOD_K, 900, 0, "width=0"),
     ],
 )
-def test_camera_info_errors(k: list, h: int, w: int, match: str) -> None:
+@pytest.mark.parametrize("rectified", [True, False], ids=["P", "K"])
+def test_camera_info_errors(k: list, h: int, w: int, match: str, rectified: bool) -> None:
     with pytest.raises(ValueError, match=match):
-        cv.camera_info_to_intrinsics(_info_with(k, h, w))
+        cv.camera_info_to_intrinsics(_info_with(k, h, w, rectified), rectified=rectified)
+    assert cv.camera_info_to_intrinsics(_info_with(GOOD_K, 900, 1600, rectified), rectified=rectified)[1] == (900, 1600)
+
+
+def test_rectified_images_use_p_and_raw_images_k() -> None:
+    """After rectification (image_proc) P holds the new camera matrix and K the raw one."""
+    msg = cv.intrinsics_to_camera_info(np.array(GOOD_K).reshape(3, 3), (900, 1600), "CAM_X")
+    p = np.array([[900.0, 0.0, 790.0, 0.0], [0.0, 905.0, 460.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    msg.p = p.reshape(-1)
+    np.testing.assert_array_equal(cv.camera_info_to_intrinsics(msg)[0], p[:, :3])
+    np.testing.assert_array_equal(cv.camera_info_to_intrinsics(msg, rectified=False)[0], np.reshape(GOOD_K, (3, 3)))
+    p[0, 3] = -900.0 * 0.12  # the right camera of a 12 cm stereo pair
+    msg.p = p.reshape(-1)
+    with pytest.raises(ValueError, match="P has a translation column"):
+        cv.camera_info_to_intrinsics(msg)
+    msg.p = np.zeros(12)
+    with pytest.raises(ValueError, match="P is all zeros.*images_rectified: false"):
+        cv.camera_info_to_intrinsics(msg)
+    msg.d = [0.1, float("nan"), 0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="D has non-finite values"):
+        cv.camera_info_distortion(msg)
+    msg.d, msg.distortion_model = [-0.3, 0.1, 0.001, 0.0, 0.0], "Plumb_Bob"
+    model, d = cv.camera_info_distortion(msg)
+    assert model == "plumb_bob" and d.dtype == np.float64 and d.tolist() == [-0.3, 0.1, 0.001, 0.0, 0.0]
 
 
 def test_intrinsics_to_camera_info_errors() -> None:
@@ -265,14 +295,15 @@ def test_cloud_full_layout_exact_bytes() -> None:
     rgb = np.array([[255, 158, 0], [1, 2, 3]], np.uint8)
     hdr = Header(frame_id="base_link", stamp=Time(sec=12, nanosec=34))
     msg = cv.points_to_cloud(xyz, hdr, label=label, confidence=conf, rgb=rgb)
-    F, U8 = PointField.FLOAT32, PointField.UINT8
+    F, U32 = PointField.FLOAT32, PointField.UINT32
+    # label UINT32: the datatype PCL's PointXYZL / PointXYZRGBL declare for it.
     assert _fields(msg) == [
         ("x", 0, F, 1),
         ("y", 4, F, 1),
         ("z", 8, F, 1),
         ("confidence", 12, F, 1),
         ("rgb", 16, F, 1),
-        ("label", 20, U8, 1),
+        ("label", 20, U32, 1),
     ]
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 2, 24, 48)
     assert msg.is_bigendian is False and msg.is_dense is True
@@ -280,18 +311,17 @@ def test_cloud_full_layout_exact_bytes() -> None:
     data = bytes(msg.data)
     assert len(data) == 48
     for i in range(2):
-        x, y, z, c, rgb_bits, lab = struct.unpack_from("<4fIB", data, 24 * i)
+        x, y, z, c, rgb_bits, lab = struct.unpack_from("<4fII", data, 24 * i)
         assert (x, y, z) == tuple(float(v) for v in xyz[i]) and c == float(conf[i])
         r, g, b = (int(v) for v in rgb[i])
         assert rgb_bits == (r << 16) | (g << 8) | b and lab == label[i]
-        assert data[24 * i + 21 : 24 * i + 24] == b"\0\0\0"  # padding is zeroed
     out = cv.cloud_to_points(msg)
     assert set(out) == {"xyz", "label", "confidence", "rgb"}
     np.testing.assert_array_equal(out["xyz"], xyz)
     np.testing.assert_array_equal(out["label"], label)
     np.testing.assert_array_equal(out["confidence"], conf)
     np.testing.assert_array_equal(out["rgb"], rgb)
-    assert out["xyz"].dtype == np.float32 and out["label"].dtype == np.uint8
+    assert out["xyz"].dtype == np.float32 and out["label"].dtype == np.uint32
 
 
 @pytest.mark.parametrize(
@@ -428,8 +458,10 @@ def test_cloud_write_errors() -> None:
         cv.points_to_cloud(np.zeros((3, 2), np.float32))
     with pytest.raises(ValueError, match=r"label must be \(3,\)"):
         cv.points_to_cloud(xyz, label=np.zeros(2, np.uint8))
-    with pytest.raises(ValueError, match=r"label values must be in \[0, 255\]"):
-        cv.points_to_cloud(xyz, label=np.array([0, 1, 300]))
+    with pytest.raises(ValueError, match=r"label values must be in \[0, 2\*\*32\)"):
+        cv.points_to_cloud(xyz, label=np.array([0, 1, -1]))
+    with pytest.raises(ValueError, match="label must be an integer array"):
+        cv.points_to_cloud(xyz, label=np.zeros(3, np.float32))
     with pytest.raises(ValueError, match="confidence must be a float"):
         cv.points_to_cloud(xyz, confidence=np.zeros(3, np.int32))
     with pytest.raises(ValueError, match=r"rgb must be \(3, 3\) uint8"):

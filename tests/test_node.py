@@ -1,19 +1,24 @@
 """The occupancy node across real processes: a fake camera rig publishes six JPEG streams,
-CameraInfo and /clock; the node runs in its own process with a random `tiny` checkpoint;
-this process checks the cloud, the query service, remote parameter changes, diagnostics
-and shutdown. Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
+CameraInfo, /clock and /tf_static under nuScenes bag names; the node runs in its own process
+with a random `tiny` checkpoint, in a namespace, with the shipped `/**:` params file and the
+`nuscenes` remap preset, taking its extrinsics from the live /tf_static; this process checks
+the cloud (equal to an in-process pipeline on the YAML calibration: TF gives the same
+extrinsics), the query service, remote parameter changes, QoS overrides, diagnostics and
+shutdown. Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 
-Also here, without ROS processes: the params file mirrors osp_ros.params, the launch file
-compiles, the Fast DDS profile is what its comment says.
+Also here, without ROS processes: the params file mirrors osp_ros.params, the launch file's
+arguments and remaps (with stand-ins for launch and launch_ros, which are not on PyPI), the
+Fast DDS profile is what its comment says.
 """
 
 from __future__ import annotations
 
-import ast
+import importlib.util
 import subprocess
 import sys
 import threading
 import time
+import types
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from pathlib import Path
@@ -31,12 +36,13 @@ from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from osp_interfaces.srv import QueryPoints
 from osp_model.checkpoint import load_model, save_checkpoint
-from osp_model.classes import FREE
+from osp_model.classes import CLASS_NAMES, FREE
 from osp_model.config import get_preset
 from osp_model.model import OSP
 from osp_model.pois import box_points
@@ -49,6 +55,7 @@ from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
+from osp_ros.topics import preset_remaps, remap_args
 
 from helpers import frames
 from helpers.model import balance_free
@@ -62,7 +69,9 @@ HELPERS = Path(__file__).resolve().parent / "helpers"
 BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]  # the node's default pois.boxes: 20 x 20 m at 0.8 m
 VOXEL = 0.8
 SERVICE_MAX = 5000
-NODE = "/occupancy_node"
+NAMESPACE = "/perception"
+NODE = f"{NAMESPACE}/occupancy_node"
+RELIABLE_CAMERA = "CAM_FRONT_LEFT"  # its image subscription gets a QoS override to reliable
 
 
 # -- files -----------------------------------------------------------------------------------
@@ -80,19 +89,86 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def test_params_file_mirrors_the_declared_defaults() -> None:
     doc = yaml.safe_load((REPO / "config" / "osp.params.yaml").read_text())
-    values = _flatten(doc["occupancy_node"]["ros__parameters"])
+    assert list(doc) == ["/**"]  # applies whatever the node's name and namespace
+    values = _flatten(doc["/**"]["ros__parameters"])
     assert values == DEFAULTS
     for name, v in values.items():  # same types too: ROS parameters are statically typed
         assert type(v) is type(DEFAULTS[name]), name
     assert all(p.description for p in PARAMS)
 
 
-def test_launch_file_compiles_and_uses_the_params_file() -> None:
-    src = (REPO / "launch" / "osp.launch.py").read_text()
-    tree = ast.parse(src)
-    compile(tree, "osp.launch.py", "exec")
-    assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
-    assert "osp.params.yaml" in src and '"occupancy_node"' in src
+def _fake_launch_modules() -> dict:
+    """Stand-ins for launch and launch_ros (not on PyPI) that record what the file builds."""
+
+    class Action:
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            self.args, self.kwargs = args, kwargs
+
+    class LaunchConfiguration(Action):
+        def perform(self, context: Any) -> str:
+            return context.launch_configurations[self.args[0]]
+
+    modules = (
+        "launch",
+        "launch.actions",
+        "launch.conditions",
+        "launch.substitutions",
+        "launch_ros",
+        "launch_ros.actions",
+    )
+    mods = {name: types.ModuleType(name) for name in modules}
+    mods["launch"].LaunchDescription = Action
+    for name in ("DeclareLaunchArgument", "OpaqueFunction", "SetEnvironmentVariable"):
+        setattr(mods["launch.actions"], name, type(name, (Action,), {}))
+    mods["launch.conditions"].IfCondition = Action
+    mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
+    mods["launch_ros.actions"].Node = type("Node", (Action,), {})
+    mods["launch_ros.actions"].LifecycleNode = type("LifecycleNode", (Action,), {})
+    ament = types.ModuleType("ament_index_python.packages")
+    ament.get_package_share_directory = lambda pkg: str(REPO)
+    mods["ament_index_python.packages"] = ament
+    return mods
+
+
+def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path) -> None:
+    for name, mod in _fake_launch_modules().items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    spec = importlib.util.spec_from_file_location("osp_launch", REPO / "launch" / "osp.launch.py")
+    launch_file = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launch_file)
+    desc = launch_file.generate_launch_description()
+    actions = desc.args[0]
+    declared = {a.kwargs.get("default_value", a.args[0] if a.args else None): a for a in actions}
+    names = [a.args[0] for a in actions if type(a).__name__ == "DeclareLaunchArgument"]
+    assert names == [
+        "params_file",
+        "namespace",
+        "node_name",
+        "inputs",
+        "remaps_file",
+        "use_sim_time",
+        "lifecycle",
+        "shm",
+    ]
+    params = next(a for a in actions if a.args and a.args[0] == "params_file").kwargs["default_value"]
+    assert params == str(REPO / "config" / "osp.params.yaml") and declared
+    opaque = next(a for a in actions if type(a).__name__ == "OpaqueFunction").kwargs["function"]
+    extra = tmp_path / "remaps.yaml"
+    extra.write_text('"~/input/CAM_FRONT/image/compressed": /front/jpeg\n')
+    config = dict(namespace="perception", node_name="occ", params_file=params, inputs="autoware")
+    config.update(remaps_file=str(extra), use_sim_time="true", lifecycle="false", shm="false")
+    (node,) = opaque(SimpleNamespace(launch_configurations=config))
+    assert type(node).__name__ == "Node" and node.kwargs["executable"] == "occupancy_node"
+    assert (node.kwargs["name"], node.kwargs["namespace"]) == ("occ", "perception")
+    assert node.kwargs["parameters"] == [params, {"use_sim_time": True}]
+    remaps = node.kwargs["remappings"]
+    assert remaps[0] == ("~/input/CAM_FRONT/image/compressed", "/front/jpeg")  # the file's rule first: it wins
+    assert ("~/input/CAM_BACK/camera_info", "/sensing/camera/camera3/camera_info") in remaps
+    assert len(remaps) == 1 + 3 * len(CAMERA_NAMES)
+    config.update(lifecycle="true", inputs="none", remaps_file="")
+    (node,) = opaque(SimpleNamespace(launch_configurations=config))
+    assert type(node).__name__ == "LifecycleNode" and node.kwargs["executable"] == "occupancy_lifecycle_node"
+    assert node.kwargs["remappings"] == []
 
 
 def test_fastdds_profile_has_shm_and_udp_without_builtin_transports() -> None:
@@ -230,8 +306,13 @@ def _node_cmd(checkpoint: Path, *extra: str, script: Path | None = None) -> list
     head = [sys.executable, str(script)] if script else [sys.executable, "-m", "osp_ros.occupancy_node"]
     return head + [
         "--ros-args",
+        "-r",
+        f"__ns:={NAMESPACE}",
+        *remap_args(preset_remaps("nuscenes", CAMERA_NAMES)),
         "--params-file",
         str(REPO / "config" / "osp.params.yaml"),
+        "-p",
+        f"qos_overrides./{RELIABLE_CAMERA}/image_rect_compressed.subscription.reliability:=reliable",
         "-p",
         f"model.checkpoint:={checkpoint}",
         "-p",
@@ -293,6 +374,7 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         Parameter("model.checkpoint", value=str(checkpoint)),
         Parameter("model.threads", value=1),
         Parameter("pois.mode", value="boxes"),
+        Parameter("extrinsics_source", value="yaml"),
     ]
     node = OccupancyNode(context=ctx, parameter_overrides=overrides)
     try:
@@ -518,7 +600,7 @@ CLOUD_LAYOUT = [
     ("z", 8, PointField.FLOAT32, 1),
     ("confidence", 12, PointField.FLOAT32, 1),
     ("rgb", 16, PointField.FLOAT32, 1),
-    ("label", 20, PointField.UINT8, 1),
+    ("label", 20, PointField.UINT32, 1),  # PCL's PointXYZRGBL label type
 ]
 
 
@@ -551,6 +633,29 @@ def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
     np.testing.assert_array_equal(got["confidence"], ref.confidence)
     np.testing.assert_array_equal(got["rgb"], ref.rgb)
     assert FREE not in got["label"]
+
+
+def test_namespace_remapped_inputs_tf_and_qos_overrides(graph) -> None:
+    """The clouds above came from the remapped nuScenes topics, under the namespace, with TF
+    extrinsics (equal to the YAML's: the clouds equal the YAML pipeline's); here the rest."""
+    log = wait_for_text(graph.tmp / "node.log", "extrinsics from /tf_static", timeout=10.0)
+    assert "extrinsics from /tf_static: every camera's frame reaches base_link" in log
+    assert "e.g. /CAM_FRONT/image_rect_compressed and /CAM_FRONT/camera_info" in log
+    assert f"cloud on {NODE}/occupancy in base_link" in log
+    ch = graph.checker
+    names = ch.node.get_node_names_and_namespaces()
+    assert ("occupancy_node", NAMESPACE) in names
+    qos = {}
+    for cam in CAMERA_NAMES:
+        infos = ch.node.get_subscriptions_info_by_topic(f"/{cam}/image_rect_compressed")
+        (mine,) = [i for i in infos if i.node_namespace == NAMESPACE and i.node_name == "occupancy_node"]
+        qos[cam] = mine.qos_profile.reliability
+    assert qos.pop(RELIABLE_CAMERA) == ReliabilityPolicy.RELIABLE  # qos_overrides.<topic>.subscription
+    assert set(qos.values()) == {ReliabilityPolicy.BEST_EFFORT}  # the default (qos.reliability)
+    override = f"qos_overrides./{RELIABLE_CAMERA}/image_rect_compressed.subscription.reliability"
+    assert _get(ch, override, "class_names") == ["reliable", list(CLASS_NAMES)]
+    (r,) = _set(ch, {"class_names": ["a", "b"]})
+    assert not r.successful and "read-only" in r.reason.lower()
 
 
 def _query_request(xyz: np.ndarray, stamp_ns: int = 0, frame_id: str = "base_link") -> QueryPoints.Request:
@@ -912,7 +1017,7 @@ def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> 
                 and "bad image(s): bad image: compressed image" in left.message
                 and right.level == DiagnosticStatus.WARN
                 and "bad CameraInfo" in right.message
-                and "K is all zeros" in right.message
+                and "P is all zeros" in right.message
             )
 
         diag = ch.wait_for(ch.diags, reported, timeout=30.0, start=start_d, what="bad input WARN")

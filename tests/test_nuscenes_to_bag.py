@@ -326,6 +326,6 @@ def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
     )
     cap = capsys.readouterr()
     assert rc == 0, cap.err
-    assert f"{SCENE}.calibration.yaml (beside the bag)" in cap.err
+    assert "calibration /tf_static of the bag" in cap.err  # extrinsics_source auto: the bag's TF wins
     assert ", 2 published," in cap.out and "eval: mIoU" in cap.out and "over 1 frame(s)" in cap.out
-    assert topic_counts(root / "occ")["/osp/occupancy"] == ("sensor_msgs/msg/PointCloud2", 2)
+    assert topic_counts(root / "occ")["/occupancy_node/occupancy"] == ("sensor_msgs/msg/PointCloud2", 2)

@@ -1,6 +1,7 @@
 """`osp play` against real subscribers: the fixture's messages on their topics with /clock
-(looping jumps the clock back), and the real occupancy node run on the played bag with
-use_sim_time giving the same clouds as `osp replay` for the stamps it published.
+(looping jumps the clock back) and its /tf_static latched, and the real occupancy node run on
+the played bag (its inputs remapped by the `nuscenes` preset, its extrinsics from the played
+/tf_static) with use_sim_time giving the same clouds as `osp replay` for the stamps it published.
 
 Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 """
@@ -29,13 +30,15 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, PointCloud2
 from std_msgs.msg import String
 from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
+from tf2_msgs.msg import TFMessage
 
-from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
+from msg_fixtures import DRIVE_SMALL
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import stamp_to_ns
 from osp_ros.play import _qos_of, message_class
+from osp_ros.topics import preset_remaps, remap_args
 
 from helpers.procs import random_domain, ros_env, stop
 from helpers.timing import read_text, scaled, wait_until
@@ -115,7 +118,8 @@ class Listener:
 
 def test_message_types_and_latched_qos() -> None:
     assert message_class("sensor_msgs/msg/CompressedImage") is CompressedImage
-    assert message_class("tf2_msgs/msg/TFMessage") is None  # not on PyPI: play skips the topic
+    assert message_class("tf2_msgs/msg/TFMessage") is TFMessage  # built into the venv (scripts/venv_interfaces)
+    assert message_class("osp_missing_msgs/msg/Nothing") is None  # play skips such a topic
     assert message_class("nonsense") is None
     with open_reader(DRIVE_SMALL) as reader:
         by_topic = {c.topic: c for c in reader.connections}
@@ -134,7 +138,10 @@ def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
         msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec: bytes(msg.data)
         for _, _, msg in read_bag(DRIVE_SMALL, {topic})
     }
-    listener = Listener(domain, {topic: (CompressedImage, RELIABLE), "/clock": (Clock, RELIABLE)})
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    listener = Listener(
+        domain, {topic: (CompressedImage, RELIABLE), "/clock": (Clock, RELIABLE), "/tf_static": (TFMessage, latched)}
+    )
     log = tmp_path / "play.log"
     try:
         with open(log, "wb") as f:
@@ -170,7 +177,11 @@ def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
         listener.close()
     text = log.read_text()
     assert rc == 0, text[-3000:]
-    assert "skipping /tf_static: no Python message package for tf2_msgs/msg/TFMessage" in text
+    assert "skipping" not in text
+    assert listener.got["/tf_static"], "no /tf_static"  # once per pass of the bag
+    tf = listener.got["/tf_static"][0][1]
+    assert [t.child_frame_id for t in tf.transforms] == list(CAMERA_NAMES)
+    assert {t.header.frame_id for t in tf.transforms} == {"base_link"}
     images = listener.got[topic]
     stamps = [stamp_to_ns(m.header.stamp) for _, m in images]
     assert set(stamps) <= set(bag)
@@ -186,7 +197,7 @@ def test_play_publishes_the_bag_with_clock_and_loops(tmp_path: Path) -> None:
 
 
 def test_latched_topics_reach_late_subscribers(tmp_path: Path) -> None:
-    # tf2_msgs is not importable here, so a latched std_msgs/String stands in for /tf_static.
+    # A latched std_msgs/String published before anyone listens: late subscribers still get it.
     bag = tmp_path / "latched"
     t0 = 1_533_000_000_000_000_000
     with BagWriter(bag) as w:
@@ -231,7 +242,7 @@ def setup(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("play")
     ckpt = tmp / "tiny_random.pt"
     make_checkpoint(ckpt)
-    params = write_params(tmp / "osp.params.yaml", ckpt, calibration=DRIVE_SMALL_CALIBRATION)
+    params = write_params(tmp / "osp.params.yaml", ckpt)  # extrinsics_source auto: the bag's /tf_static
     return tmp, ckpt, params
 
 
@@ -265,6 +276,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
                     str(params),
                     "-p",
                     "use_sim_time:=true",
+                    *remap_args(preset_remaps("nuscenes", CAMERA_NAMES)),
                 ],
                 cwd=REPO,
                 env=env,
@@ -286,6 +298,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
                     "0.25",
                     "--topics",
                     *CAMERA_TOPICS,
+                    "/tf_static",
                     "--wait-for-subscribers",
                     str(scaled(30)),
                     "--delay",

@@ -76,7 +76,7 @@ def test_render_a_replayed_bag(tmp_path, capsys):
 
 def test_render_reports_a_bag_without_clouds(tmp_path, capsys):
     rc = osp_main(["render", str(DEFAULT_OUT), "--out", str(tmp_path)])
-    assert rc == 2 and "no messages on /osp/occupancy" in capsys.readouterr().err
+    assert rc == 2 and "no messages on /occupancy_node/occupancy" in capsys.readouterr().err
 
 
 def test_render_a_dataset_frame(tmp_path, capsys):

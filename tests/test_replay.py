@@ -44,7 +44,7 @@ from osp_ros.cli import main as osp_main
 from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb, points_to_cloud
 from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
-from osp_ros.replay import resolve_extrinsics
+from osp_ros.replay import ReplayError, resolve_extrinsics
 from osp_ros.sync import Frame, FrameSet
 
 from helpers.model import balance_free
@@ -70,7 +70,7 @@ def read_bag(path: Path, topics: set | None = None) -> list[tuple[str, int, obje
         return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages(connections=conns)]
 
 
-def clouds_by_stamp(path: Path, topic: str = "/osp/occupancy") -> dict[int, object]:
+def clouds_by_stamp(path: Path, topic: str = "/occupancy_node/occupancy") -> dict[int, object]:
     out = {}
     for _, t, msg in read_bag(path, {topic}):
         assert t == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
@@ -194,7 +194,7 @@ def test_one_cloud_per_set_with_the_node_layout(replayed) -> None:
         assert cloud.header.frame_id == "base_link"
         assert [f.name for f in cloud.fields] == CLOUD_FIELDS and cloud.point_step == 24
     assert topic_counts(replayed.out_bag) == {
-        "/osp/occupancy": ("sensor_msgs/msg/PointCloud2", 18),
+        "/occupancy_node/occupancy": ("sensor_msgs/msg/PointCloud2", 18),  # the live node's topic
         "/CAM_FRONT/camera_info": ("sensor_msgs/msg/CameraInfo", 18),
     }
     assert "sets: 18 seen, 18 published, 0 dropped" in replayed.stdout
@@ -212,7 +212,7 @@ def test_output_opens_in_mcap_ros2(replayed) -> None:
     with open(replayed.out_bag / "out.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         got = {}
-        for _, _channel, message, ros in reader.iter_decoded_messages(topics=["/osp/occupancy"]):
+        for _, _channel, message, ros in reader.iter_decoded_messages(topics=["/occupancy_node/occupancy"]):
             got[message.log_time] = ros
     assert sorted(got) == sorted(replayed.clouds)
     for t, ros in got.items():
@@ -291,7 +291,7 @@ def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
         capsys, str(DRIVE_SMALL / "drive_small.mcap"), str(out), "--params", str(setup.params), "--max-sets", "2"
     )
     assert r.rc == 0, r.err
-    assert "beside the bag" in r.err  # drive_small.calibration.yaml found for the .mcap inside the folder
+    assert "calibration /tf_static of the bag" in r.err  # extrinsics_source auto: the bag's TF
     assert "stopped at --max-sets" in r.out and ", 2 published," in r.out
     clouds = clouds_by_stamp(out)
     assert len(clouds) == 2
@@ -313,7 +313,14 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     filter_bag(DRIVE_SMALL, nothing, lambda topic, t: topic != "/tf_static")
     with open_reader(nothing) as reader:
         _, where = resolve_extrinsics(nothing, reader, values, None)
-    assert where.endswith("calibration_nuscenes.yaml (default)")
+    assert where.endswith("calibration_nuscenes.yaml (default; no /tf_static)")
+    values["extrinsics_source"] = "yaml"  # the file beside the bag, /tf_static or not
+    with open_reader(DRIVE_SMALL) as reader:
+        _, where = resolve_extrinsics(DRIVE_SMALL, reader, values, None)
+    assert where == f"{DRIVE_SMALL_CALIBRATION} (beside the bag)"
+    values["extrinsics_source"] = "tf"
+    with open_reader(nothing) as reader, pytest.raises(ReplayError, match="extrinsics_source is tf but the bag has no"):
+        resolve_extrinsics(nothing, reader, values, None)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])

@@ -1,11 +1,13 @@
-"""A fake six-camera rig for the node tests: JPEG CompressedImage + CameraInfo per camera and
-/clock (sim time), paced by the wall clock.
+"""A fake six-camera rig for the node tests: JPEG CompressedImage + CameraInfo per camera,
+/clock (sim time), paced by the wall clock, and the rig's extrinsics on /tf_static (latched).
+Topics are the nuScenes bag names (/<CAM>/image_rect_compressed, /<CAM>/camera_info): the node
+takes them through the `nuscenes` remap preset.
 
-    python tests/helpers/publisher.py CONTROL_DIR [--period 0.1]
+    python tests/helpers/publisher.py CONTROL_DIR [--period 0.1] [--no-tf]
 
 Frame i has sim time frames.T0_NS + i * PERIOD_NS; each camera stamps it with its firing
 offset. While CONTROL_DIR/stop_<CAMERA> exists that camera is silent (images and
-CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K; a file
+CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K and P; a file
 jump_back restarts the stream (and /clock) at frame 0, as a looping bag does, and is removed.
 Prints READY once its publishers exist.
 """
@@ -20,11 +22,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import rclpy  # noqa: E402
 from rclpy.executors import ExternalShutdownException  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
+from tf2_msgs.msg import TFMessage  # noqa: E402
 
-from osp_model.rig import CAMERA_NAMES  # noqa: E402
-from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp  # noqa: E402
+from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG  # noqa: E402
+from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, static_tf_message  # noqa: E402
+from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic  # noqa: E402
 
 from helpers import frames  # noqa: E402
 
@@ -33,6 +38,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("control", type=Path)
     ap.add_argument("--period", type=float, default=frames.PERIOD_NS / 1e9, help="wall seconds per frame")
+    ap.add_argument("--no-tf", dest="tf", action="store_false", help="publish no /tf_static")
     args = ap.parse_args()
     k, _, size = frames.rig()
     rclpy.init()
@@ -40,11 +46,18 @@ def main() -> int:
     clock_pub = node.create_publisher(Clock, "/clock", 10)
     pubs = {
         cam: (
-            node.create_publisher(CompressedImage, f"/{cam}/image_rect_compressed", 5),
-            node.create_publisher(CameraInfo, f"/{cam}/camera_info", 5),
+            node.create_publisher(CompressedImage, nuscenes_image_topic(cam), 5),
+            node.create_publisher(CameraInfo, nuscenes_info_topic(cam), 5),
         )
         for cam in CAMERA_NAMES
     }
+    if args.tf:
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        tf_pub = node.create_publisher(TFMessage, "/tf_static", latched)
+        rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
+        tf_pub.publish(static_tf_message(rig, frames.T0_NS, "base_link"))
     state = {"i": 0}
 
     def tick() -> None:
@@ -65,7 +78,7 @@ def main() -> int:
                 img.data = img.data[: len(img.data) // 3]  # a truncated JPEG
             info = intrinsics_to_camera_info(k[ci], size, frame_id=cam, stamp=stamp)
             if (args.control / f"badinfo_{cam}").exists():
-                info.k = [0.0] * 9  # an uncalibrated camera
+                info.k, info.p = [0.0] * 9, [0.0] * 12  # an uncalibrated camera
             pubs[cam][1].publish(info)
             pubs[cam][0].publish(img)
 

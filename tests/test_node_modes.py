@@ -1,0 +1,348 @@
+"""The node's modes, in this process over a real DDS graph (its own domain): the lifecycle
+(managed) variant driven through its lifecycle services, lazy mode, the processing budget in
+diagnostics, and TF extrinsics (sets dropped until /tf_static reaches every camera, then the
+clouds of the YAML calibration exactly)."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticStatus
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2
+from test_node import Reference, _query_points, _query_request, make_checkpoint
+
+from osp_interfaces.srv import QueryPoints
+from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+from osp_ros.conversions import cloud_to_points, intrinsics_to_camera_info, ns_to_stamp, stamp_to_ns, static_tf_message
+from osp_ros.diagnostics import DiagnosticsBuilder
+from osp_ros.lifecycle_node import OccupancyLifecycleNode
+from osp_ros.occupancy_node import OccupancyNode
+from osp_ros.sync import Frame, FrameSet
+from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic, preset_remaps, remap_args
+
+from helpers import frames
+from helpers.procs import random_domain
+from helpers.timing import scaled, wait_until
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+NS = "/modes"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
+    make_checkpoint(path)
+    return path
+
+
+class Graph:
+    """A context with a helper node (camera rig publisher, cloud listener, clients) spinning."""
+
+    def __init__(self) -> None:
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=random_domain(201, 230))
+        self.helper = rclpy.create_node("osp_test_modes", context=self.ctx)
+        k, _, self.size = frames.rig()
+        self.k = k
+        self.pubs = {
+            c: (
+                self.helper.create_publisher(CompressedImage, nuscenes_image_topic(c), 10),
+                self.helper.create_publisher(CameraInfo, nuscenes_info_topic(c), 10),
+            )
+            for c in CAMERA_NAMES
+        }
+        self.clouds: list[PointCloud2] = []
+        self._cloud_sub = None
+        self.executor = MultiThreadedExecutor(num_threads=3, context=self.ctx)
+        self.executor.add_node(self.helper)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:
+                if self.ctx.ok():
+                    raise
+
+    def add(self, node: Any) -> None:
+        self.executor.add_node(node)
+
+    def listen(self, topic: str) -> None:
+        self._cloud_sub = self.helper.create_subscription(PointCloud2, topic, self.clouds.append, 10)
+
+    def unlisten(self) -> None:
+        self.helper.destroy_subscription(self._cloud_sub)
+        self._cloud_sub = None
+
+    def publish_frame(self, i: int) -> None:
+        for ci, cam in enumerate(CAMERA_NAMES):
+            stamp = ns_to_stamp(frames.stamp(cam, i))
+            img = frames.jpeg(ci, i, self.size)
+            img.header.stamp, img.header.frame_id = stamp, cam
+            info = intrinsics_to_camera_info(self.k[ci], self.size, frame_id=cam, stamp=stamp)
+            self.pubs[cam][1].publish(info)
+            self.pubs[cam][0].publish(img)
+
+    def publish_until(self, done: Any, first: int, timeout: float, what: str, expect_timeout: bool = False) -> int:
+        """Publish frames first, first + 1, ... at ~10 Hz until done() (or, with expect_timeout,
+        for scaled(timeout) seconds); returns the next frame number."""
+        count = [first]
+
+        def step() -> bool:
+            if done():
+                return True
+            self.publish_frame(count[0])
+            count[0] += 1
+            return False
+
+        try:
+            wait_until(step, timeout, what, interval=0.1)
+        except AssertionError:
+            if not expect_timeout:
+                raise
+        return count[0]
+
+    def subscriptions_of(self, topic: str, node_name: str = "occupancy_node") -> int:
+        infos = self.helper.get_subscriptions_info_by_topic(topic)
+        return sum(1 for i in infos if i.node_name == node_name and i.node_namespace == NS)
+
+    def call(self, client: Any, request: Any, timeout: float = 60.0) -> Any:
+        assert client.wait_for_service(timeout_sec=scaled(timeout)), f"{client.srv_name} not available"
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _f: done.set())
+        assert done.wait(scaled(timeout)), f"{client.srv_name}: no response"
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.helper.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self._thread.join(timeout=scaled(5.0))
+
+
+@pytest.fixture()
+def graph() -> Iterator[Graph]:
+    g = Graph()
+    try:
+        yield g
+    finally:
+        g.close()
+
+
+def _overrides(checkpoint: Path, **extra: Any) -> list[Parameter]:
+    values = {"model.checkpoint": str(checkpoint), "model.threads": 1, "pois.mode": "boxes", **extra}
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def _frame_set(i: int, size: tuple[int, int]) -> FrameSet:
+    return FrameSet(
+        frames.T0_NS + i * frames.PERIOD_NS,
+        {c: Frame(c, frames.stamp(c, i), frames.jpeg(j, i, size)) for j, c in enumerate(CAMERA_NAMES)},
+    )
+
+
+def _live(st: Any) -> Any:
+    """A status with every camera fresh (these tests call _process, not the image callbacks)."""
+    return dataclasses.replace(st, cameras=[dataclasses.replace(c, age_s=0.05) for c in st.cameras])
+
+
+def _feed_infos(node: Any, graph: Graph) -> None:
+    for i, cam in enumerate(CAMERA_NAMES):
+        node._on_info(cam, intrinsics_to_camera_info(graph.k[i], graph.size, frame_id=cam))
+
+
+def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, checkpoint: Path) -> None:
+    args = ["--ros-args", *remap_args(preset_remaps("nuscenes", CAMERA_NAMES))]
+    node = OccupancyLifecycleNode(
+        context=graph.ctx,
+        namespace=NS,
+        cli_args=args,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml"),
+    )
+    graph.add(node)
+    fqn = f"{NS}/occupancy_node"
+    change = graph.helper.create_client(ChangeState, f"{fqn}/change_state")
+    get_state = graph.helper.create_client(GetState, f"{fqn}/get_state")
+    image_topic = nuscenes_image_topic("CAM_FRONT")
+
+    def transition(tid: int) -> bool:
+        return graph.call(change, ChangeState.Request(transition=Transition(id=tid))).success
+
+    def state() -> int:
+        return graph.call(get_state, GetState.Request()).current_state.id
+
+    def has_query_service() -> bool:
+        return any(n == f"{fqn}/query_points" for n, _ in graph.helper.get_service_names_and_types())
+
+    try:
+        assert state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert not node.has_parameter("pois.mode") and node.pipeline is None
+        assert transition(Transition.TRANSITION_CONFIGURE)
+        assert state() == State.PRIMARY_STATE_INACTIVE
+        assert node.get_parameter("pois.mode").value == "boxes" and node.pipeline is not None  # the model is loaded
+        assert graph.subscriptions_of(image_topic) == 0 and not has_query_service()
+
+        graph.listen(f"{fqn}/occupancy")
+        assert transition(Transition.TRANSITION_ACTIVATE)
+        assert state() == State.PRIMARY_STATE_ACTIVE
+        wait_until(lambda: graph.subscriptions_of(image_topic) == 1, 30.0, "the image subscription")
+        wait_until(has_query_service, 30.0, "the query service")
+        sent = graph.publish_until(lambda: graph.clouds, 0, 120.0, "a cloud while active")
+        cloud = graph.clouds[-1]
+        ref, _ = Reference(checkpoint).process(stamp_to_ns(cloud.header.stamp))
+        np.testing.assert_array_equal(cloud_to_points(cloud)["label"], ref.label)
+
+        assert transition(Transition.TRANSITION_DEACTIVATE)
+        assert state() == State.PRIMARY_STATE_INACTIVE
+        wait_until(lambda: graph.subscriptions_of(image_topic) == 0, 30.0, "the subscription gone")
+        processed, clouds = node.node_status().frames_processed, len(graph.clouds)
+        # Two seconds of frames (a set takes well under that): none may reach the inactive node.
+        graph.publish_until(lambda: False, sent, 2.0, "", expect_timeout=True)
+        assert node.node_status().frames_processed == processed and len(graph.clouds) == clouds
+        assert node._worker is not None and not node._worker.is_alive()
+
+        assert transition(Transition.TRANSITION_CLEANUP)
+        assert state() == State.PRIMARY_STATE_UNCONFIGURED and node.pipeline is None
+        assert transition(Transition.TRANSITION_CONFIGURE)  # configure again: the model reloads
+        assert state() == State.PRIMARY_STATE_INACTIVE and node.pipeline is not None
+        assert transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
+        assert state() == State.PRIMARY_STATE_FINALIZED
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
+def test_lifecycle_configure_fails_with_the_reason(graph: Graph, tmp_path: Path) -> None:
+    bad = tmp_path / "missing.pt"
+    node = OccupancyLifecycleNode(context=graph.ctx, namespace=NS, parameter_overrides=_overrides(bad))
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert node.pipeline is None and node.cloud_pub is None
+    finally:
+        node.destroy_node()
+
+
+def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, checkpoint: Path) -> None:
+    node = OccupancyNode(
+        context=graph.ctx,
+        namespace=NS,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml", lazy=True, lazy_timeout=600.0),
+    )
+    graph.add(node)
+    topic = f"{NS}/occupancy_node/occupancy"
+    try:
+        _feed_infos(node, graph)
+        node._process(_frame_set(0, graph.size))
+        st = node.node_status()
+        assert (st.skipped_lazy, st.frames_processed, st.lazy_idle) == (1, 0, True)
+        # (The frames here go straight to _process: cameras fresh as a live rig's would be.)
+        summary = DiagnosticsBuilder().build(_live(st)).status[-1]
+        assert summary.level == DiagnosticStatus.OK and summary.message.startswith("idle (lazy: no cloud subscriber")
+
+        graph.listen(topic)
+        wait_until(lambda: node.cloud_pub.get_subscription_count() > 0, 30.0, "the cloud subscriber")
+        node._process(_frame_set(1, graph.size))
+        wait_until(lambda: graph.clouds, 30.0, "the cloud")
+        st = node.node_status()
+        assert (st.skipped_lazy, st.frames_processed, st.lazy_idle) == (1, 1, False)
+
+        graph.unlisten()
+        wait_until(lambda: node.cloud_pub.get_subscription_count() == 0, 30.0, "no cloud subscriber")
+        node._process(_frame_set(2, graph.size))
+        assert node.node_status().skipped_lazy == 2
+
+        resp = node._on_query(_query_request(_query_points()[:20]), QueryPoints.Response())  # a query wakes it
+        assert resp.success, resp.message
+        node._process(_frame_set(3, graph.size))
+        st = node.node_status()
+        assert (st.skipped_lazy, st.frames_processed) == (2, 2)
+        node.set_parameters([Parameter("lazy_timeout", value=0.0)])  # the query is now too long ago
+        node._process(_frame_set(4, graph.size))
+        assert node.node_status().skipped_lazy == 3
+        node.set_parameters([Parameter("lazy", value=False)])
+        node._process(_frame_set(5, graph.size))
+        assert node.node_status().frames_processed == 3
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
+def test_a_frame_over_the_processing_budget_makes_diagnostics_warn(graph: Graph, checkpoint: Path) -> None:
+    node = OccupancyNode(
+        context=graph.ctx,
+        namespace=NS,
+        parameter_overrides=_overrides(
+            checkpoint, **{"extrinsics_source": "yaml", "diagnostics.max_processing_time": 0.0}
+        ),
+    )
+    try:
+        _feed_infos(node, graph)
+        builder = DiagnosticsBuilder()
+        node._process(_frame_set(0, graph.size))
+        summary = builder.build(_live(node.node_status())).status[-1]
+        assert summary.level == DiagnosticStatus.OK  # no budget
+        node.set_parameters([Parameter("diagnostics.max_processing_time", value=1e-6)])
+        node._process(_frame_set(1, graph.size))
+        st = _live(node.node_status())
+        assert st.slow_frames == 1 and st.last_slow_s == st.processing_s > 1e-6
+        summary = builder.build(st).status[-1]
+        assert summary.level == DiagnosticStatus.WARN
+        assert (
+            f"1 frame(s) over diagnostics.max_processing_time 1e-06 s (last {st.last_slow_s:.3f} s)" in summary.message
+        )
+        values = {kv.key: kv.value for kv in summary.values}
+        assert values["slow_frames"] == "1" and float(values["processing_ms"]) == pytest.approx(
+            st.processing_s * 1e3, abs=0.1
+        )
+        assert builder.build(st).status[-1].level == DiagnosticStatus.OK  # news once: the next report is OK
+    finally:
+        node.destroy_node()
+
+
+def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Graph, checkpoint: Path) -> None:
+    node = OccupancyNode(
+        context=graph.ctx, namespace=NS, parameter_overrides=_overrides(checkpoint, extrinsics_source="tf")
+    )
+    ref = Reference(checkpoint)
+    try:
+        _feed_infos(node, graph)
+        node._process(_frame_set(0, graph.size))
+        st = node.node_status()
+        assert st.frames_processed == 0
+        assert st.dropped == {"no extrinsics " + ", ".join(CAMERA_NAMES): 1}
+        rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
+        node._on_tf_static(static_tf_message({c: rig[c] for c in CAMERA_NAMES[:5]}, 0, "base_link"))
+        node._process(_frame_set(1, graph.size))
+        assert node.node_status().dropped["no extrinsics CAM_BACK_RIGHT"] == 1
+        node._on_tf_static(static_tf_message({"CAM_BACK_RIGHT": rig["CAM_BACK_RIGHT"]}, 0, "/base_link"))
+        for cam in CAMERA_NAMES:  # /tf_static gives exactly the YAML calibration's matrices
+            np.testing.assert_array_equal(node.extrinsics.get(cam), ref.extrinsics.get(cam))
+        graph.listen(f"{NS}/occupancy_node/occupancy")
+        graph.add(node)
+        wait_until(lambda: node.cloud_pub.get_subscription_count() > 0, 30.0, "the cloud subscriber")
+        node._process(_frame_set(2, graph.size))
+        wait_until(lambda: graph.clouds, 30.0, "the cloud")
+        expect, _ = ref.process(frames.T0_NS + 2 * frames.PERIOD_NS)
+        got = cloud_to_points(graph.clouds[-1])
+        np.testing.assert_array_equal(got["xyz"], expect.xyz)
+        np.testing.assert_array_equal(got["label"], expect.label)
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
