@@ -31,6 +31,7 @@ __all__ = [
     "camera_frames",
     "check_values",
     "confidence_threshold",
+    "intrinsics_from_info",
     "load_checkpoint",
     "load_params_file",
     "no_extrinsics_reason",
@@ -246,6 +247,16 @@ def no_info_reason(pipeline: Any, frame_set: FrameSet) -> str | None:
     """
     no_info = [c for c in frame_set.cameras if not pipeline.has_intrinsics(c)]
     return "no CameraInfo " + ", ".join(no_info) if no_info else None
+
+
+def intrinsics_from_info(pipeline: Any, camera: str, msg: Any, rectified: bool) -> bool:
+    """Give the pipeline a camera's CameraInfo as the node uses it: P for rectified images, K
+    and D (undistorted in the pipeline) for raw ones. True when that changed its intrinsics;
+    ValueError (the reason) when the message cannot be used."""
+    from .conversions import camera_info_distortion, camera_info_to_intrinsics
+
+    k, size = camera_info_to_intrinsics(msg, rectified)
+    return pipeline.set_intrinsics(camera, k, size, None if rectified else camera_info_distortion(msg))
 
 
 def no_extrinsics_reason(pipeline: Any, frame_set: FrameSet) -> str | None:

@@ -95,14 +95,7 @@ from osp_model.model import Cancelled
 
 from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
-from .conversions import (
-    camera_info_distortion,
-    camera_info_to_intrinsics,
-    norm_frame,
-    ns_to_stamp,
-    points_to_cloud,
-    stamp_to_ns,
-)
+from .conversions import norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from .extrinsics import NodeExtrinsics
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
@@ -398,9 +391,7 @@ class _OccupancyCore:
         cam = self.cameras[camera]
         rectified = bool(self.values["images_rectified"])
         try:
-            k, size = camera_info_to_intrinsics(msg, rectified)
-            distortion = None if rectified else camera_info_distortion(msg)
-            changed = self.pipeline.set_intrinsics(camera, k, size, distortion)
+            changed = assembly.intrinsics_from_info(self.pipeline, camera, msg, rectified)
         except ValueError as exc:
             cam.info_error = str(exc)
             self._cam_log[camera].warning(f"{cam.info_topic}: {exc}", throttle_duration_sec=LOG_THROTTLE)
@@ -411,7 +402,7 @@ class _OccupancyCore:
             self.get_logger().debug(f"{camera}: frame {frame!r}")
         if changed:
             how = "undistorted with D" if self.pipeline.undistorts(camera) else ("P" if rectified else "K")
-            self.get_logger().debug(f"{camera}: intrinsics ({how}) for {size[1]}x{size[0]} images")
+            self.get_logger().debug(f"{camera}: intrinsics ({how}) for {msg.width}x{msg.height} images")
 
     def _on_tf_static(self, msg: TFMessage) -> None:
         try:

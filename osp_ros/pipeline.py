@@ -343,29 +343,7 @@ class OccupancyPipeline:
         stamp = int(frame_set.stamp_ns)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        images, ks, ts, used = [], [], [], []
-        errors: dict[str, str] = {}
-        for cam in self.camera_names:
-            frame = frame_set.frames.get(cam)
-            if frame is None:
-                continue
-            intr = self._intrinsics.get(cam)
-            if intr is None:
-                errors[cam] = "no CameraInfo received"
-                continue
-            try:
-                t = self._extrinsic(cam)
-            except KeyError as exc:
-                errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
-                continue
-            rgb, err = self._image(cam, frame.payload, intr[1])
-            if err:
-                errors[cam] = err
-                continue
-            images.append(rgb)
-            ks.append(intr[0])
-            ts.append(t)
-            used.append(cam)
+        images, ks, ts, used, errors = self._gather(frame_set)
         if len(used) < self.min_cameras:
             why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
             raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
@@ -426,6 +404,33 @@ class OccupancyPipeline:
         )
         timings["pack"] = time.perf_counter() - t3
         return result
+
+    def _gather(self, frame_set: FrameSet) -> tuple[list, list, list, list, dict[str, str]]:
+        """(images, K, cam2base, cameras, {camera: why left out}) of the set's usable cameras."""
+        images, ks, ts, used = [], [], [], []
+        errors: dict[str, str] = {}
+        for cam in self.camera_names:
+            frame = frame_set.frames.get(cam)
+            if frame is None:
+                continue
+            intr = self._intrinsics.get(cam)
+            if intr is None:
+                errors[cam] = "no CameraInfo received"
+                continue
+            try:
+                t = self._extrinsic(cam)
+            except KeyError as exc:
+                errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
+                continue
+            rgb, err = self._image(cam, frame.payload, intr[1])
+            if err:
+                errors[cam] = err
+                continue
+            images.append(rgb)
+            ks.append(intr[0])
+            ts.append(t)
+            used.append(cam)
+        return images, ks, ts, used, errors
 
     def _image(self, camera: str, payload: Any, size: tuple[int, int]) -> tuple[np.ndarray | None, str]:
         """(RGB, '') of a camera's payload, undistorted when its images are raw; (None, reason)."""

@@ -423,7 +423,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
 
     from . import assembly
     from .bag_io import GT_MASK_TOPIC, GT_TOPIC, BagError, BagWriter, open_reader, reliable_qos
-    from .conversions import camera_info_to_intrinsics, stamp_to_ns
+    from .conversions import stamp_to_ns
     from .pipeline import PipelineError
 
     in_bag, out_bag = Path(args.in_bag), Path(args.out_bag)
@@ -512,7 +512,7 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
 
         def process(frame_set: Any) -> None:
             stats.sets_processed += 1
-            reason = assembly.no_info_reason(pipeline, frame_set)
+            reason = assembly.no_info_reason(pipeline, frame_set) or assembly.no_extrinsics_reason(pipeline, frame_set)
             if reason:
                 stats.dropped_sets.append((frame_set.stamp_ns, reason))
                 return
@@ -573,11 +573,10 @@ def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log
                     cam = infos[topic]
                     msg = reader.deserialize(raw, conn.msgtype)
                     try:
-                        k, size = camera_info_to_intrinsics(msg)
+                        assembly.intrinsics_from_info(pipeline, cam, msg, bool(values["images_rectified"]))
                     except ValueError:
                         stats.bad_infos[cam] += 1
                         continue
-                    pipeline.set_intrinsics(cam, k, size)
                 elif topic in images:
                     msg = reader.deserialize(raw, conn.msgtype)
                     try:
