@@ -3,8 +3,11 @@
 Parameter names follow torchvision's ResNet (conv1, bn1, layer1.0.conv1, ...,
 layerN.0.downsample.0/1), so torchvision or mmdet ResNet weights load with the key map in
 `checkpoint.py` (torchvision: unchanged under the `backbone.` prefix; mmdet: the same names
-under `img_backbone.`). The FPN is mmdet-like: 1x1 lateral convs, top-down sum, 3x3 output
-convs, extra levels by stride-2 3x3 convs on the last output (with ReLU before them).
+under `img_backbone.`). Stages listed in `dcn_stages` use modulated deformable convolution
+(`dcn.ModulatedDeformConv2d`, mmcv's DCNv2 names: `conv2.weight`, `conv2.conv_offset.*`) for
+the 3x3 conv of every block, as mmdet's ResNet with dcn=DCNv2 and stage_with_dcn. The FPN is
+mmdet-like: 1x1 lateral convs, top-down sum, 3x3 output convs, extra levels by stride-2 3x3
+convs on the last output (with ReLU before them).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .dcn import ModulatedDeformConv2d
 
 
 class FrozenBatchNorm2d(nn.Module):
@@ -42,14 +47,22 @@ class FrozenBatchNorm2d(nn.Module):
         return x * scale[None, :, None, None] + shift[None, :, None, None]
 
 
+def conv3x3(inplanes: int, planes: int, stride: int, dcn: bool) -> nn.Module:
+    """The 3x3 conv of a residual block: plain, or DCNv2 with the same geometry (no bias)."""
+    if dcn:
+        return ModulatedDeformConv2d(inplanes, planes, 3, stride, 1, bias=False)
+    return nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+
+
 class BasicBlock(nn.Module):
     expansion = 1
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch"):
+    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch", dcn: bool = False):
         super().__init__()
         self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
         self.bn1 = norm(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        # mmdet has no DCN basic block; the second conv (stride 1) is the one made deformable.
+        self.conv2 = conv3x3(planes, planes, 1, dcn)
         self.bn2 = norm(planes)
         self.relu = nn.ReLU(inplace=True)
         self.downsample = None
@@ -65,12 +78,12 @@ class BasicBlock(nn.Module):
 class Bottleneck(nn.Module):
     expansion = 4
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch"):
+    def __init__(self, inplanes: int, planes: int, stride: int, norm, style: str = "pytorch", dcn: bool = False):
         super().__init__()
         s1, s2 = (stride, 1) if style == "caffe" else (1, stride)
         self.conv1 = nn.Conv2d(inplanes, planes, 1, s1, bias=False)
         self.bn1 = norm(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, s2, 1, bias=False)
+        self.conv2 = conv3x3(planes, planes, s2, dcn)
         self.bn2 = norm(planes)
         self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
         self.bn3 = norm(planes * 4)
@@ -95,7 +108,10 @@ RESNET_SPECS = {
 
 
 class ResNet(nn.Module):
-    """ResNet returning the outputs of the requested stages (0..3 = C2..C5)."""
+    """ResNet returning the outputs of the requested stages (0..3 = C2..C5).
+
+    `dcn_stages[i]` makes the 3x3 convs of stage i deformable (DCNv2).
+    """
 
     def __init__(
         self,
@@ -104,8 +120,11 @@ class ResNet(nn.Module):
         frozen_bn: bool = True,
         frozen_stages: int = -1,
         style: str = "pytorch",
+        dcn_stages: Sequence[bool] = (False, False, False, False),
     ):
         super().__init__()
+        if len(dcn_stages) != 4:
+            raise ValueError(f"dcn_stages has one flag per stage (4), got {tuple(dcn_stages)}")
         block, layers = RESNET_SPECS[depth]
         norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
         self.out_stages = tuple(out_stages)
@@ -118,7 +137,8 @@ class ResNet(nn.Module):
         for i, (planes, n) in enumerate(zip((64, 128, 256, 512), layers, strict=False)):
             blocks = []
             for j in range(n):
-                blocks.append(block(inplanes, planes, (1 if i == 0 else 2) if j == 0 else 1, norm, style))
+                stride = (1 if i == 0 else 2) if j == 0 else 1
+                blocks.append(block(inplanes, planes, stride, norm, style, bool(dcn_stages[i])))
                 inplanes = planes * block.expansion
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
             self.out_channels.append(inplanes)
@@ -192,16 +212,15 @@ class ImageBackbone(nn.Module):
         frozen_stages: int = -1,
         style: str = "pytorch",
         relu_first_extra: bool = True,
+        dcn_stages: Sequence[bool] = (False, False, False, False),
     ):
         super().__init__()
-        self.resnet = ResNet(depth, fpn_stages, frozen_bn, frozen_stages, style)
+        self.resnet = ResNet(depth, fpn_stages, frozen_bn, frozen_stages, style, dcn_stages)
         self.fpn = FPN(self.resnet.out_channels, out_channels, num_levels, relu_first_extra)
 
     @classmethod
     def from_config(cls, cfg) -> ImageBackbone:
         """The backbone an OSPConfig describes."""
-        if any(cfg.dcn_stages):
-            raise NotImplementedError("dcn_stages: modulated deformable convolution is not built yet")
         return cls(
             cfg.depth,
             cfg.fpn_stages,
@@ -211,6 +230,7 @@ class ImageBackbone(nn.Module):
             cfg.frozen_stages,
             cfg.resnet_style,
             cfg.fpn_relu_first_extra,
+            cfg.dcn_stages,
         )
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
