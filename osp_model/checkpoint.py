@@ -6,11 +6,12 @@ it). Anything else, and any pickle that needs code to load, is refused with a cl
 
 Also here: key maps from other codebases' names to ours, for weights a user has:
 - torchvision ResNet (`conv1.weight`, `layer1.0.conv1.weight`, ... `fc.*` dropped);
-- mmdet ResNet as used by the official hustvl/osp (`img_backbone.*`), its FPN
-  (`img_neck.lateral_convs.N.conv.*`, `img_neck.fpn_convs.N.conv.*`), and its head
-  (`pts_bbox_head.query_embedding.*`, `pts_bbox_head.transformer.encoder.layers.N.*`,
-  `pts_bbox_head.transformer.encoder.sampling_offsets_3d.*`,
-  `pts_bbox_head.transformer.point_predicter.*`).
+- a complete official hustvl/osp state dict: mmdet ResNet with DCNv2 (`img_backbone.*`,
+  `conv2.conv_offset.*`), its FPN (`img_neck.lateral_convs.N.conv.*`,
+  `img_neck.fpn_convs.N.conv.*`), and its head (`pts_bbox_head.query_embedding.*`,
+  `pts_bbox_head.transformer.{cams,level}_embeds`, `...encoder.layers.N.*`,
+  `...encoder.sampling_offsets_3d.*`, `...point_predicter.*`); the parts the point path
+  never reads are listed with the reason in `OFFICIAL_SKIPPED`.
 """
 
 from __future__ import annotations
@@ -179,61 +180,176 @@ def map_torchvision_resnet(state: Mapping[str, torch.Tensor]) -> dict[str, torch
     return {"backbone.resnet." + k: v for k, v in state.items() if not k.startswith("fc.")}
 
 
+# Official hustvl/osp (mmdet3d) names <-> ours. Each rule is a pair of templates whose
+# {placeholders} stand for the same text on both sides, so the map also runs backwards (to
+# name a missing weight the way the checkpoint would). Legacy rules map one way only.
+_ENC = "pts_bbox_head.transformer.encoder."
+_LAYER = _ENC + "layers.{layer}."
 _OFFICIAL_RULES: list[tuple[str, str]] = [
-    (r"^img_backbone\.(.*)$", r"backbone.resnet.\1"),
-    (r"^img_neck\.lateral_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.lateral.\1.\2"),
-    (r"^img_neck\.fpn_convs\.(\d+)\.conv\.(weight|bias)$", r"backbone.fpn.output.\1.\2"),
-    (r"^pts_bbox_head\.query_embedding\.(\d+)\.(weight|bias)$", r"decoder.pos_encoder.mlp.\1.\2"),
-    (r"^pts_bbox_head\.transformer\.(cams_embeds|level_embeds)$", r"decoder.\1"),
-    (r"^pts_bbox_head\.transformer\.encoder\.sampling_offsets_3d\.(weight|bias)$", r"decoder.group_offsets.\1"),
-    (
-        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.deformable_attention\.(sampling_offsets|attention_weights|value_proj)\.(weight|bias)$",
-        r"decoder.layers.\1.attn.\2.\3",
-    ),
-    (
-        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.attentions\.0\.output_proj\.(weight|bias)$",
-        r"decoder.layers.\1.attn.output_proj.\2",
-    ),
-    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.0\.(weight|bias)$", r"decoder.layers.\1.norm1.\2"),
-    (r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.norms\.1\.(weight|bias)$", r"decoder.layers.\1.norm2.\2"),
-    (
-        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.0\.0\.(weight|bias)$",
-        r"decoder.layers.\1.ffn.0.\2",
-    ),
-    (
-        r"^pts_bbox_head\.transformer\.encoder\.layers\.(\d+)\.ffns\.0\.layers\.1\.(weight|bias)$",
-        r"decoder.layers.\1.ffn.3.\2",
-    ),
-    (r"^pts_bbox_head\.transformer\.point_predicter\.(\d+)\.(weight|bias)$", r"head.mlp.\1.\2"),
+    # mmcv < 1.3.? named the DCNv2 offset conv `conv2_offset` beside conv2 (its _version 1).
+    ("img_backbone.{block}.conv2_offset.{wb}", "backbone.resnet.{block}.conv2.conv_offset.{wb}"),
+    ("img_backbone.{rest}", "backbone.resnet.{rest}"),  # mmdet ResNet: torchvision's names
+    ("img_neck.lateral_convs.{n}.conv.{wb}", "backbone.fpn.lateral.{n}.{wb}"),
+    ("img_neck.fpn_convs.{n}.conv.{wb}", "backbone.fpn.output.{n}.{wb}"),  # n >= inputs: extra levels
+    ("pts_bbox_head.query_embedding.{n}.{wb}", "decoder.pos_encoder.mlp.{n}.{wb}"),
+    ("pts_bbox_head.transformer.{embeds}", "decoder.{embeds}"),
+    (_ENC + "sampling_offsets_3d.{wb}", "decoder.group_offsets.{wb}"),
+    (_LAYER + "attentions.0.deformable_attention.{proj}.{wb}", "decoder.layers.{layer}.attn.{proj}.{wb}"),
+    (_LAYER + "attentions.0.output_proj.{wb}", "decoder.layers.{layer}.attn.output_proj.{wb}"),
+    (_LAYER + "norms.0.{wb}", "decoder.layers.{layer}.norm1.{wb}"),
+    (_LAYER + "norms.1.{wb}", "decoder.layers.{layer}.norm2.{wb}"),
+    (_LAYER + "ffns.0.layers.0.0.{wb}", "decoder.layers.{layer}.ffn.0.{wb}"),
+    (_LAYER + "ffns.0.layers.1.{wb}", "decoder.layers.{layer}.ffn.3.{wb}"),
+    ("pts_bbox_head.transformer.point_predicter.{n}.{wb}", "head.mlp.{n}.{wb}"),
 ]
+_ONE_WAY = {0}  # indices of legacy rules: never used to name a key backwards
+_PLACEHOLDERS = {
+    "rest": r".+",
+    "block": r"layer\d\.\d+",
+    "n": r"\d+",
+    "layer": r"\d+",
+    "wb": r"weight|bias",
+    "proj": r"sampling_offsets|attention_weights|value_proj",
+    "embeds": r"cams_embeds|level_embeds",
+}
 
-# Parts of the official model that OSP's point path does not use (its BEV branch and DCN
-# offsets of the ResNet); they are reported, not loaded.
-_OFFICIAL_UNUSED = re.compile(
-    r"^(pts_bbox_head\.(bev_embedding|positional_encoding|feat_adapt_pos3d|feat_position_encoder|transformer\.(predicter|decoder|can_bus_mlp|reference_points)).*"
-    r"|img_backbone\..*conv_offset.*|.*num_batches_tracked)$"
-)
+# The official model's tensors that OSP's point path never reads, with the reason; every
+# key of an official checkpoint is either mapped by a rule above or matches one of these.
+# (Read from hustvl/osp: TransformerOcc.forward starts the point queries at zero and runs
+# only the encoder's point layers and point_predicter; its BEV/volume code is commented out.)
+OFFICIAL_SKIPPED: list[tuple[str, str]] = [
+    (
+        r"pts_bbox_head\.bev_embedding\.weight",
+        "BEV queries (50x50): handed to the encoder, which ignores its bev_query argument; point queries start at zero",
+    ),
+    (
+        r"pts_bbox_head\.positional_encoding\.(row|col)_embed\.weight",
+        "BEV positional encoding (bev_pos): passed to the encoder, never given to the point layers",
+    ),
+    (
+        r"pts_bbox_head\.feat_adapt_pos3d\..*",
+        "image-feature 3D position adapter built in _init_layers; forward never calls it",
+    ),
+    (
+        r"pts_bbox_head\.feat_position_encoder\..*",
+        "image-feature position encoder built in _init_layers; forward never calls it",
+    ),
+    (
+        r"pts_bbox_head\.transformer\.can_bus_mlp\..*",
+        "ego-motion (CAN bus) MLP: added to the BEV queries only",
+    ),
+    (
+        r"pts_bbox_head\.transformer\.(decoder|predicter)\..*",
+        "the volume decoder (two Conv3d+BN3d) and its classifier: the volume path is commented out",
+    ),
+    (
+        r"pts_bbox_head\.transformer\.encoder\.(bev_weight|value_proj\..*|occ_bev_attn\..*)",
+        "BEV-volume fusion layers built in BEVFormerEncoder.__init__; forward never runs them",
+    ),
+    (
+        r"img_backbone\..*\.num_batches_tracked",
+        "BatchNorm step counter: the backbone's BN is frozen (requires_grad=False, norm_eval), stats are fixed",
+    ),
+]
+_SKIPPED_RE = [(re.compile(pat + "$"), why) for pat, why in OFFICIAL_SKIPPED]
+
+
+def _compile(template: str) -> re.Pattern:
+    parts = re.split(r"\{(\w+)\}", template)
+    rx = "".join(re.escape(p) if i % 2 == 0 else f"(?P<{p}>{_PLACEHOLDERS[p]})" for i, p in enumerate(parts))
+    return re.compile(rx + "$")
+
+
+_FORWARD = [(_compile(a), b) for a, b in _OFFICIAL_RULES]
+_BACKWARD = [(_compile(b), a) for i, (a, b) in enumerate(_OFFICIAL_RULES) if i not in _ONE_WAY]
+
+
+def _apply(rules: list[tuple[re.Pattern, str]], key: str) -> str | None:
+    for rx, template in rules:
+        m = rx.match(key)
+        if m:
+            return template.format(**m.groupdict())
+    return None
+
+
+def official_skip_reason(key: str) -> str | None:
+    """Why an official key is not loaded (None: it is not one of the skipped parts)."""
+    for rx, why in _SKIPPED_RE:
+        if rx.match(key):
+            return why
+    return None
+
+
+def official_name(key: str) -> str | None:
+    """The official checkpoint's name for one of our keys (None when it has none)."""
+    return _apply(_BACKWARD, key)
 
 
 def map_official_osp(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], list[str]]:
     """Official hustvl/osp (mmdet3d) keys -> ours. Returns (mapped, skipped keys).
 
-    Raises CheckpointError for a key that is neither mappable nor a known unused part, so
-    a silent partial load cannot happen.
+    Skipped keys are those of `OFFICIAL_SKIPPED` (parts the point path never reads). A key
+    that is neither mapped nor skipped raises CheckpointError naming it, so a silent partial
+    load cannot happen.
     """
     out: dict[str, torch.Tensor] = {}
     skipped: list[str] = []
     unknown: list[str] = []
     for key, value in state.items():
-        for pat, rep in _OFFICIAL_RULES:
-            if re.match(pat, key):
-                out[re.sub(pat, rep, key)] = value
-                break
+        if official_skip_reason(key) is not None:
+            skipped.append(key)
+            continue
+        ours = _apply(_FORWARD, key)
+        if ours is None:
+            unknown.append(key)
+        elif ours in out:
+            raise CheckpointError(f"official keys map twice onto {ours!r} (e.g. both conv2_offset and conv_offset)")
         else:
-            (skipped if _OFFICIAL_UNUSED.match(key) else unknown).append(key)
+            out[ours] = value
     if unknown:
-        raise CheckpointError(f"{len(unknown)} official keys have no mapping, e.g. {unknown[:5]}")
+        raise CheckpointError(f"{len(unknown)} official key(s) have no mapping: {_some(unknown)}")
     return out, skipped
+
+
+def _some(keys: list[str], n: int = 8) -> str:
+    return ", ".join(keys[:n]) + (f" ... ({len(keys) - n} more)" if len(keys) > n else "")
+
+
+def load_official_osp(model: torch.nn.Module, state: Mapping[str, torch.Tensor], strict: bool = True) -> list[str]:
+    """Map an official state dict and load it; returns the model keys left unset.
+
+    Every problem names the official key: a key that maps onto nothing in this model (e.g.
+    a fourth encoder layer, or DCN offsets into a preset without DCN), a shape that does not
+    fit, and (with `strict`) every weight of the model the checkpoint lacks.
+    """
+    mapped, _ = map_official_osp(state)
+    source = {_apply(_FORWARD, k): k for k in state if official_skip_reason(k) is None}
+    expected = model.state_dict()
+    extra = [source[k] for k in mapped if k not in expected]
+    bad = [
+        f"{source[k]} {tuple(v.shape)} vs {tuple(expected[k].shape)}"
+        for k, v in mapped.items()
+        if k in expected and tuple(v.shape) != tuple(expected[k].shape)
+    ]
+    problems = []
+    if extra:
+        problems.append(f"{len(extra)} official key(s) fit nothing in it: {_some(extra, 24)}")
+    if bad:
+        problems.append(f"{len(bad)} official weight(s) have the wrong shape: {_some(bad, 24)}")
+    if problems:
+        raise CheckpointError(f"the checkpoint does not fit this model ({_cfg_name(model)}): " + "; ".join(problems))
+    # A trainable BN's step counter is not worth refusing a checkpoint for.
+    missing = [k for k in expected if k not in mapped and not k.endswith("num_batches_tracked")]
+    if missing and strict:
+        names = [official_name(k) or f"(ours) {k}" for k in missing]
+        raise CheckpointError(f"{len(missing)} weight(s) missing from the official checkpoint: {_some(names)}")
+    model.load_state_dict(mapped, strict=False)
+    return missing
+
+
+def _cfg_name(model: torch.nn.Module) -> str:
+    cfg = getattr(model, "cfg", None)
+    return f"preset {cfg.name!r}" if cfg is not None else type(model).__name__
 
 
 def load_external_weights(
@@ -243,6 +359,8 @@ def load_external_weights(
 
     The file is read with weights_only=True; an mmcv checkpoint's `state_dict` entry is used
     when present. Returns the keys of the model that stayed unset (empty when all loaded).
+    Official weights go through `load_official_osp`: keys that fit nothing or have the wrong
+    shape always fail, missing ones only with `strict`.
     """
     try:
         data = torch.load(Path(path), map_location="cpu", weights_only=True)
@@ -251,14 +369,14 @@ def load_external_weights(
     except (RuntimeError, EOFError, zipfile.BadZipFile, FileNotFoundError) as exc:
         raise CheckpointError(f"cannot read {path}: {exc}") from None
     state = data.get("state_dict", data) if isinstance(data, dict) else data
+    if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
+        raise CheckpointError(f"{path}: no state dict (a dict of parameter names to tensors) in it")
     if kind == "torchvision":
-        mapped = map_torchvision_resnet(state)
-    elif kind == "official":
-        mapped, _ = map_official_osp(state)
-    else:
-        raise ValueError("kind must be 'torchvision' or 'official'")
-    result = model.load_state_dict(mapped, strict=strict)
-    return list(result.missing_keys) if result is not None else []
+        result = model.load_state_dict(map_torchvision_resnet(state), strict=strict)
+        return list(result.missing_keys) if result is not None else []
+    if kind == "official":
+        return load_official_osp(model, state, strict=strict)
+    raise ValueError("kind must be 'torchvision' or 'official'")
 
 
 __all__ = [
@@ -268,6 +386,10 @@ __all__ = [
     "load_model",
     "map_torchvision_resnet",
     "map_official_osp",
+    "load_official_osp",
+    "official_name",
+    "official_skip_reason",
+    "OFFICIAL_SKIPPED",
     "load_external_weights",
     "get_preset",
 ]

@@ -153,7 +153,11 @@ def _official_state_dict(cfg: OSPConfig) -> dict:
 def test_official_key_map_loads_strict(tmp_path):
     sd = _official_state_dict(CFG)
     mapped, skipped = map_official_osp(sd)
-    assert sorted(skipped) == ["pts_bbox_head.bev_embedding.weight", "pts_bbox_head.transformer.predicter.0.weight"]
+    # The BN step counters of the frozen backbone are skipped too (tests/test_official_checkpoint.py).
+    assert sorted(k for k in skipped if not k.endswith("num_batches_tracked")) == [
+        "pts_bbox_head.bev_embedding.weight",
+        "pts_bbox_head.transformer.predicter.0.weight",
+    ]
     m = OSP(CFG)
     m.load_state_dict(mapped, strict=True)
     key = "pts_bbox_head.transformer.encoder.layers.2.attentions.0.deformable_attention.sampling_offsets.weight"
@@ -165,7 +169,7 @@ def test_official_key_map_loads_strict(tmp_path):
     torch.save({"state_dict": sd, "meta": {"epoch": 24}}, path)
     assert load_external_weights(OSP(CFG), path, "official", strict=True) == []
     sd["pts_bbox_head.something_new.weight"] = torch.zeros(1)
-    with pytest.raises(CheckpointError, match="no mapping"):
+    with pytest.raises(CheckpointError, match="no mapping: pts_bbox_head.something_new.weight"):
         map_official_osp(sd)
 
 
