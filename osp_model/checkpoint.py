@@ -352,6 +352,50 @@ def _cfg_name(model: torch.nn.Module) -> str:
     return f"preset {cfg.name!r}" if cfg is not None else type(model).__name__
 
 
+def load_backbone_weights(model: torch.nn.Module, path: str | os.PathLike) -> int:
+    """Load only `backbone.*` (ResNet + FPN) from a file: an osp checkpoint, or any state dict
+    (plain or under "state_dict"/"model") of a model with the same backbone, e.g. a
+    `VolumeBaseline`'s. Every backbone weight must be there with its shape; returns how many
+    tensors were loaded. This is how plugin mode puts a volume model's backbone under OSP.
+    """
+    try:
+        data = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"refused {path}: it needs arbitrary code to load: {exc}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, FileNotFoundError, IsADirectoryError) as exc:
+        raise CheckpointError(f"cannot read {path}: {exc}") from None
+    state = data
+    if isinstance(data, dict):
+        for key in ("model", "state_dict"):
+            if isinstance(data.get(key), Mapping):
+                state = data[key]
+                break
+    if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
+        raise CheckpointError(f"{path}: no state dict (a dict of parameter names to tensors) in it")
+    prefix = "backbone."
+    sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+    backbone = model.backbone
+    expected = backbone.state_dict()
+    missing = [prefix + k for k in expected if k not in sub]
+    extra = [prefix + k for k in sub if k not in expected]
+    bad = [
+        f"{prefix}{k} {tuple(v.shape)} vs {tuple(expected[k].shape)}"
+        for k, v in sub.items()
+        if k in expected and (not isinstance(v, torch.Tensor) or tuple(v.shape) != tuple(expected[k].shape))
+    ]
+    if not sub:
+        raise CheckpointError(f"{path} has no backbone.* weights")
+    if missing or extra or bad:
+        parts = [
+            f"{len(x)} {what}: {_some(x)}"
+            for x, what in ((missing, "missing"), (extra, "unknown"), (bad, "misshapen"))
+            if x
+        ]
+        raise CheckpointError(f"{path}: its backbone does not fit this model ({_cfg_name(model)}): " + "; ".join(parts))
+    backbone.load_state_dict(sub, strict=True)
+    return len(sub)
+
+
 def load_external_weights(
     model: torch.nn.Module, path: str | os.PathLike, kind: str, strict: bool = False
 ) -> list[str]:
@@ -391,5 +435,6 @@ __all__ = [
     "official_skip_reason",
     "OFFICIAL_SKIPPED",
     "load_external_weights",
+    "load_backbone_weights",
     "get_preset",
 ]

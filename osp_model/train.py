@@ -2,8 +2,10 @@
 
 AdamW (lr 2e-4, weight decay 0.01, backbone lr x0.1), grad clip 35, linear warmup then
 cosine decay, K points per sample from the camera-visible voxels, periodic and final
-checkpoints, resume. Under `torchrun --nproc_per_node=N` it trains with DDP (gloo on CPU,
-nccl on GPU); rank 0 writes checkpoints and the progress bar.
+checkpoints, resume. Plugin mode (--freeze-backbone, optionally --backbone-from a volume
+model's weights) trains the decoder and head on a frozen backbone in eval mode. Under
+`torchrun --nproc_per_node=N` it trains with DDP (gloo on CPU, nccl on GPU); rank 0 writes
+checkpoints and the progress bar.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
 from .augment import grid_mask
-from .checkpoint import read_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_backbone_weights, read_checkpoint, save_checkpoint
 from .config import OSPConfig, get_preset
 from .geometry import Cameras
 from .losses import class_weights, occupancy_loss
@@ -50,6 +52,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
     p.add_argument("--resume", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
     p.add_argument("--init", help="osp checkpoint whose weights start the run (a fresh optimiser)")
+    p.add_argument(
+        "--freeze-backbone",
+        action="store_true",
+        help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
+        "stay in eval mode",
+    )
+    p.add_argument(
+        "--backbone-from",
+        metavar="PATH",
+        help="load the ResNet + FPN from this file (an osp checkpoint or any state dict with backbone.* keys, e.g. a "
+        "volume model's), for --freeze-backbone on a volume model's backbone",
+    )
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
@@ -95,7 +109,36 @@ def param_groups(model: OSP, lr: float, backbone_mult: float, neck_mult: float, 
     return [
         {"params": ps, "lr": lr * mults[k], "base_lr": lr * mults[k], "weight_decay": weight_decay, "name": k or "rest"}
         for k, ps in groups.items()
+        if ps or not k  # a frozen backbone leaves its groups empty
     ]
+
+
+def freeze_backbone(model: OSP) -> None:
+    """Plugin mode: the backbone gets no gradient (and must be kept in eval mode, see
+    `set_train_mode`), so the decoder learns on exactly the features it will be given."""
+    for p in model.backbone.parameters():
+        p.requires_grad_(False)
+
+
+def plugin_backbone(model: OSP, args: argparse.Namespace, state: dict | None) -> bool | None:
+    """--backbone-from and --freeze-backbone (kept on resume); True when frozen, None on a bad file."""
+    if args.backbone_from and not state:
+        try:
+            load_backbone_weights(model, args.backbone_from)
+        except CheckpointError as exc:
+            print(f"osp train: --backbone-from: {exc}", file=sys.stderr)
+            return None
+    frozen = bool(args.freeze_backbone or (state and state.get("meta", {}).get("freeze_backbone")))
+    if frozen:
+        freeze_backbone(model)
+    return frozen
+
+
+def set_train_mode(module: torch.nn.Module, model: OSP, frozen_backbone: bool) -> None:
+    """train() on the (DDP) module, then the frozen backbone back to eval (BN statistics fixed)."""
+    module.train()
+    if frozen_backbone:
+        model.backbone.eval()
 
 
 def batch_to_device(batch: dict, device: torch.device, image_size: tuple[int, int]):
@@ -211,6 +254,9 @@ def run(args: argparse.Namespace) -> int:
     if args.init and not state:
         init = read_checkpoint(args.init)
         model.load_state_dict(init["model"], strict=True)
+    frozen = plugin_backbone(model, args, state)
+    if frozen is None:
+        return 2
     backbone_mult = cfg.backbone_lr_mult if args.backbone_lr_mult is None else args.backbone_lr_mult
     neck_mult = cfg.neck_lr_mult if args.neck_lr_mult is None else args.neck_lr_mult
     opt = torch.optim.AdamW(param_groups(model, args.lr, backbone_mult, neck_mult, args.weight_decay))
@@ -225,9 +271,15 @@ def run(args: argparse.Namespace) -> int:
         if world > 1
         else model
     )
-    ddp.train()
+    set_train_mode(ddp, model, frozen)
 
     meta_base = {
+        "freeze_backbone": frozen,
+        "backbone_from": (
+            os.path.abspath(args.backbone_from)
+            if args.backbone_from
+            else (state or {}).get("meta", {}).get("backbone_from")
+        ),
         "preset": cfg.name,
         "seed": args.seed,
         "data": os.path.abspath(args.data),
