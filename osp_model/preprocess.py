@@ -60,14 +60,21 @@ def fit_scale(image_hw: tuple[int, int], size: tuple[int, int]) -> float:
     return min(size[1] / image_hw[1], size[0] / image_hw[0])
 
 
+def content_size(image_hw: tuple[int, int], cfg: OSPConfig) -> tuple[int, int]:
+    """(h, w) of the model input that holds an (H, W) image: all of `image_size`, except with
+    `fit_pad`, whose padding right and bottom shows nothing of the scene."""
+    if cfg.resize == "fit_pad":
+        s = fit_scale(image_hw, cfg.image_size)
+        return int(image_hw[0] * s), int(image_hw[1] * s)
+    return int(cfg.image_size[0]), int(cfg.image_size[1])
+
+
 def _prepare_one(img: np.ndarray, k: np.ndarray, cfg: OSPConfig) -> tuple[np.ndarray, np.ndarray]:
     h, w = cfg.image_size
+    rh, rw = content_size(img.shape[:2], cfg)
     if cfg.resize == "fit_pad":
-        s = fit_scale(img.shape[:2], (h, w))
-        rh, rw = int(img.shape[0] * s), int(img.shape[1] * s)
-        sx = sy = s
+        sx = sy = fit_scale(img.shape[:2], (h, w))
     else:
-        rh, rw = h, w
         sx, sy = w / img.shape[1], h / img.shape[0]
     if cfg.resize_antialias:  # PIL resamples 8-bit images: a float image is clipped to 0..255 first
         u8 = img if img.dtype == np.uint8 else np.clip(np.rint(img), 0, 255).astype(np.uint8)

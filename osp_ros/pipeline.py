@@ -13,7 +13,8 @@ Frames
 Degraded mode (a camera missing, stale, without CameraInfo, or with an undecodable image)
     The frame runs with the cameras it has: `model.encode` sees N < 6 images (the Cameras
     tensors have N rows). Whatever the camera count, a point that no camera of the frame
-    sees (by the decoder's own frustum test) is *unobserved*: the decoder would only have
+    sees (by the decoder's own frustum test, inside the part of the model image its picture
+    fills: a fit_pad resize pads the rest) is *unobserved*: the decoder would only have
     its position to go on, so it is neither predicted nor published, and a query answers it
     with label 255 (UNOBSERVED, the Occ3D ignore index) and confidence 0. A frame with fewer
     than `min_cameras` usable cameras fails with PipelineError.
@@ -50,7 +51,7 @@ import torch
 
 from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
-from osp_model.preprocess import prepare_images
+from osp_model.preprocess import content_size, prepare_images
 
 from .calibration import ExtrinsicsSource
 from .conversions import compressed_to_rgb, image_to_rgb, label_colors
@@ -106,6 +107,7 @@ class _Cached:
     stamp_ns: int
     memory: Any  # DecoderMemory
     cameras: tuple[str, ...]
+    content: tuple[tuple[int, int], ...]  # per camera, the model-image part its picture fills
 
 
 def payload_to_rgb(payload: Any) -> np.ndarray:
@@ -287,11 +289,16 @@ class OccupancyPipeline:
         return built
 
     @staticmethod
-    def _hit_any(points: np.ndarray, cameras: Cameras) -> np.ndarray:
-        """The decoder's own frustum test (float32 torch), any camera of frame 0."""
+    def _hit_any(points: np.ndarray, cameras: Cameras, content: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """The decoder's own frustum test (float32 torch), any camera of frame 0, inside the part
+        of each model image its picture fills (`content`: a fit_pad resize pads the rest, and
+        no camera sees a point that lands there)."""
         pts = torch.as_tensor(points, dtype=torch.float32)
         k, t = cameras.intrinsics[0].cpu(), cameras.cam2ego[0].cpu()
-        return project_points(pts, k, t, cameras.image_size).hit.any(0).numpy()
+        proj = project_points(pts, k, t, cameras.image_size)
+        lim = torch.tensor(content, dtype=proj.uv.dtype)  # (N, 2): (h, w)
+        hit = proj.hit & (proj.uv[..., 0] < lim[:, 1:2]) & (proj.uv[..., 1] < lim[:, 0:1])
+        return hit.any(0).numpy()
 
     # -- frames ---------------------------------------------------------------------------------
     def process(self, frame_set: FrameSet, cancel: Callable[[], bool] | None = None) -> FrameResult:
@@ -336,6 +343,7 @@ class OccupancyPipeline:
             why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
             raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
         x, k_model = prepare_images(images, ks, self.cfg)
+        content = tuple(content_size(img.shape[:2], self.cfg) for img in images)
         # Camera embeddings follow the configured camera order (the training rig's, by default).
         slots = [self.camera_names.index(c) for c in used]
         cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size, slots)
@@ -353,13 +361,13 @@ class OccupancyPipeline:
             if self._cache and stamp < next(reversed(self._cache)):
                 self._cache.clear()  # time went back: a new timeline
             self._cache.pop(stamp, None)
-            self._cache[stamp] = _Cached(stamp, memory, used_t)
+            self._cache[stamp] = _Cached(stamp, memory, used_t, content)
             while len(self._cache) > self.cache_frames:
                 self._cache.popitem(last=False)
             threshold, publish_free, min_conf = self.confidence_threshold, self.publish_free, self.min_confidence
 
         points = self._current_points()
-        observed = self._observed(points, cameras, used_t)
+        observed = self._observed(points, cameras, used_t, content)
         pts_obs = points[observed]
         try:
             pred = self.model.predict(
@@ -395,14 +403,16 @@ class OccupancyPipeline:
         timings["pack"] = time.perf_counter() - t3
         return result
 
-    def _observed(self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...]) -> np.ndarray:
+    def _observed(
+        self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...], content: tuple[tuple[int, int], ...]
+    ) -> np.ndarray:
         # The mask depends on the PoIs and the camera geometry only: cache it per camera subset.
-        key = (id(points), used)
+        key = (id(points), used, content)
         with self._lock:
             entry = self._observed_cache.get(key)
         if entry is not None and entry[0] is points:
             return entry[1]
-        hit = self._hit_any(points, cameras)
+        hit = self._hit_any(points, cameras, content)
         with self._lock:
             if len(self._observed_cache) > 64:
                 self._observed_cache.clear()
@@ -436,7 +446,7 @@ class OccupancyPipeline:
                         f"(cached: {len(stamps)} frames, {stamps[0] / 1e9:.9f} .. {stamps[-1] / 1e9:.9f} s)"
                     )
             threshold = self.confidence_threshold
-        observed = self._hit_any(pts, entry.memory.cameras)
+        observed = self._hit_any(pts, entry.memory.cameras, entry.content)
         labels = np.full(len(pts), UNOBSERVED, np.uint8)
         conf = np.zeros(len(pts), np.float32)
         if observed.any():
