@@ -32,7 +32,7 @@ from osp_model.rig import rig_arrays
 
 from helpers.official_keys import CONFIGS, load_fixture, official_keys
 
-pytestmark = [pytest.mark.slow]  # two ResNet-101 models and their random weights
+# Tests that build the two ResNet-101 models and their random weights are marked slow.
 
 PRESET_OF = {"osp": "official_r101", "osp_minibatch": "official_r101_full"}
 
@@ -79,6 +79,7 @@ def test_fixtures_are_what_the_generator_writes() -> None:
     assert "img_backbone.layer2.0.conv2.conv_offset.weight" not in a
 
 
+@pytest.mark.slow
 def test_complete_state_dict_loads_strict_into_the_matching_preset(official) -> None:
     name, keys, state, model = official
     mapped, skipped = map_official_osp(state)
@@ -102,6 +103,7 @@ def test_complete_state_dict_loads_strict_into_the_matching_preset(official) -> 
     assert torch.equal(fresh.head.mlp[6].weight, state["pts_bbox_head.transformer.point_predicter.6.weight"])
 
 
+@pytest.mark.slow
 def test_every_skipped_key_is_listed_with_its_reason(official) -> None:
     _, keys, state, _ = official
     mapped, skipped = map_official_osp(state)
@@ -136,6 +138,7 @@ def test_every_skip_pattern_matches_something() -> None:
         assert why and any(re.fullmatch(pat, k) for k in all_keys), pat
 
 
+@pytest.mark.slow
 def test_missing_and_extra_keys_fail_with_their_names(official) -> None:
     name, _, state, model = official
     gone = "img_backbone.layer3.5.conv2.conv_offset.weight"
@@ -156,6 +159,7 @@ def test_missing_and_extra_keys_fail_with_their_names(official) -> None:
         map_official_osp({**state, "pts_bbox_head.transformer.mystery.weight": torch.zeros(1)})
 
 
+@pytest.mark.slow
 def test_a_config_does_not_load_into_the_other_preset(official) -> None:
     name, _, state, _ = official
     other = OSP(get_preset(PRESET_OF["osp" if name == "osp_minibatch" else "osp_minibatch"]))
@@ -170,6 +174,7 @@ def test_a_config_does_not_load_into_the_other_preset(official) -> None:
         assert "img_neck.lateral_convs.2.conv.weight" in msg and "img_neck.fpn_convs.3.conv.weight" in msg
 
 
+@pytest.mark.slow
 def test_dcn_offsets_need_a_dcn_preset_and_legacy_names_load(official, tmp_path) -> None:
     name, _, state, _ = official
     plain = OSP(get_preset(PRESET_OF[name]).replace(dcn_stages=(False,) * 4))
@@ -189,6 +194,7 @@ def test_dcn_offsets_need_a_dcn_preset_and_legacy_names_load(official, tmp_path)
     assert load_external_weights(OSP(get_preset(PRESET_OF[name])), path, kind="official", strict=True) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["official_r101", "official_r101_full"])
 def test_forward_uses_every_mapped_parameter(preset) -> None:
     """At a small image size: every parameter the map fills gets a gradient (frozen ones
