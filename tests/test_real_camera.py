@@ -66,7 +66,9 @@ def _read(bag: Path) -> dict:
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rig1600")
     bag = make_fixture(tmp / "full_rig", seconds=2 / 12, scale=1.0)
-    return tmp, bag, _read(bag)
+    r = _read(bag)
+    r["replayed"] = {}  # replay() results per config, shared by the tests of the module
+    return tmp, bag, r
 
 
 def quat_to_matrix(q) -> np.ndarray:
@@ -132,7 +134,10 @@ CONFIGS = {
 
 def replay(tmp: Path, bag: Path, r: dict, which: str) -> tuple[Path, np.ndarray, dict[int, object]]:
     """A random checkpoint of config `which`, its params file (PoIs, publish_free, reliable
-    image QoS for the node test) and `osp replay` of the bag: (params, PoIs, clouds by stamp)."""
+    image QoS for the node test) and `osp replay` of the bag: (params, PoIs, clouds by stamp).
+    Run once per config and module."""
+    if which in r["replayed"]:
+        return r["replayed"][which]
     cfg = CONFIGS[which]()
     assert tuple(cfg.image_size) != (H, W)
     torch.manual_seed(0)
@@ -161,6 +166,7 @@ def replay(tmp: Path, bag: Path, r: dict, which: str) -> tuple[Path, np.ndarray,
             if c.topic == "/osp/occupancy":
                 clouds[t] = reader.deserialize(raw, c.msgtype)
     assert len(clouds) == 2
+    r["replayed"][which] = (pfile, pois, clouds)
     return pfile, pois, clouds
 
 
