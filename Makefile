@@ -2,28 +2,37 @@
 # through `make setup` when it is missing; every step is idempotent.
 PY := .venv/bin/python
 STAMP := .venv/.osp-setup
+EXT_STAMP := .venv/.osp-ext
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup interfaces demo test test-fast lint fmt clean-venv
+.PHONY: setup ext interfaces demo test test-fast lint fmt clean-venv
 
-setup: $(STAMP)
+setup: $(STAMP) $(EXT_STAMP)
 
 $(STAMP): setup.py pyproject.toml package.xml scripts/setup_venv.sh
 	bash scripts/setup_venv.sh .venv
 	touch $(STAMP)
 
+# The fused attention extension, compiled ahead of time into the venv (about 20 s with gcc;
+# never at import or in a test). Without a compiler it warns and osp runs the hit path.
+ext: $(EXT_STAMP)
+
+$(EXT_STAMP): $(STAMP) osp_model/csrc/hits_attn.cpp osp_model/fused_attention.py
+	$(PY) -m osp_model.fused_attention build
+	touch $(EXT_STAMP)
+
 # Idempotent (a source hash): rebuilds osp_interfaces into the venv only when it changed.
 interfaces: $(STAMP)
 	bash scripts/build_interfaces.sh .venv
 
-demo: interfaces
+demo: interfaces ext
 	$(PY) -m osp_ros.cli demo --out out
 
-test: interfaces
+test: interfaces ext
 	$(PY) -m pytest -q tests
 
 # The model, data, conversions and sync without ROS processes or long runs (under a minute).
-test-fast: interfaces
+test-fast: interfaces ext
 	$(PY) -m pytest -q tests -m "not ros and not slow"
 
 # One tool for both (settings in pyproject.toml): ruff's formatter and its linter.

@@ -3,19 +3,30 @@
 Queries are flat: Q points of any number of frames, each with the index of its frame, so
 that a subset of points (chunks, or the points still undecided in gated inference) runs
 through the same code. A point attends only to the cameras it projects into: the
-(point, camera) hit pairs are built from geometry and sampled by `ms_deform_attn_hits`.
+(point, camera) hit pairs are built from geometry and sampled by the attention path
+`deformable_attention.attention_path` picks: the fused extension by default, or the
+grid_sample hit path (`ms_deform_attn_hits`) and the plain reference on the same pairs.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .config import OSPConfig
-from .deformable_attention import ms_deform_attn_hits, softmax_last
+from .deformable_attention import (
+    attention_path,
+    ms_deform_attn_fused,
+    ms_deform_attn_hits,
+    ms_deform_attn_pairs,
+    pack_values,
+    softmax_last,
+)
+from .deformable_attention import unpack_values as unpack_levels
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
 
@@ -62,6 +73,7 @@ class PointCrossAttention(nn.Module):
         self.value_proj = nn.Linear(embed_dim, embed_dim)
         self.output_proj = nn.Linear(embed_dim, embed_dim)
         self.dropout = nn.Dropout(dropout)
+        self.attention: str | None = None  # None: OSP_ATTENTION or the fastest available path
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -95,13 +107,47 @@ class PointCrossAttention(nn.Module):
         query_pos: torch.Tensor,
         pairs: HitPairs,
         group: int,
-        values: list[torch.Tensor],
+        values: list[torch.Tensor] | torch.Tensor,
         level_shapes: list[tuple[int, int]],
     ) -> torch.Tensor:
         """query (Q, E); query_pos (Q*group, E), one per reference point; pairs over the
-        Q*group reference points (point index p*group + g). Returns the updated (Q, E)."""
+        Q*group reference points (point index p*group + g); values per level (C, H, D, h, w)
+        or packed (C, S, H, D) (`pack_values`). Returns the updated (Q, E)."""
         q_count = query.shape[0]
         q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
+        path = attention_path(query.device, self.attention)
+        if path == "fused":
+            packed = values if isinstance(values, torch.Tensor) else pack_values(values)
+            sampled = self._sample_fused(q_in, pairs, packed, level_shapes)
+        else:
+            levels = values if isinstance(values, list) else unpack_levels(values, level_shapes)
+            sampled = self._sample_grid(q_in, pairs, levels, level_shapes, path)  # (K, E)
+        owner = torch.div(pairs.point, group, rounding_mode="floor")
+        slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)
+        count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)
+        return self.dropout(self.output_proj(slots / count[:, None])) + query
+
+    def _sample_fused(
+        self, q_in: torch.Tensor, pairs: HitPairs, packed: torch.Tensor, level_shapes: list[tuple[int, int]]
+    ) -> torch.Tensor:
+        # One matmul for the offsets and the attention logits. The kernel takes the offsets
+        # raw (level pixels) and reads each pair's rows itself: no per-pair copies.
+        n_off = self.sampling_offsets.out_features
+        weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
+        both = F.linear(q_in, weight, bias)
+        nh, lp = self.num_heads, self.num_levels * self.num_points
+        weights = softmax_last(both[:, n_off:].view(-1, nh, lp)).view(-1, nh * lp)
+        return ms_deform_attn_fused(packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], weights)
+
+    def _sample_grid(
+        self,
+        q_in: torch.Tensor,
+        pairs: HitPairs,
+        values: list[torch.Tensor],
+        level_shapes: list[tuple[int, int]],
+        path: str,
+    ) -> torch.Tensor:
         nh, nl, npnt = self.num_heads, self.num_levels, self.num_points
         # Offsets and weights depend on the query only: compute them once per reference
         # point, in units of each level's size, then pick the rows of the hit pairs.
@@ -111,11 +157,9 @@ class PointCrossAttention(nn.Module):
         weights = softmax_last(self.attention_weights(q_in).view(-1, nh, nl * npnt)).view(-1, nh, nl, npnt)
         grids = (2 * pairs.uv - 1)[:, None, None, None, :] + offsets[pairs.point]
         weights = weights[pairs.point]
-        sampled = ms_deform_attn_hits(values, pairs.camera, grids, weights, grid_coords=True)  # (K, E)
-        owner = torch.div(pairs.point, group, rounding_mode="floor")
-        slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)
-        count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)
-        return self.dropout(self.output_proj(slots / count[:, None])) + query
+        if path == "reference":
+            return ms_deform_attn_pairs(values, pairs.camera, (grids + 1) / 2, weights)
+        return ms_deform_attn_hits(values, pairs.camera, grids, weights, grid_coords=True)
 
 
 class DecoderLayer(nn.Module):
@@ -150,6 +194,21 @@ class DecoderMemory:
     values: list[list[torch.Tensor]]  # [module][level] (B*N, H, D, h, w)
     level_shapes: list[tuple[int, int]]
     cameras: Cameras
+    packed: dict[int, torch.Tensor] = field(default_factory=dict, repr=False)  # [module] (B*N, S, H, D)
+
+    def packed_values(self, index: int) -> torch.Tensor:
+        """Module `index`'s value maps in the fused path's layout, packed once per memory.
+
+        Only packings without autograd history are kept: a training step's graph must not
+        outlive the step.
+        """
+        hit = self.packed.get(index)
+        if hit is not None:
+            return hit
+        out = pack_values(self.values[index])
+        if not out.requires_grad:
+            self.packed[index] = out
+        return out
 
 
 class PointDecoder(nn.Module):
@@ -186,10 +245,20 @@ class PointDecoder(nn.Module):
         values = [m.attn.project_values(levels) for m in self._attention_modules()]
         return DecoderMemory(values, [tuple(f.shape[-2:]) for f in levels], cameras)
 
-    def _values_of(self, memory: DecoderMemory, layer: int, group: bool) -> list[torch.Tensor]:
-        if group and self.group_layers is not None:
-            return memory.values[len(self.layers) + layer]
-        return memory.values[layer]
+    def _values_of(self, memory: DecoderMemory, layer: int, group: bool) -> list[torch.Tensor] | torch.Tensor:
+        index = len(self.layers) + layer if group and self.group_layers is not None else layer
+        attn = self._attention_modules()[index].attn
+        if attention_path(memory.values[index][0].device, attn.attention) == "fused":
+            return memory.packed_values(index)
+        return memory.values[index]
+
+    def set_attention(self, path: str | None) -> None:
+        """Pin every attention module to a path of `deformable_attention.ATTENTION_PATHS`
+        (None: OSP_ATTENTION or the fastest available); checked now, so a bad name fails here."""
+        if path is not None:
+            attention_path(next(self.parameters()).device, path)
+        for m in self._attention_modules():
+            m.attn.attention = path
 
     def layer_step(
         self,

@@ -6,17 +6,77 @@ with bilinear sampling at normalised locations in [0, 1] (x right, y down), zero
 outside the map and align_corners=False (a location 0 is the left edge of pixel 0).
 
 - `ms_deform_attn` is the standard formulation: every query against one value map set.
-- `ms_deform_attn_hits` is what the model runs: the value maps of all cameras stay
+- `ms_deform_attn_hits` is what the model ran first: the value maps of all cameras stay
   separate and only the (point, camera) pairs where the point projects into that camera
   are sampled, never the full points x cameras product.
+- `ms_deform_attn_fused` (osp_model/fused_attention.py, a compiled extension) samples the
+  same pairs in one pass without materialising the per-pair samples.
+
+Which one the decoder runs is `attention_path`: OSP_ATTENTION=reference|hits|fused (or a
+module's own setting), by default fused where the extension is built, else hits.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+
+from . import fused_attention
+
+ATTENTION_PATHS = ("reference", "hits", "fused")
+ATTENTION_ENV = "OSP_ATTENTION"
+
+
+def fused_available(device: torch.device | str = "cpu") -> bool:
+    """Whether the fused path runs on `device` here (CPU: the built extension is loaded)."""
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return fused_attention.load()
+    if dev.type == "cuda":
+        from . import fused_attention_cuda
+
+        return fused_attention_cuda.available()
+    return False
+
+
+def attention_path(device: torch.device | str = "cpu", requested: str | None = None) -> str:
+    """The attention path to run: `requested`, else OSP_ATTENTION, else the fastest available.
+
+    "auto" (or nothing) means fused where `fused_available`, else hits. Asking for fused
+    where it is not available is an error that says why, never a silent fallback.
+    """
+    name = (requested or os.environ.get(ATTENTION_ENV) or "auto").strip().lower()
+    if name == "auto":
+        return "fused" if fused_available(device) else "hits"
+    if name not in ATTENTION_PATHS:
+        raise ValueError(f"attention path must be one of {ATTENTION_PATHS} or 'auto', got {name!r}")
+    if name == "fused" and not fused_available(device):
+        raise RuntimeError(f"attention path 'fused' is not available on {device}: {fused_status(device)}")
+    return name
+
+
+def fused_status(device: torch.device | str = "cpu") -> str:
+    """Why the fused path is or is not available on `device`, in one line."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        from . import fused_attention_cuda
+
+        return fused_attention_cuda.status()
+    return fused_attention.status()
+
+
+def pack_values(levels: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Per-level value maps (C, H, D, h, w) -> (C, S, H, D), the fused path's layout:
+    the levels' keys concatenated, channels innermost so that a tap reads them in a row."""
+    return torch.cat([v.flatten(3).permute(0, 3, 1, 2) for v in levels], dim=1).contiguous()
+
+
+def unpack_values(packed: torch.Tensor, level_shapes: Sequence[Sequence[int]]) -> list[torch.Tensor]:
+    """The inverse of `pack_values`: (C, S, H, D) -> per level (C, H, D, h, w) (views)."""
+    return split_levels(packed, level_shapes)
 
 
 def softmax_last(x: torch.Tensor) -> torch.Tensor:
@@ -118,4 +178,33 @@ def ms_deform_attn_hits(
             s = (s.mul_(w_all[:, :, lvl]) if in_place else s * w_all[:, :, lvl]).sum(2)  # (H, D, Kc)
             acc = s if acc is None else acc + s
         outs.append(acc.permute(2, 0, 1).reshape(kc, nh * d))
+    return torch.cat(outs, dim=0)
+
+
+def ms_deform_attn_pairs(
+    values: Sequence[torch.Tensor],
+    pair_camera: torch.Tensor,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """The plain formulation on hit pairs: `ms_deform_attn` once per camera on its pairs.
+
+    Arguments as `ms_deform_attn_hits` (locations in [0, 1]); the baseline the fused path is
+    measured and checked against. Returns (K, H*D).
+    """
+    k, nh = sampling_locations.shape[:2]
+    shapes = [tuple(v.shape[-2:]) for v in values]
+    if k == 0:
+        return sampling_locations.new_zeros(0, nh * values[0].shape[2])
+    if pair_camera.numel() > 1 and bool((pair_camera[1:] < pair_camera[:-1]).any()):
+        raise ValueError("pair_camera must be sorted")
+    packed = pack_values(values)
+    counts = torch.bincount(pair_camera, minlength=packed.shape[0]).tolist()
+    locs = sampling_locations.split(counts, dim=0)
+    weights = attention_weights.split(counts, dim=0)
+    outs = [
+        ms_deform_attn(packed[cam : cam + 1], shapes, locs[cam][None], weights[cam][None])[0]
+        for cam, kc in enumerate(counts)
+        if kc
+    ]
     return torch.cat(outs, dim=0)

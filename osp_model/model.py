@@ -151,5 +151,10 @@ class OSP(nn.Module):
                 break
         return (final, exit_layer), work
 
+    def set_attention(self, path: str | None) -> None:
+        """Run the decoder's attention on one path ("reference", "hits", "fused"; None: the
+        OSP_ATTENTION variable, else fused where built); see deformable_attention.attention_path."""
+        self.decoder.set_attention(path)
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

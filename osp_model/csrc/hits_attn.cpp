@@ -1,0 +1,366 @@
+// Fused hit-pair multi-scale deformable attention for CPU (forward and backward).
+//
+// For each (point, camera) pair k and head h:
+//   out[k, h, :] = sum_l sum_p A[q, h, l, p] * bilinear(V[c, level l, h], x, y)
+// with q = point[k], c = cam[k], A the attention weights of row q, and pixel coordinates
+// x = uv[k, 0] * W_l + off[q, h, l, p, 0] - 0.5 (y alike): the offsets are the sampling-offset
+// layer's raw output (units of level pixels), so no grid tensor, no gathered copy of the
+// per-point rows and no (pairs x heads x points x channels) samples ever exist. Bilinear
+// sampling is grid_sample's: align_corners=False, zero padding.
+//
+// value is (C, S, H, D) contiguous: the levels' h*w keys concatenated, channels innermost,
+// so each tap reads D contiguous numbers. Pairs must be sorted by camera (the backward
+// scatters into value by (head, camera) blocks that no two threads share).
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <memory>
+#include <vector>
+
+namespace {
+
+constexpr int64_t kMaxSamples = 256;  // levels x points per head (paper: 32)
+
+struct Geometry {
+  int64_t C, S, H, D, L, P, K;
+  std::vector<int64_t> heights, widths, starts;
+};
+
+Geometry check_inputs(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths, const at::Tensor& cam,
+                      const at::Tensor& point, const at::Tensor& uv, const at::Tensor& offsets,
+                      const at::Tensor& weights) {
+  TORCH_CHECK(value.dim() == 4 && value.is_contiguous(), "value must be a contiguous (C, S, H, D) tensor");
+  TORCH_CHECK(heights.size() == widths.size() && !heights.empty(), "one height and one width per level");
+  TORCH_CHECK(cam.dim() == 1 && point.dim() == 1 && cam.size(0) == point.size(0), "cam and point must be (K,)");
+  TORCH_CHECK(cam.scalar_type() == at::kLong && point.scalar_type() == at::kLong, "cam and point must be int64");
+  TORCH_CHECK(cam.is_contiguous() && point.is_contiguous(), "cam and point must be contiguous");
+  TORCH_CHECK(uv.dim() == 2 && uv.size(0) == cam.size(0) && uv.size(1) == 2 && uv.is_contiguous(),
+              "uv must be a contiguous (K, 2) tensor");
+  TORCH_CHECK(offsets.dim() == 2 && weights.dim() == 2, "offsets and weights must be 2-d (rows, ...)");
+  TORCH_CHECK(offsets.stride(1) == 1 && weights.stride(1) == 1, "offsets and weights rows must be contiguous");
+  TORCH_CHECK(offsets.size(0) == weights.size(0), "offsets and weights need one row per reference point");
+  TORCH_CHECK(value.scalar_type() == uv.scalar_type() && value.scalar_type() == offsets.scalar_type() &&
+                  value.scalar_type() == weights.scalar_type(),
+              "value, uv, offsets and weights must share one dtype");
+  Geometry g;
+  g.C = value.size(0);
+  g.S = value.size(1);
+  g.H = value.size(2);
+  g.D = value.size(3);
+  g.L = static_cast<int64_t>(heights.size());
+  g.K = cam.size(0);
+  TORCH_CHECK(weights.size(1) % (g.H * g.L) == 0, "weights must have heads x levels x points columns");
+  g.P = weights.size(1) / (g.H * g.L);
+  TORCH_CHECK(g.L * g.P <= kMaxSamples, "too many levels x points per head");
+  TORCH_CHECK(offsets.size(1) == 2 * weights.size(1), "offsets must have 2 x heads x levels x points columns");
+  int64_t s = 0;
+  for (int64_t l = 0; l < g.L; ++l) {
+    g.heights.push_back(heights[l]);
+    g.widths.push_back(widths[l]);
+    g.starts.push_back(s);
+    s += heights[l] * widths[l];
+  }
+  TORCH_CHECK(s == g.S, "value has ", g.S, " keys but the level shapes give ", s);
+  // Tap offsets within one camera's maps are int32 (vector-friendly).
+  TORCH_CHECK(g.S * g.H * g.D < (int64_t(1) << 31) && g.S < (int64_t(1) << 24),
+              "one camera's value maps are too large (2^24 keys, 2^31 numbers)");
+  return g;
+}
+
+// The bilinear taps of the L*P samples of one (pair, head), as arrays over the samples so
+// that the compiler vectorises their arithmetic: offset of each tap's key row (relative to
+// the camera and head; 0 when outside, so that every load is in bounds), its bilinear weight
+// (0 when outside), and the fractions and validity the backward needs.
+template <typename T>
+struct SampleTaps {
+  int32_t idx[4][kMaxSamples];
+  T w[4][kMaxSamples];
+  T fx[kMaxSamples], fy[kMaxSamples];
+  T m[4][kMaxSamples];
+};
+
+// Per-sample constants of the levels: width, height and first key, as T.
+template <typename T>
+struct SampleLevels {
+  T wf[kMaxSamples], hf[kMaxSamples], start[kMaxSamples];
+  int64_t n;
+};
+
+template <typename T>
+SampleLevels<T> sample_levels(const Geometry& g) {
+  SampleLevels<T> s;
+  s.n = g.L * g.P;
+  for (int64_t l = 0; l < g.L; ++l) {
+    for (int64_t p = 0; p < g.P; ++p) {
+      s.wf[l * g.P + p] = T(g.widths[l]);
+      s.hf[l * g.P + p] = T(g.heights[l]);
+      s.start[l * g.P + p] = T(g.starts[l]);
+    }
+  }
+  return s;
+}
+
+// Branch-free so that it vectorises (with -fno-trapping-math): validity is a 0/1 factor.
+template <typename T>
+inline void compute_taps(const SampleLevels<T>& __restrict lv, T u, T v, const T* __restrict o, int32_t hd,
+                         SampleTaps<T>& __restrict t) {
+  const int n = static_cast<int>(lv.n);
+  for (int s = 0; s < n; ++s) {
+    const T wf = lv.wf[s], hf = lv.hf[s];
+    T x = u * wf + o[2 * s] - T(0.5);
+    T y = v * hf + o[2 * s + 1] - T(0.5);
+    // Far-away and NaN locations clamp to just outside the map, where no tap is inside,
+    // which keeps the integer conversions below defined (a NaN fails `>` and becomes -2).
+    x = x > T(-2) ? x : T(-2);
+    x = x < wf + T(1) ? x : wf + T(1);
+    y = y > T(-2) ? y : T(-2);
+    y = y < hf + T(1) ? y : hf + T(1);
+    const T x0 = std::floor(x), y0 = std::floor(y);
+    const T fx = x - x0, fy = y - y0;
+    const T vx0 = T(x0 >= T(0)) * T(x0 < wf), vx1 = T(x0 + 1 >= T(0)) * T(x0 + 1 < wf);
+    const T vy0 = T(y0 >= T(0)) * T(y0 < hf), vy1 = T(y0 + 1 >= T(0)) * T(y0 + 1 < hf);
+    const T m0 = vx0 * vy0, m1 = vx1 * vy0, m2 = vx0 * vy1, m3 = vx1 * vy1;
+    const T row0 = lv.start[s] + y0 * wf + x0;  // exact: keys per camera < 2^24
+    t.fx[s] = fx;
+    t.fy[s] = fy;
+    t.m[0][s] = m0;
+    t.m[1][s] = m1;
+    t.m[2][s] = m2;
+    t.m[3][s] = m3;
+    t.w[0][s] = (1 - fx) * (1 - fy) * m0;
+    t.w[1][s] = fx * (1 - fy) * m1;
+    t.w[2][s] = (1 - fx) * fy * m2;
+    t.w[3][s] = fx * fy * m3;
+    // A tap outside reads key 0 (in bounds) with weight 0.
+    t.idx[0][s] = static_cast<int32_t>(row0 * m0) * hd;
+    t.idx[1][s] = static_cast<int32_t>((row0 + 1) * m1) * hd;
+    t.idx[2][s] = static_cast<int32_t>((row0 + wf) * m2) * hd;
+    t.idx[3][s] = static_cast<int32_t>((row0 + wf + 1) * m3) * hd;
+  }
+}
+
+// Weighted sum of the four taps of every sample into dst[0:D]: four accumulators (one per
+// tap) so that consecutive multiply-adds do not wait on each other.
+template <typename T, int DC>
+inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t n, const T* __restrict base,
+                       int64_t dn, T* __restrict dst) {
+  constexpr int64_t kBuf = DC > 0 ? DC : 1;
+  const int64_t D = DC > 0 ? DC : dn;
+  if constexpr (DC > 0) {
+    T acc0[kBuf] = {}, acc1[kBuf] = {}, acc2[kBuf] = {}, acc3[kBuf] = {};
+    for (int64_t s = 0; s < n; ++s) {
+      const T c0 = a[s] * t.w[0][s], c1 = a[s] * t.w[1][s], c2 = a[s] * t.w[2][s], c3 = a[s] * t.w[3][s];
+      const T *v0 = base + t.idx[0][s], *v1 = base + t.idx[1][s], *v2 = base + t.idx[2][s], *v3 = base + t.idx[3][s];
+#pragma omp simd
+      for (int64_t d = 0; d < kBuf; ++d) {
+        acc0[d] += c0 * v0[d];
+        acc1[d] += c1 * v1[d];
+        acc2[d] += c2 * v2[d];
+        acc3[d] += c3 * v3[d];
+      }
+    }
+    for (int64_t d = 0; d < kBuf; ++d) dst[d] = (acc0[d] + acc1[d]) + (acc2[d] + acc3[d]);
+  } else {
+    for (int64_t d = 0; d < D; ++d) dst[d] = 0;
+    for (int64_t s = 0; s < n; ++s) {
+      for (int i = 0; i < 4; ++i) {
+        const T c = a[s] * t.w[i][s];
+        const T* v = base + t.idx[i][s];
+        for (int64_t d = 0; d < D; ++d) dst[d] += c * v[d];
+      }
+    }
+  }
+}
+
+// DC > 0: the channel count known at compile time (vectorised inner loops); 0: runtime D.
+template <typename T, int DC>
+void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
+                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* out) {
+  const int64_t D = DC > 0 ? DC : g.D;
+  const int64_t HD = g.H * D, LP = g.L * g.P;
+  const SampleLevels<T> lv = sample_levels<T>(g);
+  at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
+    auto taps = std::make_unique<SampleTaps<T>>();
+    SampleTaps<T>& t = *taps;
+    for (int64_t k = begin; k < end; ++k) {
+      const int64_t q = point[k];
+      for (int64_t h = 0; h < g.H; ++h) {
+        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
+        gather_sum<T, DC>(t, prob + q * prob_stride + h * LP, LP, value + cam[k] * g.S * HD + h * D, D,
+                          out + k * HD + h * D);
+      }
+    }
+  });
+}
+
+template <typename T, int DC>
+inline T dot(const T* a, const T* b, int64_t n) {
+  const int64_t D = DC > 0 ? DC : n;
+  T s = 0;
+#pragma omp simd reduction(+ : s)
+  for (int64_t d = 0; d < D; ++d) s += a[d] * b[d];
+  return s;
+}
+
+// Per-pair gradients (no two pairs share a row): offsets, attention weights and uv.
+template <typename T, int DC>
+void backward_pairs(const Geometry& g, const T* gout, const T* value, const int64_t* cam, const int64_t* point,
+                    const T* uv, const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* g_off,
+                    T* g_prob, T* g_uv) {
+  const int64_t D = DC > 0 ? DC : g.D;
+  const int64_t HD = g.H * D, LP = g.L * g.P;
+  const SampleLevels<T> lv = sample_levels<T>(g);
+  at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
+    auto taps = std::make_unique<SampleTaps<T>>();
+    SampleTaps<T>& t = *taps;
+    T dv[4][kMaxSamples];
+    for (int64_t k = begin; k < end; ++k) {
+      const int64_t q = point[k];
+      T guv0 = 0, guv1 = 0;
+      for (int64_t h = 0; h < g.H; ++h) {
+        const T* a = prob + q * prob_stride + h * LP;
+        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
+        const T* base = value + cam[k] * g.S * HD + h * D;
+        const T* go = gout + k * HD + h * D;
+        for (int64_t s = 0; s < LP; ++s)
+          for (int i = 0; i < 4; ++i) dv[i][s] = t.m[i][s] * dot<T, DC>(go, base + t.idx[i][s], D);
+        T* gof = g_off + k * g.H * LP * 2 + h * LP * 2;
+        T* gp = g_prob + k * g.H * LP + h * LP;
+#pragma omp simd reduction(+ : guv0, guv1)
+        for (int64_t s = 0; s < LP; ++s) {
+          const T fx = t.fx[s], fy = t.fy[s];
+          gp[s] = t.w[0][s] * dv[0][s] + t.w[1][s] * dv[1][s] + t.w[2][s] * dv[2][s] + t.w[3][s] * dv[3][s];
+          const T gx = a[s] * ((1 - fy) * (dv[1][s] - dv[0][s]) + fy * (dv[3][s] - dv[2][s]));
+          const T gy = a[s] * ((1 - fx) * (dv[2][s] - dv[0][s]) + fx * (dv[3][s] - dv[1][s]));
+          gof[2 * s] = gx;
+          gof[2 * s + 1] = gy;
+          guv0 += gx * lv.wf[s];
+          guv1 += gy * lv.hf[s];
+        }
+      }
+      g_uv[2 * k] = guv0;
+      g_uv[2 * k + 1] = guv1;
+    }
+  });
+}
+
+// Scatter into grad_value: task t owns head t / C of camera t % C, so no two threads write
+// the same key; the head-major order splits heads between threads evenly.
+template <typename T, int DC>
+void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, const int64_t* point, const T* uv,
+                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* g_value) {
+  const int64_t D = DC > 0 ? DC : g.D;
+  const int64_t HD = g.H * D, LP = g.L * g.P;
+  const SampleLevels<T> lv = sample_levels<T>(g);
+  at::parallel_for(0, g.H * g.C, 1, [&](int64_t begin, int64_t end) {
+    auto taps = std::make_unique<SampleTaps<T>>();
+    SampleTaps<T>& t = *taps;
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t h = task / g.C, c = task % g.C;
+      T* base = g_value + c * g.S * HD + h * D;
+      for (int64_t k = cam_start[c]; k < cam_start[c + 1]; ++k) {
+        const int64_t q = point[k];
+        const T* a = prob + q * prob_stride + h * LP;
+        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
+        const T* go = gout + k * HD + h * D;
+        for (int64_t s = 0; s < LP; ++s) {
+          for (int i = 0; i < 4; ++i) {
+            const T coef = a[s] * t.w[i][s];
+            T* vp = base + t.idx[i][s];
+#pragma omp simd
+            for (int64_t d = 0; d < D; ++d) vp[d] += coef * go[d];
+          }
+        }
+      }
+    }
+  });
+}
+
+#define OSP_DISPATCH_D(D, FN, ...)       \
+  switch (D) {                           \
+    case 8:                              \
+      FN<scalar_t, 8>(__VA_ARGS__);      \
+      break;                             \
+    case 16:                             \
+      FN<scalar_t, 16>(__VA_ARGS__);     \
+      break;                             \
+    case 32:                             \
+      FN<scalar_t, 32>(__VA_ARGS__);     \
+      break;                             \
+    case 64:                             \
+      FN<scalar_t, 64>(__VA_ARGS__);     \
+      break;                             \
+    default:                             \
+      FN<scalar_t, 0>(__VA_ARGS__);      \
+  }
+
+at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
+                             const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv,
+                             const at::Tensor& offsets, const at::Tensor& weights) {
+  const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
+  at::Tensor out = at::empty({g.K, g.H * g.D}, value.options());
+  if (g.K == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_forward", [&] {
+    OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
+                   point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
+                   offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), out.data_ptr<scalar_t>());
+  });
+  return out;
+}
+
+// Returns (grad_value or an empty tensor, grad_offsets per pair (K, H*L*P*2), grad_weights per
+// pair (K, H*L*P), grad_uv (K, 2)); the caller sums the per-pair rows into their rows.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
+    const at::Tensor& grad_out_in, const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
+    const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv, const at::Tensor& offsets,
+    const at::Tensor& weights, bool need_value) {
+  const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
+  const at::Tensor grad_out = grad_out_in.contiguous();
+  TORCH_CHECK(grad_out.size(0) == g.K && grad_out.numel() == g.K * g.H * g.D, "grad_out must be (K, H*D)");
+  const int64_t LP = g.L * g.P;
+  at::Tensor g_off = at::empty({g.K, g.H * LP * 2}, value.options());
+  at::Tensor g_weight = at::empty({g.K, g.H * LP}, value.options());
+  at::Tensor g_uv = at::empty({g.K, 2}, value.options());
+  at::Tensor g_value = need_value ? at::zeros_like(value) : at::empty({0}, value.options());
+  if (g.K == 0) return {g_value, g_off, g_weight, g_uv};
+  const int64_t* cp = cam.data_ptr<int64_t>();
+  std::vector<int64_t> cam_start(g.C + 1, 0);
+  for (int64_t k = 0; k < g.K; ++k) {
+    TORCH_CHECK(cp[k] >= 0 && cp[k] < g.C, "camera index out of range");
+    TORCH_CHECK(k == 0 || cp[k] >= cp[k - 1], "pairs must be sorted by camera");
+    cam_start[cp[k] + 1] += 1;
+  }
+  for (int64_t c = 0; c < g.C; ++c) cam_start[c + 1] += cam_start[c];
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_backward", [&] {
+    const scalar_t* go = grad_out.data_ptr<scalar_t>();
+    OSP_DISPATCH_D(g.D, backward_pairs, g, go, value.data_ptr<scalar_t>(), cp, point.data_ptr<int64_t>(),
+                   uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(), offsets.stride(0),
+                   weights.data_ptr<scalar_t>(), weights.stride(0), g_off.data_ptr<scalar_t>(),
+                   g_weight.data_ptr<scalar_t>(), g_uv.data_ptr<scalar_t>());
+    if (need_value) {
+      OSP_DISPATCH_D(g.D, backward_value, g, go, cam_start.data(), point.data_ptr<int64_t>(),
+                     uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(), offsets.stride(0),
+                     weights.data_ptr<scalar_t>(), weights.stride(0), g_value.data_ptr<scalar_t>());
+    }
+  });
+  return {g_value, g_off, g_weight, g_uv};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(osp, m) {
+  m.def(
+      "hits_attn_forward(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
+      "Tensor offsets, Tensor weights) -> Tensor");
+  m.def(
+      "hits_attn_backward(Tensor grad_out, Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, "
+      "Tensor uv, Tensor offsets, Tensor weights, bool need_value) -> (Tensor, Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(osp, CPU, m) {
+  m.impl("hits_attn_forward", &hits_attn_forward);
+  m.impl("hits_attn_backward", &hits_attn_backward);
+}

@@ -1,0 +1,209 @@
+"""The fused hit-pair attention: the compiled CPU extension, its build and its autograd op.
+
+`osp_model/csrc/hits_attn.cpp` does, in one pass per (point, camera) pair, what the hit
+path does with a gathered grid, grid_sample and a weighted sum: sampling locations from the
+pair's image location plus the raw offsets of its point, the four bilinear taps of every
+sampling point, weighted and accumulated straight into the pair's output row.
+
+It is compiled ahead of time by `make setup` (`python -m osp_model.fused_attention build`)
+into the virtual environment, under a folder named by a hash of the source, the torch
+version, the flags and this CPU's instruction sets (it is built with -march=native).
+Importing osp never compiles: `load()` only looks for that built library, so a missing
+compiler, a failed build, a changed source or another CPU leaves the extension absent and
+the callers on the hit path (`deformable_attention.attention_path`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+NAME = "osp_hits_attn"
+SOURCES = [Path(__file__).with_name("csrc") / "hits_attn.cpp"]
+# -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
+CFLAGS = ["-O3", "-march=native", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
+
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+
+def _cpu_flags() -> str:
+    """This CPU's instruction-set flags (a -march=native binary runs only where they match)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return " ".join(sorted(line.split(":", 1)[1].split()))
+    except OSError:
+        pass
+    import platform
+
+    return platform.machine()
+
+
+def build_tag() -> str:
+    """Hash of what the binary depends on: source, torch version, flags, the CPU's features."""
+    h = hashlib.sha256()
+    for src in SOURCES:
+        h.update(src.read_bytes())
+    h.update(torch.__version__.encode())
+    h.update(" ".join(CFLAGS).encode())
+    h.update(_cpu_flags().encode())
+    return h.hexdigest()[:16]
+
+
+def build_dir() -> Path:
+    """Where the built library lives: OSP_EXT_DIR, else inside the running environment."""
+    root = os.environ.get("OSP_EXT_DIR") or os.path.join(sys.prefix, "lib", "osp_ext")
+    return Path(root) / f"{NAME}-{build_tag()}"
+
+
+def library_path() -> Path:
+    return build_dir() / f"{NAME}.so"
+
+
+def load() -> bool:
+    """Load the built CPU extension if it is there (never builds); True when its ops exist."""
+    with _lock:
+        if "ok" in _state:
+            return bool(_state["ok"])
+        path = library_path()
+        if os.environ.get("OSP_NO_EXTENSION"):
+            _state.update(ok=False, reason="OSP_NO_EXTENSION is set")
+        elif not path.exists():
+            _state.update(ok=False, reason=f"not built ({path} missing; run `make setup`)")
+        else:
+            try:
+                torch.ops.load_library(str(path))
+                _state.update(ok=True, reason=f"loaded {path}")
+            except (OSError, RuntimeError) as exc:
+                _state.update(ok=False, reason=f"failed to load {path}: {exc}")
+        return bool(_state["ok"])
+
+
+def status() -> str:
+    """One line: whether the extension is loaded, and why not."""
+    load()
+    return str(_state["reason"])
+
+
+def build(verbose: bool = False) -> Path:
+    """Compile the extension into `build_dir()` (about a minute with gcc) and return its path."""
+    from torch.utils import cpp_extension
+
+    out = build_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    cpp_extension.load(
+        name=NAME,
+        sources=[str(s) for s in SOURCES],
+        extra_cflags=CFLAGS,
+        extra_ldflags=["-fopenmp"],
+        build_directory=str(out),
+        is_python_module=False,
+        verbose=verbose,
+    )
+    return library_path()
+
+
+class _HitsAttention(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, value, heights, widths, cam, point, uv, offsets, weights):
+        out = torch.ops.osp.hits_attn_forward(value, heights, widths, cam, point, uv, offsets, weights)
+        ctx.save_for_backward(value, cam, point, uv, offsets, weights)
+        ctx.shapes = (heights, widths)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        value, cam, point, uv, offsets, weights = ctx.saved_tensors
+        heights, widths = ctx.shapes
+        need_value = ctx.needs_input_grad[0]
+        g_value, g_off, g_weight, g_uv = torch.ops.osp.hits_attn_backward(
+            grad_out, value, heights, widths, cam, point, uv, offsets, weights, need_value
+        )
+        # Pairs of one reference point (its hits in several cameras) add up in its row.
+        g_offsets = g_weights = None
+        if ctx.needs_input_grad[6]:
+            g_offsets = offsets.new_zeros(offsets.shape).index_add_(0, point, g_off)
+        if ctx.needs_input_grad[7]:
+            g_weights = weights.new_zeros(weights.shape).index_add_(0, point, g_weight)
+        return (
+            g_value if need_value else None,
+            None,
+            None,
+            None,
+            None,
+            g_uv if ctx.needs_input_grad[5] else None,
+            g_offsets,
+            g_weights,
+        )
+
+
+def hits_attention(
+    value: torch.Tensor,
+    level_shapes: Sequence[Sequence[int]],
+    pair_camera: torch.Tensor,
+    pair_point: torch.Tensor,
+    pair_uv: torch.Tensor,
+    offsets: torch.Tensor,
+    weights: torch.Tensor,
+) -> torch.Tensor:
+    """Fused deformable attention of (point, camera) pairs; needs `load()` to be True.
+
+    value (C, S, H, D) from `pack_values`; level_shapes per level (h, w); pair_camera (K,)
+    sorted ascending; pair_point (K,) the row of each pair in offsets / weights; pair_uv (K, 2)
+    normalised image location; offsets (R, H*L*P*2) raw sampling offsets in level pixels
+    (x, y innermost); weights (R, H*L*P) attention weights. Rows may be strided views (the
+    columns of one matmul). Returns (K, H*D), equal to `ms_deform_attn` for each pair.
+    """
+    if not _state.get("ok") and not load():
+        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    heights = [int(h) for h, _ in level_shapes]
+    widths = [int(w) for _, w in level_shapes]
+    return _HitsAttention.apply(
+        value,
+        heights,
+        widths,
+        pair_camera.contiguous(),
+        pair_point.contiguous(),
+        pair_uv.contiguous(),
+        offsets,
+        weights,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m osp_model.fused_attention build|status`: build ahead of time, or report."""
+    import argparse
+    import time
+
+    p = argparse.ArgumentParser(prog="python -m osp_model.fused_attention", description=main.__doc__)
+    p.add_argument("command", choices=["build", "status"])
+    p.add_argument("--verbose", action="store_true")
+    p.add_argument("--strict", action="store_true", help="exit 1 when the build fails (default: warn, exit 0)")
+    args = p.parse_args(argv)
+    if args.command == "status":
+        print(f"osp extension: {status()}")
+        return 0 if load() else 1
+    if library_path().exists():
+        print(f"osp extension: up to date ({library_path()})")
+        return 0
+    t = time.perf_counter()
+    try:
+        path = build(verbose=args.verbose)
+    except (RuntimeError, OSError, ImportError) as exc:
+        # No compiler, no headers: osp runs on the hit path, so setup goes on.
+        print(f"osp extension: NOT built ({type(exc).__name__}: {str(exc)[-2000:]}); osp falls back to the hit path")
+        return 1 if args.strict else 0
+    print(f"osp extension: built {path} in {time.perf_counter() - t:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,253 @@
+"""The attention paths (reference, hits, fused) against each other and the fallback.
+
+Every path test runs over the paths this environment has: reference and hits always, fused
+when the extension is built (`make setup`). CI runs the suite with the extension, and the
+fallback in the same run: `test_without_the_extension_*` here and `OSP_NO_EXTENSION=1 make
+test-fast` in .ci/run.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from osp_model import fused_attention
+from osp_model.config import get_preset
+from osp_model.deformable_attention import (
+    ATTENTION_PATHS,
+    attention_path,
+    fused_available,
+    ms_deform_attn,
+    ms_deform_attn_fused,
+    pack_values,
+    split_levels,
+    unpack_values,
+)
+from osp_model.geometry import Cameras
+from osp_model.model import OSP
+
+PATHS = [p for p in ATTENTION_PATHS if p != "fused" or fused_available()]
+# Skips only where the extension cannot be there (no compiler, or the deliberate
+# OSP_NO_EXTENSION run): `test_extension_is_built_where_a_compiler_is` fails a missing build.
+needs_fused = pytest.mark.skipif(not fused_available(), reason=f"fused extension: {fused_attention.status()}")
+
+
+def _pairs(num_cams=3, q=6, nh=2, d=3, shapes=((5, 7), (3, 4)), npnt=2, dtype=torch.float64, seed=0):
+    """Value maps, pairs sorted by camera, per-row raw offsets (level pixels) and weights."""
+    g = torch.Generator().manual_seed(seed)
+    nl = len(shapes)
+    value = torch.randn(num_cams, sum(h * w for h, w in shapes), nh, d, generator=g, dtype=dtype)
+    cam = torch.tensor([0, 0, 1, 2, 2, 2])[: max(q, 6)]
+    point = torch.tensor([0, 3, 1, 1, 2, 5])
+    uv = torch.rand(len(cam), 2, generator=g, dtype=dtype)
+    # Offsets of a few pixels: some samples land outside the maps (zero padding).
+    offsets = torch.randn(q, nh * nl * npnt * 2, generator=g, dtype=dtype) * 2.5
+    weights = torch.rand(q, nh, nl * npnt, generator=g, dtype=dtype).softmax(-1).reshape(q, -1)
+    return value, shapes, cam, point, uv, offsets, weights
+
+
+def _reference(value, shapes, cam, point, uv, offsets, weights):
+    """`ms_deform_attn` for each pair alone: locations = uv + offsets / level size."""
+    nh = value.shape[2]
+    nl = len(shapes)
+    size = value.new_tensor([[w, h] for h, w in shapes])
+    off = offsets[point].view(len(cam), nh, nl, -1, 2) / size[None, None, :, None, :]
+    locs = uv[:, None, None, None, :] + off
+    w = weights[point].view(len(cam), nh, nl, -1)
+    rows = [
+        ms_deform_attn(value[c][None], shapes, locs[k][None, None], w[k][None, None])[0, 0] for k, c in enumerate(cam)
+    ]
+    return torch.stack(rows)
+
+
+@needs_fused
+def test_fused_equals_reference_per_pair() -> None:
+    args = _pairs()
+    out = ms_deform_attn_fused(*args)
+    ref = _reference(*args)
+    assert out.shape == (6, 2 * 3)
+    assert ref.abs().sum() > 1
+    assert (out - ref).abs().max() < 1e-12
+
+
+@needs_fused
+@pytest.mark.parametrize("d", [16, 32])
+def test_fused_vectorised_channel_counts(d: int) -> None:
+    # The kernel has compile-time loops for 8/16/32/64 channels per head, float32.
+    args = _pairs(nh=2, d=d, dtype=torch.float32, seed=4)
+    assert (ms_deform_attn_fused(*args) - _reference(*args)).abs().max() < 1e-5
+
+
+@needs_fused
+def test_fused_gradcheck_float64() -> None:
+    value, shapes, cam, point, uv, offsets, weights = _pairs()
+    # Locations away from pixel-centre lines, where bilinear sampling has kinks.
+    offsets = (offsets * 3).round() / 3 + 0.11
+    inputs = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights)]
+
+    def fn(v, u, o, w):
+        return ms_deform_attn_fused(v, shapes, cam, point, u, o, w)
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6)
+
+
+@needs_fused
+def test_fused_gradients_equal_reference() -> None:
+    value, shapes, cam, point, uv, offsets, weights = _pairs(seed=2)
+    g = torch.randn(len(cam), 6, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    grads = []
+    for fn in (ms_deform_attn_fused, _reference):
+        ins = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights)]
+        (fn(ins[0], shapes, cam, point, ins[1], ins[2], ins[3]) * g).sum().backward()
+        grads.append([t.grad for t in ins])
+    for fused_grad, ref_grad in zip(*grads, strict=True):
+        assert fused_grad.abs().sum() > 0
+        assert (fused_grad - ref_grad).abs().max() < 1e-12
+
+
+@needs_fused
+def test_fused_rejects_bad_input() -> None:
+    value, shapes, cam, point, uv, offsets, weights = _pairs()
+    with pytest.raises(RuntimeError, match="level shapes"):
+        ms_deform_attn_fused(value, ((5, 7), (3, 3)), cam, point, uv, offsets, weights)
+    with pytest.raises(RuntimeError, match="share one dtype"):
+        ms_deform_attn_fused(value.float(), shapes, cam, point, uv, offsets, weights)
+    far = offsets.clone()
+    far[0, 0] = float("nan")
+    far[1, 1] = 1e30
+    out = ms_deform_attn_fused(value, shapes, cam, point, uv, far, weights)  # no crash, finite
+    assert torch.isfinite(out).all()
+    bad = cam.flip(0).contiguous()
+    ins = value.clone().requires_grad_(True)
+    with pytest.raises(RuntimeError, match="sorted by camera"):
+        ms_deform_attn_fused(ins, shapes, bad, point, uv, offsets, weights).sum().backward()
+
+
+def test_pack_and_unpack_values_round_trip() -> None:
+    value, shapes, *_ = _pairs()
+    levels = split_levels(value, shapes)
+    packed = pack_values(levels)
+    assert packed.is_contiguous() and torch.equal(packed, value)
+    assert all(torch.equal(a, b) for a, b in zip(unpack_values(packed, shapes), levels, strict=True))
+
+
+def test_attention_path_selection(monkeypatch) -> None:
+    monkeypatch.delenv("OSP_ATTENTION", raising=False)
+    assert attention_path("cpu") == ("fused" if fused_available() else "hits")
+    monkeypatch.setenv("OSP_ATTENTION", "hits")
+    assert attention_path("cpu") == "hits"
+    assert attention_path("cpu", "reference") == "reference"  # an explicit request wins
+    monkeypatch.setenv("OSP_ATTENTION", "fastest")
+    with pytest.raises(ValueError, match="attention path must be one of"):
+        attention_path("cpu")
+
+
+def test_without_the_extension_the_hit_path_runs(monkeypatch) -> None:
+    monkeypatch.delenv("OSP_ATTENTION", raising=False)
+    monkeypatch.setattr(fused_attention, "_state", {"ok": False, "reason": "not built (test)"})
+    assert not fused_available() and attention_path("cpu") == "hits"
+    with pytest.raises(RuntimeError, match="not available on cpu: not built"):
+        attention_path("cpu", "fused")
+    model = OSP(get_preset("tiny")).eval()
+    with pytest.raises(RuntimeError, match="not available"):
+        model.set_attention("fused")
+
+
+def test_without_the_extension_osp_imports_and_predicts_in_a_fresh_process(tmp_path) -> None:
+    # A fresh interpreter: nothing compiles at import, and the model runs on the hit path.
+    code = (
+        "import torch\n"
+        "from osp_model.deformable_attention import attention_path\n"
+        "from osp_model import bench\n"
+        "from osp_model.config import get_preset\n"
+        "cfg = get_preset('tiny')\n"
+        "model, _, _, memory = bench._model_and_memory(bench.BenchContext(torch.device('cpu'), True, 1), cfg)\n"
+        "pred = model.predict(memory, bench._visible_points(cfg, 300))\n"
+        "print(attention_path('cpu'), tuple(pred.labels.shape))\n"
+    )
+    env = dict(os.environ, OSP_NO_EXTENSION="1", OSP_EXT_DIR=str(tmp_path / "none"))
+    env.pop("OSP_ATTENTION", None)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["hits", "(300,)"]
+    assert not (tmp_path / "none").exists()  # nothing was built
+
+
+def test_extension_is_built_where_a_compiler_is() -> None:
+    # `make setup` builds it ahead of time; a missing build where gcc exists is a setup bug.
+    if os.environ.get("OSP_NO_EXTENSION"):
+        assert not fused_available() and attention_path("cpu") == "hits"
+    elif shutil.which(os.environ.get("CXX", "c++")):
+        assert fused_available(), fused_attention.status()
+        assert fused_attention.library_path().is_file()
+    else:
+        assert attention_path("cpu") == "hits"
+
+
+def _perturbed_tiny(seed: int = 0) -> OSP:
+    """The tiny preset with non-trivial attention (its initial weights are zero)."""
+    torch.manual_seed(seed)
+    model = OSP(get_preset("tiny")).eval()
+    with torch.no_grad():
+        for layer in model.decoder.layers:
+            layer.attn.sampling_offsets.weight.normal_(0, 0.3)
+            layer.attn.attention_weights.weight.normal_(0, 0.3)
+    return model
+
+
+def test_decoder_paths_agree_on_the_tiny_preset_at_20k_pois() -> None:
+    from osp_model import bench
+
+    model = _perturbed_tiny()
+    cfg = model.cfg
+    cams = bench.rig_cameras(cfg, torch.device("cpu"))
+    pts = bench._visible_points(cfg, 20000)
+    with torch.inference_mode():
+        memory = model.encode(torch.randn(1, 6, 3, *cfg.image_size), cams)
+        logits = {}
+        for path in PATHS:
+            model.set_attention(path)
+            logits[path] = model.decode(memory, pts[None])[-1]
+    base = logits["hits"]
+    assert base.shape == (1, 20000, 18) and base.std() > 0.05
+    for path, out in logits.items():
+        assert (out - base).abs().max() <= 1e-4, path
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p == "reference" else p for p in PATHS])
+def test_training_gradients_of_every_path_equal_the_hit_path(path: str) -> None:
+    # The decoder and head in float64 on image features that take gradients (what the
+    # backbone would get); float32 sums in another order differ by ~1e-4 relative, which
+    # would hide a real error of that size.
+    from osp_model import bench
+
+    model = _perturbed_tiny(1).train().double()
+    cfg = model.cfg
+    cams = bench.rig_cameras(cfg, torch.device("cpu"))
+    two = Cameras(
+        cams.intrinsics.expand(2, -1, -1, -1).double(), cams.cam2ego.expand(2, -1, -1, -1).double(), cams.image_size
+    )
+    gen = torch.Generator().manual_seed(3)
+    h, w = cfg.image_size
+    feats = [torch.randn(12, cfg.embed_dim, h // s, w // s, generator=gen, dtype=torch.float64) for s in (8, 16, 32)]
+    pts = bench._visible_points(cfg, 600).view(2, 300, 3).double()
+    grads = {}
+    for p in ("hits", path):
+        model.zero_grad()
+        model.set_attention(p)
+        levels = [f.clone().requires_grad_(True) for f in feats]
+        logits = model.decode(model.decoder.prepare(levels, two), pts)
+        sum(out.square().mean() for out in logits).backward()
+        grads[p] = {n: t.grad.clone() for n, t in model.named_parameters() if t.grad is not None}
+        grads[p].update({f"level{i}": f.grad for i, f in enumerate(levels)})
+    assert grads[path].keys() == grads["hits"].keys()
+    worst = max(((grads[path][n] - g).abs().max() / (g.abs().max() + 1e-30)).item() for n, g in grads["hits"].items())
+    assert worst < 1e-9
+    # Gradient reaches the GPCA offset layer through the sampling locations.
+    assert grads[path]["decoder.group_offsets.weight"].abs().sum() > 0
+    assert grads[path]["level0"].abs().sum() > 0
