@@ -17,7 +17,10 @@ setup(
     packages=find_packages(
         include=["osp_model", "osp_model.*", "osp_ros", "osp_ros.*", "msg_fixtures", "msg_fixtures.*"]
     ),
-    package_data={"osp_model": ["checkpoints/*.pt", "csrc/*.cpp", "csrc/*.cu"], "msg_fixtures": ["*.yaml", "*.md", "drive_small/*"]},
+    package_data={
+        "osp_model": ["checkpoints/*.pt", "csrc/*.cpp", "csrc/*.cu"],
+        "msg_fixtures": ["*.yaml", "*.md", "drive_small/*"],
+    },
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
