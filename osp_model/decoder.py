@@ -130,15 +130,16 @@ class PointCrossAttention(nn.Module):
     def _sample_fused(
         self, q_in: torch.Tensor, pairs: HitPairs, packed: torch.Tensor, level_shapes: list[tuple[int, int]]
     ) -> torch.Tensor:
-        # One matmul for the offsets and the attention logits. The kernel takes the offsets
-        # raw (level pixels) and reads each pair's rows itself: no per-pair copies.
+        # One matmul for the offsets and the attention logits. The kernel takes both raw
+        # (offsets in level pixels, logits before their softmax) and reads each pair's rows
+        # itself: no per-pair copies.
         n_off = self.sampling_offsets.out_features
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
         bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
         both = F.linear(q_in, weight, bias)
-        nh, lp = self.num_heads, self.num_levels * self.num_points
-        weights = softmax_last(both[:, n_off:].view(-1, nh, lp)).view(-1, nh * lp)
-        return ms_deform_attn_fused(packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], weights)
+        return ms_deform_attn_fused(
+            packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:], logits=True
+        )
 
     def _sample_grid(
         self,
@@ -259,6 +260,7 @@ class PointDecoder(nn.Module):
             attention_path(next(self.parameters()).device, path)
         for m in self._attention_modules():
             m.attn.attention = path
+        self.pos_encoder.attention = path
 
     def layer_step(
         self,

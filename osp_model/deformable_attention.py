@@ -25,6 +25,22 @@ import torch
 import torch.nn.functional as F
 
 from . import fused_attention
+from .fused_attention import hits_attention as ms_deform_attn_fused
+
+__all__ = [
+    "ATTENTION_PATHS",
+    "attention_path",
+    "fused_available",
+    "fused_status",
+    "ms_deform_attn",
+    "ms_deform_attn_fused",
+    "ms_deform_attn_hits",
+    "ms_deform_attn_pairs",
+    "pack_values",
+    "softmax_last",
+    "split_levels",
+    "unpack_values",
+]
 
 ATTENTION_PATHS = ("reference", "hits", "fused")
 ATTENTION_ENV = "OSP_ATTENTION"

@@ -113,10 +113,11 @@ def build(verbose: bool = False) -> Path:
 
 class _HitsAttention(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, value, heights, widths, cam, point, uv, offsets, weights):
-        out = torch.ops.osp.hits_attn_forward(value, heights, widths, cam, point, uv, offsets, weights)
+    def forward(ctx, value, heights, widths, cam, point, uv, offsets, weights, logits):
+        out = torch.ops.osp.hits_attn_forward(value, heights, widths, cam, point, uv, offsets, weights, logits)
         ctx.save_for_backward(value, cam, point, uv, offsets, weights)
         ctx.shapes = (heights, widths)
+        ctx.logits = logits
         return out
 
     @staticmethod
@@ -125,7 +126,7 @@ class _HitsAttention(torch.autograd.Function):
         heights, widths = ctx.shapes
         need_value = ctx.needs_input_grad[0]
         g_value, g_off, g_weight, g_uv = torch.ops.osp.hits_attn_backward(
-            grad_out, value, heights, widths, cam, point, uv, offsets, weights, need_value
+            grad_out, value, heights, widths, cam, point, uv, offsets, weights, ctx.logits, need_value
         )
         # Pairs of one reference point (its hits in several cameras) add up in its row.
         g_offsets = g_weights = None
@@ -142,6 +143,7 @@ class _HitsAttention(torch.autograd.Function):
             g_uv if ctx.needs_input_grad[5] else None,
             g_offsets,
             g_weights,
+            None,
         )
 
 
@@ -153,14 +155,17 @@ def hits_attention(
     pair_uv: torch.Tensor,
     offsets: torch.Tensor,
     weights: torch.Tensor,
+    logits: bool = False,
 ) -> torch.Tensor:
     """Fused deformable attention of (point, camera) pairs; needs `load()` to be True.
 
     value (C, S, H, D) from `pack_values`; level_shapes per level (h, w); pair_camera (K,)
     sorted ascending; pair_point (K,) the row of each pair in offsets / weights; pair_uv (K, 2)
     normalised image location; offsets (R, H*L*P*2) raw sampling offsets in level pixels
-    (x, y innermost); weights (R, H*L*P) attention weights. Rows may be strided views (the
-    columns of one matmul). Returns (K, H*D), equal to `ms_deform_attn` for each pair.
+    (x, y innermost); weights (R, H*L*P) attention weights, or with `logits` the logits
+    whose softmax over (level, point) are the weights (computed in the kernel). Rows may be
+    strided views (the columns of one matmul). Returns (K, H*D), equal to `ms_deform_attn`
+    for each pair.
     """
     if not _state.get("ok") and not load():
         raise RuntimeError(f"the fused attention extension is not available: {status()}")
@@ -175,7 +180,17 @@ def hits_attention(
         pair_uv.contiguous(),
         offsets,
         weights,
+        bool(logits),
     )
+
+
+def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:
+    """`position_encoding.sine_encoding` in one pass (no autograd): (..., 3) -> (..., 3F)."""
+    if not _state.get("ok") and not load():
+        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    flat = normalized.reshape(-1, 3).contiguous()
+    out = torch.ops.osp.sine_encoding(flat, dim_t.to(normalized.dtype).contiguous())
+    return out.view(*normalized.shape[:-1], out.shape[-1])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

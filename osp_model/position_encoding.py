@@ -43,7 +43,19 @@ class PositionEncoder(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(3 * num_feats, embed_dim), nn.ReLU(inplace=True), nn.Linear(embed_dim, embed_dim)
         )
+        self.attention: str | None = None  # the decoder's path: "fused" encodes in the extension
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         norm = normalize_points(points, self.scene_range)
+        if not (torch.is_grad_enabled() and points.requires_grad) and self._fused(points.device):
+            from .fused_attention import sine_encoding as fused_sine_encoding
+
+            i = torch.arange(self.num_feats, dtype=torch.float32, device=points.device)
+            dim_t = self.temperature ** (2 * torch.div(i, 2, rounding_mode="floor") / self.num_feats)
+            return self.mlp(fused_sine_encoding(norm, dim_t))
         return self.mlp(sine_encoding(norm, self.num_feats, self.temperature))
+
+    def _fused(self, device: torch.device) -> bool:
+        from .deformable_attention import attention_path
+
+        return device.type == "cpu" and attention_path(device, self.attention) == "fused"

@@ -80,30 +80,42 @@ def test_fused_equals_reference_per_pair() -> None:
 def test_fused_vectorised_channel_counts(d: int) -> None:
     # The kernel has compile-time loops for 8/16/32/64 channels per head, float32.
     args = _pairs(nh=2, d=d, dtype=torch.float32, seed=4)
-    assert (ms_deform_attn_fused(*args) - _reference(*args)).abs().max() < 1e-5
+    ref = _reference(*args)
+    assert (ms_deform_attn_fused(*args) - ref).abs().max() < 1e-5
+    # The kernel's own float32 softmax (a polynomial exp) on logits of the same weights.
+    logits = args[-1].log() - 3.0
+    assert (ms_deform_attn_fused(*args[:-1], logits, logits=True) - ref).abs().max() < 1e-5
 
 
 @needs_fused
-def test_fused_gradcheck_float64() -> None:
+@pytest.mark.parametrize("logits", [False, True])
+def test_fused_gradcheck_float64(logits: bool) -> None:
     value, shapes, cam, point, uv, offsets, weights = _pairs()
     # Locations away from pixel-centre lines, where bilinear sampling has kinks.
     offsets = (offsets * 3).round() / 3 + 0.11
-    inputs = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights)]
+    inputs = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights * 3)]
 
     def fn(v, u, o, w):
-        return ms_deform_attn_fused(v, shapes, cam, point, u, o, w)
+        return ms_deform_attn_fused(v, shapes, cam, point, u, o, w, logits=logits)
 
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6)
 
 
 @needs_fused
-def test_fused_gradients_equal_reference() -> None:
+@pytest.mark.parametrize("logits", [False, True])
+def test_fused_gradients_equal_reference(logits: bool) -> None:
     value, shapes, cam, point, uv, offsets, weights = _pairs(seed=2)
+    raw = weights.log() + 0.7  # softmax over each head's (level, point) gives the weights back
     g = torch.randn(len(cam), 6, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     grads = []
-    for fn in (ms_deform_attn_fused, _reference):
-        ins = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights)]
-        (fn(ins[0], shapes, cam, point, ins[1], ins[2], ins[3]) * g).sum().backward()
+    for fused in (True, False):
+        ins = [t.clone().requires_grad_(True) for t in (value, uv, offsets, raw if logits else weights)]
+        if fused:
+            out = ms_deform_attn_fused(ins[0], shapes, cam, point, ins[1], ins[2], ins[3], logits=logits)
+        else:
+            w = ins[3].view(6, 2, -1).softmax(-1).reshape(6, -1) if logits else ins[3]
+            out = _reference(ins[0], shapes, cam, point, ins[1], ins[2], w)
+        (out * g).sum().backward()
         grads.append([t.grad for t in ins])
     for fused_grad, ref_grad in zip(*grads, strict=True):
         assert fused_grad.abs().sum() > 0
@@ -251,3 +263,25 @@ def test_training_gradients_of_every_path_equal_the_hit_path(path: str) -> None:
     # Gradient reaches the GPCA offset layer through the sampling locations.
     assert grads[path]["decoder.group_offsets.weight"].abs().sum() > 0
     assert grads[path]["level0"].abs().sum() > 0
+
+
+@needs_fused
+def test_fused_sine_encoding_equals_torch() -> None:
+    from osp_model.position_encoding import PositionEncoder, normalize_points, sine_encoding
+
+    pe = PositionEncoder(embed_dim=16, num_feats=32, scene_range=(-40, -40, -1, 40, 40, 5.4))
+    # Points far outside the box too (a 200 m query): angles up to ~100 rad.
+    pts = torch.rand(4000, 3, generator=torch.Generator().manual_seed(0)) * 500 - 250
+    ref = sine_encoding(normalize_points(pts, pe.scene_range), 32)
+    with torch.inference_mode():
+        pe.attention = "hits"
+        torch_out = pe(pts[None])
+        pe.attention = "fused"
+        fused_out = pe(pts[None])
+        i = torch.arange(32, dtype=torch.float32)
+        dim_t = 10000.0 ** (2 * torch.div(i, 2, rounding_mode="floor") / 32)
+        enc = fused_attention.sine_encoding(normalize_points(pts, pe.scene_range), dim_t)
+    assert enc.shape == ref.shape == (4000, 96)
+    assert (enc - ref).abs().max() < 2e-5  # float32 range reduction of angles up to ~100 rad
+    assert fused_out.shape == (1, 4000, 16)
+    assert (fused_out - torch_out).abs().max() < 1e-4

@@ -2,7 +2,8 @@
 //
 // For each (point, camera) pair k and head h:
 //   out[k, h, :] = sum_l sum_p A[q, h, l, p] * bilinear(V[c, level l, h], x, y)
-// with q = point[k], c = cam[k], A the attention weights of row q, and pixel coordinates
+// with q = point[k], c = cam[k], A the attention weights of row q (or the softmax over
+// (l, p) of its logits, computed here: `logits`), and pixel coordinates
 // x = uv[k, 0] * W_l + off[q, h, l, p, 0] - 0.5 (y alike): the offsets are the sampling-offset
 // layer's raw output (units of level pixels), so no grid tensor, no gathered copy of the
 // per-point rows and no (pairs x heads x points x channels) samples ever exist. Bilinear
@@ -17,12 +18,70 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <memory>
 #include <vector>
 
 namespace {
 
 constexpr int64_t kMaxSamples = 256;  // levels x points per head (paper: 32)
+
+// exp and sincos that gcc vectorises (libm's are scalar calls): Cephes' range reductions and
+// polynomials, ~1e-7 relative / absolute in float; double uses libm (tests, gradcheck).
+inline float exp_approx(float x) {
+  x = x > -87.0f ? x : -87.0f;
+  x = x < 88.0f ? x : 88.0f;
+  const float j = std::nearbyint(x * 1.44269504088896341f);
+  const float r = (x - j * 0.693359375f) + j * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t e = (static_cast<int32_t>(j) + 127) << 23;
+  float two;
+  std::memcpy(&two, &e, 4);
+  return p * two;
+}
+inline double exp_approx(double x) { return std::exp(x); }
+
+inline void sincos_approx(float x, float& s, float& c) {
+  const float j = std::nearbyint(x * 0.636619772367581343f);  // x = j * pi/2 + r, |r| <= pi/4
+  const float r = ((x - j * 1.5703125f) - j * 4.837512969970703125e-4f) - j * 7.54978995489188216e-8f;
+  const float r2 = r * r;
+  const float ps = ((-1.9515295891e-4f * r2 + 8.3321608736e-3f) * r2 - 1.6666654611e-1f) * r2 * r + r;
+  const float pc =
+      ((2.443315711809948e-5f * r2 - 1.388731625493765e-3f) * r2 + 4.166664568298827e-2f) * r2 * r2 - 0.5f * r2 + 1;
+  const int32_t q = static_cast<int32_t>(j) & 3;
+  const float swap = (q & 1) ? 1.f : 0.f;
+  const float sn = (q & 2) ? -1.f : 1.f, cn = ((q + 1) & 2) ? -1.f : 1.f;
+  s = sn * (swap * pc + (1 - swap) * ps);
+  c = cn * (swap * ps + (1 - swap) * pc);
+}
+inline void sincos_approx(double x, double& s, double& c) {
+  s = std::sin(x);
+  c = std::cos(x);
+}
+
+// One head's attention weights: the row as given, or its softmax when it holds logits.
+template <typename T>
+inline void attention_row(const T* __restrict src, int64_t n, bool logits, T* __restrict a) {
+  if (!logits) {
+    for (int64_t s = 0; s < n; ++s) a[s] = src[s];
+    return;
+  }
+  T m = src[0];
+  for (int64_t s = 1; s < n; ++s) m = src[s] > m ? src[s] : m;
+  T sum = 0;
+  for (int64_t s = 0; s < n; ++s) {
+    a[s] = exp_approx(src[s] - m);
+    sum += a[s];
+  }
+  const T inv = T(1) / sum;
+  for (int64_t s = 0; s < n; ++s) a[s] *= inv;
+}
 
 struct Geometry {
   int64_t C, S, H, D, L, P, K;
@@ -178,19 +237,20 @@ inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t n,
 // DC > 0: the channel count known at compile time (vectorised inner loops); 0: runtime D.
 template <typename T, int DC>
 void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
-                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* out) {
+                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* out) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
   const SampleLevels<T> lv = sample_levels<T>(g);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
+    T a[kMaxSamples];
     for (int64_t k = begin; k < end; ++k) {
       const int64_t q = point[k];
       for (int64_t h = 0; h < g.H; ++h) {
+        attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
         compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
-        gather_sum<T, DC>(t, prob + q * prob_stride + h * LP, LP, value + cam[k] * g.S * HD + h * D, D,
-                          out + k * HD + h * D);
+        gather_sum<T, DC>(t, a, LP, value + cam[k] * g.S * HD + h * D, D, out + k * HD + h * D);
       }
     }
   });
@@ -208,20 +268,20 @@ inline T dot(const T* a, const T* b, int64_t n) {
 // Per-pair gradients (no two pairs share a row): offsets, attention weights and uv.
 template <typename T, int DC>
 void backward_pairs(const Geometry& g, const T* gout, const T* value, const int64_t* cam, const int64_t* point,
-                    const T* uv, const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* g_off,
-                    T* g_prob, T* g_uv) {
+                    const T* uv, const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits,
+                    T* g_off, T* g_prob, T* g_uv) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
   const SampleLevels<T> lv = sample_levels<T>(g);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
-    T dv[4][kMaxSamples];
+    T dv[4][kMaxSamples], a[kMaxSamples];
     for (int64_t k = begin; k < end; ++k) {
       const int64_t q = point[k];
       T guv0 = 0, guv1 = 0;
       for (int64_t h = 0; h < g.H; ++h) {
-        const T* a = prob + q * prob_stride + h * LP;
+        attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
         compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
         const T* base = value + cam[k] * g.S * HD + h * D;
         const T* go = gout + k * HD + h * D;
@@ -240,6 +300,11 @@ void backward_pairs(const Geometry& g, const T* gout, const T* value, const int6
           guv0 += gx * lv.wf[s];
           guv1 += gy * lv.hf[s];
         }
+        if (logits) {  // softmax backward: dlogit_s = a_s * (da_s - sum_j a_j da_j)
+          T dot_a = 0;
+          for (int64_t s = 0; s < LP; ++s) dot_a += a[s] * gp[s];
+          for (int64_t s = 0; s < LP; ++s) gp[s] = a[s] * (gp[s] - dot_a);
+        }
       }
       g_uv[2 * k] = guv0;
       g_uv[2 * k + 1] = guv1;
@@ -251,19 +316,20 @@ void backward_pairs(const Geometry& g, const T* gout, const T* value, const int6
 // the same key; the head-major order splits heads between threads evenly.
 template <typename T, int DC>
 void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, const int64_t* point, const T* uv,
-                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, T* g_value) {
+                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* g_value) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
   const SampleLevels<T> lv = sample_levels<T>(g);
   at::parallel_for(0, g.H * g.C, 1, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
+    T a[kMaxSamples];
     for (int64_t task = begin; task < end; ++task) {
       const int64_t h = task / g.C, c = task % g.C;
       T* base = g_value + c * g.S * HD + h * D;
       for (int64_t k = cam_start[c]; k < cam_start[c + 1]; ++k) {
         const int64_t q = point[k];
-        const T* a = prob + q * prob_stride + h * LP;
+        attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
         compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
         const T* go = gout + k * HD + h * D;
         for (int64_t s = 0; s < LP; ++s) {
@@ -299,14 +365,15 @@ void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, 
 
 at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
                              const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv,
-                             const at::Tensor& offsets, const at::Tensor& weights) {
+                             const at::Tensor& offsets, const at::Tensor& weights, bool logits) {
   const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
   at::Tensor out = at::empty({g.K, g.H * g.D}, value.options());
   if (g.K == 0) return out;
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_forward", [&] {
     OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
                    point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
-                   offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), out.data_ptr<scalar_t>());
+                   offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
+                   out.data_ptr<scalar_t>());
   });
   return out;
 }
@@ -316,7 +383,7 @@ at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, a
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
     const at::Tensor& grad_out_in, const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
     const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv, const at::Tensor& offsets,
-    const at::Tensor& weights, bool need_value) {
+    const at::Tensor& weights, bool logits, bool need_value) {
   const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
   const at::Tensor grad_out = grad_out_in.contiguous();
   TORCH_CHECK(grad_out.size(0) == g.K && grad_out.numel() == g.K * g.H * g.D, "grad_out must be (K, H*D)");
@@ -338,29 +405,63 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
     const scalar_t* go = grad_out.data_ptr<scalar_t>();
     OSP_DISPATCH_D(g.D, backward_pairs, g, go, value.data_ptr<scalar_t>(), cp, point.data_ptr<int64_t>(),
                    uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(), offsets.stride(0),
-                   weights.data_ptr<scalar_t>(), weights.stride(0), g_off.data_ptr<scalar_t>(),
+                   weights.data_ptr<scalar_t>(), weights.stride(0), logits, g_off.data_ptr<scalar_t>(),
                    g_weight.data_ptr<scalar_t>(), g_uv.data_ptr<scalar_t>());
     if (need_value) {
       OSP_DISPATCH_D(g.D, backward_value, g, go, cam_start.data(), point.data_ptr<int64_t>(),
                      uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(), offsets.stride(0),
-                     weights.data_ptr<scalar_t>(), weights.stride(0), g_value.data_ptr<scalar_t>());
+                     weights.data_ptr<scalar_t>(), weights.stride(0), logits, g_value.data_ptr<scalar_t>());
     }
   });
   return {g_value, g_off, g_weight, g_uv};
 }
 
+// The decoder's sine/cosine position features in one pass: normalised (Q, 3) -> (Q, 3F),
+// the axes in the order (y, x, z), per axis sin(a_0), cos(a_0), sin(a_1), ... with
+// a_j = 2 pi n / dim_t[2j] (dim_t holds each frequency twice, as the torch version).
+at::Tensor sine_encoding(const at::Tensor& normalized, const at::Tensor& dim_t) {
+  TORCH_CHECK(normalized.dim() == 2 && normalized.size(1) == 3 && normalized.is_contiguous(),
+              "normalized must be a contiguous (Q, 3) tensor");
+  TORCH_CHECK(dim_t.dim() == 1 && dim_t.size(0) % 2 == 0 && dim_t.is_contiguous(), "dim_t must be (F,), F even");
+  TORCH_CHECK(dim_t.scalar_type() == normalized.scalar_type(), "normalized and dim_t must share one dtype");
+  const int64_t q_count = normalized.size(0), F = dim_t.size(0);
+  at::Tensor out = at::empty({q_count, 3 * F}, normalized.options());
+  AT_DISPATCH_FLOATING_TYPES(normalized.scalar_type(), "sine_encoding", [&] {
+    using T = scalar_t;
+    const T* n = normalized.data_ptr<T>();
+    const T* dt = dim_t.data_ptr<T>();
+    T* o = out.data_ptr<T>();
+    std::vector<T> inv(F / 2);
+    for (int64_t j = 0; j < F / 2; ++j) inv[j] = dt[2 * j];
+    const int64_t axes[3] = {1, 0, 2};
+    const T two_pi = static_cast<T>(2 * M_PI);
+    at::parallel_for(0, q_count, 512, [&](int64_t begin, int64_t end) {
+      for (int64_t q = begin; q < end; ++q) {
+        for (int64_t i = 0; i < 3; ++i) {
+          const T scaled = n[3 * q + axes[i]] * two_pi;
+          T* dst = o + q * 3 * F + i * F;
+          for (int64_t j = 0; j < F / 2; ++j) sincos_approx(scaled / inv[j], dst[2 * j], dst[2 * j + 1]);
+        }
+      }
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(osp, m) {
+  m.def("sine_encoding(Tensor normalized, Tensor dim_t) -> Tensor");
   m.def(
       "hits_attn_forward(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
-      "Tensor offsets, Tensor weights) -> Tensor");
+      "Tensor offsets, Tensor weights, bool logits) -> Tensor");
   m.def(
       "hits_attn_backward(Tensor grad_out, Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, "
-      "Tensor uv, Tensor offsets, Tensor weights, bool need_value) -> (Tensor, Tensor, Tensor, Tensor)");
+      "Tensor uv, Tensor offsets, Tensor weights, bool logits, bool need_value) -> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(osp, CPU, m) {
+  m.impl("sine_encoding", &sine_encoding);
   m.impl("hits_attn_forward", &hits_attn_forward);
   m.impl("hits_attn_backward", &hits_attn_backward);
 }
