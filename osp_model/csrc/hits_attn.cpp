@@ -24,7 +24,7 @@
 
 namespace {
 
-constexpr int64_t kMaxSamples = 256;  // levels x points per head (paper: 32)
+constexpr int64_t kMaxSamples = 1024;  // heads x levels x points (paper: 256)
 
 // exp and sincos that gcc vectorises (libm's are scalar calls): Cephes' range reductions and
 // polynomials, ~1e-7 relative / absolute in float; double uses libm (tests, gradcheck).
@@ -113,7 +113,7 @@ Geometry check_inputs(const at::Tensor& value, at::IntArrayRef heights, at::IntA
   g.K = cam.size(0);
   TORCH_CHECK(weights.size(1) % (g.H * g.L) == 0, "weights must have heads x levels x points columns");
   g.P = weights.size(1) / (g.H * g.L);
-  TORCH_CHECK(g.L * g.P <= kMaxSamples, "too many levels x points per head");
+  TORCH_CHECK(g.H * g.L * g.P <= kMaxSamples, "too many heads x levels x points");
   TORCH_CHECK(offsets.size(1) == 2 * weights.size(1), "offsets must have 2 x heads x levels x points columns");
   int64_t s = 0;
   for (int64_t l = 0; l < g.L; ++l) {
@@ -129,10 +129,11 @@ Geometry check_inputs(const at::Tensor& value, at::IntArrayRef heights, at::IntA
   return g;
 }
 
-// The bilinear taps of the L*P samples of one (pair, head), as arrays over the samples so
-// that the compiler vectorises their arithmetic: offset of each tap's key row (relative to
-// the camera and head; 0 when outside, so that every load is in bounds), its bilinear weight
-// (0 when outside), and the fractions and validity the backward needs.
+// The bilinear taps of the H*L*P samples of one pair, as arrays over the samples so that
+// the compiler vectorises their arithmetic (one loop over all heads: per-head loops of L*P
+// are too short): offset of each tap's numbers from the camera's first (key 0 of the
+// sample's head when outside, so that every load is in bounds), its bilinear weight (0 when
+// outside), and the fractions and validity the backward needs.
 template <typename T>
 struct SampleTaps {
   int32_t idx[4][kMaxSamples];
@@ -141,33 +142,38 @@ struct SampleTaps {
   T m[4][kMaxSamples];
 };
 
-// Per-sample constants of the levels: width, height and first key, as T.
+// Per-sample constants (sample = (head, level, point)): level width, height and first key
+// as T, and the head's channel offset.
 template <typename T>
 struct SampleLevels {
   T wf[kMaxSamples], hf[kMaxSamples], start[kMaxSamples];
-  int64_t n;
+  int32_t hoff[kMaxSamples];
 };
 
 template <typename T>
-SampleLevels<T> sample_levels(const Geometry& g) {
-  SampleLevels<T> s;
-  s.n = g.L * g.P;
-  for (int64_t l = 0; l < g.L; ++l) {
-    for (int64_t p = 0; p < g.P; ++p) {
-      s.wf[l * g.P + p] = T(g.widths[l]);
-      s.hf[l * g.P + p] = T(g.heights[l]);
-      s.start[l * g.P + p] = T(g.starts[l]);
+std::unique_ptr<SampleLevels<T>> sample_levels(const Geometry& g, int64_t D) {
+  auto s = std::make_unique<SampleLevels<T>>();
+  for (int64_t h = 0; h < g.H; ++h) {
+    for (int64_t l = 0; l < g.L; ++l) {
+      for (int64_t p = 0; p < g.P; ++p) {
+        const int64_t i = (h * g.L + l) * g.P + p;
+        s->wf[i] = T(g.widths[l]);
+        s->hf[i] = T(g.heights[l]);
+        s->start[i] = T(g.starts[l]);
+        s->hoff[i] = static_cast<int32_t>(h * D);
+      }
     }
   }
   return s;
 }
 
 // Branch-free so that it vectorises (with -fno-trapping-math): validity is a 0/1 factor.
-template <typename T>
-inline void compute_taps(const SampleLevels<T>& __restrict lv, T u, T v, const T* __restrict o, int32_t hd,
-                         SampleTaps<T>& __restrict t) {
-  const int n = static_cast<int>(lv.n);
-  for (int s = 0; s < n; ++s) {
+// Samples first .. first + count - 1 of a pair at (u, v); o is its offsets row. The
+// forward needs only idx and w (kFull = false), the backward all.
+template <typename T, bool kFull>
+inline void compute_taps(const SampleLevels<T>& __restrict lv, int first, int count, T u, T v, const T* __restrict o,
+                         int32_t hd, SampleTaps<T>& __restrict t) {
+  for (int s = first; s < first + count; ++s) {
     const T wf = lv.wf[s], hf = lv.hf[s];
     T x = u * wf + o[2 * s] - T(0.5);
     T y = v * hf + o[2 * s + 1] - T(0.5);
@@ -183,34 +189,37 @@ inline void compute_taps(const SampleLevels<T>& __restrict lv, T u, T v, const T
     const T vy0 = T(y0 >= T(0)) * T(y0 < hf), vy1 = T(y0 + 1 >= T(0)) * T(y0 + 1 < hf);
     const T m0 = vx0 * vy0, m1 = vx1 * vy0, m2 = vx0 * vy1, m3 = vx1 * vy1;
     const T row0 = lv.start[s] + y0 * wf + x0;  // exact: keys per camera < 2^24
-    t.fx[s] = fx;
-    t.fy[s] = fy;
-    t.m[0][s] = m0;
-    t.m[1][s] = m1;
-    t.m[2][s] = m2;
-    t.m[3][s] = m3;
+    if constexpr (kFull) {
+      t.fx[s] = fx;
+      t.fy[s] = fy;
+      t.m[0][s] = m0;
+      t.m[1][s] = m1;
+      t.m[2][s] = m2;
+      t.m[3][s] = m3;
+    }
     t.w[0][s] = (1 - fx) * (1 - fy) * m0;
     t.w[1][s] = fx * (1 - fy) * m1;
     t.w[2][s] = (1 - fx) * fy * m2;
     t.w[3][s] = fx * fy * m3;
     // A tap outside reads key 0 (in bounds) with weight 0.
-    t.idx[0][s] = static_cast<int32_t>(row0 * m0) * hd;
-    t.idx[1][s] = static_cast<int32_t>((row0 + 1) * m1) * hd;
-    t.idx[2][s] = static_cast<int32_t>((row0 + wf) * m2) * hd;
-    t.idx[3][s] = static_cast<int32_t>((row0 + wf + 1) * m3) * hd;
+    const int32_t ho = lv.hoff[s];
+    t.idx[0][s] = static_cast<int32_t>(row0 * m0) * hd + ho;
+    t.idx[1][s] = static_cast<int32_t>((row0 + 1) * m1) * hd + ho;
+    t.idx[2][s] = static_cast<int32_t>((row0 + wf) * m2) * hd + ho;
+    t.idx[3][s] = static_cast<int32_t>((row0 + wf + 1) * m3) * hd + ho;
   }
 }
 
 // Weighted sum of the four taps of every sample into dst[0:D]: four accumulators (one per
 // tap) so that consecutive multiply-adds do not wait on each other.
 template <typename T, int DC>
-inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t n, const T* __restrict base,
-                       int64_t dn, T* __restrict dst) {
+inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t first, int64_t n,
+                       const T* __restrict base, int64_t dn, T* __restrict dst) {
   constexpr int64_t kBuf = DC > 0 ? DC : 1;
   const int64_t D = DC > 0 ? DC : dn;
   if constexpr (DC > 0) {
     T acc0[kBuf] = {}, acc1[kBuf] = {}, acc2[kBuf] = {}, acc3[kBuf] = {};
-    for (int64_t s = 0; s < n; ++s) {
+    for (int64_t s = first; s < first + n; ++s) {
       const T c0 = a[s] * t.w[0][s], c1 = a[s] * t.w[1][s], c2 = a[s] * t.w[2][s], c3 = a[s] * t.w[3][s];
       const T *v0 = base + t.idx[0][s], *v1 = base + t.idx[1][s], *v2 = base + t.idx[2][s], *v3 = base + t.idx[3][s];
 #pragma omp simd
@@ -224,7 +233,7 @@ inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t n,
     for (int64_t d = 0; d < kBuf; ++d) dst[d] = (acc0[d] + acc1[d]) + (acc2[d] + acc3[d]);
   } else {
     for (int64_t d = 0; d < D; ++d) dst[d] = 0;
-    for (int64_t s = 0; s < n; ++s) {
+    for (int64_t s = first; s < first + n; ++s) {
       for (int i = 0; i < 4; ++i) {
         const T c = a[s] * t.w[i][s];
         const T* v = base + t.idx[i][s];
@@ -240,18 +249,19 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
                     const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* out) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
-  const SampleLevels<T> lv = sample_levels<T>(g);
+  const auto lvp = sample_levels<T>(g, D);
+  const SampleLevels<T>& lv = *lvp;
+  const int n = static_cast<int>(g.H * LP);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
     T a[kMaxSamples];
     for (int64_t k = begin; k < end; ++k) {
       const int64_t q = point[k];
-      for (int64_t h = 0; h < g.H; ++h) {
-        attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
-        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
-        gather_sum<T, DC>(t, a, LP, value + cam[k] * g.S * HD + h * D, D, out + k * HD + h * D);
-      }
+      for (int64_t h = 0; h < g.H; ++h) attention_row(prob + q * prob_stride + h * LP, LP, logits, a + h * LP);
+      compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + q * off_stride, static_cast<int32_t>(HD), t);
+      const T* base = value + cam[k] * g.S * HD;
+      for (int64_t h = 0; h < g.H; ++h) gather_sum<T, DC>(t, a, h * LP, LP, base, D, out + k * HD + h * D);
     }
   });
 }
@@ -272,38 +282,44 @@ void backward_pairs(const Geometry& g, const T* gout, const T* value, const int6
                     T* g_off, T* g_prob, T* g_uv) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
-  const SampleLevels<T> lv = sample_levels<T>(g);
+  const auto lvp = sample_levels<T>(g, D);
+  const SampleLevels<T>& lv = *lvp;
+  const int n = static_cast<int>(g.H * LP);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
-    T dv[4][kMaxSamples], a[kMaxSamples];
+    auto dvp = std::make_unique<T[]>(4 * kMaxSamples);
+    T(*dv)[kMaxSamples] = reinterpret_cast<T(*)[kMaxSamples]>(dvp.get());
+    T a_all[kMaxSamples];
     for (int64_t k = begin; k < end; ++k) {
       const int64_t q = point[k];
       T guv0 = 0, guv1 = 0;
+      compute_taps<T, true>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + q * off_stride, static_cast<int32_t>(HD), t);
+      const T* base = value + cam[k] * g.S * HD;
       for (int64_t h = 0; h < g.H; ++h) {
+        T* a = a_all + h * LP;
         attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
-        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
-        const T* base = value + cam[k] * g.S * HD + h * D;
         const T* go = gout + k * HD + h * D;
-        for (int64_t s = 0; s < LP; ++s)
+        for (int64_t s = h * LP; s < (h + 1) * LP; ++s)
           for (int i = 0; i < 4; ++i) dv[i][s] = t.m[i][s] * dot<T, DC>(go, base + t.idx[i][s], D);
-        T* gof = g_off + k * g.H * LP * 2 + h * LP * 2;
-        T* gp = g_prob + k * g.H * LP + h * LP;
+        T* gof = g_off + k * g.H * LP * 2;
+        T* gp = g_prob + k * g.H * LP;
 #pragma omp simd reduction(+ : guv0, guv1)
-        for (int64_t s = 0; s < LP; ++s) {
+        for (int64_t s = h * LP; s < (h + 1) * LP; ++s) {
           const T fx = t.fx[s], fy = t.fy[s];
           gp[s] = t.w[0][s] * dv[0][s] + t.w[1][s] * dv[1][s] + t.w[2][s] * dv[2][s] + t.w[3][s] * dv[3][s];
-          const T gx = a[s] * ((1 - fy) * (dv[1][s] - dv[0][s]) + fy * (dv[3][s] - dv[2][s]));
-          const T gy = a[s] * ((1 - fx) * (dv[2][s] - dv[0][s]) + fx * (dv[3][s] - dv[1][s]));
+          const T gx = a_all[s] * ((1 - fy) * (dv[1][s] - dv[0][s]) + fy * (dv[3][s] - dv[2][s]));
+          const T gy = a_all[s] * ((1 - fx) * (dv[2][s] - dv[0][s]) + fx * (dv[3][s] - dv[1][s]));
           gof[2 * s] = gx;
           gof[2 * s + 1] = gy;
           guv0 += gx * lv.wf[s];
           guv1 += gy * lv.hf[s];
         }
         if (logits) {  // softmax backward: dlogit_s = a_s * (da_s - sum_j a_j da_j)
+          T* gph = gp + h * LP;
           T dot_a = 0;
-          for (int64_t s = 0; s < LP; ++s) dot_a += a[s] * gp[s];
-          for (int64_t s = 0; s < LP; ++s) gp[s] = a[s] * (gp[s] - dot_a);
+          for (int64_t s = 0; s < LP; ++s) dot_a += a[s] * gph[s];
+          for (int64_t s = 0; s < LP; ++s) gph[s] = a[s] * (gph[s] - dot_a);
         }
       }
       g_uv[2 * k] = guv0;
@@ -319,23 +335,26 @@ void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, 
                     const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* g_value) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
-  const SampleLevels<T> lv = sample_levels<T>(g);
+  const auto lvp = sample_levels<T>(g, D);
+  const SampleLevels<T>& lv = *lvp;
   at::parallel_for(0, g.H * g.C, 1, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
     T a[kMaxSamples];
     for (int64_t task = begin; task < end; ++task) {
       const int64_t h = task / g.C, c = task % g.C;
-      T* base = g_value + c * g.S * HD + h * D;
+      T* base = g_value + c * g.S * HD;
+      const int first = static_cast<int>(h * LP);
       for (int64_t k = cam_start[c]; k < cam_start[c + 1]; ++k) {
         const int64_t q = point[k];
         attention_row(prob + q * prob_stride + h * LP, LP, logits, a);
-        compute_taps(lv, uv[2 * k], uv[2 * k + 1], off + q * off_stride + h * LP * 2, static_cast<int32_t>(HD), t);
+        compute_taps<T, false>(lv, first, static_cast<int>(LP), uv[2 * k], uv[2 * k + 1], off + q * off_stride,
+                               static_cast<int32_t>(HD), t);
         const T* go = gout + k * HD + h * D;
         for (int64_t s = 0; s < LP; ++s) {
           for (int i = 0; i < 4; ++i) {
-            const T coef = a[s] * t.w[i][s];
-            T* vp = base + t.idx[i][s];
+            const T coef = a[s] * t.w[i][first + s];
+            T* vp = base + t.idx[i][first + s];
 #pragma omp simd
             for (int64_t d = 0; d < D; ++d) vp[d] += coef * go[d];
           }
