@@ -123,6 +123,13 @@ Geometry check_inputs(const at::Tensor& value, at::IntArrayRef heights, at::IntA
     s += heights[l] * widths[l];
   }
   TORCH_CHECK(s == g.S, "value has ", g.S, " keys but the level shapes give ", s);
+  const int64_t* cp = cam.data_ptr<int64_t>();
+  const int64_t* pp = point.data_ptr<int64_t>();
+  const int64_t rows = offsets.size(0);
+  for (int64_t k = 0; k < g.K; ++k) {
+    TORCH_CHECK(cp[k] >= 0 && cp[k] < g.C, "camera index ", cp[k], " out of range [0, ", g.C, ")");
+    TORCH_CHECK(pp[k] >= 0 && pp[k] < rows, "point index ", pp[k], " out of range [0, ", rows, ")");
+  }
   // Tap offsets within one camera's maps are int32 (vector-friendly).
   TORCH_CHECK(g.S * g.H * g.D < (int64_t(1) << 31) && g.S < (int64_t(1) << 24),
               "one camera's value maps are too large (2^24 keys, 2^31 numbers)");
@@ -210,6 +217,29 @@ inline void compute_taps(const SampleLevels<T>& __restrict lv, int first, int co
   }
 }
 
+// The order to process pairs in: by camera, then by a 32 x 32 cell of the image, so that
+// consecutive pairs sample nearby keys and hit the cache (counting sort, stable).
+template <typename T>
+std::vector<int64_t> locality_order(const int64_t* cam, const T* uv, int64_t K, int64_t C) {
+  constexpr int64_t kCells = 32;
+  auto cell = [&](int64_t k) {
+    const T u = uv[2 * k], v = uv[2 * k + 1];
+    const int64_t cu = std::min<int64_t>(kCells - 1, std::max<int64_t>(0, static_cast<int64_t>(u * kCells)));
+    const int64_t cv = std::min<int64_t>(kCells - 1, std::max<int64_t>(0, static_cast<int64_t>(v * kCells)));
+    return (cam[k] * kCells + cv) * kCells + cu;
+  };
+  std::vector<int64_t> start(C * kCells * kCells + 1, 0), order(K);
+  std::vector<int64_t> key(K);
+  for (int64_t k = 0; k < K; ++k) {
+    const T u = uv[2 * k], v = uv[2 * k + 1];
+    key[k] = (u == u && v == v) ? cell(k) : cam[k] * kCells * kCells;  // NaN: first cell
+    start[key[k] + 1] += 1;
+  }
+  for (size_t i = 1; i < start.size(); ++i) start[i] += start[i - 1];
+  for (int64_t k = 0; k < K; ++k) order[start[key[k]]++] = k;
+  return order;
+}
+
 // Weighted sum of the four taps of every sample into dst[0:D]: four accumulators (one per
 // tap) so that consecutive multiply-adds do not wait on each other.
 template <typename T, int DC>
@@ -252,11 +282,13 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
   const auto lvp = sample_levels<T>(g, D);
   const SampleLevels<T>& lv = *lvp;
   const int n = static_cast<int>(g.H * LP);
+  const std::vector<int64_t> order = locality_order(cam, uv, g.K, g.C);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
     auto taps = std::make_unique<SampleTaps<T>>();
     SampleTaps<T>& t = *taps;
     T a[kMaxSamples];
-    for (int64_t k = begin; k < end; ++k) {
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t k = order[i];
       const int64_t q = point[k];
       for (int64_t h = 0; h < g.H; ++h) attention_row(prob + q * prob_stride + h * LP, LP, logits, a + h * LP);
       compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + q * off_stride, static_cast<int32_t>(HD), t);
@@ -415,7 +447,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
   const int64_t* cp = cam.data_ptr<int64_t>();
   std::vector<int64_t> cam_start(g.C + 1, 0);
   for (int64_t k = 0; k < g.K; ++k) {
-    TORCH_CHECK(cp[k] >= 0 && cp[k] < g.C, "camera index out of range");
     TORCH_CHECK(k == 0 || cp[k] >= cp[k - 1], "pairs must be sorted by camera");
     cam_start[cp[k] + 1] += 1;
   }
