@@ -25,7 +25,14 @@ import torch
 
 from .config import OSPConfig, get_preset
 from .decoder import make_hit_pairs
-from .deformable_attention import ms_deform_attn, ms_deform_attn_hits
+from .deformable_attention import (
+    fused_available,
+    fused_status,
+    ms_deform_attn_fused,
+    ms_deform_attn_hits,
+    ms_deform_attn_pairs,
+    pack_values,
+)
 from .geometry import Cameras
 from .model import OSP
 from .pois import grid_centers, visible_grid
@@ -76,6 +83,28 @@ def timed_result(fn: Callable[[], object], repeats: int, device: torch.device, w
             torch.cuda.synchronize()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts), out
+
+
+def timed_interleaved(
+    fns: dict[str, Callable[[], object]], repeats: int, device: torch.device, warmup: int = 1
+) -> dict[str, tuple[float, object]]:
+    """Median wall time and last result of each fn, their repeats taken in turn (a b a b ...),
+    so that a change of machine load between variants shifts all of them alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    ts: dict[str, list[float]] = {name: [] for name in fns}
+    out: dict[str, object] = {}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            out[name] = fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            ts[name].append(time.perf_counter() - t)
+    return {name: (statistics.median(v), out[name]) for name, v in ts.items()}
 
 
 class PeakMemory:
@@ -155,76 +184,161 @@ def _visible_points(cfg: OSPConfig, n: int, seed: int = 0) -> torch.Tensor:
     return torch.as_tensor(pool[idx] + jitter)
 
 
+def _paths(ctx: BenchContext) -> list[str]:
+    """The decoder paths to compare: today's hit path, and the fused one where it runs."""
+    return ["hits"] + (["fused"] if fused_available(ctx.device) else [])
+
+
+def _shipped_or_random(ctx: BenchContext) -> tuple[OSP, str]:
+    """The shipped tiny model (trained sampling offsets and weights), else a random tiny one."""
+    from .checkpoint import load_model
+    from .shipped import default_checkpoint
+
+    path = ctx.checkpoint or default_checkpoint()
+    if Path(path).exists():
+        model, _ = load_model(path, map_location=ctx.device)
+        return model.eval().to(ctx.device), f"checkpoint {Path(path).name}"
+    torch.manual_seed(0)
+    return OSP(get_preset("tiny")).eval().to(ctx.device), "random weights"
+
+
+def _predict_on(model: OSP, path: str, memory, pts: torch.Tensor):
+    model.set_attention(path)
+    return model.predict(memory, pts, chunk_size=16384)
+
+
 def table_decoder_scaling(ctx: BenchContext) -> Table:
-    cfg = get_preset("tiny")
-    model, _, _, memory = _model_and_memory(ctx, cfg)
-    sizes = [2000, 8000, 32000, 128000]
+    model, source = _shipped_or_random(ctx)
+    cfg = model.cfg
+    cams = rig_cameras(cfg, ctx.device)
+    torch.manual_seed(0)
+    images = torch.randn(1, 6, 3, *cfg.image_size, device=ctx.device)
+    with torch.inference_mode():
+        memory = model.encode(images, cams)
+    paths = _paths(ctx)
+    new = paths[-1]
+    sizes = [2000, 20000, 128000] if ctx.quick else [2000, 8000, 20000, 32000, 128000]
     t = Table(
-        "1. Decoder scaling (tiny preset, cached image features, visible PoIs)",
-        ["PoIs", "time (s)", "ms per 1k PoIs", "peak memory (MiB)"],
+        f"1. Decoder: today's hit path vs the {new} path ({cfg.name} preset, {source}, cached image features, "
+        "visible PoIs)",
+        ["PoIs", "hits (s)", f"{new} (s)", "speed-up", f"{new} ms per 1k PoIs", f"{new} peak memory (MiB)"],
     )
-    times = {}
+    times: dict[tuple[str, int], float] = {}
+    diff = None
     for n in sizes:
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = max(1, ctx.repeats if n <= 32000 else ctx.repeats // 2)
+        # --quick: today's path only where the target is.
+        run = [p for p in paths if not (p == "hits" and ctx.quick and n != 20000)]
+        fns = {p: partial(_predict_on, model, p, memory, pts) for p in run}
+        for path, (tm, _) in timed_interleaved(fns, reps, ctx.device).items():
+            times[path, n] = tm
         with PeakMemory(ctx.device) as pm:
             model.predict(memory, pts, chunk_size=16384)
-        times[n] = timed(partial(model.predict, memory, pts, chunk_size=16384), reps, ctx.device, warmup=0)
-        t.rows.append([f"{n:,}", f"{times[n]:.3f}", f"{1000 * times[n] / n * 1000:.2f}", f"{pm.peak / 2**20:.0f}"])
-    ratio = times[128000] / (64 * times[2000])
+        if n == 20000 and len(paths) > 1:
+            with torch.inference_mode():
+                logits = []
+                for path in paths:
+                    model.set_attention(path)
+                    logits.append(model.decode(memory, pts[None])[-1])
+            diff = (logits[0] - logits[1]).abs().max().item()
+        old = times.get(("hits", n))
+        t.rows.append(
+            [
+                f"{n:,}",
+                f"{old:.3f}" if old is not None else "-",
+                f"{times[new, n]:.3f}",
+                f"{old / times[new, n]:.2f}x" if old is not None else "-",
+                f"{1000 * times[new, n] / n * 1000:.2f}",
+                f"{pm.peak / 2**20:.0f}",
+            ]
+        )
+    model.set_attention(None)
+    if diff is not None:
+        r = times["hits", 20000] / times[new, 20000]
+        t.notes.append(
+            f"20,000 PoIs: {new} {r:.2f}x faster than hits (target >= 4x: {'met' if r >= 4 else 'MISSED'}); "
+            f"max |logit difference| {diff:.1e} (target <= 1e-4: {'met' if diff <= 1e-4 else 'MISSED'})"
+        )
+    else:
+        t.notes.append(f"the fused path is not available here ({fused_status(ctx.device)}): hits only")
+    ratio = times[new, 128000] / (64 * times[new, 2000])
     verdict = "met" if ratio <= 1.3 else "MISSED"
-    t.notes.append(f"linearity t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
+    t.notes.append(f"linearity of {new}: t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
     t.notes.append("points run in chunks of 16,384, so memory is bounded by the chunk, not the request")
     return t
 
 
-def table_attention_paths(ctx: BenchContext) -> Table:
-    cfg = get_preset("tiny")
-    torch.manual_seed(0)
-    cams = rig_cameras(cfg, ctx.device)
-    n_pts = 8000
-    pts = _visible_points(cfg, n_pts).to(ctx.device)
+def _attention_case(ctx: BenchContext, cfg: OSPConfig, n_pts: int):
+    """Paper-size value maps of six cameras, visible points, their hit pairs, raw offsets and logits."""
     nh, nl, npnt, d = cfg.num_heads, cfg.num_levels, cfg.num_points, cfg.embed_dim // cfg.num_heads
     h, w = cfg.image_size
-    shapes = [(h // s, w // s) for s in (8, 16, 32, 64)[:nl]]
-    num_cams = 6
-    value = torch.randn(num_cams, sum(a * b for a, b in shapes), nh, d, device=ctx.device)
-    levels = [
-        v.permute(0, 2, 3, 1).reshape(num_cams, nh, d, a, b).contiguous()
-        for v, (a, b) in zip(value.split([a * b for a, b in shapes], 1), shapes, strict=False)
-    ]
-    from .geometry import project_points
+    shapes = [(-(-h // s), -(-w // s)) for s in (8, 16, 32, 64)[:nl]]
+    gen = torch.Generator().manual_seed(0)
+    levels = [torch.randn(6, nh, d, a, b, generator=gen).to(ctx.device) for a, b in shapes]
+    pts = _visible_points(cfg, n_pts).to(ctx.device)
+    pairs = make_hit_pairs(pts, torch.zeros(n_pts, dtype=torch.long, device=ctx.device), rig_cameras(cfg, ctx.device))
+    offsets = (torch.randn(n_pts, nh * nl * npnt * 2, generator=gen) * 3).to(ctx.device)  # level pixels
+    logits = torch.randn(n_pts, nh * nl * npnt, generator=gen).to(ctx.device)
+    return levels, shapes, pairs, offsets, logits
 
-    proj = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], (h, w))
-    uv = proj.uv / proj.uv.new_tensor([w, h])  # (N, Q, 2)
-    offsets = torch.randn(n_pts, nh, nl, npnt, 2, device=ctx.device) * 0.02
-    weights = torch.rand(n_pts, nh, nl * npnt, device=ctx.device).softmax(-1).view(n_pts, nh, nl, npnt)
-    pairs = make_hit_pairs(pts, torch.zeros(n_pts, dtype=torch.long, device=ctx.device), cams)
+
+def table_attention_paths(ctx: BenchContext) -> Table:
+    cfg = get_preset("paper_r101")
+    n_pts = 8000 if ctx.quick else 20000
+    levels, shapes, pairs, offsets, logits = _attention_case(ctx, cfg, n_pts)
+    nh, nl, npnt = cfg.num_heads, cfg.num_levels, cfg.num_points
+    k = pairs.point.numel()
+    size = offsets.new_tensor([[w, h] for h, w in shapes])
+    weights = logits.view(-1, nh, nl * npnt).softmax(-1).view(-1, nh, nl, npnt)
+    packed = pack_values(levels)
+
+    def locations():
+        off = offsets.view(-1, nh, nl, npnt, 2)[pairs.point] / size[None, None, :, None, :]
+        return pairs.uv[:, None, None, None, :] + off
 
     def reference():
-        locs = uv[:, :, None, None, None, :] + offsets[None]
-        out = ms_deform_attn(value, shapes, locs, weights[None].expand(num_cams, -1, -1, -1, -1))  # (N, Q, E)
-        hit = proj.hit.to(out.dtype)
-        return (out * hit[..., None]).sum(0) / hit.sum(0).clamp(min=1)[:, None]
+        return ms_deform_attn_pairs(levels, pairs.camera, locations(), weights[pairs.point])
 
     def hits():
-        locs = pairs.uv[:, None, None, None, :] + offsets[pairs.point]
-        out = ms_deform_attn_hits(levels, pairs.camera, locs, weights[pairs.point])
-        slots = out.new_zeros(n_pts, out.shape[1]).index_add_(0, pairs.point, out)
-        return slots / torch.bincount(pairs.point, minlength=n_pts).clamp(min=1)[:, None]
+        return ms_deform_attn_hits(levels, pairs.camera, locations(), weights[pairs.point])
 
-    with torch.inference_mode():
-        diff = (reference() - hits()).abs().max().item()
-        t_ref = timed(reference, ctx.repeats, ctx.device)
-        t_hit = timed(hits, ctx.repeats, ctx.device)
+    def fused():
+        return ms_deform_attn_fused(packed, shapes, pairs.camera, pairs.point, pairs.uv, offsets, logits, logits=True)
+
+    cases = [("reference (ms_deform_attn, grid_sample per camera)", reference), ("hits (today's path)", hits)]
+    if fused_available(ctx.device):
+        cases.append(("fused", fused))
     t = Table(
-        "2. Attention paths (8,000 points, six cameras, tiny preset sizes)", ["path", "time (ms)", "pairs sampled"]
+        f"2. Attention alone, paper-size head ({nh} heads, {nl} levels, {npnt} points, {cfg.embed_dim} channels, "
+        f"{cfg.image_size[1]}x{cfg.image_size[0]} maps), {n_pts:,} points in six cameras",
+        ["path", "time (ms)", "pairs sampled", "us per pair", "speed-up per pair vs reference", "max |difference|"],
     )
-    t.rows.append(["reference, all cameras", f"{1000 * t_ref:.1f}", f"{num_cams * n_pts:,}"])
-    t.rows.append(["hit pairs only", f"{1000 * t_hit:.1f}", f"{pairs.point.numel():,}"])
-    speedup = t_ref / t_hit
+    with torch.inference_mode():
+        ref_out = reference()
+        res = timed_interleaved(dict(cases), ctx.repeats, ctx.device)
+        t_ref = res[cases[0][0]][0]
+        for name, _ in cases:
+            tm, out = res[name]
+            t.rows.append(
+                [
+                    name,
+                    f"{1000 * tm:.1f}",
+                    f"{k:,}",
+                    f"{1e6 * tm / k:.2f}",
+                    f"{t_ref / tm:.2f}x",
+                    f"{(out - ref_out).abs().max().item():.1e}",
+                ]
+            )
+    if len(cases) == 3:
+        r = float(t.rows[2][4][:-1])
+        t.notes.append(
+            f"fused vs ms_deform_attn on the same pairs: {r:.2f}x per pair "
+            f"(target >= 10x: {'met' if r >= 10 else 'MISSED'})"
+        )
     t.notes.append(
-        f"speed-up {speedup:.2f}x (target >= 2x: {'met' if speedup >= 2 else 'MISSED'}); max |difference| {diff:.2e}"
+        "each path gets the same raw offsets (level pixels) and logits; reference and hits include making "
+        "their per-pair grids and softmax weights, fused takes the raw rows"
     )
     return t
 
@@ -413,12 +527,51 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     return t
 
 
+def table_gpu_fps(ctx: BenchContext) -> Table:
+    """paper_r101 at 1600x900 (padded to 1600x928) on the full camera-visible Occ3D grid: FPS."""
+    cfg = get_preset("paper_r101").replace(image_size=(928, 1600))
+    t = Table(
+        "9. Frames per second, paper_r101 at 1600x900 (padded to 1600x928), full camera-visible Occ3D grid",
+        ["path", "PoIs", "backbone + value maps (ms)", "decoder (ms)", "frame (ms)", "FPS"],
+    )
+    if ctx.device.type != "cuda":
+        t.notes.append("runs with --device cuda only (one r101 frame at this size is ~40 s on two CPU cores)")
+        return t
+    torch.manual_seed(0)
+    model = OSP(cfg).eval().to(ctx.device)
+    h, w = cfg.image_size
+    k, c2e, (h0, _) = rig_arrays(w / 1600)
+    k[:, 1] *= h / h0
+    pts = torch.as_tensor(visible_grid(k, c2e, (h, w))).to(ctx.device)
+    cams = rig_cameras(cfg, ctx.device)
+    images = torch.randn(1, 6, 3, h, w, device=ctx.device)
+    fps = {}
+    for path in _paths(ctx):
+        model.set_attention(path)
+        with torch.inference_mode():
+            t_enc, memory = timed_result(partial(model.encode, images, cams), ctx.repeats, ctx.device)
+            t_dec = timed(partial(model.predict, memory, pts, chunk_size=65536), ctx.repeats, ctx.device)
+        fps[path] = 1 / (t_enc + t_dec)
+        t.rows.append(
+            [path, f"{len(pts):,}", f"{1000 * t_enc:.1f}", f"{1000 * t_dec:.1f}", f"{1000 * (t_enc + t_dec):.1f}",
+             f"{fps[path]:.1f}"]
+        )  # fmt: skip
+    best = max(fps.values())
+    t.notes.append(
+        f"best {best:.1f} FPS (goal >= 20: {'met' if best >= 20 else 'MISSED'}); published: SparseOcc 17.3 FPS "
+        "(A100), OPUS-T 22.4 FPS, each on its own hardware and input pipeline"
+    )
+    t.notes.append("random weights, fp32, batch 1, chunks of 65,536 points; images already on the GPU")
+    return t
+
+
 TABLES: dict[str, Callable[[BenchContext], Table]] = {
     "decoder": table_decoder_scaling,
     "attention": table_attention_paths,
     "regions": table_region_queries,
     "gated": table_gated_inference,
     "backbone": table_backbone_split,
+    "fps": table_gpu_fps,
 }
 
 
@@ -433,7 +586,11 @@ def machine_line(device: torch.device) -> str:
     except OSError:
         pass
     dev = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    return f"{cpu}; {os.cpu_count()} cores; torch {torch.__version__}; {torch.get_num_threads()} threads; device {dev}"
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    return (
+        f"{cpu}; {os.cpu_count()} cores; torch {torch.__version__}; {torch.get_num_threads()} threads; device {dev}; "
+        f"load average at start {load} (other processes share the cores)"
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

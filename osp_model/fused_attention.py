@@ -157,7 +157,8 @@ def hits_attention(
     weights: torch.Tensor,
     logits: bool = False,
 ) -> torch.Tensor:
-    """Fused deformable attention of (point, camera) pairs; needs `load()` to be True.
+    """Fused deformable attention of (point, camera) pairs: the CPU extension (`load()` must be
+    True), or for CUDA tensors the Triton kernels of `fused_attention_cuda`.
 
     value (C, S, H, D) from `pack_values`; level_shapes per level (h, w); pair_camera (K,)
     sorted ascending; pair_point (K,) the row of each pair in offsets / weights; pair_uv (K, 2)
@@ -167,6 +168,10 @@ def hits_attention(
     strided views (the columns of one matmul). Returns (K, H*D), equal to `ms_deform_attn`
     for each pair.
     """
+    if value.is_cuda:
+        from .fused_attention_cuda import hits_attention_cuda
+
+        return hits_attention_cuda(value, level_shapes, pair_camera, pair_point, pair_uv, offsets, weights, logits)
     if not _state.get("ok") and not load():
         raise RuntimeError(f"the fused attention extension is not available: {status()}")
     heights = [int(h) for h, _ in level_shapes]

@@ -14,6 +14,7 @@ import numpy as np
 
 from osp_model import bench as _bench
 from osp_model.bench import BenchContext, Table, rig_cameras, timed, timed_result
+from osp_model.deformable_attention import ATTENTION_ENV
 
 
 def _model_step(model, rgb, intrinsics, cams, pts, device):
@@ -148,12 +149,15 @@ def table_end_to_end(ctx: BenchContext) -> Table:
     region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
         "ros__parameters"
     ]
-    cases = [("40 x 40 m grid (config/region_40m.params.yaml)", "region_40m", region)]
-    if not ctx.quick:
-        cases.append(("80 x 80 m visible grid (the default)", "default", {}))
+    paths = _bench._paths(ctx)
+    new = paths[-1]
+    cases = [(p, "40 x 40 m grid (config/region_40m.params.yaml)", "region_40m", region) for p in paths]
+    # --quick: the default grid on the new path only (today's takes ~30 s there).
+    cases += [(p, "80 x 80 m visible grid (the default)", "default", {}) for p in paths if p == new or not ctx.quick]
     t = Table(
         "7. End to end: `osp replay` of the fixture drive (18 sets of six 288x162 JPEGs), shipped model",
         [
+            "path",
             "PoIs",
             "sets",
             "sets/s",
@@ -169,18 +173,27 @@ def table_end_to_end(ctx: BenchContext) -> Table:
         ],
     )
     rates = {}
+    saved = os.environ.get(ATTENTION_ENV)
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
-        for label, name, params in cases:
+        for path, label, name, params in cases:
             params = dict(params, model={"device": ctx.device.type})
-            wall, st = _replay_once(ctx, params, tmp, name)
+            os.environ[ATTENTION_ENV] = path  # the node's pipeline picks its path from the environment
+            try:
+                wall, st = _replay_once(ctx, params, tmp, f"{name}-{path}")
+            finally:
+                if saved is None:
+                    os.environ.pop(ATTENTION_ENV, None)
+                else:
+                    os.environ[ATTENTION_ENV] = saved
             ms = sorted(1000 * v for v in st.latency_s)
             p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
             stage = {k: 1000 * statistics.median(v) for k, v in st.stage_s.items()}
             rate = st.published / st.loop_s if st.loop_s else 0.0
             steady = st.steady_rate or 0.0
-            rates[name] = steady
+            rates[name, path] = steady
             t.rows.append(
                 [
+                    path,
                     label,
                     f"{st.published}",
                     f"{rate:.2f}",
@@ -195,10 +208,19 @@ def table_end_to_end(ctx: BenchContext) -> Table:
                     f"{wall:.1f}",
                 ]
             )
-    r = rates["region_40m"]
+    r = rates["region_40m", new]
+    if new != "hits":
+        ratio = r / rates["region_40m", "hits"]
+        t.notes.append(
+            f"20,000 PoIs: {new} {r:.2f} sets/s after the first set, {ratio:.2f}x today's hit path in the same run "
+            f"(target >= 3x: {'met' if ratio >= 3 else 'MISSED'})"
+        )
+    else:
+        t.notes.append(f"20,000 PoIs: {r:.2f} sets/s after the first set (the fused path is not available here)")
+    d = rates["default", new]
     t.notes.append(
-        f"20,000 PoIs: {r:.2f} sets/s after the first set (target >= 2 Hz, the nuScenes keyframe rate: "
-        f"{'met' if r >= 2 else 'MISSED'})"
+        f"default visible grid (~44k PoIs): {new} {d:.2f} sets/s after the first set (target >= 2: "
+        f"{'met' if d >= 2 else 'MISSED'})"
     )
     t.notes.append(
         "sets/s = clouds written / wall time of the replay loop (bag read, JPEG decode, model, bag write); "

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The GPU check of the fused attention (issue 13), for a lent machine with one CUDA GPU:
+# the CUDA tests, then `osp bench --device cuda` (decoder, attention, backbone, replay, fps)
+# with its tables written to $OUT (or out/). Under 8 minutes on one H100.
+#
+#   OUT=/tmp/out PYTHON=python3 bash scripts/device_check.sh
+#
+# It needs a Python with a CUDA build of torch (Triton comes with it) and osp's own small
+# requirements (numpy, pyyaml, pillow, pytest); it installs nothing. The replay table also
+# needs the ROS 2 wheels and the bag libraries (`make setup`); without them it is left out.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+OUT=${OUT:-out}
+mkdir -p "$OUT"
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+log() { echo "device_check: $*" | tee -a "$OUT/device_check.log"; }
+
+if ! "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+  log "no CUDA device visible to $PY (torch $("$PY" -c 'import torch; print(torch.__version__)' 2>&1))"
+  exit 2
+fi
+"$PY" - <<'PY' | tee -a "$OUT/device_check.log"
+import torch
+from osp_model.deformable_attention import fused_status
+print("device_check:", torch.__version__, torch.cuda.get_device_name(), "| fused on cuda:", fused_status("cuda"))
+PY
+
+status=0
+log "CUDA tests"
+timeout 240 "$PY" -m pytest -q -p no:cacheprovider tests/test_fused_attention_cuda.py 2>&1 | tee "$OUT/cuda_tests.log" | tail -5
+[[ ${PIPESTATUS[0]} -eq 0 ]] || status=1
+
+tables=decoder,attention,backbone,fps
+if "$PY" -c "import rclpy, mcap, rosbags" 2>/dev/null; then
+  tables=$tables,replay
+else
+  log "no rclpy / bag libraries here: the replay table is left out"
+fi
+log "osp bench --device cuda --tables $tables"
+timeout 300 "$PY" -m osp_ros.cli bench --device cuda --tables "$tables" --out "$OUT/benchmarks_cuda.md" 2>&1 |
+  tee "$OUT/bench_cuda.log" | tail -40
+[[ ${PIPESTATUS[0]} -eq 0 ]] || status=1
+log "done, exit $status; tables in $OUT/benchmarks_cuda.md"
+exit $status
