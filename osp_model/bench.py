@@ -527,6 +527,97 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     return t
 
 
+class _TupleOut(torch.nn.Module):
+    """The backbone with a tuple output (what ONNX export wants)."""
+
+    def __init__(self, backbone: torch.nn.Module):
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(self.backbone(x))
+
+
+def _backbone_variants(ctx: BenchContext, backbone: torch.nn.Module, x: torch.Tensor, tmp: str, name: str):
+    """name -> (callable, note) for every backbone runtime this environment has."""
+    import copy
+    import importlib.util
+
+    out = {"eager (today)": (partial(backbone, x), "")}
+    cl = copy.deepcopy(backbone).to(memory_format=torch.channels_last)
+    xc = x.contiguous(memory_format=torch.channels_last)
+    out["channels_last"] = (partial(cl, xc), "")
+    if not ctx.quick:  # minutes of compile on two cores
+        comp = torch.compile(copy.deepcopy(backbone))
+        out["torch.compile"] = (partial(comp, x), "compile time excluded (first call)")
+    if ctx.device.type != "cpu":
+        return out
+    have_ort = importlib.util.find_spec("onnxruntime") is not None
+    have_ov = importlib.util.find_spec("openvino") is not None
+    if not (have_ort or have_ov) or importlib.util.find_spec("onnx") is None:
+        return out
+    path = os.path.join(tmp, f"{name}.onnx")
+    t0 = time.perf_counter()
+    torch.onnx.export(_TupleOut(backbone).eval(), (x,), path, dynamo=False, opset_version=17)
+    export_s = time.perf_counter() - t0
+    xn = x.numpy()
+    if have_ort:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = torch.get_num_threads()
+        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        feed = {sess.get_inputs()[0].name: xn}
+        out["ONNX Runtime"] = (partial(sess.run, None, feed), f"export {export_s:.0f} s")
+    if have_ov:
+        import openvino as ov
+
+        compiled = ov.Core().compile_model(path, "CPU")
+
+        def run_ov():
+            return list(compiled([xn]).values())
+
+        out["OpenVINO"] = (run_ov, f"export {export_s:.0f} s")
+    return out
+
+
+def table_backbone_options(ctx: BenchContext) -> Table:
+    """Backbone runtimes side by side: eager, channels_last, torch.compile, ONNX Runtime, OpenVINO."""
+    import importlib.util
+    import tempfile
+
+    t = Table(
+        "8. Backbone runtimes (six images, random weights; options, none is a dependency of `make setup`)",
+        ["preset", "input", "runtime", "time (s)", "speed-up vs eager", "max |difference|", "note"],
+    )
+    names = ["tiny"] + ([] if ctx.quick else ["paper_r101"])
+    with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp, torch.inference_mode():
+        for name in names:
+            cfg = get_preset(name)
+            torch.manual_seed(0)
+            backbone = OSP(cfg).eval().to(ctx.device).backbone
+            x = torch.randn(6, 3, *cfg.image_size, device=ctx.device)
+            ref = backbone(x)
+            variants = _backbone_variants(ctx, backbone, x, tmp, name)
+            reps = ctx.repeats if name == "tiny" else 1
+            res = timed_interleaved({k: fn for k, (fn, _) in variants.items()}, reps, ctx.device)
+            base = res["eager (today)"][0]
+            for label, (tm, out) in res.items():
+                diff = max(
+                    float((torch.as_tensor(o).to(r.device) - r).abs().max()) for o, r in zip(out, ref, strict=True)
+                )
+                t.rows.append(
+                    [name, f"{cfg.image_size[1]}x{cfg.image_size[0]}", label, f"{tm:.3f}", f"{base / tm:.2f}x",
+                     f"{diff:.1e}", variants[label][1]]
+                )  # fmt: skip
+    missing = [m for m in ("onnxruntime", "openvino", "onnx") if importlib.util.find_spec(m) is None]
+    if missing:
+        t.notes.append(f"not installed here, so not measured: {', '.join(missing)} (pip install them to add rows)")
+    if ctx.quick:
+        t.notes.append("--quick: tiny only, no torch.compile")
+    return t
+
+
 def table_gpu_fps(ctx: BenchContext) -> Table:
     """paper_r101 at 1600x900 (padded to 1600x928) on the full camera-visible Occ3D grid: FPS."""
     cfg = get_preset("paper_r101").replace(image_size=(928, 1600))
@@ -571,6 +662,7 @@ TABLES: dict[str, Callable[[BenchContext], Table]] = {
     "regions": table_region_queries,
     "gated": table_gated_inference,
     "backbone": table_backbone_split,
+    "backbone_options": table_backbone_options,
     "fps": table_gpu_fps,
 }
 
