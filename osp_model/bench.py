@@ -626,6 +626,7 @@ def table_gpu_fps(ctx: BenchContext) -> Table:
         ["path", "PoIs", "backbone + value maps (ms)", "decoder (ms)", "frame (ms)", "FPS"],
     )
     if ctx.device.type != "cuda":
+        t.rows.append(["(not run)", "-", "-", "-", "-", "-"])
         t.notes.append("runs with --device cuda only (one r101 frame at this size is ~40 s on two CPU cores)")
         return t
     torch.manual_seed(0)
