@@ -137,9 +137,45 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
     return time.perf_counter() - t0, stats
 
 
+def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dict, tmp: str):
+    """One `osp replay` on attention path `path`: (table row, sets/s after the first set)."""
+    import statistics
+
+    params = dict(params, model={"device": ctx.device.type})
+    saved = os.environ.get(ATTENTION_ENV)
+    os.environ[ATTENTION_ENV] = path  # the node's pipeline picks its path from the environment
+    try:
+        wall, st = _replay_once(ctx, params, tmp, name)
+    finally:
+        if saved is None:
+            os.environ.pop(ATTENTION_ENV, None)
+        else:
+            os.environ[ATTENTION_ENV] = saved
+    ms = sorted(1000 * v for v in st.latency_s)
+    p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
+    stage = {k: 1000 * statistics.median(v) for k, v in st.stage_s.items()}
+    rate = st.published / st.loop_s if st.loop_s else 0.0
+    steady = st.steady_rate or 0.0
+    row = [
+        path,
+        label,
+        f"{st.published}",
+        f"{rate:.2f}",
+        f"{steady:.2f}",
+        f"{statistics.median(ms):.0f}",
+        f"{p90:.0f}",
+        f"{ms[-1]:.0f}",
+        f"{stage.get('decode_images', 0):.0f}",
+        f"{stage.get('encode', 0):.0f}",
+        f"{stage.get('decode_points', 0):.0f}",
+        f"{stage.get('pack', 0):.0f}",
+        f"{wall:.1f}",
+    ]
+    return row, steady
+
+
 def table_end_to_end(ctx: BenchContext) -> Table:
     """`osp replay` of the fixture drive with the shipped model: sets per second, latency per set."""
-    import statistics
     import tempfile
 
     import yaml
@@ -173,41 +209,10 @@ def table_end_to_end(ctx: BenchContext) -> Table:
         ],
     )
     rates = {}
-    saved = os.environ.get(ATTENTION_ENV)
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
         for path, label, name, params in cases:
-            params = dict(params, model={"device": ctx.device.type})
-            os.environ[ATTENTION_ENV] = path  # the node's pipeline picks its path from the environment
-            try:
-                wall, st = _replay_once(ctx, params, tmp, f"{name}-{path}")
-            finally:
-                if saved is None:
-                    os.environ.pop(ATTENTION_ENV, None)
-                else:
-                    os.environ[ATTENTION_ENV] = saved
-            ms = sorted(1000 * v for v in st.latency_s)
-            p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
-            stage = {k: 1000 * statistics.median(v) for k, v in st.stage_s.items()}
-            rate = st.published / st.loop_s if st.loop_s else 0.0
-            steady = st.steady_rate or 0.0
-            rates[name, path] = steady
-            t.rows.append(
-                [
-                    path,
-                    label,
-                    f"{st.published}",
-                    f"{rate:.2f}",
-                    f"{steady:.2f}",
-                    f"{statistics.median(ms):.0f}",
-                    f"{p90:.0f}",
-                    f"{ms[-1]:.0f}",
-                    f"{stage.get('decode_images', 0):.0f}",
-                    f"{stage.get('encode', 0):.0f}",
-                    f"{stage.get('decode_points', 0):.0f}",
-                    f"{stage.get('pack', 0):.0f}",
-                    f"{wall:.1f}",
-                ]
-            )
+            row, rates[name, path] = _replay_row(ctx, path, label, f"{name}-{path}", params, tmp)
+            t.rows.append(row)
     r = rates["region_40m", new]
     if new != "hits":
         ratio = r / rates["region_40m", "hits"]
