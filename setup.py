@@ -42,6 +42,8 @@ setup(
         "bags": ["mcap", "mcap-ros2-support", "rosbags"],
         "test": ["pytest", "hypothesis", "catkin_pkg", "ruff==0.17.7"],
         "nuscenes": ["nuscenes-devkit"],
+        # Backbone runtimes `osp bench` compares with eager torch (table 8).
+        "bench": ["onnx", "onnxruntime", "openvino"],
     },
     entry_points={
         "console_scripts": [

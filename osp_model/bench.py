@@ -439,73 +439,84 @@ def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
     )
 
 
+@dataclass
+class _GatedRun:
+    """Per threshold: the metric, decoder seconds and point-layer work; encoder seconds, points."""
+
+    thresholds: list
+    metrics: dict = field(default_factory=dict)
+    t_dec: dict = field(default_factory=dict)
+    work: dict = field(default_factory=dict)
+    t_enc: float = 0.0
+    n_points: int = 0
+
+    def __post_init__(self) -> None:
+        from .metrics import OccupancyMetric
+
+        for th in self.thresholds:
+            self.metrics[th], self.t_dec[th], self.work[th] = OccupancyMetric(), 0.0, 0.0
+
+
+def _gated_frame(ctx: BenchContext, model, item, run: _GatedRun, centres, keep, stride: int, first: bool) -> None:
+    """One held-out frame at every threshold, on the same scored voxels."""
+    from .evaluate import encode_item, labels_volume, scored_voxels
+
+    mask, sem, idx = scored_voxels(item, keep)
+    if stride > 1:  # every stride-th scored voxel; the same voxels for every threshold
+        mask = np.zeros(mask.size, bool)
+        idx = idx[::stride]
+        mask[idx] = True
+        mask = mask.reshape(sem.shape)
+    pts = torch.as_tensor(centres[idx]).to(ctx.device)
+    warm = 1 if first else 0
+    t, memory = timed_result(partial(encode_item, model, item, ctx.device), 1, ctx.device, warmup=warm)
+    run.t_enc += t
+    run.n_points += len(idx)
+    for th in run.thresholds:
+        predict = partial(model.predict, memory, pts, confidence_threshold=th)
+        t, pred = timed_result(predict, 1, ctx.device, warmup=warm)
+        run.t_dec[th] += t
+        run.work[th] += pred.work_fraction * len(idx)
+        run.metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
+
+
 def table_gated_inference(ctx: BenchContext) -> Table:
     """Point-layer work, time and mIoU of confidence-gated inference against full inference."""
     import tempfile
 
     from .checkpoint import load_model
     from .data.occ3d import Occ3DDataset
-    from .evaluate import encode_item, labels_volume, scored_voxels
-    from .metrics import OccupancyMetric
     from .pois import grid_shape
     from .shipped import default_checkpoint
 
     model, _ = load_model(ctx.checkpoint or default_checkpoint(), map_location=ctx.device)
     model.eval().to(ctx.device)
     cfg = model.cfg
-    thresholds = [None, 0.8, 0.9, 0.95]
+    run = _GatedRun([None, 0.8, 0.9, 0.95])
     frames = 4 if ctx.quick else 16
     stride = 4 if ctx.quick else 1
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
         root, info, source = _held_out_split(ctx, frames, tmp)
         ds = Occ3DDataset(root, os.path.join(root, info), cfg, train=False)
-        picks = np.unique(
-            np.linspace(0, len(ds) - 1, min(frames, len(ds))).round().astype(int)
-        )  # spread over the split
+        picks = np.unique(np.linspace(0, len(ds) - 1, min(frames, len(ds))).round().astype(int))  # spread out
         centres = grid_centers(cfg.scene_range, 0.4)
         keep = np.ones(grid_shape(cfg.scene_range, 0.4), bool)
-        metrics = {th: OccupancyMetric() for th in thresholds}
-        t_dec = {th: 0.0 for th in thresholds}
-        work = {th: 0.0 for th in thresholds}
-        t_enc, n_points = 0.0, 0
         for j, i in enumerate(picks):
-            item = ds[int(i)]
-            mask, sem, idx = scored_voxels(item, keep)
-            if stride > 1:  # every stride-th scored voxel; the same voxels for every threshold
-                mask = np.zeros(mask.size, bool)
-                idx = idx[::stride]
-                mask[idx] = True
-                mask = mask.reshape(sem.shape)
-            pts = torch.as_tensor(centres[idx]).to(ctx.device)
-            t, memory = timed_result(
-                partial(encode_item, model, item, ctx.device), 1, ctx.device, warmup=1 if j == 0 else 0
-            )
-            t_enc += t
-            n_points += len(idx)
-            for th in thresholds:
-                t, pred = timed_result(
-                    partial(model.predict, memory, pts, confidence_threshold=th),
-                    1,
-                    ctx.device,
-                    warmup=1 if j == 0 else 0,
-                )
-                t_dec[th] += t
-                work[th] += pred.work_fraction * len(idx)
-                metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
-    full_miou = metrics[None].summary()["mIoU"]
+            _gated_frame(ctx, model, ds[int(i)], run, centres, keep, stride, first=j == 0)
+    full_miou = run.metrics[None].summary()["mIoU"]
     t = Table(
         f"4. Confidence-gated inference ({cfg.name} checkpoint, {len(picks)} held-out frames, camera-visible "
         "Occ3D voxels)",
         ["threshold", "point-layer work", "decoder time ratio", "frame time ratio", "mIoU", "mIoU change"],
     )
-    for th in thresholds:
-        m = metrics[th].summary()["mIoU"]
-        frame_ratio = (t_enc + t_dec[th]) / (t_enc + t_dec[None])
+    for th in run.thresholds:
+        m = run.metrics[th].summary()["mIoU"]
+        frame_ratio = (run.t_enc + run.t_dec[th]) / (run.t_enc + run.t_dec[None])
         t.rows.append(
             [
                 "full (none)" if th is None else f"{th:g}",
-                f"{work[th] / n_points:.3f}",
-                f"{t_dec[th] / t_dec[None]:.2f}",
+                f"{run.work[th] / run.n_points:.3f}",
+                f"{run.t_dec[th] / run.t_dec[None]:.2f}",
                 f"{frame_ratio:.2f}",
                 f"{m:.2f}",
                 "-" if th is None else f"{m - full_miou:+.2f}",
@@ -513,7 +524,8 @@ def table_gated_inference(ctx: BenchContext) -> Table:
         )
     sub = f", every {stride}th camera-visible voxel (--quick)" if stride > 1 else ""
     t.notes.append(
-        f"data: {source}; {n_points:,} scored voxels{sub}, about {n_points // max(1, len(picks)):,} PoIs per frame"
+        f"data: {source}; {run.n_points:,} scored voxels{sub}, about {run.n_points // max(1, len(picks)):,} "
+        "PoIs per frame"
     )
     t.notes.append(
         "point-layer work = decoder layers run per point / layers of full inference; a point leaves after "

@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-SCENE_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)  # Occ3D-nuScenes box, metres
+from .grid import SCENE_RANGE
 
 
 @dataclass(frozen=True)
@@ -174,8 +174,11 @@ PRESETS: dict[str, OSPConfig] = {
     # projects/configs/osp/osp_minibatch.py: C3..C5 into a 4-level FPN at the full 1600x900,
     # padded to 1600x928 (that config pads in training only; here test images are padded too).
     "official_r101_full": _official("official_r101_full", (1, 2, 3), 4, (928, 1600)),
-    # Runs on two CPU cores: ResNet-18, a narrow decoder and small images. Trained from
-    # scratch (no ImageNet weights reach these machines), so its BatchNorm learns.
+    # Runs on two CPU cores: ResNet-18, a narrow decoder and small images (1600x900 scaled by
+    # 0.24 to 384x216, padded to 384x224). Trained from scratch (no ImageNet weights reach these
+    # machines), so its BatchNorm learns and no part is slowed down; otherwise the official
+    # recipe (embeddings, sensor2lidar, GridMask, photometric distortion), except that the
+    # intermediate layers' losses are kept (0.5): gated inference exits after them.
     "tiny": OSPConfig(
         name="tiny",
         depth=18,
@@ -190,7 +193,17 @@ PRESETS: dict[str, OSPConfig] = {
         ffn_dim=128,
         dropout=0.0,
         pos_feats=32,
-        image_size=(160, 288),
+        num_cams=6,
+        camera_embeds=True,
+        level_embeds=True,
+        image_size=(224, 384),
+        resize="fit_pad",
+        extrinsics="sensor2lidar",
+        aux_loss_weight=0.5,
+        backbone_lr_mult=1.0,
+        neck_lr_mult=1.0,
+        grid_mask_prob=0.7,
+        photometric_distortion=True,
     ),
 }
 

@@ -22,6 +22,7 @@ import torch
 from .checkpoint import CheckpointError, load_model
 from .classes import FREE, NUM_CLASSES
 from .geometry import Cameras
+from .grid import VOXEL_SIZE
 from .metrics import OccupancyMetric
 from .pois import grid_centers, grid_shape
 
@@ -112,7 +113,7 @@ def evaluate(
 ) -> dict:
     """Score a model (and optional baselines) on a dataset; returns the results dict."""
     cfg = model.cfg
-    voxel = 0.4
+    voxel = VOXEL_SIZE
     shape = grid_shape(cfg.scene_range, voxel)
     keep = region_mask(shape, cfg.scene_range, voxel, region, band)
     centres = grid_centers(cfg.scene_range, voxel)

@@ -15,10 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .config import SCENE_RANGE
 from .geometry import project_points
-
-OCC3D_VOXEL_SIZE = 0.4
+from .grid import SCENE_RANGE
+from .grid import VOXEL_SIZE as OCC3D_VOXEL_SIZE
 
 
 def grid_shape(

@@ -57,7 +57,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-lr-ratio", type=float, default=1e-3)
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
     p.add_argument("--resume", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
-    p.add_argument("--init", help="osp checkpoint whose weights start the run (a fresh optimiser)")
+    p.add_argument(
+        "--init",
+        help="osp checkpoint whose weights start the run (a fresh optimiser); parameters the preset adds "
+        "(e.g. camera embeddings) keep their initialisation and are listed",
+    )
     p.add_argument(
         "--freeze-backbone",
         action="store_true",
@@ -147,6 +151,23 @@ def set_train_mode(module: torch.nn.Module, model: OSP, frozen_backbone: bool) -
         model.backbone.eval()
 
 
+def init_from(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+    """Load a state dict that may lack parameters the model adds; returns their names.
+
+    Anything else that does not fit (a key the model lacks, a shape that differs) is an error:
+    a warm start from a different network would silently train from noise.
+    """
+    own = model.state_dict()
+    extra = sorted(set(state) - set(own))
+    shapes = sorted(k for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape))
+    if extra or shapes:
+        raise SystemExit(
+            f"osp train: --init does not fit the preset: unknown keys {extra[:5]}, other shapes {shapes[:5]}"
+        )
+    result = model.load_state_dict(state, strict=False)
+    return list(result.missing_keys)
+
+
 def batch_to_device(batch: dict, device: torch.device, image_size: tuple[int, int]):
     images = batch["images"].to(device, non_blocking=True)
     cams = Cameras(batch["intrinsics"].to(device), batch["cam2ego"].to(device), tuple(image_size))
@@ -197,30 +218,11 @@ def _dist_setup(device: str) -> tuple[int, int, int]:
     return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0))
 
 
-def run(args: argparse.Namespace) -> int:
-    from .data.occ3d import Occ3DDataset, collate
-
-    rank, world, local_rank = _dist_setup(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        print("osp train: --device cuda but no CUDA device is available", file=sys.stderr)
-        return 2
-    device = torch.device("cuda", local_rank) if args.device == "cuda" else torch.device("cpu")
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
-
-    out = Path(args.out)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-    resume = args.resume
-    if resume == "auto":
-        resume = str(out / "last.pt") if (out / "last.pt").exists() else None
-    state = read_checkpoint(resume) if resume else None
-    cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
+def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
+    from .data.occ3d import Occ3DDataset
 
     info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
-    dataset = Occ3DDataset(
+    return Occ3DDataset(
         args.data,
         info,
         cfg,
@@ -231,20 +233,95 @@ def run(args: argparse.Namespace) -> int:
         train_region=args.train_region,
         balance=args.balance,
     )
-    if args.class_weights == "data":
-        freq = split_class_frequencies(dataset) + 1000.0  # a floor keeps absent classes finite
-        weights = class_weights(freq)
-    elif args.class_weights == "nuscenes":
-        weights = class_weights()
-    else:
-        weights = None
 
-    def epoch_loader(epoch: int) -> DataLoader:
-        # New training points every epoch: the dataset draws them from (seed, epoch, index),
-        # and a fresh loader hands the new epoch to its worker processes.
+
+def _loss_weights(kind: str, dataset) -> torch.Tensor | None:
+    """CE class weights: the training split's own voxel counts, nuScenes', or none."""
+    if kind == "data":
+        return class_weights(split_class_frequencies(dataset) + 1000.0)  # a floor keeps absent classes finite
+    if kind == "nuscenes":
+        return class_weights()
+    return None
+
+
+class Trainer:
+    """One `osp train` run: the model, its optimiser and data, a step and the loop around it."""
+
+    def __init__(self, args: argparse.Namespace, rank: int, world: int, device: torch.device, state: dict | None):
+        self.args, self.rank, self.world, self.device, self.state = args, rank, world, device, state
+        self.out = Path(args.out)
+        self.cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
+        self.dataset = _dataset(args, self.cfg, rank)
+        self.weights = _loss_weights(args.class_weights, self.dataset)
+        if self.weights is not None:
+            self.weights = self.weights.to(device)
+        self.model = OSP(self.cfg).to(device)
+        self.step = 0
+        self.ema: float | None = None
+
+    def build(self) -> bool:
+        """Weights (init, backbone, resume), optimiser and DDP; False on a bad --backbone-from."""
+        args, model, cfg = self.args, self.model, self.cfg
+        if args.init and not self.state:
+            added = init_from(model, read_checkpoint(args.init)["model"])
+            if added and self.rank == 0:
+                print(
+                    f"osp train: --init has no {', '.join(added)}: they start from their initialisation",
+                    file=sys.stderr,
+                )
+        frozen = plugin_backbone(model, args, self.state)
+        if frozen is None:
+            return False
+        self.frozen = frozen
+        backbone_mult = cfg.backbone_lr_mult if args.backbone_lr_mult is None else args.backbone_lr_mult
+        neck_mult = cfg.neck_lr_mult if args.neck_lr_mult is None else args.neck_lr_mult
+        # The fused AdamW: on CPU the default per-tensor loop took 20x longer for the same update.
+        groups = param_groups(model, args.lr, backbone_mult, neck_mult, args.weight_decay)
+        self.opt = torch.optim.AdamW(groups, fused=True)
+        if self.state:
+            model.load_state_dict(self.state["model"], strict=True)
+            if "optimizer" in self.state:
+                self.opt.load_state_dict(self.state["optimizer"])
+            self.step = int(self.state.get("step", 0))
+        cuda = self.device.type == "cuda"
+        self.ddp = (
+            DistributedDataParallel(model, device_ids=[self.device.index] if cuda else None)
+            if self.world > 1
+            else model
+        )
+        set_train_mode(self.ddp, model, frozen)
+        self.meta = self._meta()
+        return True
+
+    def _meta(self) -> dict:
+        args, state = self.args, self.state
+        backbone_from = os.path.abspath(args.backbone_from) if args.backbone_from else None
+        return {
+            "freeze_backbone": self.frozen,
+            "backbone_from": backbone_from or (state or {}).get("meta", {}).get("backbone_from"),
+            "preset": self.cfg.name,
+            "seed": args.seed,
+            "data": os.path.abspath(args.data),
+            "info": os.path.basename(str(self.dataset.info_path)),
+            "world_size": self.world,
+            "points": args.points,
+            "jitter": args.jitter,
+            "train_region": args.train_region,
+            "balance": args.balance,
+            "lr": args.lr,
+            "steps_total": args.steps,
+            "command": " ".join(sys.argv),
+        }
+
+    def epoch_loader(self, epoch: int) -> DataLoader:
+        """New training points every epoch: the dataset draws them from (seed, epoch, index),
+        and a fresh loader hands the new epoch to its worker processes."""
+        from .data.occ3d import collate
+
+        args, dataset = self.args, self.dataset
         dataset.set_epoch(epoch)
-        if world > 1:
-            sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=args.seed)
+        if self.world > 1:
+            sampler = DistributedSampler(dataset, self.world, self.rank, shuffle=True, seed=args.seed)
             sampler.set_epoch(epoch)
         else:
             sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
@@ -257,122 +334,101 @@ def run(args: argparse.Namespace) -> int:
             drop_last=True,
         )
 
-    model = OSP(cfg).to(device)
-    if args.init and not state:
-        init = read_checkpoint(args.init)
-        model.load_state_dict(init["model"], strict=True)
-    frozen = plugin_backbone(model, args, state)
-    if frozen is None:
-        return 2
-    backbone_mult = cfg.backbone_lr_mult if args.backbone_lr_mult is None else args.backbone_lr_mult
-    neck_mult = cfg.neck_lr_mult if args.neck_lr_mult is None else args.neck_lr_mult
-    opt = torch.optim.AdamW(param_groups(model, args.lr, backbone_mult, neck_mult, args.weight_decay))
-    step = 0
-    if state:
-        model.load_state_dict(state["model"], strict=True)
-        if "optimizer" in state:
-            opt.load_state_dict(state["optimizer"])
-        step = int(state.get("step", 0))
-    ddp = (
-        DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
-        if world > 1
-        else model
-    )
-    set_train_mode(ddp, model, frozen)
+    def train_step(self, batch: dict) -> tuple[float, float]:
+        """One optimiser step on a batch; (loss, gradient norm before clipping)."""
+        args, cfg = self.args, self.cfg
+        f = lr_factor(self.step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
+        for g in self.opt.param_groups:
+            g["lr"] = g["base_lr"] * f
+        images, cams, points, labels = batch_to_device(batch, self.device, cfg.image_size)
+        if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
+            images = grid_mask(images, np.random.default_rng([args.seed, self.rank, self.step]), cfg.grid_mask_prob)
+        loss = training_loss(self.ddp(images, cams, points), labels, self.weights, cfg)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), args.grad_clip)
+        self.opt.step()
+        self.step += 1
+        lv = float(loss.detach())
+        self.ema = lv if self.ema is None else 0.98 * self.ema + 0.02 * lv
+        return lv, float(gnorm)
 
-    meta_base = {
-        "freeze_backbone": frozen,
-        "backbone_from": (
-            os.path.abspath(args.backbone_from)
-            if args.backbone_from
-            else (state or {}).get("meta", {}).get("backbone_from")
-        ),
-        "preset": cfg.name,
-        "seed": args.seed,
-        "data": os.path.abspath(args.data),
-        "info": os.path.basename(info),
-        "world_size": world,
-        "points": args.points,
-        "jitter": args.jitter,
-        "train_region": args.train_region,
-        "balance": args.balance,
-        "lr": args.lr,
-        "steps_total": args.steps,
-        "command": " ".join(sys.argv),
-    }
+    def save(self, name: str) -> None:
+        if self.rank == 0:
+            meta = dict(self.meta, step=self.step)
+            save_checkpoint(
+                self.out / name, self.model, self.cfg, meta=meta, optimizer=self.opt.state_dict(), step=self.step
+            )
 
-    def save(name: str) -> None:
-        if rank != 0:
-            return
-        meta = dict(meta_base, step=step)
-        save_checkpoint(out / name, model, cfg, meta=meta, optimizer=opt.state_dict(), step=step)
+    def loop(self, t0: float) -> None:
+        """Steps until --steps, logging each (rank 0) and checkpointing every --ckpt-every."""
+        args = self.args
+        log = open(self.out / "train_log.jsonl", "a", buffering=1) if self.rank == 0 else None  # followable
+        bar = None
+        if self.rank == 0 and not args.no_progress:
+            from tqdm import tqdm
 
-    log = open(out / "train_log.jsonl", "a", buffering=1) if rank == 0 else None  # line-buffered: followable
-    bar = None
-    if rank == 0 and not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=args.steps, initial=step, unit="step", dynamic_ncols=True)
-    steps_per_epoch = max(1, len(dataset) // (args.batch_size * world))
-    epoch = step // steps_per_epoch
-    t0 = time.time()
-    ema = None
-    try:
-        while step < args.steps:
-            for batch in epoch_loader(epoch):
-                if step >= args.steps:
-                    break
-                f = lr_factor(step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
-                for g in opt.param_groups:
-                    g["lr"] = g["base_lr"] * f
-                images, cams, points, labels = batch_to_device(batch, device, cfg.image_size)
-                if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
-                    images = grid_mask(images, np.random.default_rng([args.seed, rank, step]), cfg.grid_mask_prob)
-                outs = ddp(images, cams, points)
-                loss = training_loss(outs, labels, weights.to(device) if weights is not None else None, cfg)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
-                opt.step()
-                step += 1
-                lv = float(loss.detach())
-                ema = lv if ema is None else 0.98 * ema + 0.02 * lv
-                if rank == 0:
-                    log.write(
-                        json.dumps(
-                            {
-                                "step": step,
-                                "loss": lv,
-                                "lr": opt.param_groups[-1]["lr"],
-                                "grad_norm": float(gnorm),
-                                "time": time.time() - t0,
-                            }
-                        )
-                        + "\n"
-                    )
+            bar = tqdm(total=args.steps, initial=self.step, unit="step", dynamic_ncols=True)
+        epoch = self.step // max(1, len(self.dataset) // (args.batch_size * self.world))
+        try:
+            while self.step < args.steps:
+                for batch in self.epoch_loader(epoch):
+                    if self.step >= args.steps:
+                        break
+                    lv, gnorm = self.train_step(batch)
+                    if log is None:
+                        continue
+                    lr = self.opt.param_groups[-1]["lr"]
+                    record = {"step": self.step, "loss": lv, "lr": lr, "grad_norm": gnorm, "time": time.time() - t0}
+                    log.write(json.dumps(record) + "\n")
                     if bar is not None:
-                        bar.set_postfix(loss=f"{ema:.3f}", lr=f"{opt.param_groups[-1]['lr']:.2e}")
+                        bar.set_postfix(loss=f"{self.ema:.3f}", lr=f"{lr:.2e}")
                         bar.update(1)
-                    if args.ckpt_every and step % args.ckpt_every == 0:
-                        save("last.pt")
-            epoch += 1
+                    if args.ckpt_every and self.step % args.ckpt_every == 0:
+                        self.save("last.pt")
+                epoch += 1
+        finally:
+            if bar is not None:
+                bar.close()
+            if log is not None:
+                log.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    rank, world, local_rank = _dist_setup(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("osp train: --device cuda but no CUDA device is available", file=sys.stderr)
+        return 2
+    device = torch.device("cuda", local_rank) if args.device == "cuda" else torch.device("cpu")
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    out = Path(args.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    resume = args.resume
+    if resume == "auto":
+        resume = str(out / "last.pt") if (out / "last.pt").exists() else None
+    trainer = Trainer(args, rank, world, device, read_checkpoint(resume) if resume else None)
+    if not trainer.build():
+        return 2
+    t0 = time.time()
+    try:
+        trainer.loop(t0)
     except KeyboardInterrupt:
         if rank == 0:
-            print(f"\ninterrupted at step {step}: writing {out / 'last.pt'}", file=sys.stderr)
-            save("last.pt")
+            print(f"\ninterrupted at step {trainer.step}: writing {out / 'last.pt'}", file=sys.stderr)
+            trainer.save("last.pt")
         return 130
-    finally:
-        if bar is not None:
-            bar.close()
-        if log is not None:
-            log.close()
-    save("last.pt")
-    save("final.pt")
+    trainer.save("last.pt")
+    trainer.save("final.pt")
     if rank == 0:
-        rate = step / max(1e-9, time.time() - t0)
+        rate = trainer.step / max(1e-9, time.time() - t0)
+        ema = float("nan") if trainer.ema is None else trainer.ema  # nan: resumed with no step left
         print(
-            f"trained {step} steps ({rate:.2f} steps/s, world size {world}); final loss (EMA) {ema:.4f}; "
-            f"wrote {out / 'final.pt'}"
+            f"trained {trainer.step} steps ({rate:.2f} steps/s, world size {world}); final loss (EMA) "
+            f"{ema:.4f}; wrote {out / 'final.pt'}"
         )
     if world > 1:
         dist.barrier()

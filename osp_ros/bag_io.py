@@ -38,6 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from osp_model.classes import FREE
+from osp_model.grid import GRID_SHAPE, SCENE_RANGE, VOXEL_SIZE
+
 __all__ = [
     "BagError",
     "BagWriter",
@@ -61,10 +64,8 @@ __all__ = [
 
 GT_TOPIC = "/ground_truth/occupancy"
 GT_MASK_TOPIC = "/ground_truth/mask_camera"
-OCC3D_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
-OCC3D_VOXEL = 0.4
-OCC3D_SHAPE = (200, 200, 16)
-_FREE = 17
+# The Occ3D grid the ground-truth topics use (osp_model.grid) under the names bag_io exports.
+OCC3D_RANGE, OCC3D_VOXEL, OCC3D_SHAPE = SCENE_RANGE, VOXEL_SIZE, GRID_SHAPE
 
 # rosbag2 (Jazzy) writes "infinite" QoS durations as this pair.
 _INFINITE = (9223372036, 854775807)
@@ -348,7 +349,7 @@ def gt_clouds(
     mask = np.asarray(mask_camera).astype(bool)
     if sem.shape != OCC3D_SHAPE or mask.shape != OCC3D_SHAPE:
         raise ValueError(f"semantics and mask_camera must be {OCC3D_SHAPE}, got {sem.shape} and {mask.shape}")
-    occ = mask & (sem != _FREE)
+    occ = mask & (sem != FREE)
     ijk = np.argwhere(occ)  # C order: x-major, the order grid_centers uses
     header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
     occ_cloud = points_to_cloud(_centres(ijk), header, label=sem[occ].astype(np.uint8))
@@ -365,7 +366,7 @@ def _voxels(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def gt_grid(occ_xyz: np.ndarray, occ_label: np.ndarray, mask_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(semantics uint8, mask_camera bool), (200, 200, 16), from the two ground-truth clouds."""
-    sem = np.full(OCC3D_SHAPE, _FREE, np.uint8)
+    sem = np.full(OCC3D_SHAPE, FREE, np.uint8)
     mask = np.zeros(OCC3D_SHAPE, bool)
     idx, inside = _voxels(mask_xyz)
     mask[tuple(idx[inside].T)] = True
@@ -375,7 +376,7 @@ def gt_grid(occ_xyz: np.ndarray, occ_label: np.ndarray, mask_xyz: np.ndarray) ->
     return sem, mask
 
 
-def voxel_labels(xyz: np.ndarray, label: np.ndarray, fill: int = _FREE) -> np.ndarray:
+def voxel_labels(xyz: np.ndarray, label: np.ndarray, fill: int = FREE) -> np.ndarray:
     """(200, 200, 16) uint8 grid: `fill` everywhere, each point's label in its voxel."""
     grid = np.full(OCC3D_SHAPE, fill, np.uint8)
     idx, inside = _voxels(xyz)

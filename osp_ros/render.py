@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from osp_model.grid import SCENE_RANGE, VOXEL_SIZE
+
 CLOUD_TOPIC = "/occupancy_node/occupancy"  # what osp replay writes (the live node's topic)
 
 
@@ -67,7 +69,7 @@ def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
 
 
 def bev_from_points(
-    xyz: np.ndarray, labels: np.ndarray, scene_range=(-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), cell: float = 0.4
+    xyz: np.ndarray, labels: np.ndarray, scene_range=SCENE_RANGE, cell: float = VOXEL_SIZE
 ) -> np.ndarray:
     """(X, Y) label map of points: each column takes its highest point's label.
 
@@ -177,7 +179,7 @@ def render_bag(
         reader.close()
 
 
-def render_frame(
+def render_dataset_frame(
     data: str | Path, info: str, index: int, out: str | Path, prefix: str = "render", checkpoint: str | None = None
 ) -> dict[str, Any]:
     """Run a model on one data set frame and write the two pictures against its ground truth."""
@@ -242,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         if args.data is not None:
-            res = render_frame(args.data, args.info, args.index, args.out, args.prefix, args.checkpoint)
+            res = render_dataset_frame(args.data, args.info, args.index, args.out, args.prefix, args.checkpoint)
             print(
                 f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {res['bev']} "
                 f"and {res['cameras']}"

@@ -19,6 +19,7 @@ from osp_model.config import get_preset
 from osp_model.data.nuscenes_infos import GENERATOR, MissingFileError, SplitError, build_infos, split_scenes
 from osp_model.data.occ3d import Occ3DDataset
 from osp_model.geometry import rigid_transform, scale_intrinsics
+from osp_model.preprocess import fit_scale
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.cli import main as osp_main
 
@@ -106,7 +107,9 @@ def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
 
     cfg = get_preset("tiny")
     h, w = cfg.image_size
-    ds = Occ3DDataset(root, out, cfg, train=False)
+    # The preset's resize: one factor that fits 1600x900 inside (fit_pad), or one per axis.
+    scale = (fit_scale((900, 1600), (h, w)),) * 2 if cfg.resize == "fit_pad" else (w / 1600, h / 900)
+    ds = Occ3DDataset(root, out, cfg, train=False, extrinsics="sensor2ego")
     ds_lidar = Occ3DDataset(root, out, cfg, train=False, extrinsics="sensor2lidar")
     item, item_lidar = ds[0], ds_lidar[0]
     assert item["images"].shape == (6, 3, h, w) and item["semantics"].shape == (200, 200, 16)
@@ -119,7 +122,7 @@ def test_cli_infos_load_through_the_loader(dataset, tmp_path, capsys) -> None:
     for c, cam in enumerate(CAMERA_NAMES):
         _, cs, pose = _key_data(tables, tokens[0], cam)
         cam2ego = rigid_transform(cs["rotation"], cs["translation"])
-        k = scale_intrinsics(np.asarray(cs["camera_intrinsic"]), w / 1600, h / 900)
+        k = scale_intrinsics(np.asarray(cs["camera_intrinsic"]), *scale)
         np.testing.assert_allclose(item["intrinsics"][c].numpy(), k, rtol=1e-6)
         np.testing.assert_allclose(item["cam2ego"][c].numpy(), cam2ego, atol=1e-6)
         # A world point seen by the camera at its own exposure must land where the lidar-frame

@@ -26,7 +26,9 @@ def split(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cfg():
-    return get_preset("tiny")
+    """The stretch resize at 288x160 and calibrated extrinsics: what these tests compute by hand
+    (fit_pad has its own tests in test_preprocess.py, sensor2lidar below)."""
+    return get_preset("tiny").replace(resize="stretch", image_size=(160, 288), extrinsics="sensor2ego")
 
 
 def test_item_shapes_dtypes_and_ground_truth(split, cfg):

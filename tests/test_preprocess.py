@@ -57,7 +57,7 @@ def test_official_input_path_equals_a_hand_written_official_pipeline() -> None:
 
 
 def test_stretch_and_fit_pad_scale_the_intrinsics_with_the_image() -> None:
-    tiny = get_preset("tiny")
+    tiny = get_preset("tiny").replace(resize="stretch", image_size=(160, 288))
     k = NUSCENES_RIG["CAM_FRONT"].intrinsics
     img = np.zeros((900, 1600, 3), np.uint8)
     _, ks = prepare_images([img], [k], tiny)  # stretch: 1600x900 -> 288x160, two factors

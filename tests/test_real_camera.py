@@ -36,6 +36,8 @@ from osp_model.rig import CAMERA_NAMES
 from osp_ros.bag_io import GT_TOPIC, open_reader
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, stamp_to_ns
+from osp_ros.replay import DEFAULT_TOPIC
+from osp_ros.topics import preset_remaps, remap_args
 
 from helpers.procs import REPO, random_domain, ros_env, stop
 from helpers.timing import read_text, scaled, wait_until
@@ -163,7 +165,7 @@ def replay(tmp: Path, bag: Path, r: dict, which: str) -> tuple[Path, np.ndarray,
     clouds = {}
     with open_reader(out) as reader:
         for c, t, raw in reader.messages():
-            if c.topic == "/osp/occupancy":
+            if c.topic == DEFAULT_TOPIC:
                 clouds[t] = reader.deserialize(raw, c.msgtype)
     assert len(clouds) == 2
     r["replayed"][which] = (pfile, pois, clouds)
@@ -227,8 +229,8 @@ def test_the_node_on_the_played_1600x900_bag_equals_replay(rig) -> None:
     domain = random_domain(201, 230)
     env = ros_env(domain)
     env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_shm.xml")  # 1600x900 JPEGs, no loss
-    listener = Listener(domain, {"/occupancy_node/occupancy": (PointCloud2, RELIABLE)})
-    got = listener.got["/occupancy_node/occupancy"]
+    listener = Listener(domain, {DEFAULT_TOPIC: (PointCloud2, RELIABLE)})
+    got = listener.got[DEFAULT_TOPIC]
     node_log, play_log = tmp / "node.log", tmp / "play.log"
     procs = []
 
@@ -238,6 +240,7 @@ def test_the_node_on_the_played_1600x900_bag_equals_replay(rig) -> None:
     try:
         with open(node_log, "wb") as f:
             node_cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(pfile)]
+            node_cmd += remap_args(preset_remaps("nuscenes", list(CAMERA_NAMES)))  # the bag's topic names
             procs.append(
                 subprocess.Popen(
                     [*node_cmd, "-p", "use_sim_time:=true"], cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT

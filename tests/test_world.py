@@ -1,6 +1,7 @@
 """The synthetic world: determinism, ground-truth consistency, classes, the written layout."""
 
 import dataclasses
+import hashlib
 import json
 
 import numpy as np
@@ -403,3 +404,36 @@ def test_flat_ground_in_view_is_all_visible():
     assert ring.sum() > 20000
     assert vis[:, :, 2][ring].mean() > 0.995
     assert not vis[:, :, [0, 1, 3]].any()  # only occupied voxels are returned
+
+
+def _scene_digest(seed: int) -> str:
+    """A hash of everything make_scene returns: parts, objects, motion, road, ego."""
+    sc = make_scene(seed, 120)
+    h = hashlib.sha256()
+    p = sc.parts
+    arrays = (p.kind, p.center, p.half, p.yaw, p.cls, p.color, p.pattern, p.seed)
+    for a in (*arrays, sc.part_object, sc.obj_pose, sc.obj_track, sc.obj_moving):
+        a = np.ascontiguousarray(a)
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr(sc.road).encode())
+    h.update(repr(sc.ego_track).encode())
+    h.update(repr(sorted(sc.info.items())).encode())
+    return h.hexdigest()[:16]
+
+
+# Recorded from make_scene before it was split into one function per section: the order of
+# the random draws is the generator's contract (same seed, same scene, same data sets).
+# A deliberate change to the generator changes these; update them with it.
+SCENE_DIGESTS = {
+    0: "930bd370a0605b06",
+    1: "d26ec67c933b9447",
+    7: "d12db693dd34016c",
+    4242: "a3103358c04c99c8",
+    2**40 + 3: "3a8780834f911944",
+}
+
+
+def test_scene_generation_keeps_its_random_stream():
+    assert {s: _scene_digest(s) for s in SCENE_DIGESTS} == SCENE_DIGESTS

@@ -3,7 +3,7 @@
     osp nuscenes-infos --dataroot data/nuscenes --version v1.0-trainval --split train \
         --occ3d-root data/occ3d-nus --out data/nuscenes/infos_train.json [--skip-missing]
 
-Reads `<dataroot>/<version>/*.json` with `osp_ros.nuscenes_to_bag.NuScenesTables` (no
+Reads `<dataroot>/<version>/*.json` with `nuscenes_tables.NuScenesTables` (no
 devkit) and writes one info per keyframe sample of the chosen scenes, in the layout
 `osp_model.data.occ3d.Occ3DDataset` reads (the fields `osp world` writes):
 
@@ -37,6 +37,7 @@ import numpy as np
 
 from ..geometry import rigid_transform
 from ..rig import CAMERA_NAMES
+from .nuscenes_tables import NuScenesError, NuScenesTables
 
 __all__ = [
     "GENERATOR",
@@ -144,10 +145,6 @@ def build_infos(
     then the sample is left out and counted. Table problems raise NuScenesError, a bad
     split SplitError.
     """
-    # Lazy: osp_ros is the ROS side of the project; this module of it imports no ROS at
-    # module level, and importing it here keeps osp_model importable on its own.
-    from osp_ros.nuscenes_to_bag import NuScenesError, NuScenesTables
-
     dataroot = Path(dataroot)
     occ3d_root = Path(occ3d_root) if occ3d_root is not None else dataroot
     if split in OFFICIAL_SPLITS:
@@ -157,25 +154,11 @@ def build_infos(
         raise NuScenesError(f"the ego_pose table of {dataroot / version} is missing or empty; the infos need it")
     scenes = {row["name"]: row for row in db.tables["scene"].values()}
     names = split_scenes(split, version, list(scenes))
-
     samples_of = {name: db.samples(scenes[name]) for name in names}
-    wanted = {s["token"] for ss in samples_of.values() for s in ss}
-    # One pass over sample_data (millions of rows in trainval): the keyframe row of each
-    # channel of the wanted samples; the JSON sample table has no `data` index.
-    key_data: dict[str, dict[str, tuple[dict, dict]]] = {}
-    for sd in db.tables["sample_data"].values():
-        if sd.get("sample_token") in wanted and sd.get("is_key_frame"):
-            channel, _, cs = db.channel(sd)
-            if channel == LIDAR or channel in CAMERA_NAMES:
-                slot = key_data.setdefault(sd["sample_token"], {})
-                if channel in slot:
-                    raise NuScenesError(f"sample {sd['sample_token']} has two keyframe {channel} sample_data")
-                slot[channel] = (sd, cs)
-
+    key_data = _keyframe_data(db, {s["token"] for ss in samples_of.values() for s in ss})
     summary = InfoSummary(scenes=len(names))
     infos: list[dict] = []
     for name in names:
-        scene = scenes[name]
         for idx, sample in enumerate(samples_of[name]):
             token = sample["token"]
             data = key_data.get(token, {})
@@ -183,66 +166,12 @@ def build_infos(
             if lacking:
                 raise NuScenesError(f"sample {token} of {name} has no keyframe sample_data for {', '.join(lacking)}")
             gt_rel = f"gts/{name}/{token}/labels.npz"
-            missing = [(occ3d_root / gt_rel, "gt")] if not (occ3d_root / gt_rel).is_file() else []
-            missing += [
-                (dataroot / data[c][0]["filename"], "image")
-                for c in CAMERA_NAMES
-                if not (dataroot / data[c][0]["filename"]).is_file()
-            ]
+            missing = _missing_files(dataroot, occ3d_root / gt_rel, data)
             if missing:
-                if not skip_missing:
-                    path, kind = missing[0]
-                    what = "ground truth" if kind == "gt" else "image"
-                    raise MissingFileError(
-                        f"missing {what} {path} (sample {token} of {name}); --skip-missing leaves such samples out"
-                    )
-                for path, kind in missing:
-                    summary.note_missing(path, kind)
-                summary.skipped_samples += 1
+                _skip_or_raise(missing, f"sample {token} of {name}", skip_missing, summary)
                 continue
-
-            lidar_sd, lidar_cs = data[LIDAR]
-            lidar2ego = _pose(lidar_cs)
-            pose = db.get("ego_pose", lidar_sd["ego_pose_token"])
-            ego2global = _pose(pose)
-            global2lidar = np.linalg.inv(lidar2ego) @ np.linalg.inv(ego2global)
-            cams = {}
-            for cam in CAMERA_NAMES:
-                sd, cs = data[cam]
-                k = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
-                if k.shape != (3, 3):
-                    raise NuScenesError(f"calibrated_sensor {cs['token']} of {cam} has no 3x3 camera_intrinsic")
-                # The camera fires up to ~50 ms away from the lidar keyframe; its own ego
-                # pose carries the car's motion in between into the lidar-frame extrinsics.
-                s2l = global2lidar @ _pose(db.get("ego_pose", sd["ego_pose_token"])) @ _pose(cs)
-                cams[cam] = {
-                    "data_path": sd["filename"],
-                    "type": cam,
-                    "sample_data_token": sd["token"],
-                    "timestamp": int(sd["timestamp"]),
-                    "cam_intrinsic": k.tolist(),
-                    "sensor2ego_translation": _floats(cs["translation"]),
-                    "sensor2ego_rotation": _floats(cs["rotation"]),
-                    "sensor2lidar_rotation": s2l[:3, :3].tolist(),
-                    "sensor2lidar_translation": _floats(s2l[:3, 3]),
-                }
-            infos.append(
-                {
-                    "token": token,
-                    "scene_name": name,
-                    "scene_token": scene["token"],
-                    "frame_idx": idx,
-                    "timestamp": int(sample["timestamp"]),
-                    "prev": sample.get("prev", ""),
-                    "next": sample.get("next", ""),
-                    "ego2global_translation": _floats(pose["translation"]),
-                    "ego2global_rotation": _floats(pose["rotation"]),
-                    "lidar2ego_translation": _floats(lidar_cs["translation"]),
-                    "lidar2ego_rotation": _floats(lidar_cs["rotation"]),
-                    "occ_gt_path": gt_rel,
-                    "cams": cams,
-                }
-            )
+            info = _sample_info(db, sample, data, gt_rel)
+            infos.append(dict(info, scene_name=name, scene_token=scenes[name]["token"], frame_idx=idx))
     summary.samples = len(infos)
     metadata = {
         "version": version,
@@ -255,6 +184,80 @@ def build_infos(
         "skipped_samples": summary.skipped_samples,
     }
     return {"metadata": metadata, "infos": infos}, summary
+
+
+def _keyframe_data(db: NuScenesTables, wanted: set[str]) -> dict[str, dict[str, tuple[dict, dict]]]:
+    """{sample token: {channel: (sample_data, calibrated_sensor)}} of the keyframes of `wanted`,
+    in one pass over sample_data (millions of rows in trainval; the JSON sample table has no
+    `data` index)."""
+    key_data: dict[str, dict[str, tuple[dict, dict]]] = {}
+    for sd in db.tables["sample_data"].values():
+        if sd.get("sample_token") in wanted and sd.get("is_key_frame"):
+            channel, _, cs = db.channel(sd)
+            if channel == LIDAR or channel in CAMERA_NAMES:
+                slot = key_data.setdefault(sd["sample_token"], {})
+                if channel in slot:
+                    raise NuScenesError(f"sample {sd['sample_token']} has two keyframe {channel} sample_data")
+                slot[channel] = (sd, cs)
+    return key_data
+
+
+def _missing_files(dataroot: Path, gt: Path, data: dict[str, tuple[dict, dict]]) -> list[tuple[Path, str]]:
+    missing = [(gt, "gt")] if not gt.is_file() else []
+    images = [dataroot / data[c][0]["filename"] for c in CAMERA_NAMES]
+    return missing + [(path, "image") for path in images if not path.is_file()]
+
+
+def _skip_or_raise(missing: list[tuple[Path, str]], what: str, skip: bool, summary: InfoSummary) -> None:
+    if not skip:
+        path, kind = missing[0]
+        name = "ground truth" if kind == "gt" else "image"
+        raise MissingFileError(f"missing {name} {path} ({what}); --skip-missing leaves such samples out")
+    for path, kind in missing:
+        summary.note_missing(path, kind)
+    summary.skipped_samples += 1
+
+
+def _sample_info(db: NuScenesTables, sample: dict, data: dict[str, tuple[dict, dict]], gt_rel: str) -> dict:
+    """One sample's info: the lidar keyframe as the reference, and its six cameras."""
+    lidar_sd, lidar_cs = data[LIDAR]
+    pose = db.get("ego_pose", lidar_sd["ego_pose_token"])
+    global2lidar = np.linalg.inv(_pose(lidar_cs)) @ np.linalg.inv(_pose(pose))
+    return {
+        "token": sample["token"],
+        "timestamp": int(sample["timestamp"]),
+        "prev": sample.get("prev", ""),
+        "next": sample.get("next", ""),
+        "ego2global_translation": _floats(pose["translation"]),
+        "ego2global_rotation": _floats(pose["rotation"]),
+        "lidar2ego_translation": _floats(lidar_cs["translation"]),
+        "lidar2ego_rotation": _floats(lidar_cs["rotation"]),
+        "occ_gt_path": gt_rel,
+        "cams": {cam: _camera_info(db, cam, *data[cam], global2lidar) for cam in CAMERA_NAMES},
+    }
+
+
+def _camera_info(db: NuScenesTables, cam: str, sd: dict, cs: dict, global2lidar: np.ndarray) -> dict:
+    k = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
+    if k.shape != (3, 3):
+        raise NuScenesError(f"calibrated_sensor {cs['token']} of {cam} has no 3x3 camera_intrinsic")
+    # The camera fires up to ~50 ms away from the lidar keyframe; its own ego pose carries
+    # the car's motion in between into the lidar-frame extrinsics.
+    cam_pose = db.get("ego_pose", sd["ego_pose_token"])
+    s2l = global2lidar @ _pose(cam_pose) @ _pose(cs)
+    return {
+        "data_path": sd["filename"],
+        "type": cam,
+        "sample_data_token": sd["token"],
+        "timestamp": int(sd["timestamp"]),
+        "cam_intrinsic": k.tolist(),
+        "sensor2ego_translation": _floats(cs["translation"]),
+        "sensor2ego_rotation": _floats(cs["rotation"]),
+        "sensor2lidar_rotation": s2l[:3, :3].tolist(),
+        "sensor2lidar_translation": _floats(s2l[:3, 3]),
+        "ego2global_translation": _floats(cam_pose["translation"]),
+        "ego2global_rotation": _floats(cam_pose["rotation"]),
+    }
 
 
 def write_infos(data: dict[str, Any], out: Path | str) -> Path:
@@ -288,7 +291,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from osp_ros.nuscenes_to_bag import NuScenesError
 
     occ3d_root = args.occ3d_root if args.occ3d_root is not None else args.dataroot
     if Path(args.out).suffix != ".json":  # before the build, which takes minutes on trainval

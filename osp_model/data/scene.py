@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..classes import CLASS_INDEX, FREE
+from ..grid import GRID_SHAPE, SCENE_RANGE, VOXEL_SIZE
 
 FRAME_RATE = 12.0  # Hz, the nuScenes camera rate
 KEYFRAME_INTERVAL = 6  # every 6th frame is a 2 Hz keyframe (an annotated sample)
@@ -206,10 +207,10 @@ class VoxelGrid:
     @classmethod
     def occ3d(cls, extent: float = 80.0) -> VoxelGrid:
         """The Occ3D-nuScenes grid, or a wider square one (extent 160: 400x400x16)."""
-        n = int(round(extent / 0.4))
-        if abs(n * 0.4 - extent) > 1e-6:
-            raise ValueError(f"extent must be a multiple of 0.4 m, got {extent}")
-        return cls((-extent / 2, -extent / 2, -1.0), 0.4, (n, n, 16))
+        n = int(round(extent / VOXEL_SIZE))
+        if abs(n * VOXEL_SIZE - extent) > 1e-6:
+            raise ValueError(f"extent must be a multiple of {VOXEL_SIZE} m, got {extent}")
+        return cls((-extent / 2, -extent / 2, SCENE_RANGE[2]), VOXEL_SIZE, (n, n, GRID_SHAPE[2]))
 
     @property
     def hi(self) -> tuple[float, float, float]:
@@ -554,11 +555,45 @@ def _free_interval(blocked: list[tuple[float, float]], x0: float, x1: float) -> 
     return all(x1 <= b0 or x0 >= b1 for b0, b1 in blocked)
 
 
+@dataclass
+class _Layout:
+    """What every section of a scene's generation shares: one random stream (the order of
+    the sections is its contract: same seed, same scene), the road, the builder, the ego."""
+
+    rng: np.random.Generator
+    road: Road
+    b: _Builder
+    duration: float
+    ego_x0: float
+    ego_v: float
+    ego_lane: int
+    ego_d: float
+    x_lo: float
+    x_hi: float
+    blocked: dict[int, list[tuple[float, float]]]
+
+
 def make_scene(seed: int, num_frames: int = 120) -> Scene:
     """Generate a street scene deterministically from `seed`, for `num_frames` 12 Hz frames."""
     if num_frames < 1:
         raise ValueError("a scene needs at least one frame")
-    rng = np.random.default_rng(seed)
+    lay = _layout(np.random.default_rng(seed), num_frames)
+    _construction_site(lay)
+    for side in (-1, 1):
+        _buildings(lay, side)
+        _street_furniture(lay, side)
+    for side in (-1, 1):
+        _parked_two_wheelers(lay, side)
+    _traffic(lay)
+    _parked_vehicles(lay)
+    for side in (-1, 1):
+        _pedestrians(lay, side)
+    _cross_traffic(lay)
+    return _assemble(lay, seed, num_frames)
+
+
+def _layout(rng: np.random.Generator, num_frames: int) -> _Layout:
+    """The ego's start and speed, the road, and the stretches no building may take."""
     duration = (num_frames - 1) / FRAME_RATE
     ego_x0 = float(rng.uniform(200.0, 2000.0))
     ego_v = 0.0 if rng.random() < 0.12 else float(rng.uniform(4.0, 12.0))
@@ -566,258 +601,264 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
     x_lo, x_hi = ego_x0 - CONTENT_MARGIN, ego_x1 + CONTENT_MARGIN
     road = _make_road(rng, x_lo, x_hi, ego_x0)
     ego_lane = int(rng.integers(road.lanes))
-    ego_d = road.lane_center(ego_lane, -1)
-    b = _Builder(rng, road)
-    w = road.half_width
-
     blocked = {
-        s: [(xc - hc - 6.0, xc + hc + 6.0) for xc, hc in zip(road.cross_x, road.cross_half, strict=False)]
+        s: [(xc - hc - 6.0, xc + hc + 6.0) for xc, hc in zip(road.cross_x, road.cross_half, strict=True)]
         for s in (-1, 1)
     }
     for x0, x1, side, _ in road.plazas:
         blocked[side].append((x0 - 2.0, x1 + 2.0))
+    b = _Builder(rng, road)
+    return _Layout(rng, road, b, duration, ego_x0, ego_v, ego_lane, road.lane_center(ego_lane, -1), x_lo, x_hi, blocked)
 
-    # ---- a construction site behind one sidewalk, near the ego start: cones, barriers,
-    # an excavator. Sites stand where buildings would otherwise be.
-    if rng.random() < 0.9:
-        spots = [
-            (float(x), int(sd)) for x in rng.permutation(np.arange(-30.0, 21.0, 5.0)) for sd in rng.permutation([-1, 1])
-        ]
-        free = [(x, sd) for x, sd in spots if _free_interval(blocked[sd], ego_x0 + x - 2, ego_x0 + x + 22)]
-        if free:
-            x0, side = ego_x0 + free[0][0], free[0][1]
-            _, e1, e2 = road.edges(side)
-            blocked[side].append((x0 - 2, x0 + 22))
-            for xb in np.arange(x0, x0 + 20, 2.1):
-                b.barrier(b.road_object(float(xb) + 1.0, side * (e2 + 0.4)))
-            for xb in np.arange(x0, x0 + 20, 3.0):
-                b.reserve(side, float(xb), e1 + 0.35, 0.3, 0.3)
-                b.cone(b.road_object(float(xb), side * (e1 + 0.35)))
-            o = b.road_object(x0 + rng.uniform(5, 14), side * (e2 + 4.0), yaw=float(rng.uniform(-1.5, 1.5)))
-            b.construction_vehicle(o, rng.uniform(3.5, 4.5))
 
-    # ---- buildings, walls, hedges and trees along both sides
-    for side in (-1, 1):
-        _, e1, e2 = road.edges(side)
-        setback = rng.uniform(0.8, 8.0)
-        wall = rng.random() < 0.3
-        x = x_lo
-        while x < x_hi:
-            width = rng.uniform(8.0, 24.0)
-            gap = rng.uniform(0.0, 6.0) if rng.random() < 0.8 else rng.uniform(8.0, 20.0)
-            if _free_interval(blocked[side], x, x + width):
-                depth = rng.uniform(8.0, 18.0)
-                height = rng.uniform(4.0, 22.0) if rng.random() < 0.85 else rng.uniform(22.0, 40.0)
-                o = b.road_object(x + width / 2, side * (e2 + setback + depth / 2))
-                col = CLASS_COLORS[C["manmade"]] * rng.uniform(0.7, 1.15, 3)
-                b.box(
-                    o,
-                    0,
-                    0,
-                    0.0,
-                    height,
-                    width / 2,
-                    depth / 2,
-                    C["manmade"],
-                    color=np.clip(col, 0, 1),
-                    pattern=PAT_FACADE,
-                )
-                if setback > 2.0 and rng.random() < 0.5:
-                    ho = b.road_object(x + width / 2, side * (e2 + 0.9))
-                    if wall:
-                        b.box(
-                            ho,
-                            0,
-                            0,
-                            0.0,
-                            rng.uniform(1.0, 2.2),
-                            width / 2 - 0.3,
-                            0.2,
-                            C["manmade"],
-                            color=(0.62, 0.6, 0.57),
-                        )
-                    else:
-                        b.box(
-                            ho,
-                            0,
-                            0,
-                            0.0,
-                            rng.uniform(0.7, 1.5),
-                            width / 2 - 0.5,
-                            0.5,
-                            C["vegetation"],
-                            pattern=PAT_FOLIAGE,
-                        )
-            elif rng.random() < 0.5:
-                # open ground behind the sidewalk: a tree on the terrain, if there is room
-                xt = x + rng.uniform(0.0, width)
-                if _free_interval(blocked[side], xt - 3.5, xt + 3.5):
-                    b.tree(b.road_object(xt, side * (e2 + rng.uniform(3.5, 8.0))), rng.uniform(1.0, 1.4))
-            x += width + gap
+def _construction_site(lay: _Layout) -> None:
+    """A site behind one sidewalk near the ego start (cones, barriers, an excavator), where a
+    building would otherwise stand."""
+    rng, road, b, blocked, ego_x0 = lay.rng, lay.road, lay.b, lay.blocked, lay.ego_x0
+    if rng.random() >= 0.9:
+        return
+    spots = [
+        (float(x), int(sd)) for x in rng.permutation(np.arange(-30.0, 21.0, 5.0)) for sd in rng.permutation([-1, 1])
+    ]
+    free = [(x, sd) for x, sd in spots if _free_interval(blocked[sd], ego_x0 + x - 2, ego_x0 + x + 22)]
+    if not free:
+        return
+    x0, side = ego_x0 + free[0][0], free[0][1]
+    _, e1, e2 = road.edges(side)
+    blocked[side].append((x0 - 2, x0 + 22))
+    for xb in np.arange(x0, x0 + 20, 2.1):
+        b.barrier(b.road_object(float(xb) + 1.0, side * (e2 + 0.4)))
+    for xb in np.arange(x0, x0 + 20, 3.0):
+        b.reserve(side, float(xb), e1 + 0.35, 0.3, 0.3)
+        b.cone(b.road_object(float(xb), side * (e1 + 0.35)))
+    o = b.road_object(x0 + rng.uniform(5, 14), side * (e2 + 4.0), yaw=float(rng.uniform(-1.5, 1.5)))
+    b.construction_vehicle(o, rng.uniform(3.5, 4.5))
 
-        # ---- street furniture in the curb zone of the sidewalk
-        trees = rng.random() < 0.6
-        x = x_lo + rng.uniform(0, 10)
-        while x < x_hi:
-            step = rng.uniform(6.0, 14.0)
-            if road.crossing_distance(np.array([x]))[0] > 1.5:
-                u = rng.random()
-                a = e1 + rng.uniform(0.35, 0.6)
-                if u < 0.3 and b.reserve(side, x, a, 0.5, 0.3):
-                    b.pole(b.road_object(x, side * a), lamp_side=-float(side))
-                elif 0.3 <= u < 0.55 and trees and b.reserve(side, x, e1 + 1.05, 0.5, 0.25):
-                    b.tree(b.road_object(x, side * (e1 + 1.05)), street=True)
-                elif 0.55 <= u < 0.63 and b.reserve(side, x, a, 0.5, 0.3):
-                    b.sign(b.road_object(x, side * a))
-                elif 0.63 <= u < 0.75 and b.reserve(side, x, e2 - 0.3, 0.9, 0.27):
-                    b.clutter(b.road_object(x, side * (e2 - 0.3), yaw=float(rng.uniform(-0.1, 0.1))))
-            x += step
 
-    # ---- parked bicycles, a motorcycle and clutter near the ego start (always in view)
-    for side in (-1, 1):
-        _, e1, e2 = road.edges(side)
-        # Two-wheelers park along the kerb (turned at most ~15 degrees: they stay clear
-        # of the walking lanes).
-        x = ego_x0 + rng.uniform(-15.0, 25.0)
-        for k in range(int(rng.integers(1, 4))):
-            xk = x + 2.0 * k
-            if road.crossing_distance(np.array([xk - 1, xk + 1])).min() > 1.5 and b.reserve(
-                side, xk, e1 + 0.7, 0.95, 0.45
-            ):
-                b.bicycle(b.road_object(xk, side * (e1 + 0.7), yaw=float(rng.uniform(-0.25, 0.25))), ridden=False)
-        x = ego_x0 + rng.uniform(-20.0, 30.0)
-        if road.crossing_distance(np.array([x - 1.2, x + 1.2])).min() > 1.5 and b.reserve(side, x, e1 + 0.7, 1.1, 0.55):
-            b.motorcycle(b.road_object(x, side * (e1 + 0.7), yaw=float(rng.uniform(-0.25, 0.25))), ridden=False)
-        for _ in range(int(rng.integers(1, 3))):
-            x = ego_x0 + rng.uniform(-20.0, 35.0)
-            if road.crossing_distance(np.array([x]))[0] > 1.5 and b.reserve(side, x, e2 - 0.3, 0.9, 0.27):
-                b.clutter(b.road_object(x, side * (e2 - 0.3)))
+def _buildings(lay: _Layout, side: int) -> None:
+    """Buildings (with walls or hedges in front) and trees on open ground along one side."""
+    rng, road, b, blocked = lay.rng, lay.road, lay.b, lay.blocked
+    _, e1, e2 = road.edges(side)
+    setback = rng.uniform(0.8, 8.0)
+    wall = rng.random() < 0.3
+    x = lay.x_lo
+    while x < lay.x_hi:
+        width = rng.uniform(8.0, 24.0)
+        gap = rng.uniform(0.0, 6.0) if rng.random() < 0.8 else rng.uniform(8.0, 20.0)
+        if _free_interval(blocked[side], x, x + width):
+            depth = rng.uniform(8.0, 18.0)
+            height = rng.uniform(4.0, 22.0) if rng.random() < 0.85 else rng.uniform(22.0, 40.0)
+            o = b.road_object(x + width / 2, side * (e2 + setback + depth / 2))
+            col = np.clip(CLASS_COLORS[C["manmade"]] * rng.uniform(0.7, 1.15, 3), 0, 1)
+            b.box(o, 0, 0, 0.0, height, width / 2, depth / 2, C["manmade"], color=col, pattern=PAT_FACADE)
+            if setback > 2.0 and rng.random() < 0.5:
+                ho = b.road_object(x + width / 2, side * (e2 + 0.9))
+                if wall:
+                    h = rng.uniform(1.0, 2.2)
+                    b.box(ho, 0, 0, 0.0, h, width / 2 - 0.3, 0.2, C["manmade"], color=(0.62, 0.6, 0.57))
+                else:
+                    h = rng.uniform(0.7, 1.5)
+                    b.box(ho, 0, 0, 0.0, h, width / 2 - 0.5, 0.5, C["vegetation"], pattern=PAT_FOLIAGE)
+        elif rng.random() < 0.5:
+            # open ground behind the sidewalk: a tree on the terrain, if there is room
+            xt = x + rng.uniform(0.0, width)
+            if _free_interval(blocked[side], xt - 3.5, xt + 3.5):
+                b.tree(b.road_object(xt, side * (e2 + rng.uniform(3.5, 8.0))), rng.uniform(1.0, 1.4))
+        x += width + gap
 
-    # ---- traffic: per lane one speed (no overtaking inside a lane, so no collisions)
-    def vehicle(kind: str, o: int, length: float) -> None:
-        if kind == "car":
-            b.car(o, length)
-        elif kind == "truck":
-            b.truck(o, length)
-        elif kind == "semi":
-            b.truck(o, length, trailer=True)
-        elif kind == "bus":
-            b.bus(o, length)
-        elif kind == "motorcycle":
-            b.motorcycle(o, ridden=True)
-        elif kind == "construction":
-            b.construction_vehicle(o, length)
-        elif kind == "trailer":
-            b.trailer(o, length)
 
-    lengths = {
-        "car": (4.0, 4.9),
-        "truck": (6.5, 9.0),
-        "semi": (13.0, 16.0),
-        "bus": (10.0, 12.5),
-        "motorcycle": (2.0, 2.0),
-        "construction": (3.5, 4.5),
-        "trailer": (7.0, 11.0),
-    }
-    moving_kinds = ["car", "truck", "semi", "bus", "motorcycle", "construction"]
-    moving_p = [0.72, 0.09, 0.05, 0.06, 0.07, 0.01]
-    lanes = [(side, k) for side in (-1, 1) for k in range(road.lanes)]
-    # Featured vehicles near the ego start (a bus, a truck, a semi-trailer, a motorcycle),
-    # spread over the lanes other than the ego's.
+def _street_furniture(lay: _Layout, side: int) -> None:
+    """Poles, street trees, signs and clutter in the kerb zone of one sidewalk."""
+    rng, road, b = lay.rng, lay.road, lay.b
+    _, e1, e2 = road.edges(side)
+    trees = rng.random() < 0.6
+    x = lay.x_lo + rng.uniform(0, 10)
+    while x < lay.x_hi:
+        step = rng.uniform(6.0, 14.0)
+        if road.crossing_distance(np.array([x]))[0] > 1.5:
+            u = rng.random()
+            a = e1 + rng.uniform(0.35, 0.6)
+            if u < 0.3 and b.reserve(side, x, a, 0.5, 0.3):
+                b.pole(b.road_object(x, side * a), lamp_side=-float(side))
+            elif 0.3 <= u < 0.55 and trees and b.reserve(side, x, e1 + 1.05, 0.5, 0.25):
+                b.tree(b.road_object(x, side * (e1 + 1.05)), street=True)
+            elif 0.55 <= u < 0.63 and b.reserve(side, x, a, 0.5, 0.3):
+                b.sign(b.road_object(x, side * a))
+            elif 0.63 <= u < 0.75 and b.reserve(side, x, e2 - 0.3, 0.9, 0.27):
+                b.clutter(b.road_object(x, side * (e2 - 0.3), yaw=float(rng.uniform(-0.1, 0.1))))
+        x += step
+
+
+def _parked_two_wheelers(lay: _Layout, side: int) -> None:
+    """Bicycles, a motorcycle and clutter near the ego start (always in view). Two-wheelers
+    park along the kerb, turned at most ~15 degrees: they stay clear of the walking lanes."""
+    rng, road, b, ego_x0 = lay.rng, lay.road, lay.b, lay.ego_x0
+    _, e1, e2 = road.edges(side)
+    x = ego_x0 + rng.uniform(-15.0, 25.0)
+    for k in range(int(rng.integers(1, 4))):
+        xk = x + 2.0 * k
+        clear = road.crossing_distance(np.array([xk - 1, xk + 1])).min() > 1.5
+        if clear and b.reserve(side, xk, e1 + 0.7, 0.95, 0.45):
+            b.bicycle(b.road_object(xk, side * (e1 + 0.7), yaw=float(rng.uniform(-0.25, 0.25))), ridden=False)
+    x = ego_x0 + rng.uniform(-20.0, 30.0)
+    if road.crossing_distance(np.array([x - 1.2, x + 1.2])).min() > 1.5 and b.reserve(side, x, e1 + 0.7, 1.1, 0.55):
+        b.motorcycle(b.road_object(x, side * (e1 + 0.7), yaw=float(rng.uniform(-0.25, 0.25))), ridden=False)
+    for _ in range(int(rng.integers(1, 3))):
+        x = ego_x0 + rng.uniform(-20.0, 35.0)
+        if road.crossing_distance(np.array([x]))[0] > 1.5 and b.reserve(side, x, e2 - 0.3, 0.9, 0.27):
+            b.clutter(b.road_object(x, side * (e2 - 0.3)))
+
+
+_VEHICLE_LENGTHS = {
+    "car": (4.0, 4.9),
+    "truck": (6.5, 9.0),
+    "semi": (13.0, 16.0),
+    "bus": (10.0, 12.5),
+    "motorcycle": (2.0, 2.0),
+    "construction": (3.5, 4.5),
+    "trailer": (7.0, 11.0),
+}
+_MOVING_KINDS = ["car", "truck", "semi", "bus", "motorcycle", "construction"]
+_MOVING_P = [0.72, 0.09, 0.05, 0.06, 0.07, 0.01]
+
+
+def _add_vehicle(b: _Builder, kind: str, o: int, length: float) -> None:
+    if kind == "car":
+        b.car(o, length)
+    elif kind == "truck":
+        b.truck(o, length)
+    elif kind == "semi":
+        b.truck(o, length, trailer=True)
+    elif kind == "bus":
+        b.bus(o, length)
+    elif kind == "motorcycle":
+        b.motorcycle(o, ridden=True)
+    elif kind == "construction":
+        b.construction_vehicle(o, length)
+    elif kind == "trailer":
+        b.trailer(o, length)
+
+
+def _traffic(lay: _Layout) -> None:
+    """Traffic in every lane: one speed per lane (no overtaking inside a lane, so no collisions)."""
+    lanes = [(side, k) for side in (-1, 1) for k in range(lay.road.lanes)]
+    featured = _featured_vehicles(lay, lanes)
+    for side, k in lanes:
+        _lane_traffic(lay, side, k, featured[(side, k)])
+
+
+def _featured_vehicles(lay: _Layout, lanes: list[tuple[int, int]]) -> dict[tuple[int, int], list[tuple[float, str]]]:
+    """A bus, a truck, a semi-trailer and a motorcycle near the ego start, spread over the
+    lanes other than the ego's."""
+    rng = lay.rng
     featured: dict[tuple[int, int], list[tuple[float, str]]] = {ln: [] for ln in lanes}
-    others = [ln for ln in lanes if ln != (-1, ego_lane)]
+    others = [ln for ln in lanes if ln != (-1, lay.ego_lane)]
     for kind in ["bus", "truck", "semi", "motorcycle"]:
         if rng.random() < 0.9:
             fewest = min(len(featured[ln]) for ln in others)
             cands = [ln for ln in others if len(featured[ln]) == fewest]
-            featured[cands[int(rng.integers(len(cands)))]].append((ego_x0 + rng.uniform(-20.0, 30.0), kind))
-    for side, k in lanes:
-        is_ego = (side, k) == (-1, ego_lane)
-        # Cyclists ride at the outer edge of the outer lane; a lane with cyclists carries
-        # no wide vehicles, which would not fit beside them.
-        cyclists = k == road.lanes - 1 and not featured[(side, k)] and rng.random() < 0.6
-        v = ego_v if is_ego else float(rng.uniform(3.0, 13.0)) * (0.0 if rng.random() < 0.1 else 1.0)
-        vx = -v if side > 0 else v
-        d = road.lane_center(k, side)
-        span = abs(vx) * duration + 40.0
-        pending = sorted(featured[(side, k)])
-        cursor = x_lo - (span if side < 0 else 0.0)  # the lane is free from here on (+x)
-        end = x_hi + (span if side > 0 else 0.0)
-        while cursor < end:
-            if pending and pending[0][0] - cursor < 40.0:
-                fx, kind = pending.pop(0)
-                length = float(rng.uniform(*lengths[kind]))
-                x = max(fx, cursor + length / 2)
-            else:
-                kind = str(rng.choice(moving_kinds, p=moving_p))
-                if cyclists and kind in ("truck", "semi", "bus", "construction"):
-                    kind = "car"
-                length = float(rng.uniform(*lengths[kind]))
-                x = cursor + length / 2
-            if is_ego and x - length / 2 < ego_x0 + 14.0 and x + length / 2 > ego_x0 - 12.0:
-                x = ego_x0 + 14.0 + length / 2  # keep the ego's own gap free
-            if not (
-                vx == 0.0 and road.crossing_distance(np.array([x]))[0] < 2.0
-            ):  # stopped traffic keeps junctions clear
-                vehicle(kind, b.road_object(x, d, vx=vx, flip=side > 0), length)
-            cursor = x + length / 2 + rng.uniform(6.0, 35.0)
-        if cyclists:
-            bvx = float(rng.uniform(3.0, 6.0)) * (-1 if side > 0 else 1)
-            xb = ego_x0 + rng.uniform(-30.0, 40.0) - bvx * duration * 0.3
-            for _ in range(int(rng.integers(1, 3))):
-                b.bicycle(b.road_object(xb, side * (w - 0.4), vx=bvx, flip=side > 0), ridden=True)
-                xb += rng.uniform(4.0, 15.0)
+            featured[cands[int(rng.integers(len(cands)))]].append((lay.ego_x0 + rng.uniform(-20.0, 30.0), kind))
+    return featured
 
-    # ---- parked vehicles in parking lanes and plazas
+
+def _lane_traffic(lay: _Layout, side: int, k: int, featured: list[tuple[float, str]]) -> None:
+    """One lane's vehicles from end to end of the scene, and cyclists on the outer lane."""
+    rng, road, b, ego_x0, duration = lay.rng, lay.road, lay.b, lay.ego_x0, lay.duration
+    is_ego = (side, k) == (-1, lay.ego_lane)
+    # Cyclists ride at the outer edge of the outer lane; a lane with cyclists carries
+    # no wide vehicles, which would not fit beside them.
+    cyclists = k == road.lanes - 1 and not featured and rng.random() < 0.6
+    v = lay.ego_v if is_ego else float(rng.uniform(3.0, 13.0)) * (0.0 if rng.random() < 0.1 else 1.0)
+    vx = -v if side > 0 else v
+    d = road.lane_center(k, side)
+    span = abs(vx) * duration + 40.0
+    pending = sorted(featured)
+    cursor = lay.x_lo - (span if side < 0 else 0.0)  # the lane is free from here on (+x)
+    end = lay.x_hi + (span if side > 0 else 0.0)
+    while cursor < end:
+        if pending and pending[0][0] - cursor < 40.0:
+            fx, kind = pending.pop(0)
+            length = float(rng.uniform(*_VEHICLE_LENGTHS[kind]))
+            x = max(fx, cursor + length / 2)
+        else:
+            kind = str(rng.choice(_MOVING_KINDS, p=_MOVING_P))
+            if cyclists and kind in ("truck", "semi", "bus", "construction"):
+                kind = "car"
+            length = float(rng.uniform(*_VEHICLE_LENGTHS[kind]))
+            x = cursor + length / 2
+        if is_ego and x - length / 2 < ego_x0 + 14.0 and x + length / 2 > ego_x0 - 12.0:
+            x = ego_x0 + 14.0 + length / 2  # keep the ego's own gap free
+        if not (vx == 0.0 and road.crossing_distance(np.array([x]))[0] < 2.0):  # stopped traffic keeps junctions clear
+            _add_vehicle(b, kind, b.road_object(x, d, vx=vx, flip=side > 0), length)
+        cursor = x + length / 2 + rng.uniform(6.0, 35.0)
+    if cyclists:
+        bvx = float(rng.uniform(3.0, 6.0)) * (-1 if side > 0 else 1)
+        xb = ego_x0 + rng.uniform(-30.0, 40.0) - bvx * duration * 0.3
+        for _ in range(int(rng.integers(1, 3))):
+            b.bicycle(b.road_object(xb, side * (road.half_width - 0.4), vx=bvx, flip=side > 0), ridden=True)
+            xb += rng.uniform(4.0, 15.0)
+
+
+def _parked_vehicles(lay: _Layout) -> None:
+    """Parked vehicles in the parking lanes, and rows of cars in the plazas."""
+    rng, road, b = lay.rng, lay.road, lay.b
     for side in (-1, 1):
         pk = road.parking[0 if side < 0 else 1]
         if pk <= 0:
             continue
-        d = side * (w + pk / 2)
-        cursor = x_lo
-        while cursor < x_hi:
+        d = side * (road.half_width + pk / 2)
+        cursor = lay.x_lo
+        while cursor < lay.x_hi:
             kind = str(rng.choice(["car", "truck", "trailer"], p=[0.84, 0.09, 0.07]))
-            length = float(rng.uniform(*lengths[kind]))
+            length = float(rng.uniform(*_VEHICLE_LENGTHS[kind]))
             x = cursor + length / 2
             if road.crossing_distance(np.array([x - length / 2, x + length / 2])).min() > 1.0 and rng.random() < 0.7:
-                vehicle(kind, b.road_object(x, d, flip=side > 0), length)
+                _add_vehicle(b, kind, b.road_object(x, d, flip=side > 0), length)
             cursor = x + length / 2 + rng.uniform(1.0, 12.0)
     for x0, x1, side, depth in road.plazas:
         _, _, e2 = road.edges(side)
         for xr in np.arange(x0 + 1.5, x1 - 1.5, 2.7):
             for row in range(int(depth // 6)):
                 if rng.random() < 0.55:
-                    length = float(rng.uniform(*lengths["car"]))
+                    length = float(rng.uniform(*_VEHICLE_LENGTHS["car"]))
                     b.car(b.road_object(float(xr), side * (e2 + 3.0 + 6.0 * row), yaw=math.pi / 2), length)
 
-    # ---- pedestrians: walkers in two slots per sidewalk (one speed per slot), standers
-    for side in (-1, 1):
-        _, e1, e2 = road.edges(side)
-        for slot, sign in zip(WALK_LANES, (1.0, -1.0), strict=False):
-            v = float(rng.uniform(0.8, 1.6)) * sign
-            x = x_lo - abs(v) * duration
-            while x < x_hi + abs(v) * duration:
-                x += rng.uniform(3.0, 25.0)
-                b.pedestrian(b.road_object(x, side * (e1 + slot), vx=v, flip=sign < 0))
-        for _ in range(int(rng.integers(2, 6))):
-            x = ego_x0 + rng.uniform(-25.0, 40.0)
-            if b.reserve(side, x, e2 - 0.3, 0.3, 0.27):
-                b.pedestrian(b.road_object(x, side * (e2 - 0.3)))
 
-    # ---- cross-street traffic waits before the junction
-    for xc, hc in zip(road.cross_x, road.cross_half, strict=False):
+def _pedestrians(lay: _Layout, side: int) -> None:
+    """Walkers in two slots of one sidewalk (one speed per slot), and people standing."""
+    rng, road, b, duration = lay.rng, lay.road, lay.b, lay.duration
+    _, e1, e2 = road.edges(side)
+    for slot, sign in zip(WALK_LANES, (1.0, -1.0), strict=True):
+        v = float(rng.uniform(0.8, 1.6)) * sign
+        x = lay.x_lo - abs(v) * duration
+        while x < lay.x_hi + abs(v) * duration:
+            x += rng.uniform(3.0, 25.0)
+            b.pedestrian(b.road_object(x, side * (e1 + slot), vx=v, flip=sign < 0))
+    for _ in range(int(rng.integers(2, 6))):
+        x = lay.ego_x0 + rng.uniform(-25.0, 40.0)
+        if b.reserve(side, x, e2 - 0.3, 0.3, 0.27):
+            b.pedestrian(b.road_object(x, side * (e2 - 0.3)))
+
+
+def _cross_traffic(lay: _Layout) -> None:
+    """Cars waiting on the cross streets before each junction."""
+    rng, road, b = lay.rng, lay.road, lay.b
+    for xc, hc in zip(road.cross_x, road.cross_half, strict=True):
         for side in (-1, 1):
             _, _, e2 = road.edges(side)
             yc = float(road.center_y(xc))
             lane_off = -hc / 2 if side > 0 else hc / 2  # right-hand traffic heading to the main road
             y = yc + side * (e2 + 4.0)
             for _ in range(int(rng.integers(0, 4))):
-                length = float(rng.uniform(*lengths["car"]))
+                length = float(rng.uniform(*_VEHICLE_LENGTHS["car"]))
                 y += side * length / 2
                 b.car(b.static_object(xc + lane_off, y, -side * math.pi / 2), length)
                 y += side * (length / 2 + rng.uniform(1.5, 4.0))
 
-    parts = list(zip(*b.parts, strict=False))
+
+def _assemble(lay: _Layout, seed: int, num_frames: int) -> Scene:
+    b = lay.b
+    parts = list(zip(*b.parts, strict=True))
     prims = Primitives(
         kind=np.array(parts[1], dtype=np.int8),
         center=np.array(parts[2], dtype=np.float64),
@@ -830,15 +871,15 @@ def make_scene(seed: int, num_frames: int = 120) -> Scene:
     )
     return Scene(
         seed=seed,
-        road=road,
+        road=lay.road,
         num_frames=num_frames,
         parts=prims,
         part_object=np.array(parts[0], dtype=np.int64),
         obj_pose=np.array(b.static, dtype=np.float64).reshape(-1, 3),
         obj_track=np.array(b.track, dtype=np.float64).reshape(-1, 4),
         obj_moving=np.array(b.moving, dtype=bool),
-        ego_track=(ego_x0, ego_d, ego_v),
-        info={"ego_lane": ego_lane, "ego_speed": ego_v},
+        ego_track=(lay.ego_x0, lay.ego_d, lay.ego_v),
+        info={"ego_lane": lay.ego_lane, "ego_speed": lay.ego_v},
     )
 
 

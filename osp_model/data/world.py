@@ -233,18 +233,72 @@ class _Job:
     jpeg_quality: int
 
 
+def _write_cameras(job: _Job, frame: Frame, name: str, rig: _render.Rig) -> dict[str, dict]:
+    """Write a frame's six JPEGs; return their `cams` entries of the infos."""
+    out = Path(job.out)
+    folder = "samples" if frame.is_keyframe else "sweeps"
+    ego2lidar = np.linalg.inv(rigid_transform(_render.LIDAR_ROTATION, _render.LIDAR_TRANSLATION))
+    cams = {}
+    for c, (cam, ts) in enumerate(zip(CAMERA_NAMES, frame.camera_times_us().tolist(), strict=True)):
+        rel = f"{folder}/{cam}/{name}__{cam}__{ts}.jpg"
+        path = out / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(_jpeg(frame.images[c], job.jpeg_quality))
+        s2e = rig.cam2ego[c]
+        s2l = ego2lidar @ frame.cam2frame[c]  # the camera at its exposure, in the frame's lidar frame
+        c_t, c_r = _pose_fields(frame.cam_ego2global[c])
+        cams[cam] = {
+            "data_path": rel,
+            "type": cam,
+            "sample_data_token": _token(job.seed, job.split, job.index, frame.index, cam),
+            "timestamp": ts,
+            "cam_intrinsic": rig.intrinsics[c].tolist(),
+            "sensor2ego_translation": [float(v) for v in s2e[:3, 3]],
+            "sensor2ego_rotation": [float(v) for v in matrix_to_quaternion(s2e[:3, :3])],
+            "sensor2lidar_rotation": s2l[:3, :3].tolist(),
+            "sensor2lidar_translation": [float(v) for v in s2l[:3, 3]],
+            "ego2global_translation": c_t,
+            "ego2global_rotation": c_r,
+        }
+    return cams
+
+
+def _write_ground_truth(job: _Job, frame: Frame, name: str, token: str) -> str:
+    """Write a keyframe's labels.npz (and maps.npz with --save-maps); its path under the root."""
+    gt_dir = Path(job.out) / "gts" / name / token
+    gt_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        gt_dir / "labels.npz",
+        semantics=frame.gt.semantics.astype(np.uint8),
+        mask_lidar=frame.gt.mask_lidar.astype(np.uint8),
+        mask_camera=frame.gt.mask_camera.astype(np.uint8),
+    )
+    if job.save_maps:
+        depth = np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float16)
+        np.savez_compressed(gt_dir / "maps.npz", classes=frame.classes, depth=depth)
+    return f"gts/{name}/{token}/labels.npz"
+
+
+def _sweep_info(frame: Frame, cams: dict[str, dict]) -> dict:
+    e_t, e_r = _pose_fields(frame.ego2global)
+    keep = ("data_path", "sample_data_token", "timestamp")
+    return {
+        "frame_idx": frame.index,
+        "timestamp": frame.timestamp,
+        "ego2global_translation": e_t,
+        "ego2global_rotation": e_r,
+        "cams": {k: {kk: v[kk] for kk in keep} for k, v in cams.items()},
+    }
+
+
 def _write_scene(job: _Job) -> list[dict]:
     """Generate, render and write one scene; return its keyframe infos."""
-    out = Path(job.out)
-    sseed = scene_seed(job.seed, job.split, job.index)
-    scene = make_scene(sseed, job.frames)
+    scene = make_scene(scene_seed(job.seed, job.split, job.index), job.frames)
     name = f"scene-{job.split}-{job.index:04d}"
     scene_token = _token(job.seed, job.split, job.index, "scene")
-    offsets = camera_time_offsets()
-    lidar2ego = rigid_transform(_render.LIDAR_ROTATION, _render.LIDAR_TRANSLATION)
-    ego2lidar = np.linalg.inv(lidar2ego)
+    l_t, l_r = _pose_fields(rigid_transform(_render.LIDAR_ROTATION, _render.LIDAR_TRANSLATION))
     keyframes = [f for f in range(job.frames) if is_keyframe(f)]
-    sample_tokens = {f: _token(job.seed, job.split, job.index, f, "sample") for f in keyframes}
+    tokens = {f: _token(job.seed, job.split, job.index, f, "sample") for f in keyframes}
     rig = _render.Rig.nuscenes(job.scale)
     infos: list[dict] = []
     sweeps: list[dict] = []
@@ -253,78 +307,27 @@ def _write_scene(job: _Job) -> list[dict]:
         if job.keyframes_only and not key:
             continue
         frame = render_frame(scene, f, job.scale, with_gt=key, extent=job.extent, scene_index=job.index)
-        folder = "samples" if key else "sweeps"
-        cams = {}
-        for c, cam in enumerate(CAMERA_NAMES):
-            ts = frame.timestamp + offsets[cam]
-            rel = f"{folder}/{cam}/{name}__{cam}__{ts}.jpg"
-            path = out / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(_jpeg(frame.images[c], job.jpeg_quality))
-            s2e = rig.cam2ego[c]
-            s2l = ego2lidar @ frame.cam2frame[c]  # the camera at its exposure, in the frame's lidar frame
-            c_t, c_r = _pose_fields(frame.cam_ego2global[c])
-            cams[cam] = {
-                "data_path": rel,
-                "type": cam,
-                "sample_data_token": _token(job.seed, job.split, job.index, f, cam),
-                "timestamp": ts,
-                "cam_intrinsic": rig.intrinsics[c].tolist(),
-                "sensor2ego_translation": [float(v) for v in s2e[:3, 3]],
-                "sensor2ego_rotation": [float(v) for v in matrix_to_quaternion(s2e[:3, :3])],
-                "sensor2lidar_rotation": s2l[:3, :3].tolist(),
-                "sensor2lidar_translation": [float(v) for v in s2l[:3, 3]],
-                "ego2global_translation": c_t,
-                "ego2global_rotation": c_r,
-            }
-        e_t, e_r = _pose_fields(frame.ego2global)
+        cams = _write_cameras(job, frame, name, rig)
         if not key:
-            sweeps.append(
-                {
-                    "frame_idx": f,
-                    "timestamp": frame.timestamp,
-                    "ego2global_translation": e_t,
-                    "ego2global_rotation": e_r,
-                    "cams": {
-                        k: {kk: v[kk] for kk in ("data_path", "sample_data_token", "timestamp")}
-                        for k, v in cams.items()
-                    },
-                }
-            )
+            sweeps.append(_sweep_info(frame, cams))
             continue
-        token = sample_tokens[f]
-        gt_rel = f"gts/{name}/{token}/labels.npz"
-        gt_dir = out / "gts" / name / token
-        gt_dir.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(
-            gt_dir / "labels.npz",
-            semantics=frame.gt.semantics.astype(np.uint8),
-            mask_lidar=frame.gt.mask_lidar.astype(np.uint8),
-            mask_camera=frame.gt.mask_camera.astype(np.uint8),
-        )
-        if job.save_maps:
-            np.savez_compressed(
-                gt_dir / "maps.npz",
-                classes=frame.classes,
-                depth=np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float16),
-            )
         k = keyframes.index(f)
-        l_t, l_r = _pose_fields(lidar2ego)
+        e_t, e_r = _pose_fields(frame.ego2global)
         infos.append(
             {
-                "token": token,
+                "token": tokens[f],
                 "scene_name": name,
                 "scene_token": scene_token,
                 "frame_idx": k,
                 "frame_index_12hz": f,
                 "timestamp": frame.timestamp,
-                "prev": sample_tokens[keyframes[k - 1]] if k > 0 else "",
-                "next": sample_tokens[keyframes[k + 1]] if k + 1 < len(keyframes) else "",
+                "prev": tokens[keyframes[k - 1]] if k > 0 else "",
+                "next": tokens[keyframes[k + 1]] if k + 1 < len(keyframes) else "",
                 "ego2global_translation": e_t,
                 "ego2global_rotation": e_r,
                 "lidar2ego_translation": l_t,
                 "lidar2ego_rotation": l_r,
-                "occ_gt_path": gt_rel,
+                "occ_gt_path": _write_ground_truth(job, frame, name, tokens[f]),
                 "cams": cams,
                 "sweeps": sweeps,
             }

@@ -1,0 +1,58 @@
+"""The layering rule, read from the source: osp_model is pure PyTorch + numpy, never ROS."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# What a file under osp_model may not import: the ROS side of the project and ROS itself.
+FORBIDDEN = ("osp_ros", "osp_interfaces", "rclpy", "rosbags", "mcap", "mcap_ros2", "launch", "launch_ros")
+FORBIDDEN_SUFFIX = ("_msgs", "_srvs")  # sensor_msgs, std_msgs, tf2_msgs, ..., std_srvs
+
+
+def _imported(tree: ast.AST) -> list[tuple[int, str]]:
+    """(line, top-level module) of every import, including importlib.import_module("...")."""
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name.split(".")[0]) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.append((node.lineno, node.module.split(".")[0]))
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("import_module", "__import__")
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
+            out.append((node.lineno, node.args[0].value.split(".")[0]))
+    return out
+
+
+def _violations(folder: Path, root: Path = ROOT) -> list[str]:
+    bad = []
+    for path in sorted(folder.rglob("*.py")):
+        for line, mod in _imported(ast.parse(path.read_text(), str(path))):
+            if mod in FORBIDDEN or mod.endswith(FORBIDDEN_SUFFIX):
+                bad.append(f"{path.relative_to(root)}:{line} imports {mod}")
+    return bad
+
+
+def test_osp_model_never_imports_ros() -> None:
+    assert _violations(ROOT / "osp_model") == []
+
+
+def test_the_check_sees_every_form_of_import(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "a.py").write_text("import rclpy\nfrom osp_ros.sync import Frame\n")
+    (pkg / "b.py").write_text("def f():\n    from sensor_msgs.msg import Image\n    return Image\n")
+    (pkg / "c.py").write_text("import importlib\nm = importlib.import_module('osp_ros.replay')\n")
+    (pkg / "d.py").write_text("import numpy, torch\nfrom . import a\n# osp_ros in a comment is fine\n")
+    assert _violations(pkg, tmp_path) == [
+        "pkg/a.py:1 imports rclpy",
+        "pkg/a.py:2 imports osp_ros",
+        "pkg/b.py:2 imports sensor_msgs",
+        "pkg/c.py:2 imports osp_ros",
+    ]
