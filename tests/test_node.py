@@ -942,15 +942,16 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
         def processed(d: DiagnosticArray) -> str:
             return {kv.key: kv.value for kv in _status(d, ": occupancy").values}["frames_processed"]
 
-        # A set already in the worker may still come out: wait for two reports that agree.
-        n = len(ch.diags)
-        ch.wait_for(
-            ch.diags,
-            lambda d: processed(d) == processed(ch.diags[n - 1]),
-            timeout=20.0,
-            start=n,
-            what="a settled frame count",
-        )
+        # A set already in the worker may still come out: wait for two consecutive reports that
+        # agree (not for one that agrees with a fixed report, which a late set makes impossible).
+        last = [processed(ch.diags[-1])]
+
+        def settled(d: DiagnosticArray) -> bool:
+            same = processed(d) == last[0]
+            last[0] = processed(d)
+            return same
+
+        ch.wait_for(ch.diags, settled, timeout=20.0, start=len(ch.diags), what="a settled frame count")
         clouds, diags = len(ch.clouds), len(ch.diags)
         shares = []
         for _ in range(2):  # a busy loop takes a core in every window; a stray GC pass does not
