@@ -212,6 +212,7 @@ def _perturbed_tiny(seed: int = 0) -> OSP:
     return model
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_decoder_paths_agree_on_the_tiny_preset_at_20k_pois() -> None:
     from osp_model import bench
 
@@ -231,7 +232,8 @@ def test_decoder_paths_agree_on_the_tiny_preset_at_20k_pois() -> None:
         assert (out - base).abs().max() <= 1e-4, path
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p == "reference" else p for p in PATHS])
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
+@pytest.mark.parametrize("path", PATHS)
 def test_training_gradients_of_every_path_equal_the_hit_path(path: str) -> None:
     # The decoder and head in float64 on image features that take gradients (what the
     # backbone would get); float32 sums in another order differ by ~1e-4 relative, which

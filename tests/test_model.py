@@ -111,6 +111,7 @@ def test_forward_shapes_and_per_layer_logits(setup):
     assert not torch.allclose(outs[0], outs[-1])
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_chunked_predict_equals_one_pass(setup):
     model, _, _, memory, pts = setup
     with torch.no_grad():
@@ -136,6 +137,7 @@ def test_predict_stops_between_chunks_when_cancelled(setup):
     assert model.predict(memory, pts[:100], cancel=lambda: False).labels.shape == (100,)
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_gated_inference_extremes(setup):
     model, _, _, memory, pts = setup
     with torch.no_grad():
@@ -165,6 +167,7 @@ def test_points_beyond_the_box_and_outside_all_cameras(setup):
     assert model.predict(memory, up).labels.shape == (1,)
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_gradients_reach_every_trainable_part(setup):
     _, cams, images, _, pts = setup
     torch.manual_seed(1)
@@ -204,6 +207,7 @@ def test_separate_gpca_weights_and_groups():
     assert out.labels.shape == (25 * 25 * 8,)
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_volume_baseline_and_plugin(setup):
     model, cams, images, memory, _ = setup
     vol = VolumeBaseline(SMALL, coarse=4).eval()

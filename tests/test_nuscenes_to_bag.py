@@ -314,6 +314,7 @@ def test_keyframes_only_and_errors(tmp_path: Path, capsys) -> None:
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
     from test_replay import make_checkpoint, write_params
 

@@ -98,6 +98,7 @@ def _moving_ego_scene(speed: float = 15.0, frame: int = 12):
     )
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_cameras_expose_at_their_own_time_and_cam2frame_places_them():
     """With the ego at 15 m/s the later cameras see the world from up to 0.6 m further on:
     surface points land in ground-truth voxels with cam2frame (the sensor2lidar of the infos),
@@ -231,6 +232,7 @@ def test_wider_extent_contains_the_occ3d_box():
 # --------------------------------------------------------------------------- classes
 
 
+@pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_classes_present(split):
     # Every scene is built with all 17 classes near the ego's start...
     for i in range(4):
