@@ -33,6 +33,12 @@
     extrinsics_wait: 2.0                           # s auto waits for /tf_static to reach every camera
     calibration_file: ""                           # "" = installed config/calibration_nuscenes.yaml
     base_frame: base_link                          # the calibration's base_frame / the TF target frame
+    # -- ego motion (ro): each camera moved to the anchor image's stamp --
+    ego_motion:
+      source: auto                                 # auto (tf, else odometry, else none) | tf | odometry | none
+      odom_frame: odom                             # /tf lookups: odom_frame -> base_frame at each stamp
+      max_extrapolation: 0.1                       # s past a source's newest sample: beyond, it is stale
+      wait: 0.05                                   # s (wall) a set waits for motion to reach its last image
     model:
       checkpoint: ""                               # "" = the shipped model
       device: cpu                                  # cpu | cuda

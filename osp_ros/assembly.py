@@ -27,6 +27,7 @@ __all__ = [
     "ConfigError",
     "NODE_NAME",
     "build_collector",
+    "build_motion",
     "build_pipeline",
     "camera_frames",
     "check_values",
@@ -34,6 +35,7 @@ __all__ = [
     "intrinsics_from_info",
     "load_checkpoint",
     "load_params_file",
+    "motion_wait",
     "no_extrinsics_reason",
     "no_info_reason",
     "poi_spec",
@@ -205,8 +207,38 @@ def build_collector(values: Mapping[str, Any], drop_log: int | None = 100) -> Se
     )
 
 
-def build_pipeline(values: Mapping[str, Any], model: Any, extrinsics: Any, spec: PoiSpec | None = None):
-    """The node's OccupancyPipeline for these values (spec: from `poi_spec` when None)."""
+def build_motion(
+    values: Mapping[str, Any],
+    buffer: Any,
+    odometry_topic: str,
+    static_lookup: Any = None,
+    offline: bool = False,
+) -> Any:
+    """The node's EgoMotion for these values: TF lookups in `buffer` (a transforms.TransformBuffer
+    that /tf feeds), odometry from `odometry_topic`, in ego_motion.source's order.
+
+    Live, sources keep 10 s of samples and start over when stamps jump back by more than
+    sync.reset_threshold; `offline` (replay, which reads a bag's motion first) keeps all."""
+    from .conversions import norm_frame
+    from .ego_motion import EgoMotion, OdometryMotion, TfMotion
+    from .transforms import CACHE_S
+
+    base = norm_frame(values["base_frame"])
+    cache, jump = (None, None) if offline else (CACHE_S, float(values["sync.reset_threshold"]))
+    buffer.cache_s, buffer.jump_s = cache, jump  # for the dynamic edges it makes from now on
+    return EgoMotion(
+        values["ego_motion.source"],
+        TfMotion(buffer, values["ego_motion.odom_frame"], base),
+        OdometryMotion(odometry_topic, base, static_lookup, cache, jump),
+        float(values["ego_motion.max_extrapolation"]),
+    )
+
+
+def build_pipeline(
+    values: Mapping[str, Any], model: Any, extrinsics: Any, spec: PoiSpec | None = None, motion: Any = None
+):
+    """The node's OccupancyPipeline for these values (spec: from `poi_spec` when None; motion:
+    an EgoMotion from `build_motion`, None: no compensation)."""
     from .pipeline import OccupancyPipeline
 
     return OccupancyPipeline(
@@ -219,6 +251,7 @@ def build_pipeline(values: Mapping[str, Any], model: Any, extrinsics: Any, spec:
         min_confidence=values["min_confidence"],
         cache_frames=values["cache_frames"],
         min_cameras=values["sync.min_cameras"],
+        motion=motion,
     )
 
 
@@ -257,6 +290,13 @@ def intrinsics_from_info(pipeline: Any, camera: str, msg: Any, rectified: bool) 
 
     k, size = camera_info_to_intrinsics(msg, rectified)
     return pipeline.set_intrinsics(camera, k, size, None if rectified else camera_info_distortion(msg))
+
+
+def motion_wait(pipeline: Any, frame_set: FrameSet, wait_s: float) -> None:
+    """Wait (at most wait_s wall seconds) until the pipeline's motion source reaches the set's
+    last image stamp; a set never waits longer, and runs with what there is then."""
+    if pipeline.motion is not None and wait_s > 0:
+        pipeline.motion.wait_for(max(f.stamp_ns for f in frame_set.frames.values()), wait_s)
 
 
 def no_extrinsics_reason(pipeline: Any, frame_set: FrameSet) -> str | None:

@@ -60,12 +60,15 @@ __all__ = [
     "intrinsics_to_camera_info",
     "label_colors",
     "ns_to_stamp",
+    "odometry_msg",
     "pack_rgb",
     "points_to_cloud",
     "rgb_to_compressed_msg",
     "rgb_to_image_msg",
     "stamp_to_ns",
     "static_tf_message",
+    "tf_message",
+    "transform_msg",
     "unpack_rgb",
 ]
 
@@ -667,3 +670,59 @@ def static_tf_message(
         rot.x, rot.y, rot.z, rot.w = x, y, z, w
         out.transforms.append(msg)
     return out
+
+
+def _pose_fields(matrix: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(q (w, x, y, z), t) of a finite rigid 4x4 transform; ValueError otherwise."""
+    from osp_model.geometry import matrix_to_quaternion
+
+    m = np.asarray(matrix, np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"{where}: expected a finite 4x4 transform, got shape {m.shape}")
+    return matrix_to_quaternion(m[:3, :3]), m[:3, 3]
+
+
+def transform_msg(matrix: np.ndarray, stamp: StampLike, parent: str, child: str) -> Any:
+    """geometry_msgs/TransformStamped of a child -> parent 4x4 transform at a stamp."""
+    from geometry_msgs.msg import TransformStamped
+
+    (w, x, y, z), t = _pose_fields(matrix, f"transform {parent} -> {child}")
+    msg = TransformStamped()
+    msg.header = Header(stamp=_time(stamp), frame_id=parent)
+    msg.child_frame_id = child
+    tr, rot = msg.transform.translation, msg.transform.rotation
+    tr.x, tr.y, tr.z = (float(v) for v in t)
+    rot.x, rot.y, rot.z, rot.w = float(x), float(y), float(z), float(w)
+    return msg
+
+
+def tf_message(transforms: list[Any]) -> TFMessage:
+    """tf2_msgs/TFMessage of TransformStamped messages (as /tf carries them)."""
+    from tf2_msgs.msg import TFMessage
+
+    return TFMessage(transforms=list(transforms))
+
+
+def odometry_msg(
+    matrix: np.ndarray,
+    stamp: StampLike,
+    parent: str = "odom",
+    child: str = "base_link",
+    linear: Any = (0.0, 0.0, 0.0),
+    angular: Any = (0.0, 0.0, 0.0),
+) -> Any:
+    """nav_msgs/Odometry: the pose of `child` in `parent` (child -> parent 4x4) at a stamp, and
+    its twist in the child frame (m/s, rad/s); covariances are left zero (unknown)."""
+    from nav_msgs.msg import Odometry
+
+    (w, x, y, z), t = _pose_fields(matrix, f"odometry {parent} -> {child}")
+    msg = Odometry()
+    msg.header = Header(stamp=_time(stamp), frame_id=parent)
+    msg.child_frame_id = child
+    pos, rot = msg.pose.pose.position, msg.pose.pose.orientation
+    pos.x, pos.y, pos.z = (float(v) for v in t)
+    rot.x, rot.y, rot.z, rot.w = float(x), float(y), float(z), float(w)
+    lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+    lin.x, lin.y, lin.z = (float(v) for v in linear)
+    ang.x, ang.y, ang.z = (float(v) for v in angular)
+    return msg

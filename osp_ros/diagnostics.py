@@ -11,8 +11,11 @@ camera   OK     images arrive (age <= stale_timeout), CameraInfo is valid, extri
 node     ERROR  every camera stale or silent (nothing can be predicted)
          WARN   some camera WARN, sets dropped, frames failed or callbacks raised since the
                 last report, a frame over the processing budget since the last report
-                (naming its time), or the last frame ran degraded (fewer cameras)
-         OK     otherwise (also while lazy mode idles: "idle (lazy ...)")
+                (naming its time), the last frame ran degraded (fewer cameras), or it ran
+                without ego-motion compensation although a motion source was asked for or
+                has data (stale, missing: "no ego-motion compensation (<why>)")
+         OK     otherwise (also while lazy mode idles: "idle (lazy ...)"); "no ego-motion
+                compensation" is added when the node has no motion source at all
 
 The node's message names the cameras at fault, e.g. "stale: CAM_BACK; 3 sets dropped".
 Counters since start, per-reason drops, latencies and rates go into the values.
@@ -115,6 +118,8 @@ class NodeStatus:
     queries: int = 0
     queries_failed: int = 0
     callback_errors: int = 0  # callbacks that raised (caught: the node goes on)
+    ego_motion: str = ""  # the last frame's motion source ("none": not compensated, "": no frame yet)
+    ego_motion_reason: str = ""  # why it was not compensated although a source was asked for or has data
 
 
 def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> tuple[int, str]:
@@ -145,6 +150,14 @@ def _kv(key: str, value: object) -> KeyValue:
 
 def _ms(v: float | None) -> str:
     return "n/a" if v is None else f"{v * 1e3:.1f}"
+
+
+def _motion_value(st: NodeStatus) -> str:
+    if not st.ego_motion:
+        return "n/a"
+    if st.ego_motion == "none":
+        return "none (no ego-motion compensation" + (f": {st.ego_motion_reason})" if st.ego_motion_reason else ")")
+    return st.ego_motion
 
 
 class DiagnosticsBuilder:
@@ -191,6 +204,30 @@ class DiagnosticsBuilder:
 
     def _summary(self, st: NodeStatus, silent: list[str], cam_problems: dict[str, str]) -> DiagnosticStatus:
         dropped = Counter(st.dropped)
+        parts = self._problems(st, dropped, silent, cam_problems)
+        if st.cameras and len(silent) == len(st.cameras):
+            level = ERROR
+            parts.insert(0, "all cameras stale")
+        elif parts:
+            level = WARN
+        else:
+            level = OK
+        if parts:
+            msg = "; ".join(parts)
+        elif st.lazy_idle:
+            msg = f"idle (lazy: no cloud subscriber, no query), {st.frames_processed} frames"
+        else:
+            msg = f"ok, {st.frames_processed} frames"
+        if not parts and st.ego_motion == "none":
+            msg += "; no ego-motion compensation"
+        s = DiagnosticStatus(
+            level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
+        )
+        s.values = _summary_values(st, dropped)
+        return s
+
+    def _problems(self, st: NodeStatus, dropped: Counter, silent: list[str], cam_problems: dict[str, str]) -> list:
+        """The node's problems, what is new since the last report counted as news once."""
         new_drops = dropped - self._prev_dropped
         self._prev_dropped = dropped
         new_failed = max(0, st.frames_failed - self._prev_failed)
@@ -223,41 +260,31 @@ class DiagnosticsBuilder:
             )
         if st.last_missing:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
-        if st.cameras and len(silent) == len(st.cameras):
-            level = ERROR
-            parts.insert(0, "all cameras stale")
-        elif parts:
-            level = WARN
-        else:
-            level = OK
-        if parts:
-            msg = "; ".join(parts)
-        elif st.lazy_idle:
-            msg = f"idle (lazy: no cloud subscriber, no query), {st.frames_processed} frames"
-        else:
-            msg = f"ok, {st.frames_processed} frames"
-        s = DiagnosticStatus(
-            level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
-        )
-        s.values = [
-            _kv("frames_processed", st.frames_processed),
-            _kv("frames_failed", st.frames_failed),
-            _kv("sets_emitted", st.sets_emitted),
-            _kv("sets_superseded", st.superseded),
-            _kv("sync_resets", st.resets),
-            _kv("dropped_total", sum(dropped.values())),
-            *[_kv(f"dropped[{r}]", k) for r, k in sorted(dropped.items())],
-            _kv("inference_ms", _ms(st.inference_s)),
-            _kv("processing_ms", _ms(st.processing_s)),
-            _kv("max_processing_time_s", f"{st.max_processing_time:g}"),
-            _kv("slow_frames", st.slow_frames),
-            _kv("sets_skipped_lazy", st.skipped_lazy),
-            _kv("extrinsics", st.extrinsics or "n/a"),
-            _kv("end_to_end_ms", _ms(st.end_to_end_s)),
-            _kv("points_published", st.points_published),
-            _kv("queries", st.queries),
-            _kv("queries_failed", st.queries_failed),
-            _kv("callback_errors", st.callback_errors),
-            _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
-        ]
-        return s
+        if st.ego_motion_reason:
+            parts.append(f"no ego-motion compensation ({st.ego_motion_reason})")
+        return parts
+
+
+def _summary_values(st: NodeStatus, dropped: Counter) -> list[KeyValue]:
+    return [
+        _kv("frames_processed", st.frames_processed),
+        _kv("frames_failed", st.frames_failed),
+        _kv("sets_emitted", st.sets_emitted),
+        _kv("sets_superseded", st.superseded),
+        _kv("sync_resets", st.resets),
+        _kv("dropped_total", sum(dropped.values())),
+        *[_kv(f"dropped[{r}]", k) for r, k in sorted(dropped.items())],
+        _kv("inference_ms", _ms(st.inference_s)),
+        _kv("processing_ms", _ms(st.processing_s)),
+        _kv("max_processing_time_s", f"{st.max_processing_time:g}"),
+        _kv("slow_frames", st.slow_frames),
+        _kv("sets_skipped_lazy", st.skipped_lazy),
+        _kv("extrinsics", st.extrinsics or "n/a"),
+        _kv("end_to_end_ms", _ms(st.end_to_end_s)),
+        _kv("points_published", st.points_published),
+        _kv("queries", st.queries),
+        _kv("queries_failed", st.queries_failed),
+        _kv("callback_errors", st.callback_errors),
+        _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
+        _kv("ego_motion", _motion_value(st)),
+    ]

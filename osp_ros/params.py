@@ -20,6 +20,9 @@ Semantics worth knowing:
 - `images_rectified`: true projects with CameraInfo P; false with K, undistorting with D.
 - `class_names` is declared read-only beside these (the model's classes, index = label; its
   value cannot be overridden): consumers read it with `ros2 param get`.
+- `ego_motion.source`: auto (default) moves each camera to the anchor image's stamp by the
+  ego's motion from /tf (`ego_motion.odom_frame` -> base_frame), else from nav_msgs/Odometry
+  on ~/input/odometry, else none (calibrated extrinsics); osp_ros/ego_motion.py.
 - `sync.min_cameras`: the fewest cameras a frame may run with when cameras are stale or
   lack CameraInfo (degraded mode); set it to the number of cameras to disable degraded mode.
 """
@@ -189,6 +192,38 @@ PARAMS: tuple[ParamSpec, ...] = (
         "Frame of the published cloud and of query points; the calibration's base_frame, or the TF frame the "
         "camera frames are looked up in.",
         True,
+    ),
+    # -- ego motion -----------------------------------------------------------------------------
+    ParamSpec(
+        "ego_motion.source",
+        "auto",
+        "Ego-motion compensation: each camera's extrinsic moved to the anchor image's stamp by the ego's motion "
+        "since its own image stamp. auto: from /tf (ego_motion.odom_frame -> base_frame) when it has it, else "
+        "nav_msgs/Odometry on ~/input/odometry, else none; tf or odometry: only that one; none: off.",
+        True,
+        choices=("auto", "tf", "odometry", "none"),
+    ),
+    ParamSpec(
+        "ego_motion.odom_frame",
+        "odom",
+        "The fixed frame /tf lookups of base_frame go through (the parent of the odometry's TF, e.g. odom or map).",
+        True,
+    ),
+    ParamSpec(
+        "ego_motion.max_extrapolation",
+        0.1,
+        "Seconds past a motion source's newest (or before its oldest) sample that a stamp is still extrapolated; "
+        "further, the source is stale for that set (WARN, next source or no compensation).",
+        True,
+        range=(0.0, 10.0),
+    ),
+    ParamSpec(
+        "ego_motion.wait",
+        0.05,
+        "Wall seconds the inference thread waits for a motion source to reach a set's last image stamp before "
+        "it runs the set with what there is (never longer).",
+        True,
+        range=(0.0, 5.0),
     ),
     ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
     ParamSpec("model.device", "cpu", "Torch device for the model: cpu or cuda.", True, choices=("cpu", "cuda")),

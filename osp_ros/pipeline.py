@@ -12,6 +12,14 @@ Frames
     a new /tf_static, takes effect at once and invalidates what depends on the geometry).
     An image must have the size its CameraInfo states.
 
+Ego motion
+    With an `ego_motion.EgoMotion`, each camera's extrinsic is its calibrated one moved to
+    the anchor image's stamp by the ego's motion between its own image stamp and the anchor's
+    (the geometry the model is trained with); the PoIs, the observed test and the cloud are in
+    base_frame at the anchor stamp. Without one, or when no motion source answers the set,
+    the cameras stay at their calibrated extrinsics and the FrameResult says why
+    (`ego_motion`, `ego_motion_reason`).
+
 Degraded mode (a camera missing, stale, without CameraInfo, or with an undecodable image)
     The frame runs with the cameras it has: `model.encode` sees N < 6 images (the Cameras
     tensors have N rows). Whatever the camera count, a point that no camera of the frame
@@ -57,6 +65,7 @@ from osp_model.preprocess import prepare_images
 from . import undistort
 from .calibration import ExtrinsicsSource
 from .conversions import compressed_to_rgb, image_to_rgb, label_colors
+from .ego_motion import NO_COMPENSATION, Compensation, EgoMotion
 from .poi_params import CameraGeometry, PoiError, PoiSpec
 from .sync import FrameSet
 
@@ -88,6 +97,9 @@ class FrameResult:
     num_observed: int  # of them, seen by some camera (and predicted)
     work_fraction: float  # point-layer work done (1.0 without gating)
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    ego_motion: str = "none"  # the compensation's source label ("none": calibrated extrinsics)
+    ego_motion_reason: str = ""  # why none although a motion source was asked for or has data
+    extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> base at the anchor stamp
 
     @property
     def degraded(self) -> bool:
@@ -139,8 +151,10 @@ class OccupancyPipeline:
         cache_frames: int = 3,
         min_cameras: int = 1,
         chunk_size: int = 16384,
+        motion: EgoMotion | None = None,
     ) -> None:
         self.model = model.eval()
+        self.motion = motion
         self.cfg = model.cfg
         self.extrinsics = extrinsics
         self.camera_names = tuple(camera_names)
@@ -343,7 +357,8 @@ class OccupancyPipeline:
         stamp = int(frame_set.stamp_ns)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        images, ks, ts, used, errors = self._gather(frame_set)
+        comp = self.compensation(frame_set)
+        images, ks, ts, used, errors = self._gather(frame_set, comp)
         if len(used) < self.min_cameras:
             why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
             raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
@@ -353,25 +368,16 @@ class OccupancyPipeline:
         cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size, slots)
         t1 = time.perf_counter()
         timings["decode_images"] = t1 - t0
-        try:
-            with torch.inference_mode():
-                memory = self.model.encode(x[None].to(self.device), cameras.to(self.device))
-        except _MODEL_ERRORS as exc:
-            raise PipelineError(f"frame {stamp}: model.encode failed: {type(exc).__name__}: {exc}") from exc
+        used_t = tuple(used)
+        memory = self._encode(stamp, x, cameras, used_t)
         t2 = time.perf_counter()
         timings["encode"] = t2 - t1
-        used_t = tuple(used)
         with self._lock:
-            if self._cache and stamp < next(reversed(self._cache)):
-                self._cache.clear()  # time went back: a new timeline
-            self._cache.pop(stamp, None)
-            self._cache[stamp] = _Cached(stamp, memory, used_t)
-            while len(self._cache) > self.cache_frames:
-                self._cache.popitem(last=False)
             threshold, publish_free, min_conf = self.confidence_threshold, self.publish_free, self.min_confidence
-
         points = self._current_points()
-        observed = self._observed(points, cameras, used_t)
+        # Compensated cameras move every frame: their observed mask is their own.
+        geometry = None if comp.source == "none" else np.stack(ts).tobytes()
+        observed = self._observed(points, cameras, used_t, geometry)
         pts_obs = points[observed]
         try:
             pred = self.model.predict(
@@ -403,12 +409,39 @@ class OccupancyPipeline:
             num_observed=int(observed.sum()),
             work_fraction=float(pred.work_fraction),
             timings=timings,
+            ego_motion=comp.label,
+            ego_motion_reason=comp.reason,
+            extrinsics=dict(zip(used, ts, strict=True)),
         )
         timings["pack"] = time.perf_counter() - t3
         return result
 
-    def _gather(self, frame_set: FrameSet) -> tuple[list, list, list, list, dict[str, str]]:
-        """(images, K, cam2base, cameras, {camera: why left out}) of the set's usable cameras."""
+    def compensation(self, frame_set: FrameSet) -> Compensation:
+        """The ego-motion compensation of a set (NO_COMPENSATION without a motion source)."""
+        if self.motion is None:
+            return NO_COMPENSATION
+        return self.motion.compensation(frame_set.stamp_ns, {c: f.stamp_ns for c, f in frame_set.frames.items()})
+
+    def _encode(self, stamp: int, x: torch.Tensor, cameras: Cameras, used: tuple[str, ...]) -> Any:
+        """model.encode of a frame, cached under its stamp (a stamp older than the newest cached
+        one starts a new timeline)."""
+        try:
+            with torch.inference_mode():
+                memory = self.model.encode(x[None].to(self.device), cameras.to(self.device))
+        except _MODEL_ERRORS as exc:
+            raise PipelineError(f"frame {stamp}: model.encode failed: {type(exc).__name__}: {exc}") from exc
+        with self._lock:
+            if self._cache and stamp < next(reversed(self._cache)):
+                self._cache.clear()  # time went back: a new timeline
+            self._cache.pop(stamp, None)
+            self._cache[stamp] = _Cached(stamp, memory, used)
+            while len(self._cache) > self.cache_frames:
+                self._cache.popitem(last=False)
+        return memory
+
+    def _gather(self, frame_set: FrameSet, comp: Compensation) -> tuple[list, list, list, list, dict[str, str]]:
+        """(images, K, cam2base at the anchor stamp, cameras, {camera: why left out}) of the
+        set's usable cameras."""
         images, ks, ts, used = [], [], [], []
         errors: dict[str, str] = {}
         for cam in self.camera_names:
@@ -430,7 +463,7 @@ class OccupancyPipeline:
                 continue
             images.append(rgb)
             ks.append(intr[0])
-            ts.append(t)
+            ts.append(comp.apply(cam, t))
             used.append(cam)
         return images, ks, ts, used, errors
 
@@ -447,9 +480,12 @@ class OccupancyPipeline:
             rgb = undistort.remap(rgb, entry[1])
         return rgb, ""
 
-    def _observed(self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...]) -> np.ndarray:
-        # The mask depends on the PoIs and the camera geometry only: cache it per camera subset.
-        key = (id(points), used)
+    def _observed(
+        self, points: np.ndarray, cameras: Cameras, used: tuple[str, ...], geometry: bytes | None = None
+    ) -> np.ndarray:
+        # The mask depends on the PoIs and the camera geometry only: cache it per camera subset
+        # (and per compensated geometry, which `geometry` names).
+        key = (id(points), used, geometry)
         with self._lock:
             entry = self._observed_cache.get(key)
         if entry is not None and entry[0] is points:

@@ -9,6 +9,10 @@ Inputs, per camera (private names: a namespace and the node name apply; every on
     ~/input/<camera>/image/compressed   sensor_msgs/CompressedImage  (image_transport: compressed)
     ~/input/<camera>/camera_info        sensor_msgs/CameraInfo
 
+and one for the ego's motion (osp_ros/ego_motion.py; /tf is read as it is, like /tf_static):
+
+    ~/input/odometry                    nav_msgs/Odometry
+
 `camera_topics` resolves them as image_transport's camera subscriber lays them out: remapping
 the base `.../image` is enough, `/compressed` is then `<base>/compressed` and `camera_info`
 the sibling `<base's parent>/camera_info`; a remap of `.../image/compressed` or
@@ -18,9 +22,10 @@ Remap presets (`preset_remaps`, `osp remaps PRESET` prints them as `--ros-args` 
 the launch file takes `inputs:=PRESET`):
 
     nuscenes   /<camera>/image_rect_compressed, /<camera>/camera_info   (the Foxglove nuScenes
-               converter's names; osp's fixture bag and `osp nuscenes-to-bag` use them)
+               converter's names; osp's fixture bag and `osp nuscenes-to-bag` use them), /odom
     autoware   /sensing/camera/camera<N>/image_rect_color[/compressed],
-               /sensing/camera/camera<N>/camera_info, N = the camera's index in `cameras`
+               /sensing/camera/camera<N>/camera_info, N = the camera's index in `cameras`,
+               /localization/kinematic_state
     none       the private names as they are
 """
 
@@ -39,6 +44,8 @@ __all__ = [
     "input_names",
     "nuscenes_image_topic",
     "nuscenes_info_topic",
+    "NUSCENES_ODOMETRY_TOPIC",
+    "ODOMETRY_NAME",
     "parse_remap",
     "preset_remaps",
     "remap_args",
@@ -47,6 +54,9 @@ __all__ = [
 PRESETS = ("none", "nuscenes", "autoware")
 CLOUD_NAME = "~/occupancy"
 QUERY_NAME = "~/query_points"
+ODOMETRY_NAME = "~/input/odometry"
+NUSCENES_ODOMETRY_TOPIC = "/odom"  # where osp's fixture and `osp nuscenes-to-bag` put nav_msgs/Odometry
+AUTOWARE_ODOMETRY_TOPIC = "/localization/kinematic_state"
 
 
 @dataclass(frozen=True)
@@ -108,7 +118,7 @@ def nuscenes_info_topic(camera: str) -> str:
 
 
 def preset_remaps(preset: str, cameras: Sequence[str]) -> list[tuple[str, str]]:
-    """Remap rules (from, to) of a preset for these cameras, in camera order."""
+    """Remap rules (from, to) of a preset for these cameras, in camera order, then odometry's."""
     if preset not in PRESETS:
         raise ValueError(f"unknown remap preset {preset!r}; known: {', '.join(PRESETS)}")
     rules: list[tuple[str, str]] = []
@@ -127,6 +137,9 @@ def preset_remaps(preset: str, cameras: Sequence[str]) -> list[tuple[str, str]]:
                 (names.compressed, f"{base}/image_rect_color/compressed"),
                 (names.info, f"{base}/camera_info"),
             ]
+    odometry = {"nuscenes": NUSCENES_ODOMETRY_TOPIC, "autoware": AUTOWARE_ODOMETRY_TOPIC}.get(preset)
+    if odometry:
+        rules.append((ODOMETRY_NAME, odometry))
     return rules
 
 

@@ -86,7 +86,8 @@ def test_remapper_resolves_as_rcl_does() -> None:
 def test_osp_remaps_prints_the_preset(capsys) -> None:
     assert osp_main(["remaps", "autoware", "--cameras", "CAM_FRONT,CAM_BACK"]) == 0
     words = capsys.readouterr().out.split()
-    assert words[::2] == ["-r"] * 6
+    assert words[::2] == ["-r"] * 7  # three per camera, then the odometry's
+    assert words[-1] == "~/input/odometry:=/localization/kinematic_state"
     assert [parse_remap(w) for w in words[1::2]] == preset_remaps("autoware", ["CAM_FRONT", "CAM_BACK"])
 
 

@@ -1,6 +1,5 @@
 """The synthetic world: determinism, ground-truth consistency, classes, the written layout."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -19,6 +18,8 @@ from osp_model.data.world import (
 )
 from osp_model.geometry import project_points, quaternion_to_matrix, rigid_transform
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG, rig_arrays
+
+from helpers.motion import moving_ego_scene
 
 SCALE = 0.1  # 90 x 160 images
 C_DRIVEABLE = CLASS_NAMES.index("driveable_surface")
@@ -83,25 +84,11 @@ def _pixel_hits(fr, scale):
     return origins[cam], dirs, dist, fr.classes.reshape(-1)
 
 
-def _moving_ego_scene(speed: float = 15.0, frame: int = 12):
-    """A scene whose ego passes its usual place at `frame` at `speed`, every object parked
-    where it is then: only the ego moves."""
-    scene = make_scene(scene_seed(0, "train", 3), num_frames=frame + 1)
-    x0, d, v = scene.ego_track
-    t = scene.time(frame)
-    return dataclasses.replace(
-        scene,
-        ego_track=(x0 + (v - speed) * t, d, speed),
-        obj_moving=np.zeros_like(scene.obj_moving),
-        obj_pose=scene.object_poses(frame),
-    )
-
-
 def test_cameras_expose_at_their_own_time_and_cam2frame_places_them():
     """With the ego at 15 m/s the later cameras see the world from up to 0.6 m further on:
     surface points land in ground-truth voxels with cam2frame (the sensor2lidar of the infos),
     and visibly less often with the calibrated rig alone."""
-    scene = _moving_ego_scene()
+    scene = moving_ego_scene()
     fr = render_frame(scene, 12, scale=0.15)
     offsets = camera_time_offsets()
     late = CAMERA_NAMES.index("CAM_FRONT_LEFT")
