@@ -10,6 +10,8 @@ Topics and services (node name `occupancy_node`; private names follow its namesp
                   (remap them; remapping the base .../image moves the other two with it:
                   osp_ros/topics.py)
                 /tf_static                          tf2_msgs/TFMessage, transient local (extrinsics)
+                /tf                                 tf2_msgs/TFMessage (ego motion: odom -> base_link)
+                ~/input/odometry                    nav_msgs/Odometry (ego motion without /tf)
     publishes   ~/occupancy   sensor_msgs/PointCloud2 in base_frame, stamped with the anchor
                               image's stamp; fields x y z confidence rgb label (label uint32,
                               osp_ros.conversions layout, point_step 24)
@@ -25,6 +27,10 @@ Data flow (one module per stage; these classes only wire them):
     pipeline.OccupancyPipeline.process -> conversions.points_to_cloud -> publish.
     Extrinsics: /tf_static and each CameraInfo's frame_id -> extrinsics.NodeExtrinsics (tf,
     yaml or auto, decided in housekeeping and logged) -> the pipeline looks them up per frame.
+    Ego motion: /tf and ~/input/odometry -> ego_motion.EgoMotion -> the pipeline moves each
+    camera to the anchor image's stamp; the worker waits at most ego_motion.wait for the
+    source to reach a set's last image stamp, and a stale or missing source only means that
+    set runs uncompensated (WARN with the reason, "no ego-motion compensation" in diagnostics).
 
 Two node kinds share this work (`_OccupancyCore`): `OccupancyNode` configures and activates
 itself at construction; `lifecycle_node.OccupancyLifecycleNode` is a managed node whose
@@ -79,6 +85,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -104,7 +111,7 @@ from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
 from .query import QueryError, query_points_from_request
 from .sync import FrameSet, LatestSlot
-from .topics import CLOUD_NAME, QUERY_NAME, camera_topics
+from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
@@ -119,6 +126,16 @@ TF_STATIC_QOS = QoSProfile(  # what tf2_ros' static listener asks for: latched, 
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
+TF_QOS = QoSProfile(  # tf2_ros' listener's: reliable, volatile, a deep queue
+    history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+)
+
+
+def _odometry_qos() -> QoSProfile:
+    """A fresh profile (overrides are applied in place): best effort matches reliable and
+    best-effort publishers alike; deep enough for 50 Hz odometry behind a busy executor."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
 
 # Runtime parameters the pipeline applies (the rest are read by the node itself).
 _PIPELINE_PARAMS = ("confidence_threshold", "publish_free", "min_confidence", "cache_frames")
@@ -184,11 +201,12 @@ class _OccupancyCore:
             assembly.check_values(v)
             self.base_frame = norm_frame(v["base_frame"])
             self.extrinsics = self._build_extrinsics(v)
+            self.motion = self._build_motion(v)
             self.cameras = self._resolve_cameras(v)
             spec = assembly.poi_spec(v)
             torch.set_num_threads(int(v["model.threads"]))
             model, path = assembly.load_checkpoint(v["model.checkpoint"], v["model.device"])
-            self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec)
+            self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec, self.motion)
             self.collector = assembly.build_collector(v)
         except assembly.ConfigError as exc:
             raise StartupError(str(exc)) from None
@@ -232,6 +250,18 @@ class _OccupancyCore:
             self.get_logger().info(f"extrinsics from /tf_static in {self.base_frame} (extrinsics_source tf)")
         return ext
 
+    def _build_motion(self, v: dict[str, Any]) -> Any:
+        buffer = self.extrinsics.tf.buffer  # /tf joins /tf_static's tree: frames in between are found
+        topic = self.resolve_topic_name(ODOMETRY_NAME)
+        motion = assembly.build_motion(v, buffer, topic, lambda target, source: buffer.lookup(target, source))
+        mode = v["ego_motion.source"]
+        if mode == "none":
+            self.get_logger().info("no ego-motion compensation (ego_motion.source none)")
+        else:
+            order = " else ".join(s.label for s in motion.sources)
+            self.get_logger().info(f"ego motion ({mode}): {order}, at each image's stamp")
+        return motion
+
     def _resolve_cameras(self, v: dict[str, Any]) -> dict[str, _Camera]:
         def resolve(name: str) -> str:
             return self.resolve_topic_name(name)
@@ -268,6 +298,7 @@ class _OccupancyCore:
         self._queries = 0
         self._queries_failed = 0
         self._callback_errors = 0
+        self._ego_motion, self._ego_motion_reason = "", ""  # the last frame's
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
     # -- activate / deactivate ---------------------------------------------------------------------
@@ -280,13 +311,13 @@ class _OccupancyCore:
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         )
 
-    def _subscribe(self, msg_type: Any, topic: str, callback: Any, group: Any) -> None:
+    def _subscribe(self, msg_type: Any, topic: str, callback: Any, group: Any, qos: QoSProfile | None = None) -> None:
         try:
             sub = self.create_subscription(
                 msg_type,
                 topic,
                 callback,
-                self._camera_qos(),  # a fresh profile: the overrides are applied to it in place
+                qos or self._camera_qos(),  # a fresh profile: the overrides are applied to it in place
                 callback_group=group,
                 qos_overriding_options=QoSOverridingOptions.with_default_policies(),
             )
@@ -309,10 +340,18 @@ class _OccupancyCore:
             self._subscribe(
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
-        if v["extrinsics_source"] != "yaml":
+        motion = v["ego_motion.source"]
+        if v["extrinsics_source"] != "yaml" or motion != "none":  # the motion's frames in between, too
             cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
+        if motion in ("auto", "tf"):
+            cb = lambda m: self._guarded(self._on_tf, m)  # noqa: E731
+            sub = self.create_subscription(TFMessage, "/tf", cb, TF_QOS, callback_group=sensors)
+            self._entities.append(("subscription", sub))
+        if motion in ("auto", "odometry"):
+            cb = lambda m: self._guarded(self._on_odometry, m)  # noqa: E731
+            self._subscribe(Odometry, self.motion.odometry.topic, cb, sensors, _odometry_qos())
         self._entities += [
             ("service", self.create_service(QueryPoints, QUERY_NAME, self._on_query, callback_group=service)),
             ("timer", self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), sensors)),
@@ -411,6 +450,18 @@ class _OccupancyCore:
             self.get_logger().warning(
                 f"/tf_static: {exc}; that transform is ignored", throttle_duration_sec=LOG_THROTTLE
             )
+
+    def _on_tf(self, msg: TFMessage) -> None:
+        try:
+            self.motion.add_tf(msg)
+        except ValueError as exc:  # TransformError
+            self.get_logger().warning(f"/tf: {exc}; that transform is ignored", throttle_duration_sec=LOG_THROTTLE)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        try:
+            self.motion.add_odometry(msg)
+        except ValueError as exc:  # TransformError
+            self.get_logger().warning(f"{exc}; that message is ignored", throttle_duration_sec=LOG_THROTTLE)
 
     def _bad_image(self, camera: str, reason: str) -> None:
         cam = self.cameras[camera]
@@ -512,6 +563,7 @@ class _OccupancyCore:
             self._skipped_lazy += idle
         if idle:
             return
+        assembly.motion_wait(self.pipeline, frame_set, float(self.values["ego_motion.wait"]))
         try:
             result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
         except Cancelled:
@@ -526,11 +578,25 @@ class _OccupancyCore:
         for cam, err in result.camera_errors.items():
             if err.startswith("bad image"):
                 self._bad_image(cam, err)
+        self._motion_note(result)
         cloud = assembly.result_to_cloud(result, self.base_frame)
         if not self.context.ok() or self._stop.is_set():
             return
         self.cloud_pub.publish(cloud)
         self._frame_done(result, infer, time.perf_counter() - t0)
+
+    def _motion_note(self, result: Any) -> None:
+        """Log a change of the motion source (once) and an uncompensated set's reason (WARN)."""
+        line = self.motion.transition(result.ego_motion, result.ego_motion_reason)
+        if line:
+            self.get_logger().info(line)
+        if result.ego_motion_reason:
+            self.get_logger().warning(
+                f"set {result.stamp_ns / 1e9:.3f} s without ego-motion compensation: {result.ego_motion_reason}",
+                throttle_duration_sec=LOG_THROTTLE,
+            )
+        with self._stats_lock:
+            self._ego_motion, self._ego_motion_reason = result.ego_motion, result.ego_motion_reason
 
     def _frame_done(self, result: Any, infer: float, processing: float) -> None:
         now_ns = self.get_clock().now().nanoseconds
@@ -665,6 +731,8 @@ class _OccupancyCore:
                 queries=self._queries,
                 queries_failed=self._queries_failed,
                 callback_errors=self._callback_errors,
+                ego_motion=self._ego_motion,
+                ego_motion_reason=self._ego_motion_reason,
             )
 
     def _diagnose(self) -> None:

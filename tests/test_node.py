@@ -1,10 +1,11 @@
 """The occupancy node across real processes: a fake camera rig publishes six JPEG streams,
-CameraInfo, /clock and /tf_static under nuScenes bag names; the node runs in its own process
-with a random `tiny` checkpoint, in a namespace, with the shipped `/**:` params file and the
-`nuscenes` remap preset, taking its extrinsics from the live /tf_static; this process checks
-the cloud (equal to an in-process pipeline on the YAML calibration: TF gives the same
-extrinsics), the query service, remote parameter changes, QoS overrides, diagnostics and
-shutdown. Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
+CameraInfo, /clock, /tf_static and the odometry of an ego at 15 m/s under nuScenes bag names;
+the node runs in its own process with a random `tiny` checkpoint, in a namespace, with the
+shipped `/**:` params file and the `nuscenes` remap preset, taking its extrinsics from the
+live /tf_static and its ego motion from /odom; this process checks the cloud (equal to an
+in-process pipeline on the YAML calibration given the same odometry: TF gives the same
+extrinsics), the query service, remote parameter changes, QoS overrides, diagnostics, the
+odometry stopping and coming back, and shutdown. Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 
 Also here, without ROS processes: the params file mirrors osp_ros.params, the launch file's
 arguments and remaps (with stand-ins for launch and launch_ros, which are not on PyPI), the
@@ -50,6 +51,7 @@ from osp_model.rig import CAMERA_NAMES
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
 from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
+from osp_ros.ego_motion import EgoMotion, OdometryMotion
 from osp_ros.load_test import cpu_seconds
 from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.pipeline import OccupancyPipeline
@@ -60,7 +62,7 @@ from osp_ros.topics import preset_remaps, remap_args
 from helpers import frames
 from helpers.model import balance_free
 from helpers.procs import random_domain, ros_env, stop
-from helpers.timing import scaled, wait_for_text
+from helpers.timing import read_text, scaled, wait_for_text, wait_until
 
 pytestmark = [pytest.mark.ros]
 
@@ -164,7 +166,7 @@ def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path)
     remaps = node.kwargs["remappings"]
     assert remaps[0] == ("~/input/CAM_FRONT/image/compressed", "/front/jpeg")  # the file's rule first: it wins
     assert ("~/input/CAM_BACK/camera_info", "/sensing/camera/camera3/camera_info") in remaps
-    assert len(remaps) == 1 + 3 * len(CAMERA_NAMES)
+    assert len(remaps) == 1 + 3 * len(CAMERA_NAMES) + 1  # the file's, the cameras', the odometry's
     config.update(lifecycle="true", inputs="none", remaps_file="")
     (node,) = opaque(SimpleNamespace(launch_configurations=config))
     assert type(node).__name__ == "LifecycleNode" and node.kwargs["executable"] == "occupancy_lifecycle_node"
@@ -517,13 +519,15 @@ class Checker:
 
 
 class Reference:
-    """The same checkpoint in this process, fed the same images through the same pipeline."""
+    """The same checkpoint in this process, fed the same images (and with `motion`, the same
+    odometry as the publisher's --odometry) through the same pipeline."""
 
-    def __init__(self, checkpoint: Path) -> None:
+    def __init__(self, checkpoint: Path, motion: bool = False) -> None:
         torch.set_num_threads(1)  # as the node (model.threads 1): identical float paths
         model, _ = load_model(checkpoint)
         self.extrinsics = YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")
         self.model = model
+        self.motion = motion
         self._pipes: dict[tuple, OccupancyPipeline] = {}
 
     def pipeline(self, pois: Any) -> OccupancyPipeline:
@@ -538,14 +542,21 @@ class Reference:
             self._pipes[key] = pipe
         return self._pipes[key]
 
-    def process(self, stamp_ns: int, box: Any = BOX, cameras=CAMERA_NAMES):
-        """(FrameResult, pipeline) of the rig's frame at an anchor stamp, from `cameras` only."""
+    def process(self, stamp_ns: int, box: Any = BOX, cameras=CAMERA_NAMES, motion: bool | None = None):
+        """(FrameResult, pipeline) of the rig's frame at an anchor stamp, from `cameras` only,
+        compensated with the odometry around it when `motion` (default: the Reference's)."""
         i = frames.frame_index(stamp_ns)
         _, _, size = frames.rig()
         fs = FrameSet(
             stamp_ns, {c: Frame(c, frames.stamp(c, i), frames.jpeg(CAMERA_NAMES.index(c), i, size)) for c in cameras}
         )
         pipe = self.pipeline(box)
+        pipe.motion = None
+        if self.motion if motion is None else motion:
+            # The samples around frame i (sent with frames i-2 .. i): what the node interpolates.
+            pipe.motion = EgoMotion("auto", odometry=OdometryMotion("/odom", "base_link"))
+            for msg in [m for j in (i - 2, i - 1, i) for m in frames.odometry(j)]:
+                pipe.motion.add_odometry(msg)
         return pipe.process(fs), pipe
 
 
@@ -561,7 +572,7 @@ def graph(tmp_path_factory, checkpoint: Path):
     try:
         with open(tmp / "publisher.log", "wb") as log:
             pub = subprocess.Popen(
-                [sys.executable, str(HELPERS / "publisher.py"), str(control)],
+                [sys.executable, str(HELPERS / "publisher.py"), str(control), "--odometry"],
                 env=env,
                 cwd=REPO,
                 stdout=log,
@@ -569,7 +580,9 @@ def graph(tmp_path_factory, checkpoint: Path):
             )
         procs.append(pub)
         with open(tmp / "node.log", "wb") as log:
-            node = subprocess.Popen(_node_cmd(checkpoint), env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+            # A generous ego_motion.wait: under load the odometry callback may run after the last image's.
+            cmd = _node_cmd(checkpoint, "-p", "ego_motion.wait:=1.0")
+            node = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         procs.append(node)
         checker = Checker(domain)
         g = SimpleNamespace(checker=checker, node=node, pub=pub, control=control, tmp=tmp)
@@ -577,7 +590,7 @@ def graph(tmp_path_factory, checkpoint: Path):
             f"\n--- node log ---\n{_tail(tmp / 'node.log')}\n--- publisher log "
             f"---\n{_tail(tmp / 'publisher.log', 1000)}"
         )
-        g.ref = Reference(checkpoint)
+        g.ref = Reference(checkpoint, motion=True)
         try:
             checker.wait_for(checker.clouds, lambda m: True, timeout=90.0, what="first cloud")
         except AssertionError as exc:
@@ -625,7 +638,7 @@ def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
     frames.frame_index(stamp)  # the anchor (CAM_FRONT) image's stamp, exactly
     ref, _ = graph.ref.process(stamp)
     got = cloud_to_points(cloud)
-    assert ref.cameras == CAMERA_NAMES
+    assert ref.cameras == CAMERA_NAMES and ref.ego_motion == "odometry /odom"
     assert 0 < len(ref.label) < ref.num_observed  # some free points were dropped: the count means something
     assert cloud.width == len(ref.label)  # the non-free predictions, no more, no less
     np.testing.assert_array_equal(got["xyz"], ref.xyz)
@@ -633,6 +646,9 @@ def test_cloud_layout_and_content_equal_the_in_process_pipeline(graph) -> None:
     np.testing.assert_array_equal(got["confidence"], ref.confidence)
     np.testing.assert_array_equal(got["rgb"], ref.rgb)
     assert FREE not in got["label"]
+    # The node moved its cameras by the ego's motion: the uncompensated pipeline differs.
+    off, _ = graph.ref.process(stamp, motion=False)
+    assert len(off.label) != len(ref.label) or not np.array_equal(off.confidence, got["confidence"])
 
 
 def test_namespace_remapped_inputs_tf_and_qos_overrides(graph) -> None:
@@ -1037,6 +1053,72 @@ def test_bad_images_and_camera_info_are_reported_and_the_node_goes_on(graph) -> 
     # Logged with the reason: the node writes the line, this process reads the file, and on a
     # loaded machine the diagnostics above can arrive first.
     wait_for_text(graph.tmp / "node.log", "truncated or corrupt", timeout=10.0)
+
+
+def _motion_value(d: DiagnosticArray) -> str | None:
+    summary = _status(d, ": occupancy")
+    return None if summary is None else {kv.key: kv.value for kv in summary.values}.get("ego_motion")
+
+
+def test_odometry_stopping_leaves_sets_uncompensated_with_a_warn_then_it_recovers(graph) -> None:
+    ch = graph.checker
+    ch.wait_for(
+        ch.diags,
+        lambda d: _motion_value(d) == "odometry /odom",
+        timeout=30.0,
+        start=max(0, len(ch.diags) - 1),
+        what="diagnostics: ego motion from odometry",
+    )
+    start_d, start_c = len(ch.diags), len(ch.clouds)
+    (graph.control / "stop_odometry").touch()
+    try:
+
+        def warns(d: DiagnosticArray) -> bool:
+            summary = _status(d, ": occupancy")
+            return (
+                summary is not None
+                and summary.level == DiagnosticStatus.WARN
+                and "no ego-motion compensation (odometry /odom: stamp" in summary.message
+                and "after the newest sample" in summary.message
+            )
+
+        diag = ch.wait_for(ch.diags, warns, timeout=60.0, start=start_d, what="WARN: no ego-motion compensation")
+        assert _motion_value(diag).startswith("none (no ego-motion compensation: odometry /odom: stamp")
+        t_diag = stamp_to_ns(diag.header.stamp)
+        # Sets keep coming (none blocked), at the calibrated extrinsics.
+        cloud = ch.wait_for(
+            ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_diag, timeout=60.0, start=start_c, what="cloud"
+        )
+        ref, _ = graph.ref.process(stamp_to_ns(cloud.header.stamp), box=NEW_BOX, motion=False)
+        assert ref.ego_motion == "none"
+        got = cloud_to_points(cloud)
+        np.testing.assert_array_equal(got["xyz"], ref.xyz)
+        np.testing.assert_array_equal(got["label"], ref.label)
+        np.testing.assert_array_equal(got["confidence"], ref.confidence)
+        wait_for_text(graph.tmp / "node.log", "without ego-motion compensation: odometry /odom: stamp", timeout=10.0)
+    finally:
+        (graph.control / "stop_odometry").unlink(missing_ok=True)
+    # The odometry is back: compensated again, and diagnostics say so.
+    ok = ch.wait_for(
+        ch.diags,
+        lambda d: _motion_value(d) == "odometry /odom" and "ego-motion" not in _status(d, ": occupancy").message,
+        timeout=60.0,
+        start=len(ch.diags),
+        what="diagnostics: compensated again",
+    )
+    t_ok = stamp_to_ns(ok.header.stamp)
+    cloud = ch.wait_for(
+        ch.clouds, lambda m: stamp_to_ns(m.header.stamp) > t_ok, timeout=60.0, start=start_c, what="cloud after"
+    )
+    ref, _ = graph.ref.process(stamp_to_ns(cloud.header.stamp), box=NEW_BOX)
+    assert ref.ego_motion == "odometry /odom"
+    np.testing.assert_array_equal(cloud_to_points(cloud)["confidence"], ref.confidence)
+    wait_until(  # logged at start and again on its return
+        lambda: read_text(graph.tmp / "node.log").count("ego-motion compensation from odometry /odom") >= 2,
+        timeout=10.0,
+        what="the log line of the odometry's return",
+    )
+    assert graph.node.poll() is None
 
 
 def test_sigterm_stops_the_node_cleanly(graph) -> None:

@@ -13,6 +13,8 @@ T0_NS = 1_000_000_000_000  # 1000 s: a sim-time timeline well away from zero
 # Per-camera firing offsets (ms), nuScenes-like: the anchor CAM_FRONT fires first, the others
 # within sync.max_time_diff after it (sync.max_time_before is 10 ms).
 OFFSETS_NS = {name: off * 1_000_000 for name, off in zip(CAMERA_NAMES, (0, 8, 42, 25, 33, 17), strict=False)}
+SPEED = 15.0  # m/s of the ego along odom's x, as the publisher's --odometry reports it
+ODOM_PERIOD_NS = 20_000_000  # 50 Hz
 
 
 def rig(scale: float = SCALE) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -52,3 +54,22 @@ def frame_index(stamp_ns: int) -> int:
 
 def stamp(cam: str, frame: int) -> int:
     return T0_NS + frame * PERIOD_NS + OFFSETS_NS[cam]
+
+
+def ego_pose(stamp_ns: int) -> np.ndarray:
+    """base_link -> odom of an ego driving straight along x at SPEED from T0."""
+    pose = np.eye(4)
+    pose[0, 3] = SPEED * (stamp_ns - T0_NS) / 1e9
+    return pose
+
+
+def odometry(frame: int) -> list:
+    """The nav_msgs/Odometry messages the publisher sends with frame `frame` (a tick ahead:
+    those of the frame after it), 50 Hz over that frame's period."""
+    from osp_ros.conversions import odometry_msg
+
+    start = T0_NS + (frame + 1) * PERIOD_NS
+    return [
+        odometry_msg(ego_pose(t), t, "odom", "base_link", linear=(SPEED, 0.0, 0.0))
+        for t in range(start, start + PERIOD_NS, ODOM_PERIOD_NS)
+    ]

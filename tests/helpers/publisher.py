@@ -3,12 +3,14 @@
 Topics are the nuScenes bag names (/<CAM>/image_rect_compressed, /<CAM>/camera_info): the node
 takes them through the `nuscenes` remap preset.
 
-    python tests/helpers/publisher.py CONTROL_DIR [--period 0.1] [--no-tf]
+    python tests/helpers/publisher.py CONTROL_DIR [--period 0.1] [--no-tf] [--odometry]
 
 Frame i has sim time frames.T0_NS + i * PERIOD_NS; each camera stamps it with its firing
 offset. While CONTROL_DIR/stop_<CAMERA> exists that camera is silent (images and
 CameraInfo); corrupt_<CAMERA> truncates its JPEGs; badinfo_<CAMERA> zeroes its K and P; a file
 jump_back restarts the stream (and /clock) at frame 0, as a looping bag does, and is removed.
+With --odometry it also sends nav_msgs/Odometry on /odom (an ego at frames.SPEED, 50 Hz, a
+frame ahead: `frames.odometry`), except while CONTROL_DIR/stop_odometry exists.
 Prints READY once its publishers exist.
 """
 
@@ -21,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import rclpy  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import ExternalShutdownException  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
@@ -39,6 +42,7 @@ def main() -> int:
     ap.add_argument("control", type=Path)
     ap.add_argument("--period", type=float, default=frames.PERIOD_NS / 1e9, help="wall seconds per frame")
     ap.add_argument("--no-tf", dest="tf", action="store_false", help="publish no /tf_static")
+    ap.add_argument("--odometry", action="store_true", help="publish /odom (an ego at frames.SPEED)")
     args = ap.parse_args()
     k, _, size = frames.rig()
     rclpy.init()
@@ -58,6 +62,7 @@ def main() -> int:
         tf_pub = node.create_publisher(TFMessage, "/tf_static", latched)
         rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
         tf_pub.publish(static_tf_message(rig, frames.T0_NS, "base_link"))
+    odom_pub = node.create_publisher(Odometry, "/odom", 50) if args.odometry else None
     state = {"i": 0}
 
     def tick() -> None:
@@ -68,6 +73,12 @@ def main() -> int:
         i = state["i"]
         state["i"] += 1
         clock_pub.publish(Clock(clock=ns_to_stamp(frames.T0_NS + i * frames.PERIOD_NS)))
+        if odom_pub is not None and not (args.control / "stop_odometry").exists():
+            if i == 0:  # the first frame's own, too
+                for msg in frames.odometry(-1):
+                    odom_pub.publish(msg)
+            for msg in frames.odometry(i):
+                odom_pub.publish(msg)
         for ci, cam in enumerate(CAMERA_NAMES):
             if (args.control / f"stop_{cam}").exists():
                 continue
