@@ -11,13 +11,19 @@ schemas, CDR, zstd chunks) and the calibration file the node reads next to it,
     /{CAM}/camera_info            sensor_msgs/CameraInfo       one per image, same stamp; K at the
                                                                rendered size, plumb_bob, zero D
     /tf_static                    tf2_msgs/TFMessage           base_link -> CAM_*, once, latched QoS
+    /tf                           tf2_msgs/TFMessage           odom -> base_link, 50 Hz: the ego's pose
+    /odom                         nav_msgs/Odometry            the same poses (and twist), 50 Hz
     /ground_truth/occupancy       sensor_msgs/PointCloud2      keyframes (every 6th frame, 2 Hz)
     /ground_truth/mask_camera     sensor_msgs/PointCloud2      keyframes; scheme in osp_ros.bag_io
 
 Frame f's cameras carry the nuScenes-like firing offsets of `world.camera_time_offsets`
 on the frame time (CAM_FRONT, the anchor, at offset 0); the ground truth of a keyframe has
-its CAM_FRONT stamp. Every stamp derives from the seed-independent frame clock of
-`world.frame_timestamp` (scene index 0), so nothing depends on when it runs.
+its CAM_FRONT stamp. The world renders each camera at its own exposure with the ego moved on
+(`world.render_frame`), and /tf and /odom carry the ego's pose (the world's ego2global, whose
+frame stands for odom) on a 50 Hz grid from 40 ms before the first image to 81 ms after the
+last (one sample beyond 20 ms before and 60 ms after), so the node can move each camera to
+its set's anchor stamp (osp_ros/ego_motion.py). Every stamp derives from the seed-independent
+frame clock of `world.frame_timestamp` (scene index 0), so nothing depends on when it runs.
 
 The output is written into a temporary folder beside DIR and moved into place when
 complete; an existing DIR is replaced only with --force.
@@ -32,7 +38,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["DEFAULT_OUT", "calibration_path", "make_fixture"]
+import numpy as np
+
+__all__ = ["DEFAULT_OUT", "calibration_path", "ego_pose_at", "ego_samples", "make_fixture", "motion_messages"]
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "drive_small"
@@ -41,6 +49,9 @@ DEFAULT_SCALE = 0.18  # 1600x900 -> 288x162; the shipped tiny model takes 288x16
 DEFAULT_SEED = 0
 JPEG_QUALITY = 90
 BASE_FRAME = "base_link"
+ODOM_FRAME = "odom"
+MOTION_PERIOD_NS = 20_000_000  # 50 Hz /tf and /odom
+ODOM_TOPIC = "/odom"  # the `nuscenes` remap preset's ~/input/odometry
 
 
 def calibration_path(bag: os.PathLike | str) -> Path:
@@ -49,63 +60,128 @@ def calibration_path(bag: os.PathLike | str) -> Path:
     return bag.with_name(bag.name + ".calibration.yaml")
 
 
-def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: bool) -> int:
+def ego_pose_at(scene, scene_index: int, stamp_ns: int) -> np.ndarray:
+    """The world's ego2global (4, 4) at a stamp on the frame clock of `world.frame_timestamp`."""
+    from osp_model.data.scene import FRAME_RATE
+    from osp_model.data.world import frame_timestamp
+
+    since_ns = int(stamp_ns) - frame_timestamp(scene_index, 0) * 1000  # integers: no float rounding of epoch ns
+    return scene.ego_pose(since_ns * 1e-9 * FRAME_RATE)
+
+
+def ego_samples(
+    scene, scene_index: int, first_ns: int, last_ns: int, period_ns: int = MOTION_PERIOD_NS
+) -> list[tuple[int, np.ndarray]]:
+    """[(stamp, ego2global)] on a grid of `period_ns` from frame 0's stamp, covering
+    [first_ns, last_ns] with one sample beyond each end."""
+    from osp_model.data.world import frame_timestamp
+
+    t0 = frame_timestamp(scene_index, 0) * 1000
+    k0, k1 = (first_ns - t0) // period_ns - 1, -(-(last_ns - t0) // period_ns) + 1
+    return [(t0 + k * period_ns, ego_pose_at(scene, scene_index, t0 + k * period_ns)) for k in range(k0, k1 + 1)]
+
+
+def motion_messages(scene, scene_index: int, samples: list[tuple[int, np.ndarray]]) -> list[tuple[int, str, object]]:
+    """[(stamp, topic, message)] of /tf (odom -> base_link) and /odom for ego samples; the
+    odometry's twist (in base_link) is the pose's central difference over 1 ms."""
+    from osp_ros.conversions import odometry_msg, tf_message, transform_msg
+    from osp_ros.ego_motion import invert
+
+    out = []
+    for stamp, pose in samples:
+        before, after = (
+            ego_pose_at(scene, scene_index, stamp - 500_000),
+            ego_pose_at(scene, scene_index, stamp + 500_000),
+        )
+        step = invert(before) @ after  # base at -0.5 ms -> base at +0.5 ms
+        linear = step[:3, 3] / 1e-3
+        angular = (0.0, 0.0, float(np.arctan2(step[1, 0], step[0, 0])) / 1e-3)
+        out.append((stamp, "/tf", tf_message([transform_msg(pose, stamp, ODOM_FRAME, BASE_FRAME)])))
+        out.append((stamp, ODOM_TOPIC, odometry_msg(pose, stamp, ODOM_FRAME, BASE_FRAME, linear, angular)))
+    return out
+
+
+def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, object]]:
+    """(stamp, order, topic, message) of one frame: ground truth, CameraInfo before its image."""
     from std_msgs.msg import Header
 
-    from osp_model.data.scene import FRAME_RATE, make_scene
-    from osp_model.data.world import camera_time_offsets, frame_timestamp, is_keyframe, render_frame
-    from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
-    from osp_ros.bag_io import (
-        GT_MASK_TOPIC,
-        GT_TOPIC,
-        BagWriter,
-        gt_clouds,
-        latched_qos,
-        reliable_qos,
-        static_transforms,
-    )
+    from osp_model.data.world import camera_time_offsets, is_keyframe
+    from osp_model.rig import CAMERA_NAMES
+    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_clouds
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, rgb_to_compressed_msg
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
+
+    offsets_us = camera_time_offsets()
+    items = []
+    if is_keyframe(f):
+        occ, mask = gt_clouds(frame.gt.semantics, frame.gt.mask_camera, anchor_ns, BASE_FRAME)
+        items += [(anchor_ns, 3, GT_TOPIC, occ), (anchor_ns, 4, GT_MASK_TOPIC, mask)]
+    size = frame.images.shape[1:3]
+    for ci, cam in enumerate(CAMERA_NAMES):
+        stamp = (frame.timestamp + offsets_us[cam]) * 1000
+        info = intrinsics_to_camera_info(frame.intrinsics[ci], size, frame_id=cam, stamp=stamp)
+        img = rgb_to_compressed_msg(
+            frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=cam)
+        )
+        items += [
+            (stamp, 5 + 2 * ci, nuscenes_info_topic(cam), info),
+            (stamp, 6 + 2 * ci, nuscenes_image_topic(cam), img),
+        ]
+    return items
+
+
+def _add_topics(w) -> None:
+    from osp_model.rig import CAMERA_NAMES
+    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, latched_qos, reliable_qos
+    from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
+
+    w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())
+    w.add_topic("/tf", "tf2_msgs/msg/TFMessage", reliable_qos(100))
+    w.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", reliable_qos(50))
+    w.add_topic(GT_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
+    w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
+    # nuScenes bag names (the Foxglove converter's): the node takes them through the `nuscenes`
+    # remap preset (osp_ros/topics.py), as it would a real converted nuScenes bag.
+    for cam in CAMERA_NAMES:
+        w.add_topic(nuscenes_info_topic(cam), "sensor_msgs/msg/CameraInfo", reliable_qos())
+        w.add_topic(nuscenes_image_topic(cam), "sensor_msgs/msg/CompressedImage", reliable_qos())
+
+
+def fixture_motion(scene, num_frames: int) -> list[tuple[int, str, object]]:
+    """The fixture's /tf and /odom messages (scene index 0): from 20 ms before frame 0 to 60 ms
+    after the last frame's last camera."""
+    from osp_model.data.world import camera_time_offsets, frame_timestamp
+
+    last = (frame_timestamp(0, num_frames - 1) + max(camera_time_offsets().values())) * 1000
+    first = frame_timestamp(0, 0) * 1000
+    return motion_messages(scene, 0, ego_samples(scene, 0, first - MOTION_PERIOD_NS, last + 3 * MOTION_PERIOD_NS))
+
+
+def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: bool) -> int:
+    from osp_model.data.scene import FRAME_RATE, make_scene
+    from osp_model.data.world import frame_timestamp, is_keyframe, render_frame
+    from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+    from osp_ros.bag_io import BagWriter, static_transforms
 
     num_frames = int(round(seconds * FRAME_RATE))
     if num_frames < 1:
         raise ValueError(f"--seconds {seconds} gives no frame at {FRAME_RATE:g} Hz")
     scene = make_scene(seed, num_frames)
-    offsets_us = camera_time_offsets()
-    # nuScenes bag names (the Foxglove converter's): the node takes them through the `nuscenes`
-    # remap preset (osp_ros/topics.py), as it would a real converted nuScenes bag.
-    image_topic = {c: nuscenes_image_topic(c) for c in CAMERA_NAMES}
-    info_topic = {c: nuscenes_info_topic(c) for c in CAMERA_NAMES}
-
+    order = {"/tf": 1, ODOM_TOPIC: 2}
+    motion = [(stamp, order[topic], topic, msg) for stamp, topic, msg in fixture_motion(scene, num_frames)]
     with BagWriter(bag, compress=True) as w:
-        w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())
-        w.add_topic(GT_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
-        w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
-        for cam in CAMERA_NAMES:
-            w.add_topic(info_topic[cam], "sensor_msgs/msg/CameraInfo", reliable_qos())
-            w.add_topic(image_topic[cam], "sensor_msgs/msg/CompressedImage", reliable_qos())
+        _add_topics(w)
         for f in range(num_frames):
             frame = render_frame(scene, f, scale, scene_index=0)
             anchor_ns = frame_timestamp(0, f) * 1000
-            items = []  # (stamp, order, topic, message): written sorted, info before its image
+            items = _frame_items(frame, f, anchor_ns)
             if f == 0:
-                tf = static_transforms(
-                    {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES},
-                    anchor_ns,
-                    BASE_FRAME,
-                )
-                items.append((anchor_ns, 0, "/tf_static", tf))
-            if is_keyframe(f):
-                occ, mask = gt_clouds(frame.gt.semantics, frame.gt.mask_camera, anchor_ns, BASE_FRAME)
-                items += [(anchor_ns, 1, GT_TOPIC, occ), (anchor_ns, 2, GT_MASK_TOPIC, mask)]
-            size = frame.images.shape[1:3]
-            for ci, cam in enumerate(CAMERA_NAMES):
-                stamp = (frame.timestamp + offsets_us[cam]) * 1000
-                info = intrinsics_to_camera_info(frame.intrinsics[ci], size, frame_id=cam, stamp=stamp)
-                img = rgb_to_compressed_msg(
-                    frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=cam)
-                )
-                items += [(stamp, 3 + 2 * ci, info_topic[cam], info), (stamp, 4 + 2 * ci, image_topic[cam], img)]
+                rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
+                items.append((anchor_ns, 0, "/tf_static", static_transforms(rig, anchor_ns, BASE_FRAME)))
+            # The motion up to the next frame's anchor goes with this frame (the rest with the last).
+            until = frame_timestamp(0, f + 1) * 1000 if f + 1 < num_frames else None
+            items += [m for m in motion if until is None or m[0] < until]
+            motion = [m for m in motion if until is not None and m[0] >= until]
             for stamp, _, topic, msg in sorted(items, key=lambda it: (it[0], it[1])):
                 w.write_msg(topic, stamp, msg)
             if progress:

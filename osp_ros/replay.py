@@ -30,6 +30,12 @@ first image); yaml takes `--calibration`, else calibration_file, else the file
 config/calibration_nuscenes.yaml; auto (the default) takes /tf_static when it reaches every
 camera's frame, else the yaml choice. `--calibration` always means yaml.
 
+Ego motion follows the node's `ego_motion.*` (osp_ros/ego_motion.py): the bag's /tf (with
+/tf_static for frames in between) and its odometry (the node's ~/input/odometry under the
+remap rules: /odom for the nuscenes preset) are read before the sets, all of them, so each
+set is compensated with the samples around its stamps as the live node, which waits for
+them, is. The summary counts the sets per motion source and says why any ran without.
+
 What differs from the live node, on purpose: no wall clock, so no staleness and no
 degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in the
 summary; sync.min_cameras still bounds what the pipeline accepts), and no superseding.
@@ -112,6 +118,8 @@ class ReplayStats:
     eval_frames: int = 0
     metric: Any = None
     sync: Any = None  # the collector's SyncStats, once it exists
+    ego_motion: Counter = field(default_factory=Counter)  # published sets per compensation source label
+    motion_reasons: Counter = field(default_factory=Counter)  # why sets ran uncompensated
 
     @property
     def dropped(self) -> Counter:
@@ -168,6 +176,8 @@ class ReplayStats:
                 if self.steady_rate is not None:
                     line += f"; {self.steady_rate:.2f} sets/s after the first"
                 lines.append(line + ")")
+        if self.ego_motion:
+            lines.append(_motion_summary(self.ego_motion, self.motion_reasons))
         if self.metric is not None:
             if self.eval_frames:
                 s = self.metric.summary()
@@ -184,6 +194,17 @@ class ReplayStats:
                 f"interrupted: the output bag is closed and holds the {self.published} cloud(s) written before"
             )
         return "\n".join(lines)
+
+
+def _motion_summary(counts: Counter, reasons: Counter) -> str:
+    parts = [
+        f"{n} set(s) from {label}" if label != "none" else f"{n} set(s) without compensation"
+        for label, n in sorted(counts.items(), key=lambda kv: kv[0] == "none")
+    ]
+    line = "ego motion: " + ", ".join(parts)
+    if reasons:
+        line += " (" + "; ".join(f"{r}: {n}" for r, n in sorted(reasons.items())) + ")"
+    return line
 
 
 class _Stopper:
@@ -418,190 +439,277 @@ class _Evaluator:
 # the replay
 
 
-def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]) -> None:
-    import torch
-
+def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], None]) -> Any:
+    """The node's EgoMotion (ego_motion.source) fed with the bag's whole /tf, odometry (the
+    node's ~/input/odometry under the remap rules) and /tf_static (frames in between), read
+    before the replay: offline, the samples after a set's last image are there already, as
+    they are for the live node by the time it runs the set (it waits for them)."""
     from . import assembly
-    from .bag_io import GT_MASK_TOPIC, GT_TOPIC, BagError, BagWriter, open_reader, reliable_qos
-    from .conversions import stamp_to_ns
-    from .pipeline import PipelineError
+    from .topics import ODOMETRY_NAME
+    from .transforms import TransformBuffer
 
-    in_bag, out_bag = Path(args.in_bag), Path(args.out_bag)
-    if not in_bag.exists():
-        raise ReplayError(f"no such bag: {in_bag}")
-    if out_bag.exists():
-        raise ReplayError(f"{out_bag} exists already; choose a new output path")
-    params = Path(args.params) if args.params else default_params_file()
-    try:
-        values, ignored = assembly.load_params_file(params)
-        assembly.check_values(values)
-        spec = assembly.poi_spec(values)
-    except assembly.ConfigError as exc:
-        raise ReplayError(f"{params}: {exc}") from None
-    if ignored:
-        log(f"params file {params}: ignoring parameters the node does not declare: {', '.join(ignored)}")
+    buffer = TransformBuffer(cache_s=None)
+    motion = assembly.build_motion(
+        values, buffer, remapper.resolve(ODOMETRY_NAME), lambda target, source: buffer.lookup(target, source), True
+    )
+    if values["ego_motion.source"] == "none":
+        return motion
+    feed = {"/tf_static": lambda m: buffer.add(m), "/tf": motion.add_tf}
+    if motion.odometry is not None:
+        feed[motion.odometry.topic] = motion.add_odometry
+    conns = [
+        c
+        for c in reader.connections
+        if c.topic in feed and c.msgcount > 0 and (c.topic != motion.odometry.topic or c.msgtype.endswith("/Odometry"))
+    ]
+    bad: Counter = Counter()
+    if conns:
+        for conn, _, raw in reader.messages(connections=conns):
+            try:
+                feed[conn.topic](reader.deserialize(raw, conn.msgtype))
+            except ValueError:  # TransformError: the node logs and ignores such a message too
+                bad[conn.topic] += 1
+    if bad:
+        log("ignored unusable motion messages: " + "; ".join(f"{t}: {n}" for t, n in sorted(bad.items())))
+    return motion
 
-    try:
-        reader = open_reader(in_bag)
-    except BagError as exc:
-        raise ReplayError(str(exc)) from None
-    writer = None
-    try:
-        cam_topics = _camera_topics(reader, values, input_remapper(reader, values, args.inputs, args.remap or []))
+
+class _Replay:
+    """One replay: the node's pieces built from the bag and the params, then the bag in order."""
+
+    def __init__(self, args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]):
+        self.args, self.stopper, self.stats, self.log = args, stopper, stats, log
+        self.writer = None
+        self.evaluator = None
+        self.loop_start = 0.0
+
+    def params(self) -> None:
+        from . import assembly
+
+        in_bag, out_bag = Path(self.args.in_bag), Path(self.args.out_bag)
+        if not in_bag.exists():
+            raise ReplayError(f"no such bag: {in_bag}")
+        if out_bag.exists():
+            raise ReplayError(f"{out_bag} exists already; choose a new output path")
+        params = Path(self.args.params) if self.args.params else default_params_file()
+        try:
+            self.values, ignored = assembly.load_params_file(params)
+            assembly.check_values(self.values)
+            self.spec = assembly.poi_spec(self.values)
+        except assembly.ConfigError as exc:
+            raise ReplayError(f"{params}: {exc}") from None
+        if ignored:
+            self.log(f"params file {params}: ignoring parameters the node does not declare: {', '.join(ignored)}")
+
+    def inputs(self, reader: Any) -> None:
+        """Which topics are the cameras', which are copied, and the ground truth for --eval."""
+        from .bag_io import GT_MASK_TOPIC, GT_TOPIC
+
+        args, values = self.args, self.values
+        self.remapper = input_remapper(reader, values, args.inputs, args.remap or [])
+        self.cam_topics = _camera_topics(reader, values, self.remapper)
         present = set(reader.topics)
-        images = {ct.image: cam for cam, ct in cam_topics.items() if ct.image in present}
-        infos = {ct.info: cam for cam, ct in cam_topics.items() if ct.info in present}
-        missing = [c for c, ct in cam_topics.items() if ct.image not in present]
+        self.images = {ct.image: cam for cam, ct in self.cam_topics.items() if ct.image in present}
+        self.infos = {ct.info: cam for cam, ct in self.cam_topics.items() if ct.info in present}
+        missing = [c for c, ct in self.cam_topics.items() if ct.image not in present]
         if missing:
-            log(f"no image topic for {', '.join(missing)}: every set will be dropped as missing them")
+            self.log(f"no image topic for {', '.join(missing)}: every set will be dropped as missing them")
         topics = reader.topics
-        copy = list(topics) if args.copy_all else list(dict.fromkeys(args.copy or []))
-        unknown = [t for t in copy if t not in topics]
+        self.copy = list(topics) if args.copy_all else list(dict.fromkeys(args.copy or []))
+        unknown = [t for t in self.copy if t not in topics]
         if unknown:
             raise ReplayError(f"--copy {', '.join(unknown)}: not in the bag (it has {', '.join(sorted(topics))})")
-        if args.topic in copy:
+        if args.topic in self.copy:
             raise ReplayError(f"the output topic {args.topic} is also a copied input topic; pick another with --topic")
-        evaluator = None
+        self.gt_kind = {}
         if args.eval:
             if GT_TOPIC not in topics or GT_MASK_TOPIC not in topics:
                 raise ReplayError(f"--eval needs {GT_TOPIC} and {GT_MASK_TOPIC} in the bag")
-            evaluator = _Evaluator()
-            stats.metric = evaluator.metric
+            self.evaluator = _Evaluator()
+            self.stats.metric = self.evaluator.metric
+            self.gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"}
 
-        extrinsics, calib_from = resolve_extrinsics(in_bag, reader, values, args.calibration, cam_topics)
+    def build(self, reader: Any) -> None:
+        """Extrinsics, ego motion, model, pipeline and collector, as the node builds them."""
+        import torch
+
+        from . import assembly
+
+        values = self.values
+        extrinsics, calib_from = resolve_extrinsics(
+            Path(self.args.in_bag), reader, values, self.args.calibration, self.cam_topics
+        )
         try:
             assembly.camera_frames(values, extrinsics)
         except assembly.ConfigError as exc:
             raise ReplayError(f"calibration {calib_from}: {exc}") from None
+        motion = _bag_motion(reader, values, self.remapper, self.log)
         torch.set_num_threads(int(values["model.threads"]))
         try:
             model, ckpt = assembly.load_checkpoint(
-                args.checkpoint or values["model.checkpoint"], values["model.device"]
+                self.args.checkpoint or values["model.checkpoint"], values["model.device"]
             )
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
-        pipeline = assembly.build_pipeline(values, model, extrinsics, spec)
-        collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
-        stats.sync = collector.stats
-        base_frame = str(values["base_frame"]).strip().lstrip("/")
-        log(
-            f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; PoIs {spec.mode} ({spec.count} "
-            "points before selection)"
+        self.pipeline = assembly.build_pipeline(values, model, extrinsics, self.spec, motion)
+        self.collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
+        self.stats.sync = self.collector.stats
+        self.base_frame = str(values["base_frame"]).strip().lstrip("/")
+        order = " else ".join(src.label for src in motion.sources) or "none"
+        self.log(
+            f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; ego motion {values['ego_motion.source']} "
+            f"({order}); PoIs {self.spec.mode} ({self.spec.count} points before selection)"
         )
 
+    def open_writer(self, reader: Any) -> None:
+        from .bag_io import BagError, BagWriter, reliable_qos
+
         try:
-            writer = BagWriter(out_bag, compress=args.compress)
+            self.writer = BagWriter(Path(self.args.out_bag), compress=self.args.compress)
         except BagError as exc:
             raise ReplayError(str(exc)) from None
-        writer.add_topic(args.topic, "sensor_msgs/msg/PointCloud2", reliable_qos())
-        for topic in copy:
-            conn = topics[topic].connections[0]
-            ext = conn.ext
-            writer.add_topic(
+        self.writer.add_topic(self.args.topic, "sensor_msgs/msg/PointCloud2", reliable_qos())
+        for topic in self.copy:
+            conn = reader.topics[topic].connections[0]
+            self.writer.add_topic(
                 topic,
                 conn.msgtype,
-                getattr(ext, "offered_qos_profiles", None) or reliable_qos(),
+                getattr(conn.ext, "offered_qos_profiles", None) or reliable_qos(),
                 msgdef=conn.msgdef.data or None,
                 digest=conn.digest or None,
             )
 
-        gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"} if evaluator else {}
-        wanted = set(images) | set(infos) | set(copy) | set(gt_kind)
-        conns = [c for c in reader.connections if c.topic in wanted]
-        total = sum(c.msgcount for c in conns)
+    def process(self, frame_set: Any) -> None:
+        from . import assembly
+        from .pipeline import PipelineError
 
-        def process(frame_set: Any) -> None:
-            stats.sets_processed += 1
-            reason = assembly.no_info_reason(pipeline, frame_set) or assembly.no_extrinsics_reason(pipeline, frame_set)
-            if reason:
-                stats.dropped_sets.append((frame_set.stamp_ns, reason))
-                return
-            t0 = time.perf_counter()
-            try:
-                result = pipeline.process(frame_set)
-            except PipelineError as exc:
-                stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
-                return
-            stats.latency_s.append(time.perf_counter() - t0)
-            for stage, sec in result.timings.items():
-                stats.stage_s.setdefault(stage, []).append(sec)
-            for cam, err in result.camera_errors.items():
-                if err.startswith("bad image"):
-                    stats.bad_images[cam] += 1
-            cloud = assembly.result_to_cloud(result, base_frame)
-            with stopper.critical():  # the cloud, its count and its line go together or not at all
-                writer.write_msg(args.topic, result.stamp_ns, cloud)
-                stats.published += 1
-                stats.stamps.append(result.stamp_ns)
-                if stats.published == 1:
-                    stats.first_cloud_s = time.perf_counter() - loop_start
-                if args.verbose:
-                    print(f"cloud {result.stamp_ns} {len(result.xyz)} points", flush=True)
-            if evaluator is not None:
-                evaluator.add_prediction(result.stamp_ns, result.xyz, result.label, pipeline.pois)
-                stats.eval_frames = evaluator.frames
+        stats, pipeline = self.stats, self.pipeline
+        stats.sets_processed += 1
+        reason = assembly.no_info_reason(pipeline, frame_set) or assembly.no_extrinsics_reason(pipeline, frame_set)
+        if reason:
+            stats.dropped_sets.append((frame_set.stamp_ns, reason))
+            return
+        t0 = time.perf_counter()
+        try:
+            result = pipeline.process(frame_set)
+        except PipelineError as exc:
+            stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
+            return
+        stats.latency_s.append(time.perf_counter() - t0)
+        for stage, sec in result.timings.items():
+            stats.stage_s.setdefault(stage, []).append(sec)
+        for cam, err in result.camera_errors.items():
+            if err.startswith("bad image"):
+                stats.bad_images[cam] += 1
+        self.motion_note(result)
+        cloud = assembly.result_to_cloud(result, self.base_frame)
+        with self.stopper.critical():  # the cloud, its count and its line go together or not at all
+            self.writer.write_msg(self.args.topic, result.stamp_ns, cloud)
+            stats.published += 1
+            stats.stamps.append(result.stamp_ns)
+            if stats.published == 1:
+                stats.first_cloud_s = time.perf_counter() - self.loop_start
+            if self.args.verbose:
+                print(f"cloud {result.stamp_ns} {len(result.xyz)} points", flush=True)
+        if self.evaluator is not None:
+            self.evaluator.add_prediction(result.stamp_ns, result.xyz, result.label, pipeline.pois)
+            stats.eval_frames = self.evaluator.frames
 
-        def run_sets(sets: list) -> bool:
-            """Process sets; False once --max-sets is reached (the rest is not read)."""
-            for s in sets:
-                process(s)
-                if args.max_sets is not None and stats.sets_processed >= args.max_sets:
-                    stats.max_sets_reached = True
-                    return False
-            return True
+    def motion_note(self, result: Any) -> None:
+        """Count the set's compensation; log a change of source and the first of each reason."""
+        self.stats.ego_motion[result.ego_motion] += 1
+        line = self.pipeline.motion.transition(result.ego_motion, result.ego_motion_reason)
+        if line:
+            self.log(line)
+        reason = result.ego_motion_reason
+        if reason:
+            if not self.stats.motion_reasons:
+                self.log(f"set {result.stamp_ns / 1e9:.6f} s without ego-motion compensation: {reason}")
+            self.stats.motion_reasons[reason] += 1
 
+    def run_sets(self, sets: list) -> bool:
+        """Process sets; False once --max-sets is reached (the rest is not read)."""
+        for s in sets:
+            self.process(s)
+            if self.args.max_sets is not None and self.stats.sets_processed >= self.args.max_sets:
+                self.stats.max_sets_reached = True
+                return False
+        return True
+
+    def loop(self, reader: Any) -> None:
+        """Every wanted message in bag order: CameraInfo, images into the sync, copies, ground truth."""
         from tqdm import tqdm
 
+        from . import assembly
+        from .conversions import stamp_to_ns
+
+        wanted = set(self.images) | set(self.infos) | set(self.copy) | set(self.gt_kind)
+        conns = [c for c in reader.connections if c.topic in wanted]
         bar = tqdm(
-            total=total,
+            total=sum(c.msgcount for c in conns),
             unit="msg",
             desc="replay",
-            disable=None if args.progress else True,
+            disable=None if self.args.progress else True,
             file=sys.stderr,
             dynamic_ncols=True,
         )
-        loop_start = time.perf_counter()
+        self.loop_start = time.perf_counter()
         try:
             going = True
             for conn, logtime, raw in reader.messages(connections=conns):
                 bar.update(1)
                 topic = conn.topic
-                if topic in copy:
-                    with stopper.critical():
-                        writer.write(topic, logtime, raw)
-                if topic in infos:
-                    cam = infos[topic]
+                if topic in self.copy:
+                    with self.stopper.critical():
+                        self.writer.write(topic, logtime, raw)
+                if topic in self.infos:
+                    cam = self.infos[topic]
                     msg = reader.deserialize(raw, conn.msgtype)
                     try:
-                        assembly.intrinsics_from_info(pipeline, cam, msg, bool(values["images_rectified"]))
+                        assembly.intrinsics_from_info(self.pipeline, cam, msg, bool(self.values["images_rectified"]))
                     except ValueError:
-                        stats.bad_infos[cam] += 1
-                        continue
-                elif topic in images:
+                        self.stats.bad_infos[cam] += 1
+                elif topic in self.images:
                     msg = reader.deserialize(raw, conn.msgtype)
                     try:
                         stamp = stamp_to_ns(msg.header.stamp)
                     except ValueError:
-                        stats.bad_images[images[topic]] += 1
+                        self.stats.bad_images[self.images[topic]] += 1
                         continue
-                    going = run_sets(collector.add(images[topic], stamp, msg))
-                    bar.set_postfix(published=stats.published, refresh=False)
+                    going = self.run_sets(self.collector.add(self.images[topic], stamp, msg))
+                    bar.set_postfix(published=self.stats.published, refresh=False)
                     if not going:
                         break
-                elif topic in gt_kind:
+                elif topic in self.gt_kind:
                     msg = reader.deserialize(raw, conn.msgtype)
-                    evaluator.add_gt(gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
-                    stats.eval_frames = evaluator.frames
+                    self.evaluator.add_gt(self.gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
+                    self.stats.eval_frames = self.evaluator.frames
             if going:
-                run_sets(collector.flush())
+                self.run_sets(self.collector.flush())
         finally:
-            stats.loop_s = time.perf_counter() - loop_start
+            self.stats.loop_s = time.perf_counter() - self.loop_start
             bar.close()
+
+
+def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]) -> None:
+    from .bag_io import BagError, open_reader
+
+    run = _Replay(args, stopper, stats, log)
+    run.params()
+    try:
+        reader = open_reader(Path(args.in_bag))
+    except BagError as exc:
+        raise ReplayError(str(exc)) from None
+    try:
+        run.inputs(reader)
+        run.build(reader)
+        run.open_writer(reader)
+        run.loop(reader)
     finally:
         try:
-            if writer is not None:
+            if run.writer is not None:
                 with stopper.critical():
-                    writer.close()
+                    run.writer.close()
         finally:
             reader.close()
 

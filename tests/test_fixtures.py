@@ -12,13 +12,14 @@ import pytest
 import yaml
 
 from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
-from msg_fixtures.make_fixtures import calibration_path, make_fixture
+from msg_fixtures.make_fixtures import MOTION_PERIOD_NS, calibration_path, ego_pose_at, make_fixture
 from osp_model.data.scene import make_scene
 from osp_model.data.world import camera_time_offsets, frame_timestamp, render_frame
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
 from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb
+from osp_ros.ego_motion import invert
 
 pytestmark = [pytest.mark.slow]
 
@@ -26,11 +27,16 @@ MCAP = DRIVE_SMALL / "drive_small.mcap"
 FRAMES = 18
 KEYFRAMES = (0, 6, 12)
 SIZE = (162, 288)
+# /tf and /odom at 50 Hz on frame 0's clock, from the sample before 20 ms ahead of the first
+# image to the one after 60 ms past the last image (stamp("CAM_FRONT_LEFT", 17)).
+MOTION = 80
 
 
 def expected_topics() -> dict[str, tuple[str, int]]:
     out = {
         "/tf_static": ("tf2_msgs/msg/TFMessage", 1),
+        "/tf": ("tf2_msgs/msg/TFMessage", MOTION),
+        "/odom": ("nav_msgs/msg/Odometry", MOTION),
         GT_TOPIC: ("sensor_msgs/msg/PointCloud2", 3),
         GT_MASK_TOPIC: ("sensor_msgs/msg/PointCloud2", 3),
     }
@@ -44,14 +50,20 @@ def stamp(cam: str, frame: int) -> int:
     return (frame_timestamp(0, frame) + camera_time_offsets()[cam]) * 1000
 
 
+def motion_span() -> tuple[int, int]:
+    t0 = stamp("CAM_FRONT", 0)
+    return t0 - 2 * MOTION_PERIOD_NS, t0 + (MOTION - 3) * MOTION_PERIOD_NS
+
+
 def test_fixture_is_small_and_rosbag2_v9() -> None:
     assert sorted(p.name for p in DRIVE_SMALL.iterdir()) == ["drive_small.mcap", "metadata.yaml"]
     assert MCAP.stat().st_size < 3_000_000
     meta = yaml.safe_load((DRIVE_SMALL / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
     assert meta["relative_file_paths"] == ["drive_small.mcap"]
-    assert meta["starting_time"]["nanoseconds_since_epoch"] == stamp("CAM_FRONT", 0)
-    assert meta["duration"]["nanoseconds"] == stamp("CAM_FRONT_LEFT", FRAMES - 1) - stamp("CAM_FRONT", 0)
+    first, last = motion_span()
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == first  # the motion brackets the images
+    assert meta["duration"]["nanoseconds"] == last - first
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     assert {n: (t["topic_metadata"]["type"], t["message_count"]) for n, t in topics.items()} == expected_topics()
     for name, t in topics.items():
@@ -76,7 +88,12 @@ def test_rosbags_reads_the_expected_messages() -> None:
             if conn.topic == "/tf_static":
                 assert t == stamp("CAM_FRONT", 0)
                 continue
+            if conn.topic == "/tf":
+                (msg,) = msg.transforms
             assert t == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec  # log time = header stamp
+            if conn.topic in ("/tf", "/odom"):
+                seen[conn.topic] += 1
+                continue
             cam = conn.topic.split("/")[1]
             if conn.topic.startswith("/ground_truth/"):
                 assert msg.header.frame_id == "base_link"
@@ -121,6 +138,43 @@ def test_mcap_ros2_reads_the_same_bag() -> None:
             elif channel.topic.endswith("image_rect_compressed"):
                 assert ros.format == "jpeg" and bytes(ros.data[:2]) == b"\xff\xd8"
         assert dict(decoded) == counts
+
+
+def test_tf_and_odom_carry_the_worlds_ego_poses_around_every_image() -> None:
+    scene = make_scene(0, FRAMES)
+    first, last = motion_span()
+    assert first < stamp("CAM_FRONT", 0) and last - stamp("CAM_FRONT_LEFT", FRAMES - 1) >= 60_000_000
+    got: dict[str, list] = {"/tf": [], "/odom": []}
+    with open_reader(DRIVE_SMALL) as reader:
+        conns = [c for c in reader.connections if c.topic in got]
+        for conn, t, raw in reader.messages(connections=conns):
+            got[conn.topic].append((t, reader.deserialize(raw, conn.msgtype)))
+    stamps = [t for t, _ in got["/tf"]]
+    assert stamps == [t for t, _ in got["/odom"]] == list(range(first, last + 1, MOTION_PERIOD_NS))
+    for (t, tf), (_, odom) in zip(got["/tf"], got["/odom"], strict=True):
+        (tr,) = tf.transforms
+        assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+        assert (odom.header.frame_id, odom.child_frame_id) == ("odom", "base_link")
+        want = ego_pose_at(scene, 0, t)
+        r = tr.transform.rotation
+        np.testing.assert_allclose([tr.transform.translation.x, tr.transform.translation.y], want[:2, 3], atol=1e-9)
+        np.testing.assert_allclose(2 * np.arctan2(r.z, r.w), np.arctan2(want[1, 0], want[0, 0]), atol=1e-12)
+        p, q = odom.pose.pose.position, odom.pose.pose.orientation
+        assert (p.x, p.y, p.z, q.x, q.y, q.z, q.w) == (
+            tr.transform.translation.x,
+            tr.transform.translation.y,
+            tr.transform.translation.z,
+            r.x,
+            r.y,
+            r.z,
+            r.w,
+        )
+    # The ego drives: its speed (the odometry's twist, in base_link) is the poses' rate.
+    (t0, a), (t1, _) = got["/odom"][10], got["/odom"][11]
+    step = invert(ego_pose_at(scene, 0, t0)) @ ego_pose_at(scene, 0, t1)
+    speed = np.linalg.norm(step[:3, 3]) / ((t1 - t0) / 1e9)
+    assert 3.0 < speed < 20.0
+    assert abs(a.twist.twist.linear.x - speed) < 0.01 and abs(a.twist.twist.linear.y) < 0.05
 
 
 def test_calibration_file_and_tf_static_agree_with_the_rig() -> None:

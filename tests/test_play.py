@@ -1,7 +1,8 @@
 """`osp play` against real subscribers: the fixture's messages on their topics with /clock
 (looping jumps the clock back) and its /tf_static latched, and the real occupancy node run on
 the played bag (its inputs remapped by the `nuscenes` preset, its extrinsics from the played
-/tf_static) with use_sim_time giving the same clouds as `osp replay` for the stamps it published.
+/tf_static, its ego motion from the played /tf) with use_sim_time giving the same clouds as
+`osp replay` for the stamps it published.
 
 Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 """
@@ -242,7 +243,10 @@ def setup(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("play")
     ckpt = tmp / "tiny_random.pt"
     make_checkpoint(ckpt)
-    params = write_params(tmp / "osp.params.yaml", ckpt)  # extrinsics_source auto: the bag's /tf_static
+    # extrinsics_source auto: the bag's /tf_static; ego_motion auto: its /tf. At --rate 0.25 the
+    # /tf sample after a set's last image comes up to 80 ms (wall) later: wait for it, as replay
+    # has it (a set is never held longer than ego_motion.wait).
+    params = write_params(tmp / "osp.params.yaml", ckpt, ego_motion={"wait": 2.0})
     return tmp, ckpt, params
 
 
@@ -299,6 +303,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
                     "--topics",
                     *CAMERA_TOPICS,
                     "/tf_static",
+                    "/tf",  # the ego's motion: each camera moved to its set's anchor stamp, as in replay
                     "--wait-for-subscribers",
                     str(scaled(30)),
                     "--delay",
@@ -319,6 +324,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
             _stop(p)
         listener.close()
     assert got, "the node published no cloud" + logs()
+    assert "ego-motion compensation from tf odom -> base_link" in read_text(node_log), logs()
     for _, cloud in got:
         stamp = stamp_to_ns(cloud.header.stamp)
         assert stamp in replayed, f"cloud stamp {stamp} is not an anchor stamp of the bag"  # bag time

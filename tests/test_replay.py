@@ -1,6 +1,8 @@
 """`osp replay` on the fixture bag: one cloud per complete set, readable by both MCAP
-readers, equal to the pipeline fed the same frames in this process; drops with reasons,
---eval, SIGTERM, bad input. A random `tiny` checkpoint and a 20 x 20 m PoI box keep it small.
+readers, equal to the pipeline fed the same frames and the same ego poses in this process
+(the bag's /tf and /odom: each camera moved to the anchor stamp); drops with reasons, a
+stale motion source, --eval, SIGTERM, bad input. A random `tiny` checkpoint and a 20 x 20 m
+PoI box keep it small.
 
 The helpers at the top are shared with test_play.py.
 """
@@ -22,8 +24,10 @@ import torch
 import yaml
 
 from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
+from msg_fixtures.make_fixtures import fixture_motion
 from osp_model.checkpoint import load_model, save_checkpoint
 from osp_model.config import get_preset
+from osp_model.data.scene import make_scene
 from osp_model.metrics import OccupancyMetric
 from osp_model.model import OSP
 from osp_model.pois import box_points
@@ -42,10 +46,12 @@ from osp_ros.bag_io import (
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb, points_to_cloud
+from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
 from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.replay import ReplayError, resolve_extrinsics
 from osp_ros.sync import Frame, FrameSet
+from osp_ros.transforms import TransformBuffer
 
 from helpers.model import balance_free
 from helpers.timing import scaled
@@ -119,17 +125,41 @@ def make_checkpoint(path: Path) -> None:
     save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
 
 
-def write_params(path: Path, checkpoint: Path, calibration: Path | None = None) -> Path:
-    """A params file in the node's format: a PoI box, one torch thread, no degraded mode."""
+def write_params(path: Path, checkpoint: Path, calibration: Path | None = None, **extra) -> Path:
+    """A params file in the node's format: a PoI box, one torch thread, no degraded mode
+    (and `extra` top-level groups, e.g. ego_motion={"source": "none"})."""
     p = {
         "model": {"checkpoint": str(checkpoint), "threads": 1},
         "pois": {"mode": "boxes", "boxes": BOX, "voxel_size": VOXEL},
         "sync": {"min_cameras": 6},
+        **extra,
     }
     if calibration is not None:
         p["calibration_file"] = str(calibration)
     path.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": p}}))
     return path
+
+
+def fixture_poses(mode: str = "auto") -> EgoMotion:
+    """An EgoMotion given the fixture drive's ego poses straight from the world (scene seed 0),
+    as the fixture writes them to /tf and /odom."""
+    em = EgoMotion(mode, TfMotion(TransformBuffer(), "odom", "base_link"), OdometryMotion("/odom", "base_link"))
+    for _, topic, msg in fixture_motion(make_scene(0, 18), 18):
+        (em.add_tf if topic == "/tf" else em.add_odometry)(msg)
+    return em
+
+
+def reference_pipeline(ckpt: Path, motion: EgoMotion | None) -> OccupancyPipeline:
+    """The pipeline of the params file, in this process, with the fixture's intrinsics."""
+    torch.set_num_threads(1)  # as model.threads in the params: the same float paths
+    model, _ = load_model(ckpt)
+    pipe = OccupancyPipeline(
+        model, YamlExtrinsics(DRIVE_SMALL_CALIBRATION), CAMERA_NAMES, pois=box_points(BOX, VOXEL), motion=motion
+    )
+    _, infos = fixture_frames()
+    for cam, info in infos.items():
+        pipe.set_intrinsics(cam, *camera_info_to_intrinsics(info))
+    return pipe
 
 
 def filter_bag(src: Path, dst: Path, keep) -> None:
@@ -220,25 +250,82 @@ def test_output_opens_in_mcap_ros2(replayed) -> None:
         assert ros.width == ref.width > 0 and bytes(ros.data) == bytes(ref.data)
 
 
-def test_clouds_equal_the_pipeline_fed_the_same_frames(replayed, setup) -> None:
-    torch.set_num_threads(1)  # as model.threads in the params: the same float paths
-    model, _ = load_model(setup.ckpt)
-    pipe = OccupancyPipeline(model, YamlExtrinsics(DRIVE_SMALL_CALIBRATION), CAMERA_NAMES, pois=box_points(BOX, VOXEL))
-    images, infos = fixture_frames()
-    for cam, info in infos.items():
-        pipe.set_intrinsics(cam, *camera_info_to_intrinsics(info))
+def test_clouds_equal_the_pipeline_fed_the_same_frames_and_poses(replayed, setup) -> None:
+    pipe = reference_pipeline(setup.ckpt, fixture_poses())
+    plain = reference_pipeline(setup.ckpt, None)
+    images, _ = fixture_frames()
     sets = nearest_sets(images)
     assert len(sets) == 18
-    free_dropped = 0
+    free_dropped = moved = 0
     for fs in sets:
         res = pipe.process(fs)
+        assert res.ego_motion == "tf odom -> base_link" and not res.ego_motion_reason
         ref = points_to_cloud(res.xyz, label=res.label, confidence=res.confidence, rgb=res.rgb)
         cloud = replayed.clouds[fs.stamp_ns]
         assert bytes(cloud.data) == bytes(ref.data)
         got = cloud_to_points(cloud)
         np.testing.assert_array_equal(got["label"], res.label)
         free_dropped += res.num_observed - len(res.label)
+        off = plain.process(fs)
+        moved += not np.array_equal(off.confidence, res.confidence) or len(off.label) != len(res.label)
     assert free_dropped > 0  # free points were left out: the counts mean something
+    assert moved == 18  # and every set differs from the uncompensated one: the poses were used
+    assert "ego motion: 18 set(s) from tf odom -> base_link" in replayed.stdout
+    assert "ego-motion compensation from tf odom -> base_link" in replayed.stderr
+
+
+def test_odometry_gives_the_same_clouds_and_none_the_uncompensated_ones(replayed, setup, capsys) -> None:
+    for source in ("odometry", "none"):
+        params = write_params(setup.tmp / f"{source}.params.yaml", setup.ckpt, ego_motion={"source": source})
+        out = setup.tmp / f"motion_{source}"
+        r = run_replay(capsys, str(DRIVE_SMALL), str(out), "--params", str(params), "--max-sets", "3")
+        assert r.rc == 0, r.err
+        clouds = clouds_by_stamp(out)
+        assert len(clouds) == 3
+        if source == "odometry":  # /odom carries the poses of /tf: interpolated alike, bit for bit
+            assert "ego motion: 3 set(s) from odometry /odom" in r.out
+            assert all(bytes(c.data) == bytes(replayed.clouds[t].data) for t, c in clouds.items())
+        else:
+            assert "\nego motion: 3 set(s) without compensation\n" in r.out  # no reason: none was asked for
+            plain = reference_pipeline(setup.ckpt, None)
+            images, _ = fixture_frames()
+            for fs in nearest_sets(images)[:3]:
+                res = plain.process(fs)
+                assert bytes(clouds[fs.stamp_ns].data) == bytes(
+                    points_to_cloud(res.xyz, label=res.label, confidence=res.confidence, rgb=res.rgb).data
+                )
+
+
+def test_motion_that_stops_leaves_the_later_sets_uncompensated_with_the_reason(replayed, setup, capsys) -> None:
+    images, _ = fixture_frames()
+    anchors = [t for t, _ in images["CAM_FRONT"]]
+    stop = anchors[9]  # /tf and /odom end just before the 10th set
+    bag = setup.tmp / "motion_stops"
+    filter_bag(DRIVE_SMALL, bag, lambda topic, t: topic not in ("/tf", "/odom") or t < stop)
+    newest = max(t for _, t, _ in read_bag(bag, {"/tf"}))
+    out = setup.tmp / "motion_stops_out"
+    r = run_replay(capsys, str(bag), str(out), "--params", str(setup.params))
+    assert r.rc == 0, r.err
+    assert "sets: 18 seen, 18 published, 0 dropped" in r.out  # nothing blocked, nothing lost
+    # The documented rule: a set is compensated while its last image is at most
+    # ego_motion.max_extrapolation (0.1 s) past the newest sample.
+    sets = nearest_sets(images)
+    last = {fs.stamp_ns: max(f.stamp_ns for f in fs.frames.values()) for fs in sets}
+    n_on = sum(last[fs.stamp_ns] - newest <= 100_000_000 for fs in sets)
+    assert 9 <= n_on < 18
+    line = next(ln for ln in r.out.splitlines() if ln.startswith("ego motion: "))
+    assert line.startswith(f"ego motion: {n_on} set(s) from tf odom -> base_link, {18 - n_on} set(s) without "), line
+    assert "after the newest sample" in line
+    assert "without ego-motion compensation: tf odom -> base_link: stamp" in r.err
+    clouds = clouds_by_stamp(out)
+    plain = reference_pipeline(setup.ckpt, None)
+    for fs in sets[n_on : n_on + 2]:  # uncompensated: the plain pipeline's clouds
+        res = plain.process(fs)
+        ref = points_to_cloud(res.xyz, label=res.label, confidence=res.confidence, rgb=res.rgb)
+        assert bytes(clouds[fs.stamp_ns].data) == bytes(ref.data)
+    for fs in sets:
+        if last[fs.stamp_ns] <= newest:  # interpolated as before the cut
+            assert bytes(clouds[fs.stamp_ns].data) == bytes(replayed.clouds[fs.stamp_ns].data)
 
 
 def test_eval_prints_the_miou_of_the_ground_truth(replayed) -> None:

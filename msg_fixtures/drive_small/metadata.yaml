@@ -3,20 +3,20 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 1459051000
+    nanoseconds: 1580000000
   files:
   - duration:
-      nanoseconds: 1459051000
-    message_count: 223
+      nanoseconds: 1580000000
+    message_count: 383
     path: drive_small.mcap
     starting_time:
-      nanoseconds_since_epoch: 1533000000000000000
-  message_count: 223
+      nanoseconds_since_epoch: 1532999999960000000
+  message_count: 383
   relative_file_paths:
   - drive_small.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1533000000000000000
+    nanoseconds_since_epoch: 1532999999960000000
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 1
@@ -42,6 +42,52 @@ rosbag2_bagfile_information:
       type: tf2_msgs/msg/TFMessage
       type_description_hash: 
         RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087
+  - message_count: 80
+    topic_metadata:
+      name: /tf
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 100
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: tf2_msgs/msg/TFMessage
+      type_description_hash: 
+        RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087
+  - message_count: 80
+    topic_metadata:
+      name: /odom
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 50
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: nav_msgs/msg/Odometry
+      type_description_hash: 
+        RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0
   - message_count: 3
     topic_metadata:
       name: /ground_truth/occupancy
