@@ -15,13 +15,19 @@ so nuscenes-devkit is not needed. Writes, in bag time = the sensor timestamps:
                                       size of the sample_data, plumb_bob with zero D
     /tf_static                        tf2_msgs/TFMessage  base_link -> CHANNEL of calibrated_sensor
                                       (latched QoS), once, at the first image stamp
+    /tf                               tf2_msgs/TFMessage  odom -> base_link: the ego_pose of every
+                                      sample_data of the scene (cameras, lidar, radars), at its
+                                      timestamp; nuScenes' global frame stands for odom
+    /odom                             nav_msgs/Odometry   the same poses (twist left zero)
     /ground_truth/occupancy           with --occ3d-gts DIR: DIR/<scene>/<sample token>/labels.npz
     /ground_truth/mask_camera           of each keyframe (scheme in osp_ros.bag_io), stamped
                                       with that sample's CAM_FRONT image
 
 and `<out>.calibration.yaml` beside the bag (the format the node reads), so that
 `osp replay` and the node use the same extrinsics as /tf_static. base_link is the ego
-frame of nuScenes (ego_pose is not published: the node needs none).
+frame of nuScenes. Every camera image has an ego pose at its own timestamp, so the node
+moves each camera to its set's anchor stamp exactly as the infos' sensor2lidar does (see
+osp_ros/ego_motion.py); without ego_pose.json the bag has no /tf and /odom and says so.
 """
 
 from __future__ import annotations
@@ -36,10 +42,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NuScenesError", "NuScenesTables", "add_arguments", "convert_scene", "run"]
+__all__ = ["NuScenesError", "NuScenesTables", "add_arguments", "convert_scene", "ego_poses", "run"]
 
 ANCHOR = "CAM_FRONT"
 BASE_FRAME = "base_link"
+ODOM_FRAME = "odom"
+ODOM_TOPIC = "/odom"  # the `nuscenes` remap preset's ~/input/odometry
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")
 
 
@@ -59,7 +67,7 @@ class NuScenesTables:
         for name in TABLES:
             path = folder / f"{name}.json"
             if not path.is_file():
-                if name in ("ego_pose", "log"):  # not used for the bag; tolerate their absence
+                if name in ("ego_pose", "log"):  # the bag can do without them (no /tf, /odom then)
                     self.tables[name] = {}
                     continue
                 raise NuScenesError(f"missing table {path}")
@@ -121,6 +129,86 @@ def _image_size(sd: dict, path: Path) -> tuple[int, int]:
         return img.height, img.width
 
 
+def _scene_images(db: NuScenesTables, sample_tokens: set[str], keyframes_only: bool) -> tuple[list, dict]:
+    """(the scene's camera images in time order, {channel: calibrated_sensor row})."""
+    images: list[_Image] = []
+    calib: dict[str, dict] = {}
+    for sd in db.tables["sample_data"].values():
+        if sd.get("sample_token") not in sample_tokens:
+            continue
+        channel, modality, cs = db.channel(sd)
+        if modality != "camera" or (keyframes_only and not sd.get("is_key_frame")):
+            continue
+        old = calib.setdefault(channel, cs)
+        if old["token"] != cs["token"] and (
+            old["translation"] != cs["translation"]
+            or old["rotation"] != cs["rotation"]
+            or old["camera_intrinsic"] != cs["camera_intrinsic"]
+        ):
+            raise NuScenesError(f"{channel} changes calibration within its scene ({old['token']} vs {cs['token']})")
+        path = db.dataroot / sd["filename"]
+        if not path.is_file():
+            raise NuScenesError(f"missing image {path} (sample_data {sd['token']})")
+        stamp = int(sd["timestamp"]) * 1000
+        images.append(
+            _Image(stamp, channel, path, _image_size(sd, path), bool(sd.get("is_key_frame")), sd["sample_token"])
+        )
+    images.sort(key=lambda im: (im.stamp_ns, im.channel))
+    return images, calib
+
+
+def _rig(calib: dict[str, dict], images: list) -> dict:
+    from osp_model.rig import CameraCalibration
+
+    rig = {}
+    for channel, cs in sorted(calib.items()):
+        k = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
+        if k.shape != (3, 3):
+            raise NuScenesError(f"calibrated_sensor {cs['token']} of {channel} has no 3x3 camera_intrinsic")
+        size = next(im.size for im in images if im.channel == channel)
+        rig[channel] = CameraCalibration(
+            channel, k, np.asarray(cs["rotation"], np.float64), np.asarray(cs["translation"], np.float64), size
+        )
+    return rig
+
+
+def _gt_items(occ3d_gts: Path | str, scene_name: str, samples: list[dict], images: list) -> list[tuple[int, Path]]:
+    gts = Path(occ3d_gts)
+    anchor = {im.sample_token: im.stamp_ns for im in images if im.keyframe and im.channel == ANCHOR}
+    out = []
+    for s in samples:
+        label_file = gts / scene_name / s["token"] / "labels.npz"
+        if label_file.is_file():
+            out.append((anchor.get(s["token"], int(s["timestamp"]) * 1000), label_file))
+    if not out:
+        raise NuScenesError(f"--occ3d-gts {gts}: no {scene_name}/<sample token>/labels.npz for this scene")
+    return out
+
+
+def ego_poses(db: NuScenesTables, sample_tokens: set[str]) -> list[tuple[int, np.ndarray]]:
+    """[(stamp ns, ego2global 4x4)] of every sample_data of these samples that has an ego pose,
+    in time order, one per timestamp."""
+    from osp_model.geometry import rigid_transform
+
+    poses: dict[int, np.ndarray] = {}
+    for sd in db.tables["sample_data"].values():
+        if sd.get("sample_token") not in sample_tokens or sd.get("ego_pose_token") not in db.tables["ego_pose"]:
+            continue
+        ep = db.tables["ego_pose"][sd["ego_pose_token"]]
+        poses.setdefault(int(ep["timestamp"]) * 1000, rigid_transform(ep["rotation"], ep["translation"]))
+    return sorted(poses.items(), key=lambda kv: kv[0])
+
+
+def _motion_items(poses: list[tuple[int, np.ndarray]]) -> list[tuple[int, int, str, Any]]:
+    from osp_ros.conversions import odometry_msg, tf_message, transform_msg
+
+    out = []
+    for stamp, pose in poses:
+        out.append((stamp, 1, "/tf", tf_message([transform_msg(pose, stamp, ODOM_FRAME, BASE_FRAME)])))
+        out.append((stamp, 1, ODOM_TOPIC, odometry_msg(pose, stamp, ODOM_FRAME, BASE_FRAME)))
+    return out
+
+
 def convert_scene(
     dataroot: Path | str,
     scene_name: str,
@@ -132,9 +220,37 @@ def convert_scene(
     progress: bool = False,
 ) -> dict[str, int]:
     """Write the bag (and its calibration file); returns {topic: message count}."""
+    from osp_ros.calibration import write_calibration_yaml
+
+    out = Path(out)
+    if out.exists():
+        raise NuScenesError(f"{out} exists already; choose a new output path")
+    db = NuScenesTables(dataroot, version)
+    scene = db.scene(scene_name)
+    samples = db.samples(scene)
+    sample_tokens = {s["token"] for s in samples}
+    images, calib = _scene_images(db, sample_tokens, keyframes_only)
+    if not images:
+        raise NuScenesError(f"scene {scene_name} has no camera sample_data")
+    rig = _rig(calib, images)
+    gt_items = [] if occ3d_gts is None else _gt_items(occ3d_gts, scene_name, samples, images)
+    poses = ego_poses(db, sample_tokens)
+
+    items: list[tuple[int, int, str, Any]] = [(images[0].stamp_ns, 0, "tf", None)]
+    items += [(stamp, 2, "gt", path) for stamp, path in gt_items]
+    items += [(im.stamp_ns, 3, "image", im) for im in images]
+    items += _motion_items(poses)
+    items.sort(key=lambda it: (it[0], it[1], it[3].channel if it[2] == "image" else it[2]))
+    compress = bool(gt_items) if compress is None else compress
+    counts = _write(out, rig, items, bool(gt_items), bool(poses), compress, progress)
+    write_calibration_yaml(out.with_name(out.name + ".calibration.yaml"), rig, base_frame=BASE_FRAME)
+    return counts
+
+
+def _write(out: Path, rig: dict, items: list, with_gt: bool, with_motion: bool, compress: bool, progress: bool):
+    """Write the sorted items into the bag; returns {topic: message count}."""
     from std_msgs.msg import Header
 
-    from osp_model.rig import CameraCalibration
     from osp_ros.bag_io import (
         GT_MASK_TOPIC,
         GT_TOPIC,
@@ -144,84 +260,15 @@ def convert_scene(
         reliable_qos,
         static_transforms,
     )
-    from osp_ros.calibration import write_calibration_yaml
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
-    out = Path(out)
-    if out.exists():
-        raise NuScenesError(f"{out} exists already; choose a new output path")
-    db = NuScenesTables(dataroot, version)
-    scene = db.scene(scene_name)
-    samples = db.samples(scene)
-    sample_tokens = {s["token"] for s in samples}
-
-    images: list[_Image] = []
-    calib: dict[str, dict] = {}
-    for sd in db.tables["sample_data"].values():
-        if sd.get("sample_token") not in sample_tokens:
-            continue
-        channel, modality, cs = db.channel(sd)
-        if modality != "camera":
-            continue
-        if keyframes_only and not sd.get("is_key_frame"):
-            continue
-        old = calib.setdefault(channel, cs)
-        if old["token"] != cs["token"] and (
-            old["translation"] != cs["translation"]
-            or old["rotation"] != cs["rotation"]
-            or old["camera_intrinsic"] != cs["camera_intrinsic"]
-        ):
-            raise NuScenesError(f"{channel} changes calibration within {scene_name} ({old['token']} vs {cs['token']})")
-        path = db.dataroot / sd["filename"]
-        if not path.is_file():
-            raise NuScenesError(f"missing image {path} (sample_data {sd['token']})")
-        images.append(
-            _Image(
-                int(sd["timestamp"]) * 1000,
-                channel,
-                path,
-                _image_size(sd, path),
-                bool(sd.get("is_key_frame")),
-                sd["sample_token"],
-            )
-        )
-    if not images:
-        raise NuScenesError(f"scene {scene_name} has no camera sample_data")
-    images.sort(key=lambda im: (im.stamp_ns, im.channel))
-
-    rig = {}
-    for channel, cs in sorted(calib.items()):
-        k = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
-        if k.shape != (3, 3):
-            raise NuScenesError(f"calibrated_sensor {cs['token']} of {channel} has no 3x3 camera_intrinsic")
-        size = next(im.size for im in images if im.channel == channel)
-        rig[channel] = CameraCalibration(
-            channel, k, np.asarray(cs["rotation"], np.float64), np.asarray(cs["translation"], np.float64), size
-        )
-
-    gt_items = []
-    if occ3d_gts is not None:
-        gts = Path(occ3d_gts)
-        anchor = {im.sample_token: im.stamp_ns for im in images if im.keyframe and im.channel == ANCHOR}
-        for s in samples:
-            label_file = gts / scene_name / s["token"] / "labels.npz"
-            if not label_file.is_file():
-                continue
-            stamp = anchor.get(s["token"], int(s["timestamp"]) * 1000)
-            gt_items.append((stamp, label_file))
-        if not gt_items:
-            raise NuScenesError(f"--occ3d-gts {gts}: no {scene_name}/<sample token>/labels.npz for this scene")
-
-    items: list[tuple[int, int, str, Any]] = [(images[0].stamp_ns, 0, "tf", None)]
-    items += [(stamp, 1, "gt", path) for stamp, path in gt_items]
-    items += [(im.stamp_ns, 2, "image", im) for im in images]
-    items.sort(key=lambda it: (it[0], it[1], it[3].channel if it[2] == "image" else ""))
-
-    compress = bool(gt_items) if compress is None else compress
     with BagWriter(out, compress=compress) as w:
         w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())
-        if gt_items:
+        if with_motion:
+            w.add_topic("/tf", "tf2_msgs/msg/TFMessage", reliable_qos(100))
+            w.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", reliable_qos(50))
+        if with_gt:
             w.add_topic(GT_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
             w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
         for channel in rig:
@@ -239,14 +286,12 @@ def convert_scene(
                     occ, mask = gt_clouds(z["semantics"], z["mask_camera"], stamp, BASE_FRAME)
                 w.write_msg(GT_TOPIC, stamp, occ)
                 w.write_msg(GT_MASK_TOPIC, stamp, mask)
-            else:
+            elif kind == "image":
                 im: _Image = ref
-                cam = rig[im.channel]
-                k = cam.intrinsics
                 w.write_msg(
                     nuscenes_info_topic(im.channel),
                     stamp,
-                    intrinsics_to_camera_info(k, im.size, frame_id=im.channel, stamp=stamp),
+                    intrinsics_to_camera_info(rig[im.channel].intrinsics, im.size, frame_id=im.channel, stamp=stamp),
                 )
                 # A plain record: the bytes go to the bag as they are, without rclpy's per-byte setter.
                 msg = SimpleNamespace(
@@ -255,11 +300,11 @@ def convert_scene(
                     data=np.frombuffer(im.path.read_bytes(), np.uint8),
                 )
                 w.write_msg(nuscenes_image_topic(im.channel), stamp, msg)
+            else:
+                w.write_msg(kind, stamp, ref)  # /tf or /odom
             if progress and (n + 1) % 100 == 0:
                 print(f"{n + 1}/{len(items)} items", file=sys.stderr)
-        counts = dict(w.counts)
-    write_calibration_yaml(out.with_name(out.name + ".calibration.yaml"), rig, base_frame=BASE_FRAME)
-    return counts
+        return dict(w.counts)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -293,4 +338,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"osp nuscenes-to-bag: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    if "/tf" not in counts:
+        print("osp nuscenes-to-bag: no ego_pose for the scene: the bag has no /tf and /odom", file=sys.stderr)
     return 0

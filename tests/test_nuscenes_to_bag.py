@@ -1,6 +1,7 @@
 """`osp nuscenes-to-bag` on a tiny data set in the nuScenes table layout written here: two
 scenes, six cameras with the real rig calibration, keyframes and sweeps, a lidar that
-must be left out, and Occ3D labels for some samples."""
+must be left out (but whose ego poses count), an ego driving and turning, and Occ3D labels
+for some samples."""
 
 from __future__ import annotations
 
@@ -25,6 +26,13 @@ SCENE = "scene-0061"
 T0 = 1_532_402_927_647_951  # microseconds, like scene-0061's first sample
 SAMPLE_PERIOD = 500_000
 SWEEP_PERIOD = 83_333
+
+
+def ego_pose(t_us: int) -> tuple[list[float], list[float]]:
+    """(translation, rotation wxyz) of the fake ego at a time: 10 m/s along x, turning 0.2 rad/s."""
+    dt = (t_us - T0) / 1e6
+    yaw = 0.2 * dt
+    return [400.0 + 10.0 * dt, 1100.0 + dt * dt, 0.0], [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
 def _token(*parts) -> str:
@@ -106,13 +114,9 @@ def write_dataset(root: Path, with_occ: bool = True) -> dict:
                     fmt = "pcd" if cam == "LIDAR_TOP" else "jpg"
                     fname = f"{folder}/{cam}/{scene}__{cam}__{t_cam}.{fmt}"
                     sd_tok = _token("sd", scene, cam, t_cam)
+                    translation, rotation = ego_pose(t_cam)
                     tables["ego_pose"].append(
-                        {
-                            "token": sd_tok,
-                            "timestamp": t_cam,
-                            "translation": [400.0, 1100.0, 0.0],
-                            "rotation": [1.0, 0.0, 0.0, 0.0],
-                        }
+                        {"token": sd_tok, "timestamp": t_cam, "translation": translation, "rotation": rotation}
                     )
                     tables["sample_data"].append(
                         {
@@ -188,6 +192,10 @@ def test_topics_and_counts(converted) -> None:
     for cam in CAMERA_NAMES:  # 3 keyframes + 2 sweeps of scene-0061 only; no lidar
         want[f"/{cam}/image_rect_compressed"] = ("sensor_msgs/msg/CompressedImage", 5)
         want[f"/{cam}/camera_info"] = ("sensor_msgs/msg/CameraInfo", 5)
+    # One ego pose per timestamp of the scene's sample_data: 5 x 6 cameras; the lidar fires
+    # with CAM_FRONT here, its pose is one of theirs.
+    want["/tf"] = ("tf2_msgs/msg/TFMessage", 30)
+    want["/odom"] = ("nav_msgs/msg/Odometry", 30)
     assert topic_counts(out) == want
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -209,7 +217,7 @@ def test_jpeg_bytes_stamps_and_camera_info(converted) -> None:
             last = t
             msg = reader.deserialize(raw, conn.msgtype)
             cam = conn.topic.split("/")[1]
-            if cam not in CAMERA_NAMES:
+            if cam not in CAMERA_NAMES or conn.topic.split("/")[2] not in ("image_rect_compressed", "camera_info"):
                 continue
             stamp, fname, _ = info["images"][cam][seen[conn.topic]]
             seen[conn.topic] += 1
@@ -246,6 +254,39 @@ def test_calibration_in_tf_static_and_yaml(converted) -> None:
         k, size = yml.intrinsics(cam)
         np.testing.assert_array_equal(k, rig.intrinsics)
         assert size == (900, 1600)
+
+
+def test_ego_poses_become_tf_and_odometry_at_each_image_stamp(converted) -> None:
+    from osp_model.geometry import rigid_transform
+    from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
+    from osp_ros.transforms import TransformBuffer
+
+    _, info, out, _ = converted
+    em = EgoMotion("auto", TfMotion(TransformBuffer(), "odom", "base_link"), OdometryMotion("/odom", "base_link"))
+    with open_reader(out) as reader:
+        conns = [c for c in reader.connections if c.topic in ("/tf", "/odom")]
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/tf":
+                (tr,) = msg.transforms
+                assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+                translation, rotation = ego_pose(t // 1000)
+                q = tr.transform.rotation
+                assert [tr.transform.translation.x, tr.transform.translation.y] == translation[:2]
+                np.testing.assert_allclose([q.w, q.z], [rotation[0], rotation[3]], rtol=0, atol=1e-15)
+                em.add_tf(msg)
+            else:
+                assert (msg.header.frame_id, msg.child_frame_id) == ("odom", "base_link")
+                em.add_odometry(msg)
+    # Every image has a pose at its own stamp: a set's motion is the ego poses' own, exactly.
+    anchor, _, _ = info["images"]["CAM_FRONT"][0]
+    left, _, _ = info["images"]["CAM_FRONT_LEFT"][0]
+    comp = em.compensation(anchor, {"CAM_FRONT": anchor, "CAM_FRONT_LEFT": left})
+    assert comp.source == "tf"
+    (ta, ra), (tl, rl) = ego_pose(anchor // 1000), ego_pose(left // 1000)
+    want = np.linalg.inv(rigid_transform(ra, ta)) @ rigid_transform(rl, tl)
+    np.testing.assert_allclose(comp.motions["CAM_FRONT_LEFT"], want, atol=1e-9)
+    assert np.linalg.norm(want[:3, 3]) > 0.4  # 42 ms at 10 m/s
 
 
 def test_occ3d_labels_become_the_ground_truth_clouds(converted) -> None:
@@ -328,4 +369,5 @@ def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
     assert rc == 0, cap.err
     assert "calibration /tf_static of the bag" in cap.err  # extrinsics_source auto: the bag's TF wins
     assert ", 2 published," in cap.out and "eval: mIoU" in cap.out and "over 1 frame(s)" in cap.out
+    assert "ego motion: 2 set(s) from tf odom -> base_link" in cap.out
     assert topic_counts(root / "occ")["/occupancy_node/occupancy"] == ("sensor_msgs/msg/PointCloud2", 2)
