@@ -223,3 +223,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     _bench.TABLES.update(TABLES)
     return _bench.run(args)
+
+
+def _table_ego_motion(ctx: BenchContext) -> Table:
+    """Table 8, ego-motion compensation (issue 17): in osp_ros/bench_motion.py."""
+    from .bench_motion import table_ego_motion
+
+    return table_ego_motion(ctx)
+
+
+TABLES["motion"] = _table_ego_motion

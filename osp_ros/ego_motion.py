@@ -317,17 +317,16 @@ class EgoMotion:
             out[cam] = np.eye(4) if int(stamp) == anchor_ns else back @ src.pose(int(stamp), self.extrapolation_ns)
         return out
 
-    def transition(self, label: str, reason: str = "") -> str | None:
-        """The line to log when a set's compensation (its label and reason, as FrameResult has
-        them) comes from another source than the last set's; None otherwise."""
+    def transition(self, label: str, reason: str = "") -> tuple[bool, str] | None:
+        """(warn, line) to log when a set's compensation (its label and reason, as FrameResult
+        has them) comes from another source than the last set's; None otherwise. Losing every
+        source is a warning unless ego_motion.source is none; a reason is the caller's to warn."""
         if label == self._last:
             return None
-        first = self._last is None
         self._last = label
         if label != "none":
-            return f"ego-motion compensation from {label}: each camera at the anchor image's stamp"
+            return False, f"ego-motion compensation from {label}: each camera at the anchor image's stamp"
         if reason:
             return None  # the caller WARNs with the reason
-        if first:
-            return f"no ego-motion compensation ({self.idle_reason()}): cameras at their calibrated extrinsics"
-        return "no ego-motion compensation"
+        line = f"no ego-motion compensation ({self.idle_reason()}): cameras at their calibrated extrinsics"
+        return self.mode != "none", line

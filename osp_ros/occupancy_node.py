@@ -587,9 +587,9 @@ class _OccupancyCore:
 
     def _motion_note(self, result: Any) -> None:
         """Log a change of the motion source (once) and an uncompensated set's reason (WARN)."""
-        line = self.motion.transition(result.ego_motion, result.ego_motion_reason)
-        if line:
-            self.get_logger().info(line)
+        note = self.motion.transition(result.ego_motion, result.ego_motion_reason)
+        if note:
+            (self.get_logger().warning if note[0] else self.get_logger().info)(note[1])
         if result.ego_motion_reason:
             self.get_logger().warning(
                 f"set {result.stamp_ns / 1e9:.3f} s without ego-motion compensation: {result.ego_motion_reason}",

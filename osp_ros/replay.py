@@ -618,9 +618,9 @@ class _Replay:
     def motion_note(self, result: Any) -> None:
         """Count the set's compensation; log a change of source and the first of each reason."""
         self.stats.ego_motion[result.ego_motion] += 1
-        line = self.pipeline.motion.transition(result.ego_motion, result.ego_motion_reason)
-        if line:
-            self.log(line)
+        note = self.pipeline.motion.transition(result.ego_motion, result.ego_motion_reason)
+        if note:
+            self.log(note[1])
         reason = result.ego_motion_reason
         if reason:
             if not self.stats.motion_reasons:

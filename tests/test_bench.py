@@ -55,3 +55,23 @@ def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> N
         assert row[4] == f"{res['model']['mIoU']:.2f}"
         assert float(row[1]) == pytest.approx(res["work_fraction"], abs=1e-3)
     assert table.rows[2][5] == f"{float(table.rows[2][4]) - float(table.rows[0][4]):+.2f}"
+
+
+def test_ego_motion_table_scores_the_same_frames_with_and_without(monkeypatch) -> None:
+    from osp_model.data.scene import make_scene
+    from osp_model.data.world import camera_time_offsets, scene_seed
+    from osp_ros import bench_motion
+    from osp_ros.bench import TABLES
+
+    assert TABLES["motion"].__name__ == "_table_ego_motion"  # `osp bench --tables motion`
+    (index, frame) = bench_motion._frames(quick=True)[0]
+    own = make_scene(scene_seed(1, "val", index), bench_motion.SCENE_FRAMES).ego_track[2]
+    assert own > 0  # a moving ego: the compensation has something to do
+    monkeypatch.setattr(bench_motion, "_frames", lambda quick: [(index, frame)])
+    table = bench_motion.table_ego_motion(bench.BenchContext(torch.device("cpu"), quick=True, repeats=1))
+    assert [r[0] for r in table.rows] == [f"the scenes' own ({own:.1f} m/s mean)", "15 m/s (15.0 m/s mean)"]
+    late = camera_time_offsets()["CAM_FRONT_LEFT"] * 1e-6  # the largest shift: the last camera's travel
+    for row, speed in zip(table.rows, (own, 15.0), strict=True):
+        without, with_ = float(row[1]), float(row[2])
+        assert row[3] == f"{with_ - without:+.2f}" and 0 < without < 100 and 0 < with_ < 100
+        assert float(row[5].split()[0]) == pytest.approx(speed * late, abs=0.02)

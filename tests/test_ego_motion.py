@@ -297,12 +297,18 @@ def test_wait_for_is_bounded_and_returns_when_the_motion_arrives() -> None:
 def test_transition_lines_and_diagnostics() -> None:
     em = _motion()
     assert em.transition("none") == (
+        True,  # a WARN: nothing to compensate with although ego_motion.source is auto
         "no ego-motion compensation (no /tf between 'odom' and 'base_link', no message on /odom): cameras at their "
-        "calibrated extrinsics"
+        "calibrated extrinsics",
     )
     assert em.transition("none") is None  # once
-    assert em.transition("tf odom -> base_link").startswith("ego-motion compensation from tf odom -> base_link")
+    warn, line = em.transition("tf odom -> base_link")
+    assert not warn and line.startswith("ego-motion compensation from tf odom -> base_link")
     assert em.transition("none", "tf odom -> base_link: stale") is None  # the caller WARNs with the reason
+    assert _motion("none").transition("none") == (
+        False,
+        "no ego-motion compensation (ego_motion.source is none): cameras at their calibrated extrinsics",
+    )
     cams = [CameraStatus(c, 12.0, 0.05, True) for c in CAMERA_NAMES]
     b = DiagnosticsBuilder("n")
     summary = b.build(NodeStatus(cams, 1.0, frames_processed=3, ego_motion="none")).status[-1]
