@@ -30,7 +30,7 @@ class NuScenesTables:
         for name in TABLES:
             path = folder / f"{name}.json"
             if not path.is_file():
-                if name in ("ego_pose", "log"):  # not used for the bag; tolerate their absence
+                if name in ("ego_pose", "log"):  # a bag can do without them (no /tf, /odom then)
                     self.tables[name] = {}
                     continue
                 raise NuScenesError(f"missing table {path}")
