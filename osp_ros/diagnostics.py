@@ -18,7 +18,8 @@ node     ERROR  every camera stale or silent (nothing can be predicted)
                 compensation" is added when the node has no motion source at all
 
 The node's message names the cameras at fault, e.g. "stale: CAM_BACK; 3 sets dropped".
-Counters since start, per-reason drops, latencies and rates go into the values.
+Counters since start, per-reason drops, latencies and rates go into the values. Which
+camera is silent and what that makes of the levels is osp_ros/camera_health.py's policy.
 """
 
 from __future__ import annotations
@@ -27,14 +28,15 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field, fields
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
-__all__ = ["CameraStatus", "DiagnosticsBuilder", "NodeStatus", "RateMeter", "camera_level"]
+from .camera_health import camera_level, is_silent, node_level, node_message
 
-OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+__all__ = ["CameraStatus", "DiagnosticsBuilder", "NodeCounters", "NodeStatus", "RateMeter", "camera_level"]
 
 
 class RateMeter:
@@ -91,27 +93,20 @@ class CameraStatus:
     extrinsics_error: str = ""  # why its extrinsics are unknown ('' = known)
 
 
-@dataclass
-class NodeStatus:
-    """A snapshot of the node's counters for one report."""
+@dataclass(kw_only=True)
+class NodeCounters:
+    """What the node counts as it runs (under its stats lock); a NodeStatus is built from it."""
 
-    cameras: Sequence[CameraStatus]
-    stale_timeout: float
-    sets_emitted: int = 0
-    dropped: Mapping[str, int] = field(default_factory=dict)  # sync drops by reason, since start
-    superseded: int = 0  # complete sets replaced before the worker took them
-    resets: int = 0  # clock jumps back
+    dropped: Mapping[str, int] = field(default_factory=Counter)  # sets the node itself dropped, by reason
     frames_processed: int = 0
     frames_failed: int = 0
     last_failure: str = ""
     inference_s: float | None = None  # last frame, pipeline.process
     processing_s: float | None = None  # last frame, set taken -> cloud published
-    max_processing_time: float = 0.0  # the budget (0 = none)
     slow_frames: int = 0  # frames over the budget, since start
     last_slow_s: float | None = None  # the time of the last of them
     skipped_lazy: int = 0  # sets lazy mode skipped, since start
     lazy_idle: bool = False  # lazy mode skipped the last set
-    extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
     end_to_end_s: float | None = None  # last frame, publish time - anchor stamp
     last_missing: Sequence[str] = ()  # cameras the last published frame ran without
     points_published: int = 0  # in the last cloud
@@ -122,26 +117,27 @@ class NodeStatus:
     ego_motion_reason: str = ""  # why it was not compensated although a source was asked for or has data
 
 
-def camera_level(cam: CameraStatus, stale_timeout: float, new_bad: int = 0) -> tuple[int, str]:
-    """(level, message) of one camera."""
-    problems = []
-    if cam.age_s is None:
-        problems.append("no image received")
-    elif cam.age_s > stale_timeout:
-        problems.append(f"stale: no image for {cam.age_s:.1f} s")
-    if not cam.has_info:
-        problems.append(
-            "no valid CameraInfo" + (f" ({cam.info_error})" if cam.info_error else "") + ": camera not used"
-        )
-    elif cam.info_error:
-        problems.append(f"bad CameraInfo ({cam.info_error}): using the last valid one")
-    if cam.extrinsics_error:
-        problems.append(f"no extrinsics ({cam.extrinsics_error}): camera not used")
-    if new_bad:
-        problems.append(f"{new_bad} bad image(s): {cam.last_image_error}")
-    if problems:
-        return WARN, "; ".join(problems)
-    return OK, f"ok, {cam.rate_hz:.1f} Hz"
+@dataclass
+class NodeStatus(NodeCounters):
+    """A snapshot of the node's counters for one report, with what only the node knows."""
+
+    cameras: Sequence[CameraStatus]
+    stale_timeout: float
+    _: KW_ONLY
+    sets_emitted: int = 0
+    # dropped (inherited): sync drops and the node's own, by reason, since start
+    superseded: int = 0  # complete sets replaced before the worker took them
+    resets: int = 0  # clock jumps back
+    max_processing_time: float = 0.0  # the budget (0 = none)
+    extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
+
+    @classmethod
+    def from_counters(cls, counters: NodeCounters, **rest: Any) -> NodeStatus:
+        """A snapshot of `counters` (copied) plus the other fields; `rest` wins over a counter."""
+        values = {f.name: getattr(counters, f.name) for f in fields(NodeCounters)}
+        values["dropped"] = dict(values["dropped"])
+        values.update(rest)
+        return cls(**values)
 
 
 def _kv(key: str, value: object) -> KeyValue:
@@ -182,9 +178,9 @@ class DiagnosticsBuilder:
             new_bad = max(0, cam.bad_images - self._prev_bad.get(cam.name, 0))  # a restarted counter is no news
             self._prev_bad[cam.name] = cam.bad_images
             level, msg = camera_level(cam, status.stale_timeout, new_bad)
-            if cam.age_s is None or cam.age_s > status.stale_timeout:
+            if is_silent(cam.age_s, status.stale_timeout):
                 silent.append(cam.name)
-            if level != OK:
+            if level != DiagnosticStatus.OK:
                 cam_problems[cam.name] = msg
             s = DiagnosticStatus(
                 level=level, name=f"{self.node_name}: camera {cam.name}", message=msg, hardware_id=self.hardware_id
@@ -204,22 +200,8 @@ class DiagnosticsBuilder:
 
     def _summary(self, st: NodeStatus, silent: list[str], cam_problems: dict[str, str]) -> DiagnosticStatus:
         dropped = Counter(st.dropped)
-        parts = self._problems(st, dropped, silent, cam_problems)
-        if st.cameras and len(silent) == len(st.cameras):
-            level = ERROR
-            parts.insert(0, "all cameras stale")
-        elif parts:
-            level = WARN
-        else:
-            level = OK
-        if parts:
-            msg = "; ".join(parts)
-        elif st.lazy_idle:
-            msg = f"idle (lazy: no cloud subscriber, no query), {st.frames_processed} frames"
-        else:
-            msg = f"ok, {st.frames_processed} frames"
-        if not parts and st.ego_motion == "none":
-            msg += "; no ego-motion compensation"
+        level, parts = node_level(len(st.cameras), silent, self._problems(st, dropped, silent, cam_problems))
+        msg = node_message(parts, st.lazy_idle, st.frames_processed, st.ego_motion)
         s = DiagnosticStatus(
             level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
         )
