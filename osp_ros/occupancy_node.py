@@ -1,85 +1,29 @@
 """The occupancy node: six camera streams in, a semantic occupancy PointCloud2 out.
 
     occupancy_node --ros-args --params-file config/osp.params.yaml $(osp remaps nuscenes)
-    ros2 run osp_ros occupancy_node --ros-args -r __ns:=/perception -p model.checkpoint:=/path/model.pt
 
-Topics and services (node name `occupancy_node`; private names follow its namespace):
-    subscribes  ~/input/<camera>/image/compressed   CompressedImage (image_transport compressed)
-                ~/input/<camera>/image              Image (image_transport raw)
-                ~/input/<camera>/camera_info        CameraInfo (P for rectified images, K + D raw)
-                  (remap them; remapping the base .../image moves the other two with it:
-                  osp_ros/topics.py)
-                /tf_static                          tf2_msgs/TFMessage, transient local (extrinsics)
-                /tf                                 tf2_msgs/TFMessage (ego motion: odom -> base_link)
-                ~/input/odometry                    nav_msgs/Odometry (ego motion without /tf)
-    publishes   ~/occupancy   sensor_msgs/PointCloud2 in base_frame, stamped with the anchor
-                              image's stamp; fields x y z confidence rgb label (label uint32,
-                              osp_ros.conversions layout, point_step 24)
-                /diagnostics  diagnostic_msgs/DiagnosticArray every diagnostics.period
-    serves      ~/query_points  osp_interfaces/srv/QueryPoints
-    QoS         qos_overrides.<resolved topic>.subscription.{reliability,depth,history} per input
-                and qos_overrides.<cloud topic>.publisher.* (rclpy's QoSOverridingOptions);
-                the deprecated qos.reliability / qos.depth give the subscriptions' defaults.
+Contract (node `occupancy_node`; private names follow its namespace; README, "The node"):
+    subscribes  ~/input/<camera>/image[/compressed], ~/input/<camera>/camera_info,
+                /tf_static, /tf, ~/input/odometry
+    publishes   ~/occupancy (PointCloud2 in base_frame, the anchor image's stamp), /diagnostics
+    serves      ~/query_points (osp_interfaces/srv/QueryPoints)
+    exits       1 on a start-up error (parameters, QoS overrides, calibration, checkpoint);
+                0 on SIGINT/SIGTERM, also during start-up
 
-Data flow (one module per stage; these classes only wire them):
-    image callback -> sync.SetCollector (stamp bookkeeping only: the payload is the message,
-    decoded later) -> complete set -> sync.LatestSlot -> worker thread ->
-    pipeline.OccupancyPipeline.process -> conversions.points_to_cloud -> publish.
-    Extrinsics: /tf_static and each CameraInfo's frame_id -> extrinsics.NodeExtrinsics (tf,
-    yaml or auto, decided in housekeeping and logged) -> the pipeline looks them up per frame.
-    Ego motion: /tf and ~/input/odometry -> ego_motion.EgoMotion -> the pipeline moves each
-    camera to the anchor image's stamp; the worker waits at most ego_motion.wait for the
-    source to reach a set's last image stamp, and a stale or missing source only means that
-    set runs uncompensated (WARN with the reason, "no ego-motion compensation" in diagnostics).
-
-Two node kinds share this work (`_OccupancyCore`): `OccupancyNode` configures and activates
-itself at construction; `lifecycle_node.OccupancyLifecycleNode` is a managed node whose
-configure transition declares the parameters and loads the model, and whose activate
-transition creates the subscriptions, the service, the timers and the inference thread
-(deactivate undoes that; cleanup drops the model).
-
-Threading: a MultiThreadedExecutor runs three callback groups (mutually exclusive each):
-camera and TF subscriptions + housekeeping; the query service; diagnostics and parameter
-services (the default group). Inference runs in a plain worker thread that takes only the
-newest set (older unprocessed sets are counted as superseded), so callbacks never wait for
-the model. The service calls the pipeline directly; the pipeline has no model lock (see
-pipeline.py), so a query is answered while a frame is being inferred instead of waiting for it.
-
-Sets that cannot run yet are dropped with the reason, never run by accident of discovery
-order: "no CameraInfo CAM_X" (its CameraInfo subscription matched later than the image one)
-and "no extrinsics CAM_X" (extrinsics_source auto still waiting, or /tf_static does not
-reach the camera's frame yet). Degraded mode: after a start-up grace of stale_timeout, a
-camera that is stale (no image for stale_timeout), has no valid CameraInfo or no extrinsics
-is taken out of the set the collector waits for, as long as at least sync.min_cameras
-remain; frames then run with the cameras present and points that none of them sees are not
-published (pipeline.py). Diagnostics go WARN naming the camera, and the node logs once when a
-camera leaves or returns. A camera whose image cannot be decoded (or has another size than
-its CameraInfo says) is left out of that one frame, counted and logged.
-
-`lazy`: while the cloud has no subscriber and no query came within lazy_timeout, complete
-sets are skipped before inference (counted, "idle" in diagnostics). A frame that took longer
-than diagnostics.max_processing_time (set taken to cloud published) makes the next report
-WARN with the time.
-
-Query service rules: points in base_frame only (request header.frame_id, or the points'
-own header frame_id when that is empty; '' means base_frame; a leading '/' is ignored).
-Empty, NaN/Inf, malformed (missing x/y/z, bad point_step/row_step/data size) or too large
-(> service.max_points) requests, and a stamp with no cached frame within
-service.stamp_tolerance, get success=false and the reason; the callback never raises. Points
-no camera of the chosen frame sees come back with label 255 and confidence 0.
-
-Start-up errors (bad parameters or QoS overrides, calibration, checkpoint) are logged and the
-process exits with status 1. SIGINT/SIGTERM shut down cleanly with status 0, also when the
-signal arrives during start-up, before spinning (rclpy then fails on the shut-down context).
+These classes only wire the stages: sync (sets) -> pipeline (inference) -> conversions
+(cloud); camera_health decides which cameras the sets wait for, diagnostics builds the
+reports, settings holds the parameters the node reads, process_tuning what it sets on the
+process. `_OccupancyCore` is shared with the managed node (lifecycle_node.py).
+Threading: camera/TF callbacks + housekeeping, the query service, and diagnostics each run
+in their own callback group; inference runs in a worker thread that takes the newest set;
+the service calls the pipeline directly (it has no model lock: pipeline.py).
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -102,14 +46,17 @@ from osp_model.model import Cancelled
 
 from . import assembly
 from .calibration import CalibrationError, YamlExtrinsics
+from .camera_health import CameraHealth, CameraState
 from .conversions import norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
-from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
+from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
 from .extrinsics import NodeExtrinsics
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
+from .process_tuning import set_torch_threads, tune_process
 from .query import QueryError, query_points_from_request
+from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
 from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
 
@@ -118,8 +65,6 @@ __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
-GIL_SWITCH_INTERVAL = 0.0005  # s, see run()
-MALLOC_ARENAS = 2  # see _limit_malloc_arenas()
 TF_STATIC_QOS = QoSProfile(  # what tf2_ros' static listener asks for: latched, reliable
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
@@ -193,25 +138,24 @@ class _OccupancyCore:
 
     def _configure(self) -> None:
         """Parameters, extrinsics, model, pipeline, sync and publishers; no inputs yet."""
-        import torch
-
         v = self._declare()
-        self.values = v
+        self.values = v  # every parameter by name: the assembly's recipe (shared with replay) takes them so
         try:
             assembly.check_values(v)
-            self.base_frame = norm_frame(v["base_frame"])
+            self.settings = s = NodeSettings.from_values(v)
+            self.base_frame = s.base_frame
             self.extrinsics = self._build_extrinsics(v)
             self.motion = self._build_motion(v)
             self.cameras = self._resolve_cameras(v)
             spec = assembly.poi_spec(v)
-            torch.set_num_threads(int(v["model.threads"]))
-            model, path = assembly.load_checkpoint(v["model.checkpoint"], v["model.device"])
+            set_torch_threads(s.model_threads)
+            model, path = assembly.load_checkpoint(v["model.checkpoint"], s.model_device)
             self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec, self.motion)
             self.collector = assembly.build_collector(v)
         except assembly.ConfigError as exc:
             raise StartupError(str(exc)) from None
         self.get_logger().info(
-            f"model {model.cfg.name} from {path} on {v['model.device']} ({model.num_parameters() / 1e6:.1f} M "
+            f"model {model.cfg.name} from {path} on {s.model_device} ({model.num_parameters() / 1e6:.1f} M "
             f"parameters); PoIs {spec.mode} ({spec.count} points before selection)"
         )
         self._reset_stats()
@@ -231,7 +175,7 @@ class _OccupancyCore:
         return self.create_publisher(*args, **kwargs)
 
     def _build_extrinsics(self, v: dict[str, Any]) -> NodeExtrinsics:
-        mode, cams = v["extrinsics_source"], [str(c) for c in v["cameras"]]
+        mode, cams = self.settings.extrinsics_source, list(self.settings.cameras)
         yaml_ext = None
         if mode != "tf":
             path = v["calibration_file"] or str(default_calibration_file())
@@ -243,7 +187,7 @@ class _OccupancyCore:
                     raise assembly.ConfigError(f"calibration_file: {exc}") from None
                 self.get_logger().warning(f"extrinsics_source auto: no calibration_file to fall back on ({exc})")
                 yaml_ext = None
-        ext = NodeExtrinsics(mode, self.base_frame, cams, yaml_ext, float(v["extrinsics_wait"]))
+        ext = NodeExtrinsics(mode, self.base_frame, cams, yaml_ext, self.settings.extrinsics_wait)
         if mode == "yaml":
             self.get_logger().info(f"extrinsics from {yaml_ext.path} (extrinsics_source yaml)")
         elif mode == "tf":
@@ -254,7 +198,7 @@ class _OccupancyCore:
         buffer = self.extrinsics.tf.buffer  # /tf joins /tf_static's tree: frames in between are found
         topic = self.resolve_topic_name(ODOMETRY_NAME)
         motion = assembly.build_motion(v, buffer, topic, lambda target, source: buffer.lookup(target, source))
-        mode = v["ego_motion.source"]
+        mode = self.settings.ego_motion_source
         if mode == "none":
             self.get_logger().info("no ego-motion compensation (ego_motion.source none)")
         else:
@@ -270,45 +214,29 @@ class _OccupancyCore:
             return self.resolve_topic_name(name, only_expand=True)
 
         out = {}
-        for cam in v["cameras"]:
-            ct = camera_topics(str(cam), v["image_transport"], resolve, expand)
-            out[str(cam)] = _Camera(str(cam), ct.image, ct.info)
+        for cam in self.settings.cameras:
+            ct = camera_topics(cam, self.settings.image_transport, resolve, expand)
+            out[cam] = _Camera(cam, ct.image, ct.info)
         return out
 
     def _reset_stats(self) -> None:
         self._sync_lock = threading.Lock()
         self._stats_lock = threading.Lock()
         self._slot: LatestSlot[FrameSet] = LatestSlot()
-        self._excluded: set[str] = set()
+        s = self.settings
+        self._health = CameraHealth(list(self.cameras), s.stale_timeout, s.min_cameras, self._start)
         self._resets_seen = 0
-        self._dropped: Counter = Counter()  # sets the node itself dropped, by reason
-        self._frames_processed = 0
-        self._frames_failed = 0
-        self._last_failure = ""
-        self._inference_s: float | None = None
-        self._processing_s: float | None = None
-        self._slow_frames = 0
-        self._last_slow_s: float | None = None
-        self._skipped_lazy = 0
-        self._lazy_idle = False
+        self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
-        self._e2e_s: float | None = None
-        self._last_missing: tuple[str, ...] = ()
-        self._points_published = 0
-        self._queries = 0
-        self._queries_failed = 0
-        self._callback_errors = 0
-        self._ego_motion, self._ego_motion_reason = "", ""  # the last frame's
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
     # -- activate / deactivate ---------------------------------------------------------------------
     def _camera_qos(self) -> QoSProfile:
-        v = self.values
-        reliable = v["qos.reliability"] == "reliable"
+        s = self.settings
         return QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
-            depth=int(v["qos.depth"]),
-            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            depth=s.qos_depth,
+            reliability=ReliabilityPolicy.RELIABLE if s.qos_reliable else ReliabilityPolicy.BEST_EFFORT,
         )
 
     def _subscribe(self, msg_type: Any, topic: str, callback: Any, group: Any, qos: QoSProfile | None = None) -> None:
@@ -327,12 +255,13 @@ class _OccupancyCore:
 
     def _activate(self) -> None:
         """Subscriptions, service, timers and the inference thread."""
-        v = self.values
+        s = self.settings
         self._start = time.monotonic()  # the start-up grace counts from here
+        self._health.restart(self._start)
         self._stop = threading.Event()
         self._slot = LatestSlot()
         sensors, service = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        image_type = CompressedImage if v["image_transport"] == "compressed" else Image
+        image_type = CompressedImage if s.image_transport == "compressed" else Image
         for cam in self.cameras.values():
             self._subscribe(
                 image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), sensors
@@ -340,8 +269,8 @@ class _OccupancyCore:
             self._subscribe(
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
-        motion = v["ego_motion.source"]
-        if v["extrinsics_source"] != "yaml" or motion != "none":  # the motion's frames in between, too
+        motion = s.ego_motion_source
+        if s.extrinsics_source != "yaml" or motion != "none":  # the motion's frames in between, too
             cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
@@ -355,14 +284,14 @@ class _OccupancyCore:
         self._entities += [
             ("service", self.create_service(QueryPoints, QUERY_NAME, self._on_query, callback_group=service)),
             ("timer", self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), sensors)),
-            ("timer", self.create_timer(float(v["diagnostics.period"]), lambda: self._guarded(self._diagnose))),
+            ("timer", self.create_timer(s.diagnostics_period, lambda: self._guarded(self._diagnose))),
         ]
         self._worker = threading.Thread(target=self._work, name="osp-inference", daemon=True)
         self._worker.start()
         first = self.cameras[next(iter(self.cameras))]
         self.get_logger().info(
-            f"ready: {len(self.cameras)} cameras ({v['image_transport']}, e.g. {first.image_topic} and "
-            f"{first.info_topic}), anchor {v['anchor_camera']}, cloud on {self.cloud_pub.topic_name} in "
+            f"ready: {len(self.cameras)} cameras ({s.image_transport}, e.g. {first.image_topic} and "
+            f"{first.info_topic}), anchor {s.anchor_camera}, cloud on {self.cloud_pub.topic_name} in "
             f"{self.base_frame}"
         )
 
@@ -395,7 +324,7 @@ class _OccupancyCore:
             if not self.context.ok():
                 return
             with self._stats_lock:
-                self._callback_errors += 1
+                self._counters.callback_errors += 1
             self.get_logger().error(
                 f"{callback.__name__} failed: {type(exc).__name__}: {exc}", throttle_duration_sec=LOG_THROTTLE
             )
@@ -428,7 +357,7 @@ class _OccupancyCore:
 
     def _on_info(self, camera: str, msg: CameraInfo) -> None:
         cam = self.cameras[camera]
-        rectified = bool(self.values["images_rectified"])
+        rectified = self.settings.images_rectified
         try:
             changed = assembly.intrinsics_from_info(self.pipeline, camera, msg, rectified)
         except ValueError as exc:
@@ -470,27 +399,19 @@ class _OccupancyCore:
             cam.last_image_error = reason
         self._cam_log[camera].warning(f"{cam.image_topic}: {reason}", throttle_duration_sec=LOG_THROTTLE)
 
-    def _stale(self, cam: _Camera, now: float) -> bool:
-        age = cam.rate.age(now)
-        timeout = float(self.values["stale_timeout"])
-        return (age is None and now - self._start > timeout) or (age is not None and age > timeout)
-
-    def _unusable(self, now: float) -> dict[str, str]:
-        """{camera: why} of the cameras a set cannot wait for."""
-        bad = {}
-        for cam in self.cameras.values():
-            why = []
-            if not self.pipeline.has_intrinsics(cam.name):
-                why.append(
-                    f"no valid CameraInfo on {cam.info_topic}" + (f" ({cam.info_error})" if cam.info_error else "")
-                )
-            elif self.extrinsics.reason(cam.name):
-                why.append(f"no extrinsics ({self.extrinsics.reason(cam.name)})")
-            if self._stale(cam, now):
-                why.append(f"no image on {cam.image_topic} for {float(self.values['stale_timeout']):g} s")
-            if why:
-                bad[cam.name] = " and ".join(why)
-        return bad
+    def _camera_states(self, now: float) -> list[CameraState]:
+        return [
+            CameraState(
+                name=c.name,
+                age_s=c.rate.age(now),
+                has_info=self.pipeline.has_intrinsics(c.name),
+                info_error=c.info_error,
+                extrinsics_error=self.extrinsics.reason(c.name) or "",
+                image_topic=c.image_topic,
+                info_topic=c.info_topic,
+            )
+            for c in self.cameras.values()
+        ]
 
     def _housekeeping(self) -> None:
         """The extrinsics source (auto), and which cameras a set needs once the grace is over."""
@@ -498,25 +419,19 @@ class _OccupancyCore:
         line = self.extrinsics.decide(now - self._start)
         if line:
             self.get_logger().info(line)
-        if now - self._start <= float(self.values["stale_timeout"]):
+        update = self._health.update(self._camera_states(now), now)
+        if update is None:
             return  # start-up grace: every camera gets its chance to appear
-        bad = self._unusable(now)
-        for name, why in bad.items():
+        for name, why in update.unusable.items():
             self._cam_log[name].warning(f"{why}: the camera is not used", throttle_duration_sec=LOG_THROTTLE)
-        usable = [c for c in self.cameras if c not in bad]
-        if len(usable) < int(self.values["sync.min_cameras"]):
-            excluded: set[str] = set()  # too few for degraded mode: wait for them all
-        else:
-            excluded = set(bad)
-        if excluded == self._excluded:
+        if not update.changed:
             return
-        for name in sorted(excluded - self._excluded):
-            self.get_logger().warning(f"running without {name}: {bad[name]}")
-        for name in sorted(self._excluded - excluded):
+        for name, why in update.left.items():
+            self.get_logger().warning(f"running without {name}: {why}")
+        for name in update.back:
             self.get_logger().info(f"{name} is back")
-        self._excluded = excluded
         with self._sync_lock:
-            sets = self.collector.set_required(c for c in self.cameras if c not in excluded)
+            sets = self.collector.set_required(c for c in self.cameras if c not in update.excluded)
         for s in sets:
             self._slot.put(s)
 
@@ -533,8 +448,8 @@ class _OccupancyCore:
                 if not self.context.ok():
                     return
                 with self._stats_lock:
-                    self._frames_failed += 1
-                    self._last_failure = f"{type(exc).__name__}: {exc}"
+                    self._counters.frames_failed += 1
+                    self._counters.last_failure = f"{type(exc).__name__}: {exc}"
                 self.get_logger().error(
                     f"frame {frame_set.stamp_ns / 1e9:.3f} s failed: {type(exc).__name__}: {exc}",
                     throttle_duration_sec=LOG_THROTTLE,
@@ -544,7 +459,7 @@ class _OccupancyCore:
         """lazy: someone takes the cloud, or a query came within lazy_timeout."""
         if self.cloud_pub.get_subscription_count() > 0:
             return True
-        return time.monotonic() - self._last_query <= float(self.values["lazy_timeout"])
+        return time.monotonic() - self._last_query <= self.settings.lazy_timeout
 
     def _process(self, frame_set: FrameSet) -> None:
         t0 = time.perf_counter()
@@ -555,23 +470,23 @@ class _OccupancyCore:
         )
         if reason:
             with self._stats_lock:
-                self._dropped[reason] += 1
+                self._counters.dropped[reason] += 1
             return
-        idle = bool(self.values["lazy"]) and not self._in_demand()
+        idle = self.settings.lazy and not self._in_demand()
         with self._stats_lock:
-            self._lazy_idle = idle
-            self._skipped_lazy += idle
+            self._counters.lazy_idle = idle
+            self._counters.skipped_lazy += idle
         if idle:
             return
-        assembly.motion_wait(self.pipeline, frame_set, float(self.values["ego_motion.wait"]))
+        assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait)
         try:
             result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
         except Cancelled:
             return  # shutting down: the frame is abandoned, not failed
         except PipelineError as exc:
             with self._stats_lock:
-                self._frames_failed += 1
-                self._last_failure = str(exc)
+                self._counters.frames_failed += 1
+                self._counters.last_failure = str(exc)
             self.get_logger().error(str(exc), throttle_duration_sec=LOG_THROTTLE)
             return
         infer = time.perf_counter() - t0
@@ -596,21 +511,23 @@ class _OccupancyCore:
                 throttle_duration_sec=LOG_THROTTLE,
             )
         with self._stats_lock:
-            self._ego_motion, self._ego_motion_reason = result.ego_motion, result.ego_motion_reason
+            self._counters.ego_motion = result.ego_motion
+            self._counters.ego_motion_reason = result.ego_motion_reason
 
     def _frame_done(self, result: Any, infer: float, processing: float) -> None:
         now_ns = self.get_clock().now().nanoseconds
-        budget = float(self.values["diagnostics.max_processing_time"])
+        budget = self.settings.max_processing_time
         with self._stats_lock:
-            self._frames_processed += 1
-            self._inference_s, self._processing_s = infer, processing
+            c = self._counters
+            c.frames_processed += 1
+            c.inference_s, c.processing_s = infer, processing
             if budget > 0 and processing > budget:
-                self._slow_frames += 1
-                self._last_slow_s = processing
+                c.slow_frames += 1
+                c.last_slow_s = processing
             # Under sim time without /clock the clock reads 0: no latency to report then.
-            self._e2e_s = (now_ns - result.stamp_ns) / 1e9 if now_ns > 0 else None
-            self._last_missing = result.missing
-            self._points_published = len(result.xyz)
+            c.end_to_end_s = (now_ns - result.stamp_ns) / 1e9 if now_ns > 0 else None
+            c.last_missing = result.missing
+            c.points_published = len(result.xyz)
 
     # -- service ----------------------------------------------------------------------------------------
     def _on_query(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
@@ -622,8 +539,8 @@ class _OccupancyCore:
         response.success = ok
         response.message = message
         with self._stats_lock:
-            self._queries += 1
-            self._queries_failed += 0 if ok else 1
+            self._counters.queries += 1
+            self._counters.queries_failed += 0 if ok else 1
         if not ok:
             response.cloud = PointCloud2()
             response.frame_stamp = ns_to_stamp(0)
@@ -631,12 +548,11 @@ class _OccupancyCore:
 
     def _answer(self, request: QueryPoints.Request, response: QueryPoints.Response) -> tuple[str, bool]:
         try:  # frame_id, size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
-            xyz, stamp = query_points_from_request(request, self.base_frame, int(self.values["service.max_points"]))
+            xyz, stamp = query_points_from_request(request, self.base_frame, self.settings.service_max_points)
         except QueryError as exc:
             return str(exc), False
-        tol = int(round(float(self.values["service.stamp_tolerance"]) * 1e9))
         try:
-            res = self.pipeline.query(xyz, stamp, tolerance_ns=tol)
+            res = self.pipeline.query(xyz, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
         except PipelineError as exc:
             return str(exc), False
         stamp_msg = ns_to_stamp(res.frame_stamp_ns)
@@ -673,6 +589,8 @@ class _OccupancyCore:
         for p in params:
             if p.name in DEFAULTS:
                 self.values[p.name] = self._value(p.value)
+        self.settings = NodeSettings.from_values(self.values)  # one consistent set, never half-updated
+        self._health.stale_timeout = self.settings.stale_timeout
         if changed & set(POI_PARAMS):
             spec, reason = validate_poi_params({n: self.values[n] for n in POI_PARAMS})
             if spec is not None:  # validated just before; a race cannot make it fail
@@ -696,7 +614,7 @@ class _OccupancyCore:
             info_error=c.info_error,
             bad_images=c.bad_images,
             last_image_error=c.last_image_error,
-            used=c.name not in self._excluded,
+            used=c.name not in self._health.excluded,
             # Only once a source is decided: before that every camera waits alike (the summary says so).
             extrinsics_error=(self.extrinsics.reason(c.name) or "") if self.extrinsics.choice else "",
         )
@@ -706,33 +624,18 @@ class _OccupancyCore:
         now = time.monotonic()
         with self._sync_lock:
             sync = self.collector.stats.snapshot()
+        s = self.settings
         with self._stats_lock:
-            return NodeStatus(
+            return NodeStatus.from_counters(
+                self._counters,
                 cameras=[self._camera_status(c, now) for c in self.cameras.values()],
-                stale_timeout=float(self.values["stale_timeout"]),
+                stale_timeout=s.stale_timeout,
                 sets_emitted=sync.emitted,
-                dropped=dict(sync.dropped + self._dropped),
+                dropped=dict(sync.dropped + self._counters.dropped),
                 superseded=self._slot.superseded,
                 resets=sync.resets,
-                frames_processed=self._frames_processed,
-                frames_failed=self._frames_failed,
-                last_failure=self._last_failure,
-                inference_s=self._inference_s,
-                processing_s=self._processing_s,
-                max_processing_time=float(self.values["diagnostics.max_processing_time"]),
-                slow_frames=self._slow_frames,
-                last_slow_s=self._last_slow_s,
-                skipped_lazy=self._skipped_lazy,
-                lazy_idle=self._lazy_idle,
+                max_processing_time=s.max_processing_time,
                 extrinsics=self.extrinsics.choice or "waiting for /tf_static",
-                end_to_end_s=self._e2e_s,
-                last_missing=self._last_missing,
-                points_published=self._points_published,
-                queries=self._queries,
-                queries_failed=self._queries_failed,
-                callback_errors=self._callback_errors,
-                ego_motion=self._ego_motion,
-                ego_motion_reason=self._ego_motion_reason,
             )
 
     def _diagnose(self) -> None:
@@ -782,31 +685,9 @@ class OccupancyNode(_OccupancyCore, Node):
         super().destroy_node()
 
 
-def _limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> None:
-    """glibc gives each thread that allocates its own heap arena; with the executor's
-    threads and the worker taking image messages and JPEG buffers, RSS then crept up for
-    about a minute under load (`osp load`: 490 MiB at the first cloud, 570 -> 597 MiB,
-    +4.7 %, in the window after a minute); with two arenas 461 MiB, 526 -> 527 MiB, +0.2 %,
-    at the same speed. A MALLOC_ARENA_MAX in the environment wins; elsewhere than glibc
-    this does nothing."""
-    if "MALLOC_ARENA_MAX" in os.environ:
-        return
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").mallopt(-8, arenas)  # M_ARENA_MAX
-    except (OSError, AttributeError):
-        pass
-
-
 def run(args: list[str] | None = None, node_class: type | None = None) -> int:
     """Start a node (default OccupancyNode), spin until shutdown; returns the exit status."""
-    # The inference thread runs hundreds of short torch ops per set, giving up the GIL in each;
-    # with the executor's threads busy on image messages it then waited up to the default
-    # 5 ms switch interval for it every time: `osp load` measured 4.0 s per set at 0.005 s,
-    # 2.6-2.9 s at 0.0005 s (1.6 s without the camera load).
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
-    _limit_malloc_arenas()
+    tune_process()
     rclpy.init(args=args)
     node: Any = None
     executor: MultiThreadedExecutor | None = None
