@@ -12,13 +12,27 @@ from hypothesis import strategies as st
 
 pytest.importorskip("sensor_msgs.msg", reason="needs the ROS 2 message packages")
 
+import math  # noqa: E402
+import zlib  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
+
 from builtin_interfaces.msg import Time  # noqa: E402
+from hypothesis import example  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
 
 from osp_model.classes import PALETTE  # noqa: E402
 from osp_model.rig import NUSCENES_RIG  # noqa: E402
 from osp_ros import conversions as cv  # noqa: E402
+from osp_ros.conversions import (  # noqa: E402
+    IMAGE_ENCODINGS,
+    camera_info_to_intrinsics,
+    compressed_to_rgb,
+    image_to_rgb,
+    rgb_to_compressed_msg,
+)
+
+from helpers.strategies import CASES, any_float, names_one_of, raises_exactly  # noqa: E402
 
 
 def _rng_image(h: int = 7, w: int = 5, seed: int = 0) -> np.ndarray:
@@ -536,3 +550,277 @@ def test_stamp_values_and_errors() -> None:
         cv.ns_to_stamp(2**31 * 1_000_000_000)
     with pytest.raises(ValueError, match="not a stamp"):
         cv.stamp_to_ns(5)
+
+
+# -- bad input, images: generated cases (hypothesis; helpers/strategies.py) ----------
+
+_ENCODINGS = list(IMAGE_ENCODINGS) + ["RGB8", " bgr8 ", "16UC1", "yuv422", "bayer_rggb8", "rgb16", "32FC1", "jpeg", ""]
+
+
+@st.composite
+def raw_images(draw) -> Image:
+    enc = draw(st.one_of(st.sampled_from(_ENCODINGS), st.text(max_size=8)))
+    ch = IMAGE_ENCODINGS.get(enc.strip().lower(), 3)
+    h, w = draw(st.integers(0, 5)), draw(st.integers(0, 5))
+    step = draw(st.one_of(st.just(w * ch), st.integers(0, w * ch + 6)))
+    n = draw(st.one_of(st.just(h * step), st.integers(0, h * step + 12)))
+    data = draw(st.binary(min_size=n, max_size=n))
+    return Image(
+        height=h, width=w, encoding=enc, step=step, is_bigendian=draw(st.integers(0, 1)), data=array.array("B", data)
+    )
+
+
+@settings(max_examples=250, **CASES)
+@given(raw_images())
+def test_raw_image_fields(msg: Image) -> None:
+    """Encoding, zero size, step below width * channels, data below height * step: ValueError
+    naming the field; anything else decodes to the pixels the bytes hold."""
+    enc = msg.encoding.strip().lower()
+    h, w, step, data = msg.height, msg.width, msg.step, bytes(msg.data)
+    problems = []
+    if enc not in IMAGE_ENCODINGS:
+        problems.append("encoding")
+    else:
+        ch = IMAGE_ENCODINGS[enc]
+        if h == 0 or w == 0:
+            problems.append("zero size")
+        if step < w * ch:
+            problems.append(f"step {step} is smaller than width * channels")
+        if len(data) < h * step:
+            problems.append(f"image data has {len(data)} bytes, fewer than height * step")
+    if problems:
+        names_one_of(str(raises_exactly(ValueError, image_to_rgb, msg)), problems)
+        return
+    out = image_to_rgb(msg)
+    rows = np.array([list(data[r * step : r * step + w * ch]) for r in range(h)], np.uint8).reshape(h, w, ch)
+    expect = {
+        "rgb8": rows,
+        "rgba8": rows[..., :3],
+        "bgr8": rows[..., ::-1],
+        "bgra8": rows[..., 2::-1],
+        "mono8": np.repeat(rows, 3, axis=2),
+    }[enc]
+    assert out.dtype == np.uint8 and out.shape == (h, w, 3)
+    np.testing.assert_array_equal(out, expect)
+
+
+_IMG = np.random.default_rng(0).integers(0, 256, (12, 16, 3)).astype(np.uint8)
+_ENCODED = {fmt: bytes(rgb_to_compressed_msg(_IMG, fmt).data) for fmt in ("jpeg", "png")}
+_MAGIC = {"jpeg": b"\xff\xd8", "png": b"\x89PNG\r\n\x1a\n"}
+# Headers of formats Pillow knows but a CompressedImage does not carry (JPEG/PNG only).
+_OTHER_MAGIC = [
+    b"BM",
+    b"GIF89a",
+    b"II*\x00",
+    b"MM\x00*",
+    b"P6\n16 12\n255\n",
+    b"\x00\x00\x01\x00",
+    b"RIFF\x00\x00\x00\x00WEBP",
+    b"\x0a\x05\x01\x08",
+]
+
+
+def _compressed(data: bytes, fmt: str = "jpeg") -> CompressedImage:
+    return CompressedImage(format=fmt, data=array.array("B", data))
+
+
+def _png_with_size(width: int, height: int) -> bytes:
+    """The test PNG with its IHDR claiming another size (CRC fixed, so only the size lies)."""
+    png = _ENCODED["png"]
+    body = b"IHDR" + struct.pack(">II", width, height) + png[24:29]
+    return png[:8] + struct.pack(">I", 13) + body + struct.pack(">I", zlib.crc32(body)) + png[33:]
+
+
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # Pillow's, before the refusal
+@settings(max_examples=150, **CASES)
+@given(
+    st.one_of(
+        st.binary(max_size=200),
+        st.tuples(st.sampled_from(_OTHER_MAGIC), st.binary(max_size=200)).map(b"".join),
+        st.tuples(st.sampled_from(list(_MAGIC.values())), st.binary(max_size=200)).map(b"".join),
+        st.tuples(st.integers(1, 2**31 - 1), st.integers(1, 2**31 - 1)).map(lambda s: _png_with_size(*s)),
+    )
+)
+@example(b"\x00\x00\x02" + bytes(9) + b"\x02\x00\x02\x00\x18\x00" + bytes(12))  # a 2x2 TGA: no magic number
+@example(_png_with_size(12000, 9000))  # 108 Mpx: Pillow would only warn, then allocate it
+def test_compressed_random_bytes(data: bytes) -> None:
+    """Random bytes, other formats' headers, JPEG/PNG magic with junk, PNGs claiming any size:
+    ValueError ('no data', 'not a JPEG/PNG', 'truncated or corrupt', 'too large'), or RGB."""
+    msg = _compressed(data)
+    try:
+        out = compressed_to_rgb(msg)
+    except ValueError as exc:
+        assert type(exc) is ValueError
+        text = str(exc)
+        if not data:
+            assert "has no data" in text
+        elif (
+            data.startswith(_MAGIC["png"])
+            and data[12:16] == b"IHDR"
+            and math.prod(struct.unpack(">II", data[16:24])) > 89478485
+        ):
+            assert "too large" in text  # refused before the pixels are allocated
+        elif not data.startswith(tuple(_MAGIC.values())):
+            assert "is not a JPEG/PNG image" in text  # never decoded by another Pillow plugin
+        else:
+            names_one_of(text, ["is not a JPEG/PNG image", "truncated or corrupt", "too large"])
+        assert "format 'jpeg'" in text
+        return
+    assert data.startswith(tuple(_MAGIC.values())), "only JPEG and PNG decode"
+    assert out.dtype == np.uint8 and out.ndim == 3 and out.shape[2] == 3 and out.size > 0
+
+
+@settings(max_examples=150, **CASES)
+@given(
+    st.sampled_from(["jpeg", "png"]),
+    st.one_of(st.none(), st.floats(0.0, 0.999)),
+    st.lists(st.tuples(st.floats(0.0, 0.999), st.integers(0, 255)), max_size=6),
+)
+def test_compressed_damaged_jpeg_png(fmt: str, cut, flips) -> None:
+    """A real JPEG/PNG cut short or with bytes overwritten: ValueError with the reason, or an
+    image; a cut one never decodes to anything but the original image (PNG: exactly)."""
+    data = bytearray(_ENCODED[fmt])
+    for pos, value in flips:
+        data[int(pos * len(data))] = value
+    if cut is not None:
+        data = data[: int(cut * len(data))]
+    try:
+        out = compressed_to_rgb(_compressed(bytes(data), fmt))
+    except ValueError as exc:
+        assert type(exc) is ValueError
+        names_one_of(str(exc), ["has no data", "is not a JPEG/PNG image", "truncated or corrupt", "too large"])
+        assert f"format '{fmt}'" in str(exc)
+        return
+    assert out.dtype == np.uint8 and out.ndim == 3 and out.shape[2] == 3
+    if cut is not None and not flips:
+        assert out.shape == _IMG.shape
+        if fmt == "png":
+            np.testing.assert_array_equal(out, _IMG)
+
+
+# -- bad input, camera info: generated cases (hypothesis; helpers/strategies.py) ----------
+
+_bad_focal = st.one_of(
+    st.sampled_from([0.0, -0.0, -1.0, float("nan"), float("inf"), -float("inf")]), st.floats(max_value=0.0)
+)
+_bad_rows = st.sampled_from(
+    [(0.0, 0.0, 0.0), (1.0, 0.0, 1.0), (0.0, 0.0, 2.0), (float("nan"), 0.0, 1.0), (0.0, float("inf"), 1.0)]
+)
+
+
+@st.composite
+def camera_infos(draw) -> tuple[CameraInfo, bool]:
+    """(CameraInfo, rectified): a calibrated K (fx, fy > 0, any principal point and skew) with at
+    most one defect, in P (rectified) or K."""
+    fx, fy = draw(st.floats(1e-6, 1e6)), draw(st.floats(1e-6, 1e6))
+    skew, k10, bottom = draw(st.sampled_from([0.0, 0.5, -2.0])), 0.0, (0.0, 0.0, 1.0)
+    defect = draw(st.sampled_from(["none"] * 4 + ["fx", "fy", "both", "k10", "skew", "row", "zeros"]))
+    if defect in ("fx", "both"):
+        fx = draw(_bad_focal)
+    if defect in ("fy", "both"):
+        fy = draw(_bad_focal)
+    if defect == "k10":
+        k10 = draw(st.sampled_from([3.0, -1.0, float("nan")]))
+    if defect == "skew":
+        skew = draw(st.sampled_from([float("nan"), float("inf")]))
+    if defect == "row":
+        bottom = draw(_bad_rows)
+    k = [fx, skew, draw(st.floats(-1e4, 1e4)), k10, fy, draw(st.floats(-1e4, 1e4)), *bottom]
+    if defect == "zeros":
+        k = [0.0] * 9  # an uncalibrated camera
+    msg = CameraInfo(
+        height=draw(st.one_of(st.integers(1, 2000), st.just(0))),
+        width=draw(st.one_of(st.integers(1, 2000), st.just(0))),
+    )
+    msg.header.frame_id = draw(st.sampled_from(["CAM_FRONT", "", "cam/x"]))
+    # The matrix read is P = [k | 0] (rectified images, the default) or K (raw): the drawn k
+    # goes there, garbage into the other one, and into D and R (not read here): harmless.
+    rectified = draw(st.booleans())
+    garbage = st.lists(any_float, min_size=12 if not rectified else 9, max_size=12 if not rectified else 9)
+    if rectified:
+        msg.p = [*k[0:3], 0.0, *k[3:6], 0.0, *k[6:9], 0.0]
+        msg.k = draw(garbage)
+    else:
+        msg.k = k
+        msg.p = draw(garbage)
+    msg.d = draw(st.lists(any_float, max_size=8))
+    msg.r = draw(st.lists(any_float, min_size=9, max_size=9))
+    msg.binning_x, msg.binning_y = (
+        draw(st.sampled_from([0, 1, 2, 4, 5000, 2**32 - 1])),
+        draw(st.sampled_from([0, 1, 2, 4, 5000])),
+    )
+    if draw(st.booleans()):  # a region of interest, inside the image or overhanging it by up to 2 pixels
+        msg.roi.x_offset, msg.roi.y_offset = draw(st.integers(0, msg.width)), draw(st.integers(0, msg.height))
+        msg.roi.width = draw(st.integers(0, msg.width - msg.roi.x_offset + 2))
+        msg.roi.height = draw(st.integers(0, msg.height - msg.roi.y_offset + 2))
+    return msg, rectified
+
+
+@settings(max_examples=200, **CASES)
+@given(camera_infos())
+@example((CameraInfo(height=900, width=1600, k=[1000.0, 0, 800, 0, 1000.0, 450, 0, 0, 1], binning_x=2000), False))
+def test_camera_info_fields(case: tuple[CameraInfo, bool]) -> None:
+    """Zero, negative, NaN or Inf focal lengths, a wrong last row, all zeros, zero size, an
+    ROI outside the image, binning to nothing: ValueError naming it and the frame; else P's
+    (or K's, for raw images) 3x3 and the size of the (cropped, binned) images."""
+    msg, rectified = case
+    K = np.asarray(msg.p, np.float64).reshape(3, 4)[:, :3] if rectified else np.asarray(msg.k, np.float64).reshape(3, 3)
+    h, w = msg.height, msg.width
+    problems = []
+    if not np.all(np.isfinite(K)):
+        problems.append("non-finite")
+    else:
+        if not K.any():
+            problems.append("all zeros")
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            problems.append("focal lengths must be positive")
+        if not np.allclose(K[2], (0, 0, 1)) or not np.isclose(K[1, 0], 0):
+            problems.append("row-major")
+    if h == 0 or w == 0:
+        problems.append("image size must be positive")
+    roi = msg.roi
+    crop = roi.width > 0 and roi.height > 0 and (roi.width, roi.height) != (w, h)
+    if crop and (roi.x_offset + roi.width > w or roi.y_offset + roi.height > h):
+        problems.append("ROI")
+    ch, cw = (roi.height, roi.width) if crop else (h, w)
+    bx, by = max(msg.binning_x, 1), max(msg.binning_y, 1)
+    if ch < by or cw < bx:
+        problems.append("leaves no pixels")
+    if problems:
+        exc = raises_exactly(ValueError, camera_info_to_intrinsics, msg, rectified)
+        names_one_of(str(exc), problems)
+        assert f"frame {msg.header.frame_id!r}" in str(exc)
+        return
+    k_out, size = camera_info_to_intrinsics(msg, rectified)
+    assert size == (ch // by, cw // bx) and min(size) > 0
+    expect = K.copy()
+    if crop:
+        expect[0, 2] -= roi.x_offset
+        expect[1, 2] -= roi.y_offset
+    expect[0] /= bx
+    expect[1] /= by
+    np.testing.assert_array_equal(k_out, expect)
+
+
+@settings(max_examples=60, **CASES)
+@given(
+    st.one_of(
+        st.lists(st.floats(1.0, 100.0), max_size=20).filter(lambda k: len(k) != 9),
+        st.lists(
+            st.one_of(st.floats(1.0, 100.0), st.sampled_from(["fx", "", "1,0"]), st.just({})), min_size=9, max_size=9
+        ).filter(lambda k: any(not isinstance(v, float) for v in k)),
+    )
+)
+def test_camera_info_from_a_bag_with_a_bad_k(k: list) -> None:
+    """Messages read from bags (rosbags, mcap) carry K as any-length arrays: ValueError 'K'."""
+    msg = SimpleNamespace(
+        header=SimpleNamespace(frame_id="CAM_FRONT"),
+        k=k,
+        height=900,
+        width=1600,
+        roi=SimpleNamespace(x_offset=0, y_offset=0, width=0, height=0),
+        binning_x=0,
+        binning_y=0,
+    )
+    exc = raises_exactly(ValueError, camera_info_to_intrinsics, msg, False)
+    names_one_of(str(exc), ["K must have 9 values", "K must be 9 numbers"])

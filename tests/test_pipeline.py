@@ -8,48 +8,40 @@ model.cfg, and test_node.py runs the real `tiny` preset end to end.
 
 from __future__ import annotations
 
+import array
+import itertools
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sensor_msgs.msg import CompressedImage
 
 from osp_model.classes import FREE
-from osp_model.config import OSPConfig
 from osp_model.geometry import Cameras, project_points
 from osp_model.model import OSP
 from osp_model.pois import box_points
 from osp_model.preprocess import prepare_images
 from osp_model.rig import CAMERA_NAMES
+from osp_ros import assembly
 from osp_ros.calibration import YamlExtrinsics
-from osp_ros.conversions import rgb_to_compressed_msg, rgb_to_image_msg
+from osp_ros.conversions import IMAGE_ENCODINGS, rgb_to_compressed_msg, rgb_to_image_msg
 from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
 
 from helpers.frames import render, rig
-from helpers.model import balance_free
+from helpers.model import SMALL, balance_free
+from helpers.strategies import CASES, names_one_of, raises_exactly
 from helpers.timing import scaled
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-12.0, -12.0, -1.0, 12.0, 12.0, 2.2]
 VOXEL = 0.8
 S = 1_000_000_000
-
-SMALL = OSPConfig(
-    name="test_small",
-    depth=18,
-    num_levels=3,
-    embed_dim=32,
-    num_heads=2,
-    num_points=2,
-    ffn_dim=64,
-    pos_feats=8,
-    image_size=(64, 128),
-    dropout=0.0,
-    frozen_stages=-1,
-)
 
 torch.set_num_threads(2)
 
@@ -345,3 +337,245 @@ def test_a_query_runs_while_a_frame_is_processed(model, extrinsics) -> None:
     assert not errors and not t.is_alive()
     np.testing.assert_array_equal(got.labels, expected)
     assert got.frame_stamp_ns == S and pipe.cached_stamps() == [S, 2 * S]
+
+
+# -- bad input, frames and intrinsics: generated cases (hypothesis; helpers/strategies.py) ----------
+
+CAMS = ("CAM_FRONT", "CAM_BACK")
+_K, _, _SIZE = rig()
+
+
+def _compressed(data: bytes, fmt: str = "jpeg") -> CompressedImage:
+    return CompressedImage(format=fmt, data=array.array("B", data))
+
+
+Q = box_points([-8.0, -4.0, -0.6, 8.0, 4.0, 1.0], VOXEL)  # query points around the car
+
+
+def _good_rgb(cam: str) -> np.ndarray:
+    return render(CAMERA_NAMES.index(cam), 0, _SIZE)
+
+
+def _good_set(stamp: int, cams=CAMS) -> FrameSet:
+    return FrameSet(stamp, {c: Frame(c, stamp, _good_rgb(c)) for c in cams})
+
+
+@pytest.fixture(scope="module")
+def reference(model, extrinsics) -> dict:
+    """(labels, xyz) of good frames for each camera subset, from a pipeline that saw nothing bad."""
+    pipe = new_pipeline(model, extrinsics, cameras=CAMS)
+    out = {}
+    for i, cams in enumerate([("CAM_FRONT",), ("CAM_BACK",), CAMS]):
+        res = pipe.process(_good_set((i + 1) * S, cams))
+        out[cams] = (res.label, res.xyz)
+    return out
+
+
+@st.composite
+def bad_payloads(draw, cam: str):
+    """(payload, words its camera error must contain)."""
+    h, w = _SIZE
+    kind = draw(
+        st.sampled_from(
+            [
+                "size_raw",
+                "size_array",
+                "size_png",
+                "array",
+                "encoding",
+                "step",
+                "data",
+                "jpeg_cut",
+                "garbage",
+                "empty",
+                "object",
+            ]
+        )
+    )
+    if kind.startswith("size"):
+        sh, sw = draw(st.tuples(st.integers(1, 24), st.integers(1, 24)))
+        payload = render(CAMERA_NAMES.index(cam), 0, (sh, sw))
+        if kind == "size_raw":
+            payload = rgb_to_image_msg(payload, encoding=draw(st.sampled_from(["rgb8", "bgra8", "bgr8"])))
+        elif kind == "size_png":
+            payload = rgb_to_compressed_msg(payload, "png")
+        return payload, [f"bad image: it is {sw}x{sh} but its CameraInfo says {w}x{h}"]
+    if kind == "array":
+        shape, dtype = draw(
+            st.sampled_from(
+                [
+                    ((h, w), np.uint8),
+                    ((h, w, 4), np.uint8),
+                    ((h, w, 3), np.float32),
+                    ((h, w, 3), np.uint16),
+                    ((3,), np.uint8),
+                ]
+            )
+        )
+        return np.zeros(shape, dtype), ["image array must be (H, W, 3) uint8"]
+    msg = rgb_to_image_msg(_good_rgb(cam))
+    if kind == "encoding":
+        msg.encoding = draw(st.text(max_size=6).filter(lambda e: e.strip().lower() not in IMAGE_ENCODINGS))
+        return msg, ["unsupported image encoding"]
+    if kind == "step":
+        msg.step = draw(st.integers(0, w * 3 - 1))
+        return msg, ["is smaller than width * channels"]
+    if kind == "data":
+        msg.data = msg.data[: draw(st.integers(0, h * w * 3 - 1))]
+        return msg, ["fewer than height * step"]
+    if kind == "jpeg_cut":
+        full = rgb_to_compressed_msg(_good_rgb(cam), "jpeg", 90)
+        full.data = full.data[: draw(st.integers(1, len(full.data) - 3))]
+        return full, ["truncated or corrupt", "is not a JPEG/PNG image"]
+    if kind == "garbage":
+        data = draw(st.binary(min_size=1, max_size=64).filter(lambda b: not b.startswith((b"\xff\xd8", b"\x89PNG"))))
+        return _compressed(data), ["is not a JPEG/PNG image"]
+    if kind == "empty":
+        return CompressedImage(format="png"), ["has no data"]
+    obj = draw(st.sampled_from([None, 42, "image.jpg", b"\xff\xd8", [1, 2, 3]]))
+    return obj, [f"cannot read an image from a {type(obj).__name__}"]
+
+
+@pytest.fixture(scope="module")
+def frame_pipes(model, extrinsics) -> dict:
+    both = new_pipeline(model, extrinsics, cameras=CAMS)
+    front_info_only = OccupancyPipeline(model, extrinsics, CAMS, pois=box_points(BOX, VOXEL))
+    front_info_only.set_intrinsics("CAM_FRONT", _K[0], _SIZE)  # CAM_BACK's CameraInfo never arrives
+    return {"both": both, "front_info_only": front_info_only, "stamp": itertools.count(100)}
+
+
+@settings(max_examples=80, **CASES)
+@given(st.data())
+def test_pipeline_leaves_out_bad_cameras(frame_pipes, reference, data) -> None:
+    """A camera with a bad image (any of the kinds above, or an image of another size than its
+    CameraInfo) or without CameraInfo is left out with the reason; the frame runs with the
+    others and equals a frame of those cameras alone; with none left it fails with
+    PipelineError naming every camera's reason, and the next good frame set is exact."""
+    which = data.draw(st.sampled_from(["both", "front_info_only"]))
+    pipe = frame_pipes[which]
+    stamp = next(frame_pipes["stamp"]) * S
+    present = data.draw(st.sampled_from([CAMS, ("CAM_FRONT",), ("CAM_BACK",)]))
+    frames, expect_err = {}, {}
+    for cam in present:
+        has_info = which == "both" or cam == "CAM_FRONT"
+        if data.draw(st.booleans()):
+            payload, words = data.draw(bad_payloads(cam))
+            frames[cam] = Frame(cam, stamp, payload)
+            if has_info:
+                expect_err[cam] = words
+        else:
+            kind = data.draw(st.sampled_from(["array", "rgb8", "bgr8", "png"]))  # all lossless
+            rgb = _good_rgb(cam)
+            frames[cam] = Frame(
+                cam,
+                stamp,
+                rgb
+                if kind == "array"
+                else rgb_to_compressed_msg(rgb, "png")
+                if kind == "png"
+                else rgb_to_image_msg(rgb, encoding=kind),
+            )
+        if not has_info:
+            expect_err[cam] = ["no CameraInfo received"]
+    usable = tuple(c for c in present if c not in expect_err)
+    assert assembly.no_info_reason(pipe, FrameSet(stamp, frames)) == (
+        "no CameraInfo CAM_BACK" if which == "front_info_only" and "CAM_BACK" in present else None
+    )
+    if not usable:
+        exc = raises_exactly(PipelineError, pipe.process, FrameSet(stamp, frames))
+        assert "0 usable camera(s), need 1" in str(exc)
+        for cam, words in expect_err.items():
+            assert f"{cam}: " in str(exc)
+            names_one_of(str(exc), words)
+        stamp += 1
+        ok = pipe.process(_good_set(stamp, ("CAM_FRONT",)))  # and the pipeline goes on
+        np.testing.assert_array_equal(ok.label, reference[("CAM_FRONT",)][0])
+        return
+    res = pipe.process(FrameSet(stamp, frames))
+    assert res.cameras == usable and set(res.camera_errors) == set(expect_err)
+    for cam, words in expect_err.items():
+        names_one_of(res.camera_errors[cam], words)
+    assert res.missing == tuple(c for c in CAMS if c not in usable)
+    labels, xyz = reference[usable]
+    np.testing.assert_array_equal(res.label, labels)
+    np.testing.assert_array_equal(res.xyz, xyz)
+
+
+@st.composite
+def intrinsics(draw):
+    k = np.array(_K[0], np.float64)
+    kind = draw(st.sampled_from(["entry", "shape", "size"]))
+    size = _SIZE
+    if kind == "entry":  # any entry set to anything: only a finite K with fx, fy > 0 is kept
+        k[draw(st.integers(0, 2)), draw(st.integers(0, 2))] = draw(
+            st.one_of(st.sampled_from([0.0, -1.0, float("nan"), float("inf")]), st.floats())
+        )
+    elif kind == "shape":
+        k = np.ones(draw(st.sampled_from([(2, 2), (9,), (3, 4), (0,), (3, 3, 1), (1, 3, 3)])))
+    else:
+        size = (draw(st.integers(-3, 400)), draw(st.integers(-3, 400)))
+    return k, size
+
+
+@settings(max_examples=60, **CASES)
+@given(intrinsics())
+def test_set_intrinsics_rejects_unusable_k(frame_pipes, reference, case) -> None:
+    """set_intrinsics refuses a K that is not a finite (3, 3) with focal lengths > 0, or a size
+    <= 0, with ValueError naming the camera; the old intrinsics stay and frames are exact."""
+    k, size = case
+    pipe = frame_pipes["both"]
+    usable_k = k.shape == (3, 3) and np.all(np.isfinite(k)) and k[0, 0] > 0 and k[1, 1] > 0
+    if usable_k and min(size) > 0:
+        assert pipe.set_intrinsics("CAM_FRONT", k, size) is not (np.array_equal(k, _K[0]) and size == _SIZE)
+    else:
+        exc = raises_exactly(ValueError, pipe.set_intrinsics, "CAM_FRONT", k, size)
+        assert str(exc).startswith("CAM_FRONT: ")
+        names_one_of(str(exc), ["K must be a finite (3, 3) matrix", "image size"])
+    pipe.set_intrinsics("CAM_FRONT", _K[0], _SIZE)
+    res = pipe.process(_good_set(next(frame_pipes["stamp"]) * S, ("CAM_FRONT",)))
+    np.testing.assert_array_equal(res.label, reference[("CAM_FRONT",)][0])
+
+
+# -- bad input, queries: generated cases (hypothesis; helpers/strategies.py) ----------
+@pytest.fixture(scope="module")
+def query_pipe(model, extrinsics):
+    pipe = new_pipeline(model, extrinsics, cameras=CAMS, cache_frames=3)
+    with pytest.raises(PipelineError, match="no frame has been predicted yet"):
+        pipe.query(Q, 0)
+    for stamp in (10 * S, 11 * S, 13 * S):
+        pipe.process(_good_set(stamp))
+    ref = {s: pipe.query(Q, s) for s in (10 * S, 11 * S, 13 * S)}
+    assert all(r.observed.any() and not r.observed.all() for r in ref.values())  # both kinds of answer
+    return pipe, {s: r.labels for s, r in ref.items()}
+
+
+@settings(max_examples=60, **CASES)
+@given(
+    st.one_of(st.just(0), st.integers(1, 30 * S), st.sampled_from([10 * S, 11 * S, 13 * S, 12 * S, 13 * S + 1])),
+    st.one_of(st.none(), st.integers(0, 3 * S)),
+    st.lists(st.floats(width=32, allow_nan=True, allow_infinity=True), min_size=3, max_size=60),
+)
+def test_pipeline_query_stamps_and_points(query_pipe, stamp, tolerance, coords) -> None:
+    """A stamp with no cached frame within the tolerance: PipelineError naming it; NaN/Inf
+    points: PipelineError; other points (any magnitude): a label per point, 255 and
+    confidence 0 for the unseen, from the nearest cached frame; the cache is untouched."""
+    pipe, ref = query_pipe
+    pts = np.asarray(coords[: len(coords) // 3 * 3], np.float32).reshape(-1, 3)
+    cached = pipe.cached_stamps()
+    frame = cached[-1] if stamp == 0 else min(cached, key=lambda c: abs(c - stamp))
+    if not np.isfinite(pts).all():
+        assert (
+            str(raises_exactly(PipelineError, pipe.query, pts, stamp, tolerance)) == "query points contain NaN or Inf"
+        )
+    elif stamp and tolerance is not None and abs(frame - stamp) > tolerance:
+        exc = raises_exactly(PipelineError, pipe.query, pts, stamp, tolerance)
+        assert str(exc).startswith(f"no cached frame within {tolerance / 1e9:g} s of stamp {stamp / 1e9:.9f} s")
+    else:
+        res = pipe.query(pts, stamp, tolerance)
+        assert res.frame_stamp_ns == frame
+        assert res.labels.dtype == np.uint8 and len(res.labels) == len(pts)
+        np.testing.assert_array_equal(res.labels == UNOBSERVED, ~res.observed)
+        assert (res.labels[res.observed] < 18).all() and (res.confidence[~res.observed] == 0).all()
+        assert np.isfinite(res.confidence).all() and ((res.confidence >= 0) & (res.confidence <= 1)).all()
+    assert pipe.cached_stamps() == [10 * S, 11 * S, 13 * S]
+    np.testing.assert_array_equal(pipe.query(Q, 11 * S).labels, ref[11 * S])  # still answers

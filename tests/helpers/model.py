@@ -6,9 +6,25 @@ import numpy as np
 import torch
 
 from osp_model.classes import FREE
+from osp_model.config import OSPConfig
 from osp_model.geometry import Cameras
 from osp_model.model import OSP
 from osp_model.preprocess import prepare_images
+
+# A narrower, lower-resolution sibling of the `tiny` preset: many encodes stay cheap on two cores.
+SMALL = OSPConfig(
+    name="test_small",
+    depth=18,
+    num_levels=3,
+    embed_dim=32,
+    num_heads=2,
+    num_points=2,
+    ffn_dim=64,
+    pos_feats=8,
+    image_size=(64, 128),
+    dropout=0.0,
+    frozen_stages=-1,
+)
 
 
 def balance_free(model: OSP, rgb: list, intrinsics: list, cam2ego: np.ndarray, points: np.ndarray) -> OSP:
