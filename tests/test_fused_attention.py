@@ -22,7 +22,6 @@ from osp_model.deformable_attention import (
     ATTENTION_PATHS,
     attention_path,
     fused_available,
-    ms_deform_attn,
     ms_deform_attn_fused,
     pack_values,
     split_levels,
@@ -31,45 +30,19 @@ from osp_model.deformable_attention import (
 from osp_model.geometry import Cameras
 from osp_model.model import OSP
 
+from helpers.attention import pairs, perturbed_tiny, reference
+
 PATHS = [p for p in ATTENTION_PATHS if p != "fused" or fused_available()]
 # Skips only where the extension cannot be there (no compiler, or the deliberate
 # OSP_NO_EXTENSION run): `test_extension_is_built_where_a_compiler_is` fails a missing build.
 needs_fused = pytest.mark.skipif(not fused_available(), reason=f"fused extension: {fused_attention.status()}")
 
 
-def _pairs(num_cams=3, q=6, nh=2, d=3, shapes=((5, 7), (3, 4)), npnt=2, dtype=torch.float64, seed=0):
-    """Value maps, pairs sorted by camera, per-row raw offsets (level pixels) and weights."""
-    g = torch.Generator().manual_seed(seed)
-    nl = len(shapes)
-    value = torch.randn(num_cams, sum(h * w for h, w in shapes), nh, d, generator=g, dtype=dtype)
-    cam = torch.tensor([0, 0, 1, 2, 2, 2])[: max(q, 6)]
-    point = torch.tensor([0, 3, 1, 1, 2, 5])
-    uv = torch.rand(len(cam), 2, generator=g, dtype=dtype)
-    # Offsets of a few pixels: some samples land outside the maps (zero padding).
-    offsets = torch.randn(q, nh * nl * npnt * 2, generator=g, dtype=dtype) * 2.5
-    weights = torch.rand(q, nh, nl * npnt, generator=g, dtype=dtype).softmax(-1).reshape(q, -1)
-    return value, shapes, cam, point, uv, offsets, weights
-
-
-def _reference(value, shapes, cam, point, uv, offsets, weights):
-    """`ms_deform_attn` for each pair alone: locations = uv + offsets / level size."""
-    nh = value.shape[2]
-    nl = len(shapes)
-    size = value.new_tensor([[w, h] for h, w in shapes])
-    off = offsets[point].view(len(cam), nh, nl, -1, 2) / size[None, None, :, None, :]
-    locs = uv[:, None, None, None, :] + off
-    w = weights[point].view(len(cam), nh, nl, -1)
-    rows = [
-        ms_deform_attn(value[c][None], shapes, locs[k][None, None], w[k][None, None])[0, 0] for k, c in enumerate(cam)
-    ]
-    return torch.stack(rows)
-
-
 @needs_fused
 def test_fused_equals_reference_per_pair() -> None:
-    args = _pairs()
+    args = pairs()
     out = ms_deform_attn_fused(*args)
-    ref = _reference(*args)
+    ref = reference(*args)
     assert out.shape == (6, 2 * 3)
     assert ref.abs().sum() > 1
     assert (out - ref).abs().max() < 1e-12
@@ -79,8 +52,8 @@ def test_fused_equals_reference_per_pair() -> None:
 @pytest.mark.parametrize("d", [16, 32])
 def test_fused_vectorised_channel_counts(d: int) -> None:
     # The kernel has compile-time loops for 8/16/32/64 channels per head, float32.
-    args = _pairs(nh=2, d=d, dtype=torch.float32, seed=4)
-    ref = _reference(*args)
+    args = pairs(nh=2, d=d, dtype=torch.float32, seed=4)
+    ref = reference(*args)
     assert (ms_deform_attn_fused(*args) - ref).abs().max() < 1e-5
     # The kernel's own float32 softmax (a polynomial exp) on logits of the same weights.
     logits = args[-1].log() - 3.0
@@ -90,7 +63,7 @@ def test_fused_vectorised_channel_counts(d: int) -> None:
 @needs_fused
 @pytest.mark.parametrize("logits", [False, True])
 def test_fused_gradcheck_float64(logits: bool) -> None:
-    value, shapes, cam, point, uv, offsets, weights = _pairs()
+    value, shapes, cam, point, uv, offsets, weights = pairs()
     # Locations away from pixel-centre lines, where bilinear sampling has kinks.
     offsets = (offsets * 3).round() / 3 + 0.11
     inputs = [t.clone().requires_grad_(True) for t in (value, uv, offsets, weights * 3)]
@@ -104,7 +77,7 @@ def test_fused_gradcheck_float64(logits: bool) -> None:
 @needs_fused
 @pytest.mark.parametrize("logits", [False, True])
 def test_fused_gradients_equal_reference(logits: bool) -> None:
-    value, shapes, cam, point, uv, offsets, weights = _pairs(seed=2)
+    value, shapes, cam, point, uv, offsets, weights = pairs(seed=2)
     raw = weights.log() + 0.7  # softmax over each head's (level, point) gives the weights back
     g = torch.randn(len(cam), 6, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     grads = []
@@ -114,7 +87,7 @@ def test_fused_gradients_equal_reference(logits: bool) -> None:
             out = ms_deform_attn_fused(ins[0], shapes, cam, point, ins[1], ins[2], ins[3], logits=logits)
         else:
             w = ins[3].view(6, 2, -1).softmax(-1).reshape(6, -1) if logits else ins[3]
-            out = _reference(ins[0], shapes, cam, point, ins[1], ins[2], w)
+            out = reference(ins[0], shapes, cam, point, ins[1], ins[2], w)
         (out * g).sum().backward()
         grads.append([t.grad for t in ins])
     for fused_grad, ref_grad in zip(*grads, strict=True):
@@ -124,7 +97,7 @@ def test_fused_gradients_equal_reference(logits: bool) -> None:
 
 @needs_fused
 def test_fused_rejects_bad_input() -> None:
-    value, shapes, cam, point, uv, offsets, weights = _pairs()
+    value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):
         ms_deform_attn_fused(value, ((5, 7), (3, 3)), cam, point, uv, offsets, weights)
     with pytest.raises(RuntimeError, match="share one dtype"):
@@ -141,7 +114,7 @@ def test_fused_rejects_bad_input() -> None:
 
 
 def test_pack_and_unpack_values_round_trip() -> None:
-    value, shapes, *_ = _pairs()
+    value, shapes, *_ = pairs()
     levels = split_levels(value, shapes)
     packed = pack_values(levels)
     assert packed.is_contiguous() and torch.equal(packed, value)
@@ -201,21 +174,10 @@ def test_extension_is_built_where_a_compiler_is() -> None:
         assert attention_path("cpu") == "hits"
 
 
-def _perturbed_tiny(seed: int = 0) -> OSP:
-    """The tiny preset with non-trivial attention (its initial weights are zero)."""
-    torch.manual_seed(seed)
-    model = OSP(get_preset("tiny")).eval()
-    with torch.no_grad():
-        for layer in model.decoder.layers:
-            layer.attn.sampling_offsets.weight.normal_(0, 0.3)
-            layer.attn.attention_weights.weight.normal_(0, 0.3)
-    return model
-
-
 def test_decoder_paths_agree_on_the_tiny_preset_at_20k_pois() -> None:
     from osp_model import bench
 
-    model = _perturbed_tiny()
+    model = perturbed_tiny()
     cfg = model.cfg
     cams = bench.rig_cameras(cfg, torch.device("cpu"))
     pts = bench._visible_points(cfg, 20000)
@@ -238,7 +200,7 @@ def test_training_gradients_of_every_path_equal_the_hit_path(path: str) -> None:
     # would hide a real error of that size.
     from osp_model import bench
 
-    model = _perturbed_tiny(1).train().double()
+    model = perturbed_tiny(1).train().double()
     cfg = model.cfg
     cams = bench.rig_cameras(cfg, torch.device("cpu"))
     two = Cameras(

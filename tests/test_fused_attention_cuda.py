@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_fused_attention import _pairs, _perturbed_tiny, _reference
 
 from osp_model import fused_attention_cuda
 from osp_model.deformable_attention import attention_path, fused_available, ms_deform_attn_fused
+
+from helpers.attention import pairs, perturbed_tiny, reference
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 
@@ -23,7 +24,7 @@ def test_cuda_fused_path_is_the_default_on_a_gpu() -> None:
 
 @pytest.mark.parametrize("logits", [False, True])
 def test_cuda_fused_equals_reference_with_gradients(logits: bool) -> None:
-    value, shapes, cam, point, uv, offsets, weights = _pairs(seed=2)
+    value, shapes, cam, point, uv, offsets, weights = pairs(seed=2)
     raw = weights.log() + 0.7 if logits else weights
     g = torch.randn(len(cam), 6, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     ins = [t.clone().cuda().requires_grad_(True) for t in (value, uv, offsets, raw)]
@@ -31,7 +32,7 @@ def test_cuda_fused_equals_reference_with_gradients(logits: bool) -> None:
     (out * g.cuda()).sum().backward()
     ref_in = [t.clone().requires_grad_(True) for t in (value, uv, offsets, raw)]
     w = ref_in[3].view(6, 2, -1).softmax(-1).reshape(6, -1) if logits else ref_in[3]
-    ref = _reference(ref_in[0], shapes, cam, point, ref_in[1], ref_in[2], w)
+    ref = reference(ref_in[0], shapes, cam, point, ref_in[1], ref_in[2], w)
     (ref * g).sum().backward()
     assert (out.cpu() - ref).abs().max() < 1e-12
     for a, b in zip(ins, ref_in, strict=True):
@@ -42,7 +43,7 @@ def test_cuda_fused_equals_reference_with_gradients(logits: bool) -> None:
 def test_cuda_decoder_equals_cpu_hit_path_at_20k_pois() -> None:
     from osp_model import bench
 
-    model = _perturbed_tiny()
+    model = perturbed_tiny()
     cfg = model.cfg
     pts = bench._visible_points(cfg, 20000)
     images = torch.randn(1, 6, 3, *cfg.image_size)

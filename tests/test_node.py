@@ -17,11 +17,9 @@ from __future__ import annotations
 import importlib.util
 import subprocess
 import sys
-import threading
 import time
 import types
 import xml.etree.ElementTree as ET
-from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -29,47 +27,37 @@ from typing import Any
 import numpy as np
 import pytest
 import rclpy
-import torch
 import yaml
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from osp_interfaces.srv import QueryPoints
-from osp_model.checkpoint import load_model, save_checkpoint
 from osp_model.classes import CLASS_NAMES, FREE
-from osp_model.config import get_preset
-from osp_model.model import OSP
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
-from osp_ros.calibration import YamlExtrinsics
-from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
+from osp_ros.conversions import cloud_to_points, stamp_to_ns
 from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
-from osp_ros.ego_motion import EgoMotion, OdometryMotion
 from osp_ros.load_test import cpu_seconds
 from osp_ros.params import DEFAULTS, PARAMS
-from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
 from osp_ros.topics import preset_remaps, remap_args
 
 from helpers import frames
-from helpers.model import balance_free
+from helpers.node import BOX, VOXEL, Reference, make_checkpoint, query_points, query_request
 from helpers.procs import random_domain, ros_env, stop
+from helpers.ros_node import BackgroundNode
 from helpers.timing import read_text, scaled, wait_for_text, wait_until
 
 pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[1]
 HELPERS = Path(__file__).resolve().parent / "helpers"
-BOX = [-10.0, -10.0, -1.0, 10.0, 10.0, 2.2]  # the node's default pois.boxes: 20 x 20 m at 0.8 m
-VOXEL = 0.8
 SERVICE_MAX = 5000
 NAMESPACE = "/perception"
 NODE = f"{NAMESPACE}/occupancy_node"
@@ -337,16 +325,6 @@ def _tail(path: Path, n: int = 3000) -> str:
     return path.read_text(errors="replace")[-n:] if path.exists() else "(no file)"
 
 
-def make_checkpoint(path: Path) -> None:
-    """A random tiny model, its free logit shifted so that about half the points come out free."""
-    torch.manual_seed(0)
-    model = OSP(get_preset("tiny")).eval()
-    k, t, size = frames.rig()
-    imgs = [compressed_to_rgb(frames.jpeg(i, 0, size)) for i in range(6)]
-    balance_free(model, imgs, k, t, box_points(BOX, VOXEL))
-    save_checkpoint(path, model, model.cfg, {"note": "random weights for tests"})
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
@@ -401,19 +379,19 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         st = node.node_status()
         assert (st.frames_processed, st.frames_failed) == (1, 1)
         assert "model.encode failed: RuntimeError: CUDA out of memory" in st.last_failure
-        q = _query_points()[:30]
+        q = query_points()[:30]
         with monkeypatch.context() as m:
             m.setattr(node.pipeline.model, "predict", oom)
-            resp = node._on_query(_query_request(q), QueryPoints.Response())
+            resp = node._on_query(query_request(q), QueryPoints.Response())
         assert not resp.success and resp.message.startswith(
             "query of 27 points failed: RuntimeError: CUDA out of memory"
         ), resp.message
         assert resp.cloud.width == 0
         with monkeypatch.context() as m:  # an unexpected error type (a bug) still gets an answer
             m.setattr(node.pipeline, "query", lambda *a, **k: {}["missing"])
-            resp = node._on_query(_query_request(q), QueryPoints.Response())
+            resp = node._on_query(query_request(q), QueryPoints.Response())
         assert not resp.success and resp.message == "internal error: KeyError: 'missing'"
-        good = node._on_query(_query_request(q), QueryPoints.Response())  # the same request, model working again
+        good = node._on_query(query_request(q), QueryPoints.Response())  # the same request, model working again
         assert good.success and good.cloud.width == len(q)
         node._process(frame_set(2))
         st = node.node_status()
@@ -447,117 +425,19 @@ def test_sigterm_before_spin_shuts_down_cleanly(checkpoint: Path) -> None:
 # -- the graph ------------------------------------------------------------------------------------
 
 
-class Checker:
-    """This process's side of the graph: subscriptions and clients on a spinning thread."""
+class Checker(BackgroundNode):
+    """This process's side of the graph: the node's cloud, diagnostics, service and parameter clients."""
 
     def __init__(self, domain: int) -> None:
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("osp_test_checker", context=self.ctx)
-        self._cond = threading.Condition()
+        super().__init__("osp_test_checker", domain)
         self.clouds: list[PointCloud2] = []
         self.diags: list[DiagnosticArray] = []
-        self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self._on(self.clouds), 10)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on(self.diags), 10)
+        self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self.store(self.clouds), 10)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.store(self.diags), 10)
         self.query = self.node.create_client(QueryPoints, f"{NODE}/query_points")
         self.set_params = self.node.create_client(SetParameters, f"{NODE}/set_parameters")
         self.get_params = self.node.create_client(GetParameters, f"{NODE}/get_parameters")
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def _on(self, store: list) -> Callable[[Any], None]:
-        def cb(msg: Any) -> None:
-            with self._cond:
-                store.append(msg)
-                self._cond.notify_all()
-
-        return cb
-
-    def wait_for(
-        self, store: list, pred: Callable[[Any], bool], timeout: float, start: int = 0, what: str = "message"
-    ) -> Any:
-        """The first message in store[start:] (arrived or arriving) that satisfies pred."""
-        limit = scaled(timeout)
-        deadline = time.monotonic() + limit
-        i = start
-        with self._cond:
-            while True:
-                while i < len(store):
-                    if pred(store[i]):
-                        return store[i]
-                    i += 1
-                left = deadline - time.monotonic()
-                assert left > 0, f"no {what} within {limit:g} s ({len(store)} received)"
-                self._cond.wait(left)
-
-    def call(self, client, request, timeout: float = 30.0):
-        limit = scaled(timeout)
-        deadline = time.monotonic() + limit
-        while not client.wait_for_service(timeout_sec=0.2):
-            assert time.monotonic() < deadline, f"{client.srv_name} not available"
-        done = threading.Event()
-        future = client.call_async(request)
-        future.add_done_callback(lambda _f: done.set())
-        assert done.wait(max(0.1, deadline - time.monotonic())), f"{client.srv_name}: no response in {limit:g} s"
-        return future.result()
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self._thread.join(timeout=scaled(5.0))
-
-
-class Reference:
-    """The same checkpoint in this process, fed the same images (and with `motion`, the same
-    odometry as the publisher's --odometry) through the same pipeline."""
-
-    def __init__(self, checkpoint: Path, motion: bool = False) -> None:
-        torch.set_num_threads(1)  # as the node (model.threads 1): identical float paths
-        model, _ = load_model(checkpoint)
-        self.extrinsics = YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")
-        self.model = model
-        self.motion = motion
-        self._pipes: dict[tuple, OccupancyPipeline] = {}
-
-    def pipeline(self, pois: Any) -> OccupancyPipeline:
-        """A pipeline predicting `pois`: a box (list of 6) at VOXEL, or a PoiSpec."""
-        key = tuple(pois) if isinstance(pois, list) else pois
-        if key not in self._pipes:
-            pts = box_points(pois, VOXEL) if isinstance(pois, list) else pois
-            pipe = OccupancyPipeline(self.model, self.extrinsics, CAMERA_NAMES, pois=pts, cache_frames=50)
-            k, _, size = frames.rig()
-            for i, cam in enumerate(CAMERA_NAMES):
-                pipe.set_intrinsics(cam, k[i], size)
-            self._pipes[key] = pipe
-        return self._pipes[key]
-
-    def process(self, stamp_ns: int, box: Any = BOX, cameras=CAMERA_NAMES, motion: bool | None = None):
-        """(FrameResult, pipeline) of the rig's frame at an anchor stamp, from `cameras` only,
-        compensated with the odometry around it when `motion` (default: the Reference's)."""
-        i = frames.frame_index(stamp_ns)
-        _, _, size = frames.rig()
-        fs = FrameSet(
-            stamp_ns, {c: Frame(c, frames.stamp(c, i), frames.jpeg(CAMERA_NAMES.index(c), i, size)) for c in cameras}
-        )
-        pipe = self.pipeline(box)
-        pipe.motion = None
-        if self.motion if motion is None else motion:
-            # The samples around frame i (sent with frames i-2 .. i): what the node interpolates.
-            pipe.motion = EgoMotion("auto", odometry=OdometryMotion("/odom", "base_link"))
-            for msg in [m for j in (i - 2, i - 1, i) for m in frames.odometry(j)]:
-                pipe.motion.add_odometry(msg)
-        return pipe.process(fs), pipe
+        self.start()
 
 
 @pytest.fixture(scope="module")
@@ -674,24 +554,10 @@ def test_namespace_remapped_inputs_tf_and_qos_overrides(graph) -> None:
     assert not r.successful and "read-only" in r.reason.lower()
 
 
-def _query_request(xyz: np.ndarray, stamp_ns: int = 0, frame_id: str = "base_link") -> QueryPoints.Request:
-    req = QueryPoints.Request()
-    req.header = Header(frame_id=frame_id, stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9))
-    req.points = points_to_cloud(xyz.astype(np.float32), Header(frame_id=frame_id))
-    return req
-
-
-def _query_points() -> np.ndarray:
-    rng = np.random.default_rng(1)
-    q = np.concatenate([rng.uniform(-15, 15, (400, 2)), rng.uniform(-1, 3, (400, 1))], axis=1).astype(np.float32)
-    q[0] = (0.0, 0.0, 40.0)  # straight up: no camera sees it
-    return q
-
-
 def test_query_service_answers_from_the_cache(graph) -> None:
     ch = graph.checker
-    q = _query_points()
-    resp = ch.call(ch.query, _query_request(q))  # zero stamp: the latest frame
+    q = query_points()
+    resp = ch.call(ch.query, query_request(q))  # zero stamp: the latest frame
     assert resp.success, resp.message
     latest = stamp_to_ns(resp.frame_stamp)
     _, pipe = graph.ref.process(latest)
@@ -710,7 +576,7 @@ def test_query_service_answers_from_the_cache(graph) -> None:
     )
     # A stamp near an earlier cloud's frame picks that frame.
     first = stamp_to_ns(ch.clouds[0].header.stamp)  # cache_frames 30 keeps it
-    resp2 = ch.call(ch.query, _query_request(q[:50], first + 30_000_000, frame_id=""))
+    resp2 = ch.call(ch.query, query_request(q[:50], first + 30_000_000, frame_id=""))
     assert resp2.success, resp2.message
     assert stamp_to_ns(resp2.frame_stamp) == first
 
@@ -725,7 +591,7 @@ def _cloud_with(fields: list[tuple[str, int]], step: int, n: int) -> PointCloud2
 
 def test_query_service_rejects_hostile_requests_with_a_reason(graph) -> None:
     ch = graph.checker
-    good = _query_points()[:10]
+    good = query_points()[:10]
 
     def ask(req) -> str:
         resp = ch.call(ch.query, req)
@@ -733,31 +599,31 @@ def test_query_service_rejects_hostile_requests_with_a_reason(graph) -> None:
         assert stamp_to_ns(resp.frame_stamp) == 0 and resp.cloud.width == 0
         return resp.message
 
-    assert ask(_query_request(np.zeros((0, 3)))) == "no query points (empty cloud)"
+    assert ask(query_request(np.zeros((0, 3)))) == "no query points (empty cloud)"
     nan = good.copy()
     nan[3, 1] = np.nan
     nan[7, 2] = np.inf
-    assert ask(_query_request(nan)) == "2 query point(s) have NaN/Inf coordinates (first at index 3)"
+    assert ask(query_request(nan)) == "2 query point(s) have NaN/Inf coordinates (first at index 3)"
     assert (
-        ask(_query_request(np.zeros((SERVICE_MAX + 1, 3))))
+        ask(query_request(np.zeros((SERVICE_MAX + 1, 3))))
         == f"{SERVICE_MAX + 1} points requested, service.max_points is {SERVICE_MAX}"
     )
-    req = _query_request(good)
+    req = query_request(good)
     req.points = _cloud_with([("x", 0), ("y", 4)], 8, 10)
     assert "lacks field(s) z" in ask(req)
-    req = _query_request(good)
+    req = query_request(good)
     req.points.point_step = 8
     req.points.row_step = 80
     assert "does not fit in point_step 8" in ask(req)
-    req = _query_request(good)
+    req = query_request(good)
     req.points.data = req.points.data[:-4]
     assert "data has" in ask(req)
-    msg = ask(_query_request(good, frame_id="map"))
+    msg = ask(query_request(good, frame_id="map"))
     assert msg.startswith("frame_id 'map' is not supported") and "base_link" in msg
-    msg = ask(_query_request(good, stamp_ns=frames.T0_NS - 100 * 10**9))
+    msg = ask(query_request(good, stamp_ns=frames.T0_NS - 100 * 10**9))
     assert msg.startswith("no cached frame within 0.5 s of stamp 900.000000000 s")
     # ... and the service is still fine afterwards.
-    assert ch.call(ch.query, _query_request(good)).success
+    assert ch.call(ch.query, query_request(good)).success
 
 
 def _set(ch: Checker, values: dict) -> list:
@@ -958,15 +824,15 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
         def processed(d: DiagnosticArray) -> str:
             return {kv.key: kv.value for kv in _status(d, ": occupancy").values}["frames_processed"]
 
-        # A set already in the worker may still come out: wait for two reports that agree.
+        # A set already in the worker may still come out: wait for two reports in a row that agree.
         n = len(ch.diags)
-        ch.wait_for(
-            ch.diags,
-            lambda d: processed(d) == processed(ch.diags[n - 1]),
-            timeout=20.0,
-            start=n,
-            what="a settled frame count",
-        )
+        previous = [processed(ch.diags[n - 1])]
+
+        def settled(d: DiagnosticArray) -> bool:
+            same, previous[0] = processed(d) == previous[0], processed(d)
+            return same
+
+        ch.wait_for(ch.diags, settled, timeout=20.0, start=n, what="a settled frame count")
         clouds, diags = len(ch.clouds), len(ch.diags)
         shares = []
         for _ in range(2):  # a busy loop takes a core in every window; a stray GC pass does not
@@ -1005,11 +871,11 @@ def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph) -> None:
     ref, _ = graph.ref.process(stamp, box=NEW_BOX)
     np.testing.assert_array_equal(cloud_to_points(new)["label"], ref.label)
     # The old timeline's frames left the cache: a query at the pre-jump stamp is refused...
-    q = _query_points()[:20]
-    old = ch.call(ch.query, _query_request(q, stamp_ns=before))
+    q = query_points()[:20]
+    old = ch.call(ch.query, query_request(q, stamp_ns=before))
     assert not old.success and old.message.startswith("no cached frame within 0.5 s"), old.message
     # ... and the latest frame is one of the new timeline.
-    latest = ch.call(ch.query, _query_request(q))
+    latest = ch.call(ch.query, query_request(q))
     assert latest.success and stamp_to_ns(latest.frame_stamp) < before
     log = wait_for_text(graph.tmp / "node.log", "jumped back: sync buffers reset", timeout=10.0)
     assert "Traceback" not in log

@@ -6,36 +6,36 @@ clouds of the YAML calibration exactly)."""
 from __future__ import annotations
 
 import dataclasses
-import threading
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2
-from test_node import Reference, _query_points, _query_request, make_checkpoint
+from sensor_msgs.msg import PointCloud2
 
 from osp_interfaces.srv import QueryPoints
-from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
-from osp_ros.conversions import cloud_to_points, intrinsics_to_camera_info, ns_to_stamp, stamp_to_ns, static_tf_message
+from osp_model.rig import CAMERA_NAMES
+from osp_ros.conversions import cloud_to_points, intrinsics_to_camera_info, stamp_to_ns, static_tf_message
 from osp_ros.diagnostics import DiagnosticsBuilder
 from osp_ros.lifecycle_node import OccupancyLifecycleNode
 from osp_ros.occupancy_node import OccupancyNode
 from osp_ros.sync import Frame, FrameSet
-from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic, preset_remaps, remap_args
+from osp_ros.topics import nuscenes_image_topic, preset_remaps, remap_args
 
 from helpers import frames
+from helpers.node import Reference, make_checkpoint, query_points, query_request
 from helpers.procs import random_domain
-from helpers.timing import scaled, wait_until
+from helpers.rig import CameraRig, rig_transforms
+from helpers.ros_node import BackgroundNode
+from helpers.timing import wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -49,39 +49,19 @@ def checkpoint(tmp_path_factory) -> Path:
     return path
 
 
-class Graph:
-    """A context with a helper node (camera rig publisher, cloud listener, clients) spinning."""
+class Graph(BackgroundNode):
+    """A helper node (the camera rig's publishers, a cloud listener, clients) spinning; the
+    node under test joins its executor (`add`)."""
 
     def __init__(self) -> None:
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=random_domain(201, 230))
-        self.helper = rclpy.create_node("osp_test_modes", context=self.ctx)
-        k, _, self.size = frames.rig()
-        self.k = k
-        self.pubs = {
-            c: (
-                self.helper.create_publisher(CompressedImage, nuscenes_image_topic(c), 10),
-                self.helper.create_publisher(CameraInfo, nuscenes_info_topic(c), 10),
-            )
-            for c in CAMERA_NAMES
-        }
+        super().__init__(
+            "osp_test_modes", random_domain(201, 230), executor=partial(MultiThreadedExecutor, num_threads=3)
+        )
+        self.helper = self.node
+        self.rig = CameraRig(self.helper, depth=10)
         self.clouds: list[PointCloud2] = []
         self._cloud_sub = None
-        self.executor = MultiThreadedExecutor(num_threads=3, context=self.ctx)
-        self.executor.add_node(self.helper)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def add(self, node: Any) -> None:
-        self.executor.add_node(node)
+        self.start()
 
     def listen(self, topic: str) -> None:
         self._cloud_sub = self.helper.create_subscription(PointCloud2, topic, self.clouds.append, 10)
@@ -91,13 +71,7 @@ class Graph:
         self._cloud_sub = None
 
     def publish_frame(self, i: int) -> None:
-        for ci, cam in enumerate(CAMERA_NAMES):
-            stamp = ns_to_stamp(frames.stamp(cam, i))
-            img = frames.jpeg(ci, i, self.size)
-            img.header.stamp, img.header.frame_id = stamp, cam
-            info = intrinsics_to_camera_info(self.k[ci], self.size, frame_id=cam, stamp=stamp)
-            self.pubs[cam][1].publish(info)
-            self.pubs[cam][0].publish(img)
+        self.rig.publish_frame(i)
 
     def publish_until(self, done: Any, first: int, timeout: float, what: str, expect_timeout: bool = False) -> int:
         """Publish frames first, first + 1, ... at ~10 Hz until done() (or, with expect_timeout,
@@ -123,18 +97,7 @@ class Graph:
         return sum(1 for i in infos if i.node_name == node_name and i.node_namespace == NS)
 
     def call(self, client: Any, request: Any, timeout: float = 60.0) -> Any:
-        assert client.wait_for_service(timeout_sec=scaled(timeout)), f"{client.srv_name} not available"
-        done = threading.Event()
-        future = client.call_async(request)
-        future.add_done_callback(lambda _f: done.set())
-        assert done.wait(scaled(timeout)), f"{client.srv_name}: no response"
-        return future.result()
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.helper.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self._thread.join(timeout=scaled(5.0))
+        return super().call(client, request, timeout)
 
 
 @pytest.fixture()
@@ -165,7 +128,7 @@ def _live(st: Any) -> Any:
 
 def _feed_infos(node: Any, graph: Graph) -> None:
     for i, cam in enumerate(CAMERA_NAMES):
-        node._on_info(cam, intrinsics_to_camera_info(graph.k[i], graph.size, frame_id=cam))
+        node._on_info(cam, intrinsics_to_camera_info(graph.rig.k[i], graph.rig.size, frame_id=cam))
 
 
 def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, checkpoint: Path) -> None:
@@ -249,7 +212,7 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
     topic = f"{NS}/occupancy_node/occupancy"
     try:
         _feed_infos(node, graph)
-        node._process(_frame_set(0, graph.size))
+        node._process(_frame_set(0, graph.rig.size))
         st = node.node_status()
         assert (st.skipped_lazy, st.frames_processed, st.lazy_idle) == (1, 0, True)
         # (The frames here go straight to _process: cameras fresh as a live rig's would be.)
@@ -258,26 +221,26 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
 
         graph.listen(topic)
         wait_until(lambda: node.cloud_pub.get_subscription_count() > 0, 30.0, "the cloud subscriber")
-        node._process(_frame_set(1, graph.size))
+        node._process(_frame_set(1, graph.rig.size))
         wait_until(lambda: graph.clouds, 30.0, "the cloud")
         st = node.node_status()
         assert (st.skipped_lazy, st.frames_processed, st.lazy_idle) == (1, 1, False)
 
         graph.unlisten()
         wait_until(lambda: node.cloud_pub.get_subscription_count() == 0, 30.0, "no cloud subscriber")
-        node._process(_frame_set(2, graph.size))
+        node._process(_frame_set(2, graph.rig.size))
         assert node.node_status().skipped_lazy == 2
 
-        resp = node._on_query(_query_request(_query_points()[:20]), QueryPoints.Response())  # a query wakes it
+        resp = node._on_query(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
         assert resp.success, resp.message
-        node._process(_frame_set(3, graph.size))
+        node._process(_frame_set(3, graph.rig.size))
         st = node.node_status()
         assert (st.skipped_lazy, st.frames_processed) == (2, 2)
         node.set_parameters([Parameter("lazy_timeout", value=0.0)])  # the query is now too long ago
-        node._process(_frame_set(4, graph.size))
+        node._process(_frame_set(4, graph.rig.size))
         assert node.node_status().skipped_lazy == 3
         node.set_parameters([Parameter("lazy", value=False)])
-        node._process(_frame_set(5, graph.size))
+        node._process(_frame_set(5, graph.rig.size))
         assert node.node_status().frames_processed == 3
     finally:
         graph.executor.remove_node(node)
@@ -295,11 +258,11 @@ def test_a_frame_over_the_processing_budget_makes_diagnostics_warn(graph: Graph,
     try:
         _feed_infos(node, graph)
         builder = DiagnosticsBuilder()
-        node._process(_frame_set(0, graph.size))
+        node._process(_frame_set(0, graph.rig.size))
         summary = builder.build(_live(node.node_status())).status[-1]
         assert summary.level == DiagnosticStatus.OK  # no budget
         node.set_parameters([Parameter("diagnostics.max_processing_time", value=1e-6)])
-        node._process(_frame_set(1, graph.size))
+        node._process(_frame_set(1, graph.rig.size))
         st = _live(node.node_status())
         assert st.slow_frames == 1 and st.last_slow_s == st.processing_s > 1e-6
         summary = builder.build(st).status[-1]
@@ -323,13 +286,13 @@ def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Gra
     ref = Reference(checkpoint)
     try:
         _feed_infos(node, graph)
-        node._process(_frame_set(0, graph.size))
+        node._process(_frame_set(0, graph.rig.size))
         st = node.node_status()
         assert st.frames_processed == 0
         assert st.dropped == {"no extrinsics " + ", ".join(CAMERA_NAMES): 1}
-        rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
+        rig = rig_transforms()
         node._on_tf_static(static_tf_message({c: rig[c] for c in CAMERA_NAMES[:5]}, 0, "base_link"))
-        node._process(_frame_set(1, graph.size))
+        node._process(_frame_set(1, graph.rig.size))
         assert node.node_status().dropped["no extrinsics CAM_BACK_RIGHT"] == 1
         node._on_tf_static(static_tf_message({"CAM_BACK_RIGHT": rig["CAM_BACK_RIGHT"]}, 0, "/base_link"))
         for cam in CAMERA_NAMES:  # /tf_static gives exactly the YAML calibration's matrices
@@ -337,7 +300,7 @@ def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Gra
         graph.listen(f"{NS}/occupancy_node/occupancy")
         graph.add(node)
         wait_until(lambda: node.cloud_pub.get_subscription_count() > 0, 30.0, "the cloud subscriber")
-        node._process(_frame_set(2, graph.size))
+        node._process(_frame_set(2, graph.rig.size))
         wait_until(lambda: graph.clouds, 30.0, "the cloud")
         expect, _ = ref.process(frames.T0_NS + 2 * frames.PERIOD_NS)
         got = cloud_to_points(graph.clouds[-1])

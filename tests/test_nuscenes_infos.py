@@ -1,4 +1,4 @@
-"""`osp nuscenes-infos` on the tiny nuScenes-layout data set of test_nuscenes_to_bag, with a
+"""`osp nuscenes-infos` on the tiny nuScenes-layout data set of helpers/nuscenes.py, with a
 moving car (each sample_data gets its own ego pose), read back through Occ3DDataset."""
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_nuscenes_to_bag import SCENE, T0, write_dataset
 
 from osp_model.config import get_preset
 from osp_model.data.nuscenes_infos import GENERATOR, MissingFileError, SplitError, build_infos, split_scenes
@@ -23,6 +22,7 @@ from osp_model.preprocess import fit_scale
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.cli import main as osp_main
 
+from helpers.nuscenes import SCENE, T0, write_dataset
 from helpers.timing import scaled
 
 OTHER = "scene-0103"  # the second scene of write_dataset: one sample, no labels

@@ -12,25 +12,18 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
 from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
 
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import QosDurability
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, PointCloud2
 from std_msgs.msg import String
-from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
 from tf2_msgs.msg import TFMessage
 
 from msg_fixtures import DRIVE_SMALL
@@ -41,14 +34,15 @@ from osp_ros.conversions import stamp_to_ns
 from osp_ros.play import _qos_of, message_class
 from osp_ros.topics import preset_remaps, remap_args
 
+from helpers.bags import clouds_by_stamp, make_checkpoint, read_bag, write_params
 from helpers.procs import random_domain, ros_env, stop
+from helpers.rig import CAMERA_TOPICS
+from helpers.ros_node import RELIABLE, Listener, more_than
 from helpers.timing import read_text, scaled, wait_until
 
 pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[1]
-CAMERA_TOPICS = [f"/{c}/{kind}" for c in CAMERA_NAMES for kind in ("camera_info", "image_rect_compressed")]
-RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def _env(domain: int) -> dict:
@@ -59,62 +53,8 @@ def _domain() -> int:
     return random_domain(101, 200)
 
 
-def _more_than(items: list, n: int) -> bool:
-    return len(items) > n
-
-
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     return stop(proc, timeout)
-
-
-class Listener:
-    """Subscriptions in this process, spun on a thread of their own."""
-
-    def __init__(self, domain: int, subs: dict[str, tuple[type, QoSProfile]]) -> None:
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("osp_test_listener", context=self.ctx)
-        self.cond = threading.Condition()
-        self.got: dict[str, list] = {t: [] for t in subs}
-        for topic, (cls, qos) in subs.items():
-            self.node.create_subscription(cls, topic, self._cb(topic), qos)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _cb(self, topic: str) -> Callable[[Any], None]:
-        def cb(msg: Any) -> None:
-            with self.cond:
-                self.got[topic].append((time.monotonic(), msg))
-                self.cond.notify_all()
-
-        return cb
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def wait(self, pred: Callable[[], bool], timeout: float) -> bool:
-        """Whether pred came true within scaled(timeout)."""
-        deadline = time.monotonic() + scaled(timeout)
-        with self.cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(left)
-        return True
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(timeout=scaled(5.0))
 
 
 def test_message_types_and_latched_qos() -> None:
@@ -317,7 +257,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
         procs.append(play)
         assert play.wait(timeout=scaled(180)) == 0, logs()
         # The node finishes the set in hand; stop waiting once nothing new comes for a while.
-        while len(got) < 18 and listener.wait(partial(_more_than, got, len(got)), timeout=8.0):
+        while len(got) < 18 and listener.wait(partial(more_than, got, len(got)), timeout=8.0):
             pass
     finally:
         for p in reversed(procs):

@@ -25,7 +25,6 @@ import pytest
 import torch
 import yaml
 from sensor_msgs.msg import PointCloud2
-from test_play import CAMERA_TOPICS, RELIABLE, Listener, _more_than
 
 from msg_fixtures.make_fixtures import calibration_path, make_fixture
 from osp_model.checkpoint import save_checkpoint
@@ -40,6 +39,8 @@ from osp_ros.replay import DEFAULT_TOPIC
 from osp_ros.topics import preset_remaps, remap_args
 
 from helpers.procs import REPO, random_domain, ros_env, stop
+from helpers.rig import CAMERA_TOPICS
+from helpers.ros_node import RELIABLE, Listener, more_than
 from helpers.timing import read_text, scaled, wait_until
 
 pytestmark = [pytest.mark.slow]
@@ -261,7 +262,7 @@ def test_the_node_on_the_played_1600x900_bag_equals_replay(rig) -> None:
             )
         assert procs[1].wait(timeout=scaled(180)) == 0, logs()
         # The node finishes the set in hand; stop waiting once nothing new comes for a while.
-        while len(got) < len(replayed) and listener.wait(partial(_more_than, got, len(got)), timeout=20.0):
+        while len(got) < len(replayed) and listener.wait(partial(more_than, got, len(got)), timeout=20.0):
             pass
     finally:
         for p in reversed(procs):

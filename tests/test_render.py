@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 from PIL import Image
-from test_replay import make_checkpoint, write_params
 
 from msg_fixtures.make_fixtures import DEFAULT_OUT
 from osp_model.classes import FREE, PALETTE
 from osp_ros.cli import main as osp_main
 from osp_ros.render import bev_from_points
+
+from helpers.bags import make_checkpoint, write_params
 
 pytestmark = [pytest.mark.slow]
 

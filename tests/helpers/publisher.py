@@ -1,7 +1,5 @@
-"""A fake six-camera rig for the node tests: JPEG CompressedImage + CameraInfo per camera,
-/clock (sim time), paced by the wall clock, and the rig's extrinsics on /tf_static (latched).
-Topics are the nuScenes bag names (/<CAM>/image_rect_compressed, /<CAM>/camera_info): the node
-takes them through the `nuscenes` remap preset.
+"""The fake six-camera rig (helpers/rig.py) as a process for the node tests, with /clock
+(sim time), paced by the wall clock, and the rig's extrinsics on /tf_static (latched).
 
     python tests/helpers/publisher.py CONTROL_DIR [--period 0.1] [--no-tf] [--odometry]
 
@@ -25,16 +23,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import rclpy  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.executors import ExternalShutdownException  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
-from tf2_msgs.msg import TFMessage  # noqa: E402
 
-from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG  # noqa: E402
-from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, static_tf_message  # noqa: E402
-from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic  # noqa: E402
+from osp_model.rig import CAMERA_NAMES  # noqa: E402
+from osp_ros.conversions import ns_to_stamp  # noqa: E402
 
 from helpers import frames  # noqa: E402
+from helpers.rig import CameraRig, publish_tf_static  # noqa: E402
 
 
 def main() -> int:
@@ -44,26 +39,17 @@ def main() -> int:
     ap.add_argument("--no-tf", dest="tf", action="store_false", help="publish no /tf_static")
     ap.add_argument("--odometry", action="store_true", help="publish /odom (an ego at frames.SPEED)")
     args = ap.parse_args()
-    k, _, size = frames.rig()
     rclpy.init()
     node = rclpy.create_node("osp_test_camera_rig")
     clock_pub = node.create_publisher(Clock, "/clock", 10)
-    pubs = {
-        cam: (
-            node.create_publisher(CompressedImage, nuscenes_image_topic(cam), 5),
-            node.create_publisher(CameraInfo, nuscenes_info_topic(cam), 5),
-        )
-        for cam in CAMERA_NAMES
-    }
+    rig = CameraRig(node, depth=5)
     if args.tf:
-        latched = QoSProfile(
-            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-        )
-        tf_pub = node.create_publisher(TFMessage, "/tf_static", latched)
-        rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
-        tf_pub.publish(static_tf_message(rig, frames.T0_NS, "base_link"))
+        publish_tf_static(node)
     odom_pub = node.create_publisher(Odometry, "/odom", 50) if args.odometry else None
     state = {"i": 0}
+
+    def cameras_with(prefix: str) -> set[str]:
+        return {cam for cam in CAMERA_NAMES if (args.control / f"{prefix}_{cam}").exists()}
 
     def tick() -> None:
         jump = args.control / "jump_back"
@@ -79,19 +65,9 @@ def main() -> int:
                     odom_pub.publish(msg)
             for msg in frames.odometry(i):
                 odom_pub.publish(msg)
-        for ci, cam in enumerate(CAMERA_NAMES):
-            if (args.control / f"stop_{cam}").exists():
-                continue
-            stamp = ns_to_stamp(frames.stamp(cam, i))
-            img = frames.jpeg(ci, i, size)
-            img.header.stamp, img.header.frame_id = stamp, cam
-            if (args.control / f"corrupt_{cam}").exists():
-                img.data = img.data[: len(img.data) // 3]  # a truncated JPEG
-            info = intrinsics_to_camera_info(k[ci], size, frame_id=cam, stamp=stamp)
-            if (args.control / f"badinfo_{cam}").exists():
-                info.k, info.p = [0.0] * 9, [0.0] * 12  # an uncalibrated camera
-            pubs[cam][1].publish(info)
-            pubs[cam][0].publish(img)
+        rig.publish_frame(
+            i, silent=cameras_with("stop"), corrupt=cameras_with("corrupt"), bad_info=cameras_with("badinfo")
+        )
 
     node.create_timer(args.period, tick)
     print("READY", flush=True)
