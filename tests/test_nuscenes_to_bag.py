@@ -1,159 +1,23 @@
-"""`osp nuscenes-to-bag` on a tiny data set in the nuScenes table layout written here: two
+"""`osp nuscenes-to-bag` on the tiny nuScenes-layout data set of helpers/nuscenes.py: two
 scenes, six cameras with the real rig calibration, keyframes and sweeps, a lidar that
-must be left out, and Occ3D labels for some samples."""
+must be left out (but whose ego poses count), an ego driving and turning, and Occ3D labels
+for some samples."""
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 
-from osp_model.data.world import camera_time_offsets
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
 from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points
 
-SCENE = "scene-0061"
-T0 = 1_532_402_927_647_951  # microseconds, like scene-0061's first sample
-SAMPLE_PERIOD = 500_000
-SWEEP_PERIOD = 83_333
-
-
-def _token(*parts) -> str:
-    return hashlib.md5("/".join(map(str, parts)).encode()).hexdigest()
-
-
-def _jpeg(seed: int) -> bytes:
-    img = np.full((900, 1600, 3), (40 + seed * 7) % 256, np.uint8)
-    img[100 + seed % 50 : 400, 200 : 600 + seed] = (200, seed % 256, 90)
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="JPEG", quality=75)
-    return buf.getvalue()
-
-
-def write_dataset(root: Path, with_occ: bool = True) -> dict:
-    """The tiny data set; returns what the checks need."""
-    tables: dict[str, list] = {
-        n: [] for n in ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")
-    }
-    tables["log"].append(
-        {
-            "token": _token("log"),
-            "logfile": "n015-2018-07-24-11-22-45+0800",
-            "vehicle": "n015",
-            "date_captured": "2018-07-24",
-            "location": "singapore-onenorth",
-        }
-    )
-    sensors = {c: _token("sensor", c) for c in (*CAMERA_NAMES, "LIDAR_TOP")}
-    for name, tok in sensors.items():
-        tables["sensor"].append(
-            {"token": tok, "channel": name, "modality": "lidar" if name == "LIDAR_TOP" else "camera"}
-        )
-        rig = NUSCENES_RIG.get(name)
-        tables["calibrated_sensor"].append(
-            {
-                "token": _token("cs", name),
-                "sensor_token": tok,
-                "translation": rig.translation.tolist() if rig else [0.94, 0.0, 1.84],
-                "rotation": rig.rotation.tolist() if rig else [0.7071, 0.0, 0.0, 0.7071],
-                "camera_intrinsic": rig.intrinsics.tolist() if rig else [],
-            }
-        )
-    offsets = camera_time_offsets()
-    files: dict[str, bytes] = {}
-    info = {"images": {c: [] for c in CAMERA_NAMES}, "samples": [], "gt": {}}
-    for scene, n_samples, t0 in ((SCENE, 3, T0), ("scene-0103", 1, T0 + 3_600_000_000)):
-        s_tokens = [_token(scene, "sample", i) for i in range(n_samples)]
-        tables["scene"].append(
-            {
-                "token": _token(scene),
-                "log_token": _token("log"),
-                "nbr_samples": n_samples,
-                "name": scene,
-                "description": "test",
-                "first_sample_token": s_tokens[0],
-                "last_sample_token": s_tokens[-1],
-            }
-        )
-        for i, tok in enumerate(s_tokens):
-            ts = t0 + i * SAMPLE_PERIOD
-            tables["sample"].append(
-                {
-                    "token": tok,
-                    "timestamp": ts,
-                    "scene_token": _token(scene),
-                    "prev": s_tokens[i - 1] if i else "",
-                    "next": s_tokens[i + 1] if i + 1 < n_samples else "",
-                }
-            )
-            if scene == SCENE:
-                info["samples"].append((tok, ts))
-            # keyframe + (between keyframes) one sweep per camera; the lidar keyframe has no file
-            shots = [(ts, True)] + ([(ts + SWEEP_PERIOD, False)] if i + 1 < n_samples else [])
-            for cam in (*CAMERA_NAMES, "LIDAR_TOP"):
-                for t, key in shots:
-                    t_cam = t + offsets.get(cam, 0)
-                    folder = "samples" if key else "sweeps"
-                    fmt = "pcd" if cam == "LIDAR_TOP" else "jpg"
-                    fname = f"{folder}/{cam}/{scene}__{cam}__{t_cam}.{fmt}"
-                    sd_tok = _token("sd", scene, cam, t_cam)
-                    tables["ego_pose"].append(
-                        {
-                            "token": sd_tok,
-                            "timestamp": t_cam,
-                            "translation": [400.0, 1100.0, 0.0],
-                            "rotation": [1.0, 0.0, 0.0, 0.0],
-                        }
-                    )
-                    tables["sample_data"].append(
-                        {
-                            "token": sd_tok,
-                            "sample_token": tok,
-                            "ego_pose_token": sd_tok,
-                            "calibrated_sensor_token": _token("cs", cam),
-                            "timestamp": t_cam,
-                            "fileformat": fmt,
-                            "is_key_frame": key,
-                            "height": 0 if cam == "LIDAR_TOP" else 900,
-                            "width": 0 if cam == "LIDAR_TOP" else 1600,
-                            "filename": fname,
-                            "prev": "",
-                            "next": "",
-                        }
-                    )
-                    if cam != "LIDAR_TOP":
-                        files[fname] = _jpeg(len(files))
-                        if scene == SCENE:
-                            info["images"][cam].append((t_cam * 1000, fname, key))
-    ver = root / "v1.0-mini"
-    ver.mkdir(parents=True)
-    for name, rows in tables.items():
-        (ver / f"{name}.json").write_text(json.dumps(rows))
-    for fname, data in files.items():
-        (root / fname).parent.mkdir(parents=True, exist_ok=True)
-        (root / fname).write_bytes(data)
-    info["files"] = files
-    if with_occ:
-        rng = np.random.default_rng(0)
-        for tok, _ in info["samples"][:2]:  # the last sample has no labels: it gets no GT
-            sem = rng.integers(0, 18, (200, 200, 16)).astype(np.uint8)
-            mask = rng.random((200, 200, 16)) < 0.3
-            d = root / "gts" / SCENE / tok
-            d.mkdir(parents=True)
-            np.savez_compressed(
-                d / "labels.npz", semantics=sem, mask_camera=mask.astype(np.uint8), mask_lidar=mask.astype(np.uint8)
-            )
-            info["gt"][tok] = (sem, mask)
-    return info
+from helpers.nuscenes import SCENE, ego_pose, write_dataset
 
 
 @pytest.fixture(scope="module")
@@ -188,6 +52,10 @@ def test_topics_and_counts(converted) -> None:
     for cam in CAMERA_NAMES:  # 3 keyframes + 2 sweeps of scene-0061 only; no lidar
         want[f"/{cam}/image_rect_compressed"] = ("sensor_msgs/msg/CompressedImage", 5)
         want[f"/{cam}/camera_info"] = ("sensor_msgs/msg/CameraInfo", 5)
+    # One ego pose per timestamp of the scene's sample_data: 5 x 6 cameras; the lidar fires
+    # with CAM_FRONT here, its pose is one of theirs.
+    want["/tf"] = ("tf2_msgs/msg/TFMessage", 30)
+    want["/odom"] = ("nav_msgs/msg/Odometry", 30)
     assert topic_counts(out) == want
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -209,7 +77,7 @@ def test_jpeg_bytes_stamps_and_camera_info(converted) -> None:
             last = t
             msg = reader.deserialize(raw, conn.msgtype)
             cam = conn.topic.split("/")[1]
-            if cam not in CAMERA_NAMES:
+            if cam not in CAMERA_NAMES or conn.topic.split("/")[2] not in ("image_rect_compressed", "camera_info"):
                 continue
             stamp, fname, _ = info["images"][cam][seen[conn.topic]]
             seen[conn.topic] += 1
@@ -246,6 +114,39 @@ def test_calibration_in_tf_static_and_yaml(converted) -> None:
         k, size = yml.intrinsics(cam)
         np.testing.assert_array_equal(k, rig.intrinsics)
         assert size == (900, 1600)
+
+
+def test_ego_poses_become_tf_and_odometry_at_each_image_stamp(converted) -> None:
+    from osp_model.geometry import rigid_transform
+    from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
+    from osp_ros.transforms import TransformBuffer
+
+    _, info, out, _ = converted
+    em = EgoMotion("auto", TfMotion(TransformBuffer(), "odom", "base_link"), OdometryMotion("/odom", "base_link"))
+    with open_reader(out) as reader:
+        conns = [c for c in reader.connections if c.topic in ("/tf", "/odom")]
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/tf":
+                (tr,) = msg.transforms
+                assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+                translation, rotation = ego_pose(t // 1000)
+                q = tr.transform.rotation
+                assert [tr.transform.translation.x, tr.transform.translation.y] == translation[:2]
+                np.testing.assert_allclose([q.w, q.z], [rotation[0], rotation[3]], rtol=0, atol=1e-15)
+                em.add_tf(msg)
+            else:
+                assert (msg.header.frame_id, msg.child_frame_id) == ("odom", "base_link")
+                em.add_odometry(msg)
+    # Every image has a pose at its own stamp: a set's motion is the ego poses' own, exactly.
+    anchor, _, _ = info["images"]["CAM_FRONT"][0]
+    left, _, _ = info["images"]["CAM_FRONT_LEFT"][0]
+    comp = em.compensation(anchor, {"CAM_FRONT": anchor, "CAM_FRONT_LEFT": left})
+    assert comp.source == "tf"
+    (ta, ra), (tl, rl) = ego_pose(anchor // 1000), ego_pose(left // 1000)
+    want = np.linalg.inv(rigid_transform(ra, ta)) @ rigid_transform(rl, tl)
+    np.testing.assert_allclose(comp.motions["CAM_FRONT_LEFT"], want, atol=1e-9)
+    assert np.linalg.norm(want[:3, 3]) > 0.4  # 42 ms at 10 m/s
 
 
 def test_occ3d_labels_become_the_ground_truth_clouds(converted) -> None:
@@ -316,7 +217,7 @@ def test_keyframes_only_and_errors(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
 def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
-    from test_replay import make_checkpoint, write_params
+    from helpers.bags import make_checkpoint, write_params
 
     root, info, out, _ = converted
     ckpt = root / "tiny.pt"
@@ -329,4 +230,5 @@ def test_replay_runs_on_the_converted_scene(converted, capsys) -> None:
     assert rc == 0, cap.err
     assert "calibration /tf_static of the bag" in cap.err  # extrinsics_source auto: the bag's TF wins
     assert ", 2 published," in cap.out and "eval: mIoU" in cap.out and "over 1 frame(s)" in cap.out
+    assert "ego motion: 2 set(s) from tf odom -> base_link" in cap.out
     assert topic_counts(root / "occ")["/occupancy_node/occupancy"] == ("sensor_msgs/msg/PointCloud2", 2)

@@ -1,7 +1,8 @@
 """`osp play` against real subscribers: the fixture's messages on their topics with /clock
 (looping jumps the clock back) and its /tf_static latched, and the real occupancy node run on
 the played bag (its inputs remapped by the `nuscenes` preset, its extrinsics from the played
-/tf_static) with use_sim_time giving the same clouds as `osp replay` for the stamps it published.
+/tf_static, its ego motion from the played /tf) with use_sim_time giving the same clouds as
+`osp replay` for the stamps it published.
 
 Every process gets its own ROS_DOMAIN_ID and localhost-only discovery.
 """
@@ -11,25 +12,18 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable
 from contextlib import redirect_stderr, redirect_stdout
 from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
 
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import QosDurability
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, PointCloud2
 from std_msgs.msg import String
-from test_replay import clouds_by_stamp, make_checkpoint, read_bag, write_params
 from tf2_msgs.msg import TFMessage
 
 from msg_fixtures import DRIVE_SMALL
@@ -40,14 +34,15 @@ from osp_ros.conversions import stamp_to_ns
 from osp_ros.play import _qos_of, message_class
 from osp_ros.topics import preset_remaps, remap_args
 
+from helpers.bags import clouds_by_stamp, make_checkpoint, read_bag, write_params
 from helpers.procs import random_domain, ros_env, stop
+from helpers.rig import CAMERA_TOPICS
+from helpers.ros_node import RELIABLE, Listener, more_than
 from helpers.timing import read_text, scaled, wait_until
 
 pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[1]
-CAMERA_TOPICS = [f"/{c}/{kind}" for c in CAMERA_NAMES for kind in ("camera_info", "image_rect_compressed")]
-RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def _env(domain: int) -> dict:
@@ -58,62 +53,8 @@ def _domain() -> int:
     return random_domain(101, 200)
 
 
-def _more_than(items: list, n: int) -> bool:
-    return len(items) > n
-
-
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
     return stop(proc, timeout)
-
-
-class Listener:
-    """Subscriptions in this process, spun on a thread of their own."""
-
-    def __init__(self, domain: int, subs: dict[str, tuple[type, QoSProfile]]) -> None:
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("osp_test_listener", context=self.ctx)
-        self.cond = threading.Condition()
-        self.got: dict[str, list] = {t: [] for t in subs}
-        for topic, (cls, qos) in subs.items():
-            self.node.create_subscription(cls, topic, self._cb(topic), qos)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _cb(self, topic: str) -> Callable[[Any], None]:
-        def cb(msg: Any) -> None:
-            with self.cond:
-                self.got[topic].append((time.monotonic(), msg))
-                self.cond.notify_all()
-
-        return cb
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def wait(self, pred: Callable[[], bool], timeout: float) -> bool:
-        """Whether pred came true within scaled(timeout)."""
-        deadline = time.monotonic() + scaled(timeout)
-        with self.cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(left)
-        return True
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(timeout=scaled(5.0))
 
 
 def test_message_types_and_latched_qos() -> None:
@@ -242,7 +183,10 @@ def setup(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("play")
     ckpt = tmp / "tiny_random.pt"
     make_checkpoint(ckpt)
-    params = write_params(tmp / "osp.params.yaml", ckpt)  # extrinsics_source auto: the bag's /tf_static
+    # extrinsics_source auto: the bag's /tf_static; ego_motion auto: its /tf. At --rate 0.25 the
+    # /tf sample after a set's last image comes up to 80 ms (wall) later: wait for it, as replay
+    # has it (a set is never held longer than ego_motion.wait).
+    params = write_params(tmp / "osp.params.yaml", ckpt, ego_motion={"wait": 2.0})
     return tmp, ckpt, params
 
 
@@ -299,6 +243,7 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
                     "--topics",
                     *CAMERA_TOPICS,
                     "/tf_static",
+                    "/tf",  # the ego's motion: each camera moved to its set's anchor stamp, as in replay
                     "--wait-for-subscribers",
                     str(scaled(30)),
                     "--delay",
@@ -312,13 +257,14 @@ def test_the_node_on_the_played_bag_equals_replay(setup) -> None:
         procs.append(play)
         assert play.wait(timeout=scaled(180)) == 0, logs()
         # The node finishes the set in hand; stop waiting once nothing new comes for a while.
-        while len(got) < 18 and listener.wait(partial(_more_than, got, len(got)), timeout=8.0):
+        while len(got) < 18 and listener.wait(partial(more_than, got, len(got)), timeout=8.0):
             pass
     finally:
         for p in reversed(procs):
             _stop(p)
         listener.close()
     assert got, "the node published no cloud" + logs()
+    assert "ego-motion compensation from tf odom -> base_link" in read_text(node_log), logs()
     for _, cloud in got:
         stamp = stamp_to_ns(cloud.header.stamp)
         assert stamp in replayed, f"cloud stamp {stamp} is not an anchor stamp of the bag"  # bag time
