@@ -444,6 +444,7 @@ def frame_pipes(model, extrinsics) -> dict:
     return {"both": both, "front_info_only": front_info_only, "stamp": itertools.count(100)}
 
 
+@pytest.mark.slow  # hundreds of frames through the pipeline: `make test` runs it, `make test-fast` does not
 @settings(max_examples=80, **CASES)
 @given(st.data())
 def test_pipeline_leaves_out_bad_cameras(frame_pipes, reference, data) -> None:
@@ -517,6 +518,7 @@ def intrinsics(draw):
     return k, size
 
 
+@pytest.mark.slow  # hundreds of frames through the pipeline: `make test` runs it, `make test-fast` does not
 @settings(max_examples=60, **CASES)
 @given(intrinsics())
 def test_set_intrinsics_rejects_unusable_k(frame_pipes, reference, case) -> None:
@@ -549,6 +551,7 @@ def query_pipe(model, extrinsics):
     return pipe, {s: r.labels for s, r in ref.items()}
 
 
+@pytest.mark.slow  # hundreds of frames through the pipeline: `make test` runs it, `make test-fast` does not
 @settings(max_examples=60, **CASES)
 @given(
     st.one_of(st.just(0), st.integers(1, 30 * S), st.sampled_from([10 * S, 11 * S, 13 * S, 12 * S, 13 * S + 1])),

@@ -154,6 +154,9 @@ def replay(tmp: Path, bag: Path, r: dict, which: str) -> tuple[Path, np.ndarray,
         "sync": {"min_cameras": 6},
         "qos": {"reliability": "reliable"},
         "calibration_file": str(calibration_path(bag)),
+        # Live, the node waits for the /tf sample after each image (played at 0.1x, 200 ms of
+        # wall time apart) and interpolates as replay, which has them all, does.
+        "ego_motion": {"wait": 5.0},
     }
     pfile = tmp / f"{which}.params.yaml"
     pfile.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": params}}))
@@ -249,7 +252,9 @@ def test_the_node_on_the_played_1600x900_bag_equals_replay(rig) -> None:
             )
         wait_until(lambda: "ready:" in read_text(node_log) or procs[0].poll() is not None, 120, "node ready")
         assert procs[0].poll() is None, logs()
-        play_cmd = [sys.executable, "-m", "osp_ros.cli", "play", str(bag), "--rate", "0.1", "--topics", *CAMERA_TOPICS]
+        # /tf too: the node compensates the ego motion as replay does (each camera at the anchor stamp).
+        topics = [*CAMERA_TOPICS, "/tf"]
+        play_cmd = [sys.executable, "-m", "osp_ros.cli", "play", str(bag), "--rate", "0.1", "--topics", *topics]
         with open(play_log, "wb") as f:
             procs.append(
                 subprocess.Popen(
