@@ -40,12 +40,14 @@ from pathlib import Path
 
 import numpy as np
 
+from osp_model.shipped import SHIPPED_SCALE
+
 __all__ = ["DEFAULT_OUT", "calibration_path", "ego_pose_at", "ego_samples", "make_fixture", "motion_messages"]
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "drive_small"
 DEFAULT_SECONDS = 1.5
-DEFAULT_SCALE = 0.18  # 1600x900 -> 288x162; the shipped tiny model takes 288x160
+DEFAULT_SCALE = SHIPPED_SCALE  # 1600x900 -> 384x216, the shipped model's training scale
 DEFAULT_SEED = 0
 JPEG_QUALITY = 90
 BASE_FRAME = "base_link"

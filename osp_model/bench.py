@@ -37,6 +37,7 @@ from .geometry import Cameras
 from .model import OSP
 from .pois import grid_centers, visible_grid
 from .rig import rig_arrays
+from .shipped import SHIPPED_SCALE
 
 
 @dataclass
@@ -414,7 +415,7 @@ def table_backbone_split(ctx: BenchContext) -> Table:
 
 def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
     """The held-out data set: `--data` (its infos_val.json), else a few val-split scenes
-    generated now with the recipe of the shipped model's held-out split (seed 1, scale 0.18)."""
+    generated now with the recipe of the shipped model's held-out split (seed 1, SHIPPED_SCALE)."""
     from .data.scene import KEYFRAME_INTERVAL
     from .data.world import generate_split
 
@@ -427,7 +428,7 @@ def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
         "val",
         num_scenes=scenes,
         seed=1,
-        scale=0.18,
+        scale=SHIPPED_SCALE,
         frames_per_scene=per_scene * KEYFRAME_INTERVAL,
         keyframes_only=True,
         workers=min(2, os.cpu_count() or 1),
@@ -435,7 +436,7 @@ def _held_out_split(ctx: BenchContext, frames: int, tmp: str):
     return (
         tmp,
         "infos_val.json",
-        f"{scenes} val-split scenes of the synthetic world (seed 1, scale 0.18), generated for this run",
+        f"{scenes} val-split scenes of the synthetic world (seed 1, scale {SHIPPED_SCALE:g}), generated for this run",
     )
 
 

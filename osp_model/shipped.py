@@ -9,6 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 SHIPPED_NAME = "tiny_synthetic.pt"
+# The image scale of the 1600x900 rig the shipped model was trained and scored at (384x216,
+# fit_pad into its 384x224 input); the fixture drive and the bench's held-out data use it too.
+SHIPPED_SCALE = 0.24
 
 
 def default_checkpoint() -> Path:

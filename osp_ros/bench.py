@@ -191,7 +191,7 @@ def table_end_to_end(ctx: BenchContext) -> Table:
     # --quick: the default grid on the new path only (today's takes ~30 s there).
     cases += [(p, "80 x 80 m visible grid (the default)", "default", {}) for p in paths if p == new or not ctx.quick]
     t = Table(
-        "7. End to end: `osp replay` of the fixture drive (18 sets of six 288x162 JPEGs), shipped model",
+        "7. End to end: `osp replay` of the fixture drive (18 sets of six 384x216 JPEGs), shipped model",
         [
             "path",
             "PoIs",

@@ -1,7 +1,7 @@
 """`osp bench --tables motion`: mIoU with and without ego-motion compensation, in one run.
 
 Held-out keyframes of the synthetic world (the shipped model's val recipe: seed 1, scale
-0.18, 120-frame scenes), each camera rendered at its own exposure with the ego moving, go
+SHIPPED_SCALE, 120-frame scenes), each camera rendered at its own exposure with the ego moving, go
 through the node's OccupancyPipeline twice: once with every camera moved to the anchor stamp
 by the ego's motion (osp_ros/ego_motion.py, from /tf samples of the world's ego pose at 50 Hz,
 as the fixture bag carries them), once at the calibrated extrinsics (no compensation). Both
@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from osp_model.bench import BenchContext, Table
+from osp_model.shipped import SHIPPED_SCALE
 
 __all__ = ["table_ego_motion"]
 
@@ -132,7 +133,7 @@ def table_ego_motion(ctx: BenchContext) -> Table:
         for index, f in picks:
             scene = _at_speed(make_scene(scene_seed(1, "val", index), SCENE_FRAMES), f, speed)
             speeds.append(scene.ego_track[2])
-            frame = render_frame(scene, f, 0.18, with_gt=True, scene_index=index)
+            frame = render_frame(scene, f, SHIPPED_SCALE, with_gt=True, scene_index=index)
             got = _score(model, frame, scene, index, stride)
             sem = frame.gt.semantics.reshape(-1)[got["idx"]]
             for k in metrics:
@@ -152,8 +153,9 @@ def table_ego_motion(ctx: BenchContext) -> Table:
         )
     sub = f", every {stride}th camera-visible voxel (--quick)" if stride > 1 else ""
     t.notes.append(
-        f"data: keyframes {', '.join(f'{i}:{f}' for i, f in picks)} (val scene index:frame, seed 1, scale 0.18, "
-        f"scenes whose ego moves), each camera rendered at its exposure; {s['with']['voxels']:,} scored voxels{sub}"
+        f"data: keyframes {', '.join(f'{i}:{f}' for i, f in picks)} (val scene index:frame, seed 1, "
+        f"scale {SHIPPED_SCALE:g}, scenes whose ego moves), each camera rendered at its exposure; "
+        f"{s['with']['voxels']:,} scored voxels{sub}"
     )
     t.notes.append(
         "with = osp_ros.pipeline moving each camera to the anchor (CAM_FRONT) stamp by the ego's motion from /tf "

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
-from msg_fixtures.make_fixtures import MOTION_PERIOD_NS, calibration_path, ego_pose_at, make_fixture
+from msg_fixtures.make_fixtures import DEFAULT_SCALE, MOTION_PERIOD_NS, calibration_path, ego_pose_at, make_fixture
 from osp_model.data.scene import make_scene
 from osp_model.data.world import camera_time_offsets, frame_timestamp, render_frame
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
@@ -26,7 +26,8 @@ pytestmark = [pytest.mark.slow]
 MCAP = DRIVE_SMALL / "drive_small.mcap"
 FRAMES = 18
 KEYFRAMES = (0, 6, 12)
-SIZE = (162, 288)
+SCALE = DEFAULT_SCALE  # the committed drive's image scale of the 1600x900 rig
+SIZE = (round(900 * SCALE), round(1600 * SCALE))
 # /tf and /odom at 50 Hz on frame 0's clock, from the sample before 20 ms ahead of the first
 # image to the one after 60 ms past the last image (stamp("CAM_FRONT_LEFT", 17)).
 MOTION = 80
@@ -104,7 +105,7 @@ def test_rosbags_reads_the_expected_messages() -> None:
                 assert (msg.height, msg.width) == SIZE and msg.distortion_model == "plumb_bob"
                 np.testing.assert_array_equal(msg.d, np.zeros(5))
                 np.testing.assert_allclose(
-                    msg.k.reshape(3, 3), NUSCENES_RIG[cam].scaled(0.18).intrinsics, rtol=0, atol=1e-12
+                    msg.k.reshape(3, 3), NUSCENES_RIG[cam].scaled(SCALE).intrinsics, rtol=0, atol=1e-12
                 )
             else:
                 frame = seen[conn.topic]
@@ -192,11 +193,11 @@ def test_calibration_file_and_tf_static_agree_with_the_rig() -> None:
         np.testing.assert_array_equal(tf.get(cam), ref.cam2ego)
         k, size = yml.intrinsics(cam)
         assert size == SIZE
-        np.testing.assert_array_equal(k, ref.scaled(0.18).intrinsics)
+        np.testing.assert_array_equal(k, ref.scaled(SCALE).intrinsics)
 
 
 def test_ground_truth_clouds_give_back_the_world_arrays() -> None:
-    frame = render_frame(make_scene(0, FRAMES), 0, 0.18)  # keyframe 0's Occ3D arrays
+    frame = render_frame(make_scene(0, FRAMES), 0, SCALE)  # keyframe 0's Occ3D arrays
     gt = frame.gt
     with open_reader(DRIVE_SMALL) as reader:
         conns = [c for c in reader.connections if c.topic in (GT_TOPIC, GT_MASK_TOPIC)]

@@ -14,7 +14,7 @@ from osp_model.geometry import Cameras
 from osp_model.metrics import OccupancyMetric
 from osp_model.pois import grid_centers
 from osp_model.preprocess import prepare_images
-from osp_model.shipped import default_checkpoint
+from osp_model.shipped import SHIPPED_SCALE, default_checkpoint
 
 pytestmark = [pytest.mark.slow]
 
@@ -30,7 +30,7 @@ def test_shipped_checkpoint_loads_and_beats_the_trivial_baselines():
     tables = json.loads(EVAL_JSON.read_text())["baseline_tables"]
 
     scene = make_scene(scene_seed(1, "heldout", 0), num_frames=7)
-    frame = render_frame(scene, 6, scale=0.18)  # a keyframe
+    frame = render_frame(scene, 6, scale=SHIPPED_SCALE)  # a keyframe, at the training scale
     images, ks = prepare_images(list(frame.images), list(frame.intrinsics), model.cfg)
     cams = Cameras.from_numpy(ks.numpy(), frame.cam2ego, model.cfg.image_size)
     sem, mask = frame.gt.semantics, frame.gt.mask_camera.astype(bool)
