@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world": ("osp_model.data.world", "generate a synthetic Occ3D-format driving data set"),
     "train": ("osp_model.train", "train an OSP model"),
     "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
+    "eval-table": ("osp_model.eval_table", "side-by-side per-class table of `osp eval --json` results (Markdown)"),
     "export": ("osp_model.checkpoint", "write a slim (float16) copy of a checkpoint for shipping"),
     "bench": ("osp_ros.bench", "measure how osp's cost grows with its work"),
     "load": ("osp_ros.load_test", "six camera streams into a node process for a while: RSS, drops, latency"),
