@@ -180,7 +180,7 @@ def table_end_to_end(ctx: BenchContext) -> Table:
 
     import yaml
 
-    from .replay import default_params_file
+    from .params import default_params_file
 
     region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
         "ros__parameters"

@@ -14,18 +14,27 @@ camera -> base_frame transform by camera name.
 Until a source is decided, or while TF lacks a camera, `get` raises KeyError with the
 reason; the node and replay then drop the set ("no extrinsics CAM_X", assembly.py), never
 running it with a camera placed by a guess.
+
+`resolve_extrinsics` applies the same rule offline to a whole bag (`osp replay`, `osp
+render`): tf takes the bag's /tf_static (each camera's frame = the frame_id of its first
+CameraInfo, else of its first image); yaml takes an explicit file, else calibration_file,
+else the file `<BAG>.calibration.yaml` beside the bag, else the installed
+config/calibration_nuscenes.yaml; auto takes /tf_static when it reaches every camera's
+frame, else the yaml choice. An explicit file always means yaml.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from .calibration import ExtrinsicsSource, StaticTransformExtrinsics, YamlExtrinsics
+from .calibration import CalibrationError, ExtrinsicsSource, StaticTransformExtrinsics, YamlExtrinsics
 from .transforms import norm_frame
 
-__all__ = ["MODES", "NodeExtrinsics"]
+__all__ = ["MODES", "NodeExtrinsics", "resolve_extrinsics"]
 
 MODES = ("auto", "tf", "yaml")
 
@@ -122,3 +131,92 @@ class NodeExtrinsics(ExtrinsicsSource):
         except KeyError as exc:
             return str(exc.args[0]) if exc.args else str(exc)
         return None
+
+
+# ------------------------------------------------------------------------------------------
+# offline: the rule over a whole bag
+
+
+def _sidecar_calibration(bag: Path) -> Path | None:
+    candidates = [bag.with_name(bag.name + ".calibration.yaml")]
+    if bag.is_file():
+        candidates.append(bag.with_suffix(".calibration.yaml"))
+        if bag.parent.name == bag.stem:  # the .mcap inside a rosbag2 folder
+            candidates.append(bag.parent.with_name(bag.parent.name + ".calibration.yaml"))
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def _first_frame_ids(reader: Any, topics: Mapping[str, Any]) -> dict[str, str]:
+    """{camera: frame_id} of its first CameraInfo, else of its first image (the node's rule)."""
+    out: dict[str, str] = {}
+    for cam, ct in topics.items():
+        for topic in (ct.info, ct.image):
+            conns = [c for c in reader.connections if c.topic == topic]
+            if not conns:  # rosbags would read every topic when given none
+                continue
+            for _, _, raw in reader.messages(connections=conns):
+                frame = norm_frame(reader.deserialize(raw, conns[0].msgtype).header.frame_id)
+                if frame:
+                    out[cam] = frame
+                break
+            if cam in out:
+                break
+    return out
+
+
+def _bag_tf(reader: Any, values: Mapping[str, Any], frames: dict[str, str]) -> StaticTransformExtrinsics | None:
+    """StaticTransformExtrinsics of the bag's /tf_static (None without one)."""
+    tf_conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgcount > 0]
+    if not tf_conns:
+        return None
+    ext = StaticTransformExtrinsics(values["base_frame"], frames)
+    try:
+        for conn, _, raw in reader.messages(connections=tf_conns):
+            ext.add(reader.deserialize(raw, conn.msgtype))
+    except CalibrationError as exc:
+        raise CalibrationError(f"/tf_static of the bag: {exc}") from None
+    return ext
+
+
+def resolve_extrinsics(
+    bag: Path, reader: Any, values: Mapping[str, Any], explicit: str | None, topics: Mapping[str, Any]
+) -> tuple[ExtrinsicsSource, str]:
+    """(ExtrinsicsSource, where it came from) of a bag, by the rule in the module docstring.
+
+    `values` are the node's parameters (extrinsics_source, base_frame, cameras,
+    calibration_file), `explicit` a calibration file that overrides them, `topics`
+    ({camera: topics.CameraTopics}) the bag's camera inputs whose frame_ids the TF lookup
+    uses. CalibrationError, saying what to fix, when no usable source is found.
+    """
+    from .params import default_calibration_file
+
+    def yaml_source(path: Any, why: str) -> tuple[ExtrinsicsSource, str]:
+        try:
+            return YamlExtrinsics(path), f"{path} ({why})"
+        except (CalibrationError, OSError) as exc:
+            raise CalibrationError(f"calibration {path}: {exc}") from None
+
+    def yaml_choice(note: str = "") -> tuple[ExtrinsicsSource, str]:
+        if values["calibration_file"]:
+            return yaml_source(values["calibration_file"], "calibration_file of the params file" + note)
+        side = _sidecar_calibration(bag)
+        if side is not None:
+            return yaml_source(side, "beside the bag" + note)
+        return yaml_source(default_calibration_file(), "default" + note)
+
+    mode = values["extrinsics_source"]
+    if explicit:
+        return yaml_source(explicit, "--calibration")
+    if mode == "yaml":
+        return yaml_choice()
+    cams = [str(c) for c in values["cameras"]]
+    tf = _bag_tf(reader, values, _first_frame_ids(reader, topics))
+    if mode == "tf":
+        if tf is None:
+            raise CalibrationError("extrinsics_source is tf but the bag has no /tf_static")
+        return tf, "/tf_static of the bag"
+    lacking = cams if tf is None else [c for c in cams if c not in tf]
+    if not lacking:
+        return tf, "/tf_static of the bag"
+    why = "no /tf_static" if tf is None else "/tf_static does not reach " + ", ".join(lacking)
+    return yaml_choice(f"; {why}")

@@ -246,7 +246,7 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     """Run the three processes; returns the figures (see the module docstring)."""
     from osp_model.rig import CAMERA_NAMES
 
-    from .replay import default_params_file
+    from .params import default_params_file
     from .topics import preset_remaps, remap_args
 
     repo = Path(__file__).resolve().parents[1]

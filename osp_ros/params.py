@@ -50,6 +50,7 @@ __all__ = [
     "check_value",
     "declare_all",
     "default_calibration_file",
+    "default_params_file",
     "descriptor",
     "spec",
 ]
@@ -413,3 +414,8 @@ def default_calibration_file() -> Path:
     except ImportError:
         pass
     return Path(__file__).resolve().parents[1] / "config" / name
+
+
+def default_params_file() -> Path:
+    """The installed config/osp.params.yaml (ament share dir, else the source tree)."""
+    return default_calibration_file().with_name("osp.params.yaml")

@@ -117,8 +117,8 @@ def render_bag(
 
     from .bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
     from .conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
+    from .extrinsics import resolve_extrinsics
     from .params import DEFAULTS
-    from .replay import resolve_extrinsics
     from .topics import camera_topics
 
     cameras = tuple(cameras or CAMERA_NAMES)

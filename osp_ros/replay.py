@@ -74,9 +74,7 @@ __all__ = [
     "ReplayError",
     "ReplayStats",
     "add_arguments",
-    "default_params_file",
     "replay",
-    "resolve_extrinsics",
     "run",
 ]
 
@@ -90,13 +88,6 @@ class ReplayError(RuntimeError):
 
 class _Interrupted(BaseException):
     """SIGINT/SIGTERM during a replay (a BaseException, so `except Exception` lets it pass)."""
-
-
-def default_params_file() -> Path:
-    """The installed config/osp.params.yaml (ament share dir, else the source tree)."""
-    from .params import default_calibration_file
-
-    return default_calibration_file().with_name("osp.params.yaml")
 
 
 @dataclass
@@ -243,94 +234,6 @@ class _Stopper:
 
 # ------------------------------------------------------------------------------------------
 # set-up
-
-
-def _sidecar_calibration(bag: Path) -> Path | None:
-    candidates = [bag.with_name(bag.name + ".calibration.yaml")]
-    if bag.is_file():
-        candidates.append(bag.with_suffix(".calibration.yaml"))
-        if bag.parent.name == bag.stem:  # the .mcap inside a rosbag2 folder
-            candidates.append(bag.parent.with_name(bag.parent.name + ".calibration.yaml"))
-    return next((c for c in candidates if c.is_file()), None)
-
-
-def _first_frame_ids(reader: Any, topics: dict[str, Any]) -> dict[str, str]:
-    """{camera: frame_id} of its first CameraInfo, else of its first image (the node's rule)."""
-    out: dict[str, str] = {}
-    for cam, ct in topics.items():
-        for topic in (ct.info, ct.image):
-            conns = [c for c in reader.connections if c.topic == topic]
-            if not conns:  # rosbags would read every topic when given none
-                continue
-            for _, _, raw in reader.messages(connections=conns):
-                frame = str(reader.deserialize(raw, conns[0].msgtype).header.frame_id).strip().lstrip("/")
-                if frame:
-                    out[cam] = frame
-                break
-            if cam in out:
-                break
-    return out
-
-
-def _bag_tf(reader: Any, values: dict, frames: dict[str, str]) -> Any | None:
-    """StaticTransformExtrinsics of the bag's /tf_static (None without one)."""
-    from .calibration import CalibrationError, StaticTransformExtrinsics
-
-    tf_conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgcount > 0]
-    if not tf_conns:
-        return None
-    ext = StaticTransformExtrinsics(values["base_frame"], frames)
-    try:
-        for conn, _, raw in reader.messages(connections=tf_conns):
-            ext.add(reader.deserialize(raw, conn.msgtype))
-    except CalibrationError as exc:
-        raise ReplayError(f"/tf_static of the bag: {exc}") from None
-    return ext
-
-
-def resolve_extrinsics(
-    bag: Path, reader: Any, values: dict, explicit: str | None, topics: dict[str, Any] | None = None
-) -> tuple[Any, str]:
-    """(ExtrinsicsSource, where it came from), by the rule in the module docstring.
-
-    `topics` ({camera: CameraTopics}) name the inputs whose frame_ids the TF lookup uses;
-    default: the inputs `--inputs auto` finds in the bag.
-    """
-    from .calibration import CalibrationError, YamlExtrinsics
-    from .params import default_calibration_file
-
-    def yaml_source(path: Any, why: str) -> tuple[Any, str]:
-        try:
-            return YamlExtrinsics(path), f"{path} ({why})"
-        except (CalibrationError, OSError) as exc:
-            raise ReplayError(f"calibration {path}: {exc}") from None
-
-    def yaml_choice(note: str = "") -> tuple[Any, str]:
-        if values["calibration_file"]:
-            return yaml_source(values["calibration_file"], "calibration_file of the params file" + note)
-        side = _sidecar_calibration(bag)
-        if side is not None:
-            return yaml_source(side, "beside the bag" + note)
-        return yaml_source(default_calibration_file(), "default" + note)
-
-    mode = values["extrinsics_source"]
-    if explicit:
-        return yaml_source(explicit, "--calibration")
-    if mode == "yaml":
-        return yaml_choice()
-    if topics is None:
-        topics = _camera_topics(reader, values, input_remapper(reader, values, "auto", []))
-    cams = [str(c) for c in values["cameras"]]
-    tf = _bag_tf(reader, values, _first_frame_ids(reader, topics))
-    if mode == "tf":
-        if tf is None:
-            raise ReplayError("extrinsics_source is tf but the bag has no /tf_static")
-        return tf, "/tf_static of the bag"
-    lacking = cams if tf is None else [c for c in cams if c not in tf]
-    if not lacking:
-        return tf, "/tf_static of the bag"
-    why = "no /tf_static" if tf is None else "/tf_static does not reach " + ", ".join(lacking)
-    return yaml_choice(f"; {why}")
 
 
 def _image_type(values: dict) -> str:
@@ -485,6 +388,7 @@ class _Replay:
 
     def params(self) -> None:
         from . import assembly
+        from .params import default_params_file
 
         in_bag, out_bag = Path(self.args.in_bag), Path(self.args.out_bag)
         if not in_bag.exists():
@@ -534,11 +438,16 @@ class _Replay:
         import torch
 
         from . import assembly
+        from .calibration import CalibrationError
+        from .extrinsics import resolve_extrinsics
 
         values = self.values
-        extrinsics, calib_from = resolve_extrinsics(
-            Path(self.args.in_bag), reader, values, self.args.calibration, self.cam_topics
-        )
+        try:
+            extrinsics, calib_from = resolve_extrinsics(
+                Path(self.args.in_bag), reader, values, self.args.calibration, self.cam_topics
+            )
+        except CalibrationError as exc:
+            raise ReplayError(str(exc)) from None
         try:
             assembly.camera_frames(values, extrinsics)
         except assembly.ConfigError as exc:

@@ -43,14 +43,16 @@ from osp_ros.bag_io import (
     voxel_labels,
     voxel_mask,
 )
-from osp_ros.calibration import YamlExtrinsics
+from osp_ros.calibration import CalibrationError, YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb, points_to_cloud
 from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
+from osp_ros.extrinsics import resolve_extrinsics
 from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
-from osp_ros.replay import ReplayError, resolve_extrinsics
+from osp_ros.replay import input_remapper
 from osp_ros.sync import Frame, FrameSet
+from osp_ros.topics import camera_topics
 from osp_ros.transforms import TransformBuffer
 
 from helpers.model import balance_free
@@ -386,12 +388,20 @@ def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
         assert bytes(c.data) == bytes(replayed.clouds[t].data)
 
 
+def _resolve(bag: Path, reader, values: dict):
+    """resolve_extrinsics with the camera inputs `osp replay --inputs auto` finds in the bag."""
+    remapper = input_remapper(reader, values, "auto", [])
+    cams = [str(c) for c in values["cameras"]]
+    topics = {c: camera_topics(c, values["image_transport"], remapper.resolve, remapper.expand) for c in cams}
+    return resolve_extrinsics(bag, reader, values, None, topics)
+
+
 def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     bag = tmp_path / "copy"
     filter_bag(DRIVE_SMALL, bag, lambda topic, t: True)  # a bag without a calibration file beside it
     values = dict(DEFAULTS)
     with open_reader(bag) as reader:
-        ext, where = resolve_extrinsics(bag, reader, values, None)
+        ext, where = _resolve(bag, reader, values)
     assert where == "/tf_static of the bag"
     ref = YamlExtrinsics(DRIVE_SMALL_CALIBRATION)
     for cam in CAMERA_NAMES:
@@ -399,15 +409,18 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     nothing = tmp_path / "images_only"
     filter_bag(DRIVE_SMALL, nothing, lambda topic, t: topic != "/tf_static")
     with open_reader(nothing) as reader:
-        _, where = resolve_extrinsics(nothing, reader, values, None)
+        _, where = _resolve(nothing, reader, values)
     assert where.endswith("calibration_nuscenes.yaml (default; no /tf_static)")
     values["extrinsics_source"] = "yaml"  # the file beside the bag, /tf_static or not
     with open_reader(DRIVE_SMALL) as reader:
-        _, where = resolve_extrinsics(DRIVE_SMALL, reader, values, None)
+        _, where = _resolve(DRIVE_SMALL, reader, values)
     assert where == f"{DRIVE_SMALL_CALIBRATION} (beside the bag)"
     values["extrinsics_source"] = "tf"
-    with open_reader(nothing) as reader, pytest.raises(ReplayError, match="extrinsics_source is tf but the bag has no"):
-        resolve_extrinsics(nothing, reader, values, None)
+    with (
+        open_reader(nothing) as reader,
+        pytest.raises(CalibrationError, match="extrinsics_source is tf but the bag has no"),
+    ):
+        _resolve(nothing, reader, values)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
