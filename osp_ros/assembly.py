@@ -22,6 +22,7 @@ from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
+from .transforms import norm_frame
 
 __all__ = [
     "ConfigError",
@@ -168,8 +169,6 @@ def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
 
     Extrinsics with `frame_id(name)` (YamlExtrinsics) give the frame; others use the name.
     """
-    from .conversions import norm_frame  # lazily: message types need a ROS environment
-
     base = norm_frame(values["base_frame"])
     if base != extrinsics.base_frame:
         where = getattr(extrinsics, "path", "the calibration")
@@ -219,7 +218,6 @@ def build_motion(
 
     Live, sources keep 10 s of samples and start over when stamps jump back by more than
     sync.reset_threshold; `offline` (replay, which reads a bag's motion first) keeps all."""
-    from .conversions import norm_frame
     from .ego_motion import EgoMotion, OdometryMotion, TfMotion
     from .transforms import CACHE_S
 
@@ -312,7 +310,7 @@ def result_to_cloud(result: Any, base_frame: str):
     """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame)."""
     from std_msgs.msg import Header
 
-    from .conversions import norm_frame, ns_to_stamp, points_to_cloud
+    from .conversions import ns_to_stamp, points_to_cloud
 
     header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=norm_frame(base_frame))
     return points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)

@@ -41,6 +41,8 @@ import yaml
 
 from osp_model.geometry import rigid_transform
 
+from .transforms import norm_frame
+
 __all__ = [
     "CalibrationError",
     "ExtrinsicsSource",
@@ -74,11 +76,6 @@ class ExtrinsicsSource(abc.ABC):
         except KeyError:
             return False
         return True
-
-
-def _norm_frame(frame: str) -> str:
-    # tf2 ignores a leading slash (a ROS 1 habit); do the same so either spelling matches.
-    return str(frame).lstrip("/")
 
 
 def _vector(value: Any, n: int, where: str) -> np.ndarray:
@@ -149,7 +146,7 @@ class YamlExtrinsics(ExtrinsicsSource):
         cams = doc["cameras"]
         if not isinstance(cams, Mapping) or not cams:
             raise CalibrationError(f"{src}: cameras must be a non-empty mapping of camera name -> calibration")
-        self._base = _norm_frame(base)
+        self._base = norm_frame(base)
         self._names: list[str] = []
         self._by_frame: dict[str, str] = {}
         self._cam2base: dict[str, np.ndarray] = {}
@@ -172,7 +169,7 @@ class YamlExtrinsics(ExtrinsicsSource):
             frame = cam.get("frame_id", name)
             if not isinstance(frame, str) or not frame.strip():
                 raise CalibrationError(f"{where}: frame_id must be a non-empty string, got {frame!r}")
-            frame = _norm_frame(frame)
+            frame = norm_frame(frame)
             if frame in self._by_frame:
                 raise CalibrationError(f"{where}: frame_id {frame!r} is also used by camera {self._by_frame[frame]}")
             t = _vector(cam["translation"], 3, f"{where}: translation")
@@ -214,7 +211,7 @@ class YamlExtrinsics(ExtrinsicsSource):
         raise KeyError(f"no camera named {name!r} in {self.path}; known: {', '.join(self._names)}")
 
     def _name(self, camera: str) -> str:
-        key = _norm_frame(camera)
+        key = norm_frame(camera)
         if key in self._by_frame:
             return self._by_frame[key]
         if camera in self._cam2base:
@@ -254,8 +251,8 @@ class StaticTransformExtrinsics(ExtrinsicsSource):
 
         if not str(base_frame).strip():
             raise CalibrationError("base_frame must be a non-empty string")
-        self._base = _norm_frame(base_frame)
-        self._aliases = {str(k): _norm_frame(v) for k, v in (aliases or {}).items()}
+        self._base = norm_frame(base_frame)
+        self._aliases = {str(k): norm_frame(v) for k, v in (aliases or {}).items()}
         self.buffer = TransformBuffer()
 
     @property
@@ -264,7 +261,7 @@ class StaticTransformExtrinsics(ExtrinsicsSource):
 
     def set_alias(self, camera: str, frame: str) -> bool:
         """Name `frame` as the frame of camera `camera`; True when that changed it."""
-        frame = _norm_frame(frame)
+        frame = norm_frame(frame)
         changed = self._aliases.get(camera) != frame
         self._aliases[camera] = frame
         return changed
@@ -294,7 +291,7 @@ class StaticTransformExtrinsics(ExtrinsicsSource):
         return self.buffer.frames
 
     def get(self, camera: str) -> np.ndarray:
-        frame = self._aliases.get(camera, _norm_frame(camera))
+        frame = self._aliases.get(camera, norm_frame(camera))
         return self.buffer.lookup(self._base, frame)
 
 

@@ -147,11 +147,6 @@ def _time(stamp: StampLike) -> Time:
 # time
 
 
-def norm_frame(frame: Any) -> str:
-    """A frame_id as tf2 compares it: surrounding blanks and a leading '/' (ROS 1 style) dropped."""
-    return str(frame).strip().lstrip("/")
-
-
 def stamp_to_ns(stamp: Any) -> int:
     """Nanoseconds of a builtin_interfaces/Time (anything with `sec` and `nanosec`)."""
     try:

@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from .conversions import cloud_to_points, norm_frame, stamp_to_ns
+from .conversions import cloud_to_points, stamp_to_ns
+from .transforms import norm_frame
 
 __all__ = ["QueryError", "query_points_from_request"]
 

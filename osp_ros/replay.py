@@ -440,6 +440,7 @@ class _Replay:
         from . import assembly
         from .calibration import CalibrationError
         from .extrinsics import resolve_extrinsics
+        from .transforms import norm_frame
 
         values = self.values
         try:
@@ -463,7 +464,7 @@ class _Replay:
         self.pipeline = assembly.build_pipeline(values, model, extrinsics, self.spec, motion)
         self.collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         self.stats.sync = self.collector.stats
-        self.base_frame = str(values["base_frame"]).strip().lstrip("/")
+        self.base_frame = norm_frame(values["base_frame"])
         order = " else ".join(src.label for src in motion.sources) or "none"
         self.log(
             f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; ego motion {values['ego_motion.source']} "
