@@ -101,8 +101,9 @@ from osp_interfaces.srv import QueryPoints
 from osp_model.model import Cancelled
 
 from . import assembly
+from .assembly import NODE_NAME
 from .calibration import CalibrationError, YamlExtrinsics
-from .conversions import norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
+from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from .extrinsics import NodeExtrinsics
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
@@ -112,10 +113,10 @@ from .poi_params import validate_poi_params
 from .query import QueryError, query_points_from_request
 from .sync import FrameSet, LatestSlot
 from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
+from .transforms import norm_frame
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
-NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
 GIL_SWITCH_INTERVAL = 0.0005  # s, see run()
