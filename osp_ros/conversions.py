@@ -555,8 +555,29 @@ def cloud_to_points(msg: PointCloud2) -> dict[str, np.ndarray]:
     """
     if msg.is_bigendian:
         raise ValueError("big-endian PointCloud2 is not supported")
-    h, w = int(msg.height), int(msg.width)
-    step, row_step = int(msg.point_step), int(msg.row_step)
+    use = _cloud_fields(msg)
+    if int(msg.height) * int(msg.width) == 0:
+        out = {"xyz": np.zeros((0, 3), np.float32)}
+        for name, (dt, _) in use.items():
+            if name not in "xyz":
+                out[name] = np.zeros((0, 3), np.uint8) if name == "rgb" else np.zeros(0, dt)
+        return out
+    rec = _cloud_records(msg, use)
+    xyz = np.empty((len(rec), 3), np.float32)
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
+    out = {"xyz": xyz}
+    if "label" in use:
+        out["label"] = rec["label"].astype(use["label"][0].newbyteorder("="))
+    if "confidence" in use:
+        out["confidence"] = rec["confidence"].astype(use["confidence"][0].newbyteorder("="))
+    if "rgb" in use:
+        out["rgb"] = unpack_rgb(rec["rgb"])
+    return out
+
+
+def _cloud_fields(msg: PointCloud2) -> dict[str, tuple[np.dtype, int]]:
+    """{name: (dtype, offset)} of the fields cloud_to_points reads, checked; ValueError."""
+    step = int(msg.point_step)
     by_name: dict[str, Any] = {}
     for f in msg.fields:
         if f.name in by_name:
@@ -588,14 +609,14 @@ def cloud_to_points(msg: PointCloud2) -> dict[str, np.ndarray]:
             )
         # rgb is read as uint32 whatever its declared type: only its bits matter.
         use[name] = (np.dtype("<u4") if name == "rgb" else dt, int(f.offset))
+    return use
 
+
+def _cloud_records(msg: PointCloud2, use: dict[str, tuple[np.dtype, int]]) -> np.ndarray:
+    """The (height * width,) structured array of a non-empty cloud's `use` fields; ValueError."""
+    h, w = int(msg.height), int(msg.width)
+    step, row_step = int(msg.point_step), int(msg.row_step)
     n = h * w
-    if n == 0:
-        out = {"xyz": np.zeros((0, 3), np.float32)}
-        for name, (dt, _) in use.items():
-            if name not in "xyz":
-                out[name] = np.zeros((0, 3), np.uint8) if name == "rgb" else np.zeros(0, dt)
-        return out
     if row_step < w * step:
         raise ValueError(f"PointCloud2 row_step {row_step} is smaller than width * point_step = {w} * {step}")
     buf = _as_u8(msg.data)
@@ -614,20 +635,9 @@ def cloud_to_points(msg: PointCloud2) -> dict[str, np.ndarray]:
         }
     )
     if h == 1 or row_step == w * step:
-        rec = buf[: n * step].view(dtype)
-    else:
-        rows = np.lib.stride_tricks.as_strided(buf, shape=(h, w * step), strides=(row_step, 1))
-        rec = np.ascontiguousarray(rows).view(dtype).reshape(-1)
-    xyz = np.empty((n, 3), np.float32)
-    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
-    out = {"xyz": xyz}
-    if "label" in use:
-        out["label"] = rec["label"].astype(use["label"][0].newbyteorder("="))
-    if "confidence" in use:
-        out["confidence"] = rec["confidence"].astype(use["confidence"][0].newbyteorder("="))
-    if "rgb" in use:
-        out["rgb"] = unpack_rgb(rec["rgb"])
-    return out
+        return buf[: n * step].view(dtype)
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(h, w * step), strides=(row_step, 1))
+    return np.ascontiguousarray(rows).view(dtype).reshape(-1)
 
 
 def label_colors(labels: np.ndarray) -> np.ndarray:
