@@ -85,116 +85,150 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    """Play a bag; returns the exit status (0 also after SIGINT/SIGTERM)."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rosgraph_msgs.msg import Clock
+def _log(msg: str) -> None:
+    print(f"osp play: {msg}", file=sys.stderr, flush=True)
 
-    from .bag_io import BagError, open_reader
-    from .conversions import ns_to_stamp
 
-    def log(msg: str) -> None:
-        print(f"osp play: {msg}", file=sys.stderr, flush=True)
-
-    if not args.rate > 0:
-        log("error: --rate must be > 0")
-        return 2
-    try:
-        reader = open_reader(Path(args.bag))
-    except BagError as exc:
-        log(f"error: {exc}")
-        return 2
+def _classes(reader: Any, args: argparse.Namespace) -> dict[str, type] | None:
+    """{topic: message class} of the topics to play; None (with the reason logged) for bad --topics."""
     topics = reader.topics
     chosen = list(topics) if not args.topics else list(dict.fromkeys(args.topics))
     unknown = [t for t in chosen if t not in topics]
     if unknown:
-        reader.close()
-        log(f"error: not in the bag: {', '.join(unknown)} (it has {', '.join(sorted(topics))})")
-        return 2
+        _log(f"error: not in the bag: {', '.join(unknown)} (it has {', '.join(sorted(topics))})")
+        return None
     if args.clock and CLOCK_TOPIC in chosen:
         chosen.remove(CLOCK_TOPIC)
-        log("the bag has /clock: publishing the bag time instead of the recorded clock")
+        _log("the bag has /clock: publishing the bag time instead of the recorded clock")
     classes = {}
     for t in chosen:
         cls = message_class(topics[t].msgtype or "")
         if cls is None:
-            log(f"skipping {t}: no Python message package for {topics[t].msgtype} here")
+            _log(f"skipping {t}: no Python message package for {topics[t].msgtype} here")
         else:
             classes[t] = cls
-    if not classes:
-        reader.close()
-        log("error: nothing to play")
-        return 2
+    return classes
 
-    rclpy.init(args=None)  # its SIGINT/SIGTERM handlers shut the context down: our stop signal
-    node = None
-    sent = 0
-    try:
-        node = rclpy.create_node("osp_play")
-        ctx = node.context
-        pubs = {t: node.create_publisher(classes[t], t, _qos_of(topics[t].connections[0])) for t in classes}
-        clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if args.clock else None
-        conns = [c for c in reader.connections if c.topic in pubs]
 
-        def sleep_until(deadline: float) -> bool:
-            """Sleep in short steps; False when shut down."""
-            while ctx.ok():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return True
-                time.sleep(min(left, 0.02))
-            return False
+class _Player:
+    """The publishers of one playback and the passes over the bag; `sent` counts messages."""
 
+    def __init__(self, node: Any, reader: Any, classes: dict[str, type], args: argparse.Namespace) -> None:
+        from rosgraph_msgs.msg import Clock
+
+        self.reader, self.args, self.ctx = reader, args, node.context
+        topics = reader.topics
+        self.pubs = {t: node.create_publisher(classes[t], t, _qos_of(topics[t].connections[0])) for t in classes}
+        self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if args.clock else None
+        self.conns = [c for c in reader.connections if c.topic in self.pubs]
+        self.period = 1.0 / args.clock_rate if args.clock and args.clock_rate > 0 else None
+        self.sent = 0
+
+    def sleep_until(self, deadline: float) -> bool:
+        """Sleep in short steps; False when shut down."""
+        while self.ctx.ok():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return True
+            time.sleep(min(left, 0.02))
+        return False
+
+    def wait_for_subscribers(self, wait_s: float) -> None:
+        """Up to `wait_s` wall seconds until every played topic has a subscriber."""
+        deadline = time.monotonic() + wait_s
+        while (
+            self.ctx.ok()
+            and time.monotonic() < deadline
+            and any(p.get_subscription_count() == 0 for p in self.pubs.values())
+        ):
+            time.sleep(0.05)
+        lonely = [t for t, p in self.pubs.items() if p.get_subscription_count() == 0]
+        if lonely:
+            _log(f"no subscriber after {wait_s:g} s on {', '.join(lonely)}; playing anyway")
+
+    def play_pass(self) -> None:
+        """The bag once, at its recorded rate scaled by --rate, /clock before each message."""
+        from rosgraph_msgs.msg import Clock
+
+        from .conversions import ns_to_stamp
+
+        ctx, rate, clock_pub = self.ctx, self.args.rate, self.clock_pub
+        w0 = time.monotonic()
+        t0 = None
+        for conn, stamp, raw in self.reader.messages(connections=self.conns):
+            if t0 is None:
+                t0 = stamp
+            target = w0 + (stamp - t0) / 1e9 / rate
+            while ctx.ok() and time.monotonic() < target:
+                if self.period is None:
+                    self.sleep_until(target)
+                    break
+                now = time.monotonic()
+                clock_pub.publish(Clock(clock=ns_to_stamp(t0 + int((now - w0) * rate * 1e9))))
+                self.sleep_until(min(target, now + self.period))
+            if not ctx.ok():
+                break
+            if clock_pub is not None:
+                clock_pub.publish(Clock(clock=ns_to_stamp(stamp)))
+            self.pubs[conn.topic].publish(bytes(raw))
+            self.sent += 1
+
+    def play(self) -> None:
+        """--wait-for-subscribers, --delay, then the passes (--loop) and the closing line."""
+        args, ctx = self.args, self.ctx
         if args.wait_for_subscribers > 0:
-            deadline = time.monotonic() + args.wait_for_subscribers
-            while (
-                ctx.ok() and time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values())
-            ):
-                time.sleep(0.05)
-            lonely = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
-            if lonely:
-                log(f"no subscriber after {args.wait_for_subscribers:g} s on {', '.join(lonely)}; playing anyway")
-        if args.delay > 0 and not sleep_until(time.monotonic() + args.delay):
-            return 0
-
-        period = 1.0 / args.clock_rate if args.clock and args.clock_rate > 0 else None
+            self.wait_for_subscribers(args.wait_for_subscribers)
+        if args.delay > 0 and not self.sleep_until(time.monotonic() + args.delay):
+            return
         passes = 0
         t_start = time.monotonic()
         while ctx.ok():
             passes += 1
-            w0 = time.monotonic()
-            t0 = None
-            for conn, stamp, raw in reader.messages(connections=conns):
-                if t0 is None:
-                    t0 = stamp
-                target = w0 + (stamp - t0) / 1e9 / args.rate
-                while ctx.ok() and time.monotonic() < target:
-                    if period is None:
-                        sleep_until(target)
-                        break
-                    now = time.monotonic()
-                    clock_pub.publish(Clock(clock=ns_to_stamp(t0 + int((now - w0) * args.rate * 1e9))))
-                    sleep_until(min(target, now + period))
-                if not ctx.ok():
-                    break
-                if clock_pub is not None:
-                    clock_pub.publish(Clock(clock=ns_to_stamp(stamp)))
-                pubs[conn.topic].publish(bytes(raw))
-                sent += 1
+            self.play_pass()
             if not args.loop:
                 break
         if ctx.ok():
-            sleep_until(time.monotonic() + 0.3)  # let reliable deliveries finish before tearing down
+            self.sleep_until(time.monotonic() + 0.3)  # let reliable deliveries finish before tearing down
         if ctx.ok():
-            log(
-                f"published {sent} messages on {len(pubs)} topics in {time.monotonic() - t_start:.1f} s "
+            _log(
+                f"published {self.sent} messages on {len(self.pubs)} topics in {time.monotonic() - t_start:.1f} s "
                 f"({passes} pass(es))"
             )
         else:
-            log(f"stopped by a signal after {sent} messages")
+            _log(f"stopped by a signal after {self.sent} messages")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Play a bag; returns the exit status (0 also after SIGINT/SIGTERM)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from .bag_io import BagError, open_reader
+
+    if not args.rate > 0:
+        _log("error: --rate must be > 0")
+        return 2
+    try:
+        reader = open_reader(Path(args.bag))
+    except BagError as exc:
+        _log(f"error: {exc}")
+        return 2
+    classes = _classes(reader, args)
+    if not classes:
+        reader.close()
+        if classes is not None:
+            _log("error: nothing to play")
+        return 2
+
+    rclpy.init(args=None)  # its SIGINT/SIGTERM handlers shut the context down: our stop signal
+    node = None
+    player = None
+    try:
+        node = rclpy.create_node("osp_play")
+        player = _Player(node, reader, classes, args)
+        player.play()
     except (KeyboardInterrupt, ExternalShutdownException):
-        log(f"stopped by a signal after {sent} messages")
+        _log(f"stopped by a signal after {player.sent if player is not None else 0} messages")
     except Exception:
         # A signal shuts the context down under our feet; the next rcl call raises: that is a
         # requested stop, not a failure.
