@@ -8,7 +8,8 @@ published at its nuScenes firing offset and stamped with the wall clock) with th
 CameraInfo at --rate; the
 `occupancy_node` with the params file (default: the installed config/osp.params.yaml and
 the shipped model); and this process, which subscribes to the clouds and /diagnostics and
-samples the node's RSS and CPU time from /proc.
+samples the node's RSS and CPU time from /proc. The rig is osp_ros/load_rig.py, the
+subscriber side osp_ros/load_watcher.py; this module runs them and writes the report.
 
 The window starts --warmup seconds after the node's first cloud (torch's first passes and the
 allocator's arenas take tens of sets to settle) and lasts --seconds. The report: RSS at start
@@ -30,14 +31,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 __all__ = ["add_arguments", "cpu_seconds", "measure", "report", "run"]
-
-NODE = "/occupancy_node"
 
 
 def _rss_bytes(pid: int) -> int:
@@ -66,162 +65,7 @@ def _percentile(sorted_vals: list[float], q: float) -> float:
     return sorted_vals[min(len(sorted_vals) - 1, int(round(q * (len(sorted_vals) - 1))))]
 
 
-# -- the publisher process -------------------------------------------------------------------------
-
-
-def _write_frames(folder: Path, scale: float, seed: int) -> None:
-    """Six JPEGs and their intrinsics of one synthetic frame, for the publisher."""
-    from osp_model.data.scene import make_scene
-    from osp_model.data.world import render_frame
-    from osp_model.rig import CAMERA_NAMES
-
-    from .conversions import rgb_to_compressed_msg
-
-    frame = render_frame(make_scene(seed, num_frames=1), 0, scale=scale, with_gt=False)
-    meta = {"size": list(frame.images[0].shape[:2]), "cameras": {}}
-    for i, cam in enumerate(CAMERA_NAMES):
-        (folder / f"{cam}.jpg").write_bytes(bytes(rgb_to_compressed_msg(frame.images[i], quality=90).data))
-        meta["cameras"][cam] = [float(v) for v in frame.intrinsics[i].reshape(-1)]
-    (folder / "frames.json").write_text(json.dumps(meta))
-
-
-def publish(folder: Path, rate: float, control: Path) -> int:
-    """Publisher process body: the six streams at `rate` while `control` exists, until SIGINT."""
-    import numpy as np
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import CameraInfo, CompressedImage
-
-    from osp_model.data.world import camera_time_offsets
-
-    from .conversions import intrinsics_to_camera_info, ns_to_stamp
-    from .topics import nuscenes_image_topic, nuscenes_info_topic
-
-    meta = json.loads((folder / "frames.json").read_text())
-    size = tuple(meta["size"])
-    offsets = camera_time_offsets()  # microseconds
-    rclpy.init()
-    node = rclpy.create_node("osp_load_camera_rig")
-    streams = []
-    for cam, k in meta["cameras"].items():
-        img = CompressedImage(format="jpeg", data=(folder / f"{cam}.jpg").read_bytes())
-        img.header.frame_id = cam
-        info = intrinsics_to_camera_info(np.asarray(k).reshape(3, 3), size, frame_id=cam)
-        streams.append(
-            (
-                cam,
-                img,
-                info,
-                node.create_publisher(CompressedImage, nuscenes_image_topic(cam), qos_profile_sensor_data),
-                node.create_publisher(CameraInfo, nuscenes_info_topic(cam), qos_profile_sensor_data),
-            )
-        )
-    sent = [0]
-    counter = control.with_name("sent")
-
-    # Each camera fires at its own offset in the frame (as the nuScenes rig does, 0-42 ms),
-    # stamped with the time it is published. Twelve large messages sent back to back from
-    # one process lost the first streams of each burst at the receiver (Fast DDS, SHM and
-    # UDP alike), which a real rig of separate drivers firing in turn does not do.
-    streams.sort(key=lambda s: offsets[s[0]])
-
-    def tick() -> None:
-        if not control.exists():
-            return  # wait for the go
-        t0 = time.monotonic_ns()
-        for cam, img, info, pub_img, pub_info in streams:
-            wait = (t0 + 1000 * offsets[cam] - time.monotonic_ns()) / 1e9
-            if wait > 0:
-                time.sleep(wait)
-            img.header.stamp = info.header.stamp = ns_to_stamp(time.time_ns())
-            pub_info.publish(info)
-            pub_img.publish(img)
-        sent[0] += 1
-        counter.write_text(str(sent[0]))  # read by the measuring side at the window's ends
-
-    node.create_timer(1.0 / rate, tick)
-    print("READY", flush=True)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
 # -- the measuring side ----------------------------------------------------------------------------------
-
-
-class _Watcher:
-    """Clouds (with their latency) and the node's diagnostics, on a spinning thread."""
-
-    def __init__(self, domain: int) -> None:
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from sensor_msgs.msg import PointCloud2
-
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("osp_load_watcher", context=self.ctx)
-        self.lock = threading.Lock()
-        self.clouds: list[tuple[float, float, int]] = []  # (receive monotonic, latency s, points)
-        self.diag: dict[str, str] = {}
-        self.diag_time = 0.0
-        self.reports: list[tuple[float, str]] = []  # (time, the node's inference_ms of its last frame)
-        self.camera_rates: list[tuple[float, str, str]] = []  # (time, camera, rate_hz the node sees)
-        self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self._on_cloud, 5)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def _on_cloud(self, msg: Any) -> None:
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        with self.lock:
-            self.clouds.append((time.monotonic(), (time.time_ns() - stamp) / 1e9, msg.width * msg.height))
-
-    def _on_diag(self, msg: Any) -> None:
-        now = time.monotonic()
-        for st in msg.status:
-            values = {kv.key: kv.value for kv in st.values}
-            with self.lock:
-                if st.name.endswith(": occupancy"):
-                    self.diag = dict(values, message=st.message)
-                    self.diag_time = now
-                    self.reports.append((now, values.get("inference_ms", "n/a")))
-                elif ": camera " in st.name:
-                    self.camera_rates.append((now, st.name.rsplit(" ", 1)[-1], values.get("rate_hz", "0")))
-
-    def fresh_diag(self, after: float, timeout: float = 10.0) -> dict[str, str]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if self.diag_time > after:
-                    return dict(self.diag)
-            time.sleep(0.05)
-        raise RuntimeError("no /diagnostics from the node")
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(timeout=5.0)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:
@@ -242,12 +86,104 @@ def _counter(diag: dict[str, str], key: str) -> int:
         return 0
 
 
-def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
-    """Run the three processes; returns the figures (see the module docstring)."""
+@dataclass
+class _Window:
+    """What the measured window saw: its ends, the node's counters and resources, the clouds."""
+
+    t_start: float
+    t_end: float = 0.0
+    sent: tuple[int, int] = (0, 0)  # sets the rig had sent at start, at end
+    diag: tuple[dict, dict] = ({}, {})  # the node's diagnostics at start, at end
+    rss: tuple[int, int] = (0, 0)
+    cpu: tuple[float, float] = (0.0, 0.0)  # the node's
+    pub_cpu: tuple[float, float] = (0.0, 0.0)  # the rig's
+    own_cpu: float = 0.0
+    rss_samples: list = field(default_factory=list)  # (s into the window, bytes)
+    clouds: list = field(default_factory=list)  # the watcher's (receive time, latency, points)
+    inference: list = field(default_factory=list)  # the node's inference_ms reports
+    rates: dict = field(default_factory=dict)  # camera -> rate_hz reports
+
+
+def _node_log(tmp: Path) -> str:
+    return (tmp / "node.log").read_text(errors="replace")[-3000:]
+
+
+def _start(args, params: Path, env: dict, repo: Path, tmp: Path, logs: tuple, procs: list) -> tuple:
+    """The node (inputs remapped to the rig's nuScenes names) and the rig processes."""
     from osp_model.rig import CAMERA_NAMES
 
-    from .params import default_params_file
     from .topics import preset_remaps, remap_args
+
+    node_log, pub_log = logs
+    remaps = remap_args(preset_remaps("nuscenes", list(CAMERA_NAMES)))
+    node_cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(params)]
+    node_cmd += remaps
+    if args.checkpoint:
+        node_cmd += ["-p", f"model.checkpoint:={args.checkpoint}"]
+    node = subprocess.Popen(node_cmd, env=env, cwd=repo, stdout=node_log, stderr=subprocess.STDOUT)
+    procs.append(node)
+    pub = subprocess.Popen(
+        [sys.executable, "-m", "osp_ros.load_rig", str(tmp), str(args.rate), str(tmp / "go")],
+        env=env,
+        cwd=repo,
+        stdout=pub_log,
+        stderr=subprocess.STDOUT,
+    )
+    procs.append(pub)
+    return node, pub
+
+
+def _first_cloud(args, node: subprocess.Popen, watcher: Any, tmp: Path, log) -> int:
+    """Wait for the node's first cloud, then the warm-up; the node's RSS at that first cloud."""
+    deadline = time.monotonic() + 300
+    while not watcher.clouds:
+        if node.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("the node gave no cloud:\n" + _node_log(tmp))
+        time.sleep(0.05)
+    rss_first = _rss_bytes(node.pid)
+    log(f"osp load: first cloud; {args.warmup:g} s of warm-up")
+    time.sleep(args.warmup)  # the allocator's arenas fill over the first tens of sets
+    if node.poll() is not None:
+        raise RuntimeError("the node died:\n" + _node_log(tmp))
+    return rss_first
+
+
+def _window(args, node: subprocess.Popen, pub: subprocess.Popen, watcher: Any, tmp: Path, log) -> _Window:
+    """The measured --seconds: counters, RSS (each second) and CPU at both ends, the clouds."""
+    w = _Window(time.monotonic())
+    sent_start = _read_int(tmp / "sent")
+    d_start = watcher.fresh_diag(w.t_start)
+    rss_start, cpu_start, pub_cpu_start = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
+    own_cpu_start = time.process_time()
+    n_start = len(watcher.clouds)
+    w.rss_samples = [(0.0, rss_start)]
+    log(f"osp load: measuring {args.seconds:g} s")
+    while (now := time.monotonic()) - w.t_start < args.seconds:
+        time.sleep(min(1.0, max(0.0, args.seconds - (now - w.t_start))))
+        w.rss_samples.append((time.monotonic() - w.t_start, _rss_bytes(node.pid)))
+        if node.poll() is not None:
+            raise RuntimeError("the node died:\n" + _node_log(tmp))
+    w.t_end = time.monotonic()
+    rss_end, cpu_end, pub_cpu_end = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
+    w.own_cpu = time.process_time() - own_cpu_start
+    sent_end = _read_int(tmp / "sent")
+    d_end = watcher.fresh_diag(w.t_end)
+    w.sent, w.diag = (sent_start, sent_end), (d_start, d_end)
+    w.rss, w.cpu, w.pub_cpu = (rss_start, rss_end), (cpu_start, cpu_end), (pub_cpu_start, pub_cpu_end)
+    with watcher.lock:
+        w.clouds = [c for c in watcher.clouds[n_start:] if c[0] <= w.t_end]
+        w.inference = [float(v) for t, v in watcher.reports if w.t_start <= t <= w.t_end and v != "n/a"]
+        for t, cam, v in watcher.camera_rates:
+            if w.t_start <= t <= w.t_end:
+                w.rates.setdefault(cam, []).append(float(v))
+    return w
+
+
+def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
+    """Run the three processes; returns the figures (see the module docstring)."""
+    from .load_rig import write_frames
+    from .load_watcher import Watcher
+    from .params import default_params_file
 
     repo = Path(__file__).resolve().parents[1]
     domain = random.Random(os.getpid() ^ time.time_ns()).randint(150, 230)
@@ -261,67 +197,18 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="osp-load-") as tmp_s:
         tmp = Path(tmp_s)
         log(f"osp load: rendering six {int(1600 * args.scale)}x{int(900 * args.scale)} images")
-        _write_frames(tmp, args.scale, args.seed)
+        write_frames(tmp, args.scale, args.seed)
         control = tmp / "go"
         node_log = open(tmp / "node.log", "wb")
         pub_log = open(tmp / "publisher.log", "wb")
         try:
             # The publisher uses the nuScenes bag names; the node's inputs are remapped to them.
-            remaps = remap_args(preset_remaps("nuscenes", list(CAMERA_NAMES)))
-            node_cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "--params-file", str(params)]
-            node_cmd += remaps
-            if args.checkpoint:
-                node_cmd += ["-p", f"model.checkpoint:={args.checkpoint}"]
-            node = subprocess.Popen(node_cmd, env=env, cwd=repo, stdout=node_log, stderr=subprocess.STDOUT)
-            procs.append(node)
-            pub = subprocess.Popen(
-                [sys.executable, "-m", "osp_ros.load_test", str(tmp), str(args.rate), str(control)],
-                env=env,
-                cwd=repo,
-                stdout=pub_log,
-                stderr=subprocess.STDOUT,
-            )
-            procs.append(pub)
-            watcher = _Watcher(domain)
+            node, pub = _start(args, params, env, repo, tmp, (node_log, pub_log), procs)
+            watcher = Watcher(domain)
             control.touch()
             log(f"osp load: publishing at {args.rate:g} Hz; waiting for the node's first cloud")
-            deadline = time.monotonic() + 300
-            while not watcher.clouds:
-                if node.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(
-                        "the node gave no cloud:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:]
-                    )
-                time.sleep(0.05)
-            rss_first = _rss_bytes(node.pid)
-            log(f"osp load: first cloud; {args.warmup:g} s of warm-up")
-            time.sleep(args.warmup)  # the allocator's arenas fill over the first tens of sets
-            if node.poll() is not None:
-                raise RuntimeError("the node died:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
-            t_start = time.monotonic()
-            sent_start = _read_int(tmp / "sent")
-            d_start = watcher.fresh_diag(t_start)
-            rss_start, cpu_start, pub_cpu_start = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
-            own_cpu_start = time.process_time()
-            n_start = len(watcher.clouds)
-            rss_samples = [(0.0, rss_start)]
-            log(f"osp load: measuring {args.seconds:g} s")
-            while (now := time.monotonic()) - t_start < args.seconds:
-                time.sleep(min(1.0, max(0.0, args.seconds - (now - t_start))))
-                rss_samples.append((time.monotonic() - t_start, _rss_bytes(node.pid)))
-                if node.poll() is not None:
-                    raise RuntimeError("the node died:\n" + (tmp / "node.log").read_text(errors="replace")[-3000:])
-            t_end = time.monotonic()
-            rss_end, cpu_end, pub_cpu_end = _rss_bytes(node.pid), cpu_seconds(node.pid), cpu_seconds(pub.pid)
-            own_cpu = time.process_time() - own_cpu_start
-            sent_end = _read_int(tmp / "sent")
-            d_end = watcher.fresh_diag(t_end)
-            with watcher.lock:
-                window = [c for c in watcher.clouds[n_start:] if c[0] <= t_end]
-                inference = [float(v) for t, v in watcher.reports if t_start <= t <= t_end and v != "n/a"]
-                rates: dict[str, list[float]] = {}
-                for t, cam, v in watcher.camera_rates:
-                    if t_start <= t <= t_end:
-                        rates.setdefault(cam, []).append(float(v))
+            rss_first = _first_cloud(args, node, watcher, tmp, log)
+            w = _window(args, node, pub, watcher, tmp, log)
             control.unlink()
             time.sleep(0.3)
             pub_rc = _stop(pub)
@@ -334,28 +221,37 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
                 _stop(p)
             node_log.close()
             pub_log.close()
+    return _figures(args, params, rss_first, w, (node_rc, pub_rc), node_text)
+
+
+def _figures(args, params: Path, rss_first: int, w: _Window, exits: tuple, node_text: str) -> dict[str, Any]:
+    """The figures of `measure` from what the window saw and how the processes ended."""
+    node_rc, pub_rc = exits
+    d_start, d_end = w.diag
+    window = w.clouds
     lat = sorted(c[1] for c in window)
     dropped = {
         k[len("dropped[") : -1]: _counter(d_end, k) - _counter(d_start, k) for k in d_end if k.startswith("dropped[")
     }
-    dur = t_end - t_start
-    res = {
+    dur = w.t_end - w.t_start
+    rss_start, rss_end = w.rss
+    return {
         "seconds": dur,
         "rate_hz": args.rate,
         "image_size": [int(900 * args.scale), int(1600 * args.scale)],
         "transport": args.transport,
         "params": str(params),
-        "sets_published_by_rig": sent_end - sent_start,
+        "sets_published_by_rig": w.sent[1] - w.sent[0],
         "warmup_s": args.warmup,
         "rss_first_cloud_mib": rss_first / 2**20,
         "rss_start_mib": rss_start / 2**20,
         "rss_end_mib": rss_end / 2**20,
         "rss_growth": rss_end / rss_start - 1,
-        "rss_max_mib": max(r for _, r in rss_samples) / 2**20,
-        "rss_mib_by_second": [[round(t, 1), round(r / 2**20, 1)] for t, r in rss_samples],
-        "node_cpu_cores": (cpu_end - cpu_start) / dur,
-        "publisher_cpu_cores": (pub_cpu_end - pub_cpu_start) / dur,
-        "watcher_cpu_cores": own_cpu / dur,
+        "rss_max_mib": max(r for _, r in w.rss_samples) / 2**20,
+        "rss_mib_by_second": [[round(t, 1), round(r / 2**20, 1)] for t, r in w.rss_samples],
+        "node_cpu_cores": (w.cpu[1] - w.cpu[0]) / dur,
+        "publisher_cpu_cores": (w.pub_cpu[1] - w.pub_cpu[0]) / dur,
+        "watcher_cpu_cores": w.own_cpu / dur,
         "sets_emitted": _counter(d_end, "sets_emitted") - _counter(d_start, "sets_emitted"),
         "sets_processed": _counter(d_end, "frames_processed") - _counter(d_start, "frames_processed"),
         "sets_superseded": _counter(d_end, "sets_superseded") - _counter(d_start, "sets_superseded"),
@@ -368,14 +264,13 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
         if lat
         else {},
         "points_per_cloud": statistics.median(c[2] for c in window) if window else 0,
-        "inference_ms_median": statistics.median(inference) if inference else None,
-        "camera_rate_hz": {cam: statistics.median(v) for cam, v in sorted(rates.items())},
+        "inference_ms_median": statistics.median(w.inference) if w.inference else None,
+        "camera_rate_hz": {cam: statistics.median(v) for cam, v in sorted(w.rates.items())},
         "node_exit": node_rc,
         "publisher_exit": pub_rc,
         "node_tracebacks": node_text.count("Traceback"),
         "node_log_tail": node_text[-3000:] if node_rc != 0 or "Traceback" in node_text else "",
     }
-    return res
 
 
 def report(res: dict[str, Any], command: str) -> str:
@@ -485,7 +380,3 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0
-
-
-if __name__ == "__main__":  # the publisher process of `osp load`
-    sys.exit(publish(Path(sys.argv[1]), float(sys.argv[2]), Path(sys.argv[3])))
