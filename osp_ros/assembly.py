@@ -39,6 +39,7 @@ __all__ = [
     "motion_wait",
     "no_extrinsics_reason",
     "no_info_reason",
+    "override_values",
     "poi_spec",
     "result_to_cloud",
 ]
@@ -117,20 +118,34 @@ def load_params_file(path: str | os.PathLike, node_name: str = NODE_NAME) -> tup
     values = {k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()}
     ignored: list[str] = []
     for sec in sections:
-        for name, value in _flatten(sec).items():
-            if name in REMOVED:
-                raise ConfigError(f"params file {path}: {name} was removed: {REMOVED[name]}")
-            if name not in DEFAULTS:
-                if name not in _RCLPY_PARAMS and not name.startswith(_RCLPY_PREFIXES):
-                    ignored.append(name)
-                continue
-            want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
-            if got != want:
-                raise ConfigError(
-                    f"bad parameter: {name} is a {want} parameter, {path} gives {value!r} ({got or 'unusable type'})"
-                )
-            values[name] = list(value) if isinstance(value, (list, tuple)) else value
+        ignored += _apply(values, sec, f"params file {path}", f"{path} gives")
     return values, ignored
+
+
+def override_values(values: dict[str, Any], overrides: Mapping[str, Any]) -> list[str]:
+    """Set `overrides` (a `ros__parameters` mapping: nested, or dotted names) over `values`
+    by load_params_file's rules; returns the names the node does not declare. ConfigError."""
+    return _apply(values, overrides, "params overrides", "the overrides give")
+
+
+def _apply(values: dict[str, Any], section: Mapping[str, Any], where: str, gives: str) -> list[str]:
+    """One ros__parameters mapping into `values`; the ignored names. `where` and `gives` name
+    the source in errors ("<where>: X was removed", "X is a double parameter, <gives> 1")."""
+    ignored: list[str] = []
+    for name, value in _flatten(section).items():
+        if name in REMOVED:
+            raise ConfigError(f"{where}: {name} was removed: {REMOVED[name]}")
+        if name not in DEFAULTS:
+            if name not in _RCLPY_PARAMS and not name.startswith(_RCLPY_PREFIXES):
+                ignored.append(name)
+            continue
+        want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
+        if got != want:
+            raise ConfigError(
+                f"bad parameter: {name} is a {want} parameter, {gives} {value!r} ({got or 'unusable type'})"
+            )
+        values[name] = list(value) if isinstance(value, (list, tuple)) else value
+    return ignored
 
 
 def check_values(values: Mapping[str, Any]) -> None:

@@ -105,33 +105,20 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
     import io
     import time
 
-    import yaml
-
     from msg_fixtures.make_fixtures import DEFAULT_OUT
 
-    from . import replay
+    from .replay import ReplayOptions, replay
 
-    params_file = os.path.join(tmp, f"{name}.params.yaml")
-    with open(params_file, "w") as f:
-        yaml.safe_dump({"occupancy_node": {"ros__parameters": params}}, f)
-    ns = argparse.Namespace(
+    options = ReplayOptions(
         in_bag=str(DEFAULT_OUT),
         out_bag=os.path.join(tmp, name),
-        params=params_file,
+        params_overrides=params,
         checkpoint=ctx.checkpoint,
-        calibration=None,
-        copy=None,
-        copy_all=False,
-        eval=False,
-        max_sets=None,
-        topic=replay.DEFAULT_TOPIC,
-        compress=False,
         progress=False,
-        verbose=False,
     )
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
-        rc, stats = replay.replay(ns)
+        rc, stats = replay(options)
     if rc != 0:
         raise RuntimeError(f"osp replay failed with exit status {rc}")
     return time.perf_counter() - t0, stats

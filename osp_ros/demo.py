@@ -43,26 +43,19 @@ def run(args: argparse.Namespace) -> int:
         + [nuscenes_info_topic(c) for c in CAMERA_NAMES]
         + [GT_TOPIC, GT_MASK_TOPIC, "/tf_static"]
     )
-    ns = argparse.Namespace(
+    options = replay.ReplayOptions(
         in_bag=str(bag),
         out_bag=str(folder),
         params=args.params,
         checkpoint=args.checkpoint,
-        calibration=None,
-        inputs="auto",
-        remap=None,
-        copy=copy,
-        copy_all=False,
+        copy=tuple(copy),
         eval=True,
-        max_sets=None,
-        topic=replay.DEFAULT_TOPIC,
         compress=True,
         progress=sys.stderr.isatty(),
-        verbose=False,
     )
     print(f"osp demo: replaying {bag} through the node's pipeline", flush=True)
     t0 = time.perf_counter()
-    rc = replay.run(ns)
+    rc, _ = replay.replay(options)
     if rc != 0:
         return rc
     wall = time.perf_counter() - t0

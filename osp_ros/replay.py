@@ -57,12 +57,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import statistics
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -72,7 +73,9 @@ import numpy as np
 __all__ = [
     "DEFAULT_TOPIC",
     "ReplayError",
+    "ReplayOptions",
     "ReplayStats",
+    "Replayer",
     "add_arguments",
     "replay",
     "run",
@@ -84,6 +87,53 @@ EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 
 class ReplayError(RuntimeError):
     """Bad input for a replay; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What one replay does: the options of `osp replay` (module docstring), as values.
+
+    `params_overrides` ({name: value}, nested as under a params file's `ros__parameters` or
+    with dotted names) is set over the params file, by the params file's rules.
+    """
+
+    in_bag: str | os.PathLike
+    out_bag: str | os.PathLike
+    params: str | os.PathLike | None = None  # None: the installed config/osp.params.yaml
+    params_overrides: Mapping[str, Any] | None = None
+    checkpoint: str | os.PathLike | None = None  # None: model.checkpoint of the params
+    calibration: str | os.PathLike | None = None  # None: extrinsics_source of the params
+    inputs: str = "auto"  # remap preset: auto, nuscenes, autoware, none
+    remap: tuple[str, ...] = ()  # FROM:=TO rules, after the preset's
+    copy: tuple[str, ...] = ()  # input topics copied to the output
+    copy_all: bool = False
+    eval: bool = False
+    max_sets: int | None = None
+    topic: str = DEFAULT_TOPIC
+    compress: bool = False
+    progress: bool = True
+    verbose: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
+        """The options of parsed `osp replay` arguments (add_arguments)."""
+        return cls(
+            in_bag=args.in_bag,
+            out_bag=args.out_bag,
+            params=args.params,
+            checkpoint=args.checkpoint,
+            calibration=args.calibration,
+            inputs=args.inputs,
+            remap=tuple(args.remap or ()),
+            copy=tuple(args.copy or ()),
+            copy_all=args.copy_all,
+            eval=args.eval,
+            max_sets=args.max_sets,
+            topic=args.topic,
+            compress=args.compress,
+            progress=args.progress,
+            verbose=args.verbose,
+        )
 
 
 class _Interrupted(BaseException):
@@ -377,27 +427,79 @@ def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], N
     return motion
 
 
-class _Replay:
-    """One replay: the node's pieces built from the bag and the params, then the bag in order."""
+class Replayer:
+    """One replay, in steps: `open` (the params, the bag, the node's pieces built from them as
+    the node builds them, the output bag), `run` (the bag in order: `feed` each message,
+    `process` each complete set), `close` (the bags). A context manager: `with
+    Replayer(options) as r: r.run()`. Bad input raises ReplayError; `stats` is what it did.
+    Signals are `replay`'s business: with `stopper`, bag writes are not cut in two."""
 
-    def __init__(self, args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]):
-        self.args, self.stopper, self.stats, self.log = args, stopper, stats, log
+    def __init__(
+        self,
+        options: ReplayOptions,
+        log: Callable[[str], None] | None = None,
+        stats: ReplayStats | None = None,
+        stopper: _Stopper | None = None,
+    ):
+        self.options = options
+        self.log = log or _log
+        self.stats = stats if stats is not None else ReplayStats()
+        self.stopper = stopper or _Stopper()
+        self.reader = None
         self.writer = None
         self.evaluator = None
         self.loop_start = 0.0
+        self.going = True
+
+    def __enter__(self) -> Replayer:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Params, input bag, node pieces, output bag; ReplayError for bad input (all closed again)."""
+        from .bag_io import BagError, open_reader
+
+        self.params()
+        try:
+            self.reader = open_reader(Path(self.options.in_bag))
+        except BagError as exc:
+            raise ReplayError(str(exc)) from None
+        try:
+            self.inputs(self.reader)
+            self.build(self.reader)
+            self.open_writer(self.reader)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Close the output bag (never cut by a signal) and the input bag; idempotent."""
+        writer, reader, self.writer, self.reader = self.writer, self.reader, None, None
+        try:
+            if writer is not None:
+                with self.stopper.critical():
+                    writer.close()
+        finally:
+            if reader is not None:
+                reader.close()
 
     def params(self) -> None:
         from . import assembly
         from .params import default_params_file
 
-        in_bag, out_bag = Path(self.args.in_bag), Path(self.args.out_bag)
+        in_bag, out_bag = Path(self.options.in_bag), Path(self.options.out_bag)
         if not in_bag.exists():
             raise ReplayError(f"no such bag: {in_bag}")
         if out_bag.exists():
             raise ReplayError(f"{out_bag} exists already; choose a new output path")
-        params = Path(self.args.params) if self.args.params else default_params_file()
+        params = Path(self.options.params) if self.options.params else default_params_file()
         try:
             self.values, ignored = assembly.load_params_file(params)
+            if self.options.params_overrides:
+                ignored += assembly.override_values(self.values, self.options.params_overrides)
             assembly.check_values(self.values)
             self.spec = assembly.poi_spec(self.values)
         except assembly.ConfigError as exc:
@@ -409,8 +511,8 @@ class _Replay:
         """Which topics are the cameras', which are copied, and the ground truth for --eval."""
         from .bag_io import GT_MASK_TOPIC, GT_TOPIC
 
-        args, values = self.args, self.values
-        self.remapper = input_remapper(reader, values, args.inputs, args.remap or [])
+        opts, values = self.options, self.values
+        self.remapper = input_remapper(reader, values, opts.inputs, list(opts.remap))
         self.cam_topics = _camera_topics(reader, values, self.remapper)
         present = set(reader.topics)
         self.images = {ct.image: cam for cam, ct in self.cam_topics.items() if ct.image in present}
@@ -419,14 +521,14 @@ class _Replay:
         if missing:
             self.log(f"no image topic for {', '.join(missing)}: every set will be dropped as missing them")
         topics = reader.topics
-        self.copy = list(topics) if args.copy_all else list(dict.fromkeys(args.copy or []))
+        self.copy = list(topics) if opts.copy_all else list(dict.fromkeys(opts.copy))
         unknown = [t for t in self.copy if t not in topics]
         if unknown:
             raise ReplayError(f"--copy {', '.join(unknown)}: not in the bag (it has {', '.join(sorted(topics))})")
-        if args.topic in self.copy:
-            raise ReplayError(f"the output topic {args.topic} is also a copied input topic; pick another with --topic")
+        if opts.topic in self.copy:
+            raise ReplayError(f"the output topic {opts.topic} is also a copied input topic; pick another with --topic")
         self.gt_kind = {}
-        if args.eval:
+        if opts.eval:
             if GT_TOPIC not in topics or GT_MASK_TOPIC not in topics:
                 raise ReplayError(f"--eval needs {GT_TOPIC} and {GT_MASK_TOPIC} in the bag")
             self.evaluator = _Evaluator()
@@ -445,7 +547,7 @@ class _Replay:
         values = self.values
         try:
             extrinsics, calib_from = resolve_extrinsics(
-                Path(self.args.in_bag), reader, values, self.args.calibration, self.cam_topics
+                Path(self.options.in_bag), reader, values, self.options.calibration, self.cam_topics
             )
         except CalibrationError as exc:
             raise ReplayError(str(exc)) from None
@@ -457,7 +559,7 @@ class _Replay:
         torch.set_num_threads(int(values["model.threads"]))
         try:
             model, ckpt = assembly.load_checkpoint(
-                self.args.checkpoint or values["model.checkpoint"], values["model.device"]
+                self.options.checkpoint or values["model.checkpoint"], values["model.device"]
             )
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
@@ -475,10 +577,10 @@ class _Replay:
         from .bag_io import BagError, BagWriter, reliable_qos
 
         try:
-            self.writer = BagWriter(Path(self.args.out_bag), compress=self.args.compress)
+            self.writer = BagWriter(Path(self.options.out_bag), compress=self.options.compress)
         except BagError as exc:
             raise ReplayError(str(exc)) from None
-        self.writer.add_topic(self.args.topic, "sensor_msgs/msg/PointCloud2", reliable_qos())
+        self.writer.add_topic(self.options.topic, "sensor_msgs/msg/PointCloud2", reliable_qos())
         for topic in self.copy:
             conn = reader.topics[topic].connections[0]
             self.writer.add_topic(
@@ -514,12 +616,12 @@ class _Replay:
         self.motion_note(result)
         cloud = assembly.result_to_cloud(result, self.base_frame)
         with self.stopper.critical():  # the cloud, its count and its line go together or not at all
-            self.writer.write_msg(self.args.topic, result.stamp_ns, cloud)
+            self.writer.write_msg(self.options.topic, result.stamp_ns, cloud)
             stats.published += 1
             stats.stamps.append(result.stamp_ns)
             if stats.published == 1:
                 stats.first_cloud_s = time.perf_counter() - self.loop_start
-            if self.args.verbose:
+            if self.options.verbose:
                 print(f"cloud {result.stamp_ns} {len(result.xyz)} points", flush=True)
         if self.evaluator is not None:
             self.evaluator.add_prediction(result.stamp_ns, result.xyz, result.label, pipeline.pois)
@@ -541,87 +643,72 @@ class _Replay:
         """Process sets; False once --max-sets is reached (the rest is not read)."""
         for s in sets:
             self.process(s)
-            if self.args.max_sets is not None and self.stats.sets_processed >= self.args.max_sets:
+            if self.options.max_sets is not None and self.stats.sets_processed >= self.options.max_sets:
                 self.stats.max_sets_reached = True
                 return False
         return True
 
-    def loop(self, reader: Any) -> None:
-        """Every wanted message in bag order: CameraInfo, images into the sync, copies, ground truth."""
+    def run(self) -> None:
+        """Every wanted message of the bag in order (`feed`), then the sets still open."""
         from tqdm import tqdm
 
-        from . import assembly
-        from .conversions import stamp_to_ns
-
+        reader = self.reader
         wanted = set(self.images) | set(self.infos) | set(self.copy) | set(self.gt_kind)
         conns = [c for c in reader.connections if c.topic in wanted]
         bar = tqdm(
             total=sum(c.msgcount for c in conns),
             unit="msg",
             desc="replay",
-            disable=None if self.args.progress else True,
+            disable=None if self.options.progress else True,
             file=sys.stderr,
             dynamic_ncols=True,
         )
         self.loop_start = time.perf_counter()
         try:
-            going = True
             for conn, logtime, raw in reader.messages(connections=conns):
                 bar.update(1)
-                topic = conn.topic
-                if topic in self.copy:
-                    with self.stopper.critical():
-                        self.writer.write(topic, logtime, raw)
-                if topic in self.infos:
-                    cam = self.infos[topic]
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    try:
-                        assembly.intrinsics_from_info(self.pipeline, cam, msg, bool(self.values["images_rectified"]))
-                    except ValueError:
-                        self.stats.bad_infos[cam] += 1
-                elif topic in self.images:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    try:
-                        stamp = stamp_to_ns(msg.header.stamp)
-                    except ValueError:
-                        self.stats.bad_images[self.images[topic]] += 1
-                        continue
-                    going = self.run_sets(self.collector.add(self.images[topic], stamp, msg))
+                if self.feed(conn, logtime, raw):
                     bar.set_postfix(published=self.stats.published, refresh=False)
-                    if not going:
-                        break
-                elif topic in self.gt_kind:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                    self.evaluator.add_gt(self.gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
-                    self.stats.eval_frames = self.evaluator.frames
-            if going:
+                if not self.going:
+                    break
+            if self.going:
                 self.run_sets(self.collector.flush())
         finally:
             self.stats.loop_s = time.perf_counter() - self.loop_start
             bar.close()
 
+    def feed(self, conn: Any, logtime: int, raw: bytes) -> bool:
+        """One message of the bag (its connection, log time, CDR): copied, and used when it is a
+        CameraInfo, an image (into the sync; complete sets are processed) or ground truth.
+        True when it was an image the sync took; `going` turns False at --max-sets."""
+        from . import assembly
+        from .conversions import stamp_to_ns
 
-def _replay(args: argparse.Namespace, stopper: _Stopper, stats: ReplayStats, log: Callable[[str], None]) -> None:
-    from .bag_io import BagError, open_reader
-
-    run = _Replay(args, stopper, stats, log)
-    run.params()
-    try:
-        reader = open_reader(Path(args.in_bag))
-    except BagError as exc:
-        raise ReplayError(str(exc)) from None
-    try:
-        run.inputs(reader)
-        run.build(reader)
-        run.open_writer(reader)
-        run.loop(reader)
-    finally:
-        try:
-            if run.writer is not None:
-                with stopper.critical():
-                    run.writer.close()
-        finally:
-            reader.close()
+        reader, topic = self.reader, conn.topic
+        if topic in self.copy:
+            with self.stopper.critical():
+                self.writer.write(topic, logtime, raw)
+        if topic in self.infos:
+            cam = self.infos[topic]
+            msg = reader.deserialize(raw, conn.msgtype)
+            try:
+                assembly.intrinsics_from_info(self.pipeline, cam, msg, bool(self.values["images_rectified"]))
+            except ValueError:
+                self.stats.bad_infos[cam] += 1
+        elif topic in self.images:
+            msg = reader.deserialize(raw, conn.msgtype)
+            try:
+                stamp = stamp_to_ns(msg.header.stamp)
+            except ValueError:
+                self.stats.bad_images[self.images[topic]] += 1
+                return False
+            self.going = self.run_sets(self.collector.add(self.images[topic], stamp, msg))
+            return True
+        elif topic in self.gt_kind:
+            msg = reader.deserialize(raw, conn.msgtype)
+            self.evaluator.add_gt(self.gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
+            self.stats.eval_frames = self.evaluator.frames
+        return False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -663,18 +750,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run a replay; returns the exit status (module docstring)."""
-    return replay(args)[0]
+    """`osp replay`: returns the exit status (module docstring)."""
+    return replay(ReplayOptions.from_args(args))[0]
 
 
-def replay(args: argparse.Namespace) -> tuple[int, ReplayStats]:
-    """Run a replay; returns the exit status and what it did (for `osp bench`)."""
+def _log(msg: str) -> None:
+    print(f"osp replay: {msg}", file=sys.stderr, flush=True)
 
-    def log(msg: str) -> None:
-        print(f"osp replay: {msg}", file=sys.stderr, flush=True)
 
+def replay(options: ReplayOptions) -> tuple[int, ReplayStats]:
+    """Run a replay with signal handling and the closing report on stdout; returns the exit
+    status (module docstring) and what it did (for `osp bench` and `osp demo`)."""
+    log = _log
     stats = ReplayStats()
-    if args.max_sets is not None and args.max_sets < 1:
+    if options.max_sets is not None and options.max_sets < 1:
         log("error: --max-sets must be >= 1")
         return EXIT_BAD_INPUT, stats
     stopper = _Stopper()
@@ -682,14 +771,15 @@ def replay(args: argparse.Namespace) -> tuple[int, ReplayStats]:
     with stopper.installed():
         try:
             try:
-                _replay(args, stopper, stats, log)
+                with Replayer(options, log, stats, stopper) as replayer:
+                    replayer.run()
             except _Interrupted:
                 stats.interrupted = True
                 rc = EXIT_INTERRUPTED
             except ReplayError as exc:
                 log(f"error: {exc}")
                 return EXIT_BAD_INPUT, stats
-            print(f"replay {args.in_bag} -> {args.out_bag} ({args.topic})")
+            print(f"replay {options.in_bag} -> {options.out_bag} ({options.topic})")
             print(stats.summary(), flush=True)
         except _Interrupted:  # a second signal while closing or reporting
             stats.interrupted = True

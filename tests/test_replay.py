@@ -32,7 +32,7 @@ from osp_model.metrics import OccupancyMetric
 from osp_model.model import OSP
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
-from osp_ros.assembly import ConfigError, load_params_file
+from osp_ros.assembly import ConfigError, load_params_file, override_values
 from osp_ros.bag_io import (
     GT_MASK_TOPIC,
     GT_TOPIC,
@@ -50,7 +50,7 @@ from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
 from osp_ros.extrinsics import resolve_extrinsics
 from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
-from osp_ros.replay import input_remapper
+from osp_ros.replay import ReplayOptions, add_arguments, input_remapper
 from osp_ros.sync import Frame, FrameSet
 from osp_ros.topics import camera_topics
 from osp_ros.transforms import TransformBuffer
@@ -521,3 +521,22 @@ def test_params_file_rules(tmp_path: Path) -> None:
     f.write_text(yaml.safe_dump({"other_node": {"ros__parameters": {}}}))
     with pytest.raises(ConfigError, match="no 'occupancy_node:' or '/\\*\\*:' section"):
         load_params_file(f)
+
+
+def test_params_overrides_follow_the_params_file_rules() -> None:
+    values = dict(DEFAULTS)
+    ignored = override_values(values, {"sync": {"max_time_diff": 0.05}, "model.threads": 1, "not_ours": 1})
+    assert values["sync.max_time_diff"] == 0.05 and values["model.threads"] == 1 and ignored == ["not_ours"]
+    with pytest.raises(ConfigError, match="sync.max_time_diff is a double parameter, the overrides give 1"):
+        override_values(values, {"sync": {"max_time_diff": 1}})
+
+
+def test_replay_options_defaults_are_the_cli_defaults() -> None:
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert ReplayOptions.from_args(p.parse_args(["in", "out"])) == ReplayOptions("in", "out")
+    args = p.parse_args(["in", "out", "--remap", "a:=b", "--copy", "/x", "--copy", "/y", "--max-sets", "3"])
+    opts = ReplayOptions.from_args(args)
+    assert opts.remap == ("a:=b",) and opts.copy == ("/x", "/y") and opts.max_sets == 3
