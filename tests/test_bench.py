@@ -60,8 +60,8 @@ def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> N
 def test_ego_motion_table_scores_the_same_frames_with_and_without(monkeypatch) -> None:
     from osp_model.data.scene import make_scene
     from osp_model.data.world import camera_time_offsets, scene_seed
-    from osp_ros import bench_motion
-    from osp_ros.bench import TABLES
+    from osp_ros.tools import bench_motion
+    from osp_ros.tools.bench import TABLES
 
     assert TABLES["motion"].__name__ == "_table_ego_motion"  # `osp bench --tables motion`
     (index, frame) = bench_motion._frames(quick=True)[0]

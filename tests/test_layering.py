@@ -48,7 +48,7 @@ def test_the_check_sees_every_form_of_import(tmp_path: Path) -> None:
     pkg.mkdir()
     (pkg / "a.py").write_text("import rclpy\nfrom osp_ros.sync import Frame\n")
     (pkg / "b.py").write_text("def f():\n    from sensor_msgs.msg import Image\n    return Image\n")
-    (pkg / "c.py").write_text("import importlib\nm = importlib.import_module('osp_ros.replay')\n")
+    (pkg / "c.py").write_text("import importlib\nm = importlib.import_module('osp_ros.tools.replay')\n")
     (pkg / "d.py").write_text("import numpy, torch\nfrom . import a\n# osp_ros in a comment is fine\n")
     assert _violations(pkg, tmp_path) == [
         "pkg/a.py:1 imports rclpy",

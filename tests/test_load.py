@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from osp_ros import load_test
+from osp_ros.tools import load_test
 
 from helpers.timing import scaled
 

@@ -52,11 +52,11 @@ from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, points_to_cloud, stamp_to_ns
 from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
 from osp_ros.ego_motion import EgoMotion, OdometryMotion
-from osp_ros.load_test import cpu_seconds
 from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
+from osp_ros.tools.load_test import cpu_seconds
 from osp_ros.topics import preset_remaps, remap_args
 
 from helpers import frames

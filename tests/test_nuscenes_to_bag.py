@@ -17,10 +17,10 @@ from PIL import Image
 
 from osp_model.data.world import camera_time_offsets
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
-from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points
+from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 
 SCENE = "scene-0061"
 T0 = 1_532_402_927_647_951  # microseconds, like scene-0061's first sample

@@ -8,7 +8,7 @@ from test_replay import make_checkpoint, write_params
 from msg_fixtures.make_fixtures import DEFAULT_OUT
 from osp_model.classes import FREE, PALETTE
 from osp_ros.cli import main as osp_main
-from osp_ros.render import bev_from_points
+from osp_ros.tools.render import bev_from_points
 
 pytestmark = [pytest.mark.slow]
 

@@ -1,7 +1,7 @@
 """The nuScenes v1.0 tables, read straight from their JSON files (no devkit), indexed by token.
 
 Used by `osp nuscenes-infos` (osp_model.data.nuscenes_infos) and `osp nuscenes-to-bag`
-(osp_ros.nuscenes_to_bag).
+(osp_ros.tools.nuscenes_to_bag).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ the same Occ3D metric, so the difference is the compensation's alone. Rows: the 
 ego speeds, and the same frames with the ego at 15 m/s (the ego placed where it is at the
 keyframe instant, only faster, as in tests/test_world.py).
 
-A separate module so that the benchmark tables of osp_model/bench.py and osp_ros/bench.py
+A separate module so that the benchmark tables of osp_model/bench.py and osp_ros/tools/bench.py
 stay untouched but for the registration.
 """
 
@@ -58,8 +58,8 @@ def _motion(scene: Any, index: int, anchor_ns: int) -> Any:
     """An EgoMotion fed /tf samples of the scene's ego around the anchor stamp."""
     from msg_fixtures.make_fixtures import ego_samples, motion_messages
 
-    from .ego_motion import EgoMotion, TfMotion
-    from .transforms import TransformBuffer
+    from ..ego_motion import EgoMotion, TfMotion
+    from ..transforms import TransformBuffer
 
     em = EgoMotion("tf", TfMotion(TransformBuffer(cache_s=None), "odom", "base_link"))
     for _, topic, msg in motion_messages(scene, index, ego_samples(scene, index, anchor_ns, anchor_ns + 10**8)):
@@ -74,12 +74,12 @@ def _score(model: Any, frame: Any, scene: Any, index: int, stride: int) -> dict[
     from osp_model.pois import grid_centers
     from osp_model.rig import CAMERA_NAMES
 
+    from ..calibration import YamlExtrinsics
+    from ..conversions import rgb_to_compressed_msg
+    from ..params import default_calibration_file
+    from ..pipeline import OccupancyPipeline
+    from ..sync import Frame, FrameSet
     from .bag_io import voxel_labels
-    from .calibration import YamlExtrinsics
-    from .conversions import rgb_to_compressed_msg
-    from .params import default_calibration_file
-    from .pipeline import OccupancyPipeline
-    from .sync import Frame, FrameSet
 
     gt = frame.gt
     idx = np.flatnonzero(gt.mask_camera.reshape(-1))[::stride]

@@ -150,7 +150,7 @@ class _Player:
         """The bag once, at its recorded rate scaled by --rate, /clock before each message."""
         from rosgraph_msgs.msg import Clock
 
-        from .conversions import ns_to_stamp
+        from ..conversions import ns_to_stamp
 
         ctx, rate, clock_pub = self.ctx, self.args.rate, self.clock_pub
         w0 = time.monotonic()

@@ -1,4 +1,4 @@
-"""The measuring side's ROS node of `osp load` (osp_ros/load_test.py): it runs in the
+"""The measuring side's ROS node of `osp load` (osp_ros/tools/load_test.py): it runs in the
 load test's own process, on a thread, and collects the node's clouds (with their end-to-end
 latency) and its /diagnostics.
 """

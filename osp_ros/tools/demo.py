@@ -28,9 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from msg_fixtures.make_fixtures import DEFAULT_OUT
 
+    from ..topics import nuscenes_image_topic, nuscenes_info_topic
     from . import render, replay
     from .bag_io import GT_MASK_TOPIC, GT_TOPIC
-    from .topics import nuscenes_image_topic, nuscenes_info_topic
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ def table_node_pipeline(ctx: BenchContext) -> Table:
     from osp_model.data.world import render_frame
     from osp_model.model import OSP
 
-    from .conversions import compressed_to_rgb, label_colors, points_to_cloud, rgb_to_compressed_msg
+    from ..conversions import compressed_to_rgb, label_colors, points_to_cloud, rgb_to_compressed_msg
 
     cfg = get_preset("tiny")
     torch.manual_seed(0)
@@ -167,7 +167,7 @@ def table_end_to_end(ctx: BenchContext) -> Table:
 
     import yaml
 
-    from .params import default_params_file
+    from ..params import default_params_file
 
     region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
         "ros__parameters"
@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _table_ego_motion(ctx: BenchContext) -> Table:
-    """Table 8, ego-motion compensation (issue 17): in osp_ros/bench_motion.py."""
+    """Table 8, ego-motion compensation (issue 17): in osp_ros/tools/bench_motion.py."""
     from .bench_motion import table_ego_motion
 
     return table_ego_motion(ctx)

@@ -41,7 +41,7 @@ degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in 
 summary; sync.min_cameras still bounds what the pipeline accepts), and no superseding.
 
 `--eval` scores each cloud against the ground truth of the same stamp when the bag has it
-(/ground_truth/occupancy + /ground_truth/mask_camera, scheme in osp_ros.bag_io), Occ3D
+(/ground_truth/occupancy + /ground_truth/mask_camera, scheme in osp_ros.tools.bag_io), Occ3D
 style on the 200x200x16 grid at 0.4 m: the voxels scored are those inside the camera mask
 that hold a PoI of the frame; a PoI voxel without a published point counts as predicted
 free. With the PoIs at the Occ3D grid itself (pois.mode grid, pois.range the Occ3D box,
@@ -179,7 +179,7 @@ class ReplayStats:
         return (self.published - 1) / span if self.published > 1 and span > 0 else None
 
     def summary(self) -> str:
-        from .sync import REASON_DUPLICATE, REASON_LATE, SyncStats
+        from ..sync import REASON_DUPLICATE, REASON_LATE, SyncStats
 
         sync = self.sync if self.sync is not None else SyncStats()
 
@@ -292,7 +292,7 @@ def _image_type(values: dict) -> str:
 
 def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) -> Any:
     """The Remapper of `--inputs` and `--remap` (module docstring); ReplayError for bad rules."""
-    from .topics import Remapper, camera_topics, parse_remap, preset_remaps
+    from ..topics import Remapper, camera_topics, parse_remap, preset_remaps
 
     try:
         explicit = [parse_remap(r) for r in remaps]
@@ -313,7 +313,7 @@ def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) ->
 
 def _camera_topics(reader: Any, values: dict, remapper: Any) -> dict[str, Any]:
     """{camera: CameraTopics} of the cameras, with checks against the bag's topics."""
-    from .topics import camera_topics
+    from ..topics import camera_topics
 
     topics = {t: info for t, info in reader.topics.items() if info.msgcount > 0}  # declared but empty: absent
     want_type = _image_type(values)
@@ -358,7 +358,7 @@ class _Evaluator:
         self._poi_mask: tuple[np.ndarray, np.ndarray] | None = None
 
     def add_gt(self, kind: str, stamp: int, cloud: Any) -> None:
-        from .conversions import cloud_to_points
+        from ..conversions import cloud_to_points
 
         self._gt.setdefault(stamp, {})[kind] = cloud_to_points(cloud)
         self._try(stamp)
@@ -397,9 +397,9 @@ def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], N
     node's ~/input/odometry under the remap rules) and /tf_static (frames in between), read
     before the replay: offline, the samples after a set's last image are there already, as
     they are for the live node by the time it runs the set (it waits for them)."""
-    from . import assembly
-    from .topics import ODOMETRY_NAME
-    from .transforms import TransformBuffer
+    from .. import assembly
+    from ..topics import ODOMETRY_NAME
+    from ..transforms import TransformBuffer
 
     buffer = TransformBuffer(cache_s=None)
     motion = assembly.build_motion(
@@ -487,8 +487,8 @@ class Replayer:
                 reader.close()
 
     def params(self) -> None:
-        from . import assembly
-        from .params import default_params_file
+        from .. import assembly
+        from ..params import default_params_file
 
         in_bag, out_bag = Path(self.options.in_bag), Path(self.options.out_bag)
         if not in_bag.exists():
@@ -539,10 +539,10 @@ class Replayer:
         """Extrinsics, ego motion, model, pipeline and collector, as the node builds them."""
         import torch
 
-        from . import assembly
-        from .calibration import CalibrationError
-        from .extrinsics import resolve_extrinsics
-        from .transforms import norm_frame
+        from .. import assembly
+        from ..calibration import CalibrationError
+        from ..extrinsics import resolve_extrinsics
+        from ..transforms import norm_frame
 
         values = self.values
         try:
@@ -592,8 +592,8 @@ class Replayer:
             )
 
     def process(self, frame_set: Any) -> None:
-        from . import assembly
-        from .pipeline import PipelineError
+        from .. import assembly
+        from ..pipeline import PipelineError
 
         stats, pipeline = self.stats, self.pipeline
         stats.sets_processed += 1
@@ -681,8 +681,8 @@ class Replayer:
         """One message of the bag (its connection, log time, CDR): copied, and used when it is a
         CameraInfo, an image (into the sync; complete sets are processed) or ground truth.
         True when it was an image the sync took; `going` turns False at --max-sets."""
-        from . import assembly
-        from .conversions import stamp_to_ns
+        from .. import assembly
+        from ..conversions import stamp_to_ns
 
         reader, topic = self.reader, conn.topic
         if topic in self.copy:

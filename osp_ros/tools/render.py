@@ -56,7 +56,7 @@ def _bag_resolver(reader: Any, values: dict) -> tuple[Any, Any]:
 
 def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
     """(header stamp ns, message) of a topic, in bag order."""
-    from .conversions import stamp_to_ns
+    from ..conversions import stamp_to_ns
 
     conns = [c for c in reader.connections if c.topic == topic]
     if not conns:  # rosbags reads every topic when given no connections
@@ -115,11 +115,11 @@ def render_bag(
     from osp_model.rig import CAMERA_NAMES
     from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
 
+    from ..conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
+    from ..extrinsics import resolve_extrinsics
+    from ..params import DEFAULTS
+    from ..topics import camera_topics
     from .bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
-    from .conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
-    from .extrinsics import resolve_extrinsics
-    from .params import DEFAULTS
-    from .topics import camera_topics
 
     cameras = tuple(cameras or CAMERA_NAMES)
     out = Path(out)

@@ -8,8 +8,8 @@ published at its nuScenes firing offset and stamped with the wall clock) with th
 CameraInfo at --rate; the
 `occupancy_node` with the params file (default: the installed config/osp.params.yaml and
 the shipped model); and this process, which subscribes to the clouds and /diagnostics and
-samples the node's RSS and CPU time from /proc. The rig is osp_ros/load_rig.py, the
-subscriber side osp_ros/load_watcher.py; this module runs them and writes the report.
+samples the node's RSS and CPU time from /proc. The rig is osp_ros/tools/load_rig.py, the
+subscriber side osp_ros/tools/load_watcher.py; this module runs them and writes the report.
 
 The window starts --warmup seconds after the node's first cloud (torch's first passes and the
 allocator's arenas take tens of sets to settle) and lasts --seconds. The report: RSS at start
@@ -112,7 +112,7 @@ def _start(args, params: Path, env: dict, repo: Path, tmp: Path, logs: tuple, pr
     """The node (inputs remapped to the rig's nuScenes names) and the rig processes."""
     from osp_model.rig import CAMERA_NAMES
 
-    from .topics import preset_remaps, remap_args
+    from ..topics import preset_remaps, remap_args
 
     node_log, pub_log = logs
     remaps = remap_args(preset_remaps("nuscenes", list(CAMERA_NAMES)))
@@ -123,7 +123,7 @@ def _start(args, params: Path, env: dict, repo: Path, tmp: Path, logs: tuple, pr
     node = subprocess.Popen(node_cmd, env=env, cwd=repo, stdout=node_log, stderr=subprocess.STDOUT)
     procs.append(node)
     pub = subprocess.Popen(
-        [sys.executable, "-m", "osp_ros.load_rig", str(tmp), str(args.rate), str(tmp / "go")],
+        [sys.executable, "-m", "osp_ros.tools.load_rig", str(tmp), str(args.rate), str(tmp / "go")],
         env=env,
         cwd=repo,
         stdout=pub_log,
@@ -181,11 +181,11 @@ def _window(args, node: subprocess.Popen, pub: subprocess.Popen, watcher: Any, t
 
 def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     """Run the three processes; returns the figures (see the module docstring)."""
+    from ..params import default_params_file
     from .load_rig import write_frames
     from .load_watcher import Watcher
-    from .params import default_params_file
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     domain = random.Random(os.getpid() ^ time.time_ns()).randint(150, 230)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(repo), env.get("PYTHONPATH")) if p)

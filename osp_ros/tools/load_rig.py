@@ -1,6 +1,6 @@
-"""The camera rig of `osp load` (osp_ros/load_test.py), a process of its own:
+"""The camera rig of `osp load` (osp_ros/tools/load_test.py), a process of its own:
 
-    python -m osp_ros.load_rig FOLDER RATE CONTROL
+    python -m osp_ros.tools.load_rig FOLDER RATE CONTROL
 
 publishes the six CompressedImage streams (the JPEGs `write_frames` left in FOLDER) with
 their CameraInfo on the nuScenes bag names at RATE sets per second while the file CONTROL
@@ -25,7 +25,7 @@ def write_frames(folder: Path, scale: float, seed: int) -> None:
     from osp_model.data.world import render_frame
     from osp_model.rig import CAMERA_NAMES
 
-    from .conversions import rgb_to_compressed_msg
+    from ..conversions import rgb_to_compressed_msg
 
     frame = render_frame(make_scene(seed, num_frames=1), 0, scale=scale, with_gt=False)
     meta = {"size": list(frame.images[0].shape[:2]), "cameras": {}}
@@ -45,8 +45,8 @@ def publish(folder: Path, rate: float, control: Path) -> int:
 
     from osp_model.data.world import camera_time_offsets
 
-    from .conversions import intrinsics_to_camera_info, ns_to_stamp
-    from .topics import nuscenes_image_topic, nuscenes_info_topic
+    from ..conversions import intrinsics_to_camera_info, ns_to_stamp
+    from ..topics import nuscenes_image_topic, nuscenes_info_topic
 
     meta = json.loads((folder / "frames.json").read_text())
     size = tuple(meta["size"])
