@@ -56,3 +56,20 @@ def test_the_check_sees_every_form_of_import(tmp_path: Path) -> None:
         "pkg/b.py:2 imports sensor_msgs",
         "pkg/c.py:2 imports osp_ros",
     ]
+
+
+def test_the_node_never_imports_the_offline_tools() -> None:
+    """osp_ros/tools/ holds the offline `osp` commands; the node's own modules stay free of them
+    (cli.py names them only as strings, imported when `osp` runs)."""
+    bad = []
+    for path in sorted((ROOT / "osp_ros").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = ".".join(p for p in ("osp_ros" if node.level else "", node.module or "") if p)
+                names = [base] + [f"{base}.{a.name}" for a in node.names]
+            if any(n == "osp_ros.tools" or n.startswith("osp_ros.tools.") for n in names):
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert bad == []
