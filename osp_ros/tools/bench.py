@@ -169,7 +169,7 @@ def table_end_to_end(ctx: BenchContext) -> Table:
 
     from ..params import default_params_file
 
-    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
+    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["/**"][
         "ros__parameters"
     ]
     paths = _bench._paths(ctx)
