@@ -22,6 +22,7 @@ from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
+from .transforms import norm_frame
 
 __all__ = [
     "ConfigError",
@@ -38,6 +39,7 @@ __all__ = [
     "motion_wait",
     "no_extrinsics_reason",
     "no_info_reason",
+    "override_values",
     "poi_spec",
     "result_to_cloud",
 ]
@@ -116,20 +118,34 @@ def load_params_file(path: str | os.PathLike, node_name: str = NODE_NAME) -> tup
     values = {k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()}
     ignored: list[str] = []
     for sec in sections:
-        for name, value in _flatten(sec).items():
-            if name in REMOVED:
-                raise ConfigError(f"params file {path}: {name} was removed: {REMOVED[name]}")
-            if name not in DEFAULTS:
-                if name not in _RCLPY_PARAMS and not name.startswith(_RCLPY_PREFIXES):
-                    ignored.append(name)
-                continue
-            want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
-            if got != want:
-                raise ConfigError(
-                    f"bad parameter: {name} is a {want} parameter, {path} gives {value!r} ({got or 'unusable type'})"
-                )
-            values[name] = list(value) if isinstance(value, (list, tuple)) else value
+        ignored += _apply(values, sec, f"params file {path}", f"{path} gives")
     return values, ignored
+
+
+def override_values(values: dict[str, Any], overrides: Mapping[str, Any]) -> list[str]:
+    """Set `overrides` (a `ros__parameters` mapping: nested, or dotted names) over `values`
+    by load_params_file's rules; returns the names the node does not declare. ConfigError."""
+    return _apply(values, overrides, "params overrides", "the overrides give")
+
+
+def _apply(values: dict[str, Any], section: Mapping[str, Any], where: str, gives: str) -> list[str]:
+    """One ros__parameters mapping into `values`; the ignored names. `where` and `gives` name
+    the source in errors ("<where>: X was removed", "X is a double parameter, <gives> 1")."""
+    ignored: list[str] = []
+    for name, value in _flatten(section).items():
+        if name in REMOVED:
+            raise ConfigError(f"{where}: {name} was removed: {REMOVED[name]}")
+        if name not in DEFAULTS:
+            if name not in _RCLPY_PARAMS and not name.startswith(_RCLPY_PREFIXES):
+                ignored.append(name)
+            continue
+        want, got = _ros_type(DEFAULTS[name]), _ros_type(value)
+        if got != want:
+            raise ConfigError(
+                f"bad parameter: {name} is a {want} parameter, {gives} {value!r} ({got or 'unusable type'})"
+            )
+        values[name] = list(value) if isinstance(value, (list, tuple)) else value
+    return ignored
 
 
 def check_values(values: Mapping[str, Any]) -> None:
@@ -168,8 +184,6 @@ def camera_frames(values: Mapping[str, Any], extrinsics: Any) -> dict[str, str]:
 
     Extrinsics with `frame_id(name)` (YamlExtrinsics) give the frame; others use the name.
     """
-    from .conversions import norm_frame  # lazily: message types need a ROS environment
-
     base = norm_frame(values["base_frame"])
     if base != extrinsics.base_frame:
         where = getattr(extrinsics, "path", "the calibration")
@@ -219,7 +233,6 @@ def build_motion(
 
     Live, sources keep 10 s of samples and start over when stamps jump back by more than
     sync.reset_threshold; `offline` (replay, which reads a bag's motion first) keeps all."""
-    from .conversions import norm_frame
     from .ego_motion import EgoMotion, OdometryMotion, TfMotion
     from .transforms import CACHE_S
 
@@ -312,7 +325,7 @@ def result_to_cloud(result: Any, base_frame: str):
     """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame)."""
     from std_msgs.msg import Header
 
-    from .conversions import norm_frame, ns_to_stamp, points_to_cloud
+    from .conversions import ns_to_stamp, points_to_cloud
 
     header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=norm_frame(base_frame))
     return points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)

@@ -45,9 +45,10 @@ from osp_interfaces.srv import QueryPoints
 from osp_model.model import Cancelled
 
 from . import assembly
+from .assembly import NODE_NAME
 from .calibration import CalibrationError, YamlExtrinsics
 from .camera_health import CameraHealth, CameraState
-from .conversions import norm_frame, ns_to_stamp, points_to_cloud, stamp_to_ns
+from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
 from .extrinsics import NodeExtrinsics
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
@@ -59,10 +60,10 @@ from .query import QueryError, query_points_from_request
 from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
 from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
+from .transforms import norm_frame
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
-NODE_NAME = "occupancy_node"
 HOUSEKEEPING_PERIOD = 0.1  # s, how often staleness decides which cameras a set needs
 LOG_THROTTLE = 10.0  # s between repeats of one warning
 TF_STATIC_QOS = QoSProfile(  # what tf2_ros' static listener asks for: latched, reliable

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .conversions import norm_frame
+from .transforms import norm_frame
 
 __all__ = ["NodeSettings"]
 

@@ -42,10 +42,10 @@ from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.conversions import cloud_to_points, stamp_to_ns
 from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus, RateMeter
-from osp_ros.load_test import cpu_seconds
 from osp_ros.params import DEFAULTS, PARAMS
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
+from osp_ros.tools.load_test import cpu_seconds
 from osp_ros.topics import preset_remaps, remap_args
 
 from helpers import frames

@@ -30,8 +30,16 @@ from osp_model.data.scene import make_scene
 from osp_model.metrics import OccupancyMetric
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
-from osp_ros.assembly import ConfigError, load_params_file
-from osp_ros.bag_io import (
+from osp_ros.assembly import ConfigError, load_params_file, override_values
+from osp_ros.calibration import CalibrationError, YamlExtrinsics
+from osp_ros.cli import main as osp_main
+from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, points_to_cloud
+from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
+from osp_ros.extrinsics import resolve_extrinsics
+from osp_ros.params import DEFAULTS
+from osp_ros.pipeline import OccupancyPipeline
+from osp_ros.sync import Frame, FrameSet
+from osp_ros.tools.bag_io import (
     GT_MASK_TOPIC,
     GT_TOPIC,
     BagWriter,
@@ -41,14 +49,8 @@ from osp_ros.bag_io import (
     voxel_labels,
     voxel_mask,
 )
-from osp_ros.calibration import YamlExtrinsics
-from osp_ros.cli import main as osp_main
-from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, points_to_cloud
-from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
-from osp_ros.params import DEFAULTS
-from osp_ros.pipeline import OccupancyPipeline
-from osp_ros.replay import ReplayError, resolve_extrinsics
-from osp_ros.sync import Frame, FrameSet
+from osp_ros.tools.replay import ReplayOptions, add_arguments, input_remapper
+from osp_ros.topics import camera_topics
 from osp_ros.transforms import TransformBuffer
 
 from helpers.bags import BOX, VOXEL, clouds_by_stamp, fixture_frames, make_checkpoint, read_bag, write_params
@@ -327,12 +329,20 @@ def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
         assert bytes(c.data) == bytes(replayed.clouds[t].data)
 
 
+def _resolve(bag: Path, reader, values: dict):
+    """resolve_extrinsics with the camera inputs `osp replay --inputs auto` finds in the bag."""
+    remapper = input_remapper(reader, values, "auto", [])
+    cams = [str(c) for c in values["cameras"]]
+    topics = {c: camera_topics(c, values["image_transport"], remapper.resolve, remapper.expand) for c in cams}
+    return resolve_extrinsics(bag, reader, values, None, topics)
+
+
 def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     bag = tmp_path / "copy"
     filter_bag(DRIVE_SMALL, bag, lambda topic, t: True)  # a bag without a calibration file beside it
     values = dict(DEFAULTS)
     with open_reader(bag) as reader:
-        ext, where = resolve_extrinsics(bag, reader, values, None)
+        ext, where = _resolve(bag, reader, values)
     assert where == "/tf_static of the bag"
     ref = YamlExtrinsics(DRIVE_SMALL_CALIBRATION)
     for cam in CAMERA_NAMES:
@@ -340,15 +350,18 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
     nothing = tmp_path / "images_only"
     filter_bag(DRIVE_SMALL, nothing, lambda topic, t: topic != "/tf_static")
     with open_reader(nothing) as reader:
-        _, where = resolve_extrinsics(nothing, reader, values, None)
+        _, where = _resolve(nothing, reader, values)
     assert where.endswith("calibration_nuscenes.yaml (default; no /tf_static)")
     values["extrinsics_source"] = "yaml"  # the file beside the bag, /tf_static or not
     with open_reader(DRIVE_SMALL) as reader:
-        _, where = resolve_extrinsics(DRIVE_SMALL, reader, values, None)
+        _, where = _resolve(DRIVE_SMALL, reader, values)
     assert where == f"{DRIVE_SMALL_CALIBRATION} (beside the bag)"
     values["extrinsics_source"] = "tf"
-    with open_reader(nothing) as reader, pytest.raises(ReplayError, match="extrinsics_source is tf but the bag has no"):
-        resolve_extrinsics(nothing, reader, values, None)
+    with (
+        open_reader(nothing) as reader,
+        pytest.raises(CalibrationError, match="extrinsics_source is tf but the bag has no"),
+    ):
+        _resolve(nothing, reader, values)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
@@ -449,3 +462,22 @@ def test_params_file_rules(tmp_path: Path) -> None:
     f.write_text(yaml.safe_dump({"other_node": {"ros__parameters": {}}}))
     with pytest.raises(ConfigError, match="no 'occupancy_node:' or '/\\*\\*:' section"):
         load_params_file(f)
+
+
+def test_params_overrides_follow_the_params_file_rules() -> None:
+    values = dict(DEFAULTS)
+    ignored = override_values(values, {"sync": {"max_time_diff": 0.05}, "model.threads": 1, "not_ours": 1})
+    assert values["sync.max_time_diff"] == 0.05 and values["model.threads"] == 1 and ignored == ["not_ours"]
+    with pytest.raises(ConfigError, match="sync.max_time_diff is a double parameter, the overrides give 1"):
+        override_values(values, {"sync": {"max_time_diff": 1}})
+
+
+def test_replay_options_defaults_are_the_cli_defaults() -> None:
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert ReplayOptions.from_args(p.parse_args(["in", "out"])) == ReplayOptions("in", "out")
+    args = p.parse_args(["in", "out", "--remap", "a:=b", "--copy", "/x", "--copy", "/y", "--max-sets", "3"])
+    opts = ReplayOptions.from_args(args)
+    assert opts.remap == ("a:=b",) and opts.copy == ("/x", "/y") and opts.max_sets == 3

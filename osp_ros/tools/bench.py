@@ -40,7 +40,7 @@ def table_node_pipeline(ctx: BenchContext) -> Table:
     from osp_model.data.world import render_frame
     from osp_model.model import OSP
 
-    from .conversions import compressed_to_rgb, label_colors, points_to_cloud, rgb_to_compressed_msg
+    from ..conversions import compressed_to_rgb, label_colors, points_to_cloud, rgb_to_compressed_msg
 
     cfg = get_preset("tiny")
     torch.manual_seed(0)
@@ -105,33 +105,20 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
     import io
     import time
 
-    import yaml
-
     from msg_fixtures.make_fixtures import DEFAULT_OUT
 
-    from . import replay
+    from .replay import ReplayOptions, replay
 
-    params_file = os.path.join(tmp, f"{name}.params.yaml")
-    with open(params_file, "w") as f:
-        yaml.safe_dump({"occupancy_node": {"ros__parameters": params}}, f)
-    ns = argparse.Namespace(
+    options = ReplayOptions(
         in_bag=str(DEFAULT_OUT),
         out_bag=os.path.join(tmp, name),
-        params=params_file,
+        params_overrides=params,
         checkpoint=ctx.checkpoint,
-        calibration=None,
-        copy=None,
-        copy_all=False,
-        eval=False,
-        max_sets=None,
-        topic=replay.DEFAULT_TOPIC,
-        compress=False,
         progress=False,
-        verbose=False,
     )
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
-        rc, stats = replay.replay(ns)
+        rc, stats = replay(options)
     if rc != 0:
         raise RuntimeError(f"osp replay failed with exit status {rc}")
     return time.perf_counter() - t0, stats
@@ -180,9 +167,9 @@ def table_end_to_end(ctx: BenchContext) -> Table:
 
     import yaml
 
-    from .replay import default_params_file
+    from ..params import default_params_file
 
-    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["occupancy_node"][
+    region = yaml.safe_load(default_params_file().with_name("region_40m.params.yaml").read_text())["/**"][
         "ros__parameters"
     ]
     paths = _bench._paths(ctx)
@@ -253,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _table_ego_motion(ctx: BenchContext) -> Table:
-    """Table 8, ego-motion compensation (issue 17): in osp_ros/bench_motion.py."""
+    """Table 8, ego-motion compensation (issue 17): in osp_ros/tools/bench_motion.py."""
     from .bench_motion import table_ego_motion
 
     return table_ego_motion(ctx)
