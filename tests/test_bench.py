@@ -73,5 +73,6 @@ def test_ego_motion_table_scores_the_same_frames_with_and_without(monkeypatch) -
     late = camera_time_offsets()["CAM_FRONT_LEFT"] * 1e-6  # the largest shift: the last camera's travel
     for row, speed in zip(table.rows, (own, 15.0), strict=True):
         without, with_ = float(row[1]), float(row[2])
-        assert row[3] == f"{with_ - without:+.2f}" and 0 < without < 100 and 0 < with_ < 100
+        # the change is of the unrounded mIoUs: within a rounding step of the printed ones
+        assert abs(float(row[3]) - (with_ - without)) <= 0.0101 and 0 < without < 100 and 0 < with_ < 100
         assert float(row[5].split()[0]) == pytest.approx(speed * late, abs=0.02)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from msg_fixtures.make_fixtures import DEFAULT_OUT
+from msg_fixtures.make_fixtures import DEFAULT_OUT, DEFAULT_SCALE
 from osp_model.classes import FREE, PALETTE
 from osp_ros.cli import main as osp_main
 from osp_ros.tools.render import bev_from_points
@@ -66,7 +66,8 @@ def test_render_a_replayed_bag(tmp_path, capsys):
     bev = np.asarray(Image.open(tmp_path / "pics" / "x_bev.png").convert("RGB"))
     cams = np.asarray(Image.open(tmp_path / "pics" / "x_cameras.png").convert("RGB"))
     assert bev.shape[1] > 2 * 600  # two 600-pixel panels side by side, and a legend
-    assert cams.shape[:2] == (2 * 162, 3 * 288)
+    h, w = round(900 * DEFAULT_SCALE), round(1600 * DEFAULT_SCALE)  # the fixture's image size
+    assert cams.shape[:2] == (2 * h, 3 * w)
     colours = {tuple(c) for c in bev.reshape(-1, 3)[::7]}
     # The ground truth's road colour shows in the bird's-eye picture.
     assert tuple(PALETTE[11]) in colours
