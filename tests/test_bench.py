@@ -54,7 +54,8 @@ def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> N
         res = evaluate(model, ds, torch.device("cpu"), threshold=th)
         assert row[4] == f"{res['model']['mIoU']:.2f}"
         assert float(row[1]) == pytest.approx(res["work_fraction"], abs=1e-3)
-    assert table.rows[2][5] == f"{float(table.rows[2][4]) - float(table.rows[0][4]):+.2f}"
+    # the change is of the unrounded mIoUs: within a rounding step of the printed ones
+    assert abs(float(table.rows[2][5]) - (float(table.rows[2][4]) - float(table.rows[0][4]))) <= 0.0101
 
 
 def test_ego_motion_table_scores_the_same_frames_with_and_without(monkeypatch) -> None:

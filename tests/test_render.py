@@ -5,7 +5,9 @@ import pytest
 from PIL import Image
 
 from msg_fixtures.make_fixtures import DEFAULT_OUT, DEFAULT_SCALE
+from osp_model.checkpoint import load_model
 from osp_model.classes import FREE, PALETTE
+from osp_model.shipped import default_checkpoint
 from osp_ros.cli import main as osp_main
 from osp_ros.tools.render import bev_from_points
 
@@ -102,7 +104,8 @@ def test_render_a_dataset_frame(tmp_path, capsys):
     assert "occupied points" in capsys.readouterr().out
     bev = np.asarray(Image.open(tmp_path / "pics" / "render_bev.png").convert("RGB"))
     cams = np.asarray(Image.open(tmp_path / "pics" / "render_cameras.png").convert("RGB"))
-    assert cams.shape[:2] == (2 * 160, 3 * 288)  # the model's input size
+    h, w = load_model(default_checkpoint())[0].cfg.image_size
+    assert cams.shape[:2] == (2 * h, 3 * w)  # the model's input size
     colours = {tuple(c) for c in bev.reshape(-1, 3)}
     assert tuple(PALETTE[11]) in colours  # road, in both panels
     rc = osp_main(

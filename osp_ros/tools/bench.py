@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _table_ego_motion(ctx: BenchContext) -> Table:
-    """Table 8, ego-motion compensation (issue 17): in osp_ros/tools/bench_motion.py."""
+    """Table 10, ego-motion compensation (issue 17): in osp_ros/tools/bench_motion.py."""
     from .bench_motion import table_ego_motion
 
     return table_ego_motion(ctx)

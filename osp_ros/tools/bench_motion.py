@@ -123,7 +123,7 @@ def table_ego_motion(ctx: BenchContext) -> Table:
     picks = _frames(ctx.quick)
     stride = 4 if ctx.quick else 1
     t = Table(
-        f"8. Ego-motion compensation ({model.cfg.name} checkpoint, {len(picks)} held-out keyframes, camera-visible "
+        f"10. Ego-motion compensation ({model.cfg.name} checkpoint, {len(picks)} held-out keyframes, camera-visible "
         "Occ3D voxels)",
         ["ego speed", "mIoU without", "mIoU with", "change", "geometric IoU without / with", "largest camera shift"],
     )
