@@ -4,26 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from osp_model.config import OSPConfig, get_preset
+from osp_model.config import get_preset
 from osp_model.geometry import Cameras
 from osp_model.model import OSP, Cancelled
 from osp_model.pois import box_points, grid_centers
 from osp_model.rig import rig_arrays
 from osp_model.volume import VolumeBaseline, refine_volume
 
-SMALL = OSPConfig(
-    name="test_small",
-    depth=18,
-    num_levels=3,
-    embed_dim=32,
-    num_heads=2,
-    num_points=2,
-    ffn_dim=64,
-    pos_feats=8,
-    image_size=(64, 128),
-    dropout=0.0,
-    frozen_stages=-1,
-)
+from helpers.model import SMALL
 
 
 @pytest.fixture(scope="module")

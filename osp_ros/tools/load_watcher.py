@@ -9,24 +9,21 @@ import threading
 import time
 from typing import Any
 
+from .spun_node import SpunNode
+
 __all__ = ["NODE", "Watcher"]
 
 NODE = "/occupancy_node"
 
 
-class Watcher:
+class Watcher(SpunNode):
     """Clouds (with their latency) and the node's diagnostics, on a spinning thread."""
 
     def __init__(self, domain: int) -> None:
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import PointCloud2
 
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("osp_load_watcher", context=self.ctx)
+        super().__init__("osp_load_watcher", domain)
         self.lock = threading.Lock()
         self.clouds: list[tuple[float, float, int]] = []  # (receive monotonic, latency s, points)
         self.diag: dict[str, str] = {}
@@ -35,18 +32,7 @@ class Watcher:
         self.camera_rates: list[tuple[float, str, str]] = []  # (time, camera, rate_hz the node sees)
         self.node.create_subscription(PointCloud2, f"{NODE}/occupancy", self._on_cloud, 5)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
+        self.start()
 
     def _on_cloud(self, msg: Any) -> None:
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
@@ -73,11 +59,3 @@ class Watcher:
                     return dict(self.diag)
             time.sleep(0.05)
         raise RuntimeError("no /diagnostics from the node")
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(timeout=5.0)

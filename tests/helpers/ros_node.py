@@ -13,10 +13,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from osp_ros.tools.spun_node import SpunNode
 
 from helpers.timing import scaled
 
@@ -29,34 +29,12 @@ def more_than(items: list, n: int) -> bool:
     return len(items) > n
 
 
-class BackgroundNode:
-    """A node `name` on ROS domain `domain`, spun by `executor` on a daemon thread from `start()`."""
+class BackgroundNode(SpunNode):
+    """A SpunNode with a condition its callbacks notify, waits on it and service calls."""
 
     def __init__(self, name: str, domain: int, executor: Callable[..., Any] = SingleThreadedExecutor) -> None:
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node(name, context=self.ctx)
+        super().__init__(name, domain, executor)
         self.cond = threading.Condition()
-        self.executor = executor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-
-    def start(self) -> BackgroundNode:
-        """Start spinning (subclasses call it once their subscriptions and clients exist)."""
-        self._thread.start()
-        return self
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if self.ctx.ok():
-                    raise
-
-    def add(self, node: Any) -> None:
-        """Spin another node (of this context) on the same executor."""
-        self.executor.add_node(node)
 
     def store(self, items: list, stamped: bool = False) -> Callable[[Any], None]:
         """A callback that appends each message (with `stamped`, (monotonic time, message))."""
@@ -109,11 +87,7 @@ class BackgroundNode:
         return future.result()
 
     def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        if self._thread.is_alive():
-            self._thread.join(timeout=scaled(5.0))
+        super().close(join_timeout=scaled(5.0))
 
 
 class Listener(BackgroundNode):
