@@ -27,6 +27,7 @@ from .deformable_attention import (
     softmax_last,
 )
 from .deformable_attention import unpack_values as unpack_levels
+from .fused_attention import hits_attention_mean
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
 
@@ -118,6 +119,10 @@ class PointCrossAttention(nn.Module):
         path = attention_path(query.device, self.attention)
         if path == "fused":
             packed = values if isinstance(values, torch.Tensor) else pack_values(values)
+            if not torch.is_grad_enabled() and not query.is_cuda:
+                # Inference: the kernel averages each query's pairs itself.
+                mean = self._sample_fused(q_in, pairs, packed, level_shapes, (group, q_count))
+                return self.dropout(self.output_proj(mean)) + query
             sampled = self._sample_fused(q_in, pairs, packed, level_shapes)
         else:
             levels = values if isinstance(values, list) else unpack_levels(values, level_shapes)
@@ -128,18 +133,25 @@ class PointCrossAttention(nn.Module):
         return self.dropout(self.output_proj(slots / count[:, None])) + query
 
     def _sample_fused(
-        self, q_in: torch.Tensor, pairs: HitPairs, packed: torch.Tensor, level_shapes: list[tuple[int, int]]
+        self,
+        q_in: torch.Tensor,
+        pairs: HitPairs,
+        packed: torch.Tensor,
+        level_shapes: list[tuple[int, int]],
+        mean_rows: tuple[int, int] | None = None,
     ) -> torch.Tensor:
         # One matmul for the offsets and the attention logits. The kernel takes both raw
         # (offsets in level pixels, logits before their softmax) and reads each pair's rows
-        # itself: no per-pair copies.
+        # itself: no per-pair copies. mean_rows (group, rows): the per-row mean instead of
+        # the per-pair rows (inference).
         n_off = self.sampling_offsets.out_features
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
         bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
         both = F.linear(q_in, weight, bias)
-        return ms_deform_attn_fused(
-            packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:], logits=True
-        )
+        args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
+        if mean_rows is not None:
+            return hits_attention_mean(*args, True, *mean_rows)
+        return ms_deform_attn_fused(*args, logits=True)
 
     def _sample_grid(
         self,

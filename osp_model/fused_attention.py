@@ -27,7 +27,7 @@ import torch
 NAME = "osp_hits_attn"
 SOURCES = [Path(__file__).with_name("csrc") / "hits_attn.cpp"]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
-CFLAGS = ["-O3", "-march=native", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
+CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
 
 _lock = threading.Lock()
 _state: dict[str, object] = {}
@@ -186,6 +186,38 @@ def hits_attention(
         offsets,
         weights,
         bool(logits),
+    )
+
+
+def hits_attention_mean(
+    value: torch.Tensor,
+    level_shapes: Sequence[Sequence[int]],
+    pair_camera: torch.Tensor,
+    pair_point: torch.Tensor,
+    pair_uv: torch.Tensor,
+    offsets: torch.Tensor,
+    weights: torch.Tensor,
+    logits: bool,
+    group: int,
+    rows: int,
+) -> torch.Tensor:
+    """`hits_attention` averaged over the pairs of each row `pair_point // group`, in one call
+    (no autograd: inference on the CPU extension). Returns (rows, H*D), zero where a row has
+    no pairs; equal to index_add_ of the pairs' rows divided by their count."""
+    if not _state.get("ok") and not load():
+        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    return torch.ops.osp.hits_attn_mean(
+        value,
+        [int(h) for h, _ in level_shapes],
+        [int(w) for _, w in level_shapes],
+        pair_camera.contiguous(),
+        pair_point.contiguous(),
+        pair_uv.contiguous(),
+        offsets,
+        weights,
+        bool(logits),
+        int(group),
+        int(rows),
     )
 
 

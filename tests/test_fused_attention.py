@@ -96,6 +96,36 @@ def test_fused_gradients_equal_reference(logits: bool) -> None:
 
 
 @needs_fused
+@pytest.mark.parametrize("group", [1, 2])
+def test_fused_mean_equals_the_pairs_averaged_per_row(group: int) -> None:
+    # Inference's one call: each row's pairs (rows point // group) summed then divided by their
+    # count, as index_add_ and a division do; a row without pairs is zero.
+    value, shapes, cam, point, uv, offsets, weights = pairs(seed=3)
+    per_pair = ms_deform_attn_fused(value, shapes, cam, point, uv, offsets, weights)
+    rows = 6 // group + 1
+    owner = point // group
+    want = torch.zeros(rows, per_pair.shape[1], dtype=per_pair.dtype).index_add_(0, owner, per_pair)
+    count = torch.bincount(owner, minlength=rows)
+    want = want / count.clamp(min=1)[:, None].to(want.dtype)
+    got = fused_attention.hits_attention_mean(value, shapes, cam, point, uv, offsets, weights, False, group, rows)
+    assert got.shape == (rows, 6) and bool((count == 0).any())
+    assert (got[count == 0] == 0).all() and got[count > 0].abs().sum() > 0.5
+    assert (got - want).abs().max() < 1e-12
+    with pytest.raises(RuntimeError, match="not below rows"):
+        fused_attention.hits_attention_mean(value, shapes, cam, point, uv, offsets, weights, False, group, 2)
+
+
+@needs_fused
+def test_fused_prefetches_large_maps_without_changing_results() -> None:
+    # Maps of 2 MB per camera (over the cache): every tap is prefetched a pair ahead of its use.
+    value, shapes, cam, point, uv, offsets, weights = pairs(shapes=((96, 160), (48, 80)), nh=2, d=16, seed=6)
+    value, uv, offsets, weights = (t.float() for t in (value, uv, offsets, weights))
+    assert value[0].numel() * 4 > 2**20
+    ref = reference(value.double(), shapes, cam, point, uv.double(), offsets.double(), weights.double())
+    assert (ms_deform_attn_fused(value, shapes, cam, point, uv, offsets, weights) - ref).abs().max() < 1e-5
+
+
+@needs_fused
 def test_fused_rejects_bad_input() -> None:
     value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):

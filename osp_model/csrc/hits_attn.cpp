@@ -273,6 +273,47 @@ inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t fi
   }
 }
 
+// The forward's attention weights of one pair, all heads at once so that the exponentials
+// vectorise: a = exp(logit - the head's max), unnormalised, with inv[h] = 1 / the head's sum
+// (applied to the head's output row); or the row as given with inv = 1.
+template <typename T>
+inline void attention_rows(const T* __restrict src, int64_t H, int64_t LP, bool logits, T* __restrict a,
+                           T* __restrict inv) {
+  const int64_t n = H * LP;
+  if (!logits) {
+    for (int64_t s = 0; s < n; ++s) a[s] = src[s];
+    for (int64_t h = 0; h < H; ++h) inv[h] = T(1);
+    return;
+  }
+  T shift[kMaxSamples];
+  for (int64_t h = 0; h < H; ++h) {
+    T m = src[h * LP];
+    for (int64_t s = 1; s < LP; ++s) m = src[h * LP + s] > m ? src[h * LP + s] : m;
+    for (int64_t s = 0; s < LP; ++s) shift[h * LP + s] = m;
+  }
+#pragma omp simd
+  for (int64_t s = 0; s < n; ++s) a[s] = exp_approx(src[s] - shift[s]);
+  for (int64_t h = 0; h < H; ++h) {
+    T sum = 0;
+    for (int64_t s = 0; s < LP; ++s) sum += a[h * LP + s];
+    inv[h] = T(1) / sum;
+  }
+}
+
+// Asks the cache for every tap of a pair's samples, a pair ahead of their use: on maps larger
+// than the cache (the paper's: 32 MB per camera) the forward otherwise waits on memory at each
+// tap (measured 1.27x there; on the tiny preset's 0.45 MB maps it is about even).
+template <typename T>
+inline void prefetch_taps(const SampleTaps<T>& t, int n, const T* base, int64_t D) {
+  const int64_t lines = (D * static_cast<int64_t>(sizeof(T)) + 63) / 64;
+  for (int s = 0; s < n; ++s) {
+    for (int i = 0; i < 4; ++i) {
+      const char* p = reinterpret_cast<const char*>(base + t.idx[i][s]);
+      for (int64_t c = 0; c < lines; ++c) __builtin_prefetch(p + 64 * c, 0, 2);
+    }
+  }
+}
+
 // DC > 0: the channel count known at compile time (vectorised inner loops); 0: runtime D.
 template <typename T, int DC>
 void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
@@ -284,16 +325,29 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
   const int n = static_cast<int>(g.H * LP);
   const std::vector<int64_t> order = locality_order(cam, uv, g.K, g.C);
   at::parallel_for(0, g.K, 16, [&](int64_t begin, int64_t end) {
-    auto taps = std::make_unique<SampleTaps<T>>();
-    SampleTaps<T>& t = *taps;
-    T a[kMaxSamples];
-    for (int64_t i = begin; i < end; ++i) {
+    // Two tap buffers: the next pair's taps are computed (and prefetched) before this pair's sum.
+    auto taps = std::make_unique<SampleTaps<T>[]>(2);
+    T a[kMaxSamples], inv[kMaxSamples];
+    auto taps_of = [&](int64_t i, SampleTaps<T>& t) {
       const int64_t k = order[i];
-      const int64_t q = point[k];
-      for (int64_t h = 0; h < g.H; ++h) attention_row(prob + q * prob_stride + h * LP, LP, logits, a + h * LP);
-      compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + q * off_stride, static_cast<int32_t>(HD), t);
+      compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + point[k] * off_stride,
+                             static_cast<int32_t>(HD), t);
+      prefetch_taps(t, n, value + cam[k] * g.S * HD, D);
+    };
+    taps_of(begin, taps[0]);
+    for (int64_t i = begin; i < end; ++i) {
+      SampleTaps<T>& t = taps[(i - begin) & 1];
+      if (i + 1 < end) taps_of(i + 1, taps[(i + 1 - begin) & 1]);
+      const int64_t k = order[i];
+      attention_rows(prob + point[k] * prob_stride, g.H, LP, logits, a, inv);
       const T* base = value + cam[k] * g.S * HD;
-      for (int64_t h = 0; h < g.H; ++h) gather_sum<T, DC>(t, a, h * LP, LP, base, D, out + k * HD + h * D);
+      for (int64_t h = 0; h < g.H; ++h) {
+        T* dst = out + k * HD + h * D;
+        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst);
+        if (logits) {
+          for (int64_t d = 0; d < D; ++d) dst[d] *= inv[h];
+        }
+      }
     }
   });
 }
@@ -429,6 +483,51 @@ at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, a
   return out;
 }
 
+// The forward averaged over the pairs of each row r = point / group (inference: the decoder's
+// mean over the cameras a reference point hits, and over a query's group points): (rows, H*D),
+// zero for a row without pairs. Sums in ascending pair order, then divides, as index_add_
+// followed by a division does.
+at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
+                          const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv,
+                          const at::Tensor& offsets, const at::Tensor& weights, bool logits, int64_t group,
+                          int64_t rows) {
+  TORCH_CHECK(group >= 1 && rows >= 0, "group must be >= 1 and rows >= 0");
+  const at::Tensor per_pair = hits_attn_forward(value, heights, widths, cam, point, uv, offsets, weights, logits);
+  const int64_t K = per_pair.size(0), HD = per_pair.size(1);
+  at::Tensor out = at::empty({rows, HD}, value.options());
+  const int64_t* pp = point.data_ptr<int64_t>();
+  std::vector<int64_t> start(rows + 1, 0), order(K);
+  for (int64_t k = 0; k < K; ++k) {
+    const int64_t r = pp[k] / group;
+    TORCH_CHECK(r < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
+    start[r + 1] += 1;
+  }
+  for (int64_t r = 0; r < rows; ++r) start[r + 1] += start[r];
+  {
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t k = 0; k < K; ++k) order[fill[pp[k] / group]++] = k;
+  }
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
+    const scalar_t* src = per_pair.data_ptr<scalar_t>();
+    scalar_t* dst = out.data_ptr<scalar_t>();
+    at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        scalar_t* o = dst + r * HD;
+        for (int64_t d = 0; d < HD; ++d) o[d] = 0;
+        const int64_t n = start[r + 1] - start[r];
+        if (n == 0) continue;
+        for (int64_t j = start[r]; j < start[r + 1]; ++j) {
+          const scalar_t* row = src + order[j] * HD;
+          for (int64_t d = 0; d < HD; ++d) o[d] += row[d];
+        }
+        const scalar_t count = static_cast<scalar_t>(n);
+        for (int64_t d = 0; d < HD; ++d) o[d] /= count;
+      }
+    });
+  });
+  return out;
+}
+
 // Returns (grad_value or an empty tensor, grad_offsets per pair (K, H*L*P*2), grad_weights per
 // pair (K, H*L*P), grad_uv (K, 2)); the caller sums the per-pair rows into their rows.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
@@ -506,6 +605,9 @@ TORCH_LIBRARY(osp, m) {
       "hits_attn_forward(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
       "Tensor offsets, Tensor weights, bool logits) -> Tensor");
   m.def(
+      "hits_attn_mean(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
+      "Tensor offsets, Tensor weights, bool logits, int group, int rows) -> Tensor");
+  m.def(
       "hits_attn_backward(Tensor grad_out, Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, "
       "Tensor uv, Tensor offsets, Tensor weights, bool logits, bool need_value) -> (Tensor, Tensor, Tensor, Tensor)");
 }
@@ -513,5 +615,6 @@ TORCH_LIBRARY(osp, m) {
 TORCH_LIBRARY_IMPL(osp, CPU, m) {
   m.impl("sine_encoding", &sine_encoding);
   m.impl("hits_attn_forward", &hits_attn_forward);
+  m.impl("hits_attn_mean", &hits_attn_mean);
   m.impl("hits_attn_backward", &hits_attn_backward);
 }
