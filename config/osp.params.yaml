@@ -43,6 +43,7 @@
       checkpoint: ""                               # "" = the shipped model
       device: cpu                                  # cpu | cuda
       threads: 2
+      backbone_runtime: auto                       # auto (bf16 where native, else channels_last) | fp32 | channels_last | bf16
     # -- points of interest (runtime) --
     pois:
       mode: visible_grid                           # grid | visible_grid | boxes | points

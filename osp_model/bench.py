@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .backbone_runtime import native_bf16
+from .backbone_runtime import run as run_backbone
 from .config import OSPConfig, get_preset
 from .decoder import make_hit_pairs
 from .deformable_attention import (
@@ -379,13 +381,15 @@ def table_region_queries(ctx: BenchContext) -> Table:
 
 def table_backbone_split(ctx: BenchContext) -> Table:
     t = Table(
-        "5. Backbone vs decoder split of one frame (six images, random weights)",
-        ["preset", "input", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"],
+        "5. Backbone vs decoder split of one frame (six images, random weights, the node's default backbone "
+        "runtime and attention path)",
+        ["preset", "input", "backbone runtime", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"],
     )
     for name in ("tiny", "paper_r101"):
         cfg = get_preset(name)
         torch.manual_seed(0)
         model = OSP(cfg).eval().to(ctx.device)
+        runtime = model.set_backbone_runtime("auto")
         cams = rig_cameras(cfg, ctx.device)
         images = torch.randn(1, 6, 3, *cfg.image_size, device=ctx.device)
         n = 20000 if not (ctx.quick and name == "paper_r101") else 8000
@@ -399,6 +403,7 @@ def table_backbone_split(ctx: BenchContext) -> Table:
             [
                 name,
                 f"{cfg.image_size[1]}x{cfg.image_size[0]}",
+                runtime,
                 f"{n:,}",
                 f"{t_enc:.2f}",
                 f"{t_dec:.2f}",
@@ -560,6 +565,8 @@ def _backbone_variants(ctx: BenchContext, backbone: torch.nn.Module, x: torch.Te
     cl = copy.deepcopy(backbone).to(memory_format=torch.channels_last)
     xc = x.contiguous(memory_format=torch.channels_last)
     out["channels_last"] = (partial(cl, xc), "")
+    if native_bf16(ctx.device):
+        out["bf16 (channels_last, autocast)"] = (partial(run_backbone, cl, x, "bf16"), "model.backbone_runtime auto")
     if not ctx.quick:  # minutes of compile on two cores
         comp = torch.compile(copy.deepcopy(backbone))
         out["torch.compile"] = (partial(comp, x), "compile time excluded (first call)")
@@ -626,6 +633,12 @@ def table_backbone_options(ctx: BenchContext) -> Table:
     missing = [m for m in ("onnxruntime", "openvino", "onnx") if importlib.util.find_spec(m) is None]
     if missing:
         t.notes.append(f"not installed here, so not measured: {', '.join(missing)} (pip install them to add rows)")
+    if not native_bf16(ctx.device):
+        t.notes.append("no native bfloat16 on this device: bf16 not measured (auto picks channels_last)")
+    t.notes.append(
+        "bf16's effect on accuracy, shipped model on the 30 keyframes of seed 7 (docs/shipped_model.md): "
+        "`osp eval --backbone-runtime fp32|bf16`"
+    )
     if ctx.quick:
         t.notes.append("--quick: tiny only, no torch.compile")
     return t
@@ -651,22 +664,32 @@ def table_gpu_fps(ctx: BenchContext) -> Table:
     cams = rig_cameras(cfg, ctx.device)
     images = torch.randn(1, 6, 3, h, w, device=ctx.device)
     fps = {}
-    for path in _paths(ctx):
+    for path, runtime in [(p, r) for p in _paths(ctx) for r in ("fp32", "auto")]:
         model.set_attention(path)
+        runtime = model.set_backbone_runtime(runtime)
         with torch.inference_mode():
             t_enc, memory = timed_result(partial(model.encode, images, cams), ctx.repeats, ctx.device)
             t_dec = timed(partial(model.predict, memory, pts, chunk_size=65536), ctx.repeats, ctx.device)
-        fps[path] = 1 / (t_enc + t_dec)
+        fps[path, runtime] = 1 / (t_enc + t_dec)
         t.rows.append(
-            [path, f"{len(pts):,}", f"{1000 * t_enc:.1f}", f"{1000 * t_dec:.1f}", f"{1000 * (t_enc + t_dec):.1f}",
-             f"{fps[path]:.1f}"]
-        )  # fmt: skip
+            [
+                f"{path}, {runtime} backbone",
+                f"{len(pts):,}",
+                f"{1000 * t_enc:.1f}",
+                f"{1000 * t_dec:.1f}",
+                f"{1000 * (t_enc + t_dec):.1f}",
+                f"{fps[path, runtime]:.1f}",
+            ]
+        )
     best = max(fps.values())
     t.notes.append(
         f"best {best:.1f} FPS (goal >= 20: {'met' if best >= 20 else 'MISSED'}); published: SparseOcc 17.3 FPS "
         "(A100), OPUS-T 22.4 FPS, each on its own hardware and input pipeline"
     )
-    t.notes.append("random weights, fp32, batch 1, chunks of 65,536 points; images already on the GPU")
+    t.notes.append(
+        "random weights, fp32 decoder, batch 1, chunks of 65,536 points; images already on the GPU; backbone fp32 "
+        "or auto (bf16 autocast where the GPU has bfloat16)"
+    )
     return t
 
 

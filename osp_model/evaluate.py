@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from .backbone_runtime import BACKBONE_RUNTIMES
 from .checkpoint import CheckpointError, load_model
 from .classes import FREE, NUM_CLASSES
 from .geometry import Cameras
@@ -40,6 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, help="score the first N frames only")
     p.add_argument("--chunk-size", type=int, default=16384)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument(
+        "--backbone-runtime",
+        default="fp32",
+        choices=BACKBONE_RUNTIMES,
+        help="how the backbone runs (default fp32, the exact model; the node's default is auto)",
+    )
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
 
 
@@ -167,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f"osp eval: {exc}", file=sys.stderr)
         return 2
+    model.to(args.device)
+    runtime = model.set_backbone_runtime(args.backbone_runtime)
     info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
     ds = Occ3DDataset(args.data, info, model.cfg, train=False)
     baselines = None
@@ -185,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
         baselines,
     )
     res["checkpoint"] = str(ckpt)
+    res["backbone_runtime"] = runtime
     print(res["table"])
     print(
         f"frames {res['frames']}  mIoU {res['model']['mIoU']:.2f}  geometric IoU "

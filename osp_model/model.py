@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import backbone_runtime
 from .backbone import ImageBackbone
 from .config import OSPConfig
 from .decoder import DecoderMemory, PointDecoder, make_hit_pairs
@@ -46,6 +47,7 @@ class OSP(nn.Module):
         self.backbone = ImageBackbone.from_config(cfg)
         self.decoder = PointDecoder(cfg)
         self.head = PointHead(cfg.embed_dim, cfg.num_classes)
+        self.backbone_runtime = "fp32"  # concrete (see set_backbone_runtime); training is always fp32
 
     # -- stage 1: image features ------------------------------------------------------
     def image_features(self, images: torch.Tensor) -> list[torch.Tensor]:
@@ -53,7 +55,8 @@ class OSP(nn.Module):
         b, n = images.shape[:2]
         if tuple(images.shape[-2:]) != tuple(self.cfg.image_size):
             raise ValueError(f"images are {tuple(images.shape[-2:])}, the model wants {self.cfg.image_size}")
-        return self.backbone(images.flatten(0, 1))
+        runtime = "fp32" if self.training else self.backbone_runtime
+        return backbone_runtime.run(self.backbone, images.flatten(0, 1), runtime)
 
     def encode(self, images: torch.Tensor, cameras: Cameras) -> DecoderMemory:
         """Everything the decoder needs from one batch of images, computed once."""
@@ -153,6 +156,15 @@ class OSP(nn.Module):
         """Run the decoder's attention on one path ("reference", "hits", "fused"; None: the
         OSP_ATTENTION variable, else fused where built); see deformable_attention.attention_path."""
         self.decoder.set_attention(path)
+
+    def set_backbone_runtime(self, name: str) -> str:
+        """Run the backbone at inference as `backbone_runtime.BACKBONE_RUNTIMES` names it
+        ("auto": the fastest this device computes natively); returns the concrete runtime."""
+        device = next(self.backbone.parameters()).device
+        runtime = backbone_runtime.resolve(name, device)
+        self.backbone.to(memory_format=backbone_runtime.memory_format(runtime))
+        self.backbone_runtime = runtime
+        return runtime
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

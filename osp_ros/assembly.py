@@ -268,8 +268,9 @@ def build_pipeline(
     )
 
 
-def load_checkpoint(checkpoint: str, device: str = "cpu") -> tuple[Any, str]:
-    """(model in eval mode on `device`, the path used); '' = the shipped model. ConfigError."""
+def load_checkpoint(checkpoint: str, device: str = "cpu", backbone_runtime: str = "fp32") -> tuple[Any, str]:
+    """(model in eval mode on `device`, its backbone on `backbone_runtime`, the path used);
+    '' = the shipped model. ConfigError."""
     import torch
 
     from osp_model.checkpoint import CheckpointError, load_model
@@ -283,7 +284,9 @@ def load_checkpoint(checkpoint: str, device: str = "cpu") -> tuple[Any, str]:
     except CheckpointError as exc:
         hint = "" if checkpoint else " (model.checkpoint is '', so the shipped model was used; set model.checkpoint)"
         raise ConfigError(f"cannot load the model: {exc}{hint}") from None
-    return model.to(device).eval(), path
+    model = model.to(device).eval()
+    model.set_backbone_runtime(backbone_runtime)
+    return model, path
 
 
 def no_info_reason(pipeline: Any, frame_set: FrameSet) -> str | None:

@@ -38,6 +38,7 @@ from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
+from osp_model.backbone_runtime import BACKBONE_RUNTIMES
 from osp_model.classes import CLASS_NAMES
 from osp_model.rig import CAMERA_NAMES
 
@@ -229,6 +230,14 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
     ParamSpec("model.device", "cpu", "Torch device for the model: cpu or cuda.", True, choices=("cpu", "cuda")),
     ParamSpec("model.threads", 2, "Torch intra-op threads (CPU).", True, range=(1, 256)),
+    ParamSpec(
+        "model.backbone_runtime",
+        "auto",
+        "How the image backbone runs: auto (bf16 where the device computes bfloat16 natively, else "
+        "channels_last), fp32 (the exact model), channels_last, bf16. Measured in `osp bench` table 8.",
+        True,
+        choices=BACKBONE_RUNTIMES,
+    ),
     # -- points of interest (runtime) ----------------------------------------------------------
     ParamSpec(
         "pois.mode",

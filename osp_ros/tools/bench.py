@@ -128,7 +128,10 @@ def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dic
     """One `osp replay` on attention path `path`: (table row, sets/s after the first set)."""
     import statistics
 
-    params = dict(params, model={"device": ctx.device.type})
+    # Today's path is the hit path with the fp32 backbone; the new one the fused path with the
+    # backbone runtime the node picks by default.
+    runtime = "fp32" if path == "hits" else "auto"
+    params = dict(params, model={"device": ctx.device.type, "backbone_runtime": runtime})
     saved = os.environ.get(ATTENTION_ENV)
     os.environ[ATTENTION_ENV] = path  # the node's pipeline picks its path from the environment
     try:
@@ -144,7 +147,7 @@ def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dic
     rate = st.published / st.loop_s if st.loop_s else 0.0
     steady = st.steady_rate or 0.0
     row = [
-        path,
+        f"{path}, {st.backbone_runtime} backbone",
         label,
         f"{st.published}",
         f"{rate:.2f}",
@@ -204,7 +207,8 @@ def table_end_to_end(ctx: BenchContext) -> Table:
     if new != "hits":
         ratio = r / rates["region_40m", "hits"]
         t.notes.append(
-            f"20,000 PoIs: {new} {r:.2f} sets/s after the first set, {ratio:.2f}x today's hit path in the same run "
+            f"20,000 PoIs: {new} {r:.2f} sets/s after the first set, {ratio:.2f}x today's path (hits, fp32 "
+            "backbone) in the same run "
             f"(target >= 3x: {'met' if ratio >= 3 else 'MISSED'})"
         )
     else:
@@ -222,6 +226,10 @@ def table_end_to_end(ctx: BenchContext) -> Table:
     t.notes.append(
         "the stage columns are medians per set: images = JPEG decode + resize + normalise, backbone = "
         "ResNet-18 + FPN + value maps, decoder = the point decoder at the PoIs the cameras see"
+    )
+    t.notes.append(
+        "backbone: fp32 = eager float32 (today's), bf16 = channels_last under bfloat16 autocast, what "
+        "model.backbone_runtime auto picks where the CPU has native bfloat16 (AMX / AVX512-BF16)"
     )
     return t
 

@@ -161,6 +161,7 @@ class ReplayStats:
     sync: Any = None  # the collector's SyncStats, once it exists
     ego_motion: Counter = field(default_factory=Counter)  # published sets per compensation source label
     motion_reasons: Counter = field(default_factory=Counter)  # why sets ran uncompensated
+    backbone_runtime: str = ""  # the model's concrete backbone runtime (model.backbone_runtime)
 
     @property
     def dropped(self) -> Counter:
@@ -559,17 +560,21 @@ class Replayer:
         torch.set_num_threads(int(values["model.threads"]))
         try:
             model, ckpt = assembly.load_checkpoint(
-                self.options.checkpoint or values["model.checkpoint"], values["model.device"]
+                self.options.checkpoint or values["model.checkpoint"],
+                values["model.device"],
+                values["model.backbone_runtime"],
             )
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
         self.pipeline = assembly.build_pipeline(values, model, extrinsics, self.spec, motion)
+        self.stats.backbone_runtime = model.backbone_runtime
         self.collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         self.stats.sync = self.collector.stats
         self.base_frame = norm_frame(values["base_frame"])
         order = " else ".join(src.label for src in motion.sources) or "none"
         self.log(
-            f"model {model.cfg.name} from {ckpt}; calibration {calib_from}; ego motion {values['ego_motion.source']} "
+            f"model {model.cfg.name} from {ckpt}, backbone {model.backbone_runtime}; calibration {calib_from}; "
+            f"ego motion {values['ego_motion.source']} "
             f"({order}); PoIs {self.spec.mode} ({self.spec.count} points before selection)"
         )
 
