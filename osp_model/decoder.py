@@ -50,11 +50,14 @@ def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) 
     h, w = cameras.image_size
     num_cams = cameras.num_cams
     pts_idx, cams_idx, uvs = [], [], []
-    for b in torch.unique(frame).tolist():
-        sel = torch.nonzero(frame == b).squeeze(1)
-        proj = project_points(points[sel], cameras.intrinsics[b], cameras.cam2ego[b], (h, w))
+    first = frame[:1]
+    # One frame (inference's usual case): every point, no per-frame selection.
+    frames = first.tolist() if bool((frame == first).all()) else torch.unique(frame).tolist()
+    for b in frames:
+        sel = None if len(frames) == 1 else torch.nonzero(frame == b).squeeze(1)
+        proj = project_points(points if sel is None else points[sel], cameras.intrinsics[b], cameras.cam2ego[b], (h, w))
         cam, p = torch.nonzero(proj.hit, as_tuple=True)  # row-major: sorted by camera
-        pts_idx.append(sel[p])
+        pts_idx.append(p if sel is None else sel[p])
         cams_idx.append(cam + b * num_cams)
         uvs.append(proj.uv[cam, p] / proj.uv.new_tensor([w, h]))
     if not pts_idx:
@@ -146,11 +149,14 @@ class PointCrossAttention(nn.Module):
         # the per-pair rows (inference).
         n_off = self.sampling_offsets.out_features
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        if mean_rows is not None:  # the kernel adds the biases: no broadcast copy of them
+            both = torch.mm(q_in, weight.t())
+            args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
+            biases = (self.sampling_offsets.bias, self.attention_weights.bias)
+            return hits_attention_mean(*args, True, *mean_rows, *biases)
         bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
         both = F.linear(q_in, weight, bias)
         args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
-        if mean_rows is not None:
-            return hits_attention_mean(*args, True, *mean_rows)
         return ms_deform_attn_fused(*args, logits=True)
 
     def _sample_grid(

@@ -200,10 +200,14 @@ def hits_attention_mean(
     logits: bool,
     group: int,
     rows: int,
+    offset_bias: torch.Tensor | None = None,
+    weight_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """`hits_attention` averaged over the pairs of each row `pair_point // group`, in one call
     (no autograd: inference on the CPU extension). Returns (rows, H*D), zero where a row has
-    no pairs; equal to index_add_ of the pairs' rows divided by their count."""
+    no pairs; equal to index_add_ of the pairs' rows divided by their count. offset_bias
+    (H*L*P*2,) and weight_bias (H*L*P,), when given, are added to every row of offsets and
+    weights (their linear layer's bias, left out of its matmul)."""
     if not _state.get("ok") and not load():
         raise RuntimeError(f"the fused attention extension is not available: {status()}")
     return torch.ops.osp.hits_attn_mean(
@@ -218,6 +222,8 @@ def hits_attention_mean(
         bool(logits),
         int(group),
         int(rows),
+        None if offset_bias is None else offset_bias.contiguous(),
+        None if weight_bias is None else weight_bias.contiguous(),
     )
 
 

@@ -113,6 +113,15 @@ def test_fused_mean_equals_the_pairs_averaged_per_row(group: int) -> None:
     assert (got - want).abs().max() < 1e-12
     with pytest.raises(RuntimeError, match="not below rows"):
         fused_attention.hits_attention_mean(value, shapes, cam, point, uv, offsets, weights, False, group, 2)
+    # The linear layer's biases, added by the kernel to every row, give the same result.
+    gen = torch.Generator().manual_seed(8)
+    ob = torch.randn(offsets.shape[1], generator=gen, dtype=offsets.dtype)
+    wb = torch.rand(weights.shape[1], generator=gen, dtype=weights.dtype) * 0.1
+    mean = fused_attention.hits_attention_mean
+    biased = mean(value, shapes, cam, point, uv, offsets - ob, weights - wb, False, group, rows, ob, wb)
+    assert (biased - got).abs().max() < 1e-12
+    with pytest.raises(RuntimeError, match="offset_bias must be"):
+        mean(value, shapes, cam, point, uv, offsets, weights, False, group, rows, ob[:-1], wb)
 
 
 @needs_fused

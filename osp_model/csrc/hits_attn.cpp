@@ -317,7 +317,8 @@ inline void prefetch_taps(const SampleTaps<T>& t, int n, const T* base, int64_t 
 // DC > 0: the channel count known at compile time (vectorised inner loops); 0: runtime D.
 template <typename T, int DC>
 void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
-                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* out) {
+                    const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* out,
+                    const T* off_bias = nullptr, const T* prob_bias = nullptr) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
   const auto lvp = sample_levels<T>(g, D);
@@ -328,10 +329,17 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
     // Two tap buffers: the next pair's taps are computed (and prefetched) before this pair's sum.
     auto taps = std::make_unique<SampleTaps<T>[]>(2);
     T a[kMaxSamples], inv[kMaxSamples];
+    // With biases (the linear's, left out of its matmul), a pair's rows are summed here.
+    T orow[2 * kMaxSamples], prow[kMaxSamples];
     auto taps_of = [&](int64_t i, SampleTaps<T>& t) {
       const int64_t k = order[i];
-      compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], off + point[k] * off_stride,
-                             static_cast<int32_t>(HD), t);
+      const T* o = off + point[k] * off_stride;
+      if (off_bias != nullptr) {
+#pragma omp simd
+        for (int s = 0; s < 2 * n; ++s) orow[s] = o[s] + off_bias[s];
+        o = orow;
+      }
+      compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], o, static_cast<int32_t>(HD), t);
       prefetch_taps(t, n, value + cam[k] * g.S * HD, D);
     };
     taps_of(begin, taps[0]);
@@ -339,7 +347,13 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
       SampleTaps<T>& t = taps[(i - begin) & 1];
       if (i + 1 < end) taps_of(i + 1, taps[(i + 1 - begin) & 1]);
       const int64_t k = order[i];
-      attention_rows(prob + point[k] * prob_stride, g.H, LP, logits, a, inv);
+      const T* pr = prob + point[k] * prob_stride;
+      if (prob_bias != nullptr) {
+#pragma omp simd
+        for (int s = 0; s < n; ++s) prow[s] = pr[s] + prob_bias[s];
+        pr = prow;
+      }
+      attention_rows(pr, g.H, LP, logits, a, inv);
       const T* base = value + cam[k] * g.S * HD;
       for (int64_t h = 0; h < g.H; ++h) {
         T* dst = out + k * HD + h * D;
@@ -486,13 +500,33 @@ at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, a
 // The forward averaged over the pairs of each row r = point / group (inference: the decoder's
 // mean over the cameras a reference point hits, and over a query's group points): (rows, H*D),
 // zero for a row without pairs. Sums in ascending pair order, then divides, as index_add_
-// followed by a division does.
+// followed by a division does. offset_bias / weight_bias (optional): added to every row of
+// offsets / weights, so that their linear layer runs without its bias (no broadcast copy).
 at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
                           const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv,
                           const at::Tensor& offsets, const at::Tensor& weights, bool logits, int64_t group,
-                          int64_t rows) {
+                          int64_t rows, const c10::optional<at::Tensor>& offset_bias,
+                          const c10::optional<at::Tensor>& weight_bias) {
   TORCH_CHECK(group >= 1 && rows >= 0, "group must be >= 1 and rows >= 0");
-  const at::Tensor per_pair = hits_attn_forward(value, heights, widths, cam, point, uv, offsets, weights, logits);
+  const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
+  auto check_bias = [&](const c10::optional<at::Tensor>& b, int64_t n, const char* name) {
+    if (!b.has_value()) return;
+    TORCH_CHECK(b->dim() == 1 && b->size(0) == n && b->is_contiguous() && b->scalar_type() == value.scalar_type(),
+                name, " must be a contiguous (", n, ",) tensor of the value's dtype");
+  };
+  check_bias(offset_bias, offsets.size(1), "offset_bias");
+  check_bias(weight_bias, weights.size(1), "weight_bias");
+  at::Tensor per_pair = at::empty({g.K, g.H * g.D}, value.options());
+  if (g.K > 0) {
+    AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
+      const scalar_t* ob = offset_bias.has_value() ? offset_bias->data_ptr<scalar_t>() : nullptr;
+      const scalar_t* wb = weight_bias.has_value() ? weight_bias->data_ptr<scalar_t>() : nullptr;
+      OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
+                     point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
+                     offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
+                     per_pair.data_ptr<scalar_t>(), ob, wb);
+    });
+  }
   const int64_t K = per_pair.size(0), HD = per_pair.size(1);
   at::Tensor out = at::empty({rows, HD}, value.options());
   const int64_t* pp = point.data_ptr<int64_t>();
@@ -606,7 +640,8 @@ TORCH_LIBRARY(osp, m) {
       "Tensor offsets, Tensor weights, bool logits) -> Tensor");
   m.def(
       "hits_attn_mean(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
-      "Tensor offsets, Tensor weights, bool logits, int group, int rows) -> Tensor");
+      "Tensor offsets, Tensor weights, bool logits, int group, int rows, Tensor? offset_bias=None, "
+      "Tensor? weight_bias=None) -> Tensor");
   m.def(
       "hits_attn_backward(Tensor grad_out, Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, "
       "Tensor uv, Tensor offsets, Tensor weights, bool logits, bool need_value) -> (Tensor, Tensor, Tensor, Tensor)");

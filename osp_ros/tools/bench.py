@@ -125,7 +125,8 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
 
 
 def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dict, tmp: str):
-    """One `osp replay` on attention path `path`: (table row, sets/s after the first set)."""
+    """One `osp replay` on attention path `path`: (table row, sets/s after the first set, median
+    PoIs the cameras saw)."""
     import statistics
 
     # Today's path is the hit path with the fp32 backbone; the new one the fused path with the
@@ -148,7 +149,7 @@ def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dic
     steady = st.steady_rate or 0.0
     row = [
         f"{path}, {st.backbone_runtime} backbone",
-        label,
+        f"{label}: {statistics.median(st.observed):,.0f}",
         f"{st.published}",
         f"{rate:.2f}",
         f"{steady:.2f}",
@@ -161,7 +162,7 @@ def _replay_row(ctx: BenchContext, path: str, label: str, name: str, params: dic
         f"{stage.get('pack', 0):.0f}",
         f"{wall:.1f}",
     ]
-    return row, steady
+    return row, steady, statistics.median(st.observed)
 
 
 def table_end_to_end(ctx: BenchContext) -> Table:
@@ -184,7 +185,7 @@ def table_end_to_end(ctx: BenchContext) -> Table:
         "7. End to end: `osp replay` of the fixture drive (18 sets of six 384x216 JPEGs), shipped model",
         [
             "path",
-            "PoIs",
+            "PoIs: median the cameras see",
             "sets",
             "sets/s",
             "sets/s after the first",
@@ -198,10 +199,10 @@ def table_end_to_end(ctx: BenchContext) -> Table:
             "command (s)",
         ],
     )
-    rates = {}
+    rates, observed = {}, {}
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
         for path, label, name, params in cases:
-            row, rates[name, path] = _replay_row(ctx, path, label, f"{name}-{path}", params, tmp)
+            row, rates[name, path], observed[name, path] = _replay_row(ctx, path, label, f"{name}-{path}", params, tmp)
             t.rows.append(row)
     r = rates["region_40m", new]
     if new != "hits":
@@ -215,8 +216,8 @@ def table_end_to_end(ctx: BenchContext) -> Table:
         t.notes.append(f"20,000 PoIs: {r:.2f} sets/s after the first set (the fused path is not available here)")
     d = rates["default", new]
     t.notes.append(
-        f"default visible grid (~44k PoIs): {new} {d:.2f} sets/s after the first set (target >= 2: "
-        f"{'met' if d >= 2 else 'MISSED'})"
+        f"default visible grid ({observed['default', new]:,.0f} PoIs the cameras see, median): {new} {d:.2f} "
+        f"sets/s after the first set (target >= 2: {'met' if d >= 2 else 'MISSED'})"
     )
     t.notes.append(
         "sets/s = clouds written / wall time of the replay loop (bag read, JPEG decode, model, bag write); "

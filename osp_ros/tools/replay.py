@@ -162,6 +162,7 @@ class ReplayStats:
     ego_motion: Counter = field(default_factory=Counter)  # published sets per compensation source label
     motion_reasons: Counter = field(default_factory=Counter)  # why sets ran uncompensated
     backbone_runtime: str = ""  # the model's concrete backbone runtime (model.backbone_runtime)
+    observed: list = field(default_factory=list)  # PoIs some camera sees (the decoder's points), per set
 
     @property
     def dropped(self) -> Counter:
@@ -613,6 +614,7 @@ class Replayer:
             stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
             return
         stats.latency_s.append(time.perf_counter() - t0)
+        stats.observed.append(result.num_observed)
         for stage, sec in result.timings.items():
             stats.stage_s.setdefault(stage, []).append(sec)
         for cam, err in result.camera_errors.items():
