@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check of the fused attention (issue 13), for a lent machine with one CUDA GPU:
-# the CUDA tests, then `osp bench --device cuda` (decoder, attention, backbone, replay, fps)
+# the CUDA tests, then `osp bench --device cuda` (decoder, attention, backbone, backbone runtimes,
+# replay, fps; fp32 and bf16 backbones)
 # with its tables written to $OUT (or out/). Under 8 minutes on one H100.
 #
 #   OUT=/tmp/out PYTHON=python3 bash scripts/device_check.sh
@@ -31,7 +32,7 @@ log "CUDA tests"
 timeout 240 "$PY" -m pytest -q -p no:cacheprovider tests/test_fused_attention_cuda.py 2>&1 | tee "$OUT/cuda_tests.log" | tail -5
 [[ ${PIPESTATUS[0]} -eq 0 ]] || status=1
 
-tables=decoder,attention,backbone,fps
+tables=decoder,attention,backbone,backbone_options,fps
 if "$PY" -c "import rclpy, mcap, rosbags" 2>/dev/null; then
   tables=$tables,replay
 else

@@ -96,6 +96,7 @@ def reference_pipeline(ckpt: Path, motion: EgoMotion | None) -> OccupancyPipelin
     """The pipeline of the params file, in this process, with the fixture's intrinsics."""
     torch.set_num_threads(1)  # as model.threads in the params: the same float paths
     model, _ = load_model(ckpt)
+    model.set_backbone_runtime(DEFAULTS["model.backbone_runtime"])  # as replay, by default
     pipe = OccupancyPipeline(
         model, YamlExtrinsics(DRIVE_SMALL_CALIBRATION), CAMERA_NAMES, pois=box_points(BOX, VOXEL), motion=motion
     )

@@ -20,6 +20,7 @@ from osp_model.rig import CAMERA_NAMES
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import compressed_to_rgb, points_to_cloud
 from osp_ros.ego_motion import EgoMotion, OdometryMotion
+from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.sync import Frame, FrameSet
 
@@ -48,6 +49,7 @@ class Reference:
     def __init__(self, checkpoint: Path, motion: bool = False) -> None:
         torch.set_num_threads(1)  # as the node (model.threads 1): identical float paths
         model, _ = load_model(checkpoint)
+        model.set_backbone_runtime(DEFAULTS["model.backbone_runtime"])  # the node's default backbone
         self.extrinsics = YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")
         self.model = model
         self.motion = motion
