@@ -244,12 +244,20 @@ std::vector<int64_t> locality_order(const int64_t* cam, const T* uv, int64_t K, 
 // tap) so that consecutive multiply-adds do not wait on each other.
 template <typename T, int DC>
 inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t first, int64_t n,
-                       const T* __restrict base, int64_t dn, T* __restrict dst) {
+                       const T* __restrict base, int64_t dn, T* __restrict dst, const SampleTaps<T>* next = nullptr,
+                       const T* next_base = nullptr) {
   constexpr int64_t kBuf = DC > 0 ? DC : 1;
   const int64_t D = DC > 0 ? DC : dn;
   if constexpr (DC > 0) {
     T acc0[kBuf] = {}, acc1[kBuf] = {}, acc2[kBuf] = {}, acc3[kBuf] = {};
+    constexpr int64_t kLines = (DC * static_cast<int64_t>(sizeof(T)) + 63) / 64;
     for (int64_t s = first; s < first + n; ++s) {
+      if (next != nullptr) {  // the next pair's taps of this sample, a pair ahead of their use
+        for (int i = 0; i < 4; ++i) {
+          const char* p = reinterpret_cast<const char*>(next_base + next->idx[i][s]);
+          for (int64_t c = 0; c < kLines; ++c) __builtin_prefetch(p + 64 * c, 0, 2);
+        }
+      }
       const T c0 = a[s] * t.w[0][s], c1 = a[s] * t.w[1][s], c2 = a[s] * t.w[2][s], c3 = a[s] * t.w[3][s];
       const T *v0 = base + t.idx[0][s], *v1 = base + t.idx[1][s], *v2 = base + t.idx[2][s], *v3 = base + t.idx[3][s];
 #pragma omp simd
@@ -302,7 +310,9 @@ inline void attention_rows(const T* __restrict src, int64_t H, int64_t LP, bool 
 
 // Asks the cache for every tap of a pair's samples, a pair ahead of their use: on maps larger
 // than the cache (the paper's: 32 MB per camera) the forward otherwise waits on memory at each
-// tap (measured 1.27x there; on the tiny preset's 0.45 MB maps it is about even).
+// tap. The vectorised channel counts prefetch inside gather_sum instead, one sample at a time
+// between the loads (a burst of 2,048 prefetches per pair overruns the fill buffers: 1.27x
+// against no prefetch on the paper's head; spread out, 2.3x).
 template <typename T>
 inline void prefetch_taps(const SampleTaps<T>& t, int n, const T* base, int64_t D) {
   const int64_t lines = (D * static_cast<int64_t>(sizeof(T)) + 63) / 64;
@@ -340,7 +350,7 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
         o = orow;
       }
       compute_taps<T, false>(lv, 0, n, uv[2 * k], uv[2 * k + 1], o, static_cast<int32_t>(HD), t);
-      prefetch_taps(t, n, value + cam[k] * g.S * HD, D);
+      if (DC == 0) prefetch_taps(t, n, value + cam[k] * g.S * HD, D);  // gather_sum prefetches for DC > 0
     };
     taps_of(begin, taps[0]);
     for (int64_t i = begin; i < end; ++i) {
@@ -355,9 +365,12 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
       }
       attention_rows(pr, g.H, LP, logits, a, inv);
       const T* base = value + cam[k] * g.S * HD;
+      const bool more = i + 1 < end;
+      const SampleTaps<T>* next = more ? &taps[(i + 1 - begin) & 1] : nullptr;
+      const T* next_base = more ? value + cam[order[i + 1]] * g.S * HD : nullptr;
       for (int64_t h = 0; h < g.H; ++h) {
         T* dst = out + k * HD + h * D;
-        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst);
+        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst, next, next_base);
         if (logits) {
           for (int64_t d = 0; d < D; ++d) dst[d] *= inv[h];
         }
