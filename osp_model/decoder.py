@@ -27,7 +27,7 @@ from .deformable_attention import (
     softmax_last,
 )
 from .deformable_attention import unpack_values as unpack_levels
-from .fused_attention import hits_attention_mean
+from .fused_attention import decoder_block, decoder_block_supported, hits_attention_mean
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
 
@@ -117,15 +117,14 @@ class PointCrossAttention(nn.Module):
         """query (Q, E); query_pos (Q*group, E), one per reference point; pairs over the
         Q*group reference points (point index p*group + g); values per level (C, H, D, h, w)
         or packed (C, S, H, D) (`pack_values`). Returns the updated (Q, E)."""
+        mean = self.inference_mean(query, query_pos, pairs, group, values, level_shapes)
+        if mean is not None:
+            return self.dropout(self.output_proj(mean)) + query
         q_count = query.shape[0]
         q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
         path = attention_path(query.device, self.attention)
         if path == "fused":
             packed = values if isinstance(values, torch.Tensor) else pack_values(values)
-            if not torch.is_grad_enabled() and not query.is_cuda:
-                # Inference: the kernel averages each query's pairs itself.
-                mean = self._sample_fused(q_in, pairs, packed, level_shapes, (group, q_count))
-                return self.dropout(self.output_proj(mean)) + query
             sampled = self._sample_fused(q_in, pairs, packed, level_shapes)
         else:
             levels = values if isinstance(values, list) else unpack_levels(values, level_shapes)
@@ -134,6 +133,23 @@ class PointCrossAttention(nn.Module):
         slots = query.new_zeros(q_count, self.embed_dim).index_add_(0, owner, sampled)
         count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)
         return self.dropout(self.output_proj(slots / count[:, None])) + query
+
+    def inference_mean(
+        self,
+        query: torch.Tensor,
+        query_pos: torch.Tensor,
+        pairs: HitPairs,
+        group: int,
+        values: list[torch.Tensor] | torch.Tensor,
+        level_shapes: list[tuple[int, int]],
+    ) -> torch.Tensor | None:
+        """Inference on the fused CPU path: each query's mean over its pairs (Q, E), before the
+        output projection, from one kernel call; None on any other path (or with autograd)."""
+        if torch.is_grad_enabled() or query.is_cuda or attention_path(query.device, self.attention) != "fused":
+            return None
+        q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
+        packed = values if isinstance(values, torch.Tensor) else pack_values(values)
+        return self._sample_fused(q_in, pairs, packed, level_shapes, (group, query.shape[0]))
 
     def _sample_fused(
         self,
@@ -199,6 +215,11 @@ class DecoderLayer(nn.Module):
         self.norm2 = nn.LayerNorm(e)
 
     def forward(self, query, query_pos, pairs, group, values, level_shapes) -> torch.Tensor:
+        ffn1, ffn2 = self.ffn[0], self.ffn[3]
+        if decoder_block_supported(ffn1.in_features, ffn1.out_features, query):
+            mean = self.attn.inference_mean(query, query_pos, pairs, group, values, level_shapes)
+            if mean is not None:  # inference on the fused CPU path: the rest of the layer in one call
+                return decoder_block(mean, query, self.attn.output_proj, self.norm1, ffn1, ffn2, self.norm2)
         q = self.norm1(self.attn(query, query_pos, pairs, group, values, level_shapes))
         return self.norm2(q + self.ffn(q))
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 NAME = "osp_hits_attn"
-SOURCES = [Path(__file__).with_name("csrc") / "hits_attn.cpp"]
+SOURCES = [Path(__file__).with_name("csrc") / name for name in ("hits_attn.cpp", "decoder_block.cpp")]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
 
@@ -224,6 +224,51 @@ def hits_attention_mean(
         int(rows),
         None if offset_bias is None else offset_bias.contiguous(),
         None if weight_bias is None else weight_bias.contiguous(),
+    )
+
+
+# (embed_dim, ffn_dim) pairs `decoder_block` has a kernel for: the tiny preset's, the tests'.
+BLOCK_WIDTHS = frozenset({(64, 128), (32, 64)})
+
+
+def decoder_block_supported(embed_dim: int, ffn_dim: int, tensor: torch.Tensor) -> bool:
+    """True where `decoder_block` runs: a float32 CPU tensor, widths it has, the extension loaded."""
+    return (
+        tensor.dtype == torch.float32
+        and tensor.device.type == "cpu"
+        and (embed_dim, ffn_dim) in BLOCK_WIDTHS
+        and (bool(_state.get("ok")) or load())
+    )
+
+
+def decoder_block(
+    mean: torch.Tensor,
+    query: torch.Tensor,
+    output_proj: torch.nn.Linear,
+    norm1: torch.nn.LayerNorm,
+    ffn1: torch.nn.Linear,
+    ffn2: torch.nn.Linear,
+    norm2: torch.nn.LayerNorm,
+) -> torch.Tensor:
+    """A decoder layer after its attention, in one call (inference, float32 CPU):
+    norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query)."""
+    if not _state.get("ok") and not load():
+        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    return torch.ops.osp.decoder_block(
+        mean,
+        query,
+        output_proj.weight,
+        output_proj.bias,
+        norm1.weight,
+        norm1.bias,
+        float(norm1.eps),
+        ffn1.weight,
+        ffn1.bias,
+        ffn2.weight,
+        ffn2.bias,
+        norm2.weight,
+        norm2.bias,
+        float(norm2.eps),
     )
 
 

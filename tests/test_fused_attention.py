@@ -135,6 +135,48 @@ def test_fused_prefetches_large_maps_without_changing_results() -> None:
 
 
 @needs_fused
+@pytest.mark.parametrize("widths", sorted(fused_attention.BLOCK_WIDTHS))
+def test_decoder_block_equals_the_layers_torch_ops(widths: tuple[int, int]) -> None:
+    # The layer after its attention in one call: rows in tiles of 32 and register blocks of
+    # 6 and 2, so the counts cover full tiles, partial blocks and no rows at all.
+    from osp_model.decoder import DecoderLayer
+
+    e, f = widths
+    torch.manual_seed(0)
+    cfg = get_preset("tiny").replace(embed_dim=e, ffn_dim=f, num_heads=4)
+    layer = DecoderLayer(cfg).eval()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.add_(torch.randn_like(p) * 0.2)
+    ffn1, ffn2 = layer.ffn[0], layer.ffn[3]
+    for q in (0, 1, 7, 33, 100):
+        mean, query = torch.randn(q, e), torch.randn(q, e)
+        with torch.inference_mode():
+            x = layer.norm1(layer.attn.output_proj(mean) + query)
+            want = layer.norm2(x + layer.ffn(x))
+            got = fused_attention.decoder_block(
+                mean, query, layer.attn.output_proj, layer.norm1, ffn1, ffn2, layer.norm2
+            )
+        assert got.shape == (q, e)
+        if q:
+            assert want.abs().max() > 1 and (got - want).abs().max() < 1e-5
+    assert fused_attention.decoder_block_supported(e, f, torch.zeros(1))
+    assert not fused_attention.decoder_block_supported(e, f, torch.zeros(1, dtype=torch.float64))
+    assert not fused_attention.decoder_block_supported(96, 192, torch.zeros(1))
+    wide = DecoderLayer(get_preset("tiny").replace(embed_dim=96, ffn_dim=192, num_heads=4)).eval()
+    with pytest.raises(RuntimeError, match="no kernel for embed_dim 96"):
+        fused_attention.decoder_block(
+            torch.zeros(2, 96),
+            torch.zeros(2, 96),
+            wide.attn.output_proj,
+            wide.norm1,
+            wide.ffn[0],
+            wide.ffn[3],
+            wide.norm2,
+        )
+
+
+@needs_fused
 def test_fused_rejects_bad_input() -> None:
     value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):
