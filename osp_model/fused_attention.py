@@ -272,6 +272,21 @@ def decoder_block(
     )
 
 
+# (hidden, out) widths `mlp2` has a kernel for: the tiny preset's position MLP, the tests'.
+MLP_WIDTHS = frozenset({(64, 64), (32, 32)})
+
+
+def mlp2(x: torch.Tensor, first: torch.nn.Linear, second: torch.nn.Linear) -> torch.Tensor | None:
+    """second(relu(first(x))) in one call (inference, float32 CPU), or None where there is no
+    kernel for these widths (the caller runs torch's ops)."""
+    widths = (first.out_features, second.out_features)
+    if x.dtype != torch.float32 or x.device.type != "cpu" or widths not in MLP_WIDTHS:
+        return None
+    if not _state.get("ok") and not load():
+        return None
+    return torch.ops.osp.mlp2(x, first.weight, first.bias, second.weight, second.bias)
+
+
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:
     """`position_encoding.sine_encoding` in one pass (no autograd): (..., 3) -> (..., 3F)."""
     if not _state.get("ok") and not load():

@@ -48,11 +48,17 @@ class PositionEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         norm = normalize_points(points, self.scene_range)
         if not (torch.is_grad_enabled() and points.requires_grad) and self._fused(points.device):
+            from .fused_attention import mlp2
             from .fused_attention import sine_encoding as fused_sine_encoding
 
             i = torch.arange(self.num_feats, dtype=torch.float32, device=points.device)
             dim_t = self.temperature ** (2 * torch.div(i, 2, rounding_mode="floor") / self.num_feats)
-            return self.mlp(fused_sine_encoding(norm, dim_t))
+            feats = fused_sine_encoding(norm, dim_t)
+            if not torch.is_grad_enabled():  # inference: the MLP in one call where it has a kernel
+                out = mlp2(feats.reshape(-1, feats.shape[-1]), self.mlp[0], self.mlp[2])
+                if out is not None:
+                    return out.view(*feats.shape[:-1], out.shape[-1])
+            return self.mlp(feats)
         return self.mlp(sine_encoding(norm, self.num_feats, self.temperature))
 
     def _fused(self, device: torch.device) -> bool:

@@ -177,6 +177,26 @@ def test_decoder_block_equals_the_layers_torch_ops(widths: tuple[int, int]) -> N
 
 
 @needs_fused
+def test_position_mlp_in_one_call_equals_torch() -> None:
+    from osp_model.position_encoding import PositionEncoder
+
+    torch.manual_seed(0)
+    for embed, feats in ((64, 32), (32, 8)):
+        enc = PositionEncoder(embed, feats, get_preset("tiny").scene_range)
+        enc.attention = "fused"
+        pts = torch.rand(2, 45, 3) * 80 - 40  # leading dims, 90 rows: full and partial tiles
+        with torch.inference_mode():
+            got = enc(pts)
+            enc.attention = "hits"  # torch's sine features and MLP
+            want = enc(pts)
+        assert got.shape == (2, 45, embed) and want.abs().max() > 0.1
+        assert (got - want).abs().max() < 1e-5
+    lin = torch.nn.Linear(8, 48)
+    assert fused_attention.mlp2(torch.zeros(3, 8), lin, torch.nn.Linear(48, 48)) is None  # no kernel: torch's
+    assert fused_attention.mlp2(torch.zeros(3, 8, dtype=torch.float64), lin.double(), lin.double()) is None
+
+
+@needs_fused
 def test_fused_rejects_bad_input() -> None:
     value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):

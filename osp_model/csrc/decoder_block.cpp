@@ -1,4 +1,5 @@
-// The decoder layer's work after the attention, fused for inference on CPU (float32):
+// The decoder layer's work after the attention, fused for inference on CPU (float32), and the
+// position encoder's MLP (`mlp2`):
 //
 //   a = mean @ Wo^T + bo + query        (output projection and residual)
 //   x = LayerNorm1(a)
@@ -174,12 +175,57 @@ at::Tensor decoder_block(const at::Tensor& mean_in, const at::Tensor& query_in, 
   return out;
 }
 
+// A two-layer MLP, relu(x @ W1^T + b1) @ W2^T + b2, in tiles (the position encoder's: the
+// sine features of a point to its query embedding).
+template <int H, int N>
+void mlp2_kernel(const float* x, int64_t K, const float* w1T, const float* b1, const float* w2T, const float* b2,
+                 int64_t Q, float* out) {
+  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
+    std::vector<float> h(kTile * H);
+    for (int64_t t = t0; t < t1; ++t) {
+      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
+      gemm_rows<H, 6>(x + r0 * K, K, rows, K, w1T, b1, nullptr, 0, true, h.data(), H);
+      gemm_rows<N, 6>(h.data(), H, rows, H, w2T, b2, nullptr, 0, false, out + r0 * N, N);
+    }
+  });
+}
+
+at::Tensor mlp2(const at::Tensor& x_in, const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& w2,
+                const at::Tensor& b2) {
+  TORCH_CHECK(x_in.dim() == 2 && x_in.scalar_type() == at::kFloat, "x must be a float32 (Q, K) tensor");
+  const int64_t Q = x_in.size(0), K = x_in.size(1), H = w1.size(0), N = w2.size(0);
+  check_matrix(w1, H, K, "the first layer's weight");
+  check_matrix(w2, N, H, "the second layer's weight");
+  check_vector(b1, H, "the first layer's bias");
+  check_vector(b2, N, "the second layer's bias");
+  const at::Tensor x = x_in.contiguous(), w1T = transposed(w1), w2T = transposed(w2);
+  const at::Tensor c_b1 = b1.contiguous(), c_b2 = b2.contiguous();
+  at::Tensor out = at::empty({Q, N}, x.options());
+  if (Q == 0) return out;
+  auto run = [&](auto kernel) {
+    kernel(x.data_ptr<float>(), K, w1T.data_ptr<float>(), c_b1.data_ptr<float>(), w2T.data_ptr<float>(),
+           c_b2.data_ptr<float>(), Q, out.data_ptr<float>());
+  };
+  if (H == 64 && N == 64) {
+    run(mlp2_kernel<64, 64>);
+  } else if (H == 32 && N == 32) {
+    run(mlp2_kernel<32, 32>);
+  } else {
+    TORCH_CHECK(false, "mlp2 has no kernel for widths ", H, " and ", N);
+  }
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(osp, m) {
   m.def(
       "decoder_block(Tensor mean, Tensor query, Tensor wo, Tensor bo, Tensor g1, Tensor be1, float eps1, Tensor w1, "
       "Tensor b1, Tensor w2, Tensor b2, Tensor g2, Tensor be2, float eps2) -> Tensor");
+  m.def("mlp2(Tensor x, Tensor w1, Tensor b1, Tensor w2, Tensor b2) -> Tensor");
 }
 
-TORCH_LIBRARY_IMPL(osp, CPU, m) { m.impl("decoder_block", &decoder_block); }
+TORCH_LIBRARY_IMPL(osp, CPU, m) {
+  m.impl("decoder_block", &decoder_block);
+  m.impl("mlp2", &mlp2);
+}
