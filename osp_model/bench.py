@@ -89,10 +89,12 @@ def timed_result(fn: Callable[[], object], repeats: int, device: torch.device, w
 
 
 def timed_interleaved(
-    fns: dict[str, Callable[[], object]], repeats: int, device: torch.device, warmup: int = 1
+    fns: dict[str, Callable[[], object]], repeats: int, device: torch.device, warmup: int = 1, rewarm: bool = False
 ) -> dict[str, tuple[float, object]]:
     """Median wall time and last result of each fn, their repeats taken in turn (a b a b ...),
-    so that a change of machine load between variants shifts all of them alike."""
+    so that a change of machine load between variants shifts all of them alike. `rewarm`: an
+    untimed call of the same fn before each timed one (a a* b b* ...), so that no variant is
+    timed in the state the other left (caches, freed memory)."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
@@ -100,6 +102,8 @@ def timed_interleaved(
     out: dict[str, object] = {}
     for _ in range(repeats):
         for name, fn in fns.items():
+            if rewarm:
+                fn()
             if device.type == "cuda":
                 torch.cuda.synchronize()
             t = time.perf_counter()
@@ -234,7 +238,7 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
         # --quick: today's path only where the target is.
         run = [p for p in paths if not (p == "hits" and ctx.quick and n != 20000)]
         fns = {p: partial(_predict_on, model, p, memory, pts) for p in run}
-        for path, (tm, _) in timed_interleaved(fns, reps, ctx.device).items():
+        for path, (tm, _) in timed_interleaved(fns, reps, ctx.device, rewarm=len(fns) > 1).items():
             times[path, n] = tm
         with PeakMemory(ctx.device) as pm:
             model.predict(memory, pts, chunk_size=16384)
@@ -269,6 +273,10 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
     verdict = "met" if ratio <= 1.3 else "MISSED"
     t.notes.append(f"linearity of {new}: t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
     t.notes.append("points run in chunks of 16,384, so memory is bounded by the chunk, not the request")
+    t.notes.append(
+        "at 20,000 PoIs both paths are timed in turn, each timed call after an untimed one of the same path "
+        "(the hit path's large temporaries otherwise slowed the fused call after them)"
+    )
     return t
 
 
