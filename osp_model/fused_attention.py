@@ -93,6 +93,27 @@ def status() -> str:
     return str(_state["reason"])
 
 
+def _loaded() -> bool:
+    """`load()` without its lock once the extension is in."""
+    return bool(_state.get("ok")) or load()
+
+
+def _require() -> None:
+    """Raise, saying why, unless the CPU extension is loaded."""
+    if not _loaded():
+        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+
+
+def _level_lists(level_shapes: Sequence[Sequence[int]]) -> tuple[list[int], list[int]]:
+    """The ops' int[] heights and widths of the levels."""
+    return [int(h) for h, _ in level_shapes], [int(w) for _, w in level_shapes]
+
+
+def _has_kernel(x: torch.Tensor, widths: tuple[int, int], known: frozenset) -> bool:
+    """True where a tiled kernel runs: a float32 CPU tensor, widths it has, the extension loaded."""
+    return x.dtype == torch.float32 and x.device.type == "cpu" and widths in known and _loaded()
+
+
 def build(verbose: bool = False) -> Path:
     """Compile the extension into `build_dir()` (about a minute with gcc) and return its path."""
     from torch.utils import cpp_extension
@@ -172,10 +193,8 @@ def hits_attention(
         from .fused_attention_cuda import hits_attention_cuda
 
         return hits_attention_cuda(value, level_shapes, pair_camera, pair_point, pair_uv, offsets, weights, logits)
-    if not _state.get("ok") and not load():
-        raise RuntimeError(f"the fused attention extension is not available: {status()}")
-    heights = [int(h) for h, _ in level_shapes]
-    widths = [int(w) for _, w in level_shapes]
+    _require()
+    heights, widths = _level_lists(level_shapes)
     return _HitsAttention.apply(
         value,
         heights,
@@ -208,12 +227,10 @@ def hits_attention_mean(
     no pairs; equal to index_add_ of the pairs' rows divided by their count. offset_bias
     (H*L*P*2,) and weight_bias (H*L*P,), when given, are added to every row of offsets and
     weights (their linear layer's bias, left out of its matmul)."""
-    if not _state.get("ok") and not load():
-        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    _require()
     return torch.ops.osp.hits_attn_mean(
         value,
-        [int(h) for h, _ in level_shapes],
-        [int(w) for _, w in level_shapes],
+        *_level_lists(level_shapes),
         pair_camera.contiguous(),
         pair_point.contiguous(),
         pair_uv.contiguous(),
@@ -233,12 +250,7 @@ BLOCK_WIDTHS = frozenset({(64, 128), (32, 64)})
 
 def decoder_block_supported(embed_dim: int, ffn_dim: int, tensor: torch.Tensor) -> bool:
     """True where `decoder_block` runs: a float32 CPU tensor, widths it has, the extension loaded."""
-    return (
-        tensor.dtype == torch.float32
-        and tensor.device.type == "cpu"
-        and (embed_dim, ffn_dim) in BLOCK_WIDTHS
-        and (bool(_state.get("ok")) or load())
-    )
+    return _has_kernel(tensor, (embed_dim, ffn_dim), BLOCK_WIDTHS)
 
 
 def decoder_block(
@@ -252,8 +264,7 @@ def decoder_block(
 ) -> torch.Tensor:
     """A decoder layer after its attention, in one call (inference, float32 CPU):
     norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query)."""
-    if not _state.get("ok") and not load():
-        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    _require()
     return torch.ops.osp.decoder_block(
         mean,
         query,
@@ -279,18 +290,14 @@ MLP_WIDTHS = frozenset({(64, 64), (32, 32)})
 def mlp2(x: torch.Tensor, first: torch.nn.Linear, second: torch.nn.Linear) -> torch.Tensor | None:
     """second(relu(first(x))) in one call (inference, float32 CPU), or None where there is no
     kernel for these widths (the caller runs torch's ops)."""
-    widths = (first.out_features, second.out_features)
-    if x.dtype != torch.float32 or x.device.type != "cpu" or widths not in MLP_WIDTHS:
-        return None
-    if not _state.get("ok") and not load():
+    if not _has_kernel(x, (first.out_features, second.out_features), MLP_WIDTHS):
         return None
     return torch.ops.osp.mlp2(x, first.weight, first.bias, second.weight, second.bias)
 
 
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:
     """`position_encoding.sine_encoding` in one pass (no autograd): (..., 3) -> (..., 3F)."""
-    if not _state.get("ok") and not load():
-        raise RuntimeError(f"the fused attention extension is not available: {status()}")
+    _require()
     flat = normalized.reshape(-1, 3).contiguous()
     out = torch.ops.osp.sine_encoding(flat, dim_t.to(normalized.dtype).contiguous())
     return out.view(*normalized.shape[:-1], out.shape[-1])

@@ -495,19 +495,29 @@ void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, 
       FN<scalar_t, 0>(__VA_ARGS__);      \
   }
 
+// The per-pair forward (K, H*D) of checked inputs; biases optional (added to every row).
+at::Tensor forward_pairs(const Geometry& g, const at::Tensor& value, const at::Tensor& cam, const at::Tensor& point,
+                         const at::Tensor& uv, const at::Tensor& offsets, const at::Tensor& weights, bool logits,
+                         const c10::optional<at::Tensor>& offset_bias = c10::nullopt,
+                         const c10::optional<at::Tensor>& weight_bias = c10::nullopt) {
+  at::Tensor out = at::empty({g.K, g.H * g.D}, value.options());
+  if (g.K == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_forward", [&] {
+    const scalar_t* ob = offset_bias.has_value() ? offset_bias->data_ptr<scalar_t>() : nullptr;
+    const scalar_t* wb = weight_bias.has_value() ? weight_bias->data_ptr<scalar_t>() : nullptr;
+    OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
+                   point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
+                   offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
+                   out.data_ptr<scalar_t>(), ob, wb);
+  });
+  return out;
+}
+
 at::Tensor hits_attn_forward(const at::Tensor& value, at::IntArrayRef heights, at::IntArrayRef widths,
                              const at::Tensor& cam, const at::Tensor& point, const at::Tensor& uv,
                              const at::Tensor& offsets, const at::Tensor& weights, bool logits) {
   const Geometry g = check_inputs(value, heights, widths, cam, point, uv, offsets, weights);
-  at::Tensor out = at::empty({g.K, g.H * g.D}, value.options());
-  if (g.K == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_forward", [&] {
-    OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
-                   point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
-                   offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
-                   out.data_ptr<scalar_t>());
-  });
-  return out;
+  return forward_pairs(g, value, cam, point, uv, offsets, weights, logits);
 }
 
 // The forward averaged over the pairs of each row r = point / group (inference: the decoder's
@@ -529,17 +539,8 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
   };
   check_bias(offset_bias, offsets.size(1), "offset_bias");
   check_bias(weight_bias, weights.size(1), "weight_bias");
-  at::Tensor per_pair = at::empty({g.K, g.H * g.D}, value.options());
-  if (g.K > 0) {
-    AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
-      const scalar_t* ob = offset_bias.has_value() ? offset_bias->data_ptr<scalar_t>() : nullptr;
-      const scalar_t* wb = weight_bias.has_value() ? weight_bias->data_ptr<scalar_t>() : nullptr;
-      OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
-                     point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
-                     offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
-                     per_pair.data_ptr<scalar_t>(), ob, wb);
-    });
-  }
+  const at::Tensor per_pair =
+      forward_pairs(g, value, cam, point, uv, offsets, weights, logits, offset_bias, weight_bias);
   const int64_t K = per_pair.size(0), HD = per_pair.size(1);
   at::Tensor out = at::empty({rows, HD}, value.options());
   const int64_t* pp = point.data_ptr<int64_t>();
