@@ -245,7 +245,7 @@ std::vector<int64_t> locality_order(const int64_t* cam, const T* uv, int64_t K, 
 template <typename T, int DC>
 inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t first, int64_t n,
                        const T* __restrict base, int64_t dn, T* __restrict dst, const SampleTaps<T>* next = nullptr,
-                       const T* next_base = nullptr) {
+                       const T* next_base = nullptr, T scale = T(1)) {
   constexpr int64_t kBuf = DC > 0 ? DC : 1;
   const int64_t D = DC > 0 ? DC : dn;
   if constexpr (DC > 0) {
@@ -268,7 +268,8 @@ inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t fi
         acc3[d] += c3 * v3[d];
       }
     }
-    for (int64_t d = 0; d < kBuf; ++d) dst[d] = (acc0[d] + acc1[d]) + (acc2[d] + acc3[d]);
+#pragma omp simd
+    for (int64_t d = 0; d < kBuf; ++d) dst[d] = ((acc0[d] + acc1[d]) + (acc2[d] + acc3[d])) * scale;
   } else {
     for (int64_t d = 0; d < D; ++d) dst[d] = 0;
     for (int64_t s = first; s < first + n; ++s) {
@@ -278,6 +279,7 @@ inline void gather_sum(const SampleTaps<T>& t, const T* __restrict a, int64_t fi
         for (int64_t d = 0; d < D; ++d) dst[d] += c * v[d];
       }
     }
+    for (int64_t d = 0; d < D; ++d) dst[d] *= scale;
   }
 }
 
@@ -324,6 +326,14 @@ inline void prefetch_taps(const SampleTaps<T>& t, int n, const T* base, int64_t 
   }
 }
 
+constexpr int64_t kRowsAhead = 4;
+
+template <typename T>
+inline void prefetch_row(const T* row, int64_t n) {
+  const char* p = reinterpret_cast<const char*>(row);
+  for (int64_t c = 0; c < (n * static_cast<int64_t>(sizeof(T)) + 63) / 64; ++c) __builtin_prefetch(p + 64 * c, 0, 1);
+}
+
 // DC > 0: the channel count known at compile time (vectorised inner loops); 0: runtime D.
 template <typename T, int DC>
 void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
@@ -355,6 +365,14 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
     taps_of(begin, taps[0]);
     for (int64_t i = begin; i < end; ++i) {
       SampleTaps<T>& t = taps[(i - begin) & 1];
+      // The offsets and logits rows of the pair kRowsAhead on: pairs run in image order, so
+      // their rows are random rows of a matrix larger than the cache, and waiting on each
+      // one cost a third of the kernel.
+      if (i + kRowsAhead < end) {
+        const int64_t q = point[order[i + kRowsAhead]];
+        prefetch_row(off + q * off_stride, 2 * n);
+        prefetch_row(prob + q * prob_stride, n);
+      }
       if (i + 1 < end) taps_of(i + 1, taps[(i + 1 - begin) & 1]);
       const int64_t k = order[i];
       const T* pr = prob + point[k] * prob_stride;
@@ -370,10 +388,7 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
       const T* next_base = more ? value + cam[order[i + 1]] * g.S * HD : nullptr;
       for (int64_t h = 0; h < g.H; ++h) {
         T* dst = out + k * HD + h * D;
-        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst, next, next_base);
-        if (logits) {
-          for (int64_t d = 0; d < D; ++d) dst[d] *= inv[h];
-        }
+        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst, next, next_base, inv[h]);
       }
     }
   });
