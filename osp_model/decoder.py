@@ -27,8 +27,15 @@ from .deformable_attention import (
     softmax_last,
 )
 from .deformable_attention import unpack_values as unpack_levels
-from .fused_attention import decoder_block, decoder_block_supported, hits_attention_mean
-from .geometry import Cameras, project_points
+from .fused_attention import (
+    decoder_block,
+    decoder_block_supported,
+    hit_pairs,
+    hit_pairs_supported,
+    hits_attention_mean,
+)
+from .fused_attention import locality_order as fused_locality_order
+from .geometry import DEPTH_EPS, Cameras, ego_to_camera, project_points
 from .position_encoding import PositionEncoder
 
 
@@ -45,9 +52,21 @@ class HitPairs:
     uv: torch.Tensor
 
 
-def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) -> HitPairs:
-    """Project flat points (Q, 3) of frames `frame` (Q,) into their frame's cameras."""
+def _extension_cameras(cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The extension's camera arguments: ego-to-camera rotations and translations, intrinsics."""
+    e2c = ego_to_camera(cameras.cam2ego)
+    return e2c[..., :3, :3], e2c[..., :3, 3], cameras.intrinsics
+
+
+def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, compiled: bool = False) -> HitPairs:
+    """Project flat points (Q, 3) of frames `frame` (Q,) into their frame's cameras.
+
+    `compiled`: build them in the CPU extension's one pass where it runs (inference; the
+    fused path), else with torch's ops; the pairs are the same, in the same order."""
     h, w = cameras.image_size
+    if compiled and hit_pairs_supported(points):
+        point, camera, uv = hit_pairs(points, frame, *_extension_cameras(cameras), (h, w), DEPTH_EPS)
+        return HitPairs(point, camera, uv)
     num_cams = cameras.num_cams
     pts_idx, cams_idx, uvs = [], [], []
     first = frame[:1]
@@ -325,6 +344,22 @@ class PointDecoder(nn.Module):
             m.attn.attention = path
         self.pos_encoder.attention = path
 
+    def _compiled(self, points: torch.Tensor) -> bool:
+        return attention_path(points.device, self.layers[0].attn.attention) == "fused"
+
+    def hit_pairs(self, points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) -> HitPairs:
+        """`make_hit_pairs` as this decoder's attention path builds them (compiled on fused)."""
+        return make_hit_pairs(points, frame, cameras, compiled=self._compiled(points))
+
+    def locality_order(self, points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) -> torch.Tensor | None:
+        """On the fused CPU path at inference, an order of the points (a permutation) in which
+        the attention kernel reads its rows in sequence (`fused_attention.locality_order`):
+        about a tenth faster at 20k PoIs. None elsewhere: any order is then as good."""
+        if not (self._compiled(points) and hit_pairs_supported(points)):
+            return None
+        h, w = cameras.image_size
+        return fused_locality_order(points, frame, *_extension_cameras(cameras), (h, w), DEPTH_EPS)
+
     def layer_step(
         self,
         i: int,
@@ -344,14 +379,14 @@ class PointDecoder(nn.Module):
         gpts = (points[:, None, :] + self.group_offsets(query).view(-1, m, 3)).reshape(-1, 3)
         gframe = frame.repeat_interleave(m) if m > 1 else frame
         # Gradients reach the offset layer through the sampling locations and the encoding.
-        gpairs = make_hit_pairs(gpts, gframe, memory.cameras)
+        gpairs = self.hit_pairs(gpts, gframe, memory.cameras)
         layer = self.group_layers[i] if self.group_layers is not None else self.layers[i]
         return layer(query, self.pos_encoder(gpts), gpairs, m, self._values_of(memory, i, True), shapes)
 
     def forward(self, points: torch.Tensor, frame: torch.Tensor, memory: DecoderMemory) -> list[torch.Tensor]:
         """Flat points (Q, 3) with frame indices (Q,) -> query features after each layer."""
         pos = self.pos_encoder(points)
-        pairs = make_hit_pairs(points, frame, memory.cameras)
+        pairs = self.hit_pairs(points, frame, memory.cameras)
         query = points.new_zeros(points.shape[0], self.cfg.embed_dim)  # content starts at zero
         outs = []
         for i in range(len(self.layers)):

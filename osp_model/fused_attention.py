@@ -5,6 +5,11 @@ path does with a gathered grid, grid_sample and a weighted sum: sampling locatio
 pair's image location plus the raw offsets of its point, the four bilinear taps of every
 sampling point, weighted and accumulated straight into the pair's output row.
 
+The same library holds the rest of the decoder's inference on CPU, where the profile put
+time: `csrc/decoder_block.cpp` (a layer's work after its attention, the position MLP and the
+point head, in row tiles) and `csrc/hit_pairs.cpp` (the (point, camera) hit pairs and the
+order of the points that lets the kernel read its rows in sequence).
+
 It is compiled ahead of time by `make setup` (`python -m osp_model.fused_attention build`)
 into the virtual environment, under a folder named by a hash of the source, the torch
 version, the flags and this CPU's instruction sets (it is built with -march=native).
@@ -25,7 +30,7 @@ from pathlib import Path
 import torch
 
 NAME = "osp_hits_attn"
-SOURCES = [Path(__file__).with_name("csrc") / name for name in ("hits_attn.cpp", "decoder_block.cpp")]
+SOURCES = [Path(__file__).with_name("csrc") / name for name in ("hits_attn.cpp", "decoder_block.cpp", "hit_pairs.cpp")]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
 
@@ -109,7 +114,7 @@ def _level_lists(level_shapes: Sequence[Sequence[int]]) -> tuple[list[int], list
     return [int(h) for h, _ in level_shapes], [int(w) for _, w in level_shapes]
 
 
-def _has_kernel(x: torch.Tensor, widths: tuple[int, int], known: frozenset) -> bool:
+def _has_kernel(x: torch.Tensor, widths: tuple[int, int] | int, known: frozenset) -> bool:
     """True where a tiled kernel runs: a float32 CPU tensor, widths it has, the extension loaded."""
     return x.dtype == torch.float32 and x.device.type == "cpu" and widths in known and _loaded()
 
@@ -295,12 +300,80 @@ def mlp2(x: torch.Tensor, first: torch.nn.Linear, second: torch.nn.Linear) -> to
     return torch.ops.osp.mlp2(x, first.weight, first.bias, second.weight, second.bias)
 
 
+def locality_order(
+    points: torch.Tensor,
+    frame: torch.Tensor,
+    rot: torch.Tensor,
+    trans: torch.Tensor,
+    intrinsics: torch.Tensor,
+    image_size: tuple[int, int],
+    eps: float,
+    cells: int = 32,
+) -> torch.Tensor:
+    """A permutation of the points (Q,) by frame, first camera that sees them and a cell of its
+    image: the attention kernel's own pair order, so that the rows it reads follow each other."""
+    _require()
+    h, w = image_size
+    return torch.ops.osp.locality_order(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), int(cells))
+
+
+# Embedding widths `point_head` has a kernel for (up to HEAD_MAX_CLASSES classes).
+HEAD_WIDTHS = frozenset({64, 32})
+HEAD_MAX_CLASSES = 32
+
+
+def point_head(x: torch.Tensor, mlp: torch.nn.Sequential) -> torch.Tensor | None:
+    """The point head's Linear-LN-ReLU-Linear-LN-ReLU-Linear in one call (inference, float32
+    CPU), or None where there is no kernel for its widths (the caller runs torch's ops)."""
+    first, norm1, _, second, norm2, _, last = mlp
+    if last.out_features > HEAD_MAX_CLASSES or not _has_kernel(x, first.in_features, HEAD_WIDTHS):
+        return None
+    return torch.ops.osp.point_head(
+        x,
+        first.weight,
+        first.bias,
+        norm1.weight,
+        norm1.bias,
+        float(norm1.eps),
+        second.weight,
+        second.bias,
+        norm2.weight,
+        norm2.bias,
+        float(norm2.eps),
+        last.weight,
+        last.bias,
+    )
+
+
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:
     """`position_encoding.sine_encoding` in one pass (no autograd): (..., 3) -> (..., 3F)."""
     _require()
     flat = normalized.reshape(-1, 3).contiguous()
     out = torch.ops.osp.sine_encoding(flat, dim_t.to(normalized.dtype).contiguous())
     return out.view(*normalized.shape[:-1], out.shape[-1])
+
+
+def hit_pairs_supported(points: torch.Tensor) -> bool:
+    """True where `hit_pairs` runs: float32 CPU points without autograd, the extension loaded."""
+    grad = torch.is_grad_enabled() and points.requires_grad
+    return points.dtype == torch.float32 and points.device.type == "cpu" and not grad and _loaded()
+
+
+def hit_pairs(
+    points: torch.Tensor,
+    frame: torch.Tensor,
+    rot: torch.Tensor,
+    trans: torch.Tensor,
+    intrinsics: torch.Tensor,
+    image_size: tuple[int, int],
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(point, flat camera, normalised uv) of every (point, camera) hit in one pass (inference):
+    what `decoder.make_hit_pairs` builds, in its order. rot (B, N, 3, 3) and trans (B, N, 3)
+    are the ego-to-camera transforms, intrinsics (B, N, 3, 3)."""
+    _require()
+    h, w = image_size
+    return torch.ops.osp.hit_pairs(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

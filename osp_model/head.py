@@ -20,6 +20,16 @@ class PointHead(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(embed_dim, num_classes),
         )
+        self.attention: str | None = None  # the decoder's path: on "fused", inference runs in the extension
 
     def forward(self, query: torch.Tensor) -> torch.Tensor:
+        if not torch.is_grad_enabled() and query.device.type == "cpu" and query.dim() == 2:
+            from .deformable_attention import attention_path
+
+            if attention_path(query.device, self.attention) == "fused":
+                from .fused_attention import point_head
+
+                out = point_head(query, self.mlp)
+                if out is not None:
+                    return out
         return self.mlp(query)

@@ -18,7 +18,7 @@ from torch import nn
 from . import backbone_runtime
 from .backbone import ImageBackbone
 from .config import OSPConfig
-from .decoder import DecoderMemory, PointDecoder, make_hit_pairs
+from .decoder import DecoderMemory, PointDecoder
 from .geometry import Cameras
 from .head import PointHead
 
@@ -105,6 +105,11 @@ class OSP(nn.Module):
         conf = torch.empty(n, dtype=torch.float32, device=device)
         exit_layer = torch.empty(n, dtype=torch.long, device=device)
         probs_out = torch.empty(n, c, device=device) if return_probs else None
+        # Each point's result is independent of the others: the decoder may run them in the
+        # order its kernels read memory best, and the results go back to the caller's order.
+        order = self.decoder.locality_order(pts, torch.full((n,), frame, device=device), memory.cameras)
+        if order is not None:
+            pts = pts[order]
         work = 0
         for start in range(0, n, chunk_size):
             if cancel is not None and cancel():
@@ -112,9 +117,10 @@ class OSP(nn.Module):
             sl = slice(start, min(n, start + chunk_size))
             p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold)
             cf, lb = p[0].max(-1)
-            labels[sl], conf[sl], exit_layer[sl] = lb, cf, p[1]
+            dst = sl if order is None else order[sl]
+            labels[dst], conf[dst], exit_layer[dst] = lb, cf, p[1]
             if probs_out is not None:
-                probs_out[sl] = p[0]
+                probs_out[dst] = p[0]
             work += w
         total = max(1, n * self.cfg.num_layers)
         return Prediction(labels, conf, exit_layer, work / total if n else 1.0, probs_out)
@@ -132,7 +138,7 @@ class OSP(nn.Module):
         pairs = None
         for i in range(num_layers):
             if pairs is None:  # the PoIs' own hits change only when gating lets points leave
-                pairs = make_hit_pairs(pts, frame_idx, memory.cameras)
+                pairs = dec.hit_pairs(pts, frame_idx, memory.cameras)
             query = dec.layer_step(i, query, pts, frame_idx, pos, pairs, memory)
             work += active.numel()
             if i < num_layers - 1 and threshold is None:
@@ -156,6 +162,7 @@ class OSP(nn.Module):
         """Run the decoder's attention on one path ("reference", "hits", "fused"; None: the
         OSP_ATTENTION variable, else fused where built); see deformable_attention.attention_path."""
         self.decoder.set_attention(path)
+        self.head.attention = path
 
     def set_backbone_runtime(self, name: str) -> str:
         """Run the backbone at inference as `backbone_runtime.BACKBONE_RUNTIMES` names it

@@ -197,6 +197,106 @@ def test_position_mlp_in_one_call_equals_torch() -> None:
 
 
 @needs_fused
+def test_compiled_hit_pairs_equal_torchs() -> None:
+    from osp_model.decoder import make_hit_pairs
+    from osp_model.rig import rig_arrays
+
+    k, t, hw = rig_arrays(384 / 1600)
+    one = Cameras.from_numpy(k, t, hw)
+    two = Cameras(torch.cat([one.intrinsics, one.intrinsics]), torch.cat([one.cam2ego, one.cam2ego.flip(1)]), hw)
+    gen = torch.Generator().manual_seed(3)
+    pts = (torch.rand(3000, 3, generator=gen) - 0.5) * torch.tensor([160.0, 160.0, 12.0])  # many beyond 40 m
+    pts[:5] = torch.tensor([[0.0, 0.0, 1.5]] * 5)  # at the cameras' centres: no depth
+    pts[5] = float("nan")
+    for cams, frame in (
+        (one, torch.zeros(3000, dtype=torch.long)),
+        (two, torch.randint(0, 2, (3000,), generator=gen)),  # frames interleaved
+        (one, torch.zeros(0, dtype=torch.long)),
+    ):
+        p = pts[: len(frame)]
+        with torch.inference_mode():
+            want = make_hit_pairs(p, frame, cams)
+            got = make_hit_pairs(p, frame, cams, compiled=True)
+        assert torch.equal(got.point, want.point) and torch.equal(got.camera, want.camera)
+        assert got.uv.shape == want.uv.shape and bool(((got.uv - want.uv).abs() < 1e-6).all())
+        assert len(frame) == 0 or 1000 < len(want.point) < 2 * len(frame)
+    with pytest.raises(RuntimeError, match="out of range"):
+        make_hit_pairs(pts[:4], torch.full((4,), 2), two, compiled=True)
+    grad = pts[:10].clone().requires_grad_(True)  # training: torch's pairs, differentiable uv
+    assert make_hit_pairs(grad, torch.zeros(10, dtype=torch.long), one, compiled=True).uv.requires_grad
+
+
+@needs_fused
+def test_locality_order_sorts_points_as_the_kernel_sorts_pairs() -> None:
+    from osp_model.decoder import _extension_cameras, make_hit_pairs
+    from osp_model.rig import rig_arrays
+
+    k, t, hw = rig_arrays(384 / 1600)
+    cams = Cameras.from_numpy(k, t, hw)
+    gen = torch.Generator().manual_seed(5)
+    pts = (torch.rand(4000, 3, generator=gen) - 0.5) * torch.tensor([120.0, 120.0, 10.0])
+    pts[:20, 2] = 60.0  # straight above the car: no camera sees them
+    frame = torch.zeros(4000, dtype=torch.long)
+    order = fused_attention.locality_order(pts, frame, *_extension_cameras(cams), hw, 1e-5)
+    assert torch.equal(order.sort().values, torch.arange(4000))  # a permutation
+    pairs = make_hit_pairs(pts, frame, cams)
+    cell = (pairs.camera * 32 + (pairs.uv[:, 1] * 32).long()) * 32 + (pairs.uv[:, 0] * 32).long()
+    first = torch.full((4000,), 6 * 32 * 32, dtype=torch.long).scatter_reduce(0, pairs.point, cell, "amin")
+    assert bool((first[order].diff() >= 0).all())  # by first camera, then cell
+    seen = int((first < 6 * 32 * 32).sum())
+    assert 1000 < seen < 3980
+    position = torch.empty(4000, dtype=torch.long).scatter_(0, order, torch.arange(4000))
+    assert bool((position[:20] >= seen).all())  # the unseen come last
+    unseen = order[seen:]
+    assert bool((unseen.diff() > 0).all())  # in their own order
+
+
+@needs_fused
+def test_predict_in_locality_order_returns_the_callers_order() -> None:
+    from osp_model.bench import rig_cameras
+
+    model = perturbed_tiny(seed=2)
+    model.set_attention("fused")
+    cams = rig_cameras(model.cfg, torch.device("cpu"))
+    torch.manual_seed(2)
+    pts = (torch.rand(3000, 3) - 0.5) * torch.tensor([100.0, 100.0, 8.0])
+    with torch.inference_mode():
+        memory = model.encode(torch.randn(1, 6, 3, *model.cfg.image_size), cams)
+        want = model.decode(memory, pts[None])[-1][0].softmax(-1)  # the caller's order throughout
+    assert not torch.equal(
+        model.decoder.locality_order(pts, torch.zeros(3000, dtype=torch.long), cams), torch.arange(3000)
+    )
+    got = model.predict(memory, pts, chunk_size=1000, return_probs=True)
+    assert (got.probs - want).abs().max() < 1e-5
+    assert torch.equal(got.labels, want.argmax(-1)) and len(set(got.labels.tolist())) > 1
+
+
+@needs_fused
+@pytest.mark.parametrize(("embed", "classes"), [(64, 18), (32, 5)])
+def test_point_head_in_one_call_equals_torch(embed: int, classes: int) -> None:
+    from osp_model.head import PointHead
+
+    torch.manual_seed(1)
+    head = PointHead(embed, classes).eval()
+    with torch.no_grad():
+        for m in head.mlp:
+            if isinstance(m, torch.nn.LayerNorm):  # not the identity they start as
+                m.weight.normal_(1, 0.2)
+                m.bias.normal_(0, 0.2)
+    x = torch.randn(77, embed)  # full and partial tiles
+    with torch.inference_mode():
+        head.attention = "hits"
+        want = head(x)
+        head.attention = "fused"
+        got = head(x)
+    assert got.shape == (77, classes) and want.abs().max() > 0.5
+    assert (got - want).abs().max() < 1e-5
+    assert fused_attention.point_head(torch.zeros(0, embed), head.mlp).shape == (0, classes)
+    assert fused_attention.point_head(torch.zeros(3, 48), PointHead(48, 18).mlp) is None  # torch's ops
+    assert fused_attention.point_head(torch.zeros(3, 64), PointHead(64, 40).mlp) is None
+
+
+@needs_fused
 def test_fused_rejects_bad_input() -> None:
     value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):

@@ -23,13 +23,16 @@
 
 namespace {
 
-constexpr int64_t kTile = 32;  // rows per tile: 32 x 128 floats of hidden units is 16 KB
+// Rows per tile: 36 x 128 floats of hidden units is 18 KB, and 36 rows are six register
+// blocks of six (a remainder runs one row at a time, at a quarter of the speed).
+constexpr int64_t kTile = 36;
 
 // C[r, :] = A[r, :] @ BT (+ bias) (+ add[r, :]), optionally relu'd, for `rows` rows;
-// BT is (K, N) row-major (the weight transposed), N a multiple of 16 on the AVX-512 path.
+// BT is (K, N) of a row-major matrix with rows ldb apart (the weight transposed, or a band of
+// its columns), N a multiple of 16 on the AVX-512 path.
 template <int N, int RB>
 inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, const float* bias,
-                       const float* add, int64_t ldadd, bool relu, float* C, int64_t ldc) {
+                       const float* add, int64_t ldadd, bool relu, float* C, int64_t ldc, int64_t ldb = N) {
 #ifdef __AVX512F__
   constexpr int NV = N / 16;
   __m512 acc[RB][NV];
@@ -42,7 +45,7 @@ inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, 
   }
   for (int64_t k = 0; k < K; ++k) {
     __m512 b[NV];
-    for (int j = 0; j < NV; ++j) b[j] = _mm512_loadu_ps(BT + k * N + 16 * j);
+    for (int j = 0; j < NV; ++j) b[j] = _mm512_loadu_ps(BT + k * ldb + 16 * j);
     for (int r = 0; r < RB; ++r) {
       const __m512 a = _mm512_set1_ps(A[r * lda + k]);
       for (int j = 0; j < NV; ++j) acc[r][j] = _mm512_fmadd_ps(a, b[j], acc[r][j]);
@@ -61,7 +64,7 @@ inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, 
     for (int64_t n = 0; n < N; ++n) c[n] = bias[n] + (add != nullptr ? add[r * ldadd + n] : 0.f);
     for (int64_t k = 0; k < K; ++k) {
       const float a = A[r * lda + k];
-      const float* b = BT + k * N;
+      const float* b = BT + k * ldb;
 #pragma omp simd
       for (int64_t n = 0; n < N; ++n) c[n] += a * b[n];
     }
@@ -76,13 +79,13 @@ inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, 
 // remainder one row at a time.
 template <int N, int RB>
 void gemm_rows(const float* A, int64_t lda, int64_t rows, int64_t K, const float* BT, const float* bias,
-               const float* add, int64_t ldadd, bool relu, float* C, int64_t ldc) {
+               const float* add, int64_t ldadd, bool relu, float* C, int64_t ldc, int64_t ldb = N) {
   int64_t r = 0;
   for (; r + RB <= rows; r += RB) {
-    gemm_block<N, RB>(A + r * lda, lda, K, BT, bias, add ? add + r * ldadd : nullptr, ldadd, relu, C + r * ldc, ldc);
+    gemm_block<N, RB>(A + r * lda, lda, K, BT, bias, add ? add + r * ldadd : nullptr, ldadd, relu, C + r * ldc, ldc, ldb);
   }
   for (; r < rows; ++r) {
-    gemm_block<N, 1>(A + r * lda, lda, K, BT, bias, add ? add + r * ldadd : nullptr, ldadd, relu, C + r * ldc, ldc);
+    gemm_block<N, 1>(A + r * lda, lda, K, BT, bias, add ? add + r * ldadd : nullptr, ldadd, relu, C + r * ldc, ldc, ldb);
   }
 }
 
@@ -107,19 +110,29 @@ inline void layer_norm_rows(const float* x, int64_t rows, int64_t E, const float
   }
 }
 
+inline void relu_rows(float* x, int64_t n) {
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) x[i] = x[i] > 0.f ? x[i] : 0.f;
+}
+
 at::Tensor transposed(const at::Tensor& w) { return w.t().contiguous(); }
 
 template <int E, int F>
 void block_kernel(const float* mean, const float* query, const float* woT, const float* bo, const float* g1,
                   const float* be1, double eps1, const float* w1T, const float* b1, const float* w2T,
                   const float* b2, const float* g2, const float* be2, double eps2, int64_t Q, float* out) {
+  static_assert(F % E == 0, "the hidden layer runs in bands of E columns");
   at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
     std::vector<float> a(kTile * E), x(kTile * E), h(kTile * F), y(kTile * E);
     for (int64_t t = t0; t < t1; ++t) {
       const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
       gemm_rows<E, 6>(mean + r0 * E, E, rows, E, woT, bo, query + r0 * E, E, false, a.data(), E);
       layer_norm_rows(a.data(), rows, E, g1, be1, eps1, x.data(), E);
-      gemm_rows<F, 2>(x.data(), E, rows, E, w1T, b1, nullptr, 0, true, h.data(), F);
+      // The hidden layer in bands of E columns: six rows of E / 16 accumulators each fit the
+      // registers, where all F columns allowed only two rows per block.
+      for (int j = 0; j < F / E; ++j) {
+        gemm_rows<E, 6>(x.data(), E, rows, E, w1T + j * E, b1 + j * E, nullptr, 0, true, h.data() + j * E, F, F);
+      }
       gemm_rows<E, 6>(h.data(), F, rows, F, w2T, b2, x.data(), E, false, y.data(), E);
       layer_norm_rows(y.data(), rows, E, g2, be2, eps2, out + r0 * E, E);
     }
@@ -216,6 +229,66 @@ at::Tensor mlp2(const at::Tensor& x_in, const at::Tensor& w1, const at::Tensor& 
   return out;
 }
 
+// The point head, relu(LN2(relu(LN1(x @ W1^T + b1)) @ W2^T + b2)) @ W3^T + b3, in tiles. The
+// classes' layer has its columns padded with zeros to NC, a multiple of 16 (18 Occ3D classes:
+// 32), and only the first `classes` of them are written out.
+template <int E, int NC>
+void head_kernel(const float* x, const float* w1T, const float* b1, const float* g1, const float* be1, double eps1,
+                 const float* w2T, const float* b2, const float* g2, const float* be2, double eps2, const float* w3T,
+                 const float* b3, int64_t classes, int64_t Q, float* out) {
+  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
+    std::vector<float> a(kTile * E), y(kTile * E), z(kTile * NC);
+    for (int64_t t = t0; t < t1; ++t) {
+      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
+      gemm_rows<E, 6>(x + r0 * E, E, rows, E, w1T, b1, nullptr, 0, false, a.data(), E);
+      layer_norm_rows(a.data(), rows, E, g1, be1, eps1, y.data(), E);
+      relu_rows(y.data(), rows * E);
+      gemm_rows<E, 6>(y.data(), E, rows, E, w2T, b2, nullptr, 0, false, a.data(), E);
+      layer_norm_rows(a.data(), rows, E, g2, be2, eps2, y.data(), E);
+      relu_rows(y.data(), rows * E);
+      gemm_rows<NC, 6>(y.data(), E, rows, E, w3T, b3, nullptr, 0, false, z.data(), NC);
+      for (int64_t r = 0; r < rows; ++r) std::copy(z.data() + r * NC, z.data() + r * NC + classes, out + (r0 + r) * classes);
+    }
+  });
+}
+
+at::Tensor point_head(const at::Tensor& x_in, const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& g1,
+                      const at::Tensor& be1, double eps1, const at::Tensor& w2, const at::Tensor& b2,
+                      const at::Tensor& g2, const at::Tensor& be2, double eps2, const at::Tensor& w3,
+                      const at::Tensor& b3) {
+  TORCH_CHECK(x_in.dim() == 2 && x_in.scalar_type() == at::kFloat, "x must be a float32 (Q, E) tensor");
+  const int64_t Q = x_in.size(0), E = x_in.size(1), classes = w3.size(0);
+  check_matrix(w1, E, E, "the head's first weight");
+  check_matrix(w2, E, E, "the head's second weight");
+  check_matrix(w3, classes, E, "the head's class weight");
+  for (const auto* v : {&b1, &g1, &be1, &b2, &g2, &be2}) check_vector(*v, E, "a head bias or LayerNorm parameter");
+  check_vector(b3, classes, "the head's class bias");
+  constexpr int64_t NC = 32;
+  TORCH_CHECK(classes >= 1 && classes <= NC, "point_head has a kernel for 1 to ", NC, " classes, not ", classes);
+  const at::Tensor x = x_in.contiguous(), w1T = transposed(w1), w2T = transposed(w2);
+  at::Tensor w3T = at::zeros({E, NC}, x.options()), b3p = at::zeros({NC}, x.options());
+  w3T.narrow(1, 0, classes).copy_(w3.t());
+  b3p.narrow(0, 0, classes).copy_(b3);
+  const at::Tensor c_b1 = b1.contiguous(), c_g1 = g1.contiguous(), c_be1 = be1.contiguous();
+  const at::Tensor c_b2 = b2.contiguous(), c_g2 = g2.contiguous(), c_be2 = be2.contiguous();
+  at::Tensor out = at::empty({Q, classes}, x.options());
+  if (Q == 0) return out;
+  auto run = [&](auto kernel) {
+    kernel(x.data_ptr<float>(), w1T.data_ptr<float>(), c_b1.data_ptr<float>(), c_g1.data_ptr<float>(),
+           c_be1.data_ptr<float>(), eps1, w2T.data_ptr<float>(), c_b2.data_ptr<float>(), c_g2.data_ptr<float>(),
+           c_be2.data_ptr<float>(), eps2, w3T.data_ptr<float>(), b3p.data_ptr<float>(), classes, Q,
+           out.data_ptr<float>());
+  };
+  if (E == 64) {
+    run(head_kernel<64, NC>);
+  } else if (E == 32) {
+    run(head_kernel<32, NC>);
+  } else {
+    TORCH_CHECK(false, "point_head has no kernel for embed_dim ", E);
+  }
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(osp, m) {
@@ -223,9 +296,13 @@ TORCH_LIBRARY_FRAGMENT(osp, m) {
       "decoder_block(Tensor mean, Tensor query, Tensor wo, Tensor bo, Tensor g1, Tensor be1, float eps1, Tensor w1, "
       "Tensor b1, Tensor w2, Tensor b2, Tensor g2, Tensor be2, float eps2) -> Tensor");
   m.def("mlp2(Tensor x, Tensor w1, Tensor b1, Tensor w2, Tensor b2) -> Tensor");
+  m.def(
+      "point_head(Tensor x, Tensor w1, Tensor b1, Tensor g1, Tensor be1, float eps1, Tensor w2, Tensor b2, Tensor g2, "
+      "Tensor be2, float eps2, Tensor w3, Tensor b3) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(osp, CPU, m) {
   m.impl("decoder_block", &decoder_block);
   m.impl("mlp2", &mlp2);
+  m.impl("point_head", &point_head);
 }
