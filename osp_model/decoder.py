@@ -33,6 +33,7 @@ from .fused_attention import (
     hit_pairs,
     hit_pairs_supported,
     hits_attention_mean,
+    sum_linear,
 )
 from .fused_attention import locality_order as fused_locality_order
 from .geometry import DEPTH_EPS, Cameras, ego_to_camera, project_points
@@ -166,9 +167,17 @@ class PointCrossAttention(nn.Module):
         output projection, from one kernel call; None on any other path (or with autograd)."""
         if torch.is_grad_enabled() or query.is_cuda or attention_path(query.device, self.attention) != "fused":
             return None
-        q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
         packed = values if isinstance(values, torch.Tensor) else pack_values(values)
-        return self._sample_fused(q_in, pairs, packed, level_shapes, (group, query.shape[0]))
+        weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
+        if both is None:
+            q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
+            both = torch.mm(q_in, weight.t())
+        # The kernel adds the biases (no broadcast copy of them) and averages each row's pairs.
+        n_off = self.sampling_offsets.out_features
+        args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
+        biases = (self.sampling_offsets.bias, self.attention_weights.bias)
+        return hits_attention_mean(*args, True, group, query.shape[0], *biases)
 
     def _sample_fused(
         self,
@@ -176,19 +185,12 @@ class PointCrossAttention(nn.Module):
         pairs: HitPairs,
         packed: torch.Tensor,
         level_shapes: list[tuple[int, int]],
-        mean_rows: tuple[int, int] | None = None,
     ) -> torch.Tensor:
         # One matmul for the offsets and the attention logits. The kernel takes both raw
         # (offsets in level pixels, logits before their softmax) and reads each pair's rows
-        # itself: no per-pair copies. mean_rows (group, rows): the per-row mean instead of
-        # the per-pair rows (inference).
+        # itself: no per-pair copies.
         n_off = self.sampling_offsets.out_features
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
-        if mean_rows is not None:  # the kernel adds the biases: no broadcast copy of them
-            both = torch.mm(q_in, weight.t())
-            args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
-            biases = (self.sampling_offsets.bias, self.attention_weights.bias)
-            return hits_attention_mean(*args, True, *mean_rows, *biases)
         bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
         both = F.linear(q_in, weight, bias)
         args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])

@@ -317,8 +317,8 @@ def locality_order(
     return torch.ops.osp.locality_order(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), int(cells))
 
 
-# Embedding widths `point_head` has a kernel for (up to HEAD_MAX_CLASSES classes).
-HEAD_WIDTHS = frozenset({64, 32})
+# Embedding widths `point_head` and `sum_linear` have kernels for (the head: up to HEAD_MAX_CLASSES classes).
+EMBED_WIDTHS = frozenset({64, 32})
 HEAD_MAX_CLASSES = 32
 
 
@@ -326,7 +326,7 @@ def point_head(x: torch.Tensor, mlp: torch.nn.Sequential) -> torch.Tensor | None
     """The point head's Linear-LN-ReLU-Linear-LN-ReLU-Linear in one call (inference, float32
     CPU), or None where there is no kernel for its widths (the caller runs torch's ops)."""
     first, norm1, _, second, norm2, _, last = mlp
-    if last.out_features > HEAD_MAX_CLASSES or not _has_kernel(x, first.in_features, HEAD_WIDTHS):
+    if last.out_features > HEAD_MAX_CLASSES or not _has_kernel(x, first.in_features, EMBED_WIDTHS):
         return None
     return torch.ops.osp.point_head(
         x,
@@ -343,6 +343,14 @@ def point_head(x: torch.Tensor, mlp: torch.nn.Sequential) -> torch.Tensor | None
         last.weight,
         last.bias,
     )
+
+
+def sum_linear(x: torch.Tensor, y: torch.Tensor, weight: torch.Tensor) -> torch.Tensor | None:
+    """(x + y) @ weight^T in one call without the sum written out (inference, float32 CPU), or
+    None where there is no kernel (widths 64 or 32 in, a multiple of 16 out)."""
+    if weight.shape[0] % 16 or weight.dtype != torch.float32 or not _has_kernel(x, x.shape[-1], EMBED_WIDTHS):
+        return None
+    return torch.ops.osp.sum_linear(x, y, weight)
 
 
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:

@@ -297,6 +297,19 @@ def test_point_head_in_one_call_equals_torch(embed: int, classes: int) -> None:
 
 
 @needs_fused
+def test_sum_linear_equals_the_matmul_of_the_sum() -> None:
+    torch.manual_seed(4)
+    for width, out in ((64, 144), (32, 48), (64, 16)):
+        x, y, w = torch.randn(83, width), torch.randn(83, width), torch.randn(out, width)
+        got = fused_attention.sum_linear(x, y, w)
+        assert got.shape == (83, out)
+        assert (got - (x + y) @ w.t()).abs().max() < 1e-4 * w.abs().sum(1).max()
+    assert fused_attention.sum_linear(torch.zeros(0, 64), torch.zeros(0, 64), w.new_zeros(32, 64)).shape == (0, 32)
+    assert fused_attention.sum_linear(x, y, torch.zeros(40, 64)) is None  # not a multiple of 16
+    assert fused_attention.sum_linear(torch.zeros(2, 48), torch.zeros(2, 48), torch.zeros(16, 48)) is None
+
+
+@needs_fused
 def test_fused_rejects_bad_input() -> None:
     value, shapes, cam, point, uv, offsets, weights = pairs()
     with pytest.raises(RuntimeError, match="level shapes"):
