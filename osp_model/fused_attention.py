@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import sys
 import threading
 from collections.abc import Sequence
@@ -134,7 +135,19 @@ def build(verbose: bool = False) -> Path:
         is_python_module=False,
         verbose=verbose,
     )
+    _drop_stale_builds()
     return library_path()
+
+
+def _drop_stale_builds() -> None:
+    """Remove the builds of other sources (named by their hash) beside this one in the
+    environment: none of them can load. A shared OSP_EXT_DIR may hold other checkouts' builds."""
+    if os.environ.get("OSP_EXT_DIR"):
+        return
+    out = build_dir()
+    for old in out.parent.glob(f"{NAME}-*"):
+        if old != out and old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
 
 
 class _HitsAttention(torch.autograd.Function):
@@ -398,6 +411,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"osp extension: {status()}")
         return 0 if load() else 1
     if library_path().exists():
+        _drop_stale_builds()
         print(f"osp extension: up to date ({library_path()})")
         return 0
     t = time.perf_counter()
