@@ -393,7 +393,10 @@ def table_backbone_split(ctx: BenchContext) -> Table:
         "runtime and attention path)",
         ["preset", "input", "backbone runtime", "PoIs", "backbone + value maps (s)", "decoder (s)", "decoder share"],
     )
-    for name in ("tiny", "paper_r101"):
+    # --quick on CPU: tiny only (one paper_r101 backbone pass at 1600x928 takes 30-35 s on two
+    # cores, most of it the deformable convolutions in torch's ops, bf16 or not).
+    presets = ("tiny",) if ctx.quick and ctx.device.type == "cpu" else ("tiny", "paper_r101")
+    for name in presets:
         cfg = get_preset(name)
         torch.manual_seed(0)
         model = OSP(cfg).eval().to(ctx.device)
@@ -403,7 +406,7 @@ def table_backbone_split(ctx: BenchContext) -> Table:
         n = 20000 if not (ctx.quick and name == "paper_r101") else 8000
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = ctx.repeats if name == "tiny" else (1 if ctx.quick else max(1, ctx.repeats // 2))
-        warm = 0 if (ctx.quick and name == "paper_r101") else 1  # one r101 pass is ~17 s on 2 cores
+        warm = 0 if (ctx.quick and name == "paper_r101") else 1
         with torch.inference_mode():
             t_enc, memory = timed_result(partial(model.encode, images, cams), reps, ctx.device, warmup=warm)
             t_dec = timed(partial(model.predict, memory, pts), reps, ctx.device, warmup=1)
@@ -419,10 +422,10 @@ def table_backbone_split(ctx: BenchContext) -> Table:
             ]
         )
         model = memory = None  # free the large preset before the next
-    if ctx.quick:
-        t.notes.append(
-            "--quick: paper_r101 at 8,000 PoIs and one backbone pass without warm-up (a pass is ~17 s on 2 cores)"
-        )
+    if ctx.quick and "paper_r101" not in presets:
+        t.notes.append("--quick on CPU: tiny only (a paper_r101 backbone pass at 1600x928 is 30-35 s on 2 cores)")
+    elif ctx.quick:
+        t.notes.append("--quick: paper_r101 at 8,000 PoIs and one backbone pass without warm-up")
     return t
 
 
