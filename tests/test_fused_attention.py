@@ -8,10 +8,13 @@ test-fast` in .ci/run.
 
 from __future__ import annotations
 
+import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -32,6 +35,7 @@ from osp_model.model import OSP
 
 from helpers.attention import pairs, perturbed_tiny, reference
 
+TESTS = Path(__file__).resolve().parent
 PATHS = [p for p in ATTENTION_PATHS if p != "fused" or fused_available()]
 # Skips only where the extension cannot be there (no compiler, or the deliberate
 # OSP_NO_EXTENSION run): `test_extension_is_built_where_a_compiler_is` fails a missing build.
@@ -386,6 +390,31 @@ def test_extension_is_built_where_a_compiler_is() -> None:
         assert fused_attention.library_path().is_file()
     else:
         assert attention_path("cpu") == "hits"
+
+
+@pytest.mark.slow  # a build of the extension (~30-70 s)
+@pytest.mark.skipif(
+    platform.machine() not in ("x86_64", "AMD64")
+    or shutil.which("gcc") is None
+    or bool(os.environ.get("OSP_NO_EXTENSION")),
+    reason="the portable build targets x86-64-v3 with gcc",
+)
+def test_extension_without_avx512_equals_torch(tmp_path) -> None:
+    # The fallbacks other CPUs run (plain loops where AVX-512 is absent), built and compared.
+    env = dict(os.environ, OSP_EXT_DIR=str(tmp_path), PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent)]))
+    res = subprocess.run(
+        [sys.executable, str(TESTS / "helpers" / "portable_build.py")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    diffs = json.loads(res.stdout.strip().splitlines()[-1])
+    assert diffs["logit_scale"] > 0.5
+    assert diffs["head"] < 1e-5 and diffs["sum_linear"] < 1e-3 and diffs["hit_pairs_uv"] < 1e-6
+    assert diffs["decoder_logits"] < 1e-4 and diffs["predict_probs"] < 1e-5
+    assert any(p.name.endswith(".so") for p in tmp_path.rglob("*"))  # built where the test said
 
 
 @pytest.mark.slow  # several seconds of model work: `make test` runs it, `make test-fast` does not
