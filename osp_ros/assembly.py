@@ -22,6 +22,7 @@ from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
+from .topics import NODE_NAME
 from .transforms import norm_frame
 
 __all__ = [
@@ -44,7 +45,6 @@ __all__ = [
     "result_to_cloud",
 ]
 
-NODE_NAME = "occupancy_node"
 _RCLPY_PARAMS = {"use_sim_time", "start_type_description_service", CLASS_NAMES_PARAM}  # not ours to set
 _RCLPY_PREFIXES = ("qos_overrides.",)  # rclpy's QoSOverridingOptions parameters
 

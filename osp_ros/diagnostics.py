@@ -35,6 +35,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
 from .camera_health import camera_level, is_silent, node_level, node_message
+from .topics import NODE_NAME
 
 __all__ = ["CameraStatus", "DiagnosticsBuilder", "NodeCounters", "NodeStatus", "RateMeter", "camera_level"]
 
@@ -159,7 +160,7 @@ def _motion_value(st: NodeStatus) -> str:
 class DiagnosticsBuilder:
     """Builds DiagnosticArrays; remembers the last report's counters to see what is new."""
 
-    def __init__(self, node_name: str = "occupancy_node", hardware_id: str = "") -> None:
+    def __init__(self, node_name: str = NODE_NAME, hardware_id: str = "") -> None:
         self.node_name = node_name
         self.hardware_id = hardware_id or node_name
         self._prev_dropped: Counter = Counter()

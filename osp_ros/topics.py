@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = [
+    "NODE_NAME",
     "CameraTopics",
     "PRESETS",
     "Remapper",
@@ -50,6 +51,9 @@ __all__ = [
     "preset_remaps",
     "remap_args",
 ]
+
+# The node's default name (`occupancy_node`, the entry point's too): `~` expands under it.
+NODE_NAME = "occupancy_node"
 
 PRESETS = ("none", "nuscenes", "autoware")
 CLOUD_NAME = "~/occupancy"
@@ -168,9 +172,7 @@ class Remapper:
     other than `~` are not supported here (the node itself, under rcl, supports them all).
     """
 
-    def __init__(
-        self, rules: Iterable[tuple[str, str]] = (), node_name: str = "occupancy_node", namespace: str = "/"
-    ) -> None:
+    def __init__(self, rules: Iterable[tuple[str, str]] = (), node_name: str = NODE_NAME, namespace: str = "/") -> None:
         self.node_name = node_name
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
         self.rules = [(self.expand(a), self.expand(b)) for a, b in rules]
