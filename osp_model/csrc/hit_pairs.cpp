@@ -6,7 +6,8 @@
 // `geometry.project_points`: camera = R p + t (R, t ego-to-camera), pixel = K camera,
 // (u, v) = pixel[:2] / max(depth, eps); a hit has depth > eps, 0 <= u < W and 0 <= v < H.
 // Pairs come sorted by flat camera (frame * cameras + camera), then by point, as nonzero
-// gives them, with (u / W, v / H).
+// gives them, with (u / W, v / H). `locality_order`, from the same projection, is the order
+// `OSP.predict` runs its points in.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
