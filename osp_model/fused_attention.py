@@ -330,6 +330,23 @@ def locality_order(
     return torch.ops.osp.locality_order(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), int(cells))
 
 
+def visible_any(
+    points: torch.Tensor,
+    frame: torch.Tensor,
+    rot: torch.Tensor,
+    trans: torch.Tensor,
+    intrinsics: torch.Tensor,
+    image_size: tuple[int, int],
+    eps: float,
+    limits: torch.Tensor,
+) -> torch.Tensor:
+    """(Q,) bool: some camera of its frame sees the point inside `limits` (B * N, 2), the
+    (height, width) of each camera's picture within the image (the rest is padding)."""
+    _require()
+    h, w = image_size
+    return torch.ops.osp.visible_any(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), limits)
+
+
 # Embedding widths `point_head` and `sum_linear` have kernels for (the head: up to HEAD_MAX_CLASSES classes).
 EMBED_WIDTHS = frozenset({64, 32})
 HEAD_MAX_CLASSES = 32

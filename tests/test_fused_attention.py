@@ -413,7 +413,8 @@ def test_extension_without_avx512_equals_torch(tmp_path) -> None:
     diffs = json.loads(res.stdout.strip().splitlines()[-1])
     assert diffs["logit_scale"] > 0.5
     assert diffs["head"] < 1e-5 and diffs["sum_linear"] < 1e-3 and diffs["hit_pairs_uv"] < 1e-6
-    assert diffs["decoder_logits"] < 1e-4 and diffs["predict_probs"] < 1e-5
+    assert diffs["decoder_logits"] < 1e-4 and diffs["predict_probs"] < 1e-5 and diffs["visible_any_mismatches"] == 0
+    assert 100 < diffs["visible_count"] < 3000
     assert any(p.name.endswith(".so") for p in tmp_path.rglob("*"))  # built where the test said
 
 

@@ -20,6 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sensor_msgs.msg import CompressedImage
 
+from osp_model import fused_attention
 from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
 from osp_model.model import OSP
@@ -582,3 +583,23 @@ def test_pipeline_query_stamps_and_points(query_pipe, stamp, tolerance, coords) 
         assert np.isfinite(res.confidence).all() and ((res.confidence >= 0) & (res.confidence <= 1)).all()
     assert pipe.cached_stamps() == [10 * S, 11 * S, 13 * S]
     np.testing.assert_array_equal(pipe.query(Q, 11 * S).labels, ref[11 * S])  # still answers
+
+
+@pytest.mark.skipif(not fused_attention.load(), reason=f"CPU extension: {fused_attention.status()}")
+def test_compiled_frustum_test_equals_torchs(monkeypatch) -> None:
+    # The observed mask of every set whose cameras moved (and of every query): one compiled
+    # pass where the extension is, torch's projection elsewhere; the same points either way.
+    from osp_model.rig import rig_arrays
+
+    k, t, hw = rig_arrays(384 / 1600)
+    cams = Cameras.from_numpy(k, t, hw)
+    gen = np.random.default_rng(7)
+    pts = (gen.random((20000, 3), dtype=np.float32) - 0.5) * np.array([120, 120, 10], np.float32)
+    content = tuple((hw[0] - 9 * i, hw[1] - 31 * i) for i in range(6))  # pictures padded alike and not
+    got = OccupancyPipeline._hit_any(pts, cams, content)
+    monkeypatch.setattr(fused_attention, "hit_pairs_supported", lambda points: False)
+    want = OccupancyPipeline._hit_any(pts, cams, content)
+    assert got.dtype == want.dtype == bool and 5000 < int(want.sum()) < 19000
+    assert np.array_equal(got, want)
+    narrower = OccupancyPipeline._hit_any(pts, cams, tuple((h // 2, w // 2) for h, w in content))
+    assert int(narrower.sum()) < int(want.sum())

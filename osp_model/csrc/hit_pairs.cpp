@@ -28,7 +28,7 @@ struct Projected {
 
 Projected project(const at::Tensor& points_in, const at::Tensor& frame_in, const at::Tensor& rot_in,
                   const at::Tensor& trans_in, const at::Tensor& intrinsics_in, int64_t height, int64_t width,
-                  double eps) {
+                  double eps, const float* limit_hw = nullptr) {
   TORCH_CHECK(points_in.dim() == 2 && points_in.size(1) == 3 && points_in.scalar_type() == at::kFloat,
               "points must be a float32 (Q, 3) tensor");
   TORCH_CHECK(frame_in.dim() == 1 && frame_in.size(0) == points_in.size(0) && frame_in.scalar_type() == at::kLong,
@@ -64,6 +64,10 @@ Projected project(const at::Tensor& points_in, const at::Tensor& frame_in, const
       std::copy(R + 9 * c, R + 9 * c + 9, r);
       std::copy(T + 3 * c, T + 3 * c + 3, t);
       std::copy(K + 9 * c, K + 9 * c + 6, k);
+      // A camera's limits (limit_hw: (height, width) per flat camera) narrow the image to the
+      // part its picture fills; u < min(W, w) is u < W and u < w.
+      const float lw = limit_hw != nullptr ? std::min(fw, limit_hw[2 * c + 1]) : fw;
+      const float lh = limit_hw != nullptr ? std::min(fh, limit_hw[2 * c]) : fh;
       uint8_t* __restrict hc = pr.hit.data() + c * Q;
       float* __restrict uc = pr.un.data() + c * Q;
       float* __restrict vc = pr.vn.data() + c * Q;
@@ -77,7 +81,7 @@ Projected project(const at::Tensor& points_in, const at::Tensor& frame_in, const
         const float py = cx * k[3] + cy * k[4] + cz * k[5];
         const float safe = cz > fe ? cz : fe;
         const float u = px / safe, v = py / safe;
-        const bool in = fr[q] == b && cz > fe && u >= 0.f && u < fw && v >= 0.f && v < fh;
+        const bool in = fr[q] == b && cz > fe && u >= 0.f && u < lw && v >= 0.f && v < lh;
         hc[q] = in ? 1 : 0;
         uc[q] = u / fw;
         vc[q] = v / fh;
@@ -159,6 +163,26 @@ at::Tensor locality_order(const at::Tensor& points, const at::Tensor& frame, con
   return order;
 }
 
+// Whether any camera sees each point (Q,) bool, inside the part of the image its picture fills:
+// `limits` (B * N, 2) float32, the (height, width) of each flat camera's content. The node's
+// frustum test of its PoIs, run on every set whose cameras ego motion moved.
+at::Tensor visible_any(const at::Tensor& points, const at::Tensor& frame, const at::Tensor& rot,
+                       const at::Tensor& trans, const at::Tensor& intrinsics, int64_t height, int64_t width,
+                       double eps, const at::Tensor& limits_in) {
+  TORCH_CHECK(limits_in.dim() == 2 && limits_in.size(0) == rot.size(0) * rot.size(1) && limits_in.size(1) == 2 &&
+                  limits_in.scalar_type() == at::kFloat,
+              "limits must be a float32 (B * N, 2) tensor of (height, width) per camera");
+  const at::Tensor limits = limits_in.contiguous();
+  const Projected pr = project(points, frame, rot, trans, intrinsics, height, width, eps, limits.data_ptr<float>());
+  at::Tensor out = at::zeros({pr.Q}, points.options().dtype(at::kBool));
+  bool* o = out.data_ptr<bool>();
+  for (int64_t c = 0; c < pr.C; ++c) {
+    const uint8_t* hc = pr.hit.data() + c * pr.Q;
+    for (int64_t q = 0; q < pr.Q; ++q) o[q] = o[q] || hc[q];
+  }
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(osp, m) {
@@ -168,9 +192,13 @@ TORCH_LIBRARY_FRAGMENT(osp, m) {
   m.def(
       "locality_order(Tensor points, Tensor frame, Tensor rot, Tensor trans, Tensor intrinsics, int height, "
       "int width, float eps, int cells) -> Tensor");
+  m.def(
+      "visible_any(Tensor points, Tensor frame, Tensor rot, Tensor trans, Tensor intrinsics, int height, int width, "
+      "float eps, Tensor limits) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(osp, CPU, m) {
   m.impl("hit_pairs", &hit_pairs);
   m.impl("locality_order", &locality_order);
+  m.impl("visible_any", &visible_any);
 }
