@@ -36,7 +36,7 @@ from .fused_attention import (
     sum_linear,
 )
 from .fused_attention import locality_order as fused_locality_order
-from .geometry import DEPTH_EPS, Cameras, ego_to_camera, project_points
+from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
 
 
@@ -53,21 +53,14 @@ class HitPairs:
     uv: torch.Tensor
 
 
-def _extension_cameras(cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The extension's camera arguments: ego-to-camera rotations and translations, intrinsics."""
-    e2c = ego_to_camera(cameras.cam2ego)
-    return e2c[..., :3, :3], e2c[..., :3, 3], cameras.intrinsics
-
-
 def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, compiled: bool = False) -> HitPairs:
     """Project flat points (Q, 3) of frames `frame` (Q,) into their frame's cameras.
 
     `compiled`: build them in the CPU extension's one pass where it runs (inference; the
     fused path), else with torch's ops; the pairs are the same, in the same order."""
-    h, w = cameras.image_size
     if compiled and hit_pairs_supported(points):
-        point, camera, uv = hit_pairs(points, frame, *_extension_cameras(cameras), (h, w), DEPTH_EPS)
-        return HitPairs(point, camera, uv)
+        return HitPairs(*hit_pairs(points, frame, cameras))
+    h, w = cameras.image_size
     num_cams = cameras.num_cams
     pts_idx, cams_idx, uvs = [], [], []
     first = frame[:1]
@@ -84,6 +77,11 @@ def make_hit_pairs(points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, 
         z = points.new_zeros(0, dtype=torch.long)
         return HitPairs(z, z, points.new_zeros(0, 2))
     return HitPairs(torch.cat(pts_idx), torch.cat(cams_idx), torch.cat(uvs))
+
+
+def _query_in(query: torch.Tensor, query_pos: torch.Tensor, group: int) -> torch.Tensor:
+    """Each reference point's query (Q * group, E): its query plus its position embedding."""
+    return (query.repeat_interleave(group, dim=0) if group > 1 else query) + query_pos
 
 
 class PointCrossAttention(nn.Module):
@@ -141,7 +139,7 @@ class PointCrossAttention(nn.Module):
         if mean is not None:
             return self.dropout(self.output_proj(mean)) + query
         q_count = query.shape[0]
-        q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
+        q_in = _query_in(query, query_pos, group)
         path = attention_path(query.device, self.attention)
         if path == "fused":
             packed = values if isinstance(values, torch.Tensor) else pack_values(values)
@@ -171,13 +169,11 @@ class PointCrossAttention(nn.Module):
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
         both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
         if both is None:
-            q_in = query.repeat_interleave(group, dim=0) + query_pos if group > 1 else query + query_pos
-            both = torch.mm(q_in, weight.t())
+            both = torch.mm(_query_in(query, query_pos, group), weight.t())
         # The kernel adds the biases (no broadcast copy of them) and averages each row's pairs.
-        n_off = self.sampling_offsets.out_features
-        args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
         biases = (self.sampling_offsets.bias, self.attention_weights.bias)
-        return hits_attention_mean(*args, True, group, query.shape[0], *biases)
+        return hits_attention_mean(*self._fused_args(packed, level_shapes, pairs, both), True, group,
+                                   query.shape[0], *biases)  # fmt: skip
 
     def _sample_fused(
         self,
@@ -186,15 +182,17 @@ class PointCrossAttention(nn.Module):
         packed: torch.Tensor,
         level_shapes: list[tuple[int, int]],
     ) -> torch.Tensor:
-        # One matmul for the offsets and the attention logits. The kernel takes both raw
-        # (offsets in level pixels, logits before their softmax) and reads each pair's rows
-        # itself: no per-pair copies.
-        n_off = self.sampling_offsets.out_features
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
         bias = torch.cat([self.sampling_offsets.bias, self.attention_weights.bias])
         both = F.linear(q_in, weight, bias)
-        args = (packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:])
-        return ms_deform_attn_fused(*args, logits=True)
+        return ms_deform_attn_fused(*self._fused_args(packed, level_shapes, pairs, both), logits=True)
+
+    def _fused_args(self, packed: torch.Tensor, level_shapes, pairs: HitPairs, both: torch.Tensor) -> tuple:
+        # One matmul gives the offsets and the attention logits. The kernel takes both raw
+        # (offsets in level pixels, logits before their softmax) and reads each pair's rows
+        # itself: no per-pair copies.
+        n_off = self.sampling_offsets.out_features
+        return packed, level_shapes, pairs.camera, pairs.point, pairs.uv, both[:, :n_off], both[:, n_off:]
 
     def _sample_grid(
         self,
@@ -359,8 +357,7 @@ class PointDecoder(nn.Module):
         about a tenth faster at 20k PoIs. None elsewhere: any order is then as good."""
         if not (self._compiled(points) and hit_pairs_supported(points)):
             return None
-        h, w = cameras.image_size
-        return fused_locality_order(points, frame, *_extension_cameras(cameras), (h, w), DEPTH_EPS)
+        return fused_locality_order(points, frame, cameras)
 
     def layer_step(
         self,

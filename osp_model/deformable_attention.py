@@ -74,6 +74,12 @@ def attention_path(device: torch.device | str = "cpu", requested: str | None = N
     return name
 
 
+def fused_on_cpu(device: torch.device | str, requested: str | None = None) -> bool:
+    """True where a module's inference may use the CPU extension's ops: a CPU device whose
+    attention path (`attention_path(device, requested)`) is fused."""
+    return torch.device(device).type == "cpu" and attention_path(device, requested) == "fused"
+
+
 def fused_status(device: torch.device | str = "cpu") -> str:
     """Why the fused path is or is not available on `device`, in one line."""
     dev = torch.device(device)

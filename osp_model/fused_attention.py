@@ -30,6 +30,8 @@ from pathlib import Path
 
 import torch
 
+from .geometry import DEPTH_EPS, Cameras, ego_to_camera
+
 NAME = "osp_hits_attn"
 SOURCES = [Path(__file__).with_name("csrc") / name for name in ("hits_attn.cpp", "decoder_block.cpp", "hit_pairs.cpp")]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
@@ -313,40 +315,6 @@ def mlp2(x: torch.Tensor, first: torch.nn.Linear, second: torch.nn.Linear) -> to
     return torch.ops.osp.mlp2(x, first.weight, first.bias, second.weight, second.bias)
 
 
-def locality_order(
-    points: torch.Tensor,
-    frame: torch.Tensor,
-    rot: torch.Tensor,
-    trans: torch.Tensor,
-    intrinsics: torch.Tensor,
-    image_size: tuple[int, int],
-    eps: float,
-    cells: int = 32,
-) -> torch.Tensor:
-    """A permutation of the points (Q,) by frame, first camera that sees them and a cell of its
-    image: the attention kernel's own pair order, so that the rows it reads follow each other."""
-    _require()
-    h, w = image_size
-    return torch.ops.osp.locality_order(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), int(cells))
-
-
-def visible_any(
-    points: torch.Tensor,
-    frame: torch.Tensor,
-    rot: torch.Tensor,
-    trans: torch.Tensor,
-    intrinsics: torch.Tensor,
-    image_size: tuple[int, int],
-    eps: float,
-    limits: torch.Tensor,
-) -> torch.Tensor:
-    """(Q,) bool: some camera of its frame sees the point inside `limits` (B * N, 2), the
-    (height, width) of each camera's picture within the image (the rest is padding)."""
-    _require()
-    h, w = image_size
-    return torch.ops.osp.visible_any(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps), limits)
-
-
 # Embedding widths `point_head` and `sum_linear` have kernels for (the head: up to HEAD_MAX_CLASSES classes).
 EMBED_WIDTHS = frozenset({64, 32})
 HEAD_MAX_CLASSES = 32
@@ -397,21 +365,43 @@ def hit_pairs_supported(points: torch.Tensor) -> bool:
     return points.dtype == torch.float32 and points.device.type == "cpu" and not grad and _loaded()
 
 
+# The camera ops: the points' projection into every camera of their frame, as
+# `geometry.project_points` computes it, in one pass (inference, float32 CPU).
+
+
+def _camera_args(cameras: Cameras, eps: float) -> tuple:
+    """The ops' camera arguments: ego-to-camera rotations and translations, intrinsics, image
+    height and width, the depth epsilon."""
+    e2c = ego_to_camera(cameras.cam2ego)
+    h, w = cameras.image_size
+    return e2c[..., :3, :3], e2c[..., :3, 3], cameras.intrinsics, int(h), int(w), float(eps)
+
+
 def hit_pairs(
-    points: torch.Tensor,
-    frame: torch.Tensor,
-    rot: torch.Tensor,
-    trans: torch.Tensor,
-    intrinsics: torch.Tensor,
-    image_size: tuple[int, int],
-    eps: float,
+    points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, eps: float = DEPTH_EPS
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(point, flat camera, normalised uv) of every (point, camera) hit in one pass (inference):
-    what `decoder.make_hit_pairs` builds, in its order. rot (B, N, 3, 3) and trans (B, N, 3)
-    are the ego-to-camera transforms, intrinsics (B, N, 3, 3)."""
+    """(point, flat camera, normalised uv) of every (point, camera) hit of points (Q, 3) in the
+    cameras of their frames (Q,): what `decoder.make_hit_pairs` builds, in its order."""
     _require()
-    h, w = image_size
-    return torch.ops.osp.hit_pairs(points, frame, rot, trans, intrinsics, int(h), int(w), float(eps))
+    return torch.ops.osp.hit_pairs(points, frame, *_camera_args(cameras, eps))
+
+
+def locality_order(
+    points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, eps: float = DEPTH_EPS, cells: int = 32
+) -> torch.Tensor:
+    """A permutation of the points (Q,) by frame, first camera that sees them and a cell of its
+    image: the attention kernel's own pair order, so that the rows it reads follow each other."""
+    _require()
+    return torch.ops.osp.locality_order(points, frame, *_camera_args(cameras, eps), int(cells))
+
+
+def visible_any(
+    points: torch.Tensor, frame: torch.Tensor, cameras: Cameras, limits: torch.Tensor, eps: float = DEPTH_EPS
+) -> torch.Tensor:
+    """(Q,) bool: some camera of its frame sees the point inside `limits` (B * N, 2), the
+    (height, width) of each camera's picture within the image (the rest is padding)."""
+    _require()
+    return torch.ops.osp.visible_any(points, frame, *_camera_args(cameras, eps), limits)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,13 +23,12 @@ class PointHead(nn.Module):
         self.attention: str | None = None  # the decoder's path: on "fused", inference runs in the extension
 
     def forward(self, query: torch.Tensor) -> torch.Tensor:
-        if not torch.is_grad_enabled() and query.device.type == "cpu" and query.dim() == 2:
-            from .deformable_attention import attention_path
+        from .deformable_attention import fused_on_cpu
 
-            if attention_path(query.device, self.attention) == "fused":
-                from .fused_attention import point_head
+        if not torch.is_grad_enabled() and query.dim() == 2 and fused_on_cpu(query.device, self.attention):
+            from .fused_attention import point_head
 
-                out = point_head(query, self.mlp)
-                if out is not None:
-                    return out
+            out = point_head(query, self.mlp)
+            if out is not None:
+                return out
         return self.mlp(query)

@@ -62,6 +62,6 @@ class PositionEncoder(nn.Module):
         return self.mlp(sine_encoding(norm, self.num_feats, self.temperature))
 
     def _fused(self, device: torch.device) -> bool:
-        from .deformable_attention import attention_path
+        from .deformable_attention import fused_on_cpu
 
-        return device.type == "cpu" and attention_path(device, self.attention) == "fused"
+        return fused_on_cpu(device, self.attention)

@@ -61,7 +61,7 @@ import torch
 
 from osp_model import fused_attention
 from osp_model.classes import FREE
-from osp_model.geometry import DEPTH_EPS, Cameras, ego_to_camera, project_points
+from osp_model.geometry import Cameras, project_points
 from osp_model.preprocess import content_size, prepare_images
 
 from . import undistort
@@ -352,10 +352,8 @@ class OccupancyPipeline:
         k, t = cameras.intrinsics[0].cpu(), cameras.cam2ego[0].cpu()
         lim = torch.tensor(content, dtype=torch.float32)  # (N, 2): (h, w)
         if fused_attention.hit_pairs_supported(pts):  # the same test in one compiled pass
-            e2c = ego_to_camera(t)
-            frame = torch.zeros(len(pts), dtype=torch.long)
-            args = (e2c[None, :, :3, :3], e2c[None, :, :3, 3], k[None], cameras.image_size, DEPTH_EPS, lim)
-            return fused_attention.visible_any(pts, frame, *args).numpy()
+            frame0 = Cameras(k[None], t[None], cameras.image_size)
+            return fused_attention.visible_any(pts, torch.zeros(len(pts), dtype=torch.long), frame0, lim).numpy()
         proj = project_points(pts, k, t, cameras.image_size)
         hit = proj.hit & (proj.uv[..., 0] < lim[:, 1:2]) & (proj.uv[..., 1] < lim[:, 0:1])
         return hit.any(0).numpy()

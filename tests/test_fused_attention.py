@@ -232,7 +232,7 @@ def test_compiled_hit_pairs_equal_torchs() -> None:
 
 @needs_fused
 def test_locality_order_sorts_points_as_the_kernel_sorts_pairs() -> None:
-    from osp_model.decoder import _extension_cameras, make_hit_pairs
+    from osp_model.decoder import make_hit_pairs
     from osp_model.rig import rig_arrays
 
     k, t, hw = rig_arrays(384 / 1600)
@@ -241,7 +241,7 @@ def test_locality_order_sorts_points_as_the_kernel_sorts_pairs() -> None:
     pts = (torch.rand(4000, 3, generator=gen) - 0.5) * torch.tensor([120.0, 120.0, 10.0])
     pts[:20, 2] = 60.0  # straight above the car: no camera sees them
     frame = torch.zeros(4000, dtype=torch.long)
-    order = fused_attention.locality_order(pts, frame, *_extension_cameras(cams), hw, 1e-5)
+    order = fused_attention.locality_order(pts, frame, cams)
     assert torch.equal(order.sort().values, torch.arange(4000))  # a permutation
     pairs = make_hit_pairs(pts, frame, cams)
     cell = (pairs.camera * 32 + (pairs.uv[:, 1] * 32).long()) * 32 + (pairs.uv[:, 0] * 32).long()

@@ -26,7 +26,7 @@ def main() -> int:
         return 1
     from osp_model.bench import _visible_points, rig_cameras
     from osp_model.decoder import make_hit_pairs
-    from osp_model.geometry import DEPTH_EPS, ego_to_camera, project_points
+    from osp_model.geometry import project_points
     from osp_model.head import PointHead
 
     from helpers.attention import perturbed_tiny
@@ -51,9 +51,7 @@ def main() -> int:
         same = torch.equal(a.point, b.point) and torch.equal(a.camera, b.camera)
         out["hit_pairs_uv"] = (a.uv - b.uv).abs().max().item() if same else float("inf")
         lim = torch.tensor([[150.0, 300.0]] * cams.num_cams)  # pictures smaller than the image
-        e2c = ego_to_camera(cams.cam2ego)
-        seen = fa.visible_any(pts, frame, e2c[..., :3, :3], e2c[..., :3, 3], cams.intrinsics, cams.image_size,
-                              DEPTH_EPS, lim)  # fmt: skip
+        seen = fa.visible_any(pts, frame, cams, lim)
         proj = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], cams.image_size)
         want = (proj.hit & (proj.uv[..., 0] < 300) & (proj.uv[..., 1] < 150)).any(0)
         out["visible_any_mismatches"] = int((seen != want).sum())
