@@ -112,7 +112,8 @@ def test_fused_mean_equals_the_pairs_averaged_per_row(group: int) -> None:
     count = torch.bincount(owner, minlength=rows)
     want = want / count.clamp(min=1)[:, None].to(want.dtype)
     got = fused_attention.hits_attention_mean(value, shapes, cam, point, uv, offsets, weights, False, group, rows)
-    assert got.shape == (rows, 6) and bool((count == 0).any())
+    # Rows with no pair, one pair (the kernel writes it in place) and several (summed after).
+    assert got.shape == (rows, 6) and bool((count == 0).any()) and bool((count == 1).any()) and bool((count > 1).any())
     assert (got[count == 0] == 0).all() and got[count > 0].abs().sum() > 0.5
     assert (got - want).abs().max() < 1e-12
     with pytest.raises(RuntimeError, match="not below rows"):

@@ -338,7 +338,7 @@ inline void prefetch_row(const T* row, int64_t n) {
 template <typename T, int DC>
 void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const int64_t* point, const T* uv,
                     const T* off, int64_t off_stride, const T* prob, int64_t prob_stride, bool logits, T* out,
-                    const T* off_bias = nullptr, const T* prob_bias = nullptr) {
+                    const T* off_bias = nullptr, const T* prob_bias = nullptr, T* const* out_rows = nullptr) {
   const int64_t D = DC > 0 ? DC : g.D;
   const int64_t HD = g.H * D, LP = g.L * g.P;
   const auto lvp = sample_levels<T>(g, D);
@@ -386,9 +386,9 @@ void forward_kernel(const Geometry& g, const T* value, const int64_t* cam, const
       const bool more = i + 1 < end;
       const SampleTaps<T>* next = more ? &taps[(i + 1 - begin) & 1] : nullptr;
       const T* next_base = more ? value + cam[order[i + 1]] * g.S * HD : nullptr;
+      T* row = out_rows != nullptr ? out_rows[k] : out + k * HD;
       for (int64_t h = 0; h < g.H; ++h) {
-        T* dst = out + k * HD + h * D;
-        gather_sum<T, DC>(t, a, h * LP, LP, base, D, dst, next, next_base, inv[h]);
+        gather_sum<T, DC>(t, a, h * LP, LP, base, D, row + h * D, next, next_base, inv[h]);
       }
     }
   });
@@ -510,20 +510,23 @@ void backward_value(const Geometry& g, const T* gout, const int64_t* cam_start, 
       FN<scalar_t, 0>(__VA_ARGS__);      \
   }
 
-// The per-pair forward (K, H*D) of checked inputs; biases optional (added to every row).
+// The per-pair forward of checked inputs; biases optional (added to every row). Pair k's
+// row goes to out_rows[k] where given (scalar_t* each), else to row k of the (K, H*D) result.
 at::Tensor forward_pairs(const Geometry& g, const at::Tensor& value, const at::Tensor& cam, const at::Tensor& point,
                          const at::Tensor& uv, const at::Tensor& offsets, const at::Tensor& weights, bool logits,
                          const c10::optional<at::Tensor>& offset_bias = c10::nullopt,
-                         const c10::optional<at::Tensor>& weight_bias = c10::nullopt) {
-  at::Tensor out = at::empty({g.K, g.H * g.D}, value.options());
+                         const c10::optional<at::Tensor>& weight_bias = c10::nullopt,
+                         void* const* out_rows = nullptr) {
+  at::Tensor out = at::empty({out_rows != nullptr ? 0 : g.K, g.H * g.D}, value.options());
   if (g.K == 0) return out;
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_forward", [&] {
     const scalar_t* ob = offset_bias.has_value() ? offset_bias->data_ptr<scalar_t>() : nullptr;
     const scalar_t* wb = weight_bias.has_value() ? weight_bias->data_ptr<scalar_t>() : nullptr;
+    auto rows = reinterpret_cast<scalar_t* const*>(out_rows);
     OSP_DISPATCH_D(g.D, forward_kernel, g, value.data_ptr<scalar_t>(), cam.data_ptr<int64_t>(),
                    point.data_ptr<int64_t>(), uv.data_ptr<scalar_t>(), offsets.data_ptr<scalar_t>(),
                    offsets.stride(0), weights.data_ptr<scalar_t>(), weights.stride(0), logits,
-                   out.data_ptr<scalar_t>(), ob, wb);
+                   out.data_ptr<scalar_t>(), ob, wb, rows);
   });
   return out;
 }
@@ -554,9 +557,7 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
   };
   check_bias(offset_bias, offsets.size(1), "offset_bias");
   check_bias(weight_bias, weights.size(1), "weight_bias");
-  const at::Tensor per_pair =
-      forward_pairs(g, value, cam, point, uv, offsets, weights, logits, offset_bias, weight_bias);
-  const int64_t K = per_pair.size(0), HD = per_pair.size(1);
+  const int64_t K = g.K, HD = g.H * g.D;
   at::Tensor out = at::empty({rows, HD}, value.options());
   const int64_t* pp = point.data_ptr<int64_t>();
   std::vector<int64_t> start(rows + 1, 0), order(K);
@@ -565,22 +566,34 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
     TORCH_CHECK(r < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
     start[r + 1] += 1;
   }
+  // A row with one pair (most: a point seen by one camera) takes the kernel's output as it
+  // is; the pairs of the others go to a spill buffer, summed below in ascending pair order.
+  std::vector<int64_t> spill(K, -1);
+  int64_t n_spill = 0;
+  for (int64_t k = 0; k < K; ++k)
+    if (start[pp[k] / group + 1] > 1) spill[k] = n_spill++;
   for (int64_t r = 0; r < rows; ++r) start[r + 1] += start[r];
   {
     std::vector<int64_t> fill(start.begin(), start.end() - 1);
     for (int64_t k = 0; k < K; ++k) order[fill[pp[k] / group]++] = k;
   }
+  at::Tensor spilled = at::empty({n_spill, HD}, value.options());
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
-    const scalar_t* src = per_pair.data_ptr<scalar_t>();
     scalar_t* dst = out.data_ptr<scalar_t>();
+    scalar_t* sp = spilled.data_ptr<scalar_t>();
+    std::vector<void*> out_rows(K);
+    for (int64_t k = 0; k < K; ++k)
+      out_rows[k] = spill[k] >= 0 ? sp + spill[k] * HD : dst + (pp[k] / group) * HD;
+    forward_pairs(g, value, cam, point, uv, offsets, weights, logits, offset_bias, weight_bias, out_rows.data());
     at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
+        const int64_t n = start[r + 1] - start[r];
+        if (n == 1) continue;  // written by the kernel
         scalar_t* o = dst + r * HD;
         for (int64_t d = 0; d < HD; ++d) o[d] = 0;
-        const int64_t n = start[r + 1] - start[r];
         if (n == 0) continue;
         for (int64_t j = start[r]; j < start[r + 1]; ++j) {
-          const scalar_t* row = src + order[j] * HD;
+          const scalar_t* row = sp + spill[order[j]] * HD;
           for (int64_t d = 0; d < HD; ++d) o[d] += row[d];
         }
         const scalar_t count = static_cast<scalar_t>(n);
