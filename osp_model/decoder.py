@@ -152,6 +152,19 @@ class PointCrossAttention(nn.Module):
         count = torch.bincount(owner, minlength=q_count).clamp(min=1).to(query.dtype)
         return self.dropout(self.output_proj(slots / count[:, None])) + query
 
+    def fused_inference(self, x: torch.Tensor) -> bool:
+        """True where `inference_mean` runs for inputs like `x`: the fused CPU path, no autograd."""
+        return not torch.is_grad_enabled() and not x.is_cuda and attention_path(x.device, self.attention) == "fused"
+
+    def attention_rows(self, query: torch.Tensor, query_pos: torch.Tensor, group: int) -> torch.Tensor:
+        """Each reference point's sampling offsets and attention logits, before their biases,
+        from one matmul (Q * group, H*L*P*3): what `inference_mean` hands the kernel."""
+        weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
+        if both is None:
+            both = torch.mm(_query_in(query, query_pos, group), weight.t())
+        return both
+
     def inference_mean(
         self,
         query: torch.Tensor,
@@ -160,16 +173,15 @@ class PointCrossAttention(nn.Module):
         group: int,
         values: list[torch.Tensor] | torch.Tensor,
         level_shapes: list[tuple[int, int]],
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor | None:
         """Inference on the fused CPU path: each query's mean over its pairs (Q, E), before the
-        output projection, from one kernel call; None on any other path (or with autograd)."""
-        if torch.is_grad_enabled() or query.is_cuda or attention_path(query.device, self.attention) != "fused":
+        output projection, from one kernel call; None on any other path (or with autograd).
+        `rows`: `attention_rows` of these inputs where the caller has them already."""
+        if not self.fused_inference(query):
             return None
         packed = values if isinstance(values, torch.Tensor) else pack_values(values)
-        weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
-        both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
-        if both is None:
-            both = torch.mm(_query_in(query, query_pos, group), weight.t())
+        both = self.attention_rows(query, query_pos, group) if rows is None else rows
         # The kernel adds the biases (no broadcast copy of them) and averages each row's pairs.
         biases = (self.sampling_offsets.bias, self.attention_weights.bias)
         return hits_attention_mean(*self._fused_args(packed, level_shapes, pairs, both), True, group,
@@ -233,14 +245,36 @@ class DecoderLayer(nn.Module):
         )
         self.norm2 = nn.LayerNorm(e)
 
-    def forward(self, query, query_pos, pairs, group, values, level_shapes) -> torch.Tensor:
+    def forward(self, query, query_pos, pairs, group, values, level_shapes, rows=None) -> torch.Tensor:
+        """`rows`: the attention's `attention_rows` of these inputs where known (fused inference)."""
         ffn1, ffn2 = self.ffn[0], self.ffn[3]
         if decoder_block_supported(ffn1.in_features, ffn1.out_features, query):
-            mean = self.attn.inference_mean(query, query_pos, pairs, group, values, level_shapes)
+            mean = self.attn.inference_mean(query, query_pos, pairs, group, values, level_shapes, rows)
             if mean is not None:  # inference on the fused CPU path: the rest of the layer in one call
                 return decoder_block(mean, query, self.attn.output_proj, self.norm1, ffn1, ffn2, self.norm2)
         q = self.norm1(self.attn(query, query_pos, pairs, group, values, level_shapes))
         return self.norm2(q + self.ffn(q))
+
+
+@dataclass
+class PointStart:
+    """What the decoder computes from a chunk of points and the cameras alone, before any
+    image feature: the same for every set of images the same cameras take.
+
+    rows: the first attention's `attention_rows` (its queries start at zero, so they are the
+    positions' own), on the fused CPU inference path only; None elsewhere.
+    """
+
+    pos: torch.Tensor  # (Q, E) position encoding
+    pairs: HitPairs
+    rows: torch.Tensor | None = None
+
+    def nbytes(self) -> int:
+        """Memory the start holds, in bytes."""
+        tensors = [self.pos, self.pairs.point, self.pairs.camera, self.pairs.uv]
+        if self.rows is not None:
+            tensors.append(self.rows)
+        return sum(t.numel() * t.element_size() for t in tensors)
 
 
 @dataclass
@@ -359,6 +393,15 @@ class PointDecoder(nn.Module):
             return None
         return fused_locality_order(points, frame, cameras)
 
+    def start(self, points: torch.Tensor, frame: torch.Tensor, cameras: Cameras) -> PointStart:
+        """The position encoding, hit pairs and (fused inference) first attention rows of flat
+        points (Q, 3) of frames `frame` (Q,): `layer_step`'s inputs that need no image."""
+        pos = self.pos_encoder(points)
+        pairs = self.hit_pairs(points, frame, cameras)
+        attn = self.layers[0].attn
+        rows = attn.attention_rows(pos.new_zeros(pos.shape), pos, 1) if attn.fused_inference(pos) else None
+        return PointStart(pos, pairs, rows)
+
     def layer_step(
         self,
         i: int,
@@ -368,10 +411,12 @@ class PointDecoder(nn.Module):
         pos: torch.Tensor,
         pairs: HitPairs,
         memory: DecoderMemory,
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One decoder layer (PCA then GPCA) for flat points; returns the new queries."""
+        """One decoder layer (PCA then GPCA) for flat points; returns the new queries.
+        `rows`: the PCA's attention rows for these queries where known (`start`)."""
         shapes = memory.level_shapes
-        query = self.layers[i](query, pos, pairs, 1, self._values_of(memory, i, False), shapes)
+        query = self.layers[i](query, pos, pairs, 1, self._values_of(memory, i, False), shapes, rows)
         if self.group_offsets is None:
             return query
         m = self.cfg.gpca_points

@@ -9,7 +9,7 @@ per frame set; `decode(memory, points)` runs the decoder and head for any points
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -18,7 +18,8 @@ from torch import nn
 from . import backbone_runtime
 from .backbone import ImageBackbone
 from .config import OSPConfig
-from .decoder import DecoderMemory, PointDecoder
+from .decoder import DecoderMemory, PointDecoder, PointStart
+from .deformable_attention import attention_path
 from .geometry import Cameras
 from .head import PointHead
 
@@ -34,6 +35,39 @@ class Prediction:
     exit_layer: torch.Tensor
     work_fraction: float
     probs: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class PointPlan:
+    """Points made ready for `OSP.predict` (`OSP.plan_points`): their run order and, per
+    chunk, what the decoder computes from the points and cameras alone. `predict` uses it
+    only for the chunk size and weights it was made for, and its hit pairs only for the
+    frame and cameras it was made for."""
+
+    points: torch.Tensor  # (n, 3) float32, the caller's order
+    run: torch.Tensor  # the same points in the order they run (`order`: run[i] = points[order[i]])
+    order: torch.Tensor | None
+    frame: int
+    chunk_size: int
+    cameras: tuple[torch.Tensor, torch.Tensor]  # the frame's intrinsics and cam2ego it was made for
+    key: tuple  # the model and the weights' versions (OSP._plan_key)
+    starts: tuple[PointStart, ...]
+
+    def __len__(self) -> int:
+        return self.points.shape[0]
+
+    def made_for(self, cameras: Cameras, frame: int | None = None) -> bool:
+        """True when frame `frame` (default the plan's) of `cameras` is the one it was made for,
+        so its hit pairs hold."""
+        if frame is not None and frame != self.frame or self.frame >= cameras.intrinsics.shape[0]:
+            return False
+        k, t = self.cameras
+        return torch.equal(k, cameras.intrinsics[self.frame]) and torch.equal(t, cameras.cam2ego[self.frame])
+
+    def nbytes(self) -> int:
+        """Memory the plan holds, in bytes."""
+        own = [self.points] + ([] if self.run is self.points else [self.run])
+        return sum(t.numel() * t.element_size() for t in own) + sum(s.nbytes() for s in self.starts)
 
 
 class Cancelled(Exception):
@@ -78,10 +112,46 @@ class OSP(nn.Module):
 
     # -- inference ----------------------------------------------------------------------
     @torch.inference_mode()
+    def plan_points(
+        self, points: torch.Tensor | np.ndarray, cameras: Cameras, frame: int = 0, chunk_size: int = 16384
+    ) -> PointPlan:
+        """`points` made ready for `predict`: their run order and every chunk's
+        `PointDecoder.start`, computed once (the hit pairs for frame `frame` of `cameras`).
+
+        For points predicted set after set, as the node's PoIs are. The plan holds about
+        0.9 kB per point on the fused path (`PointPlan.nbytes`), so callers bound its size.
+        """
+        if not 0 <= frame < cameras.intrinsics.shape[0]:
+            raise ValueError(f"frame {frame}: the cameras hold {cameras.intrinsics.shape[0]} frame(s)")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+        pts = torch.as_tensor(points, dtype=torch.float32).reshape(-1, 3).to(cameras.intrinsics.device)
+        n = pts.shape[0]
+        frame_idx = torch.full((n,), frame, dtype=torch.long, device=pts.device)
+        order = self.decoder.locality_order(pts, frame_idx, cameras)
+        run = pts if order is None else pts[order]
+        starts = tuple(
+            self.decoder.start(run[s : s + chunk_size], frame_idx[s : s + chunk_size], cameras)
+            for s in range(0, n, chunk_size)
+        )
+        intr, cam2ego = cameras.intrinsics[frame].clone(), cameras.cam2ego[frame].clone()
+        return PointPlan(pts, run, order, frame, chunk_size, (intr, cam2ego), self._plan_key(pts.device), starts)
+
+    def _plan_key(self, device: torch.device) -> tuple:
+        # A plan holds numbers of these weights: an optimizer step or load_state_dict bumps
+        # their versions, and another attention path computes them its own way.
+        dec = self.decoder
+        attn = dec.layers[0].attn
+        params = [*dec.pos_encoder.parameters(), *attn.parameters()]
+        if any(q.is_inference() for q in params):  # no version counter: a key nothing equals
+            return (object(),)
+        return (id(self), attention_path(device, attn.attention), tuple((id(q), q._version) for q in params))
+
+    @torch.inference_mode()
     def predict(
         self,
         memory: DecoderMemory,
-        points: torch.Tensor | np.ndarray,
+        points: torch.Tensor | np.ndarray | PointPlan,
         frame: int = 0,
         chunk_size: int = 16384,
         confidence_threshold: float | None = None,
@@ -95,9 +165,20 @@ class OSP(nn.Module):
         leaves with that layer's prediction (the paper's gated inference, 0.9); the rest
         go on. A threshold above 1 is full inference; 0 keeps the first layer for all.
         `cancel`, when given, is asked before each chunk; True raises Cancelled.
+        `points` may be a `plan_points` plan: its work is reused for the chunk size and the
+        weights it was made for (its hit pairs for its frame of the same cameras only);
+        otherwise its points run as plain points would.
         """
-        pts = torch.as_tensor(points, dtype=torch.float32).reshape(-1, 3)
         device = memory.values[0][0].device
+        plan = points if isinstance(points, PointPlan) else None
+        if plan is not None and (
+            plan.chunk_size != chunk_size or plan.points.device != device or plan.key != self._plan_key(device)
+        ):
+            points, plan = plan.points, None
+        # Cameras that moved (ego-motion compensation) keep the plan's camera-free work and its
+        # order, a hint only: results do not depend on it. Their hit pairs are their own.
+        same_cameras = plan is not None and plan.made_for(memory.cameras, frame)
+        pts = plan.points if plan is not None else torch.as_tensor(points, dtype=torch.float32).reshape(-1, 3)
         pts = pts.to(device)
         n = pts.shape[0]
         c = self.cfg.num_classes
@@ -107,15 +188,21 @@ class OSP(nn.Module):
         probs_out = torch.empty(n, c, device=device) if return_probs else None
         # Each point's result is independent of the others: the decoder may run them in the
         # order its kernels read memory best, and the results go back to the caller's order.
-        order = self.decoder.locality_order(pts, torch.full((n,), frame, device=device), memory.cameras)
-        if order is not None:
-            pts = pts[order]
+        if plan is not None:
+            order, pts = plan.order, plan.run
+        else:
+            order = self.decoder.locality_order(pts, torch.full((n,), frame, device=device), memory.cameras)
+            if order is not None:
+                pts = pts[order]
         work = 0
-        for start in range(0, n, chunk_size):
+        for k, start in enumerate(range(0, n, chunk_size)):
             if cancel is not None and cancel():
                 raise Cancelled(f"cancelled after {start} of {n} points")
             sl = slice(start, min(n, start + chunk_size))
-            p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold)
+            first = None if plan is None else plan.starts[k]
+            if first is not None and not same_cameras:
+                first = replace(first, pairs=None)
+            p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold, first)
             cf, lb = p[0].max(-1)
             dst = sl if order is None else order[sl]
             labels[dst], conf[dst], exit_layer[dst] = lb, cf, p[1]
@@ -125,7 +212,9 @@ class OSP(nn.Module):
         total = max(1, n * self.cfg.num_layers)
         return Prediction(labels, conf, exit_layer, work / total if n else 1.0, probs_out)
 
-    def _predict_chunk(self, memory: DecoderMemory, pts: torch.Tensor, frame: int, threshold: float | None):
+    def _predict_chunk(
+        self, memory: DecoderMemory, pts: torch.Tensor, frame: int, threshold: float | None, first: PointStart | None
+    ):
         dec = self.decoder
         num_layers = self.cfg.num_layers
         final = torch.empty(pts.shape[0], self.cfg.num_classes, device=pts.device)
@@ -133,13 +222,14 @@ class OSP(nn.Module):
         active = torch.arange(pts.shape[0], device=pts.device)
         frame_idx = torch.full_like(active, frame)
         query = pts.new_zeros(pts.shape[0], self.cfg.embed_dim)
-        pos = dec.pos_encoder(pts)
+        if first is None:
+            first = dec.start(pts, frame_idx, memory.cameras)
+        pos, pairs, rows = first.pos, first.pairs, first.rows
         work = 0
-        pairs = None
         for i in range(num_layers):
             if pairs is None:  # the PoIs' own hits change only when gating lets points leave
                 pairs = dec.hit_pairs(pts, frame_idx, memory.cameras)
-            query = dec.layer_step(i, query, pts, frame_idx, pos, pairs, memory)
+            query = dec.layer_step(i, query, pts, frame_idx, pos, pairs, memory, rows if i == 0 else None)
             work += active.numel()
             if i < num_layers - 1 and threshold is None:
                 continue  # no gating: only the last layer's head is needed

@@ -62,6 +62,7 @@ import torch
 from osp_model import fused_attention
 from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
+from osp_model.model import PointPlan
 from osp_model.preprocess import content_size, prepare_images
 
 from . import undistort
@@ -155,6 +156,7 @@ class OccupancyPipeline:
         min_cameras: int = 1,
         chunk_size: int = 16384,
         motion: EgoMotion | None = None,
+        plan_max_points: int = 131072,
     ) -> None:
         self.model = model.eval()
         self.motion = motion
@@ -167,6 +169,10 @@ class OccupancyPipeline:
             raise ValueError(f"min_cameras must be in [1, {len(self.camera_names)}], got {min_cameras}")
         self.min_cameras = min_cameras
         self.chunk_size = int(chunk_size)
+        # PoIs up to this many keep their camera-only decoder work between sets (`_planned`):
+        # about 0.9 kB each, so the default holds at most ~110 MB.
+        self.plan_max_points = int(plan_max_points)
+        self._plan: tuple | None = None  # (points, observed mask, PointPlan) of the last set
         self.device = next(model.parameters()).device
         self._lock = threading.RLock()  # RLock: _extrinsic runs both with and without it held
         self._intrinsics: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
@@ -303,6 +309,7 @@ class OccupancyPipeline:
     def clear_cache(self) -> None:
         with self._lock:
             self._cache.clear()
+            self._plan = None
 
     # -- geometry -----------------------------------------------------------------------------
     def _extrinsic(self, camera: str) -> np.ndarray:
@@ -392,8 +399,9 @@ class OccupancyPipeline:
         observed = self._observed(points, cameras, used_t, content, geometry)
         pts_obs = points[observed]
         try:
+            target = self._planned(points, observed, pts_obs, memory.cameras)
             pred = self.model.predict(
-                memory, pts_obs, chunk_size=self.chunk_size, confidence_threshold=threshold, cancel=cancel
+                memory, target, chunk_size=self.chunk_size, confidence_threshold=threshold, cancel=cancel
             )
         except _MODEL_ERRORS as exc:
             raise PipelineError(
@@ -515,6 +523,24 @@ class OccupancyPipeline:
                 self._observed_cache.clear()
             self._observed_cache[key] = (points, hit)
         return hit
+
+    def _planned(
+        self, points: np.ndarray, observed: np.ndarray, pts_obs: np.ndarray, cameras: Cameras
+    ) -> np.ndarray | PointPlan:
+        """The observed PoIs as a `PointPlan`, kept while the PoIs and the mask of those observed
+        stay the same (one entry; compensated cameras move a little every set, and the mask
+        mostly stays); the bare points above `plan_max_points`. `predict` checks the plan
+        against each set's weights and cameras itself."""
+        if len(pts_obs) > self.plan_max_points:
+            return pts_obs
+        with self._lock:
+            entry = self._plan
+        if entry is not None and entry[0] is points and np.array_equal(entry[1], observed):
+            return entry[2]
+        plan = self.model.plan_points(pts_obs, cameras, chunk_size=self.chunk_size)
+        with self._lock:
+            self._plan = (points, observed, plan)
+        return plan
 
     # -- queries --------------------------------------------------------------------------------
     def query(self, points: np.ndarray, stamp_ns: int = 0, tolerance_ns: int | None = None) -> QueryResult:

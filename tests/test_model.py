@@ -6,7 +6,7 @@ import torch
 
 from osp_model.config import get_preset
 from osp_model.geometry import Cameras
-from osp_model.model import OSP, Cancelled
+from osp_model.model import OSP, Cancelled, PointPlan
 from osp_model.pois import box_points, grid_centers
 from osp_model.rig import rig_arrays
 from osp_model.volume import VolumeBaseline, refine_volume
@@ -109,6 +109,93 @@ def test_chunked_predict_equals_one_pass(setup):
     assert torch.allclose(pred.probs, ref, atol=1e-5)
     assert torch.equal(pred.labels, ref.argmax(-1))
     assert pred.work_fraction == 1.0
+
+
+def _counting_starts(model, monkeypatch) -> list:
+    calls = []
+    real = model.decoder.start
+
+    def start(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(model.decoder, "start", start)
+    return calls
+
+
+def _same(a, b) -> None:
+    assert torch.equal(a.labels, b.labels) and torch.equal(a.probs, b.probs)
+    assert torch.equal(a.exit_layer, b.exit_layer) and a.work_fraction == b.work_fraction
+
+
+def test_a_point_plan_predicts_exactly_what_its_points_do(setup, monkeypatch):
+    model, cams, _, memory, pts = setup
+    plan = model.plan_points(pts, cams, chunk_size=777)
+    assert isinstance(plan, PointPlan) and len(plan) == len(pts) and len(plan.starts) == -(-len(pts) // 777)
+    first = plan.starts[0]
+    assert first.pos.shape == (777, SMALL.embed_dim)
+    attn = model.decoder.layers[0].attn
+    with torch.inference_mode():
+        fused = attn.fused_inference(pts)
+    # The first attention's rows are kept only where the fused path reads them.
+    assert (first.rows is not None) == fused
+    if fused:
+        assert first.rows.shape == (777, attn.sampling_offsets.out_features + attn.attention_weights.out_features)
+    assert plan.nbytes() > sum(s.pos.numel() * 4 for s in plan.starts)
+    with torch.no_grad():  # half the points leave after the first layer
+        gate = model.decode(memory, pts[None])[0][0].softmax(-1).max(-1).values.median().item()
+    for threshold in (None, gate):
+        ref = model.predict(memory, pts, chunk_size=777, confidence_threshold=threshold, return_probs=True)
+        calls = _counting_starts(model, monkeypatch)
+        got = model.predict(memory, plan, chunk_size=777, confidence_threshold=threshold, return_probs=True)
+        assert calls == []  # nothing recomputed
+        _same(got, ref)
+        monkeypatch.undo()
+    assert 0 < ref.work_fraction < 1  # the gated run let points leave early
+
+
+def test_a_point_plan_is_not_used_for_other_chunks_or_weights_nor_its_pairs_for_other_cameras(setup, monkeypatch):
+    model, cams, images, memory, pts = setup
+    plan = model.plan_points(pts, cams, chunk_size=777)
+    calls = _counting_starts(model, monkeypatch)
+    _same(model.predict(memory, plan, chunk_size=1000, return_probs=True),
+          model.predict(memory, pts, chunk_size=1000, return_probs=True))  # fmt: skip
+    assert len(calls) == 2 * -(-len(pts) // 1000)  # the plan's run fell back to the points
+    calls.clear()
+    moved = cams.cam2ego.clone()
+    moved[..., 0, 3] += 0.5  # every camera half a metre forward
+    other = Cameras(cams.intrinsics, moved, cams.image_size)
+    assert plan.made_for(cams) and not plan.made_for(other) and not plan.made_for(cams, frame=1)
+    with torch.no_grad():
+        memory2 = model.encode(images, other)
+    ref = model.predict(memory2, pts, chunk_size=777, return_probs=True)
+    calls.clear()
+    pairs = []
+    real_pairs = model.decoder.hit_pairs
+    monkeypatch.setattr(model.decoder, "hit_pairs", lambda *a: pairs.append(1) or real_pairs(*a))
+    got = model.predict(memory2, plan, chunk_size=777, return_probs=True)
+    _same(got, ref)
+    chunks = len(plan.starts)
+    # Moved cameras (ego-motion compensation): the camera-free work is kept, the points' hit
+    # pairs are recomputed (one per chunk besides the three of the group points).
+    assert calls == [] and len(pairs) == 4 * chunks
+    pairs.clear()
+    model.predict(memory, plan, chunk_size=777)
+    assert len(pairs) == 3 * chunks
+    weight = model.decoder.layers[0].attn.sampling_offsets.weight  # zero at init: any change shows
+    saved = weight.detach().clone()
+    old = model.predict(memory, plan, chunk_size=777, return_probs=True)
+    try:
+        with torch.no_grad():
+            weight.add_(0.05)  # what an optimizer step does: the plan's numbers are stale
+        new = model.predict(memory, plan, chunk_size=777, return_probs=True)
+        _same(new, model.predict(memory, pts, chunk_size=777, return_probs=True))
+        assert not torch.equal(new.probs, old.probs)
+    finally:
+        with torch.no_grad():
+            weight.copy_(saved)
+    with pytest.raises(ValueError, match="frame 1: the cameras hold 1 frame"):
+        model.plan_points(pts, cams, frame=1)
 
 
 def test_predict_stops_between_chunks_when_cancelled(setup):

@@ -132,6 +132,32 @@ def test_process_equals_a_direct_model_call_and_drops_free(model, extrinsics) ->
     assert res.stamp_ns == 5 * S and pipe.cached_stamps() == [5 * S]
 
 
+def test_the_pois_camera_only_work_is_planned_once_and_kept_between_sets(model, extrinsics, monkeypatch) -> None:
+    plans = []
+    real = model.plan_points
+
+    def plan_points(*a, **kw):
+        plans.append(real(*a, **kw))
+        return plans[-1]
+
+    monkeypatch.setattr(model, "plan_points", plan_points)
+    pipe = new_pipeline(model, extrinsics)
+    results = [pipe.process(frame_set(f, (f + 1) * S)) for f in (0, 1)]
+    assert len(plans) == 1 and len(plans[0]) == results[0].num_observed  # the second set reused it
+    bare = new_pipeline(model, extrinsics, plan_max_points=0)  # above the limit: no plan
+    for f, res in zip((0, 1), results, strict=True):
+        pts, labels, conf, _, _ = direct(model, f)
+        keep = labels != FREE
+        np.testing.assert_array_equal(res.label, labels[keep].astype(np.uint8))
+        np.testing.assert_array_equal(res.confidence, conf[keep])
+        other = bare.process(frame_set(f, (f + 1) * S))
+        np.testing.assert_array_equal(other.confidence, res.confidence)
+    assert len(plans) == 1
+    pipe.set_pois(box_points(BOX, 2 * VOXEL))  # new PoIs: a new plan
+    pipe.process(frame_set(0, 3 * S))
+    assert len(plans) == 2 and len(plans[1]) < len(plans[0])
+
+
 def test_jpeg_and_raw_messages_decode_to_the_same_prediction_path(model, extrinsics) -> None:
     pipe = new_pipeline(model, extrinsics, publish_free=True)
     raw = pipe.process(frame_set(1, 1 * S, payload="raw"))
