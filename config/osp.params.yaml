@@ -44,6 +44,7 @@
       device: cpu                                  # cpu | cuda
       threads: 2
       backbone_runtime: auto                       # auto (bf16 where native, else channels_last) | fp32 | channels_last | bf16
+      plan_max_points: 131072                      # observed PoIs up to this many keep camera-free decoder work (~0.9 kB each); 0 = off
     # -- points of interest (runtime) --
     pois:
       mode: visible_grid                           # grid | visible_grid | boxes | points

@@ -265,6 +265,7 @@ def build_pipeline(
         cache_frames=values["cache_frames"],
         min_cameras=values["sync.min_cameras"],
         motion=motion,
+        plan_max_points=values["model.plan_max_points"],
     )
 
 

@@ -238,6 +238,14 @@ PARAMS: tuple[ParamSpec, ...] = (
         True,
         choices=BACKBONE_RUNTIMES,
     ),
+    ParamSpec(
+        "model.plan_max_points",
+        131072,
+        "Observed PoIs up to this many keep the decoder's camera-free work (position encoding, first "
+        "attention rows, hit pairs) between sets, about 0.9 kB per point; more, or 0, recompute it every set.",
+        True,
+        range=(0, 10_000_000),
+    ),
     # -- points of interest (runtime) ----------------------------------------------------------
     ParamSpec(
         "pois.mode",

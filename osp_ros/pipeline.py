@@ -34,7 +34,10 @@ Cache
     `cache_frames`); `query(points, stamp_ns)` reuses it (decoder only): stamp 0 = the newest
     frame, else the nearest cached one, which must lie within `tolerance_ns` when given. A
     frame older than the newest cached one means time went back (a bag loop, a simulator
-    reset): the cache is cleared first, so queries never mix timelines.
+    reset): the cache is cleared first, so queries never mix timelines. The observed PoIs'
+    decoder work that needs no image (`OSP.plan_points`: position encoding, first attention
+    rows, hit pairs) is kept as well, while the PoIs and their observed mask stay the same,
+    for up to `plan_max_points` of them.
 
 Threads
     `process` (a worker thread) and `query` (a service callback) may run at the same time.
@@ -171,6 +174,8 @@ class OccupancyPipeline:
         self.chunk_size = int(chunk_size)
         # PoIs up to this many keep their camera-only decoder work between sets (`_planned`):
         # about 0.9 kB each, so the default holds at most ~110 MB.
+        if int(plan_max_points) < 0:
+            raise ValueError(f"plan_max_points must be >= 0, got {plan_max_points}")
         self.plan_max_points = int(plan_max_points)
         self._plan: tuple | None = None  # (points, observed mask, PointPlan) of the last set
         self.device = next(model.parameters()).device

@@ -30,6 +30,7 @@ from osp_model.rig import CAMERA_NAMES
 from osp_ros import assembly
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import IMAGE_ENCODINGS, rgb_to_compressed_msg, rgb_to_image_msg
+from osp_ros.params import DEFAULTS
 from osp_ros.pipeline import UNOBSERVED, OccupancyPipeline, PipelineError
 from osp_ros.poi_params import parse_poi_params
 from osp_ros.sync import Frame, FrameSet
@@ -156,6 +157,11 @@ def test_the_pois_camera_only_work_is_planned_once_and_kept_between_sets(model, 
     pipe.set_pois(box_points(BOX, 2 * VOXEL))  # new PoIs: a new plan
     pipe.process(frame_set(0, 3 * S))
     assert len(plans) == 2 and len(plans[1]) < len(plans[0])
+    # The node's parameter reaches the pipeline; a negative bound is refused.
+    values = dict(DEFAULTS, **{"model.plan_max_points": 0})
+    assert assembly.build_pipeline(values, model, extrinsics, motion=None).plan_max_points == 0
+    with pytest.raises(ValueError, match="plan_max_points must be >= 0, got -1"):
+        new_pipeline(model, extrinsics, plan_max_points=-1)
 
 
 def test_jpeg_and_raw_messages_decode_to_the_same_prediction_path(model, extrinsics) -> None:
