@@ -99,6 +99,39 @@ class Bottleneck(nn.Module):
         return self.relu(self.bn3(self.conv3(out)) + identity)
 
 
+_NORMS = (nn.BatchNorm2d, FrozenBatchNorm2d)
+
+
+def _folded(conv: nn.Conv2d, norm: nn.Module) -> nn.Conv2d:
+    """One conv computing norm(conv(x)) with the norm's statistics (inference only)."""
+    scale = norm.weight.detach() * (norm.running_var + norm.eps).rsqrt()
+    out = nn.Conv2d(
+        conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups,
+        bias=True, device=conv.weight.device,
+    )  # fmt: skip
+    bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(norm.running_mean)
+    with torch.no_grad():
+        out.weight.copy_(conv.weight.detach() * scale[:, None, None, None])
+        out.bias.copy_((bias - norm.running_mean) * scale + norm.bias.detach())
+    return out
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold, in place, every norm of this file's ResNet that follows a plain Conv2d into the
+    conv (its weight scaled, a bias added) and leave nn.Identity in its place: inference
+    only, the statistics are frozen into the weights. A deformable conv keeps its norm.
+    Returns `module`."""
+    for m in module.modules():
+        for conv_name, norm_name in (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3")):
+            conv, norm = getattr(m, conv_name, None), getattr(m, norm_name, None)
+            if type(conv) is nn.Conv2d and isinstance(norm, _NORMS):
+                setattr(m, conv_name, _folded(conv, norm))
+                setattr(m, norm_name, nn.Identity())
+        if isinstance(m, nn.Sequential) and len(m) == 2 and type(m[0]) is nn.Conv2d and isinstance(m[1], _NORMS):
+            m[0], m[1] = _folded(m[0], m[1]), nn.Identity()  # a downsample branch
+    return module
+
+
 RESNET_SPECS = {
     18: (BasicBlock, (2, 2, 2, 2)),
     34: (BasicBlock, (3, 4, 6, 3)),

@@ -7,20 +7,28 @@
   elsewhere it is emulated and slower, so ``auto`` never picks it there.
 - ``auto``: ``bf16`` where the hardware computes bfloat16 natively, else ``channels_last``.
 
-Only inference changes: a model in training mode always runs ``fp32``. The speed and the
+Only inference changes: a model in training mode always runs ``fp32``. ``bf16`` runs a
+prepared copy of the backbone (`prepare`): its batch norms folded into the convolutions
+before them, and the convolutions' weights stored in bfloat16, the cast autocast would make
+on every call (together ~9 % of the tiny backbone's time here). Its features stay as close
+to ``fp32`` as autocast's alone (about 0.5 % relative either way). In float32 the folding
+gains nothing measurable, so ``channels_last`` runs the backbone itself. The speed and the
 accuracy of each runtime are measured side by side in `osp bench` (table 8).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 from functools import cache
 
 import torch
 
+from .backbone import fold_batchnorm
+
 BACKBONE_RUNTIMES = ("auto", "fp32", "channels_last", "bf16")
 
-__all__ = ["BACKBONE_RUNTIMES", "native_bf16", "resolve", "run"]
+__all__ = ["BACKBONE_RUNTIMES", "native_bf16", "prepare", "resolve", "run"]
 
 
 @cache
@@ -67,6 +75,24 @@ def autocast(runtime: str, device: torch.device | str) -> contextlib.AbstractCon
     if runtime != "bf16":
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
+@torch.inference_mode(False)  # ordinary tensors, whichever mode it is made in
+@torch.no_grad()
+def prepare(backbone: torch.nn.Module, runtime: str) -> torch.nn.Module:
+    """The module a concrete runtime runs at inference: for ``bf16`` an eval-mode copy of
+    `backbone` with its norms folded and bfloat16 conv weights, in channels_last; `backbone`
+    itself for the others. The copy does not follow later changes of `backbone`'s weights:
+    make a new one (`OSP` does, when their versions change)."""
+    if runtime != "bf16":
+        return backbone
+    out = fold_batchnorm(copy.deepcopy(backbone).eval()).requires_grad_(False)
+    for m in out.modules():
+        if type(m) is torch.nn.Conv2d:  # a deformable conv's own weight stays float32, as before
+            m.weight.data = m.weight.data.to(torch.bfloat16)
+            if m.bias is not None:
+                m.bias.data = m.bias.data.to(torch.bfloat16)
+    return out.to(memory_format=memory_format(runtime))
 
 
 def run(backbone: torch.nn.Module, images: torch.Tensor, runtime: str) -> list[torch.Tensor]:

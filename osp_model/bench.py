@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .backbone_runtime import native_bf16
+from .backbone_runtime import prepare as prepare_backbone
 from .backbone_runtime import run as run_backbone
 from .config import OSPConfig, get_preset
 from .decoder import make_hit_pairs
@@ -577,7 +578,12 @@ def _backbone_variants(ctx: BenchContext, backbone: torch.nn.Module, x: torch.Te
     xc = x.contiguous(memory_format=torch.channels_last)
     out["channels_last"] = (partial(cl, xc), "")
     if native_bf16(ctx.device):
-        out["bf16 (channels_last, autocast)"] = (partial(run_backbone, cl, x, "bf16"), "model.backbone_runtime auto")
+        out["bf16 autocast (channels_last)"] = (partial(run_backbone, cl, x, "bf16"), "")
+        prepared = prepare_backbone(backbone, "bf16")
+        out["bf16 prepared (+ folded norms, bf16 weights)"] = (
+            partial(run_backbone, prepared, x, "bf16"),
+            "model.backbone_runtime auto",
+        )
     if not ctx.quick:  # minutes of compile on two cores
         comp = torch.compile(copy.deepcopy(backbone))
         out["torch.compile"] = (partial(comp, x), "compile time excluded (first call)")

@@ -90,7 +90,21 @@ class OSP(nn.Module):
         if tuple(images.shape[-2:]) != tuple(self.cfg.image_size):
             raise ValueError(f"images are {tuple(images.shape[-2:])}, the model wants {self.cfg.image_size}")
         runtime = "fp32" if self.training else self.backbone_runtime
-        return backbone_runtime.run(self.backbone, images.flatten(0, 1), runtime)
+        return backbone_runtime.run(self._runtime_backbone(runtime), images.flatten(0, 1), runtime)
+
+    def _runtime_backbone(self, runtime: str) -> nn.Module:
+        # The runtime's prepared copy (folded norms, bf16 weights), made again whenever a
+        # weight changed since (an optimizer step or load_state_dict bumps its version) or
+        # moved. Inference tensors have no version: they count as unchanged.
+        if runtime != "bf16":
+            return self.backbone
+        state = [*self.backbone.parameters(), *self.backbone.buffers()]
+        key = (runtime, tuple((id(t), t.device, 0 if t.is_inference() else t._version) for t in state))
+        cached = self.__dict__.get("_prepared_backbone")  # a plain attribute: not a submodule
+        if cached is None or cached[0] != key:
+            cached = (key, backbone_runtime.prepare(self.backbone, runtime))
+            self.__dict__["_prepared_backbone"] = cached
+        return cached[1]
 
     def encode(self, images: torch.Tensor, cameras: Cameras) -> DecoderMemory:
         """Everything the decoder needs from one batch of images, computed once."""

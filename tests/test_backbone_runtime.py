@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
 from osp_model import backbone_runtime
+from osp_model.backbone import FrozenBatchNorm2d, fold_batchnorm
 from osp_model.backbone_runtime import BACKBONE_RUNTIMES, native_bf16, resolve
 from osp_model.model import OSP
 
@@ -69,3 +72,59 @@ def test_the_node_parameter_offers_every_runtime_and_defaults_to_auto() -> None:
 
     p = spec("model.backbone_runtime")
     assert p.default == "auto" and tuple(p.choices) == BACKBONE_RUNTIMES
+
+
+def _random_statistics(module: torch.nn.Module, seed: int = 2) -> None:
+    """Norm statistics and affines far from BN's init, so that folding them shows."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, (torch.nn.BatchNorm2d, FrozenBatchNorm2d)):
+                n = m.running_mean.numel()
+                m.running_mean.copy_(torch.randn(n, generator=gen) * 0.5)
+                m.running_var.copy_(torch.rand(n, generator=gen) * 2 + 0.2)
+                m.weight.copy_(torch.randn(n, generator=gen))
+                m.bias.copy_(torch.randn(n, generator=gen) * 0.3)
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_folding_the_norms_into_the_convs_keeps_the_float32_features(frozen: bool) -> None:
+    torch.manual_seed(0)
+    model = OSP(SMALL.replace(frozen_bn=frozen)).eval()
+    _random_statistics(model.backbone)
+    images = torch.randn(6, 3, *SMALL.image_size, generator=torch.Generator().manual_seed(1))
+    norms = sum(isinstance(m, (torch.nn.BatchNorm2d, FrozenBatchNorm2d)) for m in model.backbone.modules())
+    with torch.no_grad():
+        ref = model.backbone(images)
+        folded = fold_batchnorm(copy.deepcopy(model.backbone))
+        out = folded(images)
+    assert norms == 20 and not any(isinstance(m, (torch.nn.BatchNorm2d, FrozenBatchNorm2d)) for m in folded.modules())
+    for r, o in zip(ref, out, strict=True):
+        assert r.abs().max() > 0.1 and (o - r).abs().max() <= 1e-5 * r.abs().max()
+
+
+def test_bf16_runs_a_prepared_copy_that_follows_the_weights() -> None:
+    model, images = _model_and_images()
+    _random_statistics(model.backbone)
+    before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
+    model.set_backbone_runtime("bf16")
+    with torch.inference_mode():
+        ref = backbone_runtime.run(model.backbone, images.flatten(0, 1), "bf16")  # autocast alone
+        out = model.image_features(images)
+        again = model.image_features(images)
+    prepared = model._runtime_backbone("bf16")
+    assert prepared is model._runtime_backbone("bf16")  # made once while the weights stay
+    convs = [m for m in prepared.modules() if type(m) is torch.nn.Conv2d]
+    assert convs and all(m.weight.dtype == torch.bfloat16 for m in convs)
+    assert all(torch.equal(v, before[k]) for k, v in model.backbone.state_dict().items())  # the model's own
+    for r, o, a in zip(ref, out, again, strict=True):
+        assert torch.equal(o, a) and 0 < (o - r).abs().max() <= 0.05 * r.abs().max()
+    with torch.no_grad():
+        model.backbone.resnet.bn1.weight.mul_(2.0)  # an optimizer step or load_state_dict would
+    with torch.inference_mode():
+        changed = model.image_features(images)
+        fresh = backbone_runtime.run(backbone_runtime.prepare(model.backbone, "bf16"), images.flatten(0, 1), "bf16")
+    assert model._runtime_backbone("bf16") is not prepared
+    assert all(torch.equal(c, f) for c, f in zip(changed, fresh, strict=True))
+    assert not torch.equal(changed[0], out[0])
+    assert backbone_runtime.prepare(model.backbone, "channels_last") is model.backbone
