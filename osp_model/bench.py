@@ -210,7 +210,8 @@ def _shipped_or_random(ctx: BenchContext) -> tuple[OSP, str]:
     return OSP(get_preset("tiny")).eval().to(ctx.device), "random weights"
 
 
-def _predict_on(model: OSP, path: str, memory, pts: torch.Tensor):
+def _predict_on(model: OSP, path: str, memory, pts):
+    """predict on attention path `path`; `pts` may be a PointPlan made on that path."""
     model.set_attention(path)
     return model.predict(memory, pts, chunk_size=16384)
 
@@ -229,17 +230,29 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
     t = Table(
         f"1. Decoder: today's hit path vs the {new} path ({cfg.name} preset, {source}, cached image features, "
         "visible PoIs)",
-        ["PoIs", "hits (s)", f"{new} (s)", "speed-up", f"{new} ms per 1k PoIs", f"{new} peak memory (MiB)"],
+        [
+            "PoIs",
+            "hits (s)",
+            f"{new} (s)",
+            "speed-up",
+            f"{new}, planned PoIs (s)",
+            "speed-up planned",
+            f"{new} ms per 1k PoIs",
+            f"{new} peak memory (MiB)",
+        ],
     )
     times: dict[tuple[str, int], float] = {}
     diff = None
+    planned = f"{new}, planned"
     for n in sizes:
         pts = _visible_points(cfg, n).to(ctx.device)
         reps = max(1, ctx.repeats if n <= 32000 else ctx.repeats // 2)
         # --quick: today's path only where the target is.
         run = [p for p in paths if not (p == "hits" and ctx.quick and n != 20000)]
         fns = {p: partial(_predict_on, model, p, memory, pts) for p in run}
-        for path, (tm, _) in timed_interleaved(fns, reps, ctx.device, rewarm=len(fns) > 1).items():
+        model.set_attention(new)
+        fns[planned] = partial(_predict_on, model, new, memory, model.plan_points(pts, cams, chunk_size=16384))
+        for path, (tm, _) in timed_interleaved(fns, reps, ctx.device, rewarm="hits" in fns).items():
             times[path, n] = tm
         with PeakMemory(ctx.device) as pm:
             model.predict(memory, pts, chunk_size=16384)
@@ -257,6 +270,8 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
                 f"{old:.3f}" if old is not None else "-",
                 f"{times[new, n]:.3f}",
                 f"{old / times[new, n]:.2f}x" if old is not None else "-",
+                f"{times[planned, n]:.3f}",
+                f"{old / times[planned, n]:.2f}x" if old is not None else "-",
                 f"{1000 * times[new, n] / n * 1000:.2f}",
                 f"{pm.peak / 2**20:.0f}",
             ]
@@ -273,6 +288,11 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
     ratio = times[new, 128000] / (64 * times[new, 2000])
     verdict = "met" if ratio <= 1.3 else "MISSED"
     t.notes.append(f"linearity of {new}: t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
+    t.notes.append(
+        f"planned PoIs: `OSP.plan_points` made once, as the node keeps its PoIs' work between sets (their "
+        f"position encoding, the first attention's rows, the hit pairs); {new} alone recomputes it every call, "
+        "as a service query does; the 4x target is judged on that one"
+    )
     t.notes.append("points run in chunks of 16,384, so memory is bounded by the chunk, not the request")
     t.notes.append(
         "at 20,000 PoIs both paths are timed in turn, each timed call after an untimed one of the same path "
