@@ -172,7 +172,7 @@ class OccupancyPipeline:
             raise ValueError(f"min_cameras must be in [1, {len(self.camera_names)}], got {min_cameras}")
         self.min_cameras = min_cameras
         self.chunk_size = int(chunk_size)
-        # PoIs up to this many keep their camera-only decoder work between sets (`_planned`):
+        # PoIs up to this many keep their image-free decoder work between sets (`_planned`):
         # about 0.9 kB each, so the default holds at most ~110 MB.
         if int(plan_max_points) < 0:
             raise ValueError(f"plan_max_points must be >= 0, got {plan_max_points}")
