@@ -39,3 +39,14 @@ def test_a_short_load_run_reports_consistent_figures(tmp_path: Path) -> None:
     assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
     md = load_test.report(res, "osp load --seconds 4")
     assert "| sets processed (clouds published) |" in md and "RSS growth" in md
+
+
+def test_rss_growth_is_a_trend_not_a_single_sample() -> None:
+    mib = 2**20
+    # A node whose RSS swings by 50 MiB from second to second, with no trend, starting low.
+    swing = [(float(t), (620 if t == 0 else 650 + (25 if t % 3 else -25)) * mib) for t in range(60)]
+    assert swing[-1][1] / swing[0][1] - 1 > 0.05  # the end sample over the start sample
+    assert abs(load_test.rss_growth(swing)) < 0.02
+    creep = [(float(t), (600 + t) * mib) for t in range(60)]  # 1 MiB a second: +10 %
+    assert 0.07 < load_test.rss_growth(creep) < 0.10
+    assert load_test.rss_growth([(0.0, 5 * mib)]) == 0.0

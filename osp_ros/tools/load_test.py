@@ -224,6 +224,19 @@ def measure(args: argparse.Namespace, log=print) -> dict[str, Any]:
     return _figures(args, params, rss_first, w, (node_rc, pub_rc), node_text)
 
 
+def rss_growth(samples: list[tuple[float, int]]) -> float:
+    """Growth of RSS over a window of (seconds, bytes) samples: the median of its last fifth
+    over the median of its first fifth, minus one. Single samples are no measure: the RSS
+    of a node that frees and maps its per-set buffers swings by tens of MiB from second to
+    second, with no trend."""
+    if len(samples) < 2:
+        return 0.0
+    n = max(1, len(samples) // 5)
+    first = sorted(r for _, r in samples[:n])[n // 2]
+    last = sorted(r for _, r in samples[-n:])[n // 2]
+    return last / first - 1
+
+
 def _figures(args, params: Path, rss_first: int, w: _Window, exits: tuple, node_text: str) -> dict[str, Any]:
     """The figures of `measure` from what the window saw and how the processes ended."""
     node_rc, pub_rc = exits
@@ -246,7 +259,7 @@ def _figures(args, params: Path, rss_first: int, w: _Window, exits: tuple, node_
         "rss_first_cloud_mib": rss_first / 2**20,
         "rss_start_mib": rss_start / 2**20,
         "rss_end_mib": rss_end / 2**20,
-        "rss_growth": rss_end / rss_start - 1,
+        "rss_growth": rss_growth(w.rss_samples + [(dur, rss_end)]),
         "rss_max_mib": max(r for _, r in w.rss_samples) / 2**20,
         "rss_mib_by_second": [[round(t, 1), round(r / 2**20, 1)] for t, r in w.rss_samples],
         "node_cpu_cores": (w.cpu[1] - w.cpu[0]) / dur,
@@ -296,7 +309,8 @@ def report(res: dict[str, Any], command: str) -> str:
         f"| node RSS at the first cloud (MiB) | {res['rss_first_cloud_mib']:.0f} |",
         f"| node RSS at start / end / max of the window (MiB) | {res['rss_start_mib']:.0f} / "
         f"{res['rss_end_mib']:.0f} / {res['rss_max_mib']:.0f} |",
-        f"| RSS growth over the window | {100 * res['rss_growth']:+.1f}% (target < 5%: "
+        f"| RSS growth over the window (median of its last fifth / of its first) | {100 * res['rss_growth']:+.1f}% "
+        "(target < 5%: "
         f"{'met' if res['rss_growth'] < 0.05 else 'MISSED'}) |",
         f"| sets published by the rig | {res['sets_published_by_rig']} |",
         f"| complete sets from the sync | {res['sets_emitted']} |",
