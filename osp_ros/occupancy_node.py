@@ -14,9 +14,11 @@ These classes only wire the stages: sync (sets) -> pipeline (inference) -> conve
 (cloud); camera_health decides which cameras the sets wait for, diagnostics builds the
 reports, settings holds the parameters the node reads, process_tuning what it sets on the
 process. `_OccupancyCore` is shared with the managed node (lifecycle_node.py).
-Threading: camera/TF callbacks + housekeeping, the query service, and diagnostics each run
-in their own callback group; inference runs in a worker thread that takes the newest set;
-the service calls the pipeline directly (it has no model lock: pipeline.py).
+Threading: one single-threaded executor runs the camera/TF callbacks, housekeeping and
+diagnostics (rclpy's MultiThreadedExecutor cost the inference thread a third of its speed
+under six 12 Hz streams: README, Reliability); inference runs in a worker thread that takes
+the newest set; a query is answered on a thread of its own (one at a time) while the
+executor goes on taking images (the pipeline has no model lock: pipeline.py).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,10 +36,11 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
+from rclpy.task import Future
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
@@ -111,6 +115,7 @@ class _OccupancyCore:
         self._start = time.monotonic()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        self._queries: ThreadPoolExecutor | None = None  # the query thread (`_on_query`)
         self._entities: list[tuple[str, Any]] = []  # what activate created: (kind, handle)
         self._declared: dict[str, Any] | None = None
         self.pipeline = None
@@ -532,7 +537,32 @@ class _OccupancyCore:
             c.points_published = len(result.xyz)
 
     # -- service ----------------------------------------------------------------------------------------
-    def _on_query(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
+    async def _on_query(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
+        """The service: the answer runs on the query thread, and the executor, awaiting it,
+        keeps taking images (a large query decodes for a second or more on a slow machine)."""
+        done: Future = Future()
+        executor = self.executor
+
+        def finished(job: Any) -> None:
+            exc = job.exception()
+            if exc is None:
+                done.set_result(job.result())
+            else:
+                done.set_exception(exc)
+            if executor is not None:
+                executor.wake()  # resume the awaiting callback now, not at the next message
+
+        self._query_pool().submit(self._query_response, request, response).add_done_callback(finished)
+        return await done
+
+    def _query_pool(self) -> ThreadPoolExecutor:
+        with self._stats_lock:
+            if self._queries is None:
+                self._queries = ThreadPoolExecutor(max_workers=1, thread_name_prefix="osp-query")
+            return self._queries
+
+    def _query_response(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
+        """The answer to one request (the query thread): never raises."""
         self._last_query = time.monotonic()  # lazy mode: a query keeps frames coming
         try:
             message, ok = self._answer(request, response)
@@ -646,6 +676,10 @@ class _OccupancyCore:
 
     # -- shutdown -------------------------------------------------------------------------------------------------
     def _stop_worker(self, timeout: float = 10.0) -> None:
+        queries = getattr(self, "_queries", None)
+        if queries is not None:  # a query in progress finishes; none waiting starts
+            queries.shutdown(wait=True, cancel_futures=True)
+            self._queries = None
         stop = getattr(self, "_stop", None)
         if stop is None:
             return
@@ -692,11 +726,11 @@ def run(args: list[str] | None = None, node_class: type | None = None) -> int:
     tune_process()
     rclpy.init(args=args)
     node: Any = None
-    executor: MultiThreadedExecutor | None = None
+    executor: SingleThreadedExecutor | None = None
     rc = 0
     try:
         node = (node_class or OccupancyNode)()
-        executor = MultiThreadedExecutor(num_threads=4)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -382,16 +382,16 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         q = query_points()[:30]
         with monkeypatch.context() as m:
             m.setattr(node.pipeline.model, "predict", oom)
-            resp = node._on_query(query_request(q), QueryPoints.Response())
+            resp = node._query_response(query_request(q), QueryPoints.Response())
         assert not resp.success and resp.message.startswith(
             "query of 27 points failed: RuntimeError: CUDA out of memory"
         ), resp.message
         assert resp.cloud.width == 0
         with monkeypatch.context() as m:  # an unexpected error type (a bug) still gets an answer
             m.setattr(node.pipeline, "query", lambda *a, **k: {}["missing"])
-            resp = node._on_query(query_request(q), QueryPoints.Response())
+            resp = node._query_response(query_request(q), QueryPoints.Response())
         assert not resp.success and resp.message == "internal error: KeyError: 'missing'"
-        good = node._on_query(query_request(q), QueryPoints.Response())  # the same request, model working again
+        good = node._query_response(query_request(q), QueryPoints.Response())  # the same request, model working again
         assert good.success and good.cloud.width == len(q)
         node._process(frame_set(2))
         st = node.node_status()
@@ -405,6 +405,58 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         assert summary.level == DiagnosticStatus.WARN and "1 callback error(s)" in summary.message
     finally:
         node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def test_a_slow_query_leaves_the_single_threaded_executor_free(checkpoint: Path, monkeypatch) -> None:
+    """The node spins on one thread; a query answers on its own, so callbacks go on meanwhile."""
+    import threading
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from osp_ros.occupancy_node import OccupancyNode
+    from osp_ros.pipeline import PipelineError
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=_domain())
+    overrides = [
+        Parameter("model.checkpoint", value=str(checkpoint)),
+        Parameter("model.threads", value=1),
+        Parameter("pois.mode", value="boxes"),
+        Parameter("extrinsics_source", value="yaml"),
+    ]
+    node = OccupancyNode(context=ctx, parameter_overrides=overrides)
+    client_node = rclpy.create_node("osp_test_client", context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    executor.add_node(client_node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    ticks: list[float] = []
+    try:
+        client_node.create_timer(0.02, lambda: ticks.append(time.monotonic()))
+
+        def slow_query(*_a, **_k):
+            time.sleep(1.0)
+            raise PipelineError("no frame has been predicted yet")
+
+        monkeypatch.setattr(node.pipeline, "query", slow_query)
+        client = client_node.create_client(QueryPoints, "/occupancy_node/query_points")
+        spin.start()
+        assert client.wait_for_service(timeout_sec=scaled(10))
+        t0 = time.monotonic()
+        future = client.call_async(query_request(query_points()[:10]))
+        wait_until(future.done, scaled(30), "the query's answer")
+        t1 = time.monotonic()
+        resp = future.result()
+        assert not resp.success and resp.message == "no frame has been predicted yet"
+        assert t1 - t0 >= 1.0
+        during = [t for t in ticks if t0 + 0.2 < t < t0 + 0.8]
+        assert len(during) >= 10, f"{len(during)} timer callbacks in the 0.6 s inside a 1 s query"
+        assert node.node_status().queries == 1
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        client_node.destroy_node()
         rclpy.shutdown(context=ctx)
 
 

@@ -231,7 +231,7 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
         node._process(_frame_set(2, graph.rig.size))
         assert node.node_status().skipped_lazy == 2
 
-        resp = node._on_query(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
         assert resp.success, resp.message
         node._process(_frame_set(3, graph.rig.size))
         st = node.node_status()
