@@ -544,11 +544,13 @@ class _OccupancyCore:
         executor = self.executor
 
         def finished(job: Any) -> None:
-            exc = job.exception()
-            if exc is None:
-                done.set_result(job.result())
+            if job.cancelled():  # still waiting when the node deactivated
+                response.success, response.message = False, "the node is shutting down or deactivating"
+                done.set_result(response)
+            elif job.exception() is not None:
+                done.set_exception(job.exception())
             else:
-                done.set_exception(exc)
+                done.set_result(job.result())
             if executor is not None:
                 executor.wake()  # resume the awaiting callback now, not at the next message
 
