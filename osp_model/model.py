@@ -59,7 +59,7 @@ class PointPlan:
     def made_for(self, cameras: Cameras, frame: int | None = None) -> bool:
         """True when frame `frame` (default the plan's) of `cameras` is the one it was made for,
         so its hit pairs hold."""
-        if frame is not None and frame != self.frame or self.frame >= cameras.intrinsics.shape[0]:
+        if (frame is not None and frame != self.frame) or self.frame >= cameras.intrinsics.shape[0]:
             return False
         k, t = self.cameras
         return torch.equal(k, cameras.intrinsics[self.frame]) and torch.equal(t, cameras.cam2ego[self.frame])

@@ -115,7 +115,7 @@ class _OccupancyCore:
         self._start = time.monotonic()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        self._queries: ThreadPoolExecutor | None = None  # the query thread (`_on_query`)
+        self._queries: ThreadPoolExecutor | None = None  # the query thread (`_on_query`), while active
         self._entities: list[tuple[str, Any]] = []  # what activate created: (kind, handle)
         self._declared: dict[str, Any] | None = None
         self.pipeline = None
@@ -295,6 +295,7 @@ class _OccupancyCore:
         ]
         self._worker = threading.Thread(target=self._work, name="osp-inference", daemon=True)
         self._worker.start()
+        self._queries = ThreadPoolExecutor(max_workers=1, thread_name_prefix="osp-query")
         first = self.cameras[next(iter(self.cameras))]
         self.get_logger().info(
             f"ready: {len(self.cameras)} cameras ({s.image_transport}, e.g. {first.image_topic} and "
@@ -554,14 +555,8 @@ class _OccupancyCore:
             if executor is not None:
                 executor.wake()  # resume the awaiting callback now, not at the next message
 
-        self._query_pool().submit(self._query_response, request, response).add_done_callback(finished)
+        self._queries.submit(self._query_response, request, response).add_done_callback(finished)
         return await done
-
-    def _query_pool(self) -> ThreadPoolExecutor:
-        with self._stats_lock:
-            if self._queries is None:
-                self._queries = ThreadPoolExecutor(max_workers=1, thread_name_prefix="osp-query")
-            return self._queries
 
     def _query_response(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
         """The answer to one request (the query thread): never raises."""

@@ -343,9 +343,8 @@ def test_unloadable_checkpoint_exits_nonzero_with_the_reason(tmp_path: Path) -> 
     assert "Traceback" not in proc.stderr
 
 
-def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoint: Path, monkeypatch) -> None:
-    """In this process: the node's own frame and service callbacks, with the model made to raise."""
-    from osp_ros.conversions import intrinsics_to_camera_info
+def _in_process_node(checkpoint: Path) -> tuple[Context, Any]:
+    """A context of its own and an OccupancyNode in this process (small boxes of PoIs, yaml extrinsics)."""
     from osp_ros.occupancy_node import OccupancyNode
 
     ctx = Context()
@@ -356,7 +355,14 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         Parameter("pois.mode", value="boxes"),
         Parameter("extrinsics_source", value="yaml"),
     ]
-    node = OccupancyNode(context=ctx, parameter_overrides=overrides)
+    return ctx, OccupancyNode(context=ctx, parameter_overrides=overrides)
+
+
+def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoint: Path, monkeypatch) -> None:
+    """In this process: the node's own frame and service callbacks, with the model made to raise."""
+    from osp_ros.conversions import intrinsics_to_camera_info
+
+    ctx, node = _in_process_node(checkpoint)
     try:
         k, _, size = frames.rig()
         for i, cam in enumerate(CAMERA_NAMES):
@@ -414,18 +420,9 @@ def test_a_slow_query_leaves_the_single_threaded_executor_free(checkpoint: Path,
 
     from rclpy.executors import SingleThreadedExecutor
 
-    from osp_ros.occupancy_node import OccupancyNode
     from osp_ros.pipeline import PipelineError
 
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=_domain())
-    overrides = [
-        Parameter("model.checkpoint", value=str(checkpoint)),
-        Parameter("model.threads", value=1),
-        Parameter("pois.mode", value="boxes"),
-        Parameter("extrinsics_source", value="yaml"),
-    ]
-    node = OccupancyNode(context=ctx, parameter_overrides=overrides)
+    ctx, node = _in_process_node(checkpoint)
     client_node = rclpy.create_node("osp_test_client", context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)

@@ -232,9 +232,7 @@ def rss_growth(samples: list[tuple[float, int]]) -> float:
     if len(samples) < 2:
         return 0.0
     n = max(1, len(samples) // 5)
-    first = sorted(r for _, r in samples[:n])[n // 2]
-    last = sorted(r for _, r in samples[-n:])[n // 2]
-    return last / first - 1
+    return statistics.median(r for _, r in samples[-n:]) / statistics.median(r for _, r in samples[:n]) - 1
 
 
 def _figures(args, params: Path, rss_first: int, w: _Window, exits: tuple, node_text: str) -> dict[str, Any]:
