@@ -690,6 +690,22 @@ def _get(ch: Checker, *names: str) -> list:
 NEW_BOX = [-10.0, -4.0, -1.0, -2.0, 4.0, 1.4]  # behind the car: CAM_BACK sees most of it
 
 
+def _in_box(m: PointCloud2, box: list[float]) -> bool:
+    xyz = cloud_to_points(m)["xyz"]
+    return m.width > 0 and bool(np.all((xyz >= box[:3]) & (xyz <= box[3:])))
+
+
+@pytest.fixture
+def new_box(graph) -> None:
+    """The graph's node on the PoIs of NEW_BOX, which the tests comparing its clouds with a
+    reference pipeline use: set here, so that each of them also runs alone or in any order."""
+    ch = graph.checker
+    results = _set(ch, {"pois.boxes": NEW_BOX, "pois.mode": "boxes"})
+    assert all(r.successful for r in results), [r.reason for r in results]
+    # A set in flight when the change landed may still use the old PoIs; later ones follow.
+    ch.wait_for(ch.clouds, lambda m: _in_box(m, NEW_BOX), timeout=60.0, start=len(ch.clouds), what="cloud in NEW_BOX")
+
+
 def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> None:
     ch = graph.checker
     (r,) = _set(ch, {"pois.boxes": [0.0, 0.0, 0.0, 1.0, 1.0]})
@@ -710,8 +726,7 @@ def test_remote_set_parameters_moves_the_pois_and_rejects_bad_values(graph) -> N
     inside = box_points(NEW_BOX, VOXEL)
 
     def in_new_box(m: PointCloud2) -> bool:
-        xyz = cloud_to_points(m)["xyz"]
-        return m.width > 0 and bool(np.all((xyz >= NEW_BOX[:3]) & (xyz <= NEW_BOX[3:])))
+        return _in_box(m, NEW_BOX)
 
     # The frame in flight when the change landed may still use the old box; later ones follow.
     cloud = ch.wait_for(ch.clouds, in_new_box, timeout=60.0, start=start, what="cloud in the new box")
@@ -772,7 +787,7 @@ def _status(diag: DiagnosticArray, suffix: str) -> DiagnosticStatus | None:
     return next((s for s in diag.status if s.name.endswith(suffix)), None)
 
 
-def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph) -> None:
+def test_diagnostics_warn_about_a_silent_camera_and_frames_run_degraded(graph, new_box) -> None:
     ch = graph.checker
 
     def all_ok(d: DiagnosticArray) -> bool:
@@ -900,11 +915,17 @@ def test_all_cameras_stopping_gives_error_no_clouds_and_no_busy_loop(graph) -> N
     assert graph.node.poll() is None
 
 
-def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph) -> None:
+def test_stamps_jumping_back_reset_the_sync_and_the_frame_cache(graph, new_box) -> None:
     ch = graph.checker
-    last = ch.wait_for(ch.clouds, lambda m: True, timeout=60.0, start=len(ch.clouds), what="cloud before the jump")
+    # The stream has run for a while (the jump's clouds must be told from the old ones).
+    last = ch.wait_for(
+        ch.clouds,
+        lambda m: stamp_to_ns(m.header.stamp) > frames.T0_NS + 30 * frames.PERIOD_NS,
+        timeout=60.0,
+        start=len(ch.clouds),
+        what="cloud 3 s into the stream, before the jump",
+    )
     before = stamp_to_ns(last.header.stamp)
-    assert before > frames.T0_NS + 30 * frames.PERIOD_NS  # the stream has run for a while
     start_c = len(ch.clouds)
     (graph.control / "jump_back").touch()  # the rig restarts at frame 0, /clock too (a bag loop)
     new = ch.wait_for(
@@ -975,7 +996,7 @@ def _motion_value(d: DiagnosticArray) -> str | None:
     return None if summary is None else {kv.key: kv.value for kv in summary.values}.get("ego_motion")
 
 
-def test_odometry_stopping_leaves_sets_uncompensated_with_a_warn_then_it_recovers(graph) -> None:
+def test_odometry_stopping_leaves_sets_uncompensated_with_a_warn_then_it_recovers(graph, new_box) -> None:
     ch = graph.checker
     ch.wait_for(
         ch.diags,
