@@ -560,22 +560,25 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
   const int64_t K = g.K, HD = g.H * g.D;
   at::Tensor out = at::empty({rows, HD}, value.options());
   const int64_t* pp = point.data_ptr<int64_t>();
+  // Each pair's row, divided once (a 64-bit division costs tens of cycles; group 1 none).
+  std::vector<int64_t> owner(pp, pp + K);
+  if (group > 1)
+    for (int64_t k = 0; k < K; ++k) owner[k] = pp[k] / group;
   std::vector<int64_t> start(rows + 1, 0), order(K);
   for (int64_t k = 0; k < K; ++k) {
-    const int64_t r = pp[k] / group;
-    TORCH_CHECK(r < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
-    start[r + 1] += 1;
+    TORCH_CHECK(owner[k] < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
+    start[owner[k] + 1] += 1;
   }
   // A row with one pair (most: a point seen by one camera) takes the kernel's output as it
   // is; the pairs of the others go to a spill buffer, summed below in ascending pair order.
   std::vector<int64_t> spill(K, -1);
   int64_t n_spill = 0;
   for (int64_t k = 0; k < K; ++k)
-    if (start[pp[k] / group + 1] > 1) spill[k] = n_spill++;
+    if (start[owner[k] + 1] > 1) spill[k] = n_spill++;
   for (int64_t r = 0; r < rows; ++r) start[r + 1] += start[r];
   {
     std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (int64_t k = 0; k < K; ++k) order[fill[pp[k] / group]++] = k;
+    for (int64_t k = 0; k < K; ++k) order[fill[owner[k]]++] = k;
   }
   at::Tensor spilled = at::empty({n_spill, HD}, value.options());
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
@@ -583,7 +586,7 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
     scalar_t* sp = spilled.data_ptr<scalar_t>();
     std::vector<void*> out_rows(K);
     for (int64_t k = 0; k < K; ++k)
-      out_rows[k] = spill[k] >= 0 ? sp + spill[k] * HD : dst + (pp[k] / group) * HD;
+      out_rows[k] = spill[k] >= 0 ? sp + spill[k] * HD : dst + owner[k] * HD;
     forward_pairs(g, value, cam, point, uv, offsets, weights, logits, offset_bias, weight_bias, out_rows.data());
     at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
