@@ -27,6 +27,16 @@ namespace {
 // blocks of six (a remainder runs one row at a time, at a quarter of the speed).
 constexpr int64_t kTile = 36;
 
+// Rows [0, Q) in tiles of kTile rows, split between the threads: body(buffers, first row,
+// rows) per tile, with `buffers` from one make_buffers() per thread.
+template <typename MakeBuffers, typename Body>
+void parallel_tiles(int64_t Q, const MakeBuffers& make_buffers, const Body& body) {
+  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
+    auto buffers = make_buffers();
+    for (int64_t t = t0; t < t1; ++t) body(buffers, t * kTile, std::min<int64_t>(kTile, Q - t * kTile));
+  });
+}
+
 // C[r, :] = A[r, :] @ BT (+ bias) (+ add[r, :]), optionally relu'd, for `rows` rows;
 // BT is (K, N) of a row-major matrix with rows ldb apart (the weight transposed, or a band of
 // its columns), N a multiple of 16 on the AVX-512 path.
@@ -122,20 +132,20 @@ void block_kernel(const float* mean, const float* query, const float* woT, const
                   const float* be1, double eps1, const float* w1T, const float* b1, const float* w2T,
                   const float* b2, const float* g2, const float* be2, double eps2, int64_t Q, float* out) {
   static_assert(F % E == 0, "the hidden layer runs in bands of E columns");
-  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
-    std::vector<float> a(kTile * E), x(kTile * E), h(kTile * F), y(kTile * E);
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
-      gemm_rows<E, 6>(mean + r0 * E, E, rows, E, woT, bo, query + r0 * E, E, false, a.data(), E);
-      layer_norm_rows(a.data(), rows, E, g1, be1, eps1, x.data(), E);
-      // The hidden layer in bands of E columns: six rows of E / 16 accumulators each fit the
-      // registers, where all F columns allowed only two rows per block.
-      for (int j = 0; j < F / E; ++j) {
-        gemm_rows<E, 6>(x.data(), E, rows, E, w1T + j * E, b1 + j * E, nullptr, 0, true, h.data() + j * E, F, F);
-      }
-      gemm_rows<E, 6>(h.data(), F, rows, F, w2T, b2, x.data(), E, false, y.data(), E);
-      layer_norm_rows(y.data(), rows, E, g2, be2, eps2, out + r0 * E, E);
+  struct Buffers {
+    std::vector<float> a = std::vector<float>(kTile * E), x = std::vector<float>(kTile * E),
+                       h = std::vector<float>(kTile * F), y = std::vector<float>(kTile * E);
+  };
+  parallel_tiles(Q, [] { return Buffers(); }, [&](Buffers& b, int64_t r0, int64_t rows) {
+    gemm_rows<E, 6>(mean + r0 * E, E, rows, E, woT, bo, query + r0 * E, E, false, b.a.data(), E);
+    layer_norm_rows(b.a.data(), rows, E, g1, be1, eps1, b.x.data(), E);
+    // The hidden layer in bands of E columns: six rows of E / 16 accumulators each fit the
+    // registers, where all F columns allowed only two rows per block.
+    for (int j = 0; j < F / E; ++j) {
+      gemm_rows<E, 6>(b.x.data(), E, rows, E, w1T + j * E, b1 + j * E, nullptr, 0, true, b.h.data() + j * E, F, F);
     }
+    gemm_rows<E, 6>(b.h.data(), F, rows, F, w2T, b2, b.x.data(), E, false, b.y.data(), E);
+    layer_norm_rows(b.y.data(), rows, E, g2, be2, eps2, out + r0 * E, E);
   });
 }
 
@@ -193,13 +203,9 @@ at::Tensor decoder_block(const at::Tensor& mean_in, const at::Tensor& query_in, 
 template <int H, int N>
 void mlp2_kernel(const float* x, int64_t K, const float* w1T, const float* b1, const float* w2T, const float* b2,
                  int64_t Q, float* out) {
-  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
-    std::vector<float> h(kTile * H);
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
-      gemm_rows<H, 6>(x + r0 * K, K, rows, K, w1T, b1, nullptr, 0, true, h.data(), H);
-      gemm_rows<N, 6>(h.data(), H, rows, H, w2T, b2, nullptr, 0, false, out + r0 * N, N);
-    }
+  parallel_tiles(Q, [] { return std::vector<float>(kTile * H); }, [&](std::vector<float>& h, int64_t r0, int64_t rows) {
+    gemm_rows<H, 6>(x + r0 * K, K, rows, K, w1T, b1, nullptr, 0, true, h.data(), H);
+    gemm_rows<N, 6>(h.data(), H, rows, H, w2T, b2, nullptr, 0, false, out + r0 * N, N);
   });
 }
 
@@ -236,19 +242,19 @@ template <int E, int NC>
 void head_kernel(const float* x, const float* w1T, const float* b1, const float* g1, const float* be1, double eps1,
                  const float* w2T, const float* b2, const float* g2, const float* be2, double eps2, const float* w3T,
                  const float* b3, int64_t classes, int64_t Q, float* out) {
-  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
-    std::vector<float> a(kTile * E), y(kTile * E), z(kTile * NC);
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
-      gemm_rows<E, 6>(x + r0 * E, E, rows, E, w1T, b1, nullptr, 0, false, a.data(), E);
-      layer_norm_rows(a.data(), rows, E, g1, be1, eps1, y.data(), E);
-      relu_rows(y.data(), rows * E);
-      gemm_rows<E, 6>(y.data(), E, rows, E, w2T, b2, nullptr, 0, false, a.data(), E);
-      layer_norm_rows(a.data(), rows, E, g2, be2, eps2, y.data(), E);
-      relu_rows(y.data(), rows * E);
-      gemm_rows<NC, 6>(y.data(), E, rows, E, w3T, b3, nullptr, 0, false, z.data(), NC);
-      for (int64_t r = 0; r < rows; ++r) std::copy(z.data() + r * NC, z.data() + r * NC + classes, out + (r0 + r) * classes);
-    }
+  struct Buffers {
+    std::vector<float> a = std::vector<float>(kTile * E), y = std::vector<float>(kTile * E),
+                       z = std::vector<float>(kTile * NC);
+  };
+  parallel_tiles(Q, [] { return Buffers(); }, [&](Buffers& b, int64_t r0, int64_t rows) {
+    gemm_rows<E, 6>(x + r0 * E, E, rows, E, w1T, b1, nullptr, 0, false, b.a.data(), E);
+    layer_norm_rows(b.a.data(), rows, E, g1, be1, eps1, b.y.data(), E);
+    relu_rows(b.y.data(), rows * E);
+    gemm_rows<E, 6>(b.y.data(), E, rows, E, w2T, b2, nullptr, 0, false, b.a.data(), E);
+    layer_norm_rows(b.a.data(), rows, E, g2, be2, eps2, b.y.data(), E);
+    relu_rows(b.y.data(), rows * E);
+    gemm_rows<NC, 6>(b.y.data(), E, rows, E, w3T, b3, nullptr, 0, false, b.z.data(), NC);
+    for (int64_t r = 0; r < rows; ++r) std::copy(b.z.data() + r * NC, b.z.data() + r * NC + classes, out + (r0 + r) * classes);
   });
 }
 
@@ -295,18 +301,14 @@ at::Tensor point_head(const at::Tensor& x_in, const at::Tensor& w1, const at::Te
 template <int E>
 void sum_linear_kernel(const float* x, const float* y, const float* wT, int64_t N, int64_t Q, float* out) {
   std::vector<float> zero(64, 0.f);
-  at::parallel_for(0, (Q + kTile - 1) / kTile, 1, [&](int64_t t0, int64_t t1) {
-    std::vector<float> a(kTile * E);
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t r0 = t * kTile, rows = std::min<int64_t>(kTile, Q - r0);
+  parallel_tiles(Q, [] { return std::vector<float>(kTile * E); }, [&](std::vector<float>& a, int64_t r0, int64_t rows) {
 #pragma omp simd
-      for (int64_t i = 0; i < rows * E; ++i) a[i] = x[r0 * E + i] + y[r0 * E + i];
-      int64_t n = 0;
-      for (; n + 64 <= N; n += 64)
-        gemm_rows<64, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
-      for (; n < N; n += 16)
-        gemm_rows<16, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
-    }
+    for (int64_t i = 0; i < rows * E; ++i) a[i] = x[r0 * E + i] + y[r0 * E + i];
+    int64_t n = 0;
+    for (; n + 64 <= N; n += 64)
+      gemm_rows<64, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
+    for (; n < N; n += 16)
+      gemm_rows<16, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
   });
 }
 
