@@ -156,10 +156,14 @@ class PointCrossAttention(nn.Module):
         """True where `inference_mean` runs for inputs like `x`: the fused CPU path, no autograd."""
         return not torch.is_grad_enabled() and not x.is_cuda and attention_path(x.device, self.attention) == "fused"
 
-    def attention_rows(self, query: torch.Tensor, query_pos: torch.Tensor, group: int) -> torch.Tensor:
+    def attention_rows(self, query: torch.Tensor | None, query_pos: torch.Tensor, group: int) -> torch.Tensor:
         """Each reference point's sampling offsets and attention logits, before their biases,
-        from one matmul (Q * group, H*L*P*3): what `inference_mean` hands the kernel."""
+        from one matmul (Q * group, H*L*P*3): what `inference_mean` hands the kernel.
+        query None: queries of zeros (the first layer's), so the rows are the positions' own."""
         weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        if query is None:
+            both = sum_linear(query_pos, None, weight)
+            return torch.mm(query_pos, weight.t()) if both is None else both
         both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
         if both is None:
             both = torch.mm(_query_in(query, query_pos, group), weight.t())
@@ -399,7 +403,7 @@ class PointDecoder(nn.Module):
         pos = self.pos_encoder(points)
         pairs = self.hit_pairs(points, frame, cameras)
         attn = self.layers[0].attn
-        rows = attn.attention_rows(pos.new_zeros(pos.shape), pos, 1) if attn.fused_inference(pos) else None
+        rows = attn.attention_rows(None, pos, 1) if attn.fused_inference(pos) else None
         return PointStart(pos, pairs, rows)
 
     def layer_step(

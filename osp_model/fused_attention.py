@@ -343,9 +343,10 @@ def point_head(x: torch.Tensor, mlp: torch.nn.Sequential) -> torch.Tensor | None
     )
 
 
-def sum_linear(x: torch.Tensor, y: torch.Tensor, weight: torch.Tensor) -> torch.Tensor | None:
-    """(x + y) @ weight^T in one call without the sum written out (inference, float32 CPU), or
-    None where there is no kernel (widths 64 or 32 in, a multiple of 16 out)."""
+def sum_linear(x: torch.Tensor, y: torch.Tensor | None, weight: torch.Tensor) -> torch.Tensor | None:
+    """(x + y) @ weight^T in one call without the sum written out (inference, float32 CPU),
+    x @ weight^T for y None, or None where there is no kernel (widths 64 or 32 in, a multiple
+    of 16 out)."""
     if weight.shape[0] % 16 or weight.dtype != torch.float32 or not _has_kernel(x, x.shape[-1], EMBED_WIDTHS):
         return None
     return torch.ops.osp.sum_linear(x, y, weight)

@@ -309,6 +309,10 @@ def test_sum_linear_equals_the_matmul_of_the_sum() -> None:
         got = fused_attention.sum_linear(x, y, w)
         assert got.shape == (83, out)
         assert (got - (x + y) @ w.t()).abs().max() < 1e-4 * w.abs().sum(1).max()
+        alone = fused_attention.sum_linear(x, None, w)  # no y: x @ w^T (queries of zeros)
+        assert alone.shape == (83, out)
+        assert (alone - x @ w.t()).abs().max() < 1e-4 * w.abs().sum(1).max()
+        assert torch.equal(alone, fused_attention.sum_linear(x, torch.zeros_like(x), w))
     assert fused_attention.sum_linear(torch.zeros(0, 64), torch.zeros(0, 64), w.new_zeros(32, 64)).shape == (0, 32)
     assert fused_attention.sum_linear(x, y, torch.zeros(40, 64)) is None  # not a multiple of 16
     assert fused_attention.sum_linear(torch.zeros(2, 48), torch.zeros(2, 48), torch.zeros(16, 48)) is None

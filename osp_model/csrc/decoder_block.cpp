@@ -297,35 +297,42 @@ at::Tensor point_head(const at::Tensor& x_in, const at::Tensor& w1, const at::Te
 
 // (x + y) @ W^T for W (N, E), in tiles: the attention's offsets and logits of its queries plus
 // their position embeddings, without the sum ever written out (biases: the kernel adds them).
-// N runs in bands of 64 columns, then of 16: N must be a multiple of 16.
+// y null: x @ W^T (the first layer's queries are zero). N runs in bands of 64 columns, then
+// of 16: N must be a multiple of 16.
 template <int E>
 void sum_linear_kernel(const float* x, const float* y, const float* wT, int64_t N, int64_t Q, float* out) {
   std::vector<float> zero(64, 0.f);
   parallel_tiles(Q, [] { return std::vector<float>(kTile * E); }, [&](std::vector<float>& a, int64_t r0, int64_t rows) {
+    const float* in = x + r0 * E;
+    if (y != nullptr) {
 #pragma omp simd
-    for (int64_t i = 0; i < rows * E; ++i) a[i] = x[r0 * E + i] + y[r0 * E + i];
+      for (int64_t i = 0; i < rows * E; ++i) a[i] = x[r0 * E + i] + y[r0 * E + i];
+      in = a.data();
+    }
     int64_t n = 0;
     for (; n + 64 <= N; n += 64)
-      gemm_rows<64, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
+      gemm_rows<64, 6>(in, E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
     for (; n < N; n += 16)
-      gemm_rows<16, 6>(a.data(), E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
+      gemm_rows<16, 6>(in, E, rows, E, wT + n, zero.data(), nullptr, 0, false, out + r0 * N + n, N, N);
   });
 }
 
-at::Tensor sum_linear(const at::Tensor& x_in, const at::Tensor& y_in, const at::Tensor& w) {
-  TORCH_CHECK(x_in.dim() == 2 && x_in.scalar_type() == at::kFloat && y_in.sizes() == x_in.sizes() &&
-                  y_in.scalar_type() == at::kFloat,
+at::Tensor sum_linear(const at::Tensor& x_in, const c10::optional<at::Tensor>& y_in, const at::Tensor& w) {
+  TORCH_CHECK(x_in.dim() == 2 && x_in.scalar_type() == at::kFloat, "x must be a float32 (Q, E) tensor");
+  TORCH_CHECK(!y_in.has_value() || (y_in->sizes() == x_in.sizes() && y_in->scalar_type() == at::kFloat),
               "x and y must be float32 (Q, E) tensors alike");
   const int64_t Q = x_in.size(0), E = x_in.size(1), N = w.size(0);
   check_matrix(w, N, E, "weight");
   TORCH_CHECK(N % 16 == 0 && N > 0, "sum_linear needs a multiple of 16 output columns, not ", N);
-  const at::Tensor x = x_in.contiguous(), y = y_in.contiguous(), wT = transposed(w);
+  const at::Tensor x = x_in.contiguous(), wT = transposed(w);
+  const at::Tensor y = y_in.has_value() ? y_in->contiguous() : at::Tensor();
   at::Tensor out = at::empty({Q, N}, x.options());
   if (Q == 0) return out;
+  const float* yp = y.defined() ? y.data_ptr<float>() : nullptr;
   if (E == 64) {
-    sum_linear_kernel<64>(x.data_ptr<float>(), y.data_ptr<float>(), wT.data_ptr<float>(), N, Q, out.data_ptr<float>());
+    sum_linear_kernel<64>(x.data_ptr<float>(), yp, wT.data_ptr<float>(), N, Q, out.data_ptr<float>());
   } else if (E == 32) {
-    sum_linear_kernel<32>(x.data_ptr<float>(), y.data_ptr<float>(), wT.data_ptr<float>(), N, Q, out.data_ptr<float>());
+    sum_linear_kernel<32>(x.data_ptr<float>(), yp, wT.data_ptr<float>(), N, Q, out.data_ptr<float>());
   } else {
     TORCH_CHECK(false, "sum_linear has no kernel for width ", E);
   }
@@ -339,7 +346,7 @@ TORCH_LIBRARY_FRAGMENT(osp, m) {
       "decoder_block(Tensor mean, Tensor query, Tensor wo, Tensor bo, Tensor g1, Tensor be1, float eps1, Tensor w1, "
       "Tensor b1, Tensor w2, Tensor b2, Tensor g2, Tensor be2, float eps2) -> Tensor");
   m.def("mlp2(Tensor x, Tensor w1, Tensor b1, Tensor w2, Tensor b2) -> Tensor");
-  m.def("sum_linear(Tensor x, Tensor y, Tensor w) -> Tensor");
+  m.def("sum_linear(Tensor x, Tensor? y, Tensor w) -> Tensor");
   m.def(
       "point_head(Tensor x, Tensor w1, Tensor b1, Tensor g1, Tensor be1, float eps1, Tensor w2, Tensor b2, Tensor g2, "
       "Tensor be2, float eps2, Tensor w3, Tensor b3) -> Tensor");
