@@ -69,7 +69,12 @@ def content_size(image_hw: tuple[int, int], cfg: OSPConfig) -> tuple[int, int]:
     return int(cfg.image_size[0]), int(cfg.image_size[1])
 
 
-def _prepare_one(img: np.ndarray, k: np.ndarray, cfg: OSPConfig) -> tuple[np.ndarray, np.ndarray]:
+def prepare_image(img: np.ndarray, k: np.ndarray, cfg: OSPConfig) -> tuple[np.ndarray, np.ndarray]:
+    """One RGB image ((H, W, 3), uint8 or float32 in 0..255) and its intrinsics -> (3, h, w)
+    float32 as the preset feeds it and the (3, 3) intrinsics for those pixels; `prepare_images`
+    of one image, for callers that prepare their cameras' images in parallel."""
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype not in (np.uint8, np.float32):
+        raise ValueError(f"expected (H, W, 3) uint8 (or float32 0..255) RGB, got {img.shape} {img.dtype}")
     h, w = cfg.image_size
     rh, rw = content_size(img.shape[:2], cfg)
     if cfg.resize == "fit_pad":
@@ -87,7 +92,7 @@ def _prepare_one(img: np.ndarray, k: np.ndarray, cfg: OSPConfig) -> tuple[np.nda
     mean = np.asarray(cfg.image_mean, np.float32)
     inv_std = 1.0 / np.asarray(cfg.image_std, np.float32)
     out[:, :rh, :rw] = ((small - mean) * inv_std).transpose(2, 0, 1)
-    return out, scale_intrinsics(np.asarray(k, np.float64), sx, sy)
+    return out, scale_intrinsics(np.asarray(k, np.float64), sx, sy).astype(np.float32)
 
 
 def prepare_images(
@@ -104,11 +109,10 @@ def prepare_images(
     out = np.empty((len(images), 3, h, w), np.float32)
     ks = np.empty((len(images), 3, 3), np.float32)
     for i, (img, k) in enumerate(zip(images, intrinsics, strict=True)):
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype not in (np.uint8, np.float32):
-            raise ValueError(
-                f"image {i}: expected (H, W, 3) uint8 (or float32 0..255) RGB, got {img.shape} {img.dtype}"
-            )
-        out[i], ks[i] = _prepare_one(img, k, cfg)
+        try:
+            out[i], ks[i] = prepare_image(img, k, cfg)
+        except ValueError as exc:
+            raise ValueError(f"image {i}: {exc}") from None
     return torch.from_numpy(out), torch.from_numpy(ks)
 
 

@@ -44,6 +44,8 @@ Threads
     The model is not locked: inference-mode forward passes of an eval() model share no
     mutable state, so a query never waits for a running frame (on CPU the two share the
     cores). A short lock guards the cache, the PoIs and the settings.
+    Within `process`, the cameras' images are decoded and resized on a small pool of threads
+    (as many as torch's intra-op threads), one camera each: Pillow and numpy release the GIL.
 
 Errors
     A model failure (RuntimeError, MemoryError, ValueError from torch) fails that call with
@@ -56,6 +58,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -66,7 +69,7 @@ from osp_model import fused_attention
 from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
 from osp_model.model import PointPlan
-from osp_model.preprocess import content_size, prepare_images
+from osp_model.preprocess import content_size, prepare_image
 
 from . import undistort
 from .calibration import ExtrinsicsSource
@@ -189,6 +192,7 @@ class OccupancyPipeline:
         self._points: np.ndarray | None = None
         self._points_version = -1  # geometry version the built points belong to
         self._observed_cache: dict[tuple, np.ndarray] = {}
+        self._decode_pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool): `_map`'s
         self.configure(
             confidence_threshold=confidence_threshold,
             publish_free=publish_free,
@@ -381,15 +385,16 @@ class OccupancyPipeline:
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         comp = self.compensation(frame_set)
-        images, ks, ts, used, errors = self._gather(frame_set, comp)
+        prepared, ts, used, errors = self._gather(frame_set, comp)
         if len(used) < self.min_cameras:
             why = "; ".join(f"{c}: {e}" for c, e in errors.items()) or "no camera images"
             raise PipelineError(f"frame {stamp}: {len(used)} usable camera(s), need {self.min_cameras} ({why})")
-        x, k_model = prepare_images(images, ks, self.cfg)
-        content = tuple(content_size(img.shape[:2], self.cfg) for img in images)
+        x = torch.from_numpy(np.stack([p[0] for p in prepared]))
+        k_model = np.stack([p[1] for p in prepared])
+        content = tuple(p[2] for p in prepared)
         # Camera embeddings follow the configured camera order (the training rig's, by default).
         slots = [self.camera_names.index(c) for c in used]
-        cameras = Cameras.from_numpy(k_model.numpy(), np.stack(ts), self.cfg.image_size, slots)
+        cameras = Cameras.from_numpy(k_model, np.stack(ts), self.cfg.image_size, slots)
         t1 = time.perf_counter()
         timings["decode_images"] = t1 - t0
         used_t = tuple(used)
@@ -466,10 +471,10 @@ class OccupancyPipeline:
                 self._cache.popitem(last=False)
         return memory
 
-    def _gather(self, frame_set: FrameSet, comp: Compensation) -> tuple[list, list, list, list, dict[str, str]]:
-        """(images, K, cam2base at the anchor stamp, cameras, {camera: why left out}) of the
-        set's usable cameras."""
-        images, ks, ts, used = [], [], [], []
+    def _gather(self, frame_set: FrameSet, comp: Compensation) -> tuple[list, list, list, dict[str, str]]:
+        """(model inputs (image (3, h, w), K, content size) , cam2base at the anchor stamp,
+        cameras, {camera: why left out}) of the set's usable cameras, in camera order."""
+        jobs: dict[str, tuple] = {}  # camera -> (payload, intrinsics, cam2base)
         errors: dict[str, str] = {}
         for cam in self.camera_names:
             frame = frame_set.frames.get(cam)
@@ -484,15 +489,42 @@ class OccupancyPipeline:
             except KeyError as exc:
                 errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
                 continue
-            rgb, err = self._image(cam, frame.payload, intr[1])
+            jobs[cam] = (frame.payload, intr, t)
+        # Decoding and resizing (Pillow and numpy release the GIL) run a camera per thread:
+        # 1600x900 JPEGs take ~100 ms per set of six on one core, ~55-75 ms on two.
+        done = self._map(lambda cam: self._prepared(cam, *jobs[cam][:2]), list(jobs))
+        prepared, ts, used = [], [], []
+        for cam, (out, err) in zip(jobs, done, strict=True):
             if err:
                 errors[cam] = err
                 continue
-            images.append(rgb)
-            ks.append(intr[0])
-            ts.append(comp.apply(cam, t))
+            prepared.append(out)
+            ts.append(comp.apply(cam, jobs[cam][2]))
             used.append(cam)
-        return images, ks, ts, used, errors
+        errors = {c: errors[c] for c in self.camera_names if c in errors}  # camera order, as before
+        return prepared, ts, used, errors
+
+    def _map(self, fn: Callable[[str], Any], cameras: list[str]) -> list:
+        """fn over the cameras, on the decode threads (as many as torch's intra-op threads)."""
+        threads = min(torch.get_num_threads(), len(cameras))
+        if threads <= 1:
+            return [fn(c) for c in cameras]
+        with self._lock:
+            if self._decode_pool is None or self._decode_pool[0] != threads:
+                if self._decode_pool is not None:
+                    self._decode_pool[1].shutdown(wait=False)
+                self._decode_pool = (threads, ThreadPoolExecutor(threads, thread_name_prefix="osp-decode"))
+            pool = self._decode_pool[1]
+        return list(pool.map(fn, cameras))
+
+    def _prepared(self, camera: str, payload: Any, intr: tuple) -> tuple[tuple | None, str]:
+        """((image (3, h, w), K, content size), '') of a camera's payload as the model takes it,
+        or (None, reason)."""
+        rgb, err = self._image(camera, payload, intr[1])
+        if err:
+            return None, err
+        x, k = prepare_image(rgb, intr[0], self.cfg)
+        return (x, k, content_size(rgb.shape[:2], self.cfg)), ""
 
     def _image(self, camera: str, payload: Any, size: tuple[int, int]) -> tuple[np.ndarray | None, str]:
         """(RGB, '') of a camera's payload, undistorted when its images are raw; (None, reason)."""

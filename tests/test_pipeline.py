@@ -174,6 +174,39 @@ def test_jpeg_and_raw_messages_decode_to_the_same_prediction_path(model, extrins
     assert (jpg.label == arr.label).mean() > 0.5
 
 
+def test_cameras_decode_on_threads_with_the_results_of_one(model, extrinsics, monkeypatch) -> None:
+    import osp_ros.pipeline as pipeline_module
+
+    names: list[str] = []
+    real = pipeline_module.prepare_image
+
+    def recording(*args, **kwargs):
+        names.append(threading.current_thread().name)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "prepare_image", recording)
+    fs = frame_set(2, S, payload="jpeg")
+    broken = fs.frames["CAM_BACK"].payload
+    broken.data = broken.data[:100]  # a bad camera among good ones: still reported, in order
+    threads = torch.get_num_threads()
+    try:
+        results = {}
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            names.clear()
+            results[n] = new_pipeline(model, extrinsics, publish_free=True).process(fs)
+            workers = {name.startswith("osp-decode") for name in names}
+            assert workers == ({False} if n == 1 else {True}) and len(names) == 5
+    finally:
+        torch.set_num_threads(threads)
+    one, two = results[1], results[2]
+    assert one.cameras == two.cameras == tuple(c for c in CAMERA_NAMES if c != "CAM_BACK")
+    assert list(two.camera_errors) == ["CAM_BACK"] and two.camera_errors == one.camera_errors
+    np.testing.assert_array_equal(one.xyz, two.xyz)
+    np.testing.assert_array_equal(one.label, two.label)
+    np.testing.assert_array_equal(one.confidence, two.confidence)
+
+
 def test_publish_free_and_min_confidence(model, extrinsics) -> None:
     pipe = new_pipeline(model, extrinsics, publish_free=True)
     res = pipe.process(frame_set(0, 1 * S))
