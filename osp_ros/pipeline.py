@@ -472,7 +472,7 @@ class OccupancyPipeline:
         return memory
 
     def _gather(self, frame_set: FrameSet, comp: Compensation) -> tuple[list, list, list, dict[str, str]]:
-        """(model inputs (image (3, h, w), K, content size) , cam2base at the anchor stamp,
+        """(model inputs (image (3, h, w), K, content size), cam2base at the anchor stamp,
         cameras, {camera: why left out}) of the set's usable cameras, in camera order."""
         jobs: dict[str, tuple] = {}  # camera -> (payload, intrinsics, cam2base)
         errors: dict[str, str] = {}
