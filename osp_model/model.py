@@ -248,6 +248,9 @@ class OSP(nn.Module):
             if i < num_layers - 1 and threshold is None:
                 continue  # no gating: only the last layer's head is needed
             probs = self.head(query).softmax(-1)
+            if i == num_layers - 1 and active.numel() == final.shape[0]:
+                final = probs  # no point left early (no gating): the rows are the chunk's, in order
+                break
             if i == num_layers - 1:
                 leave = torch.ones_like(active, dtype=torch.bool)
             else:
