@@ -544,10 +544,13 @@ class _OccupancyCore:
         done: Future = Future()
         executor = self.executor
 
+        def refused() -> QueryPoints.Response:
+            response.success, response.message = False, "the node is shutting down or deactivating"
+            return response
+
         def finished(job: Any) -> None:
             if job.cancelled():  # still waiting when the node deactivated
-                response.success, response.message = False, "the node is shutting down or deactivating"
-                done.set_result(response)
+                done.set_result(refused())
             elif job.exception() is not None:
                 done.set_exception(job.exception())
             else:
@@ -555,7 +558,14 @@ class _OccupancyCore:
             if executor is not None:
                 executor.wake()  # resume the awaiting callback now, not at the next message
 
-        self._queries.submit(self._query_response, request, response).add_done_callback(finished)
+        queries = self._queries
+        if queries is None:  # a request taken after the query thread stopped
+            return refused()
+        try:
+            job = queries.submit(self._query_response, request, response)
+        except RuntimeError:  # the pool shut down between the check and the submit
+            return refused()
+        job.add_done_callback(finished)
         return await done
 
     def _query_response(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:

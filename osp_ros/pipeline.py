@@ -474,7 +474,8 @@ class OccupancyPipeline:
     def _gather(self, frame_set: FrameSet, comp: Compensation) -> tuple[list, list, list, dict[str, str]]:
         """(model inputs (image (3, h, w), K, content size), cam2base at the anchor stamp,
         cameras, {camera: why left out}) of the set's usable cameras, in camera order."""
-        jobs: dict[str, tuple] = {}  # camera -> (payload, intrinsics, cam2base)
+        jobs: dict[str, tuple] = {}  # camera -> (payload, intrinsics)
+        bases: dict[str, np.ndarray] = {}  # camera -> cam2base
         errors: dict[str, str] = {}
         for cam in self.camera_names:
             frame = frame_set.frames.get(cam)
@@ -489,17 +490,17 @@ class OccupancyPipeline:
             except KeyError as exc:
                 errors[cam] = f"no extrinsics: {exc.args[0] if exc.args else exc}"
                 continue
-            jobs[cam] = (frame.payload, intr, t)
+            jobs[cam], bases[cam] = (frame.payload, intr), t
         # Decoding and resizing (Pillow and numpy release the GIL) run a camera per thread:
         # 1600x900 JPEGs take ~100 ms per set of six on one core, ~55-75 ms on two.
-        done = self._map(lambda cam: self._prepared(cam, *jobs[cam][:2]), list(jobs))
+        done = self._map(lambda cam: self._prepared(cam, *jobs[cam]), list(jobs))
         prepared, ts, used = [], [], []
         for cam, (out, err) in zip(jobs, done, strict=True):
             if err:
                 errors[cam] = err
                 continue
             prepared.append(out)
-            ts.append(comp.apply(cam, jobs[cam][2]))
+            ts.append(comp.apply(cam, bases[cam]))
             used.append(cam)
         errors = {c: errors[c] for c in self.camera_names if c in errors}  # camera order, as before
         return prepared, ts, used, errors

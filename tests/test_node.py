@@ -414,6 +414,30 @@ def test_a_failing_model_fails_that_frame_or_request_and_the_node_lives(checkpoi
         rclpy.shutdown(context=ctx)
 
 
+def test_a_query_taken_after_the_query_thread_stopped_is_refused(checkpoint: Path) -> None:
+    """A request the executor takes while the node stops gets an answer, not an exception."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def answer(node) -> QueryPoints.Response:
+        coro = node._on_query(query_request(query_points()[:10]), QueryPoints.Response())
+        with pytest.raises(StopIteration) as stop:  # answered at once, without awaiting
+            coro.send(None)
+        return stop.value.value
+
+    ctx, node = _in_process_node(checkpoint)
+    try:
+        shut = ThreadPoolExecutor(max_workers=1)
+        shut.shutdown()
+        node._stop_worker()
+        for queries in (None, shut):  # stopped, or shut down between the check and the submit
+            node._queries = queries
+            resp = answer(node)
+            assert not resp.success and resp.message == "the node is shutting down or deactivating"
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 def test_a_slow_query_leaves_the_single_threaded_executor_free(checkpoint: Path, monkeypatch) -> None:
     """The node spins on one thread; a query answers on its own, so callbacks go on meanwhile."""
     import threading
