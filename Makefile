@@ -17,7 +17,7 @@ $(STAMP): setup.py pyproject.toml package.xml scripts/setup_venv.sh
 # never at import or in a test). Without a compiler it warns and osp runs the hit path.
 ext: $(EXT_STAMP)
 
-$(EXT_STAMP): $(STAMP) $(wildcard osp_model/csrc/*.cpp) osp_model/fused_attention.py
+$(EXT_STAMP): $(STAMP) $(wildcard osp_model/csrc/*.cpp osp_model/csrc/*.h) osp_model/fused_attention.py
 	$(PY) -m osp_model.fused_attention build
 	touch $(EXT_STAMP)
 

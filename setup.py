@@ -18,7 +18,7 @@ setup(
         include=["osp_model", "osp_model.*", "osp_ros", "osp_ros.*", "msg_fixtures", "msg_fixtures.*"]
     ),
     package_data={
-        "osp_model": ["checkpoints/*.pt", "csrc/*.cpp", "csrc/*.cu"],
+        "osp_model": ["checkpoints/*.pt", "csrc/*.cpp", "csrc/*.h", "csrc/*.cu"],
         "msg_fixtures": ["*.yaml", "*.md", "drive_small/*"],
     },
     data_files=[

@@ -35,6 +35,7 @@ from .fused_attention import (
     hits_attention_mean,
     sum_linear,
 )
+from .fused_attention import group_points as fused_group_points
 from .fused_attention import locality_order as fused_locality_order
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
@@ -160,13 +161,13 @@ class PointCrossAttention(nn.Module):
         """Each reference point's sampling offsets and attention logits, before their biases,
         from one matmul (Q * group, H*L*P*3): what `inference_mean` hands the kernel.
         query None: queries of zeros (the first layer's), so the rows are the positions' own."""
-        weight = torch.cat([self.sampling_offsets.weight, self.attention_weights.weight])
+        weights = (self.sampling_offsets.weight, self.attention_weights.weight)
         if query is None:
-            both = sum_linear(query_pos, None, weight)
-            return torch.mm(query_pos, weight.t()) if both is None else both
-        both = sum_linear(query, query_pos, weight) if group == 1 else None  # None: no kernel for it
+            both = sum_linear(query_pos, None, weights)
+            return torch.mm(query_pos, torch.cat(weights).t()) if both is None else both
+        both = sum_linear(query, query_pos, weights) if group == 1 else None  # None: no kernel for it
         if both is None:
-            both = torch.mm(_query_in(query, query_pos, group), weight.t())
+            both = torch.mm(_query_in(query, query_pos, group), torch.cat(weights).t())
         return both
 
     def inference_mean(
@@ -424,12 +425,21 @@ class PointDecoder(nn.Module):
         if self.group_offsets is None:
             return query
         m = self.cfg.gpca_points
-        gpts = (points[:, None, :] + self.group_offsets(query).view(-1, m, 3)).reshape(-1, 3)
+        gpts = self._group_points(points, query)
         gframe = frame.repeat_interleave(m) if m > 1 else frame
         # Gradients reach the offset layer through the sampling locations and the encoding.
         gpairs = self.hit_pairs(gpts, gframe, memory.cameras)
         layer = self.group_layers[i] if self.group_layers is not None else self.layers[i]
         return layer(query, self.pos_encoder(gpts), gpairs, m, self._values_of(memory, i, True), shapes)
+
+    def _group_points(self, points: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        """Each query's M group points, its point plus offsets from the query: (Q * M, 3)."""
+        if self.layers[0].attn.fused_inference(query):
+            out = fused_group_points(points, query, self.group_offsets)
+            if out is not None:
+                return out
+        m = self.cfg.gpca_points
+        return (points[:, None, :] + self.group_offsets(query).view(-1, m, 3)).reshape(-1, 3)
 
     def forward(self, points: torch.Tensor, frame: torch.Tensor, memory: DecoderMemory) -> list[torch.Tensor]:
         """Flat points (Q, 3) with frame indices (Q,) -> query features after each layer."""

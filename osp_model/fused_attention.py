@@ -6,9 +6,10 @@ pair's image location plus the raw offsets of its point, the four bilinear taps 
 sampling point, weighted and accumulated straight into the pair's output row.
 
 The same library holds the rest of the decoder's inference on CPU, where the profile put
-time: `csrc/decoder_block.cpp` (a layer's work after its attention, the position MLP and the
-point head, in row tiles) and `csrc/hit_pairs.cpp` (the (point, camera) hit pairs and the
-order of the points that lets the kernel read its rows in sequence).
+time: `csrc/decoder_block.cpp` (a layer's work after its attention, the attention's rows, the
+group points and the point head, in row tiles), `csrc/position_encoder.cpp` (the position
+encoder, points to embeddings in one pass) and `csrc/hit_pairs.cpp` (the (point, camera) hit
+pairs and the order of the points that lets the kernel read its rows in sequence).
 
 It is compiled ahead of time by `make setup` (`python -m osp_model.fused_attention build`)
 into the virtual environment, under a folder named by a hash of the source, the torch
@@ -31,9 +32,12 @@ from pathlib import Path
 import torch
 
 from .geometry import DEPTH_EPS, Cameras, ego_to_camera
+from .inference_weights import padded_columns, stacked_transposed, transposed
 
 NAME = "osp_hits_attn"
-SOURCES = [Path(__file__).with_name("csrc") / name for name in ("hits_attn.cpp", "decoder_block.cpp", "hit_pairs.cpp")]
+_CSRC = Path(__file__).with_name("csrc")
+SOURCES = [_CSRC / name for name in ("hits_attn.cpp", "decoder_block.cpp", "position_encoder.cpp", "hit_pairs.cpp")]
+HEADERS = [_CSRC / "tile_gemm.h"]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
 
@@ -58,7 +62,7 @@ def _cpu_flags() -> str:
 def build_tag() -> str:
     """Hash of what the binary depends on: source, torch version, flags, the CPU's features."""
     h = hashlib.sha256()
-    for src in SOURCES:
+    for src in SOURCES + HEADERS:
         h.update(src.read_bytes())
     h.update(torch.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
@@ -283,19 +287,20 @@ def decoder_block(
     norm2: torch.nn.LayerNorm,
 ) -> torch.Tensor:
     """A decoder layer after its attention, in one call (inference, float32 CPU):
-    norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query)."""
+    norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query). `query` may be
+    one row expanded to all (stride 0): the first layer's zeros, never written out."""
     _require()
     return torch.ops.osp.decoder_block(
         mean,
         query,
-        output_proj.weight,
+        transposed(output_proj.weight),
         output_proj.bias,
         norm1.weight,
         norm1.bias,
         float(norm1.eps),
-        ffn1.weight,
+        transposed(ffn1.weight),
         ffn1.bias,
-        ffn2.weight,
+        transposed(ffn2.weight),
         ffn2.bias,
         norm2.weight,
         norm2.bias,
@@ -303,16 +308,26 @@ def decoder_block(
     )
 
 
-# (hidden, out) widths `mlp2` has a kernel for: the tiny preset's position MLP, the tests'.
+# (hidden, out) widths `position_encoding` has a kernel for: the tiny preset's MLP, the tests'.
 MLP_WIDTHS = frozenset({(64, 64), (32, 32)})
 
 
-def mlp2(x: torch.Tensor, first: torch.nn.Linear, second: torch.nn.Linear) -> torch.Tensor | None:
-    """second(relu(first(x))) in one call (inference, float32 CPU), or None where there is no
-    kernel for these widths (the caller runs torch's ops)."""
-    if not _has_kernel(x, (first.out_features, second.out_features), MLP_WIDTHS):
+def position_encoding(
+    points: torch.Tensor,
+    lo: torch.Tensor,
+    size: torch.Tensor,
+    dim_t: torch.Tensor,
+    first: torch.nn.Linear,
+    second: torch.nn.Linear,
+) -> torch.Tensor | None:
+    """second(relu(first(sine features of (points - lo) / size))) for points (Q, 3) in one call
+    (inference, float32 CPU): what `PositionEncoder` computes. None where there is no kernel
+    for these widths (the caller runs torch's ops)."""
+    if not _has_kernel(points, (first.out_features, second.out_features), MLP_WIDTHS):
         return None
-    return torch.ops.osp.mlp2(x, first.weight, first.bias, second.weight, second.bias)
+    return torch.ops.osp.position_encoding(
+        points, lo, size, dim_t, transposed(first.weight), first.bias, transposed(second.weight), second.bias
+    )
 
 
 # Embedding widths `point_head` and `sum_linear` have kernels for (the head: up to HEAD_MAX_CLASSES classes).
@@ -320,36 +335,56 @@ EMBED_WIDTHS = frozenset({64, 32})
 HEAD_MAX_CLASSES = 32
 
 
-def point_head(x: torch.Tensor, mlp: torch.nn.Sequential) -> torch.Tensor | None:
+def point_head(x: torch.Tensor, mlp: torch.nn.Sequential, softmax: bool = False) -> torch.Tensor | None:
     """The point head's Linear-LN-ReLU-Linear-LN-ReLU-Linear in one call (inference, float32
-    CPU), or None where there is no kernel for its widths (the caller runs torch's ops)."""
+    CPU), with `softmax` the softmax of its logits; None where there is no kernel for its
+    widths (the caller runs torch's ops)."""
     first, norm1, _, second, norm2, _, last = mlp
     if last.out_features > HEAD_MAX_CLASSES or not _has_kernel(x, first.in_features, EMBED_WIDTHS):
         return None
+    w3t, b3 = padded_columns(last.weight, last.bias, HEAD_MAX_CLASSES)
     return torch.ops.osp.point_head(
         x,
-        first.weight,
+        transposed(first.weight),
         first.bias,
         norm1.weight,
         norm1.bias,
         float(norm1.eps),
-        second.weight,
+        transposed(second.weight),
         second.bias,
         norm2.weight,
         norm2.bias,
         float(norm2.eps),
-        last.weight,
-        last.bias,
+        w3t,
+        b3,
+        last.out_features,
+        bool(softmax),
     )
 
 
-def sum_linear(x: torch.Tensor, y: torch.Tensor | None, weight: torch.Tensor) -> torch.Tensor | None:
+def sum_linear(
+    x: torch.Tensor, y: torch.Tensor | None, weight: torch.Tensor | Sequence[torch.Tensor]
+) -> torch.Tensor | None:
     """(x + y) @ weight^T in one call without the sum written out (inference, float32 CPU),
     x @ weight^T for y None, or None where there is no kernel (widths 64 or 32 in, a multiple
-    of 16 out)."""
-    if weight.shape[0] % 16 or weight.dtype != torch.float32 or not _has_kernel(x, x.shape[-1], EMBED_WIDTHS):
+    of 16 out). A sequence of weights is their concatenation along the outputs."""
+    weights = [weight] if isinstance(weight, torch.Tensor) else list(weight)
+    n = sum(w.shape[0] for w in weights)
+    if n % 16 or weights[0].dtype != torch.float32 or not _has_kernel(x, x.shape[-1], EMBED_WIDTHS):
         return None
-    return torch.ops.osp.sum_linear(x, y, weight)
+    wt = transposed(weights[0]) if len(weights) == 1 else stacked_transposed(weights)
+    return torch.ops.osp.sum_linear(x, y, wt)
+
+
+def group_points(points: torch.Tensor, query: torch.Tensor, offsets: torch.nn.Linear) -> torch.Tensor | None:
+    """Each query's group points, points (Q, 3) plus `offsets(query)` viewed (Q, M, 3), flat
+    (Q * M, 3), in one call (inference, float32 CPU); None where there is no kernel (M > 5,
+    other widths): the caller runs torch's ops."""
+    m = offsets.out_features // 3
+    if m > 5 or not _has_kernel(query, query.shape[-1], EMBED_WIDTHS):
+        return None
+    wt, b = padded_columns(offsets.weight, offsets.bias, 16)
+    return torch.ops.osp.group_points(query, points, wt, b, m)
 
 
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:

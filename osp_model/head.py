@@ -23,12 +23,19 @@ class PointHead(nn.Module):
         self.attention: str | None = None  # the decoder's path: on "fused", inference runs in the extension
 
     def forward(self, query: torch.Tensor) -> torch.Tensor:
+        out = self._fused(query, softmax=False)
+        return self.mlp(query) if out is None else out
+
+    def probabilities(self, query: torch.Tensor) -> torch.Tensor:
+        """The classes' softmax of `forward(query)` (inference on the fused path: one call)."""
+        out = self._fused(query, softmax=True)
+        return self.mlp(query).softmax(-1) if out is None else out
+
+    def _fused(self, query: torch.Tensor, softmax: bool) -> torch.Tensor | None:
         from .deformable_attention import fused_on_cpu
 
-        if not torch.is_grad_enabled() and query.dim() == 2 and fused_on_cpu(query.device, self.attention):
-            from .fused_attention import point_head
+        if torch.is_grad_enabled() or query.dim() != 2 or not fused_on_cpu(query.device, self.attention):
+            return None
+        from .fused_attention import point_head
 
-            out = point_head(query, self.mlp)
-            if out is not None:
-                return out
-        return self.mlp(query)
+        return point_head(query, self.mlp, softmax)

@@ -235,7 +235,8 @@ class OSP(nn.Module):
         exit_layer = torch.full((pts.shape[0],), num_layers - 1, dtype=torch.long, device=pts.device)
         active = torch.arange(pts.shape[0], device=pts.device)
         frame_idx = torch.full_like(active, frame)
-        query = pts.new_zeros(pts.shape[0], self.cfg.embed_dim)
+        # Content starts at zero: one row for all (the fused decoder block reads it as such).
+        query = pts.new_zeros(1, self.cfg.embed_dim).expand(pts.shape[0], -1)
         if first is None:
             first = dec.start(pts, frame_idx, memory.cameras)
         pos, pairs, rows = first.pos, first.pairs, first.rows
@@ -247,7 +248,7 @@ class OSP(nn.Module):
             work += active.numel()
             if i < num_layers - 1 and threshold is None:
                 continue  # no gating: only the last layer's head is needed
-            probs = self.head(query).softmax(-1)
+            probs = self.head.probabilities(query)
             if i == num_layers - 1 and active.numel() == final.shape[0]:
                 final = probs  # no point left early (no gating): the rows are the chunk's, in order
                 break

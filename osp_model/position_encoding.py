@@ -43,22 +43,30 @@ class PositionEncoder(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(3 * num_feats, embed_dim), nn.ReLU(inplace=True), nn.Linear(embed_dim, embed_dim)
         )
+        # The fused path's constants, as `normalize_points` and `sine_encoding` make them (not
+        # in the state dict: they follow from the config).
+        i = torch.arange(num_feats, dtype=torch.float32)
+        lo, hi = torch.tensor(self.scene_range[:3]), torch.tensor(self.scene_range[3:])
+        self.register_buffer("dim_t", temperature ** (2 * torch.div(i, 2, rounding_mode="floor") / num_feats),
+                             persistent=False)  # fmt: skip
+        self.register_buffer("box_lo", lo, persistent=False)
+        self.register_buffer("box_size", hi - lo, persistent=False)
         self.attention: str | None = None  # the decoder's path: "fused" encodes in the extension
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
+        fused = self._fused(points.device) and points.dtype == torch.float32
+        if fused and not torch.is_grad_enabled():  # inference: one call
+            from .fused_attention import position_encoding
+
+            flat = points.reshape(-1, 3)
+            out = position_encoding(flat, self.box_lo, self.box_size, self.dim_t, self.mlp[0], self.mlp[2])
+            if out is not None:
+                return out.view(*points.shape[:-1], out.shape[-1])
         norm = normalize_points(points, self.scene_range)
-        if not (torch.is_grad_enabled() and points.requires_grad) and self._fused(points.device):
-            from .fused_attention import mlp2
+        if fused and not (torch.is_grad_enabled() and points.requires_grad):
             from .fused_attention import sine_encoding as fused_sine_encoding
 
-            i = torch.arange(self.num_feats, dtype=torch.float32, device=points.device)
-            dim_t = self.temperature ** (2 * torch.div(i, 2, rounding_mode="floor") / self.num_feats)
-            feats = fused_sine_encoding(norm, dim_t)
-            if not torch.is_grad_enabled():  # inference: the MLP in one call where it has a kernel
-                out = mlp2(feats.reshape(-1, feats.shape[-1]), self.mlp[0], self.mlp[2])
-                if out is not None:
-                    return out.view(*feats.shape[:-1], out.shape[-1])
-            return self.mlp(feats)
+            return self.mlp(fused_sine_encoding(norm, self.dim_t))
         return self.mlp(sine_encoding(norm, self.num_feats, self.temperature))
 
     def _fused(self, device: torch.device) -> bool:

@@ -188,17 +188,20 @@ def test_position_mlp_in_one_call_equals_torch() -> None:
     torch.manual_seed(0)
     for embed, feats in ((64, 32), (32, 8)):
         enc = PositionEncoder(embed, feats, get_preset("tiny").scene_range)
-        enc.attention = "fused"
-        pts = torch.rand(2, 45, 3) * 80 - 40  # leading dims, 90 rows: full and partial tiles
+        # leading dims, 90 rows (full and partial tiles), some far beyond the 40 m box
+        pts = torch.rand(2, 45, 3) * 80 - 40
+        pts[1, :5] *= 6
         with torch.inference_mode():
+            enc.attention = "fused"
             got = enc(pts)
-            enc.attention = "hits"  # torch's sine features and MLP
+            enc.attention = "hits"  # torch's normalisation, sine features and MLP
             want = enc(pts)
         assert got.shape == (2, 45, embed) and want.abs().max() > 0.1
         assert (got - want).abs().max() < 1e-5
-    lin = torch.nn.Linear(8, 48)
-    assert fused_attention.mlp2(torch.zeros(3, 8), lin, torch.nn.Linear(48, 48)) is None  # no kernel: torch's
-    assert fused_attention.mlp2(torch.zeros(3, 8, dtype=torch.float64), lin.double(), lin.double()) is None
+    box = torch.zeros(3), torch.ones(3)
+    lin, dim_t = torch.nn.Linear(24, 48), torch.ones(8)
+    assert fused_attention.position_encoding(torch.zeros(3, 3), *box, dim_t, lin, torch.nn.Linear(48, 48)) is None
+    assert fused_attention.position_encoding(torch.zeros(3, 3).double(), *box, dim_t, lin, lin) is None
 
 
 @needs_fused
@@ -316,6 +319,73 @@ def test_sum_linear_equals_the_matmul_of_the_sum() -> None:
     assert fused_attention.sum_linear(torch.zeros(0, 64), torch.zeros(0, 64), w.new_zeros(32, 64)).shape == (0, 32)
     assert fused_attention.sum_linear(x, y, torch.zeros(40, 64)) is None  # not a multiple of 16
     assert fused_attention.sum_linear(torch.zeros(2, 48), torch.zeros(2, 48), torch.zeros(16, 48)) is None
+
+
+@needs_fused
+def test_head_probabilities_in_one_call_equal_torchs_softmax() -> None:
+    from osp_model.head import PointHead
+
+    torch.manual_seed(2)
+    head = PointHead(64, 18).eval()
+    with torch.no_grad():
+        head.mlp[-1].weight.mul_(5)  # confident rows as well as flat ones
+    x = torch.randn(90, 64)
+    with torch.inference_mode():
+        head.attention = "hits"
+        want = head(x).softmax(-1)
+        assert torch.equal(head.probabilities(x), want)  # torch's ops off the fused path
+        head.attention = "fused"
+        got = head.probabilities(x)
+    assert got.shape == (90, 18) and want.max() > 0.5
+    assert (got - want).abs().max() < 1e-6 and (got.sum(-1) - 1).abs().max() < 1e-5
+    assert torch.equal(got.argmax(-1), want.argmax(-1))
+
+
+@needs_fused
+@pytest.mark.parametrize("m", [1, 2, 5])
+def test_group_points_in_one_call_equal_torchs(m: int) -> None:
+    torch.manual_seed(3)
+    offsets = torch.nn.Linear(64, 3 * m)
+    query, points = torch.randn(41, 64), torch.randn(41, 3) * 30
+    with torch.inference_mode():
+        got = fused_attention.group_points(points, query, offsets)
+        want = (points[:, None, :] + offsets(query).view(-1, m, 3)).reshape(-1, 3)
+    assert got.shape == (41 * m, 3) and (want - points.repeat_interleave(m, 0)).abs().max() > 0.1
+    assert (got - want).abs().max() < 1e-5
+    assert fused_attention.group_points(points, query, torch.nn.Linear(64, 18)) is None  # M = 6: torch's
+
+
+@needs_fused
+def test_decoder_block_reads_a_stride_zero_query_as_one_row() -> None:
+    # The first layer's queries are zeros: one row expanded, never written out.
+    torch.manual_seed(5)
+    layer = OSP(get_preset("tiny")).decoder.layers[0].eval()
+    mean = torch.randn(50, 64)
+    ffn1, ffn2 = layer.ffn[0], layer.ffn[3]
+    args = (layer.attn.output_proj, layer.norm1, ffn1, ffn2, layer.norm2)
+    with torch.inference_mode():
+        for row in (torch.zeros(1, 64), torch.randn(1, 64)):
+            got = fused_attention.decoder_block(mean, row.expand(50, -1), *args)
+            assert torch.equal(got, fused_attention.decoder_block(mean, row.repeat(50, 1), *args))
+
+
+@needs_fused
+def test_pair_order_changes_no_result() -> None:
+    # The kernel sorts pairs by image cell unless they nearly are (predict's points are): both
+    # branches, and any order of the pairs, give each pair the same row.
+    value, shapes, cam, point, uv, offsets, weights = pairs(num_cams=2, q=400, shapes=((20, 30), (10, 15)), seed=9)
+    gen = torch.Generator().manual_seed(1)
+    cam = torch.arange(2).repeat_interleave(300)
+    point = torch.randint(0, 400, (600,), generator=gen)
+    uv = torch.rand(600, 2, generator=gen, dtype=value.dtype)
+    cell = (cam * 32 + (uv[:, 1] * 32).long()) * 32 + (uv[:, 0] * 32).long()
+    ordered = torch.argsort(cell, stable=True)  # camera-major still
+    args = (value, shapes)
+    shuffled = ms_deform_attn_fused(*args, cam, point, uv, offsets, weights)
+    o = ordered
+    in_order = ms_deform_attn_fused(*args, cam[o], point[o], uv[o], offsets, weights)
+    assert shuffled.abs().sum() > 1
+    assert torch.equal(in_order, shuffled[o])
 
 
 @needs_fused

@@ -47,24 +47,6 @@ inline float exp_approx(float x) {
 }
 inline double exp_approx(double x) { return std::exp(x); }
 
-inline void sincos_approx(float x, float& s, float& c) {
-  const float j = std::nearbyint(x * 0.636619772367581343f);  // x = j * pi/2 + r, |r| <= pi/4
-  const float r = ((x - j * 1.5703125f) - j * 4.837512969970703125e-4f) - j * 7.54978995489188216e-8f;
-  const float r2 = r * r;
-  const float ps = ((-1.9515295891e-4f * r2 + 8.3321608736e-3f) * r2 - 1.6666654611e-1f) * r2 * r + r;
-  const float pc =
-      ((2.443315711809948e-5f * r2 - 1.388731625493765e-3f) * r2 + 4.166664568298827e-2f) * r2 * r2 - 0.5f * r2 + 1;
-  const int32_t q = static_cast<int32_t>(j) & 3;
-  const float swap = (q & 1) ? 1.f : 0.f;
-  const float sn = (q & 2) ? -1.f : 1.f, cn = ((q + 1) & 2) ? -1.f : 1.f;
-  s = sn * (swap * pc + (1 - swap) * ps);
-  c = cn * (swap * ps + (1 - swap) * pc);
-}
-inline void sincos_approx(double x, double& s, double& c) {
-  s = std::sin(x);
-  c = std::cos(x);
-}
-
 // One head's attention weights: the row as given, or its softmax when it holds logits.
 template <typename T>
 inline void attention_row(const T* __restrict src, int64_t n, bool logits, T* __restrict a) {
@@ -218,21 +200,37 @@ inline void compute_taps(const SampleLevels<T>& __restrict lv, int first, int co
 }
 
 // The order to process pairs in: by camera, then by a 32 x 32 cell of the image, so that
-// consecutive pairs sample nearby keys and hit the cache (counting sort, stable).
+// consecutive pairs sample nearby keys and hit the cache (counting sort, stable). Pairs of
+// points the caller already put in that order (OSP.predict does) keep theirs, and so do those
+// of its group points (a metre off their PoI, a fifth of the steps back to an earlier cell):
+// the sort, single-threaded, cost more than it gained there (6 % of the default grid's kernel).
+// Every 8th pair's cell tells; a random order steps back half of the time. The order changes
+// no result: each pair's output is its own.
 template <typename T>
 std::vector<int64_t> locality_order(const int64_t* cam, const T* uv, int64_t K, int64_t C) {
   constexpr int64_t kCells = 32;
   auto cell = [&](int64_t k) {
     const T u = uv[2 * k], v = uv[2 * k + 1];
+    if (!(u == u && v == v)) return cam[k] * kCells * kCells;  // NaN: first cell
     const int64_t cu = std::min<int64_t>(kCells - 1, std::max<int64_t>(0, static_cast<int64_t>(u * kCells)));
     const int64_t cv = std::min<int64_t>(kCells - 1, std::max<int64_t>(0, static_cast<int64_t>(v * kCells)));
     return (cam[k] * kCells + cv) * kCells + cu;
   };
-  std::vector<int64_t> start(C * kCells * kCells + 1, 0), order(K);
-  std::vector<int64_t> key(K);
+  std::vector<int64_t> order(K);
+  constexpr int64_t kStride = 8;
+  int64_t samples = 0, descents = 0, last = -1;
+  for (int64_t k = 0; k < K; k += kStride, ++samples) {
+    const int64_t c = cell(k);
+    descents += c < last;
+    last = c;
+  }
+  if (descents * 8 <= samples * 3) {  // at most three sampled steps in eight go back
+    for (int64_t k = 0; k < K; ++k) order[k] = k;
+    return order;
+  }
+  std::vector<int64_t> start(C * kCells * kCells + 1, 0), key(K);
   for (int64_t k = 0; k < K; ++k) {
-    const T u = uv[2 * k], v = uv[2 * k + 1];
-    key[k] = (u == u && v == v) ? cell(k) : cam[k] * kCells * kCells;  // NaN: first cell
+    key[k] = cell(k);
     start[key[k] + 1] += 1;
   }
   for (size_t i = 1; i < start.size(); ++i) start[i] += start[i - 1];
@@ -644,42 +642,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> hits_attn_backward(
   return {g_value, g_off, g_weight, g_uv};
 }
 
-// The decoder's sine/cosine position features in one pass: normalised (Q, 3) -> (Q, 3F),
-// the axes in the order (y, x, z), per axis sin(a_0), cos(a_0), sin(a_1), ... with
-// a_j = 2 pi n / dim_t[2j] (dim_t holds each frequency twice, as the torch version).
-at::Tensor sine_encoding(const at::Tensor& normalized, const at::Tensor& dim_t) {
-  TORCH_CHECK(normalized.dim() == 2 && normalized.size(1) == 3 && normalized.is_contiguous(),
-              "normalized must be a contiguous (Q, 3) tensor");
-  TORCH_CHECK(dim_t.dim() == 1 && dim_t.size(0) % 2 == 0 && dim_t.is_contiguous(), "dim_t must be (F,), F even");
-  TORCH_CHECK(dim_t.scalar_type() == normalized.scalar_type(), "normalized and dim_t must share one dtype");
-  const int64_t q_count = normalized.size(0), F = dim_t.size(0);
-  at::Tensor out = at::empty({q_count, 3 * F}, normalized.options());
-  AT_DISPATCH_FLOATING_TYPES(normalized.scalar_type(), "sine_encoding", [&] {
-    using T = scalar_t;
-    const T* n = normalized.data_ptr<T>();
-    const T* dt = dim_t.data_ptr<T>();
-    T* o = out.data_ptr<T>();
-    std::vector<T> inv(F / 2);
-    for (int64_t j = 0; j < F / 2; ++j) inv[j] = dt[2 * j];
-    const int64_t axes[3] = {1, 0, 2};
-    const T two_pi = static_cast<T>(2 * M_PI);
-    at::parallel_for(0, q_count, 512, [&](int64_t begin, int64_t end) {
-      for (int64_t q = begin; q < end; ++q) {
-        for (int64_t i = 0; i < 3; ++i) {
-          const T scaled = n[3 * q + axes[i]] * two_pi;
-          T* dst = o + q * 3 * F + i * F;
-          for (int64_t j = 0; j < F / 2; ++j) sincos_approx(scaled / inv[j], dst[2 * j], dst[2 * j + 1]);
-        }
-      }
-    });
-  });
-  return out;
-}
-
 }  // namespace
 
 TORCH_LIBRARY(osp, m) {
-  m.def("sine_encoding(Tensor normalized, Tensor dim_t) -> Tensor");
   m.def(
       "hits_attn_forward(Tensor value, int[] heights, int[] widths, Tensor cam, Tensor point, Tensor uv, "
       "Tensor offsets, Tensor weights, bool logits) -> Tensor");
@@ -693,7 +658,6 @@ TORCH_LIBRARY(osp, m) {
 }
 
 TORCH_LIBRARY_IMPL(osp, CPU, m) {
-  m.impl("sine_encoding", &sine_encoding);
   m.impl("hits_attn_forward", &hits_attn_forward);
   m.impl("hits_attn_mean", &hits_attn_mean);
   m.impl("hits_attn_backward", &hits_attn_backward);
