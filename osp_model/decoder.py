@@ -35,7 +35,6 @@ from .fused_attention import (
     hits_attention_mean,
     sum_linear,
 )
-from .fused_attention import group_points as fused_group_points
 from .fused_attention import locality_order as fused_locality_order
 from .geometry import Cameras, project_points
 from .position_encoding import PositionEncoder
@@ -252,13 +251,27 @@ class DecoderLayer(nn.Module):
 
     def forward(self, query, query_pos, pairs, group, values, level_shapes, rows=None) -> torch.Tensor:
         """`rows`: the attention's `attention_rows` of these inputs where known (fused inference)."""
+        return self._run(query, query_pos, pairs, group, values, level_shapes, rows, None)[0]
+
+    def forward_to_group(
+        self, query, query_pos, pairs, values, level_shapes, rows, points: torch.Tensor, offsets: nn.Linear
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward` of PoIs (group 1), and the group points of its output: points (Q, 3) plus
+        offsets(out) viewed (Q, M, 3), flat (Q * M, 3). Fused inference computes both in one call."""
+        out, gpts = self._run(query, query_pos, pairs, 1, values, level_shapes, rows, (points, offsets))
+        if gpts is None:
+            gpts = (points[:, None, :] + offsets(out).view(points.shape[0], -1, 3)).reshape(-1, 3)
+        return out, gpts
+
+    def _run(self, query, query_pos, pairs, group, values, level_shapes, rows, to_group):
         ffn1, ffn2 = self.ffn[0], self.ffn[3]
         if decoder_block_supported(ffn1.in_features, ffn1.out_features, query):
             mean = self.attn.inference_mean(query, query_pos, pairs, group, values, level_shapes, rows)
             if mean is not None:  # inference on the fused CPU path: the rest of the layer in one call
-                return decoder_block(mean, query, self.attn.output_proj, self.norm1, ffn1, ffn2, self.norm2)
+                args = (self.attn.output_proj, self.norm1, ffn1, ffn2, self.norm2)
+                return decoder_block(mean, query, *args, group=to_group)
         q = self.norm1(self.attn(query, query_pos, pairs, group, values, level_shapes))
-        return self.norm2(q + self.ffn(q))
+        return self.norm2(q + self.ffn(q)), None
 
 
 @dataclass
@@ -421,25 +434,18 @@ class PointDecoder(nn.Module):
         """One decoder layer (PCA then GPCA) for flat points; returns the new queries.
         `rows`: the PCA's attention rows for these queries where known (`start`)."""
         shapes = memory.level_shapes
-        query = self.layers[i](query, pos, pairs, 1, self._values_of(memory, i, False), shapes, rows)
+        values = self._values_of(memory, i, False)
         if self.group_offsets is None:
-            return query
+            return self.layers[i](query, pos, pairs, 1, values, shapes, rows)
         m = self.cfg.gpca_points
-        gpts = self._group_points(points, query)
+        query, gpts = self.layers[i].forward_to_group(
+            query, pos, pairs, values, shapes, rows, points, self.group_offsets
+        )
         gframe = frame.repeat_interleave(m) if m > 1 else frame
         # Gradients reach the offset layer through the sampling locations and the encoding.
         gpairs = self.hit_pairs(gpts, gframe, memory.cameras)
         layer = self.group_layers[i] if self.group_layers is not None else self.layers[i]
         return layer(query, self.pos_encoder(gpts), gpairs, m, self._values_of(memory, i, True), shapes)
-
-    def _group_points(self, points: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
-        """Each query's M group points, its point plus offsets from the query: (Q * M, 3)."""
-        if self.layers[0].attn.fused_inference(query):
-            out = fused_group_points(points, query, self.group_offsets)
-            if out is not None:
-                return out
-        m = self.cfg.gpca_points
-        return (points[:, None, :] + self.group_offsets(query).view(-1, m, 3)).reshape(-1, 3)
 
     def forward(self, points: torch.Tensor, frame: torch.Tensor, memory: DecoderMemory) -> list[torch.Tensor]:
         """Flat points (Q, 3) with frame indices (Q,) -> query features after each layer."""

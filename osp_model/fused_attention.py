@@ -37,7 +37,7 @@ from .inference_weights import padded_columns, stacked_transposed, transposed
 NAME = "osp_hits_attn"
 _CSRC = Path(__file__).with_name("csrc")
 SOURCES = [_CSRC / name for name in ("hits_attn.cpp", "decoder_block.cpp", "position_encoder.cpp", "hit_pairs.cpp")]
-HEADERS = [_CSRC / "tile_gemm.h"]
+HEADERS = [_CSRC / "tile_gemm.h", _CSRC / "approx_math.h"]
 # -fno-trapping-math lets gcc vectorise the tap arithmetic (float compares and conversions).
 CFLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-trapping-math", "-fopenmp", "-DNDEBUG"]
 
@@ -285,12 +285,21 @@ def decoder_block(
     ffn1: torch.nn.Linear,
     ffn2: torch.nn.Linear,
     norm2: torch.nn.LayerNorm,
-) -> torch.Tensor:
+    group: tuple[torch.Tensor, torch.nn.Linear] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """A decoder layer after its attention, in one call (inference, float32 CPU):
-    norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query). `query` may be
-    one row expanded to all (stride 0): the first layer's zeros, never written out."""
+    out = norm2(x + ffn2(relu(ffn1(x)))) with x = norm1(output_proj(mean) + query). `query`
+    may be one row expanded to all (stride 0): the first layer's zeros, never written out.
+
+    Returns (out, group points): with `group` = (points (Q, 3), offsets layer), each output
+    row's group points, points + offsets(out) viewed (Q, M, 3), flat (Q * M, 3), computed
+    while the row is in the cache; None without `group` or where M > 5."""
     _require()
-    return torch.ops.osp.decoder_block(
+    extra: tuple = ()
+    if group is not None and group[1].out_features <= 15:
+        points, offsets = group
+        extra = (points, *padded_columns(offsets.weight, offsets.bias, 16), offsets.out_features // 3)
+    out, points_out = torch.ops.osp.decoder_block(
         mean,
         query,
         transposed(output_proj.weight),
@@ -305,7 +314,9 @@ def decoder_block(
         norm2.weight,
         norm2.bias,
         float(norm2.eps),
+        *extra,
     )
+    return out, points_out if extra else None
 
 
 # (hidden, out) widths `position_encoding` has a kernel for: the tiny preset's MLP, the tests'.
@@ -362,6 +373,16 @@ def point_head(x: torch.Tensor, mlp: torch.nn.Sequential, softmax: bool = False)
     )
 
 
+def class_max(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`x.max(-1)` of a (Q, C) float32 CPU tensor, in one pass where the extension is loaded
+    (the same values and first indices, a NaN counting as the largest); torch's elsewhere."""
+    grad = torch.is_grad_enabled() and x.requires_grad
+    if grad or x.dim() != 2 or x.shape[1] == 0 or x.dtype != torch.float32 or x.device.type != "cpu" or not _loaded():
+        values, indices = x.max(-1)
+        return values, indices
+    return torch.ops.osp.class_max(x)
+
+
 def sum_linear(
     x: torch.Tensor, y: torch.Tensor | None, weight: torch.Tensor | Sequence[torch.Tensor]
 ) -> torch.Tensor | None:
@@ -374,17 +395,6 @@ def sum_linear(
         return None
     wt = transposed(weights[0]) if len(weights) == 1 else stacked_transposed(weights)
     return torch.ops.osp.sum_linear(x, y, wt)
-
-
-def group_points(points: torch.Tensor, query: torch.Tensor, offsets: torch.nn.Linear) -> torch.Tensor | None:
-    """Each query's group points, points (Q, 3) plus `offsets(query)` viewed (Q, M, 3), flat
-    (Q * M, 3), in one call (inference, float32 CPU); None where there is no kernel (M > 5,
-    other widths): the caller runs torch's ops."""
-    m = offsets.out_features // 3
-    if m > 5 or not _has_kernel(query, query.shape[-1], EMBED_WIDTHS):
-        return None
-    wt, b = padded_columns(offsets.weight, offsets.bias, 16)
-    return torch.ops.osp.group_points(query, points, wt, b, m)
 
 
 def sine_encoding(normalized: torch.Tensor, dim_t: torch.Tensor) -> torch.Tensor:
@@ -405,12 +415,27 @@ def hit_pairs_supported(points: torch.Tensor) -> bool:
 # `geometry.project_points` computes it, in one pass (inference, float32 CPU).
 
 
+# The last cameras' arguments, with copies of the tensors they came from: a predict asks for
+# them about ten times (its hit pairs, those of each layer's group points), and inverting the
+# extrinsics with torch's small ops took 0.13 ms each time.
+_last_camera_args: tuple | None = None
+
+
 def _camera_args(cameras: Cameras, eps: float) -> tuple:
     """The ops' camera arguments: ego-to-camera rotations and translations, intrinsics, image
     height and width, the depth epsilon."""
-    e2c = ego_to_camera(cameras.cam2ego)
+    global _last_camera_args
+    k, t = cameras.intrinsics, cameras.cam2ego
+    last = _last_camera_args  # one read: another thread may replace it
+    if last is not None and last[0] == (cameras.image_size, eps, k.device, t.device, k.dtype, t.dtype):
+        if torch.equal(last[1], k) and torch.equal(last[2], t):  # the same numbers, however made
+            return last[3]
+    k, t = k.clone(), t.clone()  # kept: a caller's later change to its tensors must not reach them
+    e2c = ego_to_camera(t)
     h, w = cameras.image_size
-    return e2c[..., :3, :3], e2c[..., :3, 3], cameras.intrinsics, int(h), int(w), float(eps)
+    args = (e2c[..., :3, :3], e2c[..., :3, 3], k, int(h), int(w), float(eps))
+    _last_camera_args = ((cameras.image_size, eps, k.device, t.device, k.dtype, t.dtype), k, t, args)
+    return args
 
 
 def hit_pairs(

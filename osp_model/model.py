@@ -20,6 +20,7 @@ from .backbone import ImageBackbone
 from .config import OSPConfig
 from .decoder import DecoderMemory, PointDecoder, PointStart
 from .deformable_attention import attention_path
+from .fused_attention import class_max
 from .geometry import Cameras
 from .head import PointHead
 
@@ -217,11 +218,17 @@ class OSP(nn.Module):
             if first is not None and not same_cameras:
                 first = replace(first, pairs=None)
             p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold, first)
-            cf, lb = p[0].max(-1)
-            dst = sl if order is None else order[sl]
-            labels[dst], conf[dst], exit_layer[dst] = lb, cf, p[1]
-            if probs_out is not None:
-                probs_out[dst] = p[0]
+            cf, lb = class_max(p[0])
+            if order is None:
+                labels[sl], conf[sl], exit_layer[sl] = lb, cf, p[1]
+                if probs_out is not None:
+                    probs_out[sl] = p[0]
+            else:  # back to the caller's order
+                dst = order[sl]
+                for out, rows in ((labels, lb), (conf, cf), (exit_layer, p[1])):
+                    out.index_copy_(0, dst, rows)
+                if probs_out is not None:
+                    probs_out.index_copy_(0, dst, p[0])
             work += w
         total = max(1, n * self.cfg.num_layers)
         return Prediction(labels, conf, exit_layer, work / total if n else 1.0, probs_out)
@@ -255,7 +262,7 @@ class OSP(nn.Module):
             if i == num_layers - 1:
                 leave = torch.ones_like(active, dtype=torch.bool)
             else:
-                leave = probs.max(-1).values >= threshold
+                leave = class_max(probs)[0] >= threshold
             final[active[leave]] = probs[leave]
             exit_layer[active[leave]] = i
             keep = ~leave

@@ -159,7 +159,7 @@ def test_decoder_block_equals_the_layers_torch_ops(widths: tuple[int, int]) -> N
         with torch.inference_mode():
             x = layer.norm1(layer.attn.output_proj(mean) + query)
             want = layer.norm2(x + layer.ffn(x))
-            got = fused_attention.decoder_block(
+            got, _ = fused_attention.decoder_block(
                 mean, query, layer.attn.output_proj, layer.norm1, ffn1, ffn2, layer.norm2
             )
         assert got.shape == (q, e)
@@ -232,6 +232,27 @@ def test_compiled_hit_pairs_equal_torchs() -> None:
         make_hit_pairs(pts[:4], torch.full((4,), 2), two, compiled=True)
     grad = pts[:10].clone().requires_grad_(True)  # training: torch's pairs, differentiable uv
     assert make_hit_pairs(grad, torch.zeros(10, dtype=torch.long), one, compiled=True).uv.requires_grad
+
+
+@needs_fused
+def test_compiled_hit_pairs_follow_cameras_changed_in_place() -> None:
+    # The ops' camera arguments are kept between calls for the same numbers, never the same objects.
+    from osp_model.decoder import make_hit_pairs
+    from osp_model.rig import rig_arrays
+
+    k, t, hw = rig_arrays(384 / 1600)
+    cams = Cameras.from_numpy(k, t, hw)
+    pts = (torch.rand(2000, 3, generator=torch.Generator().manual_seed(4)) - 0.5) * torch.tensor([80.0, 80.0, 6.0])
+    frame = torch.zeros(2000, dtype=torch.long)
+    with torch.inference_mode():
+        before = make_hit_pairs(pts, frame, cams, compiled=True)
+        cams.cam2ego[..., :3, 3] += torch.tensor([5.0, 0.0, 0.0])  # the rig moved 5 m, same tensor
+        cams.intrinsics[..., 0, 0] *= 1.5  # and zoomed
+        moved = make_hit_pairs(pts, frame, cams, compiled=True)
+        want = make_hit_pairs(pts, frame, cams)
+    assert not torch.equal(moved.point, before.point)
+    assert torch.equal(moved.point, want.point) and torch.equal(moved.camera, want.camera)
+    assert bool(((moved.uv - want.uv).abs() < 1e-6).all())
 
 
 @needs_fused
@@ -339,20 +360,44 @@ def test_head_probabilities_in_one_call_equal_torchs_softmax() -> None:
     assert got.shape == (90, 18) and want.max() > 0.5
     assert (got - want).abs().max() < 1e-6 and (got.sum(-1) - 1).abs().max() < 1e-5
     assert torch.equal(got.argmax(-1), want.argmax(-1))
+    with torch.no_grad():
+        head.mlp[-1].bias[3] = float("nan")  # a corrupt class: NaN rows, as torch's softmax gives
+    with torch.inference_mode():
+        assert bool(head.probabilities(x).isnan().all())
 
 
 @needs_fused
 @pytest.mark.parametrize("m", [1, 2, 5])
-def test_group_points_in_one_call_equal_torchs(m: int) -> None:
+def test_decoder_block_gives_the_group_points_of_its_output(m: int) -> None:
     torch.manual_seed(3)
+    layer = OSP(get_preset("tiny")).decoder.layers[0].eval()
     offsets = torch.nn.Linear(64, 3 * m)
-    query, points = torch.randn(41, 64), torch.randn(41, 3) * 30
+    mean, query, points = torch.randn(41, 64), torch.randn(41, 64), torch.randn(41, 3) * 30
+    args = (layer.attn.output_proj, layer.norm1, layer.ffn[0], layer.ffn[3], layer.norm2)
     with torch.inference_mode():
-        got = fused_attention.group_points(points, query, offsets)
-        want = (points[:, None, :] + offsets(query).view(-1, m, 3)).reshape(-1, 3)
+        alone, none = fused_attention.decoder_block(mean, query, *args)
+        out, got = fused_attention.decoder_block(mean, query, *args, group=(points, offsets))
+        want = (points[:, None, :] + offsets(out).view(-1, m, 3)).reshape(-1, 3)
+        wide = fused_attention.decoder_block(mean, query, *args, group=(points, torch.nn.Linear(64, 18)))
+    assert none is None and torch.equal(out, alone)
     assert got.shape == (41 * m, 3) and (want - points.repeat_interleave(m, 0)).abs().max() > 0.1
     assert (got - want).abs().max() < 1e-5
-    assert fused_attention.group_points(points, query, torch.nn.Linear(64, 18)) is None  # M = 6: torch's
+    assert wide[1] is None and torch.equal(wide[0], alone)  # M = 6: the caller runs torch's layer
+
+
+@needs_fused
+def test_class_max_equals_torchs_max() -> None:
+    x = torch.rand(3000, 18, generator=torch.Generator().manual_seed(6))
+    x[5, 3] = x[5, 9] = 2.0  # a tie: the first column, as torch
+    x[6, 7] = float("nan")  # NaN is the largest, as torch
+    x[7, 2] = x[7, 4] = float("nan")
+    got, want = fused_attention.class_max(x), x.max(-1)
+    assert torch.equal(got[1], want[1]) and got[1][5] == 3 and got[1][6] == 7 and got[1][7] == 2
+    finite = ~want[0].isnan()
+    assert torch.equal(got[0][finite], want[0][finite]) and got[0].isnan().tolist() == (~finite).tolist()
+    assert int((~finite).sum()) == 2
+    empty = fused_attention.class_max(torch.zeros(0, 18))
+    assert empty[0].shape == (0,) and empty[1].dtype == torch.long
 
 
 @needs_fused
@@ -365,8 +410,8 @@ def test_decoder_block_reads_a_stride_zero_query_as_one_row() -> None:
     args = (layer.attn.output_proj, layer.norm1, ffn1, ffn2, layer.norm2)
     with torch.inference_mode():
         for row in (torch.zeros(1, 64), torch.randn(1, 64)):
-            got = fused_attention.decoder_block(mean, row.expand(50, -1), *args)
-            assert torch.equal(got, fused_attention.decoder_block(mean, row.repeat(50, 1), *args))
+            got = fused_attention.decoder_block(mean, row.expand(50, -1), *args)[0]
+            assert torch.equal(got, fused_attention.decoder_block(mean, row.repeat(50, 1), *args)[0])
 
 
 @needs_fused
@@ -489,7 +534,7 @@ def test_extension_without_avx512_equals_torch(tmp_path) -> None:
     assert diffs["logit_scale"] > 0.5
     assert diffs["head"] < 1e-5 and diffs["sum_linear"] < 1e-3 and diffs["hit_pairs_uv"] < 1e-6
     assert diffs["decoder_logits"] < 1e-4 and diffs["predict_probs"] < 1e-5 and diffs["visible_any_mismatches"] == 0
-    assert 100 < diffs["visible_count"] < 3000
+    assert 100 < diffs["visible_count"] < 3000 and diffs["class_max_mismatches"] == 0
     assert any(p.name.endswith(".so") for p in tmp_path.rglob("*"))  # built where the test said
 
 

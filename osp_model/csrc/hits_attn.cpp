@@ -22,30 +22,13 @@
 #include <memory>
 #include <vector>
 
+#include "approx_math.h"
+
 namespace {
 
-constexpr int64_t kMaxSamples = 1024;  // heads x levels x points (paper: 256)
+using osp_math::exp_approx;
 
-// exp and sincos that gcc vectorises (libm's are scalar calls): Cephes' range reductions and
-// polynomials, ~1e-7 relative / absolute in float; double uses libm (tests, gradcheck).
-inline float exp_approx(float x) {
-  x = x > -87.0f ? x : -87.0f;
-  x = x < 88.0f ? x : 88.0f;
-  const float j = std::nearbyint(x * 1.44269504088896341f);
-  const float r = (x - j * 0.693359375f) + j * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  const int32_t e = (static_cast<int32_t>(j) + 127) << 23;
-  float two;
-  std::memcpy(&two, &e, 4);
-  return p * two;
-}
-inline double exp_approx(double x) { return std::exp(x); }
+constexpr int64_t kMaxSamples = 1024;  // heads x levels x points (paper: 256)
 
 // One head's attention weights: the row as given, or its softmax when it holds logits.
 template <typename T>
@@ -108,9 +91,24 @@ Geometry check_inputs(const at::Tensor& value, at::IntArrayRef heights, at::IntA
   const int64_t* cp = cam.data_ptr<int64_t>();
   const int64_t* pp = point.data_ptr<int64_t>();
   const int64_t rows = offsets.size(0);
+  // The ranges first (a loop the compiler vectorises), the offending index only on failure.
+  int64_t cmin = 0, cmax = 0, pmin = 0, pmax = 0;
+  if (g.K > 0) {
+    cmin = cmax = cp[0];
+    pmin = pmax = pp[0];
+  }
+#pragma omp simd reduction(min : cmin, pmin) reduction(max : cmax, pmax)
   for (int64_t k = 0; k < g.K; ++k) {
-    TORCH_CHECK(cp[k] >= 0 && cp[k] < g.C, "camera index ", cp[k], " out of range [0, ", g.C, ")");
-    TORCH_CHECK(pp[k] >= 0 && pp[k] < rows, "point index ", pp[k], " out of range [0, ", rows, ")");
+    cmin = std::min(cmin, cp[k]);
+    cmax = std::max(cmax, cp[k]);
+    pmin = std::min(pmin, pp[k]);
+    pmax = std::max(pmax, pp[k]);
+  }
+  if (cmin < 0 || cmax >= g.C || pmin < 0 || pmax >= rows) {
+    for (int64_t k = 0; k < g.K; ++k) {
+      TORCH_CHECK(cp[k] >= 0 && cp[k] < g.C, "camera index ", cp[k], " out of range [0, ", g.C, ")");
+      TORCH_CHECK(pp[k] >= 0 && pp[k] < rows, "point index ", pp[k], " out of range [0, ", rows, ")");
+    }
   }
   // Tap offsets within one camera's maps are int32 (vector-friendly).
   TORCH_CHECK(g.S * g.H * g.D < (int64_t(1) << 31) && g.S < (int64_t(1) << 24),
@@ -559,46 +557,57 @@ at::Tensor hits_attn_mean(const at::Tensor& value, at::IntArrayRef heights, at::
   at::Tensor out = at::empty({rows, HD}, value.options());
   const int64_t* pp = point.data_ptr<int64_t>();
   // Each pair's row, divided once (a 64-bit division costs tens of cycles; group 1 none).
-  std::vector<int64_t> owner(pp, pp + K);
-  if (group > 1)
-    for (int64_t k = 0; k < K; ++k) owner[k] = pp[k] / group;
-  std::vector<int64_t> start(rows + 1, 0), order(K);
-  for (int64_t k = 0; k < K; ++k) {
-    TORCH_CHECK(owner[k] < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
-    start[owner[k] + 1] += 1;
+  std::vector<int64_t> owner_buf;
+  const int64_t* owner = pp;
+  if (group > 1) {
+    owner_buf.resize(K);
+    for (int64_t k = 0; k < K; ++k) owner_buf[k] = pp[k] / group;
+    owner = owner_buf.data();
   }
+  int64_t top = -1;
+#pragma omp simd reduction(max : top)
+  for (int64_t k = 0; k < K; ++k) top = std::max(top, owner[k]);
+  if (top >= rows) {
+    for (int64_t k = 0; k < K; ++k)
+      TORCH_CHECK(owner[k] < rows, "point ", pp[k], " / group ", group, " is not below rows ", rows);
+  }
+  std::vector<int64_t> count(rows, 0);
+  for (int64_t k = 0; k < K; ++k) count[owner[k]] += 1;
   // A row with one pair (most: a point seen by one camera) takes the kernel's output as it
-  // is; the pairs of the others go to a spill buffer, summed below in ascending pair order.
-  std::vector<int64_t> spill(K, -1);
+  // is; the pairs of the others go to a spill buffer, in ascending pair order, summed below.
   int64_t n_spill = 0;
-  for (int64_t k = 0; k < K; ++k)
-    if (start[owner[k] + 1] > 1) spill[k] = n_spill++;
-  for (int64_t r = 0; r < rows; ++r) start[r + 1] += start[r];
-  {
-    std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (int64_t k = 0; k < K; ++k) order[fill[owner[k]]++] = k;
-  }
+  for (int64_t k = 0; k < K; ++k) n_spill += count[owner[k]] > 1;
+  std::vector<int64_t> spilled_pair(n_spill);
   at::Tensor spilled = at::empty({n_spill, HD}, value.options());
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "hits_attn_mean", [&] {
     scalar_t* dst = out.data_ptr<scalar_t>();
     scalar_t* sp = spilled.data_ptr<scalar_t>();
     std::vector<void*> out_rows(K);
-    for (int64_t k = 0; k < K; ++k)
-      out_rows[k] = spill[k] >= 0 ? sp + spill[k] * HD : dst + owner[k] * HD;
+    for (int64_t k = 0, j = 0; k < K; ++k) {
+      if (count[owner[k]] > 1) {
+        spilled_pair[j] = k;
+        out_rows[k] = sp + (j++) * HD;
+      } else {
+        out_rows[k] = dst + owner[k] * HD;
+      }
+    }
     forward_pairs(g, value, cam, point, uv, offsets, weights, logits, offset_bias, weight_bias, out_rows.data());
+    // Each thread its rows: zero those without a pair, sum the spilled ones in pair order.
     at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        const int64_t n = start[r + 1] - start[r];
-        if (n == 1) continue;  // written by the kernel
+      for (int64_t r = begin; r < end; ++r)
+        if (count[r] != 1) std::fill(dst + r * HD, dst + (r + 1) * HD, scalar_t(0));
+      for (int64_t j = 0; j < n_spill; ++j) {
+        const int64_t r = owner[spilled_pair[j]];
+        if (r < begin || r >= end) continue;
         scalar_t* o = dst + r * HD;
-        for (int64_t d = 0; d < HD; ++d) o[d] = 0;
-        if (n == 0) continue;
-        for (int64_t j = start[r]; j < start[r + 1]; ++j) {
-          const scalar_t* row = sp + spill[order[j]] * HD;
-          for (int64_t d = 0; d < HD; ++d) o[d] += row[d];
-        }
-        const scalar_t count = static_cast<scalar_t>(n);
-        for (int64_t d = 0; d < HD; ++d) o[d] /= count;
+        const scalar_t* row = sp + j * HD;
+        for (int64_t d = 0; d < HD; ++d) o[d] += row[d];
+      }
+      for (int64_t r = begin; r < end; ++r) {
+        if (count[r] < 2) continue;
+        scalar_t* o = dst + r * HD;
+        const scalar_t n = static_cast<scalar_t>(count[r]);
+        for (int64_t d = 0; d < HD; ++d) o[d] /= n;
       }
     });
   });

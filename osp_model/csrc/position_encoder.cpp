@@ -7,31 +7,13 @@
 #include <cmath>
 #include <vector>
 
+#include "approx_math.h"
 #include "tile_gemm.h"
 
 namespace {
 
 using namespace osp_tiles;
-
-// sincos that gcc vectorises (libm's is a scalar call): Cephes' range reduction and
-// polynomials, ~1e-7 absolute in float; double uses libm (tests, gradcheck).
-inline void sincos_approx(float x, float& s, float& c) {
-  const float j = std::nearbyint(x * 0.636619772367581343f);  // x = j * pi/2 + r, |r| <= pi/4
-  const float r = ((x - j * 1.5703125f) - j * 4.837512969970703125e-4f) - j * 7.54978995489188216e-8f;
-  const float r2 = r * r;
-  const float ps = ((-1.9515295891e-4f * r2 + 8.3321608736e-3f) * r2 - 1.6666654611e-1f) * r2 * r + r;
-  const float pc =
-      ((2.443315711809948e-5f * r2 - 1.388731625493765e-3f) * r2 + 4.166664568298827e-2f) * r2 * r2 - 0.5f * r2 + 1;
-  const int32_t q = static_cast<int32_t>(j) & 3;
-  const float swap = (q & 1) ? 1.f : 0.f;
-  const float sn = (q & 2) ? -1.f : 1.f, cn = ((q + 1) & 2) ? -1.f : 1.f;
-  s = sn * (swap * pc + (1 - swap) * ps);
-  c = cn * (swap * ps + (1 - swap) * pc);
-}
-inline void sincos_approx(double x, double& s, double& c) {
-  s = std::sin(x);
-  c = std::cos(x);
-}
+using osp_math::sincos_approx;
 
 constexpr int64_t kAxes[3] = {1, 0, 2};  // the features' axis order (y, x, z), the official code's
 

@@ -42,6 +42,8 @@ def main() -> int:
         out["head"] = (head(x) - want).abs().max().item()
     w = torch.randn(144, 64)
     out["sum_linear"] = (fa.sum_linear(x, 2 * x, w) - (3 * x) @ w.t()).abs().max().item()
+    got, want_max = fa.class_max(x[:, :18]), x[:, :18].max(-1)
+    out["class_max_mismatches"] = int((got[1] != want_max[1]).sum() + (got[0] != want_max[0]).sum())
     model = perturbed_tiny(3)
     cams = rig_cameras(model.cfg, torch.device("cpu"))
     pts = _visible_points(model.cfg, 3000) * 1.3  # some beyond the cameras' view
