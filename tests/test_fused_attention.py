@@ -360,6 +360,13 @@ def test_head_probabilities_in_one_call_equal_torchs_softmax() -> None:
     assert got.shape == (90, 18) and want.max() > 0.5
     assert (got - want).abs().max() < 1e-6 and (got.sum(-1) - 1).abs().max() < 1e-5
     assert torch.equal(got.argmax(-1), want.argmax(-1))
+    x[4, 7] = float("nan")  # a bad input row stays bad through the relus, as in torch
+    with torch.inference_mode():
+        bad = head.probabilities(x)
+        head.attention = "hits"
+        assert torch.equal(bad.isnan(), head.probabilities(x).isnan())
+        head.attention = "fused"
+    assert bool(bad[4].isnan().all()) and int(bad.isnan().sum()) == 18
     with torch.no_grad():
         head.mlp[-1].bias[3] = float("nan")  # a corrupt class: NaN rows, as torch's softmax gives
     with torch.inference_mode():

@@ -57,7 +57,8 @@ inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, 
   const __m512 zero = _mm512_setzero_ps();
   for (int r = 0; r < RB; ++r) {
     for (int j = 0; j < NV; ++j) {
-      const __m512 v = relu ? _mm512_max_ps(acc[r][j], zero) : acc[r][j];
+      // max(0, x) gives x where x is NaN (vmaxps returns its second operand): as torch's relu
+      const __m512 v = relu ? _mm512_max_ps(zero, acc[r][j]) : acc[r][j];
       _mm512_storeu_ps(C + r * ldc + 16 * j, v);
     }
   }
@@ -72,7 +73,7 @@ inline void gemm_block(const float* A, int64_t lda, int64_t K, const float* BT, 
       for (int64_t n = 0; n < N; ++n) c[n] += a * b[n];
     }
     if (relu) {
-      for (int64_t n = 0; n < N; ++n) c[n] = c[n] > 0.f ? c[n] : 0.f;
+      for (int64_t n = 0; n < N; ++n) c[n] = c[n] < 0.f ? 0.f : c[n];  // NaN stays NaN, as torch's relu
     }
   }
 #endif
@@ -115,7 +116,7 @@ inline void layer_norm_rows(const float* x, int64_t rows, int64_t E, const float
 
 inline void relu_rows(float* x, int64_t n) {
 #pragma omp simd
-  for (int64_t i = 0; i < n; ++i) x[i] = x[i] > 0.f ? x[i] : 0.f;
+  for (int64_t i = 0; i < n; ++i) x[i] = x[i] < 0.f ? 0.f : x[i];  // NaN stays NaN, as torch's relu
 }
 
 inline void check_matrix(const at::Tensor& t, int64_t rows, int64_t cols, const char* name) {
