@@ -73,3 +73,28 @@ def test_the_node_never_imports_the_offline_tools() -> None:
             if any(n == "osp_ros.tools" or n.startswith("osp_ros.tools.") for n in names):
                 bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
     assert bad == []
+
+
+def test_osp_imports_only_the_subcommand_it_runs() -> None:
+    """`osp --help` lists every subcommand without importing one; `osp remaps ...` imports
+    only its own module (torch and the tools stay out)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from osp_ros import cli\n"
+        "for argv in (['--help'], ['remaps', '--help']):\n"
+        "    try:\n"
+        "        cli.main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "    print(sorted(m for m in ('torch', 'osp_ros.tools.replay', 'osp_model.train', 'osp_ros.topics')"
+        " if m in sys.modules))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.strip().splitlines()
+    assert "replay" in res.stdout and "nuscenes-to-bag" in res.stdout  # the listing names them all
+    marks = [line for line in lines if line.startswith("[")]
+    assert marks == ["[]", "['osp_ros.topics']"]
