@@ -163,6 +163,7 @@ class OccupancyPipeline:
         chunk_size: int = 16384,
         motion: EgoMotion | None = None,
         plan_max_points: int = 131072,
+        decode_threads: int | None = None,
     ) -> None:
         self.model = model.eval()
         self.motion = motion
@@ -180,6 +181,10 @@ class OccupancyPipeline:
         if int(plan_max_points) < 0:
             raise ValueError(f"plan_max_points must be >= 0, got {plan_max_points}")
         self.plan_max_points = int(plan_max_points)
+        # None: as many as torch's intra-op threads (the cores the model is given).
+        if decode_threads is not None and int(decode_threads) < 1:
+            raise ValueError(f"decode_threads must be >= 1 or None, got {decode_threads}")
+        self.decode_threads = None if decode_threads is None else int(decode_threads)
         self._plan: tuple | None = None  # (points, observed mask, PointPlan) of the last set
         self.device = next(model.parameters()).device
         self._lock = threading.RLock()  # RLock: _extrinsic runs both with and without it held
@@ -506,8 +511,9 @@ class OccupancyPipeline:
         return prepared, ts, used, errors
 
     def _map(self, fn: Callable[[str], Any], cameras: list[str]) -> list:
-        """fn over the cameras, on the decode threads (as many as torch's intra-op threads)."""
-        threads = min(torch.get_num_threads(), len(cameras))
+        """fn over the cameras, on the decode threads (`decode_threads`, by default as many as
+        torch's intra-op threads)."""
+        threads = min(self.decode_threads or torch.get_num_threads(), len(cameras))
         if threads <= 1:
             return [fn(c) for c in cameras]
         with self._lock:

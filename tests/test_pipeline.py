@@ -188,23 +188,24 @@ def test_cameras_decode_on_threads_with_the_results_of_one(model, extrinsics, mo
     fs = frame_set(2, S, payload="jpeg")
     broken = fs.frames["CAM_BACK"].payload
     broken.data = broken.data[:100]  # a bad camera among good ones: still reported, in order
-    threads = torch.get_num_threads()
-    try:
-        results = {}
-        for n in (1, 2):
-            torch.set_num_threads(n)
-            names.clear()
-            results[n] = new_pipeline(model, extrinsics, publish_free=True).process(fs)
-            workers = {name.startswith("osp-decode") for name in names}
-            assert workers == ({False} if n == 1 else {True}) and len(names) == 5
-    finally:
-        torch.set_num_threads(threads)
+    results = {}
+    for n in (1, 2):
+        names.clear()
+        results[n] = new_pipeline(model, extrinsics, publish_free=True, decode_threads=n).process(fs)
+        workers = {name.startswith("osp-decode") for name in names}
+        assert workers == ({False} if n == 1 else {True}) and len(names) == 5
     one, two = results[1], results[2]
     assert one.cameras == two.cameras == tuple(c for c in CAMERA_NAMES if c != "CAM_BACK")
     assert list(two.camera_errors) == ["CAM_BACK"] and two.camera_errors == one.camera_errors
+    # Exact on purpose: decoding and resizing are per pixel, so the model gets the same input
+    # tensors, and it runs in this process with torch's thread count unchanged (the decode
+    # threads are separate), so the same kernels reduce in the same order. Torch's own thread
+    # count is held fixed: across thread counts its reductions may differ in the last bits.
     np.testing.assert_array_equal(one.xyz, two.xyz)
     np.testing.assert_array_equal(one.label, two.label)
     np.testing.assert_array_equal(one.confidence, two.confidence)
+    with pytest.raises(ValueError, match="decode_threads"):
+        new_pipeline(model, extrinsics, decode_threads=0)
 
 
 def test_publish_free_and_min_confidence(model, extrinsics) -> None:
