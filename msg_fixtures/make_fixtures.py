@@ -32,6 +32,7 @@ complete; an existing DIR is replaced only with --force.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import sys
@@ -87,7 +88,6 @@ def motion_messages(scene, scene_index: int, samples: list[tuple[int, np.ndarray
     """[(stamp, topic, message)] of /tf (odom -> base_link) and /odom for ego samples; the
     odometry's twist (in base_link) is the pose's central difference over 1 ms."""
     from osp_ros.conversions import odometry_msg, tf_message, transform_msg
-    from osp_ros.ego_motion import invert
 
     out = []
     for stamp, pose in samples:
@@ -95,12 +95,28 @@ def motion_messages(scene, scene_index: int, samples: list[tuple[int, np.ndarray
             ego_pose_at(scene, scene_index, stamp - 500_000),
             ego_pose_at(scene, scene_index, stamp + 500_000),
         )
-        step = invert(before) @ after  # base at -0.5 ms -> base at +0.5 ms
-        linear = step[:3, 3] / 1e-3
-        angular = (0.0, 0.0, float(np.arctan2(step[1, 0], step[0, 0])) / 1e-3)
+        step_t, cos_yaw, sin_yaw = _relative_motion(before, after)  # base at -0.5 ms -> at +0.5 ms
+        linear = step_t / 1e-3
+        angular = (0.0, 0.0, math.atan2(sin_yaw, cos_yaw) / 1e-3)
         out.append((stamp, "/tf", tf_message([transform_msg(pose, stamp, ODOM_FRAME, BASE_FRAME)])))
         out.append((stamp, ODOM_TOPIC, odometry_msg(pose, stamp, ODOM_FRAME, BASE_FRAME, linear, angular)))
     return out
+
+
+def _relative_motion(before: np.ndarray, after: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """`after` in `before`'s frame, as (translation (3,), cos and sin of its yaw), both rigid 4x4.
+
+    Written out term by term on purpose: numpy's `@` goes to OpenBLAS, whose kernel (chosen per
+    CPU) may fuse or reorder the sums, and the twist is a difference quotient over 1 ms that
+    turns a last-bit change into a visible one. Plain products and sums in a fixed order round
+    the same on every IEEE-754 machine, so the fixture's bytes do not depend on the CPU.
+    """
+    r, d = before[:3, :3], after[:3, 3] - before[:3, 3]
+    t = r[0] * d[0] + r[1] * d[1] + r[2] * d[2]  # R^T d, row by row
+    ra = after[:3, :3]
+    cos_yaw = float(r[0, 0] * ra[0, 0] + r[1, 0] * ra[1, 0] + r[2, 0] * ra[2, 0])  # (R^T Ra)[0, 0]
+    sin_yaw = float(r[0, 1] * ra[0, 0] + r[1, 1] * ra[1, 0] + r[2, 1] * ra[2, 0])  # (R^T Ra)[1, 0]
+    return t, cos_yaw, sin_yaw
 
 
 def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, object]]:

@@ -1,9 +1,10 @@
 """The committed fixture bag msg_fixtures/drive_small: what it holds, read by both MCAP
 readers (rosbags' AnyReader and mcap-ros2-support), and that its generator reproduces it
-bit for bit."""
+message for message."""
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb
 from osp_ros.ego_motion import invert
 from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
+
+from helpers.bags import assert_same_messages, read_bag
 
 pytestmark = [pytest.mark.slow]
 
@@ -216,13 +219,38 @@ def test_ground_truth_clouds_give_back_the_world_arrays() -> None:
     assert (sem[~m] == 17).all()
 
 
-def test_regenerating_gives_identical_bytes(tmp_path: Path) -> None:
+def test_regenerating_gives_the_same_messages(tmp_path: Path) -> None:
     out = make_fixture(tmp_path / "drive_small", force=False)  # the README's defaults
-    for name in ("drive_small.mcap", "metadata.yaml"):
-        assert (out / name).read_bytes() == (DRIVE_SMALL / name).read_bytes(), name
+    assert (out / "metadata.yaml").read_bytes() == (DRIVE_SMALL / "metadata.yaml").read_bytes()
     assert calibration_path(out).read_bytes() == DRIVE_SMALL_CALIBRATION.read_bytes()
+    # Message by message rather than the MCAP's bytes: images, stamps, frames and every integer
+    # exactly, floats to 1e-9 (m, rad, m/s). The generator avoids BLAS (make_fixtures.
+    # _relative_motion), so on the Intel and AMD machines the bytes are identical too; but its
+    # poses come from libm's and numpy's sin/cos/atan, which a CPU or library of another kind may
+    # round in the last bit, and the odometry's twist (a difference over 1 ms) amplifies that to
+    # ~1e-11 m/s. A tolerance that is 1e5 times that still catches any real change.
+    new, old = read_bag(out), read_bag(DRIVE_SMALL)
+    assert [(topic, t) for topic, t, _ in new] == [(topic, t) for topic, t, _ in old]
+    for (topic, t, a), (_, _, b) in zip(new, old, strict=True):
+        assert_same_messages(a, b, atol=1e-9, where=f"{topic} @ {t}")
     with pytest.raises(FileExistsError):
         make_fixture(out)
+
+
+def test_message_comparison_catches_a_change() -> None:
+    (_, _, odom), (_, _, image) = (
+        read_bag(DRIVE_SMALL, {"/odom"})[0],
+        read_bag(DRIVE_SMALL, {"/CAM_BACK/image_rect_compressed"})[0],
+    )
+    moved = copy.deepcopy(odom)
+    moved.twist.twist.linear.y += 1e-7
+    with pytest.raises(AssertionError, match="twist.linear.y"):
+        assert_same_messages(moved, odom, atol=1e-9)
+    assert_same_messages(copy.deepcopy(odom), odom, atol=1e-9)
+    flipped = copy.deepcopy(image)
+    flipped.data[500] ^= 1
+    with pytest.raises(AssertionError, match="data"):
+        assert_same_messages(flipped, image, atol=1e-9)
 
 
 def test_osp_fixtures_command(tmp_path: Path, capsys) -> None:

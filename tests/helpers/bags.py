@@ -78,3 +78,36 @@ def write_params(path: Path, checkpoint: Path, calibration: Path | None = None, 
         p["calibration_file"] = str(calibration)
     path.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": p}}))
     return path
+
+
+def assert_same_messages(a: object, b: object, atol: float, where: str = "") -> None:
+    """Two deserialized messages field by field: strings, integers and byte arrays equal,
+    floats within `atol` (a PointCloud2's float fields decoded, then the same rule)."""
+    from dataclasses import fields, is_dataclass
+
+    from osp_ros.conversions import cloud_to_points
+
+    if is_dataclass(a) and hasattr(a, "point_step") and hasattr(a, "fields"):  # PointCloud2
+        assert_same_messages(a.header, b.header, atol, f"{where}.header")
+        pa, pb = cloud_to_points(a), cloud_to_points(b)
+        assert pa.keys() == pb.keys(), where
+        for k in pa:
+            assert_same_messages(pa[k], pb[k], atol, f"{where}.{k}")
+    elif is_dataclass(a):
+        assert type(a).__name__ == type(b).__name__, where  # each reader builds its own classes
+        for f in fields(a):
+            assert_same_messages(getattr(a, f.name), getattr(b, f.name), atol, f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=0, atol=atol, err_msg=where)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_messages(x, y, atol, f"{where}[{i}]")
+    elif isinstance(a, float):
+        assert isinstance(b, float) and abs(a - b) <= atol, f"{where}: {a!r} != {b!r}"
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
