@@ -5,7 +5,7 @@ STAMP := .venv/.osp-setup
 EXT_STAMP := .venv/.osp-ext
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup ext interfaces demo test test-fast lint fmt clean-venv
+.PHONY: setup ext interfaces demo test test-fast test-portable lint fmt clean-venv
 
 setup: $(STAMP) $(EXT_STAMP)
 
@@ -34,6 +34,12 @@ test: interfaces ext
 # The model, data, conversions and sync without ROS processes or long runs (under a minute).
 test-fast: interfaces ext
 	$(PY) -m pytest -q tests -m "not ros and not slow"
+
+# The fast tests (and those marked portability) once more as a CPU of the other family would
+# run them: its OpenBLAS kernel, torch's AVX2 kernels, one thread (scripts/other_cpu_env.sh).
+# A float compared bit for bit that only holds on this CPU fails here.
+test-portable: interfaces ext
+	env $$(bash scripts/other_cpu_env.sh) $(PY) -m pytest -q tests -m "(not ros and not slow) or portability"
 
 # One tool for both (settings in pyproject.toml): ruff's formatter and its linter.
 lint: $(STAMP)

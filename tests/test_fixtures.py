@@ -219,6 +219,7 @@ def test_ground_truth_clouds_give_back_the_world_arrays() -> None:
     assert (sem[~m] == 17).all()
 
 
+@pytest.mark.portability
 def test_regenerating_gives_the_same_messages(tmp_path: Path) -> None:
     out = make_fixture(tmp_path / "drive_small", force=False)  # the README's defaults
     assert (out / "metadata.yaml").read_bytes() == (DRIVE_SMALL / "metadata.yaml").read_bytes()
