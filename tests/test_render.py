@@ -8,6 +8,7 @@ from msg_fixtures.make_fixtures import DEFAULT_OUT, DEFAULT_SCALE
 from osp_model.checkpoint import load_model
 from osp_model.classes import FREE, PALETTE
 from osp_model.shipped import default_checkpoint
+from osp_model.viz import ERROR_COLOURS
 from osp_ros.cli import main as osp_main
 from osp_ros.tools.render import bev_from_points
 
@@ -76,6 +77,12 @@ def test_render_a_replayed_bag(tmp_path, capsys):
     # Predicted points are drawn on the camera tiles in class colours.
     pal = {tuple(p) for p in PALETTE[:FREE]}
     assert sum(tuple(c) in pal for c in cams.reshape(-1, 3)[::3]) > 50
+    assert bev.shape[1] > 3 * 600  # all PoIs, the masked prediction and the ground truth
+    errors = np.asarray(Image.open(tmp_path / "pics" / "x_errors.png").convert("RGB"))
+    kinds = {tuple(c) for c in errors.reshape(-1, 3)}
+    assert set(ERROR_COLOURS.values()) <= kinds  # a random model makes every kind of error
+    view = np.asarray(Image.open(tmp_path / "pics" / "x_3d.png").convert("RGB"))
+    assert view.shape == (540, 960, 3) and sum(tuple(c) in pal for c in view.reshape(-1, 3)[::5]) > 500
 
 
 def test_render_reports_a_bag_without_clouds(tmp_path, capsys):
@@ -113,3 +120,14 @@ def test_render_a_dataset_frame(tmp_path, capsys):
     )
     assert rc == 2 and "outside the 1 samples" in capsys.readouterr().err
     assert osp_main(["render", "--out", str(tmp_path)]) == 2
+
+
+def test_render_path_argument_is_checked():
+    import argparse
+
+    from osp_ros.tools.render import parse_path
+
+    np.testing.assert_array_equal(parse_path("0,0 30,0 50,8.5"), [[0, 0], [30, 0], [50, 8.5]])
+    for bad in ("0,0", "0,0 1", "a,b c,d", "0,0 nan,1", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="two or more"):
+            parse_path(bad)

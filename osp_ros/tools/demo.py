@@ -4,7 +4,8 @@ Replays the committed fixture drive (`msg_fixtures/drive_small`) through the nod
 sync and inference code with the shipped checkpoint and the node's default parameters,
 scores the clouds against the bag's ground truth, and writes
 `out/demo.mcap` (the clouds, the camera streams and the ground truth: one MCAP file both
-rosbags and mcap-ros2-support open), `out/demo_bev.png` and `out/demo_cameras.png`.
+rosbags and mcap-ros2-support open), `out/demo_bev.png`, `out/demo_errors.png`,
+`out/demo_3d.png` (with a corridor 40 m straight ahead) and `out/demo_cameras.png`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from osp_model.rig import CAMERA_NAMES
+
+DEMO_PATH = np.array([[0.0, 0.0], [40.0, 0.0]])  # base_link: 40 m straight ahead
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,9 +67,7 @@ def run(args: argparse.Namespace) -> int:
     mcap = out / "demo.mcap"
     inner = sorted(folder.glob("*.mcap"))
     shutil.copyfile(inner[0], mcap)
-    res = render.render_bag(folder, out, prefix="demo", calibration=None)
-    print(
-        f"osp demo: {wall:.1f} s in all; wrote {mcap} (also as the rosbag2 folder {folder}), {res['bev']}, "
-        f"{res['cameras']}"
-    )
+    # The 3D view draws a corridor straight ahead, as a planner's path would be drawn.
+    res = render.render_bag(folder, out, prefix="demo", calibration=None, corridor=(DEMO_PATH, 1.2))
+    print(f"osp demo: {wall:.1f} s in all; wrote {mcap} (also as the rosbag2 folder {folder}), {render.wrote(res)}")
     return 0

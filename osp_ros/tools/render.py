@@ -1,8 +1,13 @@
 """`osp render`: pictures of a bag written by `osp replay`, or of a data set frame.
 
 From a bag (`osp render BAG`), for one anchor stamp it writes
-- `<prefix>_bev.png`: the bird's-eye semantic map of the predicted cloud beside the ground
-  truth (`/ground_truth/occupancy` + `/ground_truth/mask_camera`), Occ3D palette, legend;
+- `<prefix>_bev.png`: the bird's-eye semantic map of the predicted cloud (all its PoIs), and
+  with ground truth (`/ground_truth/occupancy` + `/ground_truth/mask_camera`) the prediction
+  masked as the ground truth is beside the ground truth itself; Occ3D palette, legend;
+- `<prefix>_errors.png` (with ground truth): per bird's-eye column in the camera mask, right
+  class / wrong class / missed / false occupied, with their counts;
+- `<prefix>_3d.png`: the predicted occupancy as voxels in class colours seen from behind and
+  above the ego, with `--path`'s corridor drawn in it;
 - `<prefix>_cameras.png`: the six camera images of that stamp with the predicted points
   projected into them, coloured by class.
 The stamp is `--stamp` (ns), else the last one that has both a cloud and ground truth,
@@ -10,7 +15,7 @@ else the last cloud.
 
 From a data set frame (`osp render --data ROOT --info infos_val.json --index 3`) it runs the
 model (`--checkpoint`, default the shipped one) at the frame's camera-visible voxel centres
-of the standard grid and draws the same two pictures against that frame's ground truth.
+of the standard grid and draws the same pictures against that frame's ground truth.
 """
 
 from __future__ import annotations
@@ -44,6 +49,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT"
     )
+    p.add_argument(
+        "--path",
+        type=parse_path,
+        help="a path to draw as a corridor in the 3D view: 'x,y x,y ...' in base_frame (m), e.g. '0,0 30,0 50,8'",
+    )
+    p.add_argument("--half-width", type=float, default=1.2, help="with --path: the corridor's half-width (m)")
+
+
+def parse_path(text: str) -> np.ndarray:
+    """'x,y x,y ...' -> (N, 2) float64 (argparse type: a bad one is a usage error)."""
+    try:
+        xy = np.array([[float(v) for v in pair.split(",")] for pair in text.split()], np.float64)
+    except ValueError:
+        xy = np.zeros((0, 0))
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2 or not np.all(np.isfinite(xy)):
+        raise argparse.ArgumentTypeError(f"a path is two or more 'x,y' pairs separated by spaces, got {text!r}")
+    return xy
 
 
 def _bag_resolver(reader: Any, values: dict) -> tuple[Any, Any]:
@@ -77,15 +99,14 @@ def bev_from_points(
     each paints a square of that size; the spacing is read off the points' coordinates.
     """
     from osp_model.classes import FREE
+    from osp_model.viz import point_spacing
 
     nx = int(round((scene_range[3] - scene_range[0]) / cell))
     ny = int(round((scene_range[4] - scene_range[1]) / cell))
     bev = np.full((nx, ny), FREE, np.uint8)
     if len(xyz) == 0:
         return bev
-    ux = np.unique(np.round(xyz[:, 0], 3))
-    step = float(np.median(np.diff(ux))) if len(ux) > 1 else cell
-    k = max(1, int(round(step / cell)))
+    k = max(1, int(round(point_spacing(xyz, cell) / cell)))
     order = np.argsort(xyz[:, 2])  # low first: higher points paint over
     # The cell holding the point (a hair of slack for points on a cell edge), then k - 1
     # more along each axis, (k - 1) // 2 of them before it.
@@ -100,6 +121,68 @@ def bev_from_points(
     return bev
 
 
+def corridor_band(path: np.ndarray, half_width: float, ground: float = -1.0) -> np.ndarray:
+    """(K, 2, 3) left and right ground points of a corridor along a path (for `voxel_view`)."""
+    from osp_model.corridor import stations
+
+    _, pos, normal, _ = stations(path, float("inf"))
+    z = np.full((len(pos), 1), ground)
+    return np.stack([np.hstack([pos + normal * half_width, z]), np.hstack([pos - normal * half_width, z])], axis=1)
+
+
+def write_maps(
+    out: Path,
+    prefix: str,
+    title: str,
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    gt: tuple[np.ndarray, np.ndarray] | None,
+    corridor: tuple[np.ndarray, float] | None = None,
+) -> dict[str, Any]:
+    """The bird's-eye pictures of a prediction and the 3D view; with ground truth (semantics,
+    camera mask), the prediction masked as the ground truth is, beside it, and the error map.
+
+    Writes `<prefix>_bev.png` (prediction, masked prediction, ground truth), `<prefix>_errors.png`
+    and `<prefix>_3d.png` (`corridor`: a path (N, 2) and its half-width drawn in it)."""
+    from osp_model.classes import FREE
+    from osp_model.viz import (
+        bev_image,
+        bev_labels,
+        error_image,
+        error_legend,
+        error_map,
+        point_spacing,
+        points_to_voxels,
+        side_by_side,
+        voxel_view,
+    )
+
+    shape = tuple(int(round((SCENE_RANGE[a + 3] - SCENE_RANGE[a]) / VOXEL_SIZE)) for a in range(3))
+    panels = [("prediction (all PoIs)", bev_image(bev_from_points(xyz, labels)))]
+    shown = set(np.unique(labels).tolist())
+    res: dict[str, Any] = {"errors": None}
+    if gt is not None:
+        sem, mask = gt
+        pred = points_to_voxels(xyz, labels, SCENE_RANGE, VOXEL_SIZE, shape)
+        panels += [
+            ("prediction (camera mask)", bev_image(bev_labels(pred, mask))),
+            ("ground truth (camera mask)", bev_image(bev_labels(sem, mask))),
+        ]
+        shown |= set(np.unique(sem[mask]).tolist())
+        code, counts = error_map(pred, sem, mask)
+        res["errors"], res["error_counts"] = out / f"{prefix}_errors.png", counts
+        errors = side_by_side(
+            [("errors (camera mask)", error_image(code, mask))], title=title, key=error_legend(counts)
+        )
+        errors.save(res["errors"])
+    res["bev"] = out / f"{prefix}_bev.png"
+    side_by_side(panels, sorted(c for c in shown if c != FREE), title=title).save(res["bev"])
+    band = corridor_band(*corridor) if corridor is not None else None
+    res["view"] = out / f"{prefix}_3d.png"
+    voxel_view(xyz, labels, point_spacing(xyz, VOXEL_SIZE), corridor=band).save(res["view"])
+    return res
+
+
 def render_bag(
     bag: str | Path,
     out: str | Path,
@@ -108,12 +191,13 @@ def render_bag(
     stamp: int | None = None,
     calibration: str | None = None,
     cameras: tuple[str, ...] | None = None,
+    corridor: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, Any]:
-    """Write the two pictures for one stamp of a bag; returns what was drawn."""
-    from osp_model.classes import FREE
+    """Write the pictures (`write_maps`, and the cameras) for one stamp of a bag; returns what
+    was drawn."""
     from osp_model.geometry import scale_intrinsics
     from osp_model.rig import CAMERA_NAMES
-    from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
+    from osp_model.viz import overlay_points
 
     from ..conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
     from ..extrinsics import resolve_extrinsics
@@ -138,16 +222,12 @@ def render_bag(
             raise ValueError(f"no cloud on {topic} with stamp {stamp}")
         pred = cloud_to_points(clouds[stamp])
         xyz, labels = pred["xyz"], pred["label"]
-        panels = [("prediction", bev_image(bev_from_points(xyz, labels)))]
-        shown = set(np.unique(labels).tolist())
+        gt = None
         if stamp in gts and stamp in masks:
             g = cloud_to_points(gts[stamp])
-            sem, mask = gt_grid(g["xyz"], g["label"], cloud_to_points(masks[stamp])["xyz"])
-            panels.append(("ground truth (camera mask)", bev_image(bev_labels(sem, mask))))
-            shown |= set(np.unique(g["label"]).tolist())
-        legend = sorted(c for c in shown if c != FREE)
-        bev_path = out / f"{prefix}_bev.png"
-        side_by_side(panels, legend, title=f"stamp {stamp / 1e9:.3f} s: {len(xyz)} predicted points").save(bev_path)
+            gt = gt_grid(g["xyz"], g["label"], cloud_to_points(masks[stamp])["xyz"])
+        title = f"stamp {stamp / 1e9:.3f} s: {len(xyz)} predicted points"
+        maps = write_maps(out, prefix, title, xyz, labels, gt, corridor)
 
         values = dict(DEFAULTS)
         cam_topics = {c: camera_topics(c, "compressed", *_bag_resolver(reader, values)) for c in cameras}
@@ -174,7 +254,7 @@ def render_bag(
         if images:
             cam_path = out / f"{prefix}_cameras.png"
             overlay_points(images, names, xyz, labels, np.stack(ks), np.stack(exts)).save(cam_path)
-        return {"stamp": stamp, "points": len(xyz), "bev": bev_path, "cameras": cam_path, "ground_truth": stamp in gts}
+        return {"stamp": stamp, "points": len(xyz), **maps, "cameras": cam_path, "ground_truth": gt is not None}
     finally:
         reader.close()
 
@@ -193,7 +273,7 @@ def render_dataset_frame(
     from osp_model.preprocess import denormalize
     from osp_model.rig import CAMERA_NAMES
     from osp_model.shipped import default_checkpoint
-    from osp_model.viz import bev_image, bev_labels, overlay_points, side_by_side
+    from osp_model.viz import overlay_points
 
     model, _ = load_model(checkpoint or default_checkpoint())
     ds = Occ3DDataset(data, info, model.cfg, train=False)
@@ -212,13 +292,7 @@ def render_dataset_frame(
     full[idx] = labels
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    shown = sorted(c for c in set(np.unique(labels).tolist()) | set(np.unique(sem[mask]).tolist()) if c != FREE)
-    panels = [
-        ("prediction (camera mask)", bev_image(bev_labels(full.reshape(sem.shape), mask))),
-        ("ground truth (camera mask)", bev_image(bev_labels(sem, mask))),
-    ]
-    bev_path = out / f"{prefix}_bev.png"
-    side_by_side(panels, shown, title=f"{Path(info).name} sample {index} ({item['token']})").save(bev_path)
+    maps = write_maps(out, prefix, f"{Path(info).name} sample {index} ({item['token']})", xyz, labels, (sem, mask))
     occ = labels != FREE
     cam_path = out / f"{prefix}_cameras.png"
     overlay_points(
@@ -232,7 +306,7 @@ def render_dataset_frame(
     return {
         "stamp": item["token"],
         "points": int(occ.sum()),
-        "bev": bev_path,
+        **maps,
         "cameras": cam_path,
         "ground_truth": True,
     }
@@ -245,10 +319,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.data is not None:
             res = render_dataset_frame(args.data, args.info, args.index, args.out, args.prefix, args.checkpoint)
-            print(
-                f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {res['bev']} "
-                f"and {res['cameras']}"
-            )
+            print(f"osp render: sample {res['stamp']} ({res['points']} occupied points): wrote {wrote(res)}")
             return 0
         res = render_bag(
             args.bag,
@@ -258,12 +329,17 @@ def run(args: argparse.Namespace) -> int:
             args.stamp,
             args.calibration,
             tuple(c for c in args.cameras.split(",") if c),
+            corridor=(args.path, args.half_width) if args.path is not None else None,
         )
     except (ValueError, OSError, RuntimeError, KeyError) as exc:  # CheckpointError is a RuntimeError
         print(f"osp render: {exc}", file=sys.stderr)
         return 2
     print(
-        f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {res['bev']}"
-        + (f" and {res['cameras']}" if res["cameras"] else " (no camera images in the bag)")
+        f"osp render: stamp {res['stamp']} ({res['points']} points): wrote {wrote(res)}"
+        + ("" if res["cameras"] else " (no camera images in the bag)")
     )
     return 0
+
+
+def wrote(res: dict[str, Any]) -> str:
+    return ", ".join(str(res[k]) for k in ("bev", "errors", "view", "cameras") if res.get(k))
