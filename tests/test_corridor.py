@@ -1,0 +1,113 @@
+"""Corridor PoIs along a path (osp_model/corridor.py) and the first blocked station."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from osp_model.classes import CLASS_INDEX, FREE
+from osp_model.corridor import DEFAULT_STEPS, corridor_points, first_blocked, stations, voxel_at
+
+CAR = CLASS_INDEX["car"]
+
+
+def _distance_to_polyline(p: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Ground-plane distance of points (P, 2) to a polyline (N, 2)."""
+    best = np.full(len(p), np.inf)
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        t = np.clip(((p - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
+        best = np.minimum(best, np.linalg.norm(p - (a + t[:, None] * (b - a)), axis=1))
+    return best
+
+
+def test_stations_tile_the_path_with_growing_voxels() -> None:
+    arc, pos, normal, voxel = stations(np.array([[0.0, 0.0], [70.0, 0.0]]), max_length=60.0)
+    assert voxel_at(0.0) == 0.2 and voxel_at(15.0) == 0.4 and voxel_at(45.0) == 0.8
+    lo, hi = arc - voxel / 2, arc + voxel / 2  # each station's extent along the path
+    np.testing.assert_allclose(lo[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(lo[1:], hi[:-1], atol=1e-9)  # contiguous, no gap, no overlap
+    assert hi[-1] >= 60.0 > lo[-1]
+    np.testing.assert_array_equal(voxel, [voxel_at(a) for a in lo])
+    assert (voxel[arc < 10] == 0.2).sum() == 50 and (voxel[(arc > 10) & (arc < 30)] == 0.4).sum() == 50
+    np.testing.assert_allclose(pos[:, 0], arc, atol=1e-9)
+    np.testing.assert_allclose(normal, np.tile([0.0, 1.0], (len(arc), 1)), atol=1e-12)  # left of +x is +y
+
+
+def test_corridor_points_fill_the_band_along_a_bend() -> None:
+    path = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 25.0]])  # a right-angle left turn
+    c = corridor_points(path, half_width=1.0, z_band=(-1.0, 2.2), max_length=100.0)
+    assert c.length == pytest.approx(45.0)
+    d = _distance_to_polyline(c.points[:, :2].astype(np.float64), path)
+    assert d.max() <= 1.0 + 1e-5  # never outside the band
+    assert (c.points[:, 2] > -1.0).all() and (c.points[:, 2] < 2.2).all()
+    assert np.all(np.abs(c.lateral) <= 1.0 - c.voxel / 2 + 1e-6)
+    # At each station, lateral offsets x heights on the station's own voxel: 2 m / v by 3.2 m / v.
+    for v in (0.2, 0.4, 0.8):
+        at = c.voxel == v
+        n_stations = len(np.unique(c.arc[at]))
+        assert at.sum() == n_stations * round(2.0 / v) * round(3.2 / v)
+    assert np.isclose(c.voxel[c.arc < 10], 0.2).all() and np.isclose(c.voxel[c.arc > 30], 0.8).all()
+
+
+def test_corridor_reaches_past_the_40_m_box_when_asked() -> None:
+    c = corridor_points(np.array([[0.0, 0.0], [200.0, 0.0]]), 1.0, (-1.0, 1.4), max_length=150.0)
+    assert c.length == 150.0 and 149.0 < c.points[:, 0].max() < 150.8
+
+
+def test_bad_paths_and_bands_are_refused_with_the_reason() -> None:
+    with pytest.raises(ValueError, match="shape"):
+        corridor_points(np.zeros((0, 2)), 1.0, (-1.0, 2.0))
+    with pytest.raises(ValueError, match="NaN"):
+        corridor_points(np.array([[0.0, 0.0], [np.nan, 1.0]]), 1.0, (-1.0, 2.0))
+    with pytest.raises(ValueError, match="no length"):
+        corridor_points(np.array([[3.0, 4.0], [3.0, 4.0]]), 1.0, (-1.0, 2.0))
+    with pytest.raises(ValueError, match="half_width"):
+        corridor_points(np.array([[0.0, 0.0], [5.0, 0.0]]), 0.0, (-1.0, 2.0))
+    with pytest.raises(ValueError, match="z_band"):
+        corridor_points(np.array([[0.0, 0.0], [5.0, 0.0]]), 1.0, (2.0, 2.0))
+    with pytest.raises(ValueError, match="voxel steps"):
+        corridor_points(np.array([[0.0, 0.0], [5.0, 0.0]]), 1.0, (0.0, 2.0), steps=((10.0, 0.2), (5.0, 0.4)))
+    n = len(corridor_points(np.array([[0.0, 0.0], [50.0, 0.0]]), 1.0, (-1.0, 2.2)).points)
+    with pytest.raises(ValueError, match=f"holds {n} points, over the limit of 1000"):
+        corridor_points(np.array([[0.0, 0.0], [50.0, 0.0]]), 1.0, (-1.0, 2.2), max_points=1000)
+    assert DEFAULT_STEPS[-1][0] == float("inf")
+
+
+def _car_labels(points: np.ndarray, near: float, far: float, y: tuple[float, float]) -> np.ndarray:
+    """Labels of an oracle: CAR inside the box x in [near, far], y in y, z < 1.5; free elsewhere."""
+    inside = (points[:, 0] >= near) & (points[:, 0] <= far) & (points[:, 1] >= y[0]) & (points[:, 1] <= y[1])
+    inside &= points[:, 2] < 1.5
+    return np.where(inside, CAR, FREE).astype(np.uint8)
+
+
+@pytest.mark.parametrize("near", [7.3, 12.3, 33.1])
+def test_first_blocked_is_within_one_voxel_of_the_near_face(near: float) -> None:
+    c = corridor_points(np.array([[0.0, 0.0], [60.0, 0.0]]), 1.0, (-1.0, 2.2))
+    labels = _car_labels(c.points, near, near + 4.5, (-0.9, 0.9))
+    conf = np.full(len(labels), 0.9, np.float32)
+    hit = first_blocked(c, labels, conf)
+    assert hit.blocked and hit.label == CAR and hit.confidence == pytest.approx(0.9)
+    assert abs(hit.arc - near) <= voxel_at(near)
+    assert labels[hit.index] == CAR and c.arc[hit.index] == pytest.approx(hit.arc)
+
+
+def test_a_path_beside_or_around_the_car_is_free_and_confidence_gates() -> None:
+    beside = corridor_points(np.array([[0.0, 3.5], [60.0, 3.5]]), 1.0, (-1.0, 2.2))
+    car = (12.3, 16.8, (-0.9, 0.9))
+    labels = _car_labels(beside.points, *car)
+    assert (labels == FREE).all()
+    free = first_blocked(beside, labels, np.full(len(labels), 0.9))
+    assert not free.blocked and free.arc == beside.length and free.label == FREE and free.index == -1
+    around = corridor_points(
+        np.array([[0.0, 0.0], [9.0, 0.0], [12.0, 3.5], [18.0, 3.5], [21.0, 0.0], [40.0, 0.0]]), 1.0, (-1.0, 2.2)
+    )
+    assert not first_blocked(around, _car_labels(around.points, *car), np.full(len(around.arc), 0.9)).blocked
+    through = corridor_points(np.array([[0.0, 0.0], [60.0, 0.0]]), 1.0, (-1.0, 2.2))
+    labels = _car_labels(through.points, *car)
+    unsure = np.where(labels == CAR, 0.3, 0.9)
+    assert not first_blocked(through, labels, unsure, min_confidence=0.5).blocked
+    assert first_blocked(through, labels, unsure, min_confidence=0.2).blocked
+    unobserved = np.where(labels == CAR, 255, labels).astype(np.uint8)  # the service's unobserved label
+    assert not first_blocked(through, unobserved, np.full(len(labels), 0.9)).blocked
+    with pytest.raises(ValueError, match="corridor points"):
+        first_blocked(through, labels[:-1], unsure[:-1])
