@@ -118,6 +118,7 @@ def test_bf16_runs_a_prepared_copy_that_follows_the_weights() -> None:
     assert convs and all(m.weight.dtype == torch.bfloat16 for m in convs)
     assert all(torch.equal(v, before[k]) for k, v in model.backbone.state_dict().items())  # the model's own
     for r, o, a in zip(ref, out, again, strict=True):
+        # exact o == a: the same prepared copy run twice on the same images in this process
         assert torch.equal(o, a) and 0 < (o - r).abs().max() <= 0.05 * r.abs().max()
     with torch.no_grad():
         model.backbone.resnet.bn1.weight.mul_(2.0)  # an optimizer step or load_state_dict would
@@ -125,6 +126,7 @@ def test_bf16_runs_a_prepared_copy_that_follows_the_weights() -> None:
         changed = model.image_features(images)
         fresh = backbone_runtime.run(backbone_runtime.prepare(model.backbone, "bf16"), images.flatten(0, 1), "bf16")
     assert model._runtime_backbone("bf16") is not prepared
+    # exact: image_features runs this same prepare and run on the same images
     assert all(torch.equal(c, f) for c, f in zip(changed, fresh, strict=True))
     assert not torch.equal(changed[0], out[0])
     assert backbone_runtime.prepare(model.backbone, "channels_last") is model.backbone

@@ -52,6 +52,7 @@ def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> N
     ds = Occ3DDataset(tmp_path, tmp_path / "infos_val.json", model.cfg, train=False)
     for row, th in ((table.rows[0], None), (table.rows[2], 0.9)):
         res = evaluate(model, ds, torch.device("cpu"), threshold=th)
+        # exact: the table and evaluate make the same predict calls on the same frame in this process
         assert row[4] == f"{res['model']['mIoU']:.2f}"
         assert float(row[1]) == pytest.approx(res["work_fraction"], abs=1e-3)
     # the change is of the unrounded mIoUs: within a rounding step of the printed ones

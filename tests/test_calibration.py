@@ -41,6 +41,7 @@ def test_shipped_file_matches_rig() -> None:
     for name in CAMERA_NAMES:
         cam = NUSCENES_RIG[name]
         assert ext.frame_id(name) == name
+        # exact: the file holds the rig's numbers (repr round trip); see the regeneration test
         np.testing.assert_array_equal(ext.rotation(name), cam.rotation)
         np.testing.assert_array_equal(ext.translation(name), cam.translation)
         np.testing.assert_allclose(ext.get(name), cam.cam2ego, rtol=0, atol=1e-15)

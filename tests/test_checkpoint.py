@@ -170,7 +170,7 @@ def test_official_key_map_loads_strict(tmp_path):
     m = OSP(CFG)
     m.load_state_dict(mapped, strict=True)
     key = "pts_bbox_head.transformer.encoder.layers.2.attentions.0.deformable_attention.sampling_offsets.weight"
-    assert torch.equal(m.decoder.layers[2].attn.sampling_offsets.weight, sd[key])
+    assert torch.equal(m.decoder.layers[2].attn.sampling_offsets.weight, sd[key])  # exact: the map copies
     assert torch.equal(m.head.mlp[6].weight, sd["pts_bbox_head.transformer.point_predicter.6.weight"])
     assert torch.equal(m.decoder.group_offsets.bias, sd["pts_bbox_head.transformer.encoder.sampling_offsets_3d.bias"])
     # Through a file, as a user would, wrapped the mmcv way.

@@ -799,7 +799,7 @@ def test_camera_info_fields(case: tuple[CameraInfo, bool]) -> None:
         expect[1, 2] -= roi.y_offset
     expect[0] /= bx
     expect[1] /= by
-    np.testing.assert_array_equal(k_out, expect)
+    np.testing.assert_array_equal(k_out, expect)  # exact: the converter's own elementwise ops, in order
 
 
 @settings(max_examples=60, **CASES)

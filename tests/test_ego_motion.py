@@ -107,7 +107,7 @@ def test_dynamic_edge_keeps_its_cache_and_starts_over_when_stamps_jump_back() ->
         edge.add(k * SEC, _yaw(0.0), [float(k), 0.0, 0.0])
     assert edge.span == (3 * SEC, 5 * SEC) and len(edge) == 3  # 2 s of samples kept
     edge.add(int(4.5 * SEC), _yaw(0.0), [4.5, 0.0, 0.0])  # a late sample within the window: sorted in
-    assert len(edge) == 4 and edge.at(int(4.5 * SEC))[0, 3] == 4.5
+    assert len(edge) == 4 and edge.at(int(4.5 * SEC))[0, 3] == 4.5  # a sample: exact
     assert not edge.add(5 * SEC, _yaw(0.0), [5.0, 0.0, 0.0])  # the same sample again: no change
     edge.add(int(0.2 * SEC), _yaw(0.0), [100.0, 0.0, 0.0])  # 4.8 s back: a new timeline
     assert edge.span == (int(0.2 * SEC), int(0.2 * SEC))
@@ -215,6 +215,7 @@ def test_stale_or_missing_motion_runs_the_set_uncompensated_with_the_reason(movi
     res = _pipeline(mf, stale, pois).process(_frame_set(mf))
     assert res.ego_motion == "none" and "odometry /odom: stamp" in res.ego_motion_reason
     assert "after the newest sample" in res.ego_motion_reason
+    # exact: both run uncompensated, the same computation on the same inputs in this process
     np.testing.assert_array_equal(res.xyz, plain.xyz)
     np.testing.assert_array_equal(res.label, plain.label)
     np.testing.assert_array_equal(res.confidence, plain.confidence)

@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -34,6 +35,7 @@ from osp_model.geometry import Cameras
 from osp_model.model import OSP
 
 from helpers.attention import pairs, perturbed_tiny, reference
+from helpers.tolerance import assert_argmax_agrees, assert_same_hit_pairs, near_frustum_edge
 
 TESTS = Path(__file__).resolve().parent
 PATHS = [p for p in ATTENTION_PATHS if p != "fused" or fused_available()]
@@ -225,8 +227,13 @@ def test_compiled_hit_pairs_equal_torchs() -> None:
         with torch.inference_mode():
             want = make_hit_pairs(p, frame, cams)
             got = make_hit_pairs(p, frame, cams, compiled=True)
-        assert torch.equal(got.point, want.point) and torch.equal(got.camera, want.camera)
-        assert got.uv.shape == want.uv.shape and bool(((got.uv - want.uv).abs() < 1e-6).all())
+        # The two projections round differently (FMA, order): a point within 1e-3 px of an
+        # image edge may be a hit in one only; every other pair is the same, in the same order.
+        edge = np.zeros(len(frame), bool)
+        for b in range(cams.intrinsics.shape[0]):
+            sel = (frame == b).numpy()
+            edge[sel] = near_frustum_edge(p[sel], cams.intrinsics[b], cams.cam2ego[b], hw)
+        assert_same_hit_pairs(got, want, edge, uv_tol=1e-6)
         assert len(frame) == 0 or 1000 < len(want.point) < 2 * len(frame)
     with pytest.raises(RuntimeError, match="out of range"):
         make_hit_pairs(pts[:4], torch.full((4,), 2), two, compiled=True)
@@ -251,8 +258,9 @@ def test_compiled_hit_pairs_follow_cameras_changed_in_place() -> None:
         moved = make_hit_pairs(pts, frame, cams, compiled=True)
         want = make_hit_pairs(pts, frame, cams)
     assert not torch.equal(moved.point, before.point)
-    assert torch.equal(moved.point, want.point) and torch.equal(moved.camera, want.camera)
-    assert bool(((moved.uv - want.uv).abs() < 1e-6).all())
+    # As in test_compiled_hit_pairs_equal_torchs: the same pairs but at an image edge.
+    edge = near_frustum_edge(pts, cams.intrinsics[0], cams.cam2ego[0], hw)
+    assert_same_hit_pairs(moved, want, edge, uv_tol=1e-6)
 
 
 @needs_fused
@@ -297,7 +305,10 @@ def test_predict_in_locality_order_returns_the_callers_order() -> None:
     )
     got = model.predict(memory, pts, chunk_size=1000, return_probs=True)
     assert (got.probs - want).abs().max() < 1e-5
-    assert torch.equal(got.labels, want.argmax(-1)) and len(set(got.labels.tolist())) > 1
+    assert torch.equal(got.labels, got.probs.argmax(-1))  # exact: its labels are its probabilities' argmax
+    # Another path's probabilities (within 1e-5): a label may flip only at a near-tie (2e-5).
+    assert_argmax_agrees(got.labels, want, tol=2e-5)
+    assert len(set(got.labels.tolist())) > 1
 
 
 @needs_fused
@@ -336,6 +347,7 @@ def test_sum_linear_equals_the_matmul_of_the_sum() -> None:
         alone = fused_attention.sum_linear(x, None, w)  # no y: x @ w^T (queries of zeros)
         assert alone.shape == (83, out)
         assert (alone - x @ w.t()).abs().max() < 1e-4 * w.abs().sum(1).max()
+        # exact: x + 0 is x, then the same tile GEMM on the same rows (each row's sums in a fixed order)
         assert torch.equal(alone, fused_attention.sum_linear(x, torch.zeros_like(x), w))
     assert fused_attention.sum_linear(torch.zeros(0, 64), torch.zeros(0, 64), w.new_zeros(32, 64)).shape == (0, 32)
     assert fused_attention.sum_linear(x, y, torch.zeros(40, 64)) is None  # not a multiple of 16
@@ -354,12 +366,12 @@ def test_head_probabilities_in_one_call_equal_torchs_softmax() -> None:
     with torch.inference_mode():
         head.attention = "hits"
         want = head(x).softmax(-1)
-        assert torch.equal(head.probabilities(x), want)  # torch's ops off the fused path
+        assert torch.equal(head.probabilities(x), want)  # exact: off the fused path it is these torch ops
         head.attention = "fused"
         got = head.probabilities(x)
     assert got.shape == (90, 18) and want.max() > 0.5
     assert (got - want).abs().max() < 1e-6 and (got.sum(-1) - 1).abs().max() < 1e-5
-    assert torch.equal(got.argmax(-1), want.argmax(-1))
+    assert_argmax_agrees(got.argmax(-1), want, tol=2e-6)  # within 1e-6: a flip only at a near-tie
     x[4, 7] = float("nan")  # a bad input row stays bad through the relus, as in torch
     with torch.inference_mode():
         bad = head.probabilities(x)
@@ -386,6 +398,7 @@ def test_decoder_block_gives_the_group_points_of_its_output(m: int) -> None:
         out, got = fused_attention.decoder_block(mean, query, *args, group=(points, offsets))
         want = (points[:, None, :] + offsets(out).view(-1, m, 3)).reshape(-1, 3)
         wide = fused_attention.decoder_block(mean, query, *args, group=(points, torch.nn.Linear(64, 18)))
+    # exact: the group points are an extra output; each row's output is the same kernel's arithmetic
     assert none is None and torch.equal(out, alone)
     assert got.shape == (41 * m, 3) and (want - points.repeat_interleave(m, 0)).abs().max() > 0.1
     assert (got - want).abs().max() < 1e-5
@@ -399,6 +412,7 @@ def test_class_max_equals_torchs_max() -> None:
     x[6, 7] = float("nan")  # NaN is the largest, as torch
     x[7, 2] = x[7, 4] = float("nan")
     got, want = fused_attention.class_max(x), x.max(-1)
+    # exact: a maximum selects one of its inputs, no arithmetic
     assert torch.equal(got[1], want[1]) and got[1][5] == 3 and got[1][6] == 7 and got[1][7] == 2
     finite = ~want[0].isnan()
     assert torch.equal(got[0][finite], want[0][finite]) and got[0].isnan().tolist() == (~finite).tolist()
@@ -418,6 +432,7 @@ def test_decoder_block_reads_a_stride_zero_query_as_one_row() -> None:
     with torch.inference_mode():
         for row in (torch.zeros(1, 64), torch.randn(1, 64)):
             got = fused_attention.decoder_block(mean, row.expand(50, -1), *args)[0]
+            # exact: the same numbers through the same per-row arithmetic, read with another stride
             assert torch.equal(got, fused_attention.decoder_block(mean, row.repeat(50, 1), *args)[0])
 
 
@@ -437,7 +452,7 @@ def test_pair_order_changes_no_result() -> None:
     o = ordered
     in_order = ms_deform_attn_fused(*args, cam[o], point[o], uv[o], offsets, weights)
     assert shuffled.abs().sum() > 1
-    assert torch.equal(in_order, shuffled[o])
+    assert torch.equal(in_order, shuffled[o])  # exact: each pair's row is computed alone, in a fixed order
 
 
 @needs_fused
@@ -462,7 +477,7 @@ def test_pack_and_unpack_values_round_trip() -> None:
     value, shapes, *_ = pairs()
     levels = split_levels(value, shapes)
     packed = pack_values(levels)
-    assert packed.is_contiguous() and torch.equal(packed, value)
+    assert packed.is_contiguous() and torch.equal(packed, value)  # exact: copies
     assert all(torch.equal(a, b) for a, b in zip(unpack_values(packed, shapes), levels, strict=True))
 
 
@@ -542,6 +557,7 @@ def test_extension_without_avx512_equals_torch(tmp_path) -> None:
     assert diffs["head"] < 1e-5 and diffs["sum_linear"] < 1e-3 and diffs["hit_pairs_uv"] < 1e-6
     assert diffs["decoder_logits"] < 1e-4 and diffs["predict_probs"] < 1e-5 and diffs["visible_any_mismatches"] == 0
     assert 100 < diffs["visible_count"] < 3000 and diffs["class_max_mismatches"] == 0
+    assert diffs["visible_at_edges"] <= 3  # the points left out of those comparisons: 0.1 % at most
     assert any(p.name.endswith(".so") for p in tmp_path.rglob("*"))  # built where the test said
 
 

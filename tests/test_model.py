@@ -12,6 +12,7 @@ from osp_model.rig import rig_arrays
 from osp_model.volume import VolumeBaseline, refine_volume
 
 from helpers.model import SMALL
+from helpers.tolerance import assert_argmax_agrees
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +64,7 @@ def test_camera_embeddings_follow_the_slots_of_a_degraded_frame():
     slotted = model.decoder.embed_features(part, Cameras.from_numpy(k[keep], t[keep], cfg.image_size, keep))
     unslotted = model.decoder.embed_features(part, Cameras.from_numpy(k[keep], t[keep], cfg.image_size))
     for lvl in range(2):
-        assert torch.equal(slotted[lvl], full[lvl][keep])
+        assert torch.equal(slotted[lvl], full[lvl][keep])  # exact: the same elementwise adds per camera
         assert not torch.allclose(unslotted[lvl][2:], full[lvl][keep][2:])  # cameras 3..5 got 2..4's
         delta = full[lvl] - feats[lvl]  # camera + level embedding, constant over the map
         want = model.decoder.cams_embeds + model.decoder.level_embeds[lvl]
@@ -107,7 +108,10 @@ def test_chunked_predict_equals_one_pass(setup):
     pred = model.predict(memory, pts, chunk_size=777, return_probs=True)
     assert pred.labels.shape == (pts.shape[0],)
     assert torch.allclose(pred.probs, ref, atol=1e-5)
-    assert torch.equal(pred.labels, ref.argmax(-1))
+    assert torch.equal(pred.labels, pred.probs.argmax(-1))  # exact: its labels are its probabilities' argmax
+    # Chunks of 777 against one pass (other GEMM shapes, probabilities within 1e-5): a label may
+    # flip only at a near-tie of the reference (2e-5).
+    assert_argmax_agrees(pred.labels, ref, tol=2e-5)
     assert pred.work_fraction == 1.0
 
 
@@ -124,6 +128,8 @@ def _counting_starts(model, monkeypatch) -> list:
 
 
 def _same(a, b) -> None:
+    # exact: a plan holds what predict computes for the same chunks with the same ops, and both
+    # run in this process with one torch thread count
     assert torch.equal(a.labels, b.labels) and torch.equal(a.probs, b.probs)
     assert torch.equal(a.exit_layer, b.exit_layer) and a.work_fraction == b.work_fraction
 
@@ -292,7 +298,11 @@ def test_volume_baseline_and_plugin(setup):
     lg = logits[0].numpy()
     unchanged = refine_volume(lg, lambda p: (_ for _ in ()).throw(AssertionError("no call")), threshold=0.0)
     assert unchanged.refined.size == 0
-    assert np.array_equal(unchanged.labels, lg.argmax(-1))
+    assert np.array_equal(unchanged.labels, unchanged.probs.argmax(-1))  # exact: the same array's argmax
+    # The logits' argmax: softmax's float32 rounding may merge two logits a few ulp apart, so a
+    # label may differ only where the top two logits are that close (16 eps of their scale).
+    tol = 16 * np.finfo(np.float32).eps * max(1.0, float(np.abs(lg).max()))
+    assert_argmax_agrees(unchanged.labels.reshape(-1), lg.reshape(-1, lg.shape[-1]), tol=tol)
     assert np.allclose(unchanged.probs, torch.as_tensor(lg).softmax(-1).numpy())
     # Refining 1 % of the voxels changes only those, with the weighted sum of probabilities.
     calls = []

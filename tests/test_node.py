@@ -306,7 +306,7 @@ def _node_cmd(checkpoint: Path, *extra: str, script: Path | None = None) -> list
         "-p",
         f"model.checkpoint:={checkpoint}",
         "-p",
-        "model.threads:=1",
+        "model.threads:=1",  # as Reference (helpers/node.py): clouds compare bit for bit
         "-p",
         "pois.mode:=boxes",
         "-p",
@@ -351,7 +351,7 @@ def _in_process_node(checkpoint: Path) -> tuple[Context, Any]:
     rclpy.init(context=ctx, domain_id=_domain())
     overrides = [
         Parameter("model.checkpoint", value=str(checkpoint)),
-        Parameter("model.threads", value=1),
+        Parameter("model.threads", value=1),  # as Reference (helpers/node.py)
         Parameter("pois.mode", value="boxes"),
         Parameter("extrinsics_source", value="yaml"),
     ]

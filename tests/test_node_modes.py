@@ -110,6 +110,7 @@ def graph() -> Iterator[Graph]:
 
 
 def _overrides(checkpoint: Path, **extra: Any) -> list[Parameter]:
+    # model.threads 1, as Reference: its clouds compare with Reference's bit for bit
     values = {"model.checkpoint": str(checkpoint), "model.threads": 1, "pois.mode": "boxes", **extra}
     return [Parameter(k, value=v) for k, v in values.items()]
 

@@ -109,6 +109,7 @@ def test_calibration_in_tf_static_and_yaml(converted) -> None:
         assert [q.w, q.x, q.y, q.z] == rig.rotation.tolist()
         tr = by_child[cam].transform.translation
         assert [tr.x, tr.y, tr.z] == rig.translation.tolist()
+        # exact: both are geometry.rigid_transform of the same quaternion and translation
         np.testing.assert_array_equal(tf.get(cam), rig.cam2ego)
         np.testing.assert_array_equal(yml.get(cam), rig.cam2ego)
         k, size = yml.intrinsics(cam)

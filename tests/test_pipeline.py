@@ -39,12 +39,17 @@ from helpers.frames import render, rig
 from helpers.model import SMALL, balance_free
 from helpers.strategies import CASES, names_one_of, raises_exactly
 from helpers.timing import scaled
+from helpers.tolerance import near_frustum_edge
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = [-12.0, -12.0, -1.0, 12.0, 12.0, 2.2]
 VOXEL = 0.8
 S = 1_000_000_000
 
+# The pipeline and the by-hand calls (`direct`, cached across tests; `model.predict`) run the
+# same ops on the same inputs with one torch thread count (no test here changes it), so their
+# results compare exactly; the frustum tests, torch's or compiled, agree on the PoIs, none
+# being near an image edge (checked in `_direct`).
 torch.set_num_threads(2)
 
 
@@ -113,6 +118,10 @@ def _direct(model, frame: int, cameras):
         mem = model.encode(x[None], cams)
     pts = box_points(BOX, VOXEL)
     seen = project_points(torch.as_tensor(pts), cams.intrinsics[0], cams.cam2ego[0], cams.image_size).hit.any(0).numpy()
+    # The pipeline's observed mask is the compiled frustum test where the extension is: exact
+    # comparisons of its points with these hold as no PoI is within 1e-3 px of an image edge
+    # (the nearest is 0.02 px away; the two tests' float32 rounding moves points < 1e-4 px).
+    assert not near_frustum_edge(pts, cams.intrinsics[0], cams.cam2ego[0], cams.image_size).any()
     pred = model.predict(mem, pts[seen])
     return pts[seen], pred.labels.numpy(), pred.confidence.numpy(), mem, seen
 
@@ -250,6 +259,9 @@ def test_query_uses_the_nearest_cached_frame_and_the_cache_evicts(model, extrins
         .numpy()
     )
     assert not seen[0] and seen.sum() > 100
+    # exact below: the same predict on the same memory, and no query point near an image edge
+    # where the pipeline's frustum test (compiled where the extension is) could differ from torch's
+    assert not near_frustum_edge(q, mem.cameras.intrinsics[0], mem.cameras.cam2ego[0], mem.cameras.image_size).any()
     ref = model.predict(mem, q[seen])
     np.testing.assert_array_equal(res.labels[seen], ref.labels.numpy())
     np.testing.assert_array_equal(res.confidence[seen], ref.confidence.numpy())
@@ -666,6 +678,9 @@ def test_compiled_frustum_test_equals_torchs(monkeypatch) -> None:
     monkeypatch.setattr(fused_attention, "hit_pairs_supported", lambda points: False)
     want = OccupancyPipeline._hit_any(pts, cams, content)
     assert got.dtype == want.dtype == bool and 5000 < int(want.sum()) < 19000
-    assert np.array_equal(got, want)
+    # The two passes round differently (< 1e-4 px): a point within 1e-3 px of the edge of a
+    # camera's picture may be seen by one only; no other point may differ.
+    edge = near_frustum_edge(pts, k, t, hw, content)
+    assert not (got != want)[~edge].any() and int((got != want).sum()) <= 0.001 * len(pts)
     narrower = OccupancyPipeline._hit_any(pts, cams, tuple((h // 2, w // 2) for h, w in content))
     assert int(narrower.sum()) < int(want.sum())

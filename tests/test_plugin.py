@@ -26,6 +26,8 @@ from osp_model.volume import (
     region_voxels,
 )
 
+from helpers.tolerance import assert_argmax_agrees
+
 GRID = VoxelGrid((-4.0, -4.0, -1.0, 4.0, 4.0, 0.6), 0.4)  # 20 x 20 x 4 voxels
 C = 18
 
@@ -92,8 +94,11 @@ def test_fusion_improves_where_osp_is_confident_and_leaves_the_rest() -> None:
     assert np.all(after[conf_osp] == flat_gt[conf_osp])
     assert (after[conf_osp] == flat_gt[conf_osp]).mean() >= (before.reshape(-1)[conf_osp] == flat_gt[conf_osp]).mean()
     assert (before.reshape(-1)[conf_osp] != flat_gt[conf_osp]).sum() > 50  # there was something to fix
-    # Where OSP knows nothing, fusion keeps the volume's label.
-    np.testing.assert_array_equal(after[unsure_osp], before.reshape(-1)[unsure_osp])
+    # Where OSP knows nothing, fusion keeps the volume's label: the argmax of its probabilities
+    # mixed with uniform ones, whose float32 rounding may merge two logits a few ulp apart, so a
+    # label may differ from the logits' argmax only where their top two are that close.
+    tol = 16 * np.finfo(np.float32).eps * float(np.abs(logits).max())
+    assert_argmax_agrees(after[unsure_osp], logits.reshape(-1, C)[unsure_osp], tol=tol)
     # Voxels not refined keep the volume's probabilities exactly.
     rest = np.setdiff1d(np.arange(after.size), res.refined)
     np.testing.assert_array_equal(res.probs.reshape(-1, C)[rest], p_before[rest])
@@ -106,10 +111,11 @@ def _grid() -> dict:
 
 def test_low_confidence_selection_takes_the_least_confident() -> None:
     gt, logits, _ = synthetic_volume(1)
-    conf = torch.as_tensor(logits).softmax(-1).numpy().reshape(-1, C).max(-1)
+    conf = torch.as_tensor(logits).softmax(-1).numpy().reshape(-1, C).max(-1)  # refine_volume's own op
     res = refine_volume(logits, oracle(gt, lambda p: True), threshold=None, fraction=0.1, **_grid())
     k = int(round(0.1 * conf.size))
     assert res.refined.size == k
+    # exact: the same softmax of the same logits in this process, and the same stable order
     np.testing.assert_array_equal(np.sort(res.refined), np.sort(np.argsort(conf, kind="stable")[:k]))
     assert conf[res.refined].max() <= np.sort(conf)[k - 1]
     by_threshold = refine_volume(logits, oracle(gt, lambda p: True), threshold=0.5, **_grid())

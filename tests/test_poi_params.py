@@ -81,6 +81,7 @@ def test_visible_grid_needs_calibration_and_matches_osp_model() -> None:
     assert 0 < len(pts) < spec.count
     # Per-camera image sizes: the front camera alone at twice the resolution sees the same.
     front2 = CameraGeometry(k[0] * np.array([[2], [2], [1]]), t[0], (size[0] * 2, size[1] * 2))
+    # exact: doubling K's first two rows and the size doubles every pixel coordinate without rounding
     np.testing.assert_array_equal(spec.build([front2]), spec.build([cams[0]]))
 
 

@@ -94,7 +94,9 @@ def fixture_poses(mode: str = "auto") -> EgoMotion:
 
 def reference_pipeline(ckpt: Path, motion: EgoMotion | None) -> OccupancyPipeline:
     """The pipeline of the params file, in this process, with the fixture's intrinsics."""
-    torch.set_num_threads(1)  # as model.threads in the params: the same float paths
+    # As model.threads (1) in write_params' file: replay and this pipeline run the same code with
+    # one torch thread in this process, so the tests compare their clouds bit for bit.
+    torch.set_num_threads(1)
     model, _ = load_model(ckpt)
     model.set_backbone_runtime(DEFAULTS["model.backbone_runtime"])  # as replay, by default
     pipe = OccupancyPipeline(

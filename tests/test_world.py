@@ -1,5 +1,6 @@
 """The synthetic world: determinism, ground-truth consistency, classes, the written layout."""
 
+import dataclasses
 import hashlib
 import json
 
@@ -62,6 +63,7 @@ def test_same_seed_same_bits_across_worker_counts(split, tmp_path):
         assert (out / f).read_bytes() == (tmp_path / f).read_bytes(), f
     for f in (f for f in files if f.suffix == ".npz"):
         a, b = _npz(out / f), _npz(tmp_path / f)
+        # exact: the same numpy code on this machine per scene; the output is promised not to depend on workers
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f
 
 
@@ -395,6 +397,19 @@ def test_flat_ground_in_view_is_all_visible():
     assert not vis[:, :, [0, 1, 3]].any()  # only occupied voxels are returned
 
 
+def _rounded(v):
+    """Floats to 1e-4 (0.1 mm, 1e-4 rad): the scene's positions and angles go through sin, cos
+    and arctan, whose last bit differs between numpy's SIMD paths (CPU families) and libms, so
+    the digest rounds them; a change of the random stream moves them far more than that."""
+    if isinstance(v, np.ndarray):
+        return np.round(v, 4) + 0.0 if v.dtype.kind == "f" else v  # + 0.0: no -0.0
+    if isinstance(v, float):
+        return round(v, 4) + 0.0
+    if isinstance(v, tuple | list):
+        return type(v)(_rounded(x) for x in v)
+    return v
+
+
 def _scene_digest(seed: int) -> str:
     """A hash of everything make_scene returns: parts, objects, motion, road, ego."""
     sc = make_scene(seed, 120)
@@ -402,25 +417,27 @@ def _scene_digest(seed: int) -> str:
     p = sc.parts
     arrays = (p.kind, p.center, p.half, p.yaw, p.cls, p.color, p.pattern, p.seed)
     for a in (*arrays, sc.part_object, sc.obj_pose, sc.obj_track, sc.obj_moving):
-        a = np.ascontiguousarray(a)
+        a = _rounded(np.ascontiguousarray(a))
         h.update(str(a.dtype).encode())
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
-    h.update(repr(sc.road).encode())
-    h.update(repr(sc.ego_track).encode())
-    h.update(repr(sorted(sc.info.items())).encode())
+    h.update(repr(_rounded(dataclasses.astuple(sc.road))).encode())
+    h.update(repr(_rounded(sc.ego_track)).encode())
+    h.update(repr(_rounded(sorted(sc.info.items()))).encode())
     return h.hexdigest()[:16]
 
 
-# Recorded from make_scene before it was split into one function per section: the order of
-# the random draws is the generator's contract (same seed, same scene, same data sets).
-# A deliberate change to the generator changes these; update them with it.
+# The order of the random draws is the generator's contract (same seed, same scene, same data
+# sets). Recorded with the floats rounded (`_rounded`), from the same scenes as the unrounded
+# digests recorded before make_scene was split into one function per section; a 1-ulp change
+# of every sin/cos/arctan result leaves them, one more draw changes them. A deliberate change
+# to the generator changes these; update them with it.
 SCENE_DIGESTS = {
-    0: "930bd370a0605b06",
-    1: "d26ec67c933b9447",
-    7: "d12db693dd34016c",
-    4242: "a3103358c04c99c8",
-    2**40 + 3: "3a8780834f911944",
+    0: "2738966ca64057ee",
+    1: "504a143990f0685a",
+    7: "799675190a05286e",
+    4242: "67cc7067ed0656b7",
+    2**40 + 3: "7993f7695c74cb2f",
 }
 
 

@@ -47,7 +47,9 @@ class Reference:
     odometry as the publisher's --odometry) through the same pipeline."""
 
     def __init__(self, checkpoint: Path, motion: bool = False) -> None:
-        torch.set_num_threads(1)  # as the node (model.threads 1): identical float paths
+        # As the node (model.threads 1): the same code with one torch thread on this machine in
+        # both processes, so the tests compare the node's clouds with these bit for bit.
+        torch.set_num_threads(1)
         model, _ = load_model(checkpoint)
         model.set_backbone_runtime(DEFAULTS["model.backbone_runtime"])  # the node's default backbone
         self.extrinsics = YamlExtrinsics(REPO / "config" / "calibration_nuscenes.yaml")

@@ -30,6 +30,7 @@ def main() -> int:
     from osp_model.head import PointHead
 
     from helpers.attention import perturbed_tiny
+    from helpers.tolerance import near_frustum_edge
 
     torch.manual_seed(0)
     out: dict[str, float] = {}
@@ -48,15 +49,22 @@ def main() -> int:
     cams = rig_cameras(model.cfg, torch.device("cpu"))
     pts = _visible_points(model.cfg, 3000) * 1.3  # some beyond the cameras' view
     frame = torch.zeros(len(pts), dtype=torch.long)
+    # The two projections round differently: points within 1e-3 px of an image edge may be
+    # seen by one only (helpers/tolerance.py), so the pairs and masks are compared off them.
+    k, t = cams.intrinsics[0], cams.cam2ego[0]
+    lim = torch.tensor([[150.0, 300.0]] * cams.num_cams)  # pictures smaller than the image
+    off_edge = torch.as_tensor(~near_frustum_edge(pts, k, t, cams.image_size))
+    off_edge_lim = torch.as_tensor(~near_frustum_edge(pts, k, t, cams.image_size, lim))
     with torch.inference_mode():
         a, b = make_hit_pairs(pts, frame, cams), make_hit_pairs(pts, frame, cams, compiled=True)
-        same = torch.equal(a.point, b.point) and torch.equal(a.camera, b.camera)
-        out["hit_pairs_uv"] = (a.uv - b.uv).abs().max().item() if same else float("inf")
-        lim = torch.tensor([[150.0, 300.0]] * cams.num_cams)  # pictures smaller than the image
+        ka, kb = off_edge[a.point], off_edge[b.point]
+        same = torch.equal(a.point[ka], b.point[kb]) and torch.equal(a.camera[ka], b.camera[kb])
+        out["hit_pairs_uv"] = (a.uv[ka] - b.uv[kb]).abs().max().item() if same else float("inf")
         seen = fa.visible_any(pts, frame, cams, lim)
-        proj = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], cams.image_size)
+        proj = project_points(pts, k, t, cams.image_size)
         want = (proj.hit & (proj.uv[..., 0] < 300) & (proj.uv[..., 1] < 150)).any(0)
-        out["visible_any_mismatches"] = int((seen != want).sum())
+        out["visible_any_mismatches"] = int((seen != want)[off_edge_lim].sum())
+        out["visible_at_edges"] = int((~off_edge_lim).sum())
         out["visible_count"] = int(want.sum())
         memory = model.encode(torch.randn(1, 6, 3, *model.cfg.image_size), cams)
         model.set_attention("hits")
