@@ -16,7 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .classes import FREE
+from .classes import CLASS_INDEX, FREE, IGNORE_INDEX
+
+# Surfaces a vehicle drives or stands on: a corridor point of these classes does not block it
+# (the height band above the ground keeps most of them out anyway; a kerb-high band edge may not).
+GROUND_CLASSES: tuple[int, ...] = tuple(
+    CLASS_INDEX[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")
+)
 
 # (up to this arc length in m, voxel size in m): 0.2 m for the first 10 m, 0.4 m to 30 m, 0.8 m beyond.
 DEFAULT_STEPS: tuple[tuple[float, float], ...] = ((10.0, 0.2), (30.0, 0.4), (float("inf"), 0.8))
@@ -146,16 +152,22 @@ def corridor_points(
 
 
 def first_blocked(
-    corridor: Corridor, labels: np.ndarray, confidence: np.ndarray, min_confidence: float = 0.5
+    corridor: Corridor,
+    labels: np.ndarray,
+    confidence: np.ndarray,
+    min_confidence: float = 0.5,
+    ignore: Sequence[int] = GROUND_CLASSES,
 ) -> Blocked:
-    """The nearest station (smallest arc) holding a point of an occupied class with confidence
-    >= `min_confidence`; among that station's blocking points, the most confident one."""
+    """The nearest station (smallest arc) holding a point of an obstacle class (not free, not
+    unobserved, not in `ignore`) with confidence >= `min_confidence`; among that station's
+    blocking points, the most confident one."""
     labels, confidence = np.asarray(labels).reshape(-1), np.asarray(confidence, np.float64).reshape(-1)
     if len(labels) != len(corridor.arc) or len(confidence) != len(corridor.arc):
         raise ValueError(
             f"{len(labels)} labels and {len(confidence)} confidences for {len(corridor.arc)} corridor points"
         )
-    hit = np.flatnonzero((labels != FREE) & (labels != 255) & (confidence >= min_confidence))
+    obstacle = ~np.isin(labels, (FREE, IGNORE_INDEX, *ignore))
+    hit = np.flatnonzero(obstacle & (confidence >= min_confidence))
     if len(hit) == 0:
         return Blocked(False, corridor.length, FREE, 0.0, -1)
     nearest = hit[corridor.arc[hit] == corridor.arc[hit].min()]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from osp_model.classes import CLASS_INDEX, FREE
-from osp_model.corridor import DEFAULT_STEPS, corridor_points, first_blocked, stations, voxel_at
+from osp_model.corridor import DEFAULT_STEPS, GROUND_CLASSES, corridor_points, first_blocked, stations, voxel_at
 
 CAR = CLASS_INDEX["car"]
 
@@ -27,7 +27,7 @@ def test_stations_tile_the_path_with_growing_voxels() -> None:
     np.testing.assert_allclose(lo[0], 0.0, atol=1e-9)
     np.testing.assert_allclose(lo[1:], hi[:-1], atol=1e-9)  # contiguous, no gap, no overlap
     assert hi[-1] >= 60.0 > lo[-1]
-    np.testing.assert_array_equal(voxel, [voxel_at(a) for a in lo])
+    np.testing.assert_array_equal(voxel, [voxel_at(a) for a in lo])  # exact: sizes from the table
     assert (voxel[arc < 10] == 0.2).sum() == 50 and (voxel[(arc > 10) & (arc < 30)] == 0.4).sum() == 50
     np.testing.assert_allclose(pos[:, 0], arc, atol=1e-9)
     np.testing.assert_allclose(normal, np.tile([0.0, 1.0], (len(arc), 1)), atol=1e-12)  # left of +x is +y
@@ -51,7 +51,7 @@ def test_corridor_points_fill_the_band_along_a_bend() -> None:
 
 def test_corridor_reaches_past_the_40_m_box_when_asked() -> None:
     c = corridor_points(np.array([[0.0, 0.0], [200.0, 0.0]]), 1.0, (-1.0, 1.4), max_length=150.0)
-    assert c.length == 150.0 and 149.0 < c.points[:, 0].max() < 150.8
+    assert c.length == 150.0 and 149.0 < c.points[:, 0].max() < 150.8  # exact: max_length caps it
 
 
 def test_bad_paths_and_bands_are_refused_with_the_reason() -> None:
@@ -111,3 +111,13 @@ def test_a_path_beside_or_around_the_car_is_free_and_confidence_gates() -> None:
     assert not first_blocked(through, unobserved, np.full(len(labels), 0.9)).blocked
     with pytest.raises(ValueError, match="corridor points"):
         first_blocked(through, labels[:-1], unsure[:-1])
+
+
+def test_the_ground_does_not_block_unless_asked() -> None:
+    c = corridor_points(np.array([[0.0, 0.0], [30.0, 0.0]]), 1.0, (-0.2, 2.2))
+    road = np.where(c.points[:, 2] < 0.2, CLASS_INDEX["driveable_surface"], FREE).astype(np.uint8)
+    conf = np.full(len(road), 0.99)
+    assert not first_blocked(c, road, conf).blocked  # the default ignores the ground's classes
+    strict = first_blocked(c, road, conf, ignore=())
+    assert strict.blocked and strict.label == CLASS_INDEX["driveable_surface"] and strict.arc == pytest.approx(0.1)
+    assert set(GROUND_CLASSES) == {CLASS_INDEX[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")}

@@ -1,0 +1,163 @@
+"""The ~/query_path service without a node: request checks, the corridor's answer, the reply.
+
+A planner sends a `nav_msgs/Path`; the answer is the corridor along it (osp_model/corridor.py)
+decoded on one cached frame, and the first station where it is blocked. Pure functions over
+message objects, numpy and the pipeline, so that the tests drive them without a ROS graph:
+`path_request` makes every check before any work (raising `QueryError` with the service's
+message), `answer_path` decodes, `fill_path_response` writes the reply in the path's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from osp_model.corridor import DEFAULT_STEPS, Blocked, Corridor, corridor_points, first_blocked
+
+from .conversions import ns_to_stamp, stamp_to_ns
+from .query import QueryError
+from .transforms import norm_frame
+
+__all__ = ["PathDefaults", "PathRequest", "PathAnswer", "path_request", "answer_path", "fill_path_response"]
+
+
+@dataclass(frozen=True)
+class PathDefaults:
+    """What a request's zero fields stand for, and the limits (the node's path.* parameters)."""
+
+    half_width: float = 1.2
+    z_min: float = 0.2  # above a ground at z 0 in base_frame (REP 105's base_link on the ground)
+    z_max: float = 2.2
+    max_length: float = 60.0
+    min_confidence: float = 0.5
+    max_points: int = 200_000  # corridor points per request
+    max_poses: int = 10_000
+    steps: tuple[tuple[float, float], ...] = DEFAULT_STEPS
+
+
+@dataclass(frozen=True)
+class PathRequest:
+    """A checked request: the path's frame ('' none given), stamp (0: newest frame), positions
+    (N, 3) float64 in that frame, and the corridor's shape."""
+
+    frame: str
+    stamp_ns: int
+    positions: np.ndarray
+    half_width: float
+    z_band: tuple[float, float]
+    max_length: float
+    min_confidence: float
+
+
+@dataclass(frozen=True)
+class PathAnswer:
+    """The corridor (in base_frame), its decoded labels and confidence, and the first block."""
+
+    corridor: Corridor
+    labels: np.ndarray
+    confidence: np.ndarray
+    frame_stamp_ns: int
+    blocked: Blocked
+    unseen: int
+
+
+def _field(value: float, default: float, name: str, positive: bool = True) -> float:
+    v = float(value)
+    if not np.isfinite(v):
+        raise QueryError(f"{name} is {v}: give a finite number (0 for the default)")
+    if v == 0.0:
+        return float(default)
+    if positive and v < 0:
+        raise QueryError(f"{name} must be > 0 (0 for the default {default:g}), got {v:g}")
+    return v
+
+
+def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
+    """Check a QueryPath request (size, finiteness, corridor shape) before any work; QueryError."""
+    path = request.path
+    n = len(path.poses)
+    if n > defaults.max_poses:
+        raise QueryError(f"{n} poses in the path, path.max_poses is {defaults.max_poses}")
+    if n < 2:
+        raise QueryError(f"the path has {n} pose(s): a corridor needs at least two")
+    xyz = np.array([(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in path.poses], np.float64)
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise QueryError(f"{int(bad.sum())} path pose(s) have NaN/Inf positions (first at index {int(np.argmax(bad))})")
+    frames = {norm_frame(p.header.frame_id) for p in path.poses} - {""}
+    frame = norm_frame(path.header.frame_id)
+    if frames - {frame}:
+        raise QueryError(f"the poses name frames {sorted(frames)} but the path {frame!r}: give one frame")
+    half = _field(request.half_width, defaults.half_width, "half_width")
+    zlo = _field(request.z_min, defaults.z_min, "z_min", positive=False)
+    zhi = _field(request.z_max, defaults.z_max, "z_max", positive=False)
+    if not zhi > zlo:
+        raise QueryError(f"z_max ({zhi:g}) must be above z_min ({zlo:g})")
+    length = _field(request.max_length, defaults.max_length, "max_length")
+    conf = _field(request.min_confidence, defaults.min_confidence, "min_confidence")
+    if conf > 1.0:
+        raise QueryError(f"min_confidence is a probability in (0, 1], got {conf:g}")
+    try:
+        stamp = stamp_to_ns(path.header.stamp)
+    except ValueError as exc:
+        raise QueryError(f"malformed request: {exc}") from None
+    return PathRequest(frame, stamp, xyz, half, (zlo, zhi), length, conf)
+
+
+def answer_path(
+    pipeline: Any, req: PathRequest, to_base: np.ndarray, defaults: PathDefaults, tolerance_ns: int | None = None
+) -> PathAnswer:
+    """Decode the corridor of a checked request on a cached frame. `to_base` (4, 4) moves the
+    path's frame to base_frame (at the request's stamp). QueryError for a corridor over
+    `max_points` or a path with no length; the pipeline's own errors (no frame yet, no frame
+    near the stamp) propagate as they are."""
+    base = req.positions @ to_base[:3, :3].T + to_base[:3, 3]
+    try:
+        corridor = corridor_points(
+            base[:, :2], req.half_width, req.z_band, req.max_length, defaults.steps, max_points=defaults.max_points
+        )
+    except ValueError as exc:
+        raise QueryError(str(exc).replace("the limit of", "path.max_points,")) from None
+    res = pipeline.query(corridor.points, req.stamp_ns, tolerance_ns=tolerance_ns)
+    blocked = first_blocked(corridor, res.labels, res.confidence, req.min_confidence)
+    return PathAnswer(corridor, res.labels, res.confidence, res.frame_stamp_ns, blocked, int((~res.observed).sum()))
+
+
+def fill_path_response(response: Any, answer: PathAnswer, from_base: np.ndarray, frame_id: str) -> str:
+    """Write a QueryPath response (points moved by `from_base`, base_frame -> the path's frame);
+    returns the status message."""
+    from geometry_msgs.msg import Point
+    from sensor_msgs.msg import PointField
+    from std_msgs.msg import Header
+
+    from .conversions import points_to_cloud
+
+    c, b = answer.corridor, answer.blocked
+    xyz = c.points.astype(np.float64) @ from_base[:3, :3].T + from_base[:3, 3]
+    stamp = ns_to_stamp(answer.frame_stamp_ns)
+    response.frame_stamp = stamp
+    response.blocked, response.distance, response.length = b.blocked, b.arc, c.length
+    response.label, response.confidence = int(b.label), float(b.confidence)
+    response.point = Point(**dict(zip("xyz", map(float, xyz[b.index]), strict=True))) if b.blocked else Point()
+    cloud = points_to_cloud(
+        xyz, Header(stamp=stamp, frame_id=frame_id), label=answer.labels, confidence=answer.confidence
+    )
+    _append_float_field(cloud, "arc", c.arc, PointField)
+    response.cloud = cloud
+    where = f"blocked at {b.arc:.2f} m" if b.blocked else f"free for {c.length:.2f} m"
+    msg = f"{len(xyz)} corridor points from frame {answer.frame_stamp_ns / 1e9:.9f} s: {where}"
+    return msg + (f"; {answer.unseen} seen by no camera (label 255)" if answer.unseen else "")
+
+
+def _append_float_field(cloud: Any, name: str, values: np.ndarray, point_field: Any) -> None:
+    """Add a FLOAT32 field at the end of each point of an unorganised cloud."""
+    n, step = cloud.width, cloud.point_step
+    old = np.frombuffer(bytes(cloud.data), np.uint8).reshape(n, step)
+    new = np.empty((n, step + 4), np.uint8)
+    new[:, :step] = old
+    new[:, step:] = np.asarray(values, "<f4").reshape(n, 1).view(np.uint8)
+    cloud.fields = list(cloud.fields) + [point_field(name=name, offset=step, datatype=point_field.FLOAT32, count=1)]
+    cloud.point_step, cloud.row_step = step + 4, (step + 4) * n
+    cloud.data = new.tobytes()
