@@ -14,7 +14,7 @@ schemas, CDR, zstd chunks) and the calibration file the node reads next to it,
     /tf                           tf2_msgs/TFMessage           odom -> base_link, 50 Hz: the ego's pose
     /odom                         nav_msgs/Odometry            the same poses (and twist), 50 Hz
     /ground_truth/occupancy       sensor_msgs/PointCloud2      keyframes (every 6th frame, 2 Hz)
-    /ground_truth/mask_camera     sensor_msgs/PointCloud2      keyframes; scheme in osp_ros.tools.bag_io
+    /ground_truth/mask_camera     sensor_msgs/PointCloud2      keyframes; scheme in osp_ros.bag_io
 
 Frame f's cameras carry the nuScenes-like firing offsets of `world.camera_time_offsets`
 on the frame time (CAM_FRONT, the anchor, at offset 0); the ground truth of a keyframe has
@@ -125,8 +125,8 @@ def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, obj
 
     from osp_model.data.world import camera_time_offsets, is_keyframe
     from osp_model.rig import CAMERA_NAMES
+    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_clouds
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, rgb_to_compressed_msg
-    from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_clouds
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
     offsets_us = camera_time_offsets()
@@ -150,7 +150,7 @@ def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, obj
 
 def _add_topics(w) -> None:
     from osp_model.rig import CAMERA_NAMES
-    from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, latched_qos, reliable_qos
+    from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, latched_qos, reliable_qos
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
     w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched_qos())
@@ -179,7 +179,7 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
     from osp_model.data.scene import FRAME_RATE, make_scene
     from osp_model.data.world import frame_timestamp, is_keyframe, render_frame
     from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
-    from osp_ros.tools.bag_io import BagWriter, static_transforms
+    from osp_ros.bag_io import BagWriter, static_transforms
 
     num_frames = int(round(seconds * FRAME_RATE))
     if num_frames < 1:

@@ -17,10 +17,10 @@ from msg_fixtures.make_fixtures import DEFAULT_SCALE, MOTION_PERIOD_NS, calibrat
 from osp_model.data.scene import make_scene
 from osp_model.data.world import camera_time_offsets, frame_timestamp, render_frame
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb
 from osp_ros.ego_motion import invert
-from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 
 from helpers.bags import assert_same_messages, read_bag
 

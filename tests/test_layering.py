@@ -58,21 +58,78 @@ def test_the_check_sees_every_form_of_import(tmp_path: Path) -> None:
     ]
 
 
-def test_the_node_never_imports_the_offline_tools() -> None:
-    """osp_ros/tools/ holds the offline `osp` commands; the node's own modules stay free of them
-    (cli.py names them only as strings, imported when `osp` runs)."""
+def _full_imports(path: Path, root: Path = ROOT) -> list[tuple[int, str]]:
+    """(line, full dotted name) of every import in one file, relative ones resolved against the
+    file's package; `from a import b` gives both `a` and `a.b` (b may be a module)."""
+    package = list(path.relative_to(root).with_suffix("").parts[:-1])
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            parts = package[: len(package) - node.level + 1] if node.level else []
+            base = ".".join(parts + ([node.module] if node.module else []))
+            out += [(node.lineno, base)] + [(node.lineno, f"{base}.{a.name}") for a in node.names]
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("import_module", "__import__")
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
+            out.append((node.lineno, node.args[0].value))
+    return out
+
+
+def _importers(paths: list[Path], forbidden: tuple[str, ...], root: Path = ROOT) -> list[str]:
+    """'file:line imports name' for each import of a forbidden package (or a module inside it)."""
     bad = []
-    for path in sorted((ROOT / "osp_ros").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = ".".join(p for p in ("osp_ros" if node.level else "", node.module or "") if p)
-                names = [base] + [f"{base}.{a.name}" for a in node.names]
-            if any(n == "osp_ros.tools" or n.startswith("osp_ros.tools.") for n in names):
-                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
-    assert bad == []
+    for path in paths:
+        for line, name in _full_imports(path, root):
+            if any(name == f or name.startswith(f + ".") for f in forbidden):
+                bad.append(f"{path.relative_to(root)}:{line} imports {name}")
+    return sorted(set(bad))
+
+
+def _core_modules(root: Path = ROOT) -> list[Path]:
+    """osp_ros' own modules: everything under osp_ros/ outside osp_ros/tools/."""
+    tools = root / "osp_ros" / "tools"
+    return sorted(p for p in (root / "osp_ros").rglob("*.py") if tools not in p.parents)
+
+
+def test_the_node_never_imports_the_offline_tools_or_the_fixtures() -> None:
+    """osp_ros/tools/ holds the offline `osp` commands and msg_fixtures/ the recorded bags and
+    their generator; the node's own modules stay free of both (cli.py names them only as
+    strings, imported when `osp` runs), so bag reading and writing lives in osp_ros/bag_io.py."""
+    assert (ROOT / "osp_ros" / "bag_io.py").exists() and not (ROOT / "osp_ros" / "tools" / "bag_io.py").exists()
+    assert _importers(_core_modules(), ("osp_ros.tools", "msg_fixtures")) == []
+
+
+def test_the_fixtures_never_import_the_offline_tools() -> None:
+    """msg_fixtures builds on osp_model and osp_ros' core only: the tools (demo, bench) import
+    the fixtures, so the other way round would be a loop."""
+    assert _importers(sorted((ROOT / "msg_fixtures").rglob("*.py")), ("osp_ros.tools",)) == []
+
+
+def test_the_loop_check_resolves_relative_and_dynamic_imports(tmp_path: Path) -> None:
+    (tmp_path / "osp_ros" / "tools").mkdir(parents=True)
+    (tmp_path / "msg_fixtures").mkdir()
+    (tmp_path / "osp_ros" / "a.py").write_text("from .tools import replay\nfrom . import bag_io\n")
+    (tmp_path / "osp_ros" / "b.py").write_text("def f():\n    from msg_fixtures.make_fixtures import x\n")
+    (tmp_path / "osp_ros" / "tools" / "c.py").write_text("from msg_fixtures import DRIVE_SMALL\n")
+    (tmp_path / "msg_fixtures" / "d.py").write_text(
+        "import importlib\nimportlib.import_module('osp_ros.tools.bench')\nfrom osp_ros.bag_io import x\n"
+    )
+    (tmp_path / "msg_fixtures" / "e.py").write_text("from osp_ros import tools\n")
+    core = _importers(_core_modules(tmp_path), ("osp_ros.tools", "msg_fixtures"), tmp_path)
+    assert core == [
+        "osp_ros/a.py:1 imports osp_ros.tools",
+        "osp_ros/a.py:1 imports osp_ros.tools.replay",
+        "osp_ros/b.py:2 imports msg_fixtures.make_fixtures",
+        "osp_ros/b.py:2 imports msg_fixtures.make_fixtures.x",
+    ]
+    fixtures = _importers(sorted((tmp_path / "msg_fixtures").rglob("*.py")), ("osp_ros.tools",), tmp_path)
+    assert fixtures == ["msg_fixtures/d.py:2 imports osp_ros.tools.bench", "msg_fixtures/e.py:1 imports osp_ros.tools"]
 
 
 def test_osp_imports_only_the_subcommand_it_runs() -> None:

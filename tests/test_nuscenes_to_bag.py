@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points
-from osp_ros.tools.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 
 from helpers.nuscenes import SCENE, ego_pose, write_dataset
 

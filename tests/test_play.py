@@ -28,9 +28,9 @@ from tf2_msgs.msg import TFMessage
 
 from msg_fixtures import DRIVE_SMALL
 from osp_model.rig import CAMERA_NAMES
+from osp_ros.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import stamp_to_ns
-from osp_ros.tools.bag_io import BagWriter, latched_qos, open_reader, reliable_qos
 from osp_ros.tools.play import _qos_of, message_class
 from osp_ros.topics import preset_remaps, remap_args
 

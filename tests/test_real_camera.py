@@ -32,9 +32,9 @@ from osp_model.classes import CLASS_INDEX
 from osp_model.config import get_preset
 from osp_model.model import OSP
 from osp_model.rig import CAMERA_NAMES
+from osp_ros.bag_io import GT_TOPIC, open_reader
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb, stamp_to_ns
-from osp_ros.tools.bag_io import GT_TOPIC, open_reader
 from osp_ros.tools.replay import DEFAULT_TOPIC
 from osp_ros.topics import preset_remaps, remap_args
 

@@ -31,15 +31,7 @@ from osp_model.metrics import OccupancyMetric
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
 from osp_ros.assembly import ConfigError, load_params_file, override_values
-from osp_ros.calibration import CalibrationError, YamlExtrinsics
-from osp_ros.cli import main as osp_main
-from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, points_to_cloud
-from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
-from osp_ros.extrinsics import resolve_extrinsics
-from osp_ros.params import DEFAULTS
-from osp_ros.pipeline import OccupancyPipeline
-from osp_ros.sync import Frame, FrameSet
-from osp_ros.tools.bag_io import (
+from osp_ros.bag_io import (
     GT_MASK_TOPIC,
     GT_TOPIC,
     BagWriter,
@@ -49,6 +41,14 @@ from osp_ros.tools.bag_io import (
     voxel_labels,
     voxel_mask,
 )
+from osp_ros.calibration import CalibrationError, YamlExtrinsics
+from osp_ros.cli import main as osp_main
+from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, points_to_cloud
+from osp_ros.ego_motion import EgoMotion, OdometryMotion, TfMotion
+from osp_ros.extrinsics import resolve_extrinsics
+from osp_ros.params import DEFAULTS
+from osp_ros.pipeline import OccupancyPipeline
+from osp_ros.sync import Frame, FrameSet
 from osp_ros.tools.replay import ReplayOptions, add_arguments, input_remapper
 from osp_ros.topics import camera_topics
 from osp_ros.transforms import TransformBuffer

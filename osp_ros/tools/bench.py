@@ -105,12 +105,12 @@ def _replay_once(ctx: BenchContext, params: dict, tmp: str, name: str):
     import io
     import time
 
-    from msg_fixtures.make_fixtures import DEFAULT_OUT
+    from msg_fixtures import DRIVE_SMALL
 
     from .replay import ReplayOptions, replay
 
     options = ReplayOptions(
-        in_bag=str(DEFAULT_OUT),
+        in_bag=str(DRIVE_SMALL),
         out_bag=os.path.join(tmp, name),
         params_overrides=params,
         checkpoint=ctx.checkpoint,

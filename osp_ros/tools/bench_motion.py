@@ -75,12 +75,12 @@ def _score(model: Any, frame: Any, scene: Any, index: int, stride: int) -> dict[
     from osp_model.pois import grid_centers
     from osp_model.rig import CAMERA_NAMES
 
+    from ..bag_io import voxel_labels
     from ..calibration import YamlExtrinsics
     from ..conversions import rgb_to_compressed_msg
     from ..params import default_calibration_file
     from ..pipeline import OccupancyPipeline
     from ..sync import Frame, FrameSet
-    from .bag_io import voxel_labels
 
     gt = frame.gt
     idx = np.flatnonzero(gt.mask_camera.reshape(-1))[::stride]

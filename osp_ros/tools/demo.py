@@ -31,15 +31,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from msg_fixtures.make_fixtures import DEFAULT_OUT
+    from msg_fixtures import DRIVE_SMALL
 
+    from ..bag_io import GT_MASK_TOPIC, GT_TOPIC
     from ..topics import nuscenes_image_topic, nuscenes_info_topic
     from . import render, replay
-    from .bag_io import GT_MASK_TOPIC, GT_TOPIC
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bag = Path(args.bag) if args.bag else Path(DEFAULT_OUT)
+    bag = Path(args.bag) if args.bag else DRIVE_SMALL
     folder = out / "demo_bag"
     if folder.exists():
         shutil.rmtree(folder)

@@ -20,7 +20,7 @@ so nuscenes-devkit is not needed. Writes, in bag time = the sensor timestamps:
                                       timestamp; nuScenes' global frame stands for odom
     /odom                             nav_msgs/Odometry   the same poses (twist left zero)
     /ground_truth/occupancy           with --occ3d-gts DIR: DIR/<scene>/<sample token>/labels.npz
-    /ground_truth/mask_camera           of each keyframe (scheme in osp_ros.tools.bag_io), stamped
+    /ground_truth/mask_camera           of each keyframe (scheme in osp_ros.bag_io), stamped
                                       with that sample's CAM_FRONT image
 
 and `<out>.calibration.yaml` beside the bag (the format the node reads), so that
@@ -193,8 +193,7 @@ def _write(out: Path, rig: dict, items: list, with_gt: bool, with_motion: bool, 
     """Write the sorted items into the bag; returns {topic: message count}."""
     from std_msgs.msg import Header
 
-    from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
-    from osp_ros.tools.bag_io import (
+    from osp_ros.bag_io import (
         GT_MASK_TOPIC,
         GT_TOPIC,
         BagWriter,
@@ -203,6 +202,7 @@ def _write(out: Path, rig: dict, items: list, with_gt: bool, with_motion: bool, 
         reliable_qos,
         static_transforms,
     )
+    from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
     with BagWriter(out, compress=compress) as w:

@@ -203,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from .bag_io import BagError, open_reader
+    from ..bag_io import BagError, open_reader
 
     if not args.rate > 0:
         _log("error: --rate must be > 0")

@@ -199,11 +199,11 @@ def render_bag(
     from osp_model.rig import CAMERA_NAMES
     from osp_model.viz import overlay_points
 
+    from ..bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
     from ..conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
     from ..extrinsics import resolve_extrinsics
     from ..params import DEFAULTS
     from ..topics import camera_topics
-    from .bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
 
     cameras = tuple(cameras or CAMERA_NAMES)
     out = Path(out)

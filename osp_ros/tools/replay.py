@@ -41,7 +41,7 @@ degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in 
 summary; sync.min_cameras still bounds what the pipeline accepts), and no superseding.
 
 `--eval` scores each cloud against the ground truth of the same stamp when the bag has it
-(/ground_truth/occupancy + /ground_truth/mask_camera, scheme in osp_ros.tools.bag_io), Occ3D
+(/ground_truth/occupancy + /ground_truth/mask_camera, scheme in osp_ros.bag_io), Occ3D
 style on the 200x200x16 grid at 0.4 m: the voxels scored are those inside the camera mask
 that hold a PoI of the frame; a PoI voxel without a published point counts as predicted
 free. With the PoIs at the Occ3D grid itself (pois.mode grid, pois.range the Occ3D box,
@@ -366,7 +366,7 @@ class _Evaluator:
         self._try(stamp)
 
     def add_prediction(self, stamp: int, xyz: np.ndarray, label: np.ndarray, pois: np.ndarray | None) -> None:
-        from .bag_io import voxel_mask
+        from ..bag_io import voxel_mask
 
         if pois is None:
             return
@@ -376,7 +376,7 @@ class _Evaluator:
         self._try(stamp)
 
     def _try(self, stamp: int) -> None:
-        from .bag_io import gt_grid, voxel_labels
+        from ..bag_io import gt_grid, voxel_labels
 
         gt = self._gt.get(stamp)
         if stamp not in self._pred or gt is None or "occ" not in gt or "mask" not in gt:
@@ -462,7 +462,7 @@ class Replayer:
 
     def open(self) -> None:
         """Params, input bag, node pieces, output bag; ReplayError for bad input (all closed again)."""
-        from .bag_io import BagError, open_reader
+        from ..bag_io import BagError, open_reader
 
         self.params()
         try:
@@ -511,7 +511,7 @@ class Replayer:
 
     def inputs(self, reader: Any) -> None:
         """Which topics are the cameras', which are copied, and the ground truth for --eval."""
-        from .bag_io import GT_MASK_TOPIC, GT_TOPIC
+        from ..bag_io import GT_MASK_TOPIC, GT_TOPIC
 
         opts, values = self.options, self.values
         self.remapper = input_remapper(reader, values, opts.inputs, list(opts.remap))
@@ -580,7 +580,7 @@ class Replayer:
         )
 
     def open_writer(self, reader: Any) -> None:
-        from .bag_io import BagError, BagWriter, reliable_qos
+        from ..bag_io import BagError, BagWriter, reliable_qos
 
         try:
             self.writer = BagWriter(Path(self.options.out_bag), compress=self.options.compress)

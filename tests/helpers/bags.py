@@ -15,9 +15,9 @@ from osp_model.config import get_preset
 from osp_model.model import OSP
 from osp_model.pois import box_points
 from osp_model.rig import CAMERA_NAMES
+from osp_ros.bag_io import open_reader
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import camera_info_to_intrinsics, compressed_to_rgb
-from osp_ros.tools.bag_io import open_reader
 
 from helpers.model import balance_free
 

@@ -343,7 +343,7 @@ def gt_clouds(
     """(occupancy cloud, mask cloud) rclpy PointCloud2 of Occ3D arrays (200, 200, 16)."""
     from std_msgs.msg import Header
 
-    from ..conversions import ns_to_stamp, points_to_cloud
+    from .conversions import ns_to_stamp, points_to_cloud
 
     sem = np.asarray(semantics)
     mask = np.asarray(mask_camera).astype(bool)
