@@ -1,6 +1,6 @@
 """Render a drive of the synthetic world into a rosbag2 MCAP bag, bit-for-bit reproducible.
 
-    python -m msg_fixtures.make_fixtures [--out DIR] [--seconds S] [--scale K] [--seed N] [--force]
+    python -m msg_fixtures.make_fixtures [--out DIR] [--seconds S] [--scale K] [--seed N] [--rig FILE] [--force]
     osp fixtures ...                                          (the same options)
 
 Writes the bag folder DIR (metadata.yaml version 9 + DIR/<name>.mcap, profile ros2, ros2msg
@@ -24,6 +24,12 @@ frame stands for odom) on a 50 Hz grid from 40 ms before the first image to 81 m
 last (one sample beyond 20 ms before and 60 ms after), so the node can move each camera to
 its set's anchor stamp (osp_ros/ego_motion.py). Every stamp derives from the seed-independent
 frame clock of `world.frame_timestamp` (scene index 0), so nothing depends on when it runs.
+
+With `--rig FILE` (a calibration file with `camera_intrinsic` and `image_size` for every
+camera, osp_model.rig.load_rig) the drive is rendered through that rig instead: one image and
+CameraInfo topic per camera of the file (each at its own size times --scale, default 1), its
+frame_ids and base frame, firing offsets from each camera's yaw (the file's first camera is
+the anchor), the camera mask of its cameras, and the calibration file of that rig.
 
 The output is written into a temporary folder beside DIR and moved into place when
 complete; an existing DIR is replaced only with --force.
@@ -84,7 +90,9 @@ def ego_samples(
     return [(t0 + k * period_ns, ego_pose_at(scene, scene_index, t0 + k * period_ns)) for k in range(k0, k1 + 1)]
 
 
-def motion_messages(scene, scene_index: int, samples: list[tuple[int, np.ndarray]]) -> list[tuple[int, str, object]]:
+def motion_messages(
+    scene, scene_index: int, samples: list[tuple[int, np.ndarray]], base_frame: str = BASE_FRAME
+) -> list[tuple[int, str, object]]:
     """[(stamp, topic, message)] of /tf (odom -> base_link) and /odom for ego samples; the
     odometry's twist (in base_link) is the pose's central difference over 1 ms."""
     from osp_ros.conversions import odometry_msg, tf_message, transform_msg
@@ -98,8 +106,8 @@ def motion_messages(scene, scene_index: int, samples: list[tuple[int, np.ndarray
         step_t, cos_yaw, sin_yaw = _relative_motion(before, after)  # base at -0.5 ms -> at +0.5 ms
         linear = step_t / 1e-3
         angular = (0.0, 0.0, math.atan2(sin_yaw, cos_yaw) / 1e-3)
-        out.append((stamp, "/tf", tf_message([transform_msg(pose, stamp, ODOM_FRAME, BASE_FRAME)])))
-        out.append((stamp, ODOM_TOPIC, odometry_msg(pose, stamp, ODOM_FRAME, BASE_FRAME, linear, angular)))
+        out.append((stamp, "/tf", tf_message([transform_msg(pose, stamp, ODOM_FRAME, base_frame)])))
+        out.append((stamp, ODOM_TOPIC, odometry_msg(pose, stamp, ODOM_FRAME, base_frame, linear, angular)))
     return out
 
 
@@ -124,22 +132,22 @@ def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, obj
     from std_msgs.msg import Header
 
     from osp_model.data.world import camera_time_offsets, is_keyframe
-    from osp_model.rig import CAMERA_NAMES
     from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_clouds
     from osp_ros.conversions import intrinsics_to_camera_info, ns_to_stamp, rgb_to_compressed_msg
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
-    offsets_us = camera_time_offsets()
+    rig = frame.rig
+    offsets_us = camera_time_offsets(rig)
     items = []
     if is_keyframe(f):
-        occ, mask = gt_clouds(frame.gt.semantics, frame.gt.mask_camera, anchor_ns, BASE_FRAME)
+        occ, mask = gt_clouds(frame.gt.semantics, frame.gt.mask_camera, anchor_ns, rig.base_frame)
         items += [(anchor_ns, 3, GT_TOPIC, occ), (anchor_ns, 4, GT_MASK_TOPIC, mask)]
-    size = frame.images.shape[1:3]
-    for ci, cam in enumerate(CAMERA_NAMES):
-        stamp = (frame.timestamp + offsets_us[cam]) * 1000
-        info = intrinsics_to_camera_info(frame.intrinsics[ci], size, frame_id=cam, stamp=stamp)
+    for ci, cam in enumerate(rig.names):
+        stamp, frame_id = (frame.timestamp + offsets_us[cam]) * 1000, rig.frame_id(ci)
+        size = frame.images[ci].shape[:2]
+        info = intrinsics_to_camera_info(frame.intrinsics[ci], size, frame_id=frame_id, stamp=stamp)
         img = rgb_to_compressed_msg(
-            frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=cam)
+            frame.images[ci], "jpeg", JPEG_QUALITY, Header(stamp=ns_to_stamp(stamp), frame_id=frame_id)
         )
         items += [
             (stamp, 5 + 2 * ci, nuscenes_info_topic(cam), info),
@@ -148,8 +156,7 @@ def _frame_items(frame, f: int, anchor_ns: int) -> list[tuple[int, int, str, obj
     return items
 
 
-def _add_topics(w) -> None:
-    from osp_model.rig import CAMERA_NAMES
+def _add_topics(w, cameras: tuple[str, ...]) -> None:
     from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, latched_qos, reliable_qos
     from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic
 
@@ -160,25 +167,27 @@ def _add_topics(w) -> None:
     w.add_topic(GT_MASK_TOPIC, "sensor_msgs/msg/PointCloud2", reliable_qos())
     # nuScenes bag names (the Foxglove converter's): the node takes them through the `nuscenes`
     # remap preset (osp_ros/topics.py), as it would a real converted nuScenes bag.
-    for cam in CAMERA_NAMES:
+    for cam in cameras:
         w.add_topic(nuscenes_info_topic(cam), "sensor_msgs/msg/CameraInfo", reliable_qos())
         w.add_topic(nuscenes_image_topic(cam), "sensor_msgs/msg/CompressedImage", reliable_qos())
 
 
-def fixture_motion(scene, num_frames: int) -> list[tuple[int, str, object]]:
+def fixture_motion(scene, num_frames: int, rig=None) -> list[tuple[int, str, object]]:
     """The fixture's /tf and /odom messages (scene index 0): from 20 ms before frame 0 to 60 ms
-    after the last frame's last camera."""
+    after the last frame's last camera (of `rig`, default nuScenes')."""
     from osp_model.data.world import camera_time_offsets, frame_timestamp
+    from osp_model.rig import NUSCENES
 
-    last = (frame_timestamp(0, num_frames - 1) + max(camera_time_offsets().values())) * 1000
+    rig = NUSCENES if rig is None else rig
+    last = (frame_timestamp(0, num_frames - 1) + max(camera_time_offsets(rig).values())) * 1000
     first = frame_timestamp(0, 0) * 1000
-    return motion_messages(scene, 0, ego_samples(scene, 0, first - MOTION_PERIOD_NS, last + 3 * MOTION_PERIOD_NS))
+    samples = ego_samples(scene, 0, first - MOTION_PERIOD_NS, last + 3 * MOTION_PERIOD_NS)
+    return motion_messages(scene, 0, samples, rig.base_frame)
 
 
-def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: bool) -> int:
+def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: bool, rig) -> int:
     from osp_model.data.scene import FRAME_RATE, make_scene
     from osp_model.data.world import frame_timestamp, is_keyframe, render_frame
-    from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
     from osp_ros.bag_io import BagWriter, static_transforms
 
     num_frames = int(round(seconds * FRAME_RATE))
@@ -186,16 +195,16 @@ def _write_bag(bag: Path, seconds: float, scale: float, seed: int, progress: boo
         raise ValueError(f"--seconds {seconds} gives no frame at {FRAME_RATE:g} Hz")
     scene = make_scene(seed, num_frames)
     order = {"/tf": 1, ODOM_TOPIC: 2}
-    motion = [(stamp, order[topic], topic, msg) for stamp, topic, msg in fixture_motion(scene, num_frames)]
+    motion = [(stamp, order[topic], topic, msg) for stamp, topic, msg in fixture_motion(scene, num_frames, rig)]
     with BagWriter(bag, compress=True) as w:
-        _add_topics(w)
+        _add_topics(w, rig.names)
         for f in range(num_frames):
-            frame = render_frame(scene, f, scale, scene_index=0)
+            frame = render_frame(scene, f, scale, scene_index=0, rig=rig)
             anchor_ns = frame_timestamp(0, f) * 1000
             items = _frame_items(frame, f, anchor_ns)
             if f == 0:
-                rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
-                items.append((anchor_ns, 0, "/tf_static", static_transforms(rig, anchor_ns, BASE_FRAME)))
+                poses = {rig.frame_id(i): (c.rotation, c.translation) for i, c in enumerate(rig.cameras)}
+                items.append((anchor_ns, 0, "/tf_static", static_transforms(poses, anchor_ns, rig.base_frame)))
             # The motion up to the next frame's anchor goes with this frame (the rest with the last).
             until = frame_timestamp(0, f + 1) * 1000 if f + 1 < num_frames else None
             items += [m for m in motion if until is None or m[0] < until]
@@ -214,12 +223,15 @@ def make_fixture(
     seed: int = DEFAULT_SEED,
     force: bool = False,
     progress: bool = False,
+    rig=None,
 ) -> Path:
     """Render `seconds` of a seeded drive at image `scale` into the bag folder `out` (and its
-    calibration file beside it); returns the bag path. Same arguments -> identical bytes."""
-    from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+    calibration file beside it) through `rig` (an osp_model.rig.Rig, default nuScenes');
+    returns the bag path. Same arguments -> identical bytes."""
+    from osp_model.rig import NUSCENES
     from osp_ros.calibration import write_calibration_yaml
 
+    rig = NUSCENES if rig is None else rig
     out = Path(out)
     calib = calibration_path(out)
     if (out.exists() or calib.exists()) and not force:
@@ -229,9 +241,10 @@ def make_fixture(
     # failed run never leaves half a fixture in place.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        _write_bag(tmp / out.name, seconds, scale, seed, progress)
+        _write_bag(tmp / out.name, seconds, scale, seed, progress, rig)
+        frame_ids = {c: rig.frame_id(i) for i, c in enumerate(rig.names)}
         write_calibration_yaml(
-            tmp / calib.name, {c: NUSCENES_RIG[c].scaled(scale) for c in CAMERA_NAMES}, base_frame=BASE_FRAME
+            tmp / calib.name, rig.scaled(scale).as_mapping(), base_frame=rig.base_frame, frame_ids=frame_ids
         )
         if out.exists():
             shutil.rmtree(out)
@@ -248,15 +261,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `osp fixtures`."""
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"bag folder to write (default: {DEFAULT_OUT})")
     parser.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="length of the drive (12 Hz frames)")
-    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE, help="image scale of the 1600x900 rig")
+    parser.add_argument(
+        "--scale",
+        type=float,
+        default=None,
+        help=f"image scale of the rig's cameras (default {DEFAULT_SCALE} for nuScenes' 1600x900, 1 with --rig)",
+    )
+    parser.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        help="render through this rig: a calibration file with camera_intrinsic and image_size for every camera "
+        "(default: nuScenes' six cameras)",
+    )
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="scene seed")
     parser.add_argument("--force", action="store_true", help="replace an existing bag folder and calibration file")
     parser.add_argument("--quiet", action="store_true", help="no per-frame progress")
 
 
 def run(args: argparse.Namespace) -> int:
+    from osp_model.rig import load_rig
+
+    scale = args.scale if args.scale is not None else DEFAULT_SCALE if args.rig is None else 1.0
     try:
-        bag = make_fixture(args.out, args.seconds, args.scale, args.seed, args.force, progress=not args.quiet)
+        rig = None if args.rig is None else load_rig(args.rig)
+        bag = make_fixture(args.out, args.seconds, scale, args.seed, args.force, progress=not args.quiet, rig=rig)
     except (FileExistsError, ValueError) as exc:
         print(f"osp fixtures: {exc}", file=sys.stderr)
         return 2

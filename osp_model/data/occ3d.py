@@ -56,11 +56,16 @@ def load_infos(path: str | os.PathLike) -> dict[str, Any]:
 
 
 class Occ3DDataset(Dataset):
-    """Six images, calibration and Occ3D ground truth per keyframe.
+    """The images of a sample's cameras, calibration and Occ3D ground truth per keyframe.
 
-    Items: `images` float32 (6,3,H,W) as `preprocess.prepare_images` makes them for the
-    config (size, resize mode, channel order, mean/std); `intrinsics` float32 (6,3,3) at that size; `cam2ego`
-    float32 (6,4,4); `semantics` int64 (X,Y,Z); `mask_camera`, `mask_lidar` bool (X,Y,Z);
+    `cameras` names the cameras and their order; by default nuScenes' six (`CAMERA_NAMES`)
+    when a sample has them all, else the sample's own `cams` in the order the info file
+    lists them (a world rendered through another rig: `osp world --rig`). Images of any size
+    are resized to the config's input, each with its own intrinsics.
+
+    Items: `images` float32 (N,3,H,W) as `preprocess.prepare_images` makes them for the
+    config (size, resize mode, channel order, mean/std); `intrinsics` float32 (N,3,3) at that size; `cam2ego`
+    float32 (N,4,4); `semantics` int64 (X,Y,Z); `mask_camera`, `mask_lidar` bool (X,Y,Z);
     `token`, `scene_name`, `timestamp`, `ego2global` float64 (4,4); and when `train`,
     `points` float32 (K,3), `labels` int64 (K,), `valid` bool (K,) from
     `pois.sample_training_points`, drawn with an RNG seeded by (seed, epoch, index).
@@ -80,7 +85,7 @@ class Occ3DDataset(Dataset):
         num_points: int = 8000,
         jitter: float = 0.19,
         seed: int = 0,
-        cameras: Sequence[str] = CAMERA_NAMES,
+        cameras: Sequence[str] | None = None,
         extrinsics: str | None = None,
         train_region: float | None = None,
         balance: float = 0.0,
@@ -103,7 +108,7 @@ class Occ3DDataset(Dataset):
         self.num_points = num_points
         self.jitter = jitter
         self.seed = seed
-        self.cameras = tuple(cameras)
+        self.cameras = None if cameras is None else tuple(cameras)
         self.extrinsics = extrinsics
         self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
         self.balance = balance  # fraction of the training points drawn class by class
@@ -189,11 +194,21 @@ class Occ3DDataset(Dataset):
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
 
+    def camera_names(self, index: int) -> tuple[str, ...]:
+        """The cameras of sample `index`, in the order its item stacks them."""
+        if self.cameras is not None:
+            return self.cameras
+        cams = self.infos[index].get("cams", {})
+        return CAMERA_NAMES if all(c in cams for c in CAMERA_NAMES) else tuple(cams)
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         info = self.infos[index]
         token = info.get("token", str(index))
         rgb, ks, exts = [], [], []
-        for name in self.cameras:
+        names = self.camera_names(index)
+        if not names:
+            raise KeyError(f"sample {token} has no cameras")
+        for name in names:
             try:
                 cam = info["cams"][name]
             except KeyError:

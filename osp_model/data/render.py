@@ -24,7 +24,7 @@ import numpy as np
 
 from ..classes import FREE
 from ..geometry import project_points
-from ..rig import CAMERA_NAMES, rig_arrays
+from ..rig import NUSCENES, Rig
 from .scene import (
     CLASS_COLORS,
     KIND_BOX,
@@ -50,21 +50,6 @@ _BOX_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
 
 
-@dataclass(frozen=True)
-class Rig:
-    """Cameras at one image size: intrinsics (N,3,3), cam2ego (N,4,4), image_size (H, W)."""
-
-    intrinsics: np.ndarray
-    cam2ego: np.ndarray
-    image_size: tuple[int, int]
-    names: tuple[str, ...] = CAMERA_NAMES
-
-    @classmethod
-    def nuscenes(cls, scale: float = 1.0) -> Rig:
-        k, t, hw = rig_arrays(scale)
-        return cls(k, t, hw)
-
-
 @dataclass
 class RenderResult:
     """Per camera: images (N,H,W,3) uint8, classes (N,H,W) uint8 (17 = sky / nothing),
@@ -77,12 +62,12 @@ class RenderResult:
     prim: np.ndarray
 
 
-@lru_cache(maxsize=8)
-def _pixel_rays(scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """For the rig at `scale`: unit ray directions through pixel centres in the ego frame,
-    as (N,3,H,W) for casting and (N*H*W,3) for shading, camera origins (N,3), and the
-    cosine to the optical axis (N,H,W) that turns ray length into depth."""
-    rig = Rig.nuscenes(scale)
+@lru_cache(maxsize=16)
+def _pixel_rays(scale: float, rig: Rig = NUSCENES) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For `rig` (cameras of one image size) at `scale`: unit ray directions through pixel
+    centres in the ego frame, as (N,3,H,W) for casting and (N*H*W,3) for shading, camera
+    origins (N,3), and the cosine to the optical axis (N,H,W) that turns ray length into depth."""
+    rig = rig.scaled(scale)
     dirs, origins, cos = camera_rays(rig.intrinsics, rig.cam2ego, rig.image_size)
     flat = np.ascontiguousarray(dirs.transpose(0, 2, 3, 1).reshape(-1, 3))
     for arr in (dirs, flat, origins, cos):
@@ -246,19 +231,24 @@ def _screen_rects(prims: Primitives, rig_k: np.ndarray, rig_t: np.ndarray, image
 
 
 def render(
-    prims: Primitives, road: Road, ego2global: np.ndarray, scale: float, cameras: Sequence[int] | None = None
+    prims: Primitives,
+    road: Road,
+    ego2global: np.ndarray,
+    scale: float,
+    cameras: Sequence[int] | None = None,
+    rig: Rig = NUSCENES,
 ) -> RenderResult:
-    """Render the nuScenes rig at `scale` (0.5: 450x800) seeing `prims` (ego frame) on the
-    ground of `road`; `ego2global` places the ego in the world (ground classes, sun).
-    `cameras` (indices into the rig) renders only those, in that order."""
-    rig = Rig.nuscenes(scale)
-    dirs, flat_dirs, origins, cosang = _pixel_rays(float(scale))
+    """Render `rig` (default nuScenes') at `scale` (0.5: 450x800 for nuScenes) seeing `prims`
+    (ego frame) on the ground of `road`; `ego2global` places the ego in the world (ground
+    classes, sun). `cameras` (indices into the rig) renders only those, in that order; the
+    cameras rendered together must share one image size."""
     if cameras is not None:
-        sel = list(cameras)
-        hw = dirs.shape[2] * dirs.shape[3]
-        flat_dirs = flat_dirs.reshape(dirs.shape[0], hw, 3)[sel].reshape(-1, 3)
-        dirs, origins, cosang = dirs[sel], origins[sel], cosang[sel]
-        rig = Rig(rig.intrinsics[sel], rig.cam2ego[sel], rig.image_size, tuple(rig.names[i] for i in sel))
+        rig = rig.select(list(cameras))
+    scaled = rig.scaled(scale)
+    if not scaled.uniform:
+        raise ValueError(f"render draws cameras of one image size at a time (got {scaled.image_sizes}): pass cameras=")
+    dirs, flat_dirs, origins, cosang = _pixel_rays(float(scale), rig)
+    rig = scaled
     n, _, h, w = dirs.shape
     tbuf = np.full((n, h, w), np.inf, np.float32)
     pbuf = np.full((n, h, w), -2, np.int32)
@@ -486,14 +476,17 @@ def traverse(
 
 
 @lru_cache(maxsize=4)
-def mask_camera_rays(angle_step: float = 0.006) -> tuple[np.ndarray, np.ndarray]:
+def mask_camera_rays(angle_step: float = 0.006, rig: Rig = NUSCENES) -> tuple[np.ndarray, np.ndarray]:
     """Rays of the full-resolution rig, about `angle_step` rad apart (so that a 0.4 m voxel
-    at 60 m still meets several), as (origins (R,3), dirs (R,3))."""
-    rig = Rig.nuscenes(1.0)
+    at 60 m still meets several), as (origins (R,3), dirs (R,3)).
+
+    The step is an angle, not a pixel count: a low-resolution camera gets rays between its
+    pixels, so that what counts as seen does not depend on how many pixels see it."""
     origins, dirs = [], []
-    for i in range(len(rig.intrinsics)):
-        stride = max(1.0, rig.intrinsics[i, 0, 0] * angle_step)
-        dd, oo, _ = camera_rays(rig.intrinsics[i : i + 1], rig.cam2ego[i : i + 1], rig.image_size, stride)
+    k_all, t_all = rig.intrinsics, rig.cam2ego
+    for i, size in enumerate(rig.image_sizes):
+        stride = k_all[i, 0, 0] * angle_step
+        dd, oo, _ = camera_rays(k_all[i : i + 1], t_all[i : i + 1], size, stride)
         dd = dd[0].reshape(3, -1).T
         dirs.append(dd)
         origins.append(np.broadcast_to(oo[0], dd.shape))
