@@ -273,7 +273,7 @@ def _camera(name: str, cam: Any, where: str) -> tuple[CameraCalibration, str]:
     if not isinstance(rows, (list, tuple)) or len(rows) != 3:
         raise RigError(f"{where}: camera_intrinsic must be 3 rows of 3 numbers, got {rows!r}")
     k = np.stack([_numbers(r, 3, f"{where}: camera_intrinsic") for r in rows])
-    if k[0, 0] <= 0 or k[1, 1] <= 0 or k[0, 1] != 0 or k[1, 0] != 0 or not np.array_equal(k[2], (0, 0, 1)):
+    if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], (0, 0, 1)):  # osp_ros.calibration's rule
         raise RigError(f"{where}: camera_intrinsic must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
     size = _numbers(cam["image_size"], 2, f"{where}: image_size")
     if np.any(size < 8) or np.any(size != np.round(size)):

@@ -475,7 +475,7 @@ def traverse(
     return visited[:total].reshape(tuple(dims)), first
 
 
-@lru_cache(maxsize=4)
+@lru_cache(maxsize=2)  # up to ~70 MB each for a wide 8-camera rig; a random rig per scene reuses one
 def mask_camera_rays(angle_step: float = 0.006, rig: Rig = NUSCENES) -> tuple[np.ndarray, np.ndarray]:
     """Rays of the full-resolution rig, about `angle_step` rad apart (so that a 0.4 m voxel
     at 60 m still meets several), as (origins (R,3), dirs (R,3)).
