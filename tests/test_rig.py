@@ -54,6 +54,8 @@ def _fov_deg(rig) -> np.ndarray:
 
 
 def test_a_calibration_file_is_a_rig_read_as_the_node_reads_it(robot):
+    # Exact throughout: the files hold every float at full precision (repr), both readers parse
+    # them to the same doubles and build the matrices with the same rigid_transform.
     assert load_rig(REPO / "config" / "calibration_nuscenes.yaml") == NUSCENES
     node = YamlExtrinsics(ROBOT)
     assert robot.names == node.cameras == ("CAM_FRONT", "CAM_RIGHT", "CAM_BACK", "CAM_LEFT")
@@ -141,7 +143,7 @@ def test_random_rigs_vary_every_parameter_and_repeat_per_seed():
     rigs = [random_rig(s) for s in range(40)]
     counts = {len(r) for r in rigs}
     assert counts == set(range(3, 9))
-    assert random_rig(7) == random_rig(7) and random_rig(7) != random_rig(8)
+    assert random_rig(7) == random_rig(7) and random_rig(7) != random_rig(8)  # exact: same code, same process
     cams = [(r, i) for r in rigs for i in range(len(r))]
     height = np.array([r.cam2ego[i, 2, 3] for r, i in cams])
     fov = np.concatenate([_fov_deg(r) for r in rigs])
@@ -240,6 +242,7 @@ def test_a_robot_rig_has_its_own_camera_mask(robot, robot_frame, scene):
     pair_mask = ground_truth(scene, 0, rig=pair).mask_camera
     pair_view = _frustum_voxels(pair, grid, 0.2 * math.sqrt(3) + 1e-6)
     assert (~pair_view).sum() > 50000 and not np.any(pair_mask & ~pair_view)
+    # Exact: the pair's rays are the same rays of the same two cameras, each traced on its own.
     assert np.all(mask[pair_mask])  # what two of the cameras see, all four do
     # ...and what its cameras frame near by is seen: the ground layer 2-12 m around, in view of
     # a camera and with nothing occupied above it (no building standing on it).
@@ -291,7 +294,7 @@ def test_world_random_rig_is_recorded_and_loads(tmp_path):
     cfg = get_preset("tiny").replace(resize="stretch", image_size=(96, 160), extrinsics="sensor2ego")
     ds = Occ3DDataset(tmp_path, "infos_r.json", cfg, train=False)
     for i, (info, rig) in enumerate(zip(infos, rigs, strict=True)):
-        assert meta["scene_rigs"][info["scene_name"]] == rig.to_dict()
+        assert meta["scene_rigs"][info["scene_name"]] == rig.to_dict()  # exact: JSON keeps doubles (repr)
         assert tuple(info["cams"]) == rig.names and 3 <= len(rig) <= 8
         for c, name in enumerate(rig.names):
             with Image.open(tmp_path / info["cams"][name]["data_path"]) as im:
@@ -320,7 +323,7 @@ def test_fixtures_for_a_rig_file(tmp_path, robot):
     )
     scaled = robot.scaled(0.25)
     calib = out.with_name("robot.calibration.yaml")
-    assert load_rig(calib) == scaled
+    assert load_rig(calib) == scaled  # exact: written at full precision, read back as written
     node = YamlExtrinsics(calib)
     for i, name in enumerate(robot.names):
         np.testing.assert_array_equal(node.get(name), robot.cam2ego[i])
