@@ -310,6 +310,26 @@ def test_world_random_rig_is_recorded_and_loads(tmp_path):
 
 
 @pytest.mark.slow
+def test_world_through_a_rig_file(tmp_path, robot):
+    from osp_ros.cli import main
+
+    args = ["world", "--out", str(tmp_path), "--split", "f", "--scenes", "1", "--frames-per-scene", "1"]
+    assert main(args + ["--rig", str(ROBOT), "--scale", "0.1", "--keyframes-only"]) == 0
+    data = json.loads((tmp_path / "infos_f.json").read_text())
+    meta, (info,) = data["metadata"], data["infos"]
+    scaled = robot.scaled(0.1)
+    assert meta["rig"] == {"source": str(ROBOT), **scaled.to_dict()} and meta["image_size"] == [48, 64]
+    assert "scene_rigs" not in meta and tuple(info["cams"]) == robot.names
+    for name, cam in info["cams"].items():
+        with Image.open(tmp_path / cam["data_path"]) as im:
+            assert im.size == (64, 48) and cam["data_path"].startswith(f"samples/{name}/")
+    with np.load(tmp_path / info["occ_gt_path"]) as z:
+        written = z["mask_camera"].astype(bool)
+    scene = make_scene(scene_seed(0, "f", 0), 1)
+    assert np.array_equal(written, ground_truth(scene, 0, rig=robot).mask_camera)  # exact: same code, same process
+
+
+@pytest.mark.slow
 def test_fixtures_for_a_rig_file(tmp_path, robot):
     from osp_ros.bag_io import GT_TOPIC, topic_counts
     from osp_ros.cli import main

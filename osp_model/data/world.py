@@ -551,7 +551,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     scale = args.scale if args.scale is not None else 0.5 if args.rig is None else 1.0
     try:
-        rig = args.rig if args.rig in (None, "random") else load_rig(args.rig)
+        if args.rig not in (None, "random"):
+            load_rig(args.rig)  # refused here with the reason, before any output
         if args.rig_seed is not None and args.rig != "random":
             raise RigError("--rig-seed goes with --rig random")
     except RigError as exc:
@@ -570,7 +571,7 @@ def run(args: argparse.Namespace) -> int:
         args.save_maps,
         args.jpeg_quality,
         progress=True,
-        rig=rig,
+        rig=args.rig,
         rig_seed=args.rig_seed,
     )
     n = len(json.loads(path.read_text())["infos"])
