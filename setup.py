@@ -24,7 +24,10 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (
+            "share/" + package_name + "/config",
+            glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.rviz") + glob("config/*.json"),
+        ),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
         ("lib/" + package_name, ["scripts/occupancy_node", "scripts/occupancy_lifecycle_node"]),
     ],

@@ -33,6 +33,7 @@
     extrinsics_wait: 2.0                           # s auto waits for /tf_static to reach every camera
     calibration_file: ""                           # "" = installed config/calibration_nuscenes.yaml
     base_frame: base_link                          # the calibration's base_frame / the TF target frame
+    output_frame: ''                               # '' = base_frame; else the cloud is moved there through TF
     # -- ego motion (ro): each camera moved to the anchor image's stamp --
     ego_motion:
       source: auto                                 # auto (tf, else odometry, else none) | tf | odometry | none

@@ -4,6 +4,7 @@
     ros2 launch osp_ros osp.launch.py namespace:=perception inputs:=autoware \
         params_file:=/path/my.params.yaml shm:=true
     ros2 launch osp_ros osp.launch.py lifecycle:=true     # then: ros2 lifecycle set ... configure
+    ros2 launch osp_ros osp.launch.py lifecycle:=true autostart:=true   # configured and activated
 
 Arguments:
     namespace     the node's namespace ('' = none); its private topics, services and the
@@ -17,6 +18,8 @@ Arguments:
                   preset's), e.g. {"~/input/CAM_FRONT/image": /front/image_rect}
     use_sim_time  use /clock (bag playback, simulation)
     lifecycle     start the managed node (occupancy_lifecycle_node) instead of the plain one
+    autostart     with lifecycle: drive it through configure and then activate (else it waits
+                  unconfigured for `ros2 lifecycle set` or a lifecycle manager)
     shm           point Fast DDS at config/fastdds_shm.xml (shared memory for large images;
                   the camera drivers or the bag player need the same FASTDDS_DEFAULT_PROFILES_FILE)
 """
@@ -25,10 +28,19 @@ import os
 
 import yaml
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
+from launch.actions import (
+    DeclareLaunchArgument,
+    EmitEvent,
+    OpaqueFunction,
+    RegisterEventHandler,
+    SetEnvironmentVariable,
+)
 from launch.conditions import IfCondition
+from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
 
 from launch import LaunchDescription
 
@@ -39,13 +51,14 @@ ARGUMENTS = {
     "remaps_file": ("", "YAML {from: to} of further remap rules (win over the preset)"),
     "use_sim_time": ("false", "use /clock (bag playback, simulation)"),
     "lifecycle": ("false", "start the managed (lifecycle) node"),
+    "autostart": ("false", "with lifecycle: configure, then activate, the managed node"),
     "shm": ("false", "use the Fast DDS shared-memory profile"),
 }
 
 
 def _cameras(params_file: str) -> list[str]:
     """The params file's `cameras` (its `/**:` section, else any node's), else the defaults."""
-    from osp_ros.params import DEFAULTS
+    from osp_ros.topics import DEFAULT_CAMERAS  # not osp_ros.params: that imports torch
 
     with open(params_file, encoding="utf-8") as f:
         doc = yaml.safe_load(f) or {}
@@ -53,7 +66,7 @@ def _cameras(params_file: str) -> list[str]:
         cams = ((section or {}).get("ros__parameters") or {}).get("cameras")
         if cams:
             return [str(c) for c in cams]
-    return list(DEFAULTS["cameras"])
+    return list(DEFAULT_CAMERAS)
 
 
 def _remaps(preset: str, remaps_file: str, cameras: list[str]) -> list[tuple[str, str]]:
@@ -70,22 +83,41 @@ def _node(context, *_args, **_kwargs):
     def arg(name: str) -> str:
         return LaunchConfiguration(name).perform(context)
 
+    def flag(name: str) -> bool:
+        return arg(name).lower() in ("true", "1", "yes")
+
     params_file = arg("params_file")
     remaps = _remaps(arg("inputs"), arg("remaps_file"), _cameras(params_file))
-    lifecycle = arg("lifecycle").lower() in ("true", "1", "yes")
+    lifecycle = flag("lifecycle")
     kind = LifecycleNode if lifecycle else Node
-    return [
-        kind(
-            package="osp_ros",
-            executable="occupancy_lifecycle_node" if lifecycle else "occupancy_node",
-            name=arg("node_name"),
-            namespace=arg("namespace"),
-            output="screen",
-            emulate_tty=True,
-            parameters=[params_file, {"use_sim_time": arg("use_sim_time").lower() in ("true", "1", "yes")}],
-            remappings=remaps,
+    node = kind(
+        package="osp_ros",
+        executable="occupancy_lifecycle_node" if lifecycle else "occupancy_node",
+        name=arg("node_name"),
+        namespace=arg("namespace"),
+        output="screen",
+        emulate_tty=True,
+        parameters=[params_file, {"use_sim_time": flag("use_sim_time")}],
+        remappings=remaps,
+    )
+    if not (lifecycle and flag("autostart")):
+        return [node]
+    return [node, *_autostart(node)]
+
+
+def _autostart(node):
+    """Configure the managed node once it is up, and activate it once configure succeeded."""
+    from lifecycle_msgs.msg import Transition
+
+    def change(transition_id: int):
+        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(node), transition_id=transition_id))
+
+    activate = RegisterEventHandler(
+        OnStateTransition(
+            target_lifecycle_node=node, goal_state="inactive", entities=[change(Transition.TRANSITION_ACTIVATE)]
         )
-    ]
+    )
+    return [activate, change(Transition.TRANSITION_CONFIGURE)]
 
 
 def generate_launch_description() -> LaunchDescription:

@@ -321,15 +321,21 @@ def no_extrinsics_reason(pipeline: Any, frame_set: FrameSet) -> str | None:
 
     (extrinsics_source auto still deciding, or /tf_static not reaching the camera's frame.)
     """
+    drop_reason = getattr(pipeline.extrinsics, "drop_reason", None)
+    if drop_reason is not None:  # the node's NodeExtrinsics: the reason names frames and what it waits for
+        return drop_reason(list(frame_set.cameras))
     missing = [c for c in frame_set.cameras if c not in pipeline.extrinsics]
     return "no extrinsics " + ", ".join(missing) if missing else None
 
 
-def result_to_cloud(result: Any, base_frame: str):
-    """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame)."""
+def result_to_cloud(result: Any, base_frame: str, frame: str | None = None, transform: Any = None):
+    """The PointCloud2 the node publishes for a FrameResult (anchor stamp, base_frame); with
+    `frame` and `transform` (4x4, base_frame -> frame) the points moved into `frame`."""
     from std_msgs.msg import Header
 
     from .conversions import ns_to_stamp, points_to_cloud
+    from .transforms import transform_points
 
-    header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=norm_frame(base_frame))
-    return points_to_cloud(result.xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)
+    xyz = result.xyz if transform is None else transform_points(result.xyz, transform)
+    header = Header(stamp=ns_to_stamp(result.stamp_ns), frame_id=norm_frame(frame or base_frame))
+    return points_to_cloud(xyz, header, label=result.label, confidence=result.confidence, rgb=result.rgb)

@@ -1,7 +1,8 @@
 """diagnostic_msgs content from the node's statistics (pure: messages only, no rclpy).
 
 One DiagnosticStatus per camera (`<node>: camera <NAME>`) and one for the whole node
-(`<node>: occupancy`). Levels:
+(`<node>: occupancy`), `<node>` being the node's fully qualified name (e.g.
+/perception/occupancy_node), so that two instances never share a status name. Levels:
 
 camera   OK     images arrive (age <= stale_timeout), CameraInfo is valid, extrinsics known
          WARN   no image yet, stale (no image for more than stale_timeout), no valid
@@ -14,6 +15,9 @@ node     ERROR  every camera stale or silent (nothing can be predicted)
                 (naming its time), the last frame ran degraded (fewer cameras), or it ran
                 without ego-motion compensation although a motion source was asked for or
                 has data (stale, missing: "no ego-motion compensation (<why>)")
+                Also WARN while they last: cameras waiting for /tf_static (naming their
+                frames), a calibration_file in use that /tf_static contradicts (m, deg per
+                camera), a camera frame that does not look like an optical frame.
          OK     otherwise (also while lazy mode idles: "idle (lazy ...)"); "no ego-motion
                 compensation" is added when the node has no motion source at all
 
@@ -131,6 +135,7 @@ class NodeStatus(NodeCounters):
     resets: int = 0  # clock jumps back
     max_processing_time: float = 0.0  # the budget (0 = none)
     extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
+    geometry: Sequence[str] = ()  # frame problems that last (waiting for TF, YAML vs TF, not optical)
 
     @classmethod
     def from_counters(cls, counters: NodeCounters, **rest: Any) -> NodeStatus:
@@ -245,6 +250,7 @@ class DiagnosticsBuilder:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
         if st.ego_motion_reason:
             parts.append(f"no ego-motion compensation ({st.ego_motion_reason})")
+        parts.extend(st.geometry)  # WARN while they last, not as news once
         return parts
 
 

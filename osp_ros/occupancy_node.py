@@ -54,17 +54,17 @@ from .calibration import CalibrationError, YamlExtrinsics
 from .camera_health import CameraHealth, CameraState
 from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
-from .extrinsics import NodeExtrinsics
+from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
 from .process_tuning import set_torch_threads, tune_process
-from .query import QueryError, query_points_from_request
+from .query import QueryError, query_points_from_request, request_frame
 from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
 from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
-from .transforms import norm_frame
+from .transforms import norm_frame, transform_points
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
@@ -166,7 +166,7 @@ class _OccupancyCore:
             f"({spec.count} points before selection)"
         )
         self._reset_stats()
-        self._diag = DiagnosticsBuilder(self.get_name())
+        self._diag = DiagnosticsBuilder(self.get_fully_qualified_name())  # two namespaces never collide
         try:
             self.cloud_pub = self._create_cloud_publisher(
                 PointCloud2,
@@ -184,21 +184,25 @@ class _OccupancyCore:
     def _build_extrinsics(self, v: dict[str, Any]) -> NodeExtrinsics:
         mode, cams = self.settings.extrinsics_source, list(self.settings.cameras)
         yaml_ext = None
-        if mode != "tf":
-            path = v["calibration_file"] or str(default_calibration_file())
+        # auto never falls back to the shipped nuScenes file on its own: only a file the user
+        # named is a calibration to trust; `yaml` with '' is the user asking for the shipped one.
+        path = v["calibration_file"] or (str(default_calibration_file()) if mode == "yaml" else "")
+        if mode != "tf" and path:
             try:
                 yaml_ext = YamlExtrinsics(path)
                 assembly.camera_frames(v, yaml_ext)  # base_frame and every camera in the file
             except (CalibrationError, OSError, assembly.ConfigError) as exc:
-                if mode == "yaml":
-                    raise assembly.ConfigError(f"calibration_file: {exc}") from None
-                self.get_logger().warning(f"extrinsics_source auto: no calibration_file to fall back on ({exc})")
-                yaml_ext = None
+                raise assembly.ConfigError(f"calibration_file: {exc}") from None
         ext = NodeExtrinsics(mode, self.base_frame, cams, yaml_ext, self.settings.extrinsics_wait)
         if mode == "yaml":
             self.get_logger().info(f"extrinsics from {yaml_ext.path} (extrinsics_source yaml)")
         elif mode == "tf":
             self.get_logger().info(f"extrinsics from /tf_static in {self.base_frame} (extrinsics_source tf)")
+        elif yaml_ext is None:
+            self.get_logger().info(
+                f"extrinsics_source auto without calibration_file: waiting for /tf_static to reach every camera's "
+                f"frame from {self.base_frame} (no set runs before)"
+            )
         return ext
 
     def _build_motion(self, v: dict[str, Any]) -> Any:
@@ -235,6 +239,7 @@ class _OccupancyCore:
         self._resets_seen = 0
         self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
+        self._geometry_logged: set[str] = set()
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
     # -- activate / deactivate ---------------------------------------------------------------------
@@ -277,11 +282,11 @@ class _OccupancyCore:
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
         motion = s.ego_motion_source
-        if s.extrinsics_source != "yaml" or motion != "none":  # the motion's frames in between, too
+        if s.extrinsics_source != "yaml" or motion != "none" or s.output_frame != s.base_frame:
             cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
-        if motion in ("auto", "tf"):
+        if motion in ("auto", "tf") or s.output_frame != s.base_frame:  # /tf: the ego's motion, output_frame
             cb = lambda m: self._guarded(self._on_tf, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf", cb, TF_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
@@ -390,7 +395,10 @@ class _OccupancyCore:
 
     def _on_tf(self, msg: TFMessage) -> None:
         try:
-            self.motion.add_tf(msg)
+            if self.motion.tf is None:  # no TF ego motion: /tf only serves output_frame and queries
+                self.extrinsics.tf.buffer.add(msg, static=False)
+            else:
+                self.motion.add_tf(msg)
         except ValueError as exc:  # TransformError
             self.get_logger().warning(f"/tf: {exc}; that transform is ignored", throttle_duration_sec=LOG_THROTTLE)
 
@@ -424,9 +432,11 @@ class _OccupancyCore:
     def _housekeeping(self) -> None:
         """The extrinsics source (auto), and which cameras a set needs once the grace is over."""
         now = time.monotonic()
-        line = self.extrinsics.decide(now - self._start)
-        if line:
-            self.get_logger().info(line)
+        decision = self.extrinsics.decide(now - self._start)
+        if decision and decision[0]:  # two call sites: rclpy fixes a call site's severity
+            self.get_logger().warning(decision[1])
+        elif decision:
+            self.get_logger().info(decision[1])
         update = self._health.update(self._camera_states(now), now)
         if update is None:
             return  # start-up grace: every camera gets its chance to appear
@@ -502,11 +512,38 @@ class _OccupancyCore:
             if err.startswith("bad image"):
                 self._bad_image(cam, err)
         self._motion_note(result)
-        cloud = assembly.result_to_cloud(result, self.base_frame)
+        cloud = self._output_cloud(result)
+        if cloud is None:
+            return
         if not self.context.ok() or self._stop.is_set():
             return
         self.cloud_pub.publish(cloud)
         self._frame_done(result, infer, time.perf_counter() - t0)
+
+    def _lookup(self, target: str, source: str, stamp_ns: int) -> Any:
+        """4x4 source -> target through /tf_static and /tf at a stamp (the ego motion's
+        extrapolation rule, README "The node"); KeyError with the reason."""
+        ns = self.motion.extrapolation_ns
+        return self.extrinsics.tf.buffer.lookup(target, source, stamp_ns, ns, 2 * ns if ns > 0 else None)
+
+    def _output_cloud(self, result: Any) -> Any:
+        """The cloud in output_frame, or None (the set dropped, the reason counted) when TF
+        cannot place base_frame there at the anchor stamp."""
+        out = self.settings.output_frame
+        if out == self.base_frame:
+            return assembly.result_to_cloud(result, self.base_frame)
+        try:
+            matrix = self._lookup(out, self.base_frame, result.stamp_ns)
+        except KeyError as exc:
+            why = exc.args[0] if exc.args else exc
+            reason = f"output_frame {out!r} unreachable from {self.base_frame!r}"
+            with self._stats_lock:
+                self._counters.dropped[reason] += 1
+            self.get_logger().warning(
+                f"set {result.stamp_ns / 1e9:.3f} s dropped: {reason}: {why}", throttle_duration_sec=LOG_THROTTLE
+            )
+            return None
+        return assembly.result_to_cloud(result, self.base_frame, out, matrix)
 
     def _motion_note(self, result: Any) -> None:
         """Log a change of the motion source (once) and an uncompensated set's reason (WARN)."""
@@ -586,18 +623,33 @@ class _OccupancyCore:
         return response
 
     def _answer(self, request: QueryPoints.Request, response: QueryPoints.Response) -> tuple[str, bool]:
-        try:  # frame_id, size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
-            xyz, stamp = query_points_from_request(request, self.base_frame, self.settings.service_max_points)
+        try:  # size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
+            xyz, stamp = query_points_from_request(
+                request, self.base_frame, self.settings.service_max_points, any_frame=True
+            )
         except QueryError as exc:
             return str(exc), False
+        frame = request_frame(request, self.base_frame)
+        in_base = xyz
+        if frame != self.base_frame:
+            # Stamp 0 asks the newest frame: the points are placed at that frame's stamp.
+            at = stamp or max(self.pipeline.cached_stamps(), default=0)
+            try:
+                in_base = transform_points(xyz, self._lookup(self.base_frame, frame, at))
+            except KeyError as exc:
+                why = exc.args[0] if exc.args else exc
+                return (
+                    f"frame_id {frame!r}: TF cannot reach it from {self.base_frame!r} at {at / 1e9:.9f} s: {why}",
+                    False,
+                )
         try:
-            res = self.pipeline.query(xyz, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
+            res = self.pipeline.query(in_base, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
         except PipelineError as exc:
             return str(exc), False
         stamp_msg = ns_to_stamp(res.frame_stamp_ns)
         response.frame_stamp = stamp_msg
-        response.cloud = points_to_cloud(
-            xyz, Header(stamp=stamp_msg, frame_id=self.base_frame), label=res.labels, confidence=res.confidence
+        response.cloud = points_to_cloud(  # the points as given, in the request's frame
+            xyz, Header(stamp=stamp_msg, frame_id=frame), label=res.labels, confidence=res.confidence
         )
         unseen = int((~res.observed).sum())
         msg = f"{len(xyz)} points from frame {res.frame_stamp_ns / 1e9:.9f} s"
@@ -654,9 +706,39 @@ class _OccupancyCore:
             bad_images=c.bad_images,
             last_image_error=c.last_image_error,
             used=c.name not in self._health.excluded,
-            # Only once a source is decided: before that every camera waits alike (the summary says so).
-            extrinsics_error=(self.extrinsics.reason(c.name) or "") if self.extrinsics.choice else "",
+            extrinsics_error=self.extrinsics.reason(c.name) or "",
         )
+
+    def _geometry_problems(self) -> list[str]:
+        """What diagnostics WARN about the frames for as long as it lasts (extrinsics.py)."""
+        ext, out = self.extrinsics, []
+        waiting = ext.waiting()
+        if waiting and ext.choice != "yaml":
+            frames = ", ".join(
+                f"{c} (frame {f!r})" if f else f"{c} (no CameraInfo frame_id yet)" for c, f in waiting.items()
+            )
+            out.append(f"no extrinsics: waiting for /tf_static to reach {frames} from {ext.base_frame!r}")
+        diffs = ext.tf_differences(DIFF_M, DIFF_DEG)
+        if diffs:
+            out.append(
+                f"extrinsics in use ({ext.yaml.path}) differ from /tf_static: "
+                + ", ".join(f"{c} by {m:.3f} m, {d:.2f} deg" for c, m, d in diffs)
+            )
+        for cam in self.cameras:
+            frame = ext.frame_of(cam)
+            if ext.reason(cam) is not None or not frame:
+                continue
+            problem = optical_frame_problem(frame, ext.get(cam), ext.base_frame)
+            if problem:
+                out.append(f"{cam}: {problem}")
+        return out
+
+    def _log_geometry(self, problems: list[str]) -> None:
+        """Each new geometry problem once at WARN (diagnostics repeat it while it lasts)."""
+        for p in problems:
+            if p not in self._geometry_logged and not p.startswith("no extrinsics: waiting"):
+                self.get_logger().warning(p)
+        self._geometry_logged = set(problems)
 
     def node_status(self) -> NodeStatus:
         """A snapshot of the node's counters (what /diagnostics reports)."""
@@ -664,6 +746,7 @@ class _OccupancyCore:
         with self._sync_lock:
             sync = self.collector.stats.snapshot()
         s = self.settings
+        geometry = self._geometry_problems()
         with self._stats_lock:
             return NodeStatus.from_counters(
                 self._counters,
@@ -674,12 +757,15 @@ class _OccupancyCore:
                 superseded=self._slot.superseded,
                 resets=sync.resets,
                 max_processing_time=s.max_processing_time,
-                extrinsics=self.extrinsics.choice or "waiting for /tf_static",
+                extrinsics=self.extrinsics.in_use,
+                geometry=geometry,
             )
 
     def _diagnose(self) -> None:
         header = Header(stamp=self.get_clock().now().to_msg())
-        self.diag_pub.publish(self._diag.build(self.node_status(), header))
+        status = self.node_status()
+        self._log_geometry(list(status.geometry))
+        self.diag_pub.publish(self._diag.build(status, header))
 
     # -- shutdown -------------------------------------------------------------------------------------------------
     def _stop_worker(self, timeout: float = 10.0) -> None:

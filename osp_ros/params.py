@@ -168,16 +168,17 @@ PARAMS: tuple[ParamSpec, ...] = (
         "extrinsics_source",
         "auto",
         "Where camera -> base_frame extrinsics come from: tf (/tf_static, each camera's frame = its CameraInfo "
-        "frame_id), yaml (calibration_file), auto (tf when /tf_static reaches every camera's frame within "
-        "extrinsics_wait, else yaml; the log says which).",
+        "frame_id), yaml (calibration_file), auto (tf as soon as /tf_static reaches every camera's frame; before "
+        "that, after extrinsics_wait, the calibration_file you gave, never the shipped one; the log says which).",
         True,
         choices=("auto", "tf", "yaml"),
     ),
     ParamSpec(
         "extrinsics_wait",
         2.0,
-        "Seconds extrinsics_source auto waits for /tf_static to reach every camera's frame before it uses "
-        "calibration_file.",
+        "Seconds extrinsics_source auto waits for /tf_static to reach every camera's frame before it uses the "
+        "calibration_file you gave (and leaves it for /tf_static when TF comes later); without a calibration_file "
+        "auto waits for /tf_static however long it takes (WARN after this).",
         True,
         range=(0.0, 3600.0),
     ),
@@ -193,6 +194,14 @@ PARAMS: tuple[ParamSpec, ...] = (
         "base_link",
         "Frame of the published cloud and of query points; the calibration's base_frame, or the TF frame the "
         "camera frames are looked up in.",
+        True,
+    ),
+    ParamSpec(
+        "output_frame",
+        "",
+        "Frame the cloud is published in ('' = base_frame): the cloud is transformed from base_frame through "
+        "TF (/tf_static and /tf) at the anchor image's stamp; a set TF cannot place there is dropped with the "
+        "reason.",
         True,
     ),
     # -- ego motion -----------------------------------------------------------------------------

@@ -15,24 +15,33 @@ import numpy as np
 from .conversions import cloud_to_points, stamp_to_ns
 from .transforms import norm_frame
 
-__all__ = ["QueryError", "query_points_from_request"]
+__all__ = ["QueryError", "query_points_from_request", "request_frame"]
 
 
 class QueryError(ValueError):
     """A query request that cannot be answered; the message is the reason the service gives."""
 
 
-def query_points_from_request(request: Any, base_frame: str, max_points: int) -> tuple[np.ndarray, int]:
-    """(xyz (N, 3) float32, all finite; stamp in ns) of a QueryPoints request; QueryError.
+def request_frame(request: Any, base_frame: str) -> str:
+    """The frame a request's points are in: the request header's frame_id, else the points'
+    own header frame_id, else base_frame (a leading '/' is ignored)."""
+    return norm_frame(request.header.frame_id) or norm_frame(request.points.header.frame_id) or norm_frame(base_frame)
 
-    The points must be in base_frame: the request header's frame_id, else the points' own
-    header frame_id, else base_frame ('' means base_frame; a leading '/' is ignored). The
-    point count (width * height) is checked against `max_points` before the cloud is read,
-    so an oversized request allocates nothing. Stamp 0 asks the newest frame.
+
+def query_points_from_request(
+    request: Any, base_frame: str, max_points: int, any_frame: bool = False
+) -> tuple[np.ndarray, int]:
+    """(xyz (N, 3) float32, all finite, in the request's frame; stamp in ns) of a QueryPoints
+    request; QueryError.
+
+    Without `any_frame` the points must be in base_frame (`request_frame`); with it (the node,
+    which looks the frame up in TF) any frame passes here. The point count (width * height)
+    is checked against `max_points` before the cloud is read, so an oversized request
+    allocates nothing. Stamp 0 asks the newest frame.
     """
     base = norm_frame(base_frame)
-    frame = norm_frame(request.header.frame_id) or norm_frame(request.points.header.frame_id) or base
-    if frame != base:
+    frame = request_frame(request, base)
+    if frame != base and not any_frame:
         raise QueryError(
             f"frame_id {frame!r} is not supported: give the points in {base!r} "
             "(or leave frame_id empty); this node does not transform between frames"

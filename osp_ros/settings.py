@@ -33,6 +33,7 @@ class NodeSettings:
     extrinsics_source: str
     extrinsics_wait: float
     base_frame: str  # normalised (no leading '/')
+    output_frame: str  # normalised; base_frame when the parameter is ''
     ego_motion_source: str
     ego_motion_wait: float
     model_device: str
@@ -59,6 +60,7 @@ class NodeSettings:
             extrinsics_source=str(v["extrinsics_source"]),
             extrinsics_wait=float(v["extrinsics_wait"]),
             base_frame=norm_frame(v["base_frame"]),
+            output_frame=norm_frame(v["output_frame"]) or norm_frame(v["base_frame"]),
             ego_motion_source=str(v["ego_motion.source"]),
             ego_motion_wait=float(v["ego_motion.wait"]),
             model_device=str(v["model.device"]),

@@ -39,6 +39,7 @@ from typing import Any
 __all__ = [
     "NODE_NAME",
     "CameraTopics",
+    "DEFAULT_CAMERAS",
     "PRESETS",
     "Remapper",
     "camera_topics",
@@ -54,6 +55,9 @@ __all__ = [
 
 # The node's default name (`occupancy_node`, the entry point's too): `~` expands under it.
 NODE_NAME = "occupancy_node"
+# The default `cameras` (osp_model.rig.CAMERA_NAMES; a test keeps them equal), here so that the
+# launch file and `osp remaps` need neither torch nor osp_model.
+DEFAULT_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 PRESETS = ("none", "nuscenes", "autoware")
 CLOUD_NAME = "~/occupancy"
@@ -205,7 +209,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("preset", choices=PRESETS, help="remap preset")
     parser.add_argument(
         "--cameras",
-        default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT",
+        default=",".join(DEFAULT_CAMERAS),
         help="comma-separated camera names, in the node's `cameras` order",
     )
     parser.add_argument(

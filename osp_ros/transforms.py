@@ -40,6 +40,7 @@ __all__ = [
     "TransformError",
     "norm_frame",
     "pose_arrays",
+    "transform_points",
     "slerp",
     "stamp_ns_of",
     "transform_to_matrix",
@@ -382,6 +383,12 @@ class TransformBuffer:
         except KeyError:
             return False
         return True
+
+
+def transform_points(xyz: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 points mapped by a 4x4 transform (computed in float64)."""
+    m = np.asarray(matrix, np.float64)
+    return (np.asarray(xyz, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
 
 
 def _invert(t: np.ndarray) -> np.ndarray:

@@ -4,19 +4,21 @@ resolution), the transform buffer, the extrinsics source decision, and raw disto
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from osp_model.config import get_preset
-from osp_model.geometry import rigid_transform
+from osp_model.geometry import matrix_to_quaternion, rigid_transform
 from osp_model.model import OSP
 from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
 from osp_ros import assembly, undistort
 from osp_ros.calibration import CalibrationError, YamlExtrinsics
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import intrinsics_to_camera_info, static_tf_message
-from osp_ros.extrinsics import NodeExtrinsics
+from osp_ros.extrinsics import NodeExtrinsics, optical_frame_problem, pose_difference
 from osp_ros.pipeline import OccupancyPipeline
 from osp_ros.topics import Remapper, camera_topics, parse_remap, preset_remaps
 from osp_ros.transforms import TransformBuffer
@@ -127,28 +129,75 @@ def test_auto_takes_tf_once_it_reaches_every_camera() -> None:
         ext.set_camera_frame(cam, cam.lower())  # the CameraInfo frame_ids differ from the YAML's
     rig = {c.lower(): (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES}
     ext.add_tf(static_tf_message(rig, 0, "base_link"))
-    assert ext.decide(0.1) == "extrinsics from /tf_static: every camera's frame reaches base_link"
-    assert ext.choice == "tf" and ext.decide(5.0) is None  # decided once
+    assert ext.decide(0.1) == (False, "extrinsics from /tf_static: every camera's frame reaches base_link")
+    assert ext.choice == "tf" and ext.in_use == "tf" and ext.decide(5.0) is None  # tf for good
     for cam in CAMERA_NAMES:
         np.testing.assert_array_equal(ext.get(cam), _yaml().get(cam))
 
 
-def test_auto_falls_back_to_the_yaml_after_the_wait_naming_what_tf_lacks() -> None:
+def test_auto_uses_a_given_yaml_after_the_wait_and_moves_to_tf_when_it_comes() -> None:
     ext = NodeExtrinsics("auto", "base_link", CAMERA_NAMES, _yaml(), wait_s=2.0)
     for cam in CAMERA_NAMES:
         ext.set_camera_frame(cam, cam)
-    rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in CAMERA_NAMES[:-1]}
-    ext.add_tf(static_tf_message(rig, 0, "base_link"))
+    # A rig that is not the YAML's: every camera 0.3 m higher and turned 10 degrees about z.
+    turn = (math.cos(math.radians(5)), 0.0, 0.0, math.sin(math.radians(5)))
+    other = {}
+    for c in CAMERA_NAMES:
+        m = rigid_transform(turn, [0.0, 0.0, 0.3]) @ NUSCENES_RIG[c].cam2ego
+        other[c] = (matrix_to_quaternion(m[:3, :3]), m[:3, 3])
+    ext.add_tf(static_tf_message({c: other[c] for c in CAMERA_NAMES[:-1]}, 0, "base_link"))
     assert ext.decide(1.0) is None and ext.tf_lacks() == ["CAM_BACK_RIGHT"]
-    line = ext.decide(2.5)
-    assert line.startswith("extrinsics from ") and "calibration_nuscenes.yaml (calibration_file): after 2 s" in line
-    assert "CAM_BACK_RIGHT: /tf_static does not reach its frame 'CAM_BACK_RIGHT' from 'base_link'" in line
+    assert ext.drop_reason(["CAM_FRONT", "CAM_BACK_RIGHT"]) == (
+        "no extrinsics CAM_BACK_RIGHT: waiting for /tf_static (frame 'CAM_BACK_RIGHT' in 'base_link')"
+    )
+    warn, line = ext.decide(2.5)
+    assert warn and "calibration_nuscenes.yaml (calibration_file) until /tf_static reaches every camera" in line
+    assert line.endswith(
+        "after 2 s, /tf_static does not reach CAM_BACK_RIGHT (frame 'CAM_BACK_RIGHT') from 'base_link'"
+    )
     assert ext.choice == "yaml" and ext.reason("CAM_BACK_RIGHT") is None
-    no_yaml = NodeExtrinsics("auto", "base_link", CAMERA_NAMES, None, wait_s=0.0)
-    assert "no calibration_file to fall back on" in no_yaml.decide(0.0) and no_yaml.choice == "tf"
-    assert no_yaml.reason("CAM_FRONT") == "CAM_FRONT: no CameraInfo frame_id to look up in /tf_static"
+    np.testing.assert_array_equal(ext.get("CAM_FRONT"), _yaml().get("CAM_FRONT"))
+    diffs = ext.tf_differences(0.01, 0.5)
+    assert [d[0] for d in diffs] == list(CAMERA_NAMES[:-1])
+    for _, dm, ddeg in diffs:  # 0.3 m up plus the turn's lever arm; exactly the 10 degrees
+        assert dm > 0.3 and ddeg == pytest.approx(10.0, abs=1e-6)
+    # /tf_static reaches the last camera long after: auto moves to it, and says from what.
+    ext.add_tf(static_tf_message({"CAM_BACK_RIGHT": other["CAM_BACK_RIGHT"]}, 0, "base_link"))
+    warn, line = ext.decide(60.0)
+    assert not warn and line.startswith("extrinsics from /tf_static: every camera's frame reaches base_link")
+    assert "switching from" in line and "deg (" in line
+    assert ext.choice == "tf" and ext.in_use.startswith("tf; switched from ") and ext.tf_differences() == []
+    for c in CAMERA_NAMES:
+        np.testing.assert_allclose(ext.get(c)[:3, 3], other[c][1], atol=1e-12)
+
+
+def test_auto_without_a_yaml_waits_for_tf_for_good() -> None:
+    ext = NodeExtrinsics("auto", "base_link", CAMERA_NAMES, None, wait_s=2.0)
+    assert ext.decide(1.0) is None and ext.choice is None and ext.in_use == "waiting for /tf_static"
+    warn, line = ext.decide(2.5)
+    assert warn and "no extrinsics after 2 s and no calibration_file" in line and ext.choice is None
+    assert ext.decide(100.0) is None and ext.choice is None  # said once; still waiting
+    assert ext.reason("CAM_FRONT") == "CAM_FRONT: waiting for /tf_static (no CameraInfo frame_id to look it up by yet)"
+    ext.set_camera_frame("CAM_FRONT", "cam_front_optical")
+    assert ext.waiting()["CAM_FRONT"] == "cam_front_optical"
+    assert ext.drop_reason(["CAM_FRONT"]) == (
+        "no extrinsics CAM_FRONT: waiting for /tf_static (frame 'cam_front_optical' in 'base_link')"
+    )
     with pytest.raises(CalibrationError, match="not a unit quaternion"):
         ext.add_tf(static_tf_message({"x": ((2.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))}, 0, "base_link"))
+
+
+def test_optical_frame_check_tells_a_body_frame() -> None:
+    front = NUSCENES_RIG["CAM_FRONT"].cam2ego
+    assert optical_frame_problem("CAM_FRONT", front, "base_link") is None
+    for cam in CAMERA_NAMES:  # every nuScenes camera is an optical frame
+        assert optical_frame_problem(cam, NUSCENES_RIG[cam].cam2ego, "base_link") is None
+    body = np.eye(4)  # camera_link: x forward, y left, z up, as base_link
+    body[:3, 3] = (1.5, 0.0, 1.6)
+    problem = optical_frame_problem("camera_link", body, "base_link")
+    assert problem.startswith("frame 'camera_link' does not look like an optical frame")
+    assert "its axes point x forward, y left, z up (a body frame such as camera_link" in problem
+    assert pose_difference(front, front) == (0.0, 0.0)
 
 
 # -- raw, distorted images ---------------------------------------------------------------------

@@ -18,7 +18,6 @@ import importlib.util
 import subprocess
 import sys
 import time
-import types
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from types import SimpleNamespace
@@ -49,6 +48,7 @@ from osp_ros.tools.load_test import cpu_seconds
 from osp_ros.topics import preset_remaps, remap_args
 
 from helpers import frames
+from helpers.launch_fakes import fake_launch_modules
 from helpers.node import BOX, VOXEL, Reference, make_checkpoint, query_points, query_request
 from helpers.procs import random_domain, ros_env, stop
 from helpers.ros_node import BackgroundNode
@@ -87,41 +87,8 @@ def test_params_file_mirrors_the_declared_defaults() -> None:
     assert all(p.description for p in PARAMS)
 
 
-def _fake_launch_modules() -> dict:
-    """Stand-ins for launch and launch_ros (not on PyPI) that record what the file builds."""
-
-    class Action:
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            self.args, self.kwargs = args, kwargs
-
-    class LaunchConfiguration(Action):
-        def perform(self, context: Any) -> str:
-            return context.launch_configurations[self.args[0]]
-
-    modules = (
-        "launch",
-        "launch.actions",
-        "launch.conditions",
-        "launch.substitutions",
-        "launch_ros",
-        "launch_ros.actions",
-    )
-    mods = {name: types.ModuleType(name) for name in modules}
-    mods["launch"].LaunchDescription = Action
-    for name in ("DeclareLaunchArgument", "OpaqueFunction", "SetEnvironmentVariable"):
-        setattr(mods["launch.actions"], name, type(name, (Action,), {}))
-    mods["launch.conditions"].IfCondition = Action
-    mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
-    mods["launch_ros.actions"].Node = type("Node", (Action,), {})
-    mods["launch_ros.actions"].LifecycleNode = type("LifecycleNode", (Action,), {})
-    ament = types.ModuleType("ament_index_python.packages")
-    ament.get_package_share_directory = lambda pkg: str(REPO)
-    mods["ament_index_python.packages"] = ament
-    return mods
-
-
 def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path) -> None:
-    for name, mod in _fake_launch_modules().items():
+    for name, mod in fake_launch_modules(REPO).items():
         monkeypatch.setitem(sys.modules, name, mod)
     spec = importlib.util.spec_from_file_location("osp_launch", REPO / "launch" / "osp.launch.py")
     launch_file = importlib.util.module_from_spec(spec)
@@ -138,6 +105,7 @@ def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path)
         "remaps_file",
         "use_sim_time",
         "lifecycle",
+        "autostart",
         "shm",
     ]
     params = next(a for a in actions if a.args and a.args[0] == "params_file").kwargs["default_value"]
@@ -146,7 +114,7 @@ def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path)
     extra = tmp_path / "remaps.yaml"
     extra.write_text('"~/input/CAM_FRONT/image/compressed": /front/jpeg\n')
     config = dict(namespace="perception", node_name="occ", params_file=params, inputs="autoware")
-    config.update(remaps_file=str(extra), use_sim_time="true", lifecycle="false", shm="false")
+    config.update(remaps_file=str(extra), use_sim_time="true", lifecycle="false", autostart="false", shm="false")
     (node,) = opaque(SimpleNamespace(launch_configurations=config))
     assert type(node).__name__ == "Node" and node.kwargs["executable"] == "occupancy_node"
     assert (node.kwargs["name"], node.kwargs["namespace"]) == ("occ", "perception")
@@ -692,7 +660,7 @@ def test_query_service_rejects_hostile_requests_with_a_reason(graph) -> None:
     req.points.data = req.points.data[:-4]
     assert "data has" in ask(req)
     msg = ask(query_request(good, frame_id="map"))
-    assert msg.startswith("frame_id 'map' is not supported") and "base_link" in msg
+    assert msg.startswith("frame_id 'map': TF cannot reach it from 'base_link'")  # tests/test_frames.py: TF
     msg = ask(query_request(good, stamp_ns=frames.T0_NS - 100 * 10**9))
     assert msg.startswith("no cached frame within 0.5 s of stamp 900.000000000 s")
     # ... and the service is still fine afterwards.

@@ -289,11 +289,15 @@ def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Gra
         node._process(_frame_set(0, graph.rig.size))
         st = node.node_status()
         assert st.frames_processed == 0
-        assert st.dropped == {"no extrinsics " + ", ".join(CAMERA_NAMES): 1}
+        assert st.dropped == {
+            "no extrinsics "
+            + "; ".join(f"{c}: waiting for /tf_static (frame {c!r} in 'base_link')" for c in CAMERA_NAMES): 1
+        }
         rig = rig_transforms()
         node._on_tf_static(static_tf_message({c: rig[c] for c in CAMERA_NAMES[:5]}, 0, "base_link"))
         node._process(_frame_set(1, graph.rig.size))
-        assert node.node_status().dropped["no extrinsics CAM_BACK_RIGHT"] == 1
+        reason = "no extrinsics CAM_BACK_RIGHT: waiting for /tf_static (frame 'CAM_BACK_RIGHT' in 'base_link')"
+        assert node.node_status().dropped[reason] == 1
         node._on_tf_static(static_tf_message({"CAM_BACK_RIGHT": rig["CAM_BACK_RIGHT"]}, 0, "/base_link"))
         for cam in CAMERA_NAMES:  # /tf_static gives exactly the YAML calibration's matrices
             np.testing.assert_array_equal(node.extrinsics.get(cam), ref.extrinsics.get(cam))

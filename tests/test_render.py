@@ -57,6 +57,8 @@ def test_render_a_replayed_bag(tmp_path, capsys):
             "/ground_truth/occupancy",
             "--copy",
             "/ground_truth/mask_camera",
+            "--copy",
+            "/tf_static",  # the extrinsics render takes (auto never assumes the nuScenes rig)
             *copy,
         ]
     )

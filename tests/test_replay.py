@@ -350,9 +350,13 @@ def test_calibration_from_tf_static_when_no_file(tmp_path: Path) -> None:
         np.testing.assert_allclose(ext.get(cam), ref.get(cam), rtol=0, atol=1e-12)
     nothing = tmp_path / "images_only"
     filter_bag(DRIVE_SMALL, nothing, lambda topic, t: topic != "/tf_static")
+    with open_reader(nothing) as reader, pytest.raises(CalibrationError) as exc:
+        _resolve(nothing, reader, values)  # auto never takes the shipped nuScenes file on its own
+    assert str(exc.value).startswith("extrinsics_source auto: no /tf_static and no calibration (calibration_file")
+    values["extrinsics_source"] = "yaml"
     with open_reader(nothing) as reader:
         _, where = _resolve(nothing, reader, values)
-    assert where.endswith("calibration_nuscenes.yaml (default; no /tf_static)")
+    assert where.endswith("calibration_nuscenes.yaml (default)")  # asked for: the shipped file
     values["extrinsics_source"] = "yaml"  # the file beside the bag, /tf_static or not
     with open_reader(DRIVE_SMALL) as reader:
         _, where = _resolve(DRIVE_SMALL, reader, values)

@@ -5,7 +5,9 @@
 publishes the six CompressedImage streams (the JPEGs `write_frames` left in FOLDER) with
 their CameraInfo on the nuScenes bag names at RATE sets per second while the file CONTROL
 exists, each camera at its nuScenes firing offset and stamped with the wall clock, and keeps
-the count of sets sent in CONTROL's sibling `sent`. Prints READY once its publishers exist;
+the count of sets sent in CONTROL's sibling `sent`; the rig's extrinsics go out once on a
+latched /tf_static (as a vehicle's robot_state_publisher does: the node adopts no
+calibration on its own). Prints READY once its publishers exist;
 stops on SIGINT.
 """
 
@@ -40,12 +42,14 @@ def publish(folder: Path, rate: float, control: Path) -> int:
     import numpy as np
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, CompressedImage
+    from tf2_msgs.msg import TFMessage
 
     from osp_model.data.world import camera_time_offsets
+    from osp_model.rig import NUSCENES_RIG
 
-    from ..conversions import intrinsics_to_camera_info, ns_to_stamp
+    from ..conversions import intrinsics_to_camera_info, ns_to_stamp, static_tf_message
     from ..topics import nuscenes_image_topic, nuscenes_info_topic
 
     meta = json.loads((folder / "frames.json").read_text())
@@ -53,6 +57,10 @@ def publish(folder: Path, rate: float, control: Path) -> int:
     offsets = camera_time_offsets()  # microseconds
     rclpy.init()
     node = rclpy.create_node("osp_load_camera_rig")
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    tf_pub = node.create_publisher(TFMessage, "/tf_static", latched)
+    rig = {c: (NUSCENES_RIG[c].rotation, NUSCENES_RIG[c].translation) for c in meta["cameras"]}
+    tf_pub.publish(static_tf_message(rig, ns_to_stamp(time.time_ns()), "base_link"))
     streams = []
     for cam, k in meta["cameras"].items():
         img = CompressedImage(format="jpeg", data=(folder / f"{cam}.jpg").read_bytes())

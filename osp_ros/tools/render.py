@@ -39,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stamp", type=int, help="anchor stamp (ns) to draw")
     p.add_argument(
         "--calibration",
-        help="calibration YAML (default: beside the bag, else the bag's /tf_static, else the shipped one)",
+        help="calibration YAML (default: the bag's /tf_static, else the file beside the bag)",
     )
     p.add_argument(
         "--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT"

@@ -28,7 +28,8 @@ the bag's /tf_static (each camera's frame = the frame_id of its first CameraInfo
 first image); yaml takes `--calibration`, else calibration_file, else the file
 `<IN_BAG>.calibration.yaml` beside the bag, else the installed
 config/calibration_nuscenes.yaml; auto (the default) takes /tf_static when it reaches every
-camera's frame, else the yaml choice. `--calibration` always means yaml.
+camera's frame, else the yaml choice except the installed file (as the node, auto never
+adopts the nuScenes rig's calibration on its own). `--calibration` always means yaml.
 
 Ego motion follows the node's `ego_motion.*` (osp_ros/ego_motion.py): the bag's /tf (with
 /tf_static for frames in between) and its odometry (the node's ~/input/odometry under the
