@@ -176,7 +176,10 @@ class _OccupancyCore:
             )
         except _QOS_ERRORS as exc:
             raise StartupError(f"qos_overrides of {self.resolve_topic_name(CLOUD_NAME)}: {exc}") from None
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.diag_pub = self._create_diagnostics_publisher()
+
+    def _create_diagnostics_publisher(self) -> Any:
+        return self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _create_cloud_publisher(self, *args: Any, **kwargs: Any) -> Any:
         return self.create_publisher(*args, **kwargs)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.executors import MultiThreadedExecutor
@@ -156,7 +156,7 @@ def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, chec
 
     try:
         assert state() == State.PRIMARY_STATE_UNCONFIGURED
-        assert not node.has_parameter("pois.mode") and node.pipeline is None
+        assert node.has_parameter("pois.mode") and node.pipeline is None  # declared at construction
         assert transition(Transition.TRANSITION_CONFIGURE)
         assert state() == State.PRIMARY_STATE_INACTIVE
         assert node.get_parameter("pois.mode").value == "boxes" and node.pipeline is not None  # the model is loaded
@@ -188,6 +188,39 @@ def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, chec
         assert transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
         assert state() == State.PRIMARY_STATE_FINALIZED
     finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
+def test_lifecycle_parameters_before_configure_and_diagnostics_while_not_active(graph: Graph, checkpoint: Path) -> None:
+    node = OccupancyLifecycleNode(
+        context=graph.ctx,
+        namespace=NS,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml", **{"diagnostics.period": 0.1}),
+    )
+    reports: list = []
+    sub = graph.helper.create_subscription(DiagnosticArray, "/diagnostics", graph.store(reports), 50)
+    fqn = f"{NS}/occupancy_node"
+
+    def said(text: str) -> bool:
+        return any(s.name == f"{fqn}: occupancy" and s.message.startswith(text) for d in reports for s in d.status)
+
+    try:
+        # `ros2 param set` before configure: declared at construction, validated, read at configure.
+        assert node.set_parameters([Parameter("pois.voxel_size", value=0.4)])[0].successful
+        bad = node.set_parameters([Parameter("pois.voxel_size", value=-1.0)])[0]
+        assert not bad.successful
+        graph.add(node)
+        wait_until(lambda: said("unconfigured (lifecycle): no inputs, no inference"), 30.0, "the unconfigured report")
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.pipeline.pois is not None and node.values["pois.voxel_size"] == 0.4
+        wait_until(lambda: said("inactive (lifecycle): no inputs, no inference; activate"), 30.0, "the inactive report")
+        status = next(s for d in reports for s in d.status if s.message.startswith("inactive"))
+        assert status.level == DiagnosticStatus.OK and {kv.key: kv.value for kv in status.values} == {
+            "lifecycle_state": "inactive"
+        }
+    finally:
+        graph.helper.destroy_subscription(sub)
         graph.executor.remove_node(node)
         node.destroy_node()
 
