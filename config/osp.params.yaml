@@ -14,6 +14,8 @@
   ros__parameters:
     # -- inputs (ro) --
     cameras: [CAM_FRONT, CAM_FRONT_RIGHT, CAM_FRONT_LEFT, CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT]
+    autoware:                                      # inputs:=autoware: /sensing/camera/<cameraN> of each camera,
+      cameras: [camera0, camera1, camera2, camera3, camera4, camera5]   # in `cameras` order (explicit: it matters)
     anchor_camera: CAM_FRONT                       # its frames open a set; the cloud has its stamp
     image_transport: compressed                    # compressed (CompressedImage) | raw (Image)
     images_rectified: true                         # true: project with P; false: K, undistort with D

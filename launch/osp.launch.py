@@ -13,7 +13,8 @@ Arguments:
     params_file   default the installed config/osp.params.yaml
     inputs        remap preset of the camera inputs (osp_ros/topics.py): none (the private
                   ~/input/<camera>/... names), nuscenes, autoware; the cameras are the
-                  params file's `cameras`
+                  params file's `cameras` (autoware: its `autoware.cameras` say which
+                  cameraN each is; the preset also sets ego_motion.odom_frame map)
     remaps_file   optional YAML mapping {from: to} of further remap rules (they win over the
                   preset's), e.g. {"~/input/CAM_FRONT/image": /front/image_rect}
     use_sim_time  use /clock (bag playback, simulation)
@@ -56,27 +57,23 @@ ARGUMENTS = {
 }
 
 
-def _cameras(params_file: str) -> list[str]:
-    """The params file's `cameras` (its `/**:` section, else any node's), else the defaults."""
-    from osp_ros.topics import DEFAULT_CAMERAS  # not osp_ros.params: that imports torch
+def _remaps(preset: str, remaps_file: str, params_file: str) -> list[tuple[str, str]]:
+    # osp_ros.topics needs neither torch nor osp_model (osp_ros.params would import both).
+    from osp_ros.topics import DEFAULT_CAMERAS, params_file_inputs, preset_remaps
 
-    with open(params_file, encoding="utf-8") as f:
-        doc = yaml.safe_load(f) or {}
-    for section in doc.values():
-        cams = ((section or {}).get("ros__parameters") or {}).get("cameras")
-        if cams:
-            return [str(c) for c in cams]
-    return list(DEFAULT_CAMERAS)
-
-
-def _remaps(preset: str, remaps_file: str, cameras: list[str]) -> list[tuple[str, str]]:
-    from osp_ros.topics import preset_remaps
-
+    cameras, autoware = params_file_inputs(params_file)
     extra: list[tuple[str, str]] = []
     if remaps_file:
         with open(remaps_file, encoding="utf-8") as f:
             extra = [(str(a), str(b)) for a, b in (yaml.safe_load(f) or {}).items()]
-    return extra + preset_remaps(preset, cameras)
+    return extra + preset_remaps(preset, cameras or list(DEFAULT_CAMERAS), autoware)
+
+
+def _preset_parameters(preset: str) -> list[dict]:
+    from osp_ros.topics import preset_parameters
+
+    params = preset_parameters(preset)
+    return [params] if params else []
 
 
 def _node(context, *_args, **_kwargs):
@@ -87,7 +84,7 @@ def _node(context, *_args, **_kwargs):
         return arg(name).lower() in ("true", "1", "yes")
 
     params_file = arg("params_file")
-    remaps = _remaps(arg("inputs"), arg("remaps_file"), _cameras(params_file))
+    remaps = _remaps(arg("inputs"), arg("remaps_file"), params_file)
     lifecycle = flag("lifecycle")
     kind = LifecycleNode if lifecycle else Node
     node = kind(
@@ -97,7 +94,8 @@ def _node(context, *_args, **_kwargs):
         namespace=arg("namespace"),
         output="screen",
         emulate_tty=True,
-        parameters=[params_file, {"use_sim_time": flag("use_sim_time")}],
+        # The preset's own parameters (autoware: ego_motion.odom_frame map) after the params file.
+        parameters=[params_file, *_preset_parameters(arg("inputs")), {"use_sim_time": flag("use_sim_time")}],
         remappings=remaps,
     )
     if not (lifecycle and flag("autostart")):

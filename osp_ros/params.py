@@ -79,6 +79,14 @@ PARAMS: tuple[ParamSpec, ...] = (
         True,
     ),
     ParamSpec(
+        "autoware.cameras",
+        ["camera0", "camera1", "camera2", "camera3", "camera4", "camera5"],
+        "The Autoware cameraN (/sensing/camera/<cameraN>/...) of each of `cameras`, in that order, for the "
+        "autoware input preset (launch inputs:=autoware, osp remaps autoware --params): the model's camera "
+        "embeddings make the order matter, so the mapping is explicit.",
+        True,
+    ),
+    ParamSpec(
         "anchor_camera",
         "CAM_FRONT",
         "The camera whose frames open a synchronised set; the cloud carries its image stamp.",

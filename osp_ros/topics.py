@@ -23,10 +23,17 @@ the launch file takes `inputs:=PRESET`):
 
     nuscenes   /<camera>/image_rect_compressed, /<camera>/camera_info   (the Foxglove nuScenes
                converter's names; osp's fixture bag and `osp nuscenes-to-bag` use them), /odom
-    autoware   /sensing/camera/camera<N>/image_rect_color[/compressed],
-               /sensing/camera/camera<N>/camera_info, N = the camera's index in `cameras`,
-               /localization/kinematic_state
+    autoware   /sensing/camera/<cameraN>/image_rect_color[/compressed],
+               /sensing/camera/<cameraN>/camera_info, <cameraN> = the camera's entry in the
+               parameter `autoware.cameras` (explicit: CAM_FRONT camera0, CAM_FRONT_RIGHT
+               camera1, CAM_FRONT_LEFT camera2, CAM_BACK camera3, CAM_BACK_LEFT camera4,
+               CAM_BACK_RIGHT camera5 by default; the model's camera embeddings make the order
+               matter), /localization/kinematic_state; and the parameter
+               ego_motion.odom_frame map (Autoware's localization publishes map -> base_link)
     none       the private names as they are
+
+`preset_parameters(preset)` are the parameters a preset sets (`osp remaps` prints them as
+`-p`, the launch file passes them after the params file).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from typing import Any
 __all__ = [
     "NODE_NAME",
     "CameraTopics",
+    "AUTOWARE_CAMERAS",
     "DEFAULT_CAMERAS",
     "PRESETS",
     "Remapper",
@@ -49,6 +57,9 @@ __all__ = [
     "NUSCENES_ODOMETRY_TOPIC",
     "ODOMETRY_NAME",
     "parse_remap",
+    "autoware_sources",
+    "params_file_inputs",
+    "preset_parameters",
     "preset_remaps",
     "remap_args",
 ]
@@ -58,6 +69,8 @@ NODE_NAME = "occupancy_node"
 # The default `cameras` (osp_model.rig.CAMERA_NAMES; a test keeps them equal), here so that the
 # launch file and `osp remaps` need neither torch nor osp_model.
 DEFAULT_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+AUTOWARE_CAMERAS = tuple(f"camera{i}" for i in range(len(DEFAULT_CAMERAS)))  # autoware.cameras' default
+_PRESET_PARAMETERS = {"autoware": {"ego_motion.odom_frame": "map"}}
 
 PRESETS = ("none", "nuscenes", "autoware")
 CLOUD_NAME = "~/occupancy"
@@ -125,12 +138,39 @@ def nuscenes_info_topic(camera: str) -> str:
     return f"/{camera}/camera_info"
 
 
-def preset_remaps(preset: str, cameras: Sequence[str]) -> list[tuple[str, str]]:
-    """Remap rules (from, to) of a preset for these cameras, in camera order, then odometry's."""
+def autoware_sources(cameras: Sequence[str], autoware_cameras: Sequence[str] | None = None) -> dict[str, str]:
+    """{camera: its Autoware cameraN} (`autoware.cameras`, in `cameras` order; None: the
+    default, for the default cameras only). ValueError saying what to set."""
+    cams = [str(c) for c in cameras]
+    given = [str(a).strip() for a in (AUTOWARE_CAMERAS if autoware_cameras is None else autoware_cameras)]
+    if len(given) != len(cams):
+        raise ValueError(
+            f"autoware.cameras has {len(given)} entries ({', '.join(given)}) for {len(cams)} cameras "
+            f"({', '.join(cams)}): give each camera its /sensing/camera/<cameraN>, in `cameras` order"
+        )
+    bad = [a for a in given if not a or "/" in a or " " in a]
+    if bad or len(set(given)) != len(given):
+        raise ValueError(f"autoware.cameras must be distinct topic name tokens such as camera0, got {given}")
+    return dict(zip(cams, given, strict=True))
+
+
+def preset_parameters(preset: str) -> dict[str, str]:
+    """The parameters a preset sets besides its remaps (autoware: ego_motion.odom_frame map)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown remap preset {preset!r}; known: {', '.join(PRESETS)}")
+    return dict(_PRESET_PARAMETERS.get(preset, {}))
+
+
+def preset_remaps(
+    preset: str, cameras: Sequence[str], autoware_cameras: Sequence[str] | None = None
+) -> list[tuple[str, str]]:
+    """Remap rules (from, to) of a preset for these cameras, in camera order, then odometry's;
+    `autoware_cameras` is the parameter autoware.cameras (`autoware_sources`)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown remap preset {preset!r}; known: {', '.join(PRESETS)}")
+    sources = autoware_sources(cameras, autoware_cameras) if preset == "autoware" else {}
     rules: list[tuple[str, str]] = []
-    for index, cam in enumerate(cameras):
+    for cam in cameras:
         names = input_names(str(cam))
         if preset == "nuscenes":
             rules += [
@@ -139,7 +179,7 @@ def preset_remaps(preset: str, cameras: Sequence[str]) -> list[tuple[str, str]]:
                 (names.info, nuscenes_info_topic(str(cam))),
             ]
         elif preset == "autoware":
-            base = f"/sensing/camera/camera{index}"
+            base = f"/sensing/camera/{sources[str(cam)]}"
             rules += [
                 (names.image, f"{base}/image_rect_color"),
                 (names.compressed, f"{base}/image_rect_color/compressed"),
@@ -204,13 +244,38 @@ class Remapper:
         return full
 
 
+def params_file_inputs(path: str) -> tuple[list[str] | None, list[str] | None]:
+    """(cameras, autoware.cameras) of a params file (its `/**:` section, else any node's; None
+    where it does not set them): what the launch file and `osp remaps --params` read."""
+    import yaml
+
+    with open(path, encoding="utf-8") as f:
+        doc = yaml.safe_load(f) or {}
+    sections = sorted(doc.items(), key=lambda kv: kv[0] != "/**")
+    cameras = autoware = None
+    for _, section in sections:
+        params = (section or {}).get("ros__parameters") or {}
+        if cameras is None and params.get("cameras"):
+            cameras = [str(c) for c in params["cameras"]]
+        if autoware is None and (params.get("autoware") or {}).get("cameras"):
+            autoware = [str(c) for c in params["autoware"]["cameras"]]
+    return cameras, autoware
+
+
 def add_arguments(parser: Any) -> None:
     """Options of `osp remaps`."""
     parser.add_argument("preset", choices=PRESETS, help="remap preset")
+    parser.add_argument("--params", help="params file whose cameras and autoware.cameras to use")
     parser.add_argument(
         "--cameras",
-        default=",".join(DEFAULT_CAMERAS),
-        help="comma-separated camera names, in the node's `cameras` order",
+        help="comma-separated camera names, in the node's `cameras` order (default: the params file's, else "
+        + ",".join(DEFAULT_CAMERAS)
+        + ")",
+    )
+    parser.add_argument(
+        "--autoware-cameras",
+        help="comma-separated cameraN of each camera, in `cameras` order (the parameter autoware.cameras; "
+        "default: the params file's, else " + ",".join(AUTOWARE_CAMERAS) + ")",
     )
     parser.add_argument(
         "--format", choices=("args", "table"), default="args", help="args: `-r from:=to ...`; table: markdown"
@@ -218,12 +283,30 @@ def add_arguments(parser: Any) -> None:
 
 
 def run(args: Any) -> int:
-    """`osp remaps PRESET`: print the preset's remap rules (for `occupancy_node --ros-args ...`)."""
-    rules = preset_remaps(args.preset, [c for c in args.cameras.split(",") if c])
+    """`osp remaps PRESET`: print the preset's remap rules and parameters (for
+    `occupancy_node --ros-args ...`); the camera mapping of autoware goes to stderr too."""
+    import sys
+
+    from_file: tuple[list[str] | None, list[str] | None] = (None, None)
+    if args.params:
+        from_file = params_file_inputs(args.params)
+    cameras = [c for c in args.cameras.split(",") if c] if args.cameras else from_file[0] or list(DEFAULT_CAMERAS)
+    autoware = [c for c in args.autoware_cameras.split(",") if c] if args.autoware_cameras else from_file[1]
+    try:
+        rules = preset_remaps(args.preset, cameras, autoware)
+    except ValueError as exc:
+        print(f"osp remaps: {exc}", file=sys.stderr)
+        return 2
+    params = preset_parameters(args.preset)
+    if args.preset == "autoware":
+        pairs = ", ".join(f"{c} <- {a}" for c, a in autoware_sources(cameras, autoware).items())
+        print(f"# autoware cameras: {pairs}; ego_motion.odom_frame map", file=sys.stderr)
     if args.format == "table":
         print("| node input | topic |\n|---|---|")
         for src, dst in rules:
             print(f"| `{src}` | `{dst}` |")
+        for name, value in params.items():
+            print(f"| parameter `{name}` | `{value}` |")
     else:
-        print(" ".join(remap_args(rules)))
+        print(" ".join(remap_args(rules) + [w for n, v in params.items() for w in ("-p", f"{n}:={v}")]))
     return 0

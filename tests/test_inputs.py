@@ -85,12 +85,31 @@ def test_remapper_resolves_as_rcl_does() -> None:
         rclpy.shutdown(context=ctx)
 
 
-def test_osp_remaps_prints_the_preset(capsys) -> None:
-    assert osp_main(["remaps", "autoware", "--cameras", "CAM_FRONT,CAM_BACK"]) == 0
+def test_osp_remaps_prints_the_preset(capsys, tmp_path) -> None:
+    args = ["remaps", "autoware", "--cameras", "CAM_FRONT,CAM_BACK", "--autoware-cameras", "camera0,camera3"]
+    assert osp_main(args) == 0
+    out = capsys.readouterr()
+    words = out.out.split()
+    assert words[:-2:2] == ["-r"] * 7  # three per camera, then the odometry's, then the preset's parameter
+    assert words[-4:] == ["-r", "~/input/odometry:=/localization/kinematic_state", "-p", "ego_motion.odom_frame:=map"]
+    rules = preset_remaps("autoware", ["CAM_FRONT", "CAM_BACK"], ["camera0", "camera3"])
+    assert [parse_remap(w) for w in words[1:-2:2]] == rules
+    assert ("~/input/CAM_BACK/camera_info", "/sensing/camera/camera3/camera_info") in rules
+    assert out.err == "# autoware cameras: CAM_FRONT <- camera0, CAM_BACK <- camera3; ego_motion.odom_frame map\n"
+    # The default mapping is explicit and covers the default cameras only: two cameras need theirs.
+    assert osp_main(["remaps", "autoware", "--cameras", "CAM_FRONT,CAM_BACK"]) == 2
+    assert "autoware.cameras has 6 entries" in capsys.readouterr().err
+    # A params file's own mapping (a rig whose camera0 looks back) is what the remaps use.
+    params = tmp_path / "p.yaml"
+    cams = ["camera3", "camera1", "camera2", "camera0", "camera4", "camera5"]
+    params.write_text(f"/**:\n  ros__parameters:\n    autoware:\n      cameras: [{', '.join(cams)}]\n")
+    assert osp_main(["remaps", "autoware", "--params", str(params)]) == 0
     words = capsys.readouterr().out.split()
-    assert words[::2] == ["-r"] * 7  # three per camera, then the odometry's
-    assert words[-1] == "~/input/odometry:=/localization/kinematic_state"
-    assert [parse_remap(w) for w in words[1::2]] == preset_remaps("autoware", ["CAM_FRONT", "CAM_BACK"])
+    assert "~/input/CAM_BACK/image/compressed:=/sensing/camera/camera0/image_rect_color/compressed" in words
+    assert "~/input/CAM_FRONT/image:=/sensing/camera/camera3/image_rect_color" in words
+    with pytest.raises(ValueError, match="distinct"):
+        preset_remaps("autoware", ["CAM_FRONT", "CAM_BACK"], ["camera0", "camera0"])
+    assert osp_main(["remaps", "nuscenes"]) == 0 and "-p" not in capsys.readouterr().out.split()
 
 
 # -- transforms -------------------------------------------------------------------------------

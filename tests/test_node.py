@@ -118,7 +118,8 @@ def test_launch_file_arguments_namespace_and_remaps(monkeypatch, tmp_path: Path)
     (node,) = opaque(SimpleNamespace(launch_configurations=config))
     assert type(node).__name__ == "Node" and node.kwargs["executable"] == "occupancy_node"
     assert (node.kwargs["name"], node.kwargs["namespace"]) == ("occ", "perception")
-    assert node.kwargs["parameters"] == [params, {"use_sim_time": True}]
+    # The autoware preset's own parameter after the params file: Autoware localizes map -> base_link.
+    assert node.kwargs["parameters"] == [params, {"ego_motion.odom_frame": "map"}, {"use_sim_time": True}]
     remaps = node.kwargs["remappings"]
     assert remaps[0] == ("~/input/CAM_FRONT/image/compressed", "/front/jpeg")  # the file's rule first: it wins
     assert ("~/input/CAM_BACK/camera_info", "/sensing/camera/camera3/camera_info") in remaps

@@ -303,11 +303,17 @@ def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) ->
         raise ReplayError(f"--remap: {exc}") from None
     cams = [str(c) for c in values["cameras"]]
     if inputs != "auto":
-        return Remapper(explicit + preset_remaps(inputs, cams))
+        try:
+            return Remapper(explicit + preset_remaps(inputs, cams, values.get("autoware.cameras")))
+        except ValueError as exc:
+            raise ReplayError(f"--inputs {inputs}: {exc}") from None
     present = {t for t, info in reader.topics.items() if info.msgcount > 0}
     anchor = str(values["anchor_camera"])
     for preset in ("nuscenes", "autoware", "none"):
-        remapper = Remapper(explicit + preset_remaps(preset, cams))
+        try:
+            remapper = Remapper(explicit + preset_remaps(preset, cams, values.get("autoware.cameras")))
+        except ValueError:  # autoware.cameras does not fit these cameras: not an autoware bag then
+            continue
         ct = camera_topics(anchor, values["image_transport"], remapper.resolve, remapper.expand)
         if ct.image in present:
             return remapper
