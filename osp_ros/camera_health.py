@@ -82,6 +82,11 @@ class CameraHealth:
         """The grace counts from `start` again (an activation); the exclusions stay."""
         self.start = float(start)
 
+    def wake(self, start: float) -> None:
+        """Lazy mode subscribes again: every camera is awaited afresh, with a new grace."""
+        self.start = float(start)
+        self.excluded = frozenset()
+
     def in_grace(self, now: float) -> bool:
         return now - self.start <= self.stale_timeout
 

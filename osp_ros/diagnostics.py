@@ -112,6 +112,7 @@ class NodeCounters:
     last_slow_s: float | None = None  # the time of the last of them
     skipped_lazy: int = 0  # sets lazy mode skipped, since start
     lazy_idle: bool = False  # lazy mode skipped the last set
+    lazy_asleep: bool = False  # lazy mode dropped the image subscriptions (idle)
     end_to_end_s: float | None = None  # last frame, publish time - anchor stamp
     last_missing: Sequence[str] = ()  # cameras the last published frame ran without
     points_published: int = 0  # in the last cloud
@@ -184,7 +185,9 @@ class DiagnosticsBuilder:
             new_bad = max(0, cam.bad_images - self._prev_bad.get(cam.name, 0))  # a restarted counter is no news
             self._prev_bad[cam.name] = cam.bad_images
             level, msg = camera_level(cam, status.stale_timeout, new_bad)
-            if is_silent(cam.age_s, status.stale_timeout):
+            if status.lazy_asleep:  # no images by design: not subscribed
+                level, msg = DiagnosticStatus.OK, "idle (lazy: not subscribed)"
+            elif is_silent(cam.age_s, status.stale_timeout):
                 silent.append(cam.name)
             if level != DiagnosticStatus.OK:
                 cam_problems[cam.name] = msg
@@ -207,7 +210,7 @@ class DiagnosticsBuilder:
     def _summary(self, st: NodeStatus, silent: list[str], cam_problems: dict[str, str]) -> DiagnosticStatus:
         dropped = Counter(st.dropped)
         level, parts = node_level(len(st.cameras), silent, self._problems(st, dropped, silent, cam_problems))
-        msg = node_message(parts, st.lazy_idle, st.frames_processed, st.ego_motion)
+        msg = node_message(parts, st.lazy_idle or st.lazy_asleep, st.frames_processed, st.ego_motion)
         s = DiagnosticStatus(
             level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
         )
@@ -268,6 +271,7 @@ def _summary_values(st: NodeStatus, dropped: Counter) -> list[KeyValue]:
         _kv("max_processing_time_s", f"{st.max_processing_time:g}"),
         _kv("slow_frames", st.slow_frames),
         _kv("sets_skipped_lazy", st.skipped_lazy),
+        _kv("lazy_subscribed", not st.lazy_asleep),
         _kv("extrinsics", st.extrinsics or "n/a"),
         _kv("end_to_end_ms", _ms(st.end_to_end_s)),
         _kv("points_published", st.points_published),

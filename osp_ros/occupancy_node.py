@@ -276,11 +276,10 @@ class _OccupancyCore:
         self._stop = threading.Event()
         self._slot = LatestSlot()
         sensors, service = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        image_type = CompressedImage if s.image_transport == "compressed" else Image
+        self._sensors = sensors
+        self._image_subs = None
+        self._subscribe_images()  # also when lazy: a bad QoS override fails the start; idle drops them
         for cam in self.cameras.values():
-            self._subscribe(
-                image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), sensors
-            )
             self._subscribe(
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
@@ -311,8 +310,50 @@ class _OccupancyCore:
             f"{self.base_frame}"
         )
 
+    def _subscribe_images(self) -> None:
+        """The image subscriptions (lazy mode drops them while idle: `_lazy_gate`)."""
+        image_type = CompressedImage if self.settings.image_transport == "compressed" else Image
+        entities, self._entities = self._entities, []
+        try:
+            for cam in self.cameras.values():
+                cb = lambda m, c=cam.name: self._guarded(self._on_image, c, m)  # noqa: E731
+                self._subscribe(image_type, cam.image_topic, cb, self._sensors)
+        finally:
+            self._image_subs, self._entities = self._entities, entities
+
+    def _unsubscribe_images(self) -> None:
+        for _, sub in self._image_subs or ():
+            self.destroy_subscription(sub)
+        self._image_subs = None
+
+    def _asleep_wanted(self) -> bool:
+        return bool(self.settings.lazy) and not self._in_demand()
+
+    def _lazy_gate(self, now: float) -> bool:
+        """lazy: image subscriptions only while someone takes the cloud or queried within
+        lazy_timeout (image_proc's way: idle streams cross no DDS and are not decoded);
+        True while asleep. On waking the cameras' grace starts over, so the first set waits
+        for every camera instead of running without those that were quiet while asleep."""
+        asleep = self._asleep_wanted()
+        if asleep and self._image_subs is not None:
+            self._unsubscribe_images()
+            with self._sync_lock:
+                self.collector.clear()
+            self.get_logger().info("lazy: no cloud subscriber and no query: image subscriptions dropped")
+        elif not asleep and self._image_subs is None:
+            self._health.wake(now)
+            with self._sync_lock:
+                self.collector.set_required(self.cameras)
+            self._subscribe_images()
+            self.get_logger().info("lazy: a cloud subscriber or a query: image subscriptions back")
+        with self._stats_lock:
+            self._counters.lazy_asleep = self._image_subs is None
+        return self._image_subs is None
+
     def _deactivate(self) -> None:
         """Undo `_activate`: no inputs, no service, no timers, the worker stopped."""
+        if getattr(self, "_image_subs", None) is not None:
+            self._unsubscribe_images()
         for kind, handle in reversed(self._entities):
             getattr(self, f"destroy_{kind}")(handle)
         self._entities = []
@@ -440,6 +481,8 @@ class _OccupancyCore:
             self.get_logger().warning(decision[1])
         elif decision:
             self.get_logger().info(decision[1])
+        if self._lazy_gate(now):
+            return  # asleep: no images, so no staleness to judge
         update = self._health.update(self._camera_states(now), now)
         if update is None:
             return  # start-up grace: every camera gets its chance to appear

@@ -320,7 +320,8 @@ PARAMS: tuple[ParamSpec, ...] = (
         "lazy",
         False,
         "Skip inference while the cloud has no subscriber and no ~/query_points request came within "
-        "lazy_timeout (skipped sets are counted in diagnostics).",
+        "lazy_timeout (skipped sets are counted in diagnostics); the image subscriptions are dropped meanwhile and "
+        "come back with a subscriber or a query.",
     ),
     ParamSpec(
         "lazy_timeout",

@@ -187,6 +187,10 @@ class SetCollector:
         """Forget all buffered frames and pending sets (counted as a reset)."""
         self._reset()
 
+    def clear(self) -> None:
+        """Forget all buffered frames and pending sets, not counted (lazy mode going idle)."""
+        self._clear()
+
     # -- internals -------------------------------------------------------------------------
     def _reset(self) -> None:
         if self._pending:

@@ -280,6 +280,46 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
         node.destroy_node()
 
 
+def test_lazy_mode_drops_the_image_subscriptions_while_idle(graph: Graph, checkpoint: Path) -> None:
+    args = ["--ros-args", *remap_args(preset_remaps("nuscenes", CAMERA_NAMES))]
+    node = OccupancyNode(
+        context=graph.ctx,
+        namespace=NS,
+        cli_args=args,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml", lazy=True, lazy_timeout=0.5),
+    )
+    graph.add(node)
+    image, info = nuscenes_image_topic("CAM_BACK"), "/CAM_BACK/camera_info"
+    try:
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "the image subscription dropped")
+        assert graph.subscriptions_of(info) == 1  # CameraInfo stays: small, and the intrinsics stay fresh
+        _feed_infos(node, graph)
+        st = _live(node.node_status())
+        assert st.lazy_asleep and st.frames_processed == 0
+        report = DiagnosticsBuilder().build(st)
+        assert [s.level for s in report.status] == [DiagnosticStatus.OK] * 7, [s.message for s in report.status]
+        assert report.status[0].message == "idle (lazy: not subscribed)"
+        assert report.status[-1].message.startswith("idle (lazy")
+        values = {kv.key: kv.value for kv in report.status[-1].values}
+        assert values["lazy_subscribed"] == "False"
+
+        graph.listen(f"{NS}/occupancy_node/occupancy")  # a subscriber wakes it
+        wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "the image subscription back")
+        graph.publish_until(lambda: graph.clouds, 0, 120.0, "a cloud after waking")
+        st = node.node_status()
+        assert not st.lazy_asleep and list(st.last_missing) == []  # the first set after waking: all six
+        graph.unlisten()
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped again")
+
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
+        assert resp.success, resp.message
+        wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "back for the query")
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped after lazy_timeout")
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
 def test_a_frame_over_the_processing_budget_makes_diagnostics_warn(graph: Graph, checkpoint: Path) -> None:
     node = OccupancyNode(
         context=graph.ctx,
