@@ -41,7 +41,7 @@
       source: auto                                 # auto (tf, else odometry, else none) | tf | odometry | none
       odom_frame: odom                             # /tf lookups: odom_frame -> base_frame at each stamp
       max_extrapolation: 0.1                       # s past a source's newest sample: beyond, it is stale
-      wait: 0.05                                   # s (wall) a set waits for motion to reach its last image
+      wait: 0.05                                   # s (node clock) a set waits for motion to reach its last image
     model:
       checkpoint: ""                               # "" = the shipped model
       device: cpu                                  # cpu | cuda

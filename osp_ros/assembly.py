@@ -309,11 +309,12 @@ def intrinsics_from_info(pipeline: Any, camera: str, msg: Any, rectified: bool) 
     return pipeline.set_intrinsics(camera, k, size, None if rectified else camera_info_distortion(msg))
 
 
-def motion_wait(pipeline: Any, frame_set: FrameSet, wait_s: float) -> None:
-    """Wait (at most wait_s wall seconds) until the pipeline's motion source reaches the set's
-    last image stamp; a set never waits longer, and runs with what there is then."""
+def motion_wait(pipeline: Any, frame_set: FrameSet, wait_s: float, clock_ns: Any = None) -> None:
+    """Wait (at most wait_s seconds of `clock_ns`, the node's clock; None: wall) until the
+    pipeline's motion source reaches the set's last image stamp; a set never waits longer,
+    and runs with what there is then."""
     if pipeline.motion is not None and wait_s > 0:
-        pipeline.motion.wait_for(max(f.stamp_ns for f in frame_set.frames.values()), wait_s)
+        pipeline.motion.wait_for(max(f.stamp_ns for f in frame_set.frames.values()), wait_s, clock_ns)
 
 
 def no_extrinsics_reason(pipeline: Any, frame_set: FrameSet) -> str | None:

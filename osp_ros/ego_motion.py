@@ -69,6 +69,8 @@ __all__ = [
 ]
 
 MODES = ("auto", "tf", "odometry", "none")
+WALL_CAP_S = 1.0  # the longest wall time a wait on a node clock that does not run may take
+CLOCK_POLL_S = 0.005  # how often such a wait looks at the clock (it may run faster than the wall)
 
 
 class MotionUnavailable(LookupError):
@@ -277,20 +279,32 @@ class EgoMotion:
             return ""
         return ", ".join(s.missing() for s in self.sources) or "no source"
 
-    def wait_for(self, stamp_ns: int, timeout_s: float) -> bool:
-        """Wait (wall time, at most timeout_s) until some source has samples around stamp_ns;
-        returns whether one has. No wait when no source has any data."""
-        deadline = time.monotonic() + max(0.0, timeout_s)
+    def wait_for(self, stamp_ns: int, timeout_s: float, clock_ns: Callable[[], int] | None = None) -> bool:
+        """Wait at most timeout_s until some source has samples around stamp_ns; returns
+        whether one has. No wait when no source has any data.
+
+        With `clock_ns` (the node's clock: sim time under a bag) the timeout is on that clock,
+        as tf2's are: a bag played at 2x waits half the wall time. A clock that stands still
+        (a paused bag) ends the wait after 10 x timeout_s, at most WALL_CAP_S, wall seconds; a
+        clock at 0 (sim time before any /clock) means wall time."""
+        timeout_s = max(0.0, timeout_s)
+        start_ns = clock_ns() if clock_ns is not None else 0
+        if start_ns <= 0:  # no clock, or sim time before any /clock: the wall it is
+            clock_ns = None
+        cap = timeout_s if clock_ns is None else min(10 * timeout_s, WALL_CAP_S)
+        wall_deadline = time.monotonic() + cap
+        deadline_ns = None if clock_ns is None else start_ns + int(round(timeout_s * 1e9))
         with self._cond:
             while True:
                 if not self.has_data():
                     return False
                 if any(s.covers(stamp_ns) for s in self.sources):
                     return True
-                left = deadline - time.monotonic()
-                if left <= 0:
+                now = time.monotonic()
+                if now >= wall_deadline or (deadline_ns is not None and clock_ns() >= deadline_ns):
                     return False
-                self._cond.wait(left)
+                left = wall_deadline - now
+                self._cond.wait(left if deadline_ns is None else min(left, CLOCK_POLL_S))
 
     def compensation(self, anchor_ns: int, stamps: Mapping[str, int]) -> Compensation:
         """The motions of a set (camera -> image stamp) to its anchor stamp, from the first

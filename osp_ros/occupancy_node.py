@@ -272,6 +272,7 @@ class _OccupancyCore:
         """Subscriptions, service, timers and the inference thread."""
         s = self.settings
         self._start = time.monotonic()  # the start-up grace counts from here
+        self._clock_start_ns = self._clock_ns()  # extrinsics_wait counts on the node's clock
         self._health.restart(self._start)
         self._stop = threading.Event()
         self._slot = LatestSlot()
@@ -309,6 +310,20 @@ class _OccupancyCore:
             f"{first.info_topic}), anchor {s.anchor_camera}, cloud on {self.cloud_pub.topic_name} in "
             f"{self.base_frame}"
         )
+
+    def _clock_ns(self) -> int:
+        """The node's clock (ROS time: /clock under use_sim_time), ns."""
+        return self.get_clock().now().nanoseconds
+
+    def _elapsed(self, now: float) -> float:
+        """Seconds since activation on the node's clock, as tf2 counts its timeouts (a bag at
+        2x: twice the wall's pace); wall seconds without such a clock (sim time before the
+        first /clock, which then starts the count) or after it jumped back."""
+        clock = self._clock_ns()
+        if self._clock_start_ns <= 0 < clock:  # the first /clock since activation: count from it
+            self._clock_start_ns = clock
+        ran = clock - self._clock_start_ns
+        return ran / 1e9 if clock > 0 and ran >= 0 else now - self._start
 
     def _subscribe_images(self) -> None:
         """The image subscriptions (lazy mode drops them while idle: `_lazy_gate`)."""
@@ -476,7 +491,7 @@ class _OccupancyCore:
     def _housekeeping(self) -> None:
         """The extrinsics source (auto), and which cameras a set needs once the grace is over."""
         now = time.monotonic()
-        decision = self.extrinsics.decide(now - self._start)
+        decision = self.extrinsics.decide(self._elapsed(now))
         if decision and decision[0]:  # two call sites: rclpy fixes a call site's severity
             self.get_logger().warning(decision[1])
         elif decision:
@@ -542,7 +557,7 @@ class _OccupancyCore:
             self._counters.skipped_lazy += idle
         if idle:
             return
-        assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait)
+        assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait, self._clock_ns)
         try:
             result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
         except Cancelled:

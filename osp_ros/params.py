@@ -239,7 +239,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "ego_motion.wait",
         0.05,
-        "Wall seconds the inference thread waits for a motion source to reach a set's last image stamp before "
+        "Seconds of the node's clock (sim time under a bag, as tf2's timeouts) the inference thread waits for a "
+        "motion source to reach a set's last image stamp before "
         "it runs the set with what there is (never longer).",
         True,
         range=(0.0, 5.0),

@@ -366,3 +366,63 @@ def test_query_points_are_answered_in_the_requests_frame(graph: Graph, checkpoin
         assert bad.message.startswith("frame_id 'nowhere': TF cannot reach it from 'base_link' at 1000.000000000 s")
     finally:
         node.destroy_node()
+
+
+def test_waits_run_on_the_nodes_clock(graph: Graph, checkpoint: Path, monkeypatch) -> None:
+    """tf2's semantics: extrinsics_wait and ego_motion.wait count on the node's clock (sim time
+    under a bag), not on the wall: a clock running fast ends them sooner in wall terms."""
+    from osp_ros import ego_motion
+    from osp_ros.ego_motion import EgoMotion, OdometryMotion
+
+    calib = REPO / "config" / "calibration_nuscenes.yaml"
+    node = OccupancyNode(
+        context=graph.ctx,
+        namespace=NS,
+        parameter_overrides=_overrides(checkpoint, calibration_file=str(calib), extrinsics_wait=5.0),
+    )
+    try:
+        clock = [100 * 10**9]
+        monkeypatch.setattr(node, "_clock_ns", lambda: clock[0])
+        node._clock_start_ns = clock[0]
+        node._housekeeping()
+        assert node.extrinsics.choice is None  # 0 s of the node's clock
+        clock[0] += 6 * 10**9  # six seconds of sim time pass (a bag played fast): the wall barely moved
+        node._housekeeping()
+        assert node.extrinsics.choice == "yaml"
+    finally:
+        node.destroy_node()
+
+    # ego_motion.wait: each wait on the condition is short (the clock is polled), and the wait
+    # ends when the node's clock, not the wall, has run timeout_s.
+    motion = EgoMotion("auto", odometry=OdometryMotion("/odom", "base_link"))
+    for msg in frames.odometry(0):
+        motion.add_odometry(msg)  # samples of frame 0: frame 50 is not covered
+    fake = {"clock": 10**9, "wall": 0.0}
+    waits: list[float] = []
+
+    def wait(timeout: float) -> bool:
+        waits.append(timeout)
+        fake["clock"] += 20_000_000  # the node's clock runs 20 ms per wait ...
+        fake["wall"] += 0.001  # ... while the wall runs 1 ms
+        return False
+
+    monkeypatch.setattr(motion._cond, "wait", wait)
+    monkeypatch.setattr(ego_motion.time, "monotonic", lambda: fake["wall"])
+    far = frames.T0_NS + 50 * frames.PERIOD_NS
+    assert motion.wait_for(far, 0.05, clock_ns=lambda: fake["clock"]) is False
+    assert len(waits) == 3 and max(waits) <= ego_motion.CLOCK_POLL_S  # 60 ms of clock, 3 ms of wall
+    waits.clear()
+    # A clock that does not run (paused sim time): the wall cap ends it.
+    fake["wall"] = 0.0
+
+    def wall_only(timeout: float) -> bool:
+        waits.append(timeout)
+        fake["wall"] += timeout
+        return False
+
+    monkeypatch.setattr(motion._cond, "wait", wall_only)
+    assert motion.wait_for(far, 0.05, clock_ns=lambda: 7) is False
+    assert fake["wall"] == pytest.approx(min(0.5, ego_motion.WALL_CAP_S), abs=0.01)  # 10 x timeout, capped
+    fake["wall"] = 0.0
+    assert motion.wait_for(far, 0.05, clock_ns=lambda: 0) is False  # no /clock yet: wall time
+    assert fake["wall"] == pytest.approx(0.05, abs=1e-9)
