@@ -430,6 +430,7 @@ class _OccupancyCore:
     def _on_info(self, camera: str, msg: CameraInfo) -> None:
         cam = self.cameras[camera]
         rectified = self.settings.images_rectified
+        before = self.pipeline.intrinsics(camera)
         try:
             changed = assembly.intrinsics_from_info(self.pipeline, camera, msg, rectified)
         except ValueError as exc:
@@ -440,7 +441,14 @@ class _OccupancyCore:
         frame = norm_frame(msg.header.frame_id)
         if frame and self.extrinsics.set_camera_frame(camera, frame):
             self.get_logger().debug(f"{camera}: frame {frame!r}")
-        if changed:
+        if changed and before is not None:  # a zoom, a re-calibration: taken from the next set on
+            k, (h, w) = self.pipeline.intrinsics(camera)
+            self._cam_log[camera].info(
+                f"intrinsics changed at run time: fx {before[0][0, 0]:.2f} -> {k[0, 0]:.2f}, "
+                f"{before[1][1]}x{before[1][0]} -> {w}x{h} images",
+                throttle_duration_sec=LOG_THROTTLE,
+            )
+        elif changed:
             how = "undistorted with D" if self.pipeline.undistorts(camera) else ("P" if rectified else "K")
             self.get_logger().debug(f"{camera}: intrinsics ({how}) for {msg.width}x{msg.height} images")
 
