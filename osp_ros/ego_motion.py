@@ -69,7 +69,7 @@ __all__ = [
 ]
 
 MODES = ("auto", "tf", "odometry", "none")
-WALL_CAP_S = 1.0  # the longest wall time a wait on a node clock that does not run may take
+WALL_CAP_S = 1.0  # the longest wall time a wait on the node's clock may take (a paused bag)
 CLOCK_POLL_S = 0.005  # how often such a wait looks at the clock (it may run faster than the wall)
 
 
@@ -284,8 +284,8 @@ class EgoMotion:
         whether one has. No wait when no source has any data.
 
         With `clock_ns` (the node's clock: sim time under a bag) the timeout is on that clock,
-        as tf2's are: a bag played at 2x waits half the wall time. A clock that stands still
-        (a paused bag) ends the wait after 10 x timeout_s, at most WALL_CAP_S, wall seconds; a
+        as tf2's are: a bag played at 2x waits half the wall time. In wall time the wait is
+        never longer than 10 x timeout_s nor WALL_CAP_S (a paused bag cannot hold a set); a
         clock at 0 (sim time before any /clock) means wall time."""
         timeout_s = max(0.0, timeout_s)
         start_ns = clock_ns() if clock_ns is not None else 0

@@ -5,7 +5,8 @@
 Contract (node `occupancy_node`; private names follow its namespace; README, "The node"):
     subscribes  ~/input/<camera>/image[/compressed], ~/input/<camera>/camera_info,
                 /tf_static, /tf, ~/input/odometry
-    publishes   ~/occupancy (PointCloud2 in base_frame, the anchor image's stamp), /diagnostics
+    publishes   ~/occupancy (PointCloud2 in output_frame, default base_frame, the anchor image's
+                stamp), /diagnostics
     serves      ~/query_points (osp_interfaces/srv/QueryPoints)
     exits       1 on a start-up error (parameters, QoS overrides, calibration, checkpoint);
                 0 on SIGINT/SIGTERM, also during start-up

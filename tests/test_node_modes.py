@@ -291,8 +291,10 @@ def test_lazy_mode_drops_the_image_subscriptions_while_idle(graph: Graph, checkp
     graph.add(node)
     image, info = nuscenes_image_topic("CAM_BACK"), "/CAM_BACK/camera_info"
     try:
+        wait_until(lambda: node.node_status().lazy_asleep, 30.0, "lazy mode asleep")
+        wait_until(lambda: graph.subscriptions_of(info) == 1, 30.0, "the CameraInfo subscription")
+        # The graph sees no image subscription while CameraInfo's stays (small; the intrinsics stay fresh).
         wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "the image subscription dropped")
-        assert graph.subscriptions_of(info) == 1  # CameraInfo stays: small, and the intrinsics stay fresh
         _feed_infos(node, graph)
         st = _live(node.node_status())
         assert st.lazy_asleep and st.frames_processed == 0

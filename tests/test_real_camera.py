@@ -252,8 +252,10 @@ def test_the_node_on_the_played_1600x900_bag_equals_replay(rig) -> None:
             )
         wait_until(lambda: "ready:" in read_text(node_log) or procs[0].poll() is not None, 120, "node ready")
         assert procs[0].poll() is None, logs()
-        # /tf too: the node compensates the ego motion as replay does (each camera at the anchor stamp).
-        topics = [*CAMERA_TOPICS, "/tf"]
+        # /tf too: the node compensates the ego motion as replay does (each camera at the anchor stamp);
+        # /tf_static: the extrinsics, as replay takes them (extrinsics_wait counts the bag's clock, played
+        # at 0.1x: without /tf_static the node would wait 20 s of wall time before the calibration_file).
+        topics = [*CAMERA_TOPICS, "/tf", "/tf_static"]
         play_cmd = [sys.executable, "-m", "osp_ros.cli", "play", str(bag), "--rate", "0.1", "--topics", *topics]
         with open(play_log, "wb") as f:
             procs.append(
