@@ -32,10 +32,10 @@
     stale_timeout: 1.0                             # s without images: camera stale, WARN, not used
     # -- calibration and model (ro) --
     extrinsics_source: auto                        # tf (/tf_static) | yaml (calibration_file) | auto
-    extrinsics_wait: 2.0                           # s auto waits for /tf_static to reach every camera
-    calibration_file: ""                           # "" = installed config/calibration_nuscenes.yaml
+    extrinsics_wait: 2.0                           # s auto waits for /tf_static before your calibration_file
+    calibration_file: ""                           # "": auto waits for /tf_static; yaml: the shipped nuScenes file
     base_frame: base_link                          # the calibration's base_frame / the TF target frame
-    output_frame: ''                               # '' = base_frame; else the cloud is moved there through TF
+    output_frame: ""                               # "" = base_frame; else the cloud is moved there through TF
     # -- ego motion (ro): each camera moved to the anchor image's stamp --
     ego_motion:
       source: auto                                 # auto (tf, else odometry, else none) | tf | odometry | none

@@ -10,13 +10,15 @@ Semantics worth knowing:
   layer); a value in (0, 1] is the paper's gated inference: a point whose max softmax
   reaches it after a layer keeps that layer's prediction (paper: 0.9).
 - `min_confidence`: published points below it are dropped (0.0 keeps all).
-- `calibration_file` '' = the installed config/calibration_nuscenes.yaml;
+- `calibration_file` '' = none for auto (it waits for /tf_static), the installed
+  config/calibration_nuscenes.yaml for extrinsics_source yaml;
   `model.checkpoint` '' = the shipped model (osp_model.shipped).
 - `base_frame` must be the calibration's base frame (yaml) or the TF frame the cameras'
-  frames are looked up in (tf); the cloud is published in it and the query service accepts
-  points in it (or with an empty frame_id).
-- `extrinsics_source`: auto (default) takes /tf_static when it reaches every camera's frame
-  (named by its CameraInfo header.frame_id) within `extrinsics_wait`, else calibration_file.
+  frames are looked up in (tf); the model predicts in it. The cloud is published in
+  `output_frame` ('' = base_frame) and queries are answered in their own frame, both through TF.
+- `extrinsics_source`: auto (default) takes /tf_static as soon as it reaches every camera's
+  frame (named by its CameraInfo header.frame_id); before that, after `extrinsics_wait`, the
+  calibration_file you gave, never the shipped nuScenes one.
 - `images_rectified`: true projects with CameraInfo P; false with K, undistorting with D.
 - `class_names` is declared read-only beside these (the model's classes, index = label; its
   value cannot be overridden): consumers read it with `ros2 param get`.
@@ -194,7 +196,7 @@ PARAMS: tuple[ParamSpec, ...] = (
         "calibration_file",
         "",
         "Camera-to-base extrinsics YAML (osp_ros/calibration.py format) for extrinsics_source yaml or auto; "
-        "'' = the installed config/calibration_nuscenes.yaml.",
+        "'' = none for auto (it waits for /tf_static), the installed config/calibration_nuscenes.yaml for yaml.",
         True,
     ),
     ParamSpec(
