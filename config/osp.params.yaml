@@ -14,6 +14,8 @@
   ros__parameters:
     # -- inputs (ro) --
     cameras: [CAM_FRONT, CAM_FRONT_RIGHT, CAM_FRONT_LEFT, CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT]
+    autoware:                                      # inputs:=autoware: /sensing/camera/<cameraN> of each camera,
+      cameras: [camera0, camera1, camera2, camera3, camera4, camera5]   # in `cameras` order (explicit: it matters)
     anchor_camera: CAM_FRONT                       # its frames open a set; the cloud has its stamp
     image_transport: compressed                    # compressed (CompressedImage) | raw (Image)
     images_rectified: true                         # true: project with P; false: K, undistort with D
@@ -30,15 +32,16 @@
     stale_timeout: 1.0                             # s without images: camera stale, WARN, not used
     # -- calibration and model (ro) --
     extrinsics_source: auto                        # tf (/tf_static) | yaml (calibration_file) | auto
-    extrinsics_wait: 2.0                           # s auto waits for /tf_static to reach every camera
-    calibration_file: ""                           # "" = installed config/calibration_nuscenes.yaml
+    extrinsics_wait: 2.0                           # s auto waits for /tf_static before your calibration_file
+    calibration_file: ""                           # "": auto waits for /tf_static; yaml: the shipped nuScenes file
     base_frame: base_link                          # the calibration's base_frame / the TF target frame
+    output_frame: ""                               # "" = base_frame; else the cloud is moved there through TF
     # -- ego motion (ro): each camera moved to the anchor image's stamp --
     ego_motion:
       source: auto                                 # auto (tf, else odometry, else none) | tf | odometry | none
       odom_frame: odom                             # /tf lookups: odom_frame -> base_frame at each stamp
       max_extrapolation: 0.1                       # s past a source's newest sample: beyond, it is stale
-      wait: 0.05                                   # s (wall) a set waits for motion to reach its last image
+      wait: 0.05                                   # s (node clock) a set waits for motion to reach its last image
     model:
       checkpoint: ""                               # "" = the shipped model
       device: cpu                                  # cpu | cuda

@@ -1,7 +1,8 @@
 """diagnostic_msgs content from the node's statistics (pure: messages only, no rclpy).
 
 One DiagnosticStatus per camera (`<node>: camera <NAME>`) and one for the whole node
-(`<node>: occupancy`). Levels:
+(`<node>: occupancy`), `<node>` being the node's fully qualified name (e.g.
+/perception/occupancy_node), so that two instances never share a status name. Levels:
 
 camera   OK     images arrive (age <= stale_timeout), CameraInfo is valid, extrinsics known
          WARN   no image yet, stale (no image for more than stale_timeout), no valid
@@ -14,6 +15,9 @@ node     ERROR  every camera stale or silent (nothing can be predicted)
                 (naming its time), the last frame ran degraded (fewer cameras), or it ran
                 without ego-motion compensation although a motion source was asked for or
                 has data (stale, missing: "no ego-motion compensation (<why>)")
+                Also WARN while they last: cameras waiting for /tf_static (naming their
+                frames), a calibration_file in use that /tf_static contradicts (m, deg per
+                camera), a camera frame that does not look like an optical frame.
          OK     otherwise (also while lazy mode idles: "idle (lazy ...)"); "no ego-motion
                 compensation" is added when the node has no motion source at all
 
@@ -108,6 +112,7 @@ class NodeCounters:
     last_slow_s: float | None = None  # the time of the last of them
     skipped_lazy: int = 0  # sets lazy mode skipped, since start
     lazy_idle: bool = False  # lazy mode skipped the last set
+    lazy_asleep: bool = False  # lazy mode dropped the image subscriptions (idle)
     end_to_end_s: float | None = None  # last frame, publish time - anchor stamp
     last_missing: Sequence[str] = ()  # cameras the last published frame ran without
     points_published: int = 0  # in the last cloud
@@ -131,6 +136,7 @@ class NodeStatus(NodeCounters):
     resets: int = 0  # clock jumps back
     max_processing_time: float = 0.0  # the budget (0 = none)
     extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
+    geometry: Sequence[str] = ()  # frame problems that last (waiting for TF, YAML vs TF, not optical)
 
     @classmethod
     def from_counters(cls, counters: NodeCounters, **rest: Any) -> NodeStatus:
@@ -179,7 +185,9 @@ class DiagnosticsBuilder:
             new_bad = max(0, cam.bad_images - self._prev_bad.get(cam.name, 0))  # a restarted counter is no news
             self._prev_bad[cam.name] = cam.bad_images
             level, msg = camera_level(cam, status.stale_timeout, new_bad)
-            if is_silent(cam.age_s, status.stale_timeout):
+            if status.lazy_asleep:  # no images by design: not subscribed
+                level, msg = DiagnosticStatus.OK, "idle (lazy: not subscribed)"
+            elif is_silent(cam.age_s, status.stale_timeout):
                 silent.append(cam.name)
             if level != DiagnosticStatus.OK:
                 cam_problems[cam.name] = msg
@@ -202,7 +210,7 @@ class DiagnosticsBuilder:
     def _summary(self, st: NodeStatus, silent: list[str], cam_problems: dict[str, str]) -> DiagnosticStatus:
         dropped = Counter(st.dropped)
         level, parts = node_level(len(st.cameras), silent, self._problems(st, dropped, silent, cam_problems))
-        msg = node_message(parts, st.lazy_idle, st.frames_processed, st.ego_motion)
+        msg = node_message(parts, st.lazy_idle or st.lazy_asleep, st.frames_processed, st.ego_motion)
         s = DiagnosticStatus(
             level=level, name=f"{self.node_name}: occupancy", message=msg, hardware_id=self.hardware_id
         )
@@ -245,6 +253,7 @@ class DiagnosticsBuilder:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
         if st.ego_motion_reason:
             parts.append(f"no ego-motion compensation ({st.ego_motion_reason})")
+        parts.extend(st.geometry)  # WARN while they last, not as news once
         return parts
 
 
@@ -262,6 +271,7 @@ def _summary_values(st: NodeStatus, dropped: Counter) -> list[KeyValue]:
         _kv("max_processing_time_s", f"{st.max_processing_time:g}"),
         _kv("slow_frames", st.slow_frames),
         _kv("sets_skipped_lazy", st.skipped_lazy),
+        _kv("lazy_subscribed", not st.lazy_asleep),
         _kv("extrinsics", st.extrinsics or "n/a"),
         _kv("end_to_end_ms", _ms(st.end_to_end_s)),
         _kv("points_published", st.points_published),

@@ -5,7 +5,8 @@
 Contract (node `occupancy_node`; private names follow its namespace; README, "The node"):
     subscribes  ~/input/<camera>/image[/compressed], ~/input/<camera>/camera_info,
                 /tf_static, /tf, ~/input/odometry
-    publishes   ~/occupancy (PointCloud2 in base_frame, the anchor image's stamp), /diagnostics
+    publishes   ~/occupancy (PointCloud2 in output_frame, default base_frame, the anchor image's
+                stamp), /diagnostics
     serves      ~/query_points (osp_interfaces/srv/QueryPoints)
     exits       1 on a start-up error (parameters, QoS overrides, calibration, checkpoint);
                 0 on SIGINT/SIGTERM, also during start-up
@@ -54,17 +55,17 @@ from .calibration import CalibrationError, YamlExtrinsics
 from .camera_health import CameraHealth, CameraState
 from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
-from .extrinsics import NodeExtrinsics
+from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
 from .process_tuning import set_torch_threads, tune_process
-from .query import QueryError, query_points_from_request
+from .query import QueryError, query_points_from_request, request_frame
 from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
 from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
-from .transforms import norm_frame
+from .transforms import norm_frame, transform_points
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
 
@@ -166,7 +167,7 @@ class _OccupancyCore:
             f"({spec.count} points before selection)"
         )
         self._reset_stats()
-        self._diag = DiagnosticsBuilder(self.get_name())
+        self._diag = DiagnosticsBuilder(self.get_fully_qualified_name())  # two namespaces never collide
         try:
             self.cloud_pub = self._create_cloud_publisher(
                 PointCloud2,
@@ -176,7 +177,10 @@ class _OccupancyCore:
             )
         except _QOS_ERRORS as exc:
             raise StartupError(f"qos_overrides of {self.resolve_topic_name(CLOUD_NAME)}: {exc}") from None
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.diag_pub = self._create_diagnostics_publisher()
+
+    def _create_diagnostics_publisher(self) -> Any:
+        return self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _create_cloud_publisher(self, *args: Any, **kwargs: Any) -> Any:
         return self.create_publisher(*args, **kwargs)
@@ -184,21 +188,25 @@ class _OccupancyCore:
     def _build_extrinsics(self, v: dict[str, Any]) -> NodeExtrinsics:
         mode, cams = self.settings.extrinsics_source, list(self.settings.cameras)
         yaml_ext = None
-        if mode != "tf":
-            path = v["calibration_file"] or str(default_calibration_file())
+        # auto never falls back to the shipped nuScenes file on its own: only a file the user
+        # named is a calibration to trust; `yaml` with '' is the user asking for the shipped one.
+        path = v["calibration_file"] or (str(default_calibration_file()) if mode == "yaml" else "")
+        if mode != "tf" and path:
             try:
                 yaml_ext = YamlExtrinsics(path)
                 assembly.camera_frames(v, yaml_ext)  # base_frame and every camera in the file
             except (CalibrationError, OSError, assembly.ConfigError) as exc:
-                if mode == "yaml":
-                    raise assembly.ConfigError(f"calibration_file: {exc}") from None
-                self.get_logger().warning(f"extrinsics_source auto: no calibration_file to fall back on ({exc})")
-                yaml_ext = None
+                raise assembly.ConfigError(f"calibration_file: {exc}") from None
         ext = NodeExtrinsics(mode, self.base_frame, cams, yaml_ext, self.settings.extrinsics_wait)
         if mode == "yaml":
             self.get_logger().info(f"extrinsics from {yaml_ext.path} (extrinsics_source yaml)")
         elif mode == "tf":
             self.get_logger().info(f"extrinsics from /tf_static in {self.base_frame} (extrinsics_source tf)")
+        elif yaml_ext is None:
+            self.get_logger().info(
+                f"extrinsics_source auto without calibration_file: waiting for /tf_static to reach every camera's "
+                f"frame from {self.base_frame} (no set runs before)"
+            )
         return ext
 
     def _build_motion(self, v: dict[str, Any]) -> Any:
@@ -235,6 +243,7 @@ class _OccupancyCore:
         self._resets_seen = 0
         self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
+        self._geometry_logged: set[str] = set()
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
     # -- activate / deactivate ---------------------------------------------------------------------
@@ -264,24 +273,24 @@ class _OccupancyCore:
         """Subscriptions, service, timers and the inference thread."""
         s = self.settings
         self._start = time.monotonic()  # the start-up grace counts from here
+        self._clock_start_ns = self._clock_ns()  # extrinsics_wait counts on the node's clock
         self._health.restart(self._start)
         self._stop = threading.Event()
         self._slot = LatestSlot()
         sensors, service = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        image_type = CompressedImage if s.image_transport == "compressed" else Image
+        self._sensors = sensors
+        self._image_subs = None
+        self._subscribe_images()  # also when lazy: a bad QoS override fails the start; idle drops them
         for cam in self.cameras.values():
-            self._subscribe(
-                image_type, cam.image_topic, lambda m, c=cam.name: self._guarded(self._on_image, c, m), sensors
-            )
             self._subscribe(
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
         motion = s.ego_motion_source
-        if s.extrinsics_source != "yaml" or motion != "none":  # the motion's frames in between, too
+        if s.extrinsics_source != "yaml" or motion != "none" or s.output_frame != s.base_frame:
             cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
-        if motion in ("auto", "tf"):
+        if motion in ("auto", "tf") or s.output_frame != s.base_frame:  # /tf: the ego's motion, output_frame
             cb = lambda m: self._guarded(self._on_tf, m)  # noqa: E731
             sub = self.create_subscription(TFMessage, "/tf", cb, TF_QOS, callback_group=sensors)
             self._entities.append(("subscription", sub))
@@ -303,8 +312,64 @@ class _OccupancyCore:
             f"{self.base_frame}"
         )
 
+    def _clock_ns(self) -> int:
+        """The node's clock (ROS time: /clock under use_sim_time), ns."""
+        return self.get_clock().now().nanoseconds
+
+    def _elapsed(self, now: float) -> float:
+        """Seconds since activation on the node's clock, as tf2 counts its timeouts (a bag at
+        2x: twice the wall's pace); wall seconds without such a clock (sim time before the
+        first /clock, which then starts the count) or after it jumped back."""
+        clock = self._clock_ns()
+        if self._clock_start_ns <= 0 < clock:  # the first /clock since activation: count from it
+            self._clock_start_ns = clock
+        ran = clock - self._clock_start_ns
+        return ran / 1e9 if clock > 0 and ran >= 0 else now - self._start
+
+    def _subscribe_images(self) -> None:
+        """The image subscriptions (lazy mode drops them while idle: `_lazy_gate`)."""
+        image_type = CompressedImage if self.settings.image_transport == "compressed" else Image
+        entities, self._entities = self._entities, []
+        try:
+            for cam in self.cameras.values():
+                cb = lambda m, c=cam.name: self._guarded(self._on_image, c, m)  # noqa: E731
+                self._subscribe(image_type, cam.image_topic, cb, self._sensors)
+        finally:
+            self._image_subs, self._entities = self._entities, entities
+
+    def _unsubscribe_images(self) -> None:
+        for _, sub in self._image_subs or ():
+            self.destroy_subscription(sub)
+        self._image_subs = None
+
+    def _asleep_wanted(self) -> bool:
+        return bool(self.settings.lazy) and not self._in_demand()
+
+    def _lazy_gate(self, now: float) -> bool:
+        """lazy: image subscriptions only while someone takes the cloud or queried within
+        lazy_timeout (image_proc's way: idle streams cross no DDS and are not decoded);
+        True while asleep. On waking the cameras' grace starts over, so the first set waits
+        for every camera instead of running without those that were quiet while asleep."""
+        asleep = self._asleep_wanted()
+        if asleep and self._image_subs is not None:
+            self._unsubscribe_images()
+            with self._sync_lock:
+                self.collector.clear()
+            self.get_logger().info("lazy: no cloud subscriber and no query: image subscriptions dropped")
+        elif not asleep and self._image_subs is None:
+            self._health.wake(now)
+            with self._sync_lock:
+                self.collector.set_required(self.cameras)
+            self._subscribe_images()
+            self.get_logger().info("lazy: a cloud subscriber or a query: image subscriptions back")
+        with self._stats_lock:
+            self._counters.lazy_asleep = self._image_subs is None
+        return self._image_subs is None
+
     def _deactivate(self) -> None:
         """Undo `_activate`: no inputs, no service, no timers, the worker stopped."""
+        if getattr(self, "_image_subs", None) is not None:
+            self._unsubscribe_images()
         for kind, handle in reversed(self._entities):
             getattr(self, f"destroy_{kind}")(handle)
         self._entities = []
@@ -366,6 +431,7 @@ class _OccupancyCore:
     def _on_info(self, camera: str, msg: CameraInfo) -> None:
         cam = self.cameras[camera]
         rectified = self.settings.images_rectified
+        before = self.pipeline.intrinsics(camera)
         try:
             changed = assembly.intrinsics_from_info(self.pipeline, camera, msg, rectified)
         except ValueError as exc:
@@ -376,7 +442,14 @@ class _OccupancyCore:
         frame = norm_frame(msg.header.frame_id)
         if frame and self.extrinsics.set_camera_frame(camera, frame):
             self.get_logger().debug(f"{camera}: frame {frame!r}")
-        if changed:
+        if changed and before is not None:  # a zoom, a re-calibration: taken from the next set on
+            k, (h, w) = self.pipeline.intrinsics(camera)
+            self._cam_log[camera].info(
+                f"intrinsics changed at run time: fx {before[0][0, 0]:.2f} -> {k[0, 0]:.2f}, "
+                f"{before[1][1]}x{before[1][0]} -> {w}x{h} images",
+                throttle_duration_sec=LOG_THROTTLE,
+            )
+        elif changed:
             how = "undistorted with D" if self.pipeline.undistorts(camera) else ("P" if rectified else "K")
             self.get_logger().debug(f"{camera}: intrinsics ({how}) for {msg.width}x{msg.height} images")
 
@@ -390,7 +463,10 @@ class _OccupancyCore:
 
     def _on_tf(self, msg: TFMessage) -> None:
         try:
-            self.motion.add_tf(msg)
+            if self.motion.tf is None:  # no TF ego motion: /tf only serves output_frame and queries
+                self.extrinsics.tf.buffer.add(msg, static=False)
+            else:
+                self.motion.add_tf(msg)
         except ValueError as exc:  # TransformError
             self.get_logger().warning(f"/tf: {exc}; that transform is ignored", throttle_duration_sec=LOG_THROTTLE)
 
@@ -424,9 +500,13 @@ class _OccupancyCore:
     def _housekeeping(self) -> None:
         """The extrinsics source (auto), and which cameras a set needs once the grace is over."""
         now = time.monotonic()
-        line = self.extrinsics.decide(now - self._start)
-        if line:
-            self.get_logger().info(line)
+        decision = self.extrinsics.decide(self._elapsed(now))
+        if decision and decision[0]:  # two call sites: rclpy fixes a call site's severity
+            self.get_logger().warning(decision[1])
+        elif decision:
+            self.get_logger().info(decision[1])
+        if self._lazy_gate(now):
+            return  # asleep: no images, so no staleness to judge
         update = self._health.update(self._camera_states(now), now)
         if update is None:
             return  # start-up grace: every camera gets its chance to appear
@@ -486,7 +566,7 @@ class _OccupancyCore:
             self._counters.skipped_lazy += idle
         if idle:
             return
-        assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait)
+        assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait, self._clock_ns)
         try:
             result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
         except Cancelled:
@@ -502,11 +582,38 @@ class _OccupancyCore:
             if err.startswith("bad image"):
                 self._bad_image(cam, err)
         self._motion_note(result)
-        cloud = assembly.result_to_cloud(result, self.base_frame)
+        cloud = self._output_cloud(result)
+        if cloud is None:
+            return
         if not self.context.ok() or self._stop.is_set():
             return
         self.cloud_pub.publish(cloud)
         self._frame_done(result, infer, time.perf_counter() - t0)
+
+    def _lookup(self, target: str, source: str, stamp_ns: int) -> Any:
+        """4x4 source -> target through /tf_static and /tf at a stamp (the ego motion's
+        extrapolation rule, README "The node"); KeyError with the reason."""
+        ns = self.motion.extrapolation_ns
+        return self.extrinsics.tf.buffer.lookup(target, source, stamp_ns, ns, 2 * ns if ns > 0 else None)
+
+    def _output_cloud(self, result: Any) -> Any:
+        """The cloud in output_frame, or None (the set dropped, the reason counted) when TF
+        cannot place base_frame there at the anchor stamp."""
+        out = self.settings.output_frame
+        if out == self.base_frame:
+            return assembly.result_to_cloud(result, self.base_frame)
+        try:
+            matrix = self._lookup(out, self.base_frame, result.stamp_ns)
+        except KeyError as exc:
+            why = exc.args[0] if exc.args else exc
+            reason = f"output_frame {out!r} unreachable from {self.base_frame!r}"
+            with self._stats_lock:
+                self._counters.dropped[reason] += 1
+            self.get_logger().warning(
+                f"set {result.stamp_ns / 1e9:.3f} s dropped: {reason}: {why}", throttle_duration_sec=LOG_THROTTLE
+            )
+            return None
+        return assembly.result_to_cloud(result, self.base_frame, out, matrix)
 
     def _motion_note(self, result: Any) -> None:
         """Log a change of the motion source (once) and an uncompensated set's reason (WARN)."""
@@ -586,18 +693,33 @@ class _OccupancyCore:
         return response
 
     def _answer(self, request: QueryPoints.Request, response: QueryPoints.Response) -> tuple[str, bool]:
-        try:  # frame_id, size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
-            xyz, stamp = query_points_from_request(request, self.base_frame, self.settings.service_max_points)
+        try:  # size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
+            xyz, stamp = query_points_from_request(
+                request, self.base_frame, self.settings.service_max_points, any_frame=True
+            )
         except QueryError as exc:
             return str(exc), False
+        frame = request_frame(request, self.base_frame)
+        in_base = xyz
+        if frame != self.base_frame:
+            # Stamp 0 asks the newest frame: the points are placed at that frame's stamp.
+            at = stamp or max(self.pipeline.cached_stamps(), default=0)
+            try:
+                in_base = transform_points(xyz, self._lookup(self.base_frame, frame, at))
+            except KeyError as exc:
+                why = exc.args[0] if exc.args else exc
+                return (
+                    f"frame_id {frame!r}: TF cannot reach it from {self.base_frame!r} at {at / 1e9:.9f} s: {why}",
+                    False,
+                )
         try:
-            res = self.pipeline.query(xyz, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
+            res = self.pipeline.query(in_base, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
         except PipelineError as exc:
             return str(exc), False
         stamp_msg = ns_to_stamp(res.frame_stamp_ns)
         response.frame_stamp = stamp_msg
-        response.cloud = points_to_cloud(
-            xyz, Header(stamp=stamp_msg, frame_id=self.base_frame), label=res.labels, confidence=res.confidence
+        response.cloud = points_to_cloud(  # the points as given, in the request's frame
+            xyz, Header(stamp=stamp_msg, frame_id=frame), label=res.labels, confidence=res.confidence
         )
         unseen = int((~res.observed).sum())
         msg = f"{len(xyz)} points from frame {res.frame_stamp_ns / 1e9:.9f} s"
@@ -654,9 +776,39 @@ class _OccupancyCore:
             bad_images=c.bad_images,
             last_image_error=c.last_image_error,
             used=c.name not in self._health.excluded,
-            # Only once a source is decided: before that every camera waits alike (the summary says so).
-            extrinsics_error=(self.extrinsics.reason(c.name) or "") if self.extrinsics.choice else "",
+            extrinsics_error=self.extrinsics.reason(c.name) or "",
         )
+
+    def _geometry_problems(self) -> list[str]:
+        """What diagnostics WARN about the frames for as long as it lasts (extrinsics.py)."""
+        ext, out = self.extrinsics, []
+        waiting = ext.waiting()
+        if waiting and ext.choice != "yaml":
+            frames = ", ".join(
+                f"{c} (frame {f!r})" if f else f"{c} (no CameraInfo frame_id yet)" for c, f in waiting.items()
+            )
+            out.append(f"no extrinsics: waiting for /tf_static to reach {frames} from {ext.base_frame!r}")
+        diffs = ext.tf_differences(DIFF_M, DIFF_DEG)
+        if diffs:
+            out.append(
+                f"extrinsics in use ({ext.yaml.path}) differ from /tf_static: "
+                + ", ".join(f"{c} by {m:.3f} m, {d:.2f} deg" for c, m, d in diffs)
+            )
+        for cam in self.cameras:
+            frame = ext.frame_of(cam)
+            if ext.reason(cam) is not None or not frame:
+                continue
+            problem = optical_frame_problem(frame, ext.get(cam), ext.base_frame)
+            if problem:
+                out.append(f"{cam}: {problem}")
+        return out
+
+    def _log_geometry(self, problems: list[str]) -> None:
+        """Each new geometry problem once at WARN (diagnostics repeat it while it lasts)."""
+        for p in problems:
+            if p not in self._geometry_logged and not p.startswith("no extrinsics: waiting"):
+                self.get_logger().warning(p)
+        self._geometry_logged = set(problems)
 
     def node_status(self) -> NodeStatus:
         """A snapshot of the node's counters (what /diagnostics reports)."""
@@ -664,6 +816,7 @@ class _OccupancyCore:
         with self._sync_lock:
             sync = self.collector.stats.snapshot()
         s = self.settings
+        geometry = self._geometry_problems()
         with self._stats_lock:
             return NodeStatus.from_counters(
                 self._counters,
@@ -674,12 +827,15 @@ class _OccupancyCore:
                 superseded=self._slot.superseded,
                 resets=sync.resets,
                 max_processing_time=s.max_processing_time,
-                extrinsics=self.extrinsics.choice or "waiting for /tf_static",
+                extrinsics=self.extrinsics.in_use,
+                geometry=geometry,
             )
 
     def _diagnose(self) -> None:
         header = Header(stamp=self.get_clock().now().to_msg())
-        self.diag_pub.publish(self._diag.build(self.node_status(), header))
+        status = self.node_status()
+        self._log_geometry(list(status.geometry))
+        self.diag_pub.publish(self._diag.build(status, header))
 
     # -- shutdown -------------------------------------------------------------------------------------------------
     def _stop_worker(self, timeout: float = 10.0) -> None:

@@ -10,13 +10,15 @@ Semantics worth knowing:
   layer); a value in (0, 1] is the paper's gated inference: a point whose max softmax
   reaches it after a layer keeps that layer's prediction (paper: 0.9).
 - `min_confidence`: published points below it are dropped (0.0 keeps all).
-- `calibration_file` '' = the installed config/calibration_nuscenes.yaml;
+- `calibration_file` '' = none for auto (it waits for /tf_static), the installed
+  config/calibration_nuscenes.yaml for extrinsics_source yaml;
   `model.checkpoint` '' = the shipped model (osp_model.shipped).
 - `base_frame` must be the calibration's base frame (yaml) or the TF frame the cameras'
-  frames are looked up in (tf); the cloud is published in it and the query service accepts
-  points in it (or with an empty frame_id).
-- `extrinsics_source`: auto (default) takes /tf_static when it reaches every camera's frame
-  (named by its CameraInfo header.frame_id) within `extrinsics_wait`, else calibration_file.
+  frames are looked up in (tf); the model predicts in it. The cloud is published in
+  `output_frame` ('' = base_frame) and queries are answered in their own frame, both through TF.
+- `extrinsics_source`: auto (default) takes /tf_static as soon as it reaches every camera's
+  frame (named by its CameraInfo header.frame_id); before that, after `extrinsics_wait`, the
+  calibration_file you gave, never the shipped nuScenes one.
 - `images_rectified`: true projects with CameraInfo P; false with K, undistorting with D.
 - `class_names` is declared read-only beside these (the model's classes, index = label; its
   value cannot be overridden): consumers read it with `ros2 param get`.
@@ -76,6 +78,14 @@ PARAMS: tuple[ParamSpec, ...] = (
         list(CAMERA_NAMES),
         "Camera names, in the order the model sees them; each has the inputs ~/input/<camera>/image[/compressed] "
         "and ~/input/<camera>/camera_info (remap them, see osp_ros/topics.py).",
+        True,
+    ),
+    ParamSpec(
+        "autoware.cameras",
+        ["camera0", "camera1", "camera2", "camera3", "camera4", "camera5"],
+        "The Autoware cameraN (/sensing/camera/<cameraN>/...) of each of `cameras`, in that order, for the "
+        "autoware input preset (launch inputs:=autoware, osp remaps autoware --params): the model's camera "
+        "embeddings make the order matter, so the mapping is explicit.",
         True,
     ),
     ParamSpec(
@@ -168,16 +178,17 @@ PARAMS: tuple[ParamSpec, ...] = (
         "extrinsics_source",
         "auto",
         "Where camera -> base_frame extrinsics come from: tf (/tf_static, each camera's frame = its CameraInfo "
-        "frame_id), yaml (calibration_file), auto (tf when /tf_static reaches every camera's frame within "
-        "extrinsics_wait, else yaml; the log says which).",
+        "frame_id), yaml (calibration_file), auto (tf as soon as /tf_static reaches every camera's frame; before "
+        "that, after extrinsics_wait, the calibration_file you gave, never the shipped one; the log says which).",
         True,
         choices=("auto", "tf", "yaml"),
     ),
     ParamSpec(
         "extrinsics_wait",
         2.0,
-        "Seconds extrinsics_source auto waits for /tf_static to reach every camera's frame before it uses "
-        "calibration_file.",
+        "Seconds extrinsics_source auto waits for /tf_static to reach every camera's frame before it uses the "
+        "calibration_file you gave (and leaves it for /tf_static when TF comes later); without a calibration_file "
+        "auto waits for /tf_static however long it takes (WARN after this).",
         True,
         range=(0.0, 3600.0),
     ),
@@ -185,7 +196,7 @@ PARAMS: tuple[ParamSpec, ...] = (
         "calibration_file",
         "",
         "Camera-to-base extrinsics YAML (osp_ros/calibration.py format) for extrinsics_source yaml or auto; "
-        "'' = the installed config/calibration_nuscenes.yaml.",
+        "'' = none for auto (it waits for /tf_static), the installed config/calibration_nuscenes.yaml for yaml.",
         True,
     ),
     ParamSpec(
@@ -193,6 +204,14 @@ PARAMS: tuple[ParamSpec, ...] = (
         "base_link",
         "Frame of the published cloud and of query points; the calibration's base_frame, or the TF frame the "
         "camera frames are looked up in.",
+        True,
+    ),
+    ParamSpec(
+        "output_frame",
+        "",
+        "Frame the cloud is published in ('' = base_frame): the cloud is transformed from base_frame through "
+        "TF (/tf_static and /tf) at the anchor image's stamp; a set TF cannot place there is dropped with the "
+        "reason.",
         True,
     ),
     # -- ego motion -----------------------------------------------------------------------------
@@ -222,7 +241,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "ego_motion.wait",
         0.05,
-        "Wall seconds the inference thread waits for a motion source to reach a set's last image stamp before "
+        "Seconds of the node's clock (sim time under a bag, as tf2's timeouts) the inference thread waits for a "
+        "motion source to reach a set's last image stamp before "
         "it runs the set with what there is (never longer).",
         True,
         range=(0.0, 5.0),
@@ -303,7 +323,8 @@ PARAMS: tuple[ParamSpec, ...] = (
         "lazy",
         False,
         "Skip inference while the cloud has no subscriber and no ~/query_points request came within "
-        "lazy_timeout (skipped sets are counted in diagnostics).",
+        "lazy_timeout (skipped sets are counted in diagnostics); the image subscriptions are dropped meanwhile and "
+        "come back with a subscriber or a query.",
     ),
     ParamSpec(
         "lazy_timeout",

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.executors import MultiThreadedExecutor
@@ -157,7 +157,7 @@ def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, chec
 
     try:
         assert state() == State.PRIMARY_STATE_UNCONFIGURED
-        assert not node.has_parameter("pois.mode") and node.pipeline is None
+        assert node.has_parameter("pois.mode") and node.pipeline is None  # declared at construction
         assert transition(Transition.TRANSITION_CONFIGURE)
         assert state() == State.PRIMARY_STATE_INACTIVE
         assert node.get_parameter("pois.mode").value == "boxes" and node.pipeline is not None  # the model is loaded
@@ -189,6 +189,39 @@ def test_lifecycle_transitions_through_the_lifecycle_services(graph: Graph, chec
         assert transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
         assert state() == State.PRIMARY_STATE_FINALIZED
     finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
+def test_lifecycle_parameters_before_configure_and_diagnostics_while_not_active(graph: Graph, checkpoint: Path) -> None:
+    node = OccupancyLifecycleNode(
+        context=graph.ctx,
+        namespace=NS,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml", **{"diagnostics.period": 0.1}),
+    )
+    reports: list = []
+    sub = graph.helper.create_subscription(DiagnosticArray, "/diagnostics", graph.store(reports), 50)
+    fqn = f"{NS}/occupancy_node"
+
+    def said(text: str) -> bool:
+        return any(s.name == f"{fqn}: occupancy" and s.message.startswith(text) for d in reports for s in d.status)
+
+    try:
+        # `ros2 param set` before configure: declared at construction, validated, read at configure.
+        assert node.set_parameters([Parameter("pois.voxel_size", value=0.4)])[0].successful
+        bad = node.set_parameters([Parameter("pois.voxel_size", value=-1.0)])[0]
+        assert not bad.successful
+        graph.add(node)
+        wait_until(lambda: said("unconfigured (lifecycle): no inputs, no inference"), 30.0, "the unconfigured report")
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.pipeline.pois is not None and node.values["pois.voxel_size"] == 0.4
+        wait_until(lambda: said("inactive (lifecycle): no inputs, no inference; activate"), 30.0, "the inactive report")
+        status = next(s for d in reports for s in d.status if s.message.startswith("inactive"))
+        assert status.level == DiagnosticStatus.OK and {kv.key: kv.value for kv in status.values} == {
+            "lifecycle_state": "inactive"
+        }
+    finally:
+        graph.helper.destroy_subscription(sub)
         graph.executor.remove_node(node)
         node.destroy_node()
 
@@ -248,6 +281,48 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
         node.destroy_node()
 
 
+def test_lazy_mode_drops_the_image_subscriptions_while_idle(graph: Graph, checkpoint: Path) -> None:
+    args = ["--ros-args", *remap_args(preset_remaps("nuscenes", CAMERA_NAMES))]
+    node = OccupancyNode(
+        context=graph.ctx,
+        namespace=NS,
+        cli_args=args,
+        parameter_overrides=_overrides(checkpoint, extrinsics_source="yaml", lazy=True, lazy_timeout=0.5),
+    )
+    graph.add(node)
+    image, info = nuscenes_image_topic("CAM_BACK"), "/CAM_BACK/camera_info"
+    try:
+        wait_until(lambda: node.node_status().lazy_asleep, 30.0, "lazy mode asleep")
+        wait_until(lambda: graph.subscriptions_of(info) == 1, 30.0, "the CameraInfo subscription")
+        # The graph sees no image subscription while CameraInfo's stays (small; the intrinsics stay fresh).
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "the image subscription dropped")
+        _feed_infos(node, graph)
+        st = _live(node.node_status())
+        assert st.lazy_asleep and st.frames_processed == 0
+        report = DiagnosticsBuilder().build(st)
+        assert [s.level for s in report.status] == [DiagnosticStatus.OK] * 7, [s.message for s in report.status]
+        assert report.status[0].message == "idle (lazy: not subscribed)"
+        assert report.status[-1].message.startswith("idle (lazy")
+        values = {kv.key: kv.value for kv in report.status[-1].values}
+        assert values["lazy_subscribed"] == "False"
+
+        graph.listen(f"{NS}/occupancy_node/occupancy")  # a subscriber wakes it
+        wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "the image subscription back")
+        graph.publish_until(lambda: graph.clouds, 0, 120.0, "a cloud after waking")
+        st = node.node_status()
+        assert not st.lazy_asleep and list(st.last_missing) == []  # the first set after waking: all six
+        graph.unlisten()
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped again")
+
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
+        assert resp.success, resp.message
+        wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "back for the query")
+        wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped after lazy_timeout")
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
 def test_a_frame_over_the_processing_budget_makes_diagnostics_warn(graph: Graph, checkpoint: Path) -> None:
     node = OccupancyNode(
         context=graph.ctx,
@@ -290,11 +365,15 @@ def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Gra
         node._process(_frame_set(0, graph.rig.size))
         st = node.node_status()
         assert st.frames_processed == 0
-        assert st.dropped == {"no extrinsics " + ", ".join(CAMERA_NAMES): 1}
+        assert st.dropped == {
+            "no extrinsics "
+            + "; ".join(f"{c}: waiting for /tf_static (frame {c!r} in 'base_link')" for c in CAMERA_NAMES): 1
+        }
         rig = rig_transforms()
         node._on_tf_static(static_tf_message({c: rig[c] for c in CAMERA_NAMES[:5]}, 0, "base_link"))
         node._process(_frame_set(1, graph.rig.size))
-        assert node.node_status().dropped["no extrinsics CAM_BACK_RIGHT"] == 1
+        reason = "no extrinsics CAM_BACK_RIGHT: waiting for /tf_static (frame 'CAM_BACK_RIGHT' in 'base_link')"
+        assert node.node_status().dropped[reason] == 1
         node._on_tf_static(static_tf_message({"CAM_BACK_RIGHT": rig["CAM_BACK_RIGHT"]}, 0, "/base_link"))
         for cam in CAMERA_NAMES:  # /tf_static gives exactly the YAML calibration's matrices
             np.testing.assert_array_equal(node.extrinsics.get(cam), ref.extrinsics.get(cam))

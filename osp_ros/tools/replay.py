@@ -28,7 +28,8 @@ the bag's /tf_static (each camera's frame = the frame_id of its first CameraInfo
 first image); yaml takes `--calibration`, else calibration_file, else the file
 `<IN_BAG>.calibration.yaml` beside the bag, else the installed
 config/calibration_nuscenes.yaml; auto (the default) takes /tf_static when it reaches every
-camera's frame, else the yaml choice. `--calibration` always means yaml.
+camera's frame, else the yaml choice except the installed file (as the node, auto never
+adopts the nuScenes rig's calibration on its own). `--calibration` always means yaml.
 
 Ego motion follows the node's `ego_motion.*` (osp_ros/ego_motion.py): the bag's /tf (with
 /tf_static for frames in between) and its odometry (the node's ~/input/odometry under the
@@ -302,11 +303,17 @@ def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) ->
         raise ReplayError(f"--remap: {exc}") from None
     cams = [str(c) for c in values["cameras"]]
     if inputs != "auto":
-        return Remapper(explicit + preset_remaps(inputs, cams))
+        try:
+            return Remapper(explicit + preset_remaps(inputs, cams, values.get("autoware.cameras")))
+        except ValueError as exc:
+            raise ReplayError(f"--inputs {inputs}: {exc}") from None
     present = {t for t, info in reader.topics.items() if info.msgcount > 0}
     anchor = str(values["anchor_camera"])
     for preset in ("nuscenes", "autoware", "none"):
-        remapper = Remapper(explicit + preset_remaps(preset, cams))
+        try:
+            remapper = Remapper(explicit + preset_remaps(preset, cams, values.get("autoware.cameras")))
+        except ValueError:  # autoware.cameras does not fit these cameras: not an autoware bag then
+            continue
         ct = camera_topics(anchor, values["image_transport"], remapper.resolve, remapper.expand)
         if ct.image in present:
             return remapper
