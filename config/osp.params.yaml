@@ -65,6 +65,14 @@
     service:
       max_points: 100000
       stamp_tolerance: 0.5                         # s between a query stamp and a cached frame
+    path:                                          # ~/query_path: a corridor along a nav_msgs/Path
+      half_width: 1.2                              # m either side of the path (a request's 0)
+      z_min: 0.2                                   # m in base_frame, above a ground at z 0
+      z_max: 2.2
+      max_length: 60.0                             # m along the path
+      min_confidence: 0.5                          # an occupied point this confident blocks
+      max_points: 200000                           # corridor points per request
+      max_poses: 10000
     lazy: false                                    # no inference without a cloud subscriber or query
     lazy_timeout: 5.0                              # s after a query that lazy mode keeps inferring
     diagnostics:

@@ -27,10 +27,12 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
@@ -46,7 +48,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
 
-from osp_interfaces.srv import QueryPoints
+from osp_interfaces.srv import QueryPath, QueryPoints
 from osp_model.model import Cancelled
 
 from . import assembly
@@ -57,6 +59,7 @@ from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
 from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
+from .path_query import answer_path, fill_path_response, path_defaults, path_request
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
@@ -64,7 +67,7 @@ from .process_tuning import set_torch_threads, tune_process
 from .query import QueryError, query_points_from_request, request_frame
 from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
-from .topics import CLOUD_NAME, ODOMETRY_NAME, QUERY_NAME, camera_topics
+from .topics import CLOUD_NAME, ODOMETRY_NAME, PATH_QUERY_NAME, QUERY_NAME, camera_topics
 from .transforms import norm_frame, transform_points
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
@@ -299,6 +302,7 @@ class _OccupancyCore:
             self._subscribe(Odometry, self.motion.odometry.topic, cb, sensors, _odometry_qos())
         self._entities += [
             ("service", self.create_service(QueryPoints, QUERY_NAME, self._on_query, callback_group=service)),
+            ("service", self.create_service(QueryPath, PATH_QUERY_NAME, self._on_query_path, callback_group=service)),
             ("timer", self.create_timer(HOUSEKEEPING_PERIOD, lambda: self._guarded(self._housekeeping), sensors)),
             ("timer", self.create_timer(s.diagnostics_period, lambda: self._guarded(self._diagnose))),
         ]
@@ -646,12 +650,20 @@ class _OccupancyCore:
 
     # -- service ----------------------------------------------------------------------------------------
     async def _on_query(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
-        """The service: the answer runs on the query thread, and the executor, awaiting it,
+        """~/query_points (`_answer`, on the query thread)."""
+        return await self._serve(self._answer, request, response)
+
+    async def _on_query_path(self, request: QueryPath.Request, response: QueryPath.Response) -> QueryPath.Response:
+        """~/query_path (`_answer_path`, on the query thread)."""
+        return await self._serve(self._answer_path, request, response)
+
+    async def _serve(self, answer: Callable, request: Any, response: Any) -> Any:
+        """A service call: the answer runs on the query thread, and the executor, awaiting it,
         keeps taking images (a large query decodes for a second or more on a slow machine)."""
         done: Future = Future()
         executor = self.executor
 
-        def refused() -> QueryPoints.Response:
+        def refused() -> Any:
             response.success, response.message = False, "the node is shutting down or deactivating"
             return response
 
@@ -669,17 +681,17 @@ class _OccupancyCore:
         if queries is None:  # a request taken after the query thread stopped
             return refused()
         try:
-            job = queries.submit(self._query_response, request, response)
+            job = queries.submit(self._query_response, answer, request, response)
         except RuntimeError:  # the pool shut down between the check and the submit
             return refused()
         job.add_done_callback(finished)
         return await done
 
-    def _query_response(self, request: QueryPoints.Request, response: QueryPoints.Response) -> QueryPoints.Response:
+    def _query_response(self, answer: Callable, request: Any, response: Any) -> Any:
         """The answer to one request (the query thread): never raises."""
         self._last_query = time.monotonic()  # lazy mode: a query keeps frames coming
         try:
-            message, ok = self._answer(request, response)
+            message, ok = answer(request, response)
         except Exception as exc:  # a service callback must answer, never raise
             message, ok = f"internal error: {type(exc).__name__}: {exc}", False
         response.success = ok
@@ -700,18 +712,10 @@ class _OccupancyCore:
         except QueryError as exc:
             return str(exc), False
         frame = request_frame(request, self.base_frame)
-        in_base = xyz
-        if frame != self.base_frame:
-            # Stamp 0 asks the newest frame: the points are placed at that frame's stamp.
-            at = stamp or max(self.pipeline.cached_stamps(), default=0)
-            try:
-                in_base = transform_points(xyz, self._lookup(self.base_frame, frame, at))
-            except KeyError as exc:
-                why = exc.args[0] if exc.args else exc
-                return (
-                    f"frame_id {frame!r}: TF cannot reach it from {self.base_frame!r} at {at / 1e9:.9f} s: {why}",
-                    False,
-                )
+        try:  # stamp 0 asks the newest frame: the points are placed at that frame's stamp
+            in_base = xyz if frame == self.base_frame else transform_points(xyz, self._to_base(frame, stamp))
+        except QueryError as exc:
+            return str(exc), False
         try:
             res = self.pipeline.query(in_base, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
         except PipelineError as exc:
@@ -726,6 +730,30 @@ class _OccupancyCore:
         if unseen:
             msg += f"; {unseen} seen by no camera of that frame (label 255, confidence 0)"
         return msg, True
+
+    def _to_base(self, frame: str, stamp_ns: int) -> np.ndarray:
+        """4x4 `frame` -> base_frame at a request's stamp (0: the newest cached frame's);
+        QueryError naming the frame when TF cannot reach it."""
+        if frame in ("", self.base_frame):
+            return np.eye(4)
+        at = stamp_ns or max(self.pipeline.cached_stamps(), default=0)
+        try:
+            return self._lookup(self.base_frame, frame, at)
+        except KeyError as exc:
+            why = exc.args[0] if exc.args else exc
+            raise QueryError(
+                f"frame_id {frame!r}: TF cannot reach it from {self.base_frame!r} at {at / 1e9:.9f} s: {why}"
+            ) from None
+
+    def _answer_path(self, request: QueryPath.Request, response: QueryPath.Response) -> tuple[str, bool]:
+        defaults = path_defaults(self.values)
+        try:  # pose count, NaN, frames, the band (osp_ros/path_query.py), then TF and the point budget
+            req = path_request(request, defaults)
+            to_base = self._to_base(req.frame, req.stamp_ns)
+            ans = answer_path(self.pipeline, req, to_base, defaults, self.settings.service_stamp_tolerance_ns)
+        except (QueryError, PipelineError) as exc:
+            return str(exc), False
+        return fill_path_response(response, ans, np.linalg.inv(to_base), req.frame or self.base_frame), True
 
     # -- parameters ----------------------------------------------------------------------------------------
     def _on_set_parameters(self, params: list) -> SetParametersResult:

@@ -320,6 +320,32 @@ PARAMS: tuple[ParamSpec, ...] = (
         range=(0.0, 3600.0),
     ),
     ParamSpec(
+        "path.half_width",
+        1.2,
+        "~/query_path: the corridor's default half-width (m either side of the path).",
+        range=(0.05, 50.0),
+    ),
+    ParamSpec(
+        "path.z_min",
+        0.2,
+        "~/query_path: the corridor's default floor (m, base_frame; above a ground at z 0).",
+        range=(-100.0, 100.0),
+    ),
+    ParamSpec("path.z_max", 2.2, "~/query_path: the corridor's default top (m, base_frame).", range=(-100.0, 100.0)),
+    ParamSpec(
+        "path.max_length", 60.0, "~/query_path: default corridor length along the path (m).", range=(0.1, 10_000.0)
+    ),
+    ParamSpec(
+        "path.min_confidence",
+        0.5,
+        "~/query_path: default confidence at which an occupied corridor point blocks the path.",
+        range=(0.0, 1.0),
+    ),
+    ParamSpec(
+        "path.max_points", 200000, "Most corridor points one ~/query_path request may decode.", range=(1, 10_000_000)
+    ),
+    ParamSpec("path.max_poses", 10000, "Most poses one ~/query_path request's path may hold.", range=(2, 1_000_000)),
+    ParamSpec(
         "lazy",
         False,
         "Skip inference while the cloud has no subscriber and no ~/query_points request came within "

@@ -20,7 +20,15 @@ from .conversions import ns_to_stamp, stamp_to_ns
 from .query import QueryError
 from .transforms import norm_frame
 
-__all__ = ["PathDefaults", "PathRequest", "PathAnswer", "path_request", "answer_path", "fill_path_response"]
+__all__ = [
+    "PathDefaults",
+    "PathRequest",
+    "PathAnswer",
+    "path_defaults",
+    "path_request",
+    "answer_path",
+    "fill_path_response",
+]
 
 
 @dataclass(frozen=True)
@@ -35,6 +43,19 @@ class PathDefaults:
     max_points: int = 200_000  # corridor points per request
     max_poses: int = 10_000
     steps: tuple[tuple[float, float], ...] = DEFAULT_STEPS
+
+
+def path_defaults(values: Any) -> PathDefaults:
+    """The node's path.* parameter values (osp_ros/params.py) as PathDefaults."""
+    return PathDefaults(
+        half_width=float(values["path.half_width"]),
+        z_min=float(values["path.z_min"]),
+        z_max=float(values["path.z_max"]),
+        max_length=float(values["path.max_length"]),
+        min_confidence=float(values["path.min_confidence"]),
+        max_points=int(values["path.max_points"]),
+        max_poses=int(values["path.max_poses"]),
+    )
 
 
 @dataclass(frozen=True)

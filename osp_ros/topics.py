@@ -75,6 +75,7 @@ _PRESET_PARAMETERS = {"autoware": {"ego_motion.odom_frame": "map"}}
 PRESETS = ("none", "nuscenes", "autoware")
 CLOUD_NAME = "~/occupancy"
 QUERY_NAME = "~/query_points"
+PATH_QUERY_NAME = "~/query_path"
 ODOMETRY_NAME = "~/input/odometry"
 NUSCENES_ODOMETRY_TOPIC = "/odom"  # where osp's fixture and `osp nuscenes-to-bag` put nav_msgs/Odometry
 AUTOWARE_ODOMETRY_TOPIC = "/localization/kinematic_state"

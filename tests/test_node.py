@@ -15,6 +15,7 @@ Fast DDS profile is what its comment says.
 from __future__ import annotations
 
 import importlib.util
+import json
 import subprocess
 import sys
 import time
@@ -507,7 +508,7 @@ def graph(tmp_path_factory, checkpoint: Path):
             node = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         procs.append(node)
         checker = Checker(domain)
-        g = SimpleNamespace(checker=checker, node=node, pub=pub, control=control, tmp=tmp)
+        g = SimpleNamespace(checker=checker, node=node, pub=pub, control=control, tmp=tmp, env=env)
         g.log = lambda: (
             f"\n--- node log ---\n{_tail(tmp / 'node.log')}\n--- publisher log "
             f"---\n{_tail(tmp / 'publisher.log', 1000)}"
@@ -621,6 +622,54 @@ def test_query_service_answers_from_the_cache(graph) -> None:
     resp2 = ch.call(ch.query, query_request(q[:50], first + 30_000_000, frame_id=""))
     assert resp2.success, resp2.message
     assert stamp_to_ns(resp2.frame_stamp) == first
+
+
+def _planner(graph, path: str, *args: str) -> dict:
+    """The planner-side client (tests/helpers/planner_client.py, no osp imports) against the node."""
+    cmd = [sys.executable, str(HELPERS / "planner_client.py"), f"{NODE}/query_path", path, *args]
+    out = subprocess.run(cmd, env=graph.env, cwd=REPO, capture_output=True, text=True, timeout=scaled(120))
+    assert out.returncode == 0, out.stdout + out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_path_service_answers_a_planner_as_the_python_api_does(graph) -> None:
+    from osp_ros.path_query import answer_path, path_defaults, path_request
+
+    got = _planner(graph, "0,0 20,0 20,15", "--half-width", "1.0")
+    assert got["success"], got["message"]
+    stamp = got["stamp_ns"]
+    _, pipe = graph.ref.process(stamp)
+    req = SimpleNamespace(
+        path=SimpleNamespace(
+            header=SimpleNamespace(frame_id="base_link", stamp=SimpleNamespace(sec=0, nanosec=0)),
+            poses=[_pose(x, y) for x, y in ((0, 0), (20, 0), (20, 15))],
+        ),
+        half_width=1.0,
+        z_min=0.0,
+        z_max=0.0,
+        max_length=0.0,
+        min_confidence=0.0,
+    )
+    defaults = path_defaults(DEFAULTS)
+    want = answer_path(pipe, path_request(req, defaults), np.eye(4), defaults)
+    assert got["cloud_frame"] == "base_link" and got["cloud_points"] == len(want.corridor.points)
+    assert got["fields"] == ["x", "y", "z", "confidence", "label", "arc"]
+    assert got["length"] == pytest.approx(35.0)
+    # Decisions on the same floats as the reference's (one torch thread in both processes).
+    assert got["blocked"] == want.blocked.blocked and got["label"] == want.blocked.label
+    assert got["distance"] == pytest.approx(want.blocked.arc, abs=1e-5)
+    if want.blocked.blocked:
+        np.testing.assert_allclose(got["point"], want.corridor.points[want.blocked.index], atol=1e-5)
+        assert f"blocked at {want.blocked.arc:.2f} m" in got["message"]
+    bad = _planner(graph, "0,0 20,0", "--frame", "no_such_frame")
+    assert not bad["success"] and "frame_id 'no_such_frame': TF cannot reach it from 'base_link'" in bad["message"]
+    short = _planner(graph, "3,3")
+    assert not short["success"] and short["message"] == "the path has 1 pose(s): a corridor needs at least two"
+
+
+def _pose(x: float, y: float) -> SimpleNamespace:
+    position = SimpleNamespace(x=float(x), y=float(y), z=0.0)
+    return SimpleNamespace(header=SimpleNamespace(frame_id=""), pose=SimpleNamespace(position=position))
 
 
 def _cloud_with(fields: list[tuple[str, int]], step: int, n: int) -> PointCloud2:
