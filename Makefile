@@ -3,9 +3,10 @@
 PY := .venv/bin/python
 STAMP := .venv/.osp-setup
 EXT_STAMP := .venv/.osp-ext
+ONNX_STAMP := .venv/.osp-onnx
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup ext interfaces demo test test-fast lint fmt clean-venv
+.PHONY: setup ext onnx interfaces demo test test-fast lint fmt clean-venv
 
 setup: $(STAMP) $(EXT_STAMP)
 
@@ -21,6 +22,14 @@ $(EXT_STAMP): $(STAMP) $(wildcard osp_model/csrc/*.cpp osp_model/csrc/*.h) osp_m
 	$(PY) -m osp_model.fused_attention build
 	touch $(EXT_STAMP)
 
+# The exported model's runtimes (`osp export-onnx`, model.runtime onnxruntime / openvino):
+# onnx, onnxruntime, openvino, ~280 MB installed and ~40 s, so not in `setup`; the tests need them.
+onnx: $(ONNX_STAMP)
+
+$(ONNX_STAMP): $(STAMP) setup.py
+	$(PY) -m pip install --quiet -e '.[onnx]'
+	touch $(ONNX_STAMP)
+
 # Idempotent (a source hash): rebuilds osp_interfaces into the venv only when it changed.
 interfaces: $(STAMP)
 	bash scripts/build_interfaces.sh .venv
@@ -28,11 +37,11 @@ interfaces: $(STAMP)
 demo: interfaces ext
 	$(PY) -m osp_ros.cli demo --out out
 
-test: interfaces ext
+test: interfaces ext onnx
 	$(PY) -m pytest -q tests
 
 # The model, data, conversions and sync without ROS processes or long runs (under a minute).
-test-fast: interfaces ext
+test-fast: interfaces ext onnx
 	$(PY) -m pytest -q tests -m "not ros and not slow"
 
 # One tool for both (settings in pyproject.toml): ruff's formatter and its linter.

@@ -44,6 +44,8 @@ setup(
         "nuscenes": ["nuscenes-devkit"],
         # Backbone runtimes `osp bench` compares with eager torch (table 8).
         "bench": ["onnx", "onnxruntime", "openvino"],
+        # `osp export-onnx` and model.runtime onnxruntime / openvino (`make onnx`).
+        "onnx": ["onnx>=1.16", "onnxruntime>=1.17", "openvino>=2024.0"],
     },
     entry_points={
         "console_scripts": [

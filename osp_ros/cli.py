@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("osp_model.evaluate", "Occ3D mIoU of a checkpoint on a data set"),
     "eval-table": ("osp_model.eval_table", "side-by-side per-class table of `osp eval --json` results (Markdown)"),
     "export": ("osp_model.checkpoint", "write a slim (float16) copy of a checkpoint for shipping"),
+    "export-onnx": ("osp_model.onnx_export", "the model as ONNX (backbone.onnx, decoder.onnx, a JSON sidecar)"),
     "bench": ("osp_ros.tools.bench", "measure how osp's cost grows with its work"),
     "load": ("osp_ros.tools.load_test", "six camera streams into a node process for a while: RSS, drops, latency"),
     "fixtures": ("msg_fixtures.make_fixtures", "render a synthetic drive into a rosbag2 MCAP bag (reproducible)"),

@@ -83,9 +83,10 @@ ROS_IMPORTS = {
 # so the README installs them with pip.
 PIP_ONLY = {"rosbags", "mcap", "mcap_ros2"}
 # Optional accelerators: the GPU kernel (Triton ships with CUDA builds of torch) and the
-# backbone runtimes osp bench compares (pip extra "bench"). The product runs without them, so
+# backbone runtimes osp bench compares (pip extra "bench"), and the exported model's (extra "onnx",
+# `make onnx`). The product runs without them, so
 # each import must sit under a fallback (see test_optional_imports_have_a_fallback).
-OPTIONAL = {"triton", "onnxruntime", "openvino"}
+OPTIONAL = {"triton", "onnx", "onnxruntime", "openvino"}
 OWN = {"osp_model", "osp_ros", "msg_fixtures", "helpers"}
 # Modules whose import needs another package at run time (its key must be declared too).
 IMPLIES = {"rclpy.lifecycle": "lifecycle_msgs"}

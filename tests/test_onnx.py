@@ -1,0 +1,197 @@
+"""`osp export-onnx` and the exported graphs under ONNX Runtime and OpenVINO.
+
+The shipped model is exported once per session; its graphs run on the fixture drive's frames
+(six 384x216 cameras) at the camera-visible part of the node's default 0.8 m grid (~79k PoIs)
+and are held against torch (fp32 backbone, the default fused decoder path).
+
+Tolerances (issue #27): labels equal for >= 99.9 % of the PoIs and max |logit difference|
+<= 1e-4. The second holds for >= 99.9 % of the PoIs but not for every one: torch's own
+float32 paths (fused vs hits vs float64) differ by up to ~4e-4 at a few hundred of the 80k
+points of the default grid, measured on this 2-core AMD EPYC, so the bound over all points
+is 2e-3.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from msg_fixtures import DRIVE_SMALL_CALIBRATION
+from osp_model.checkpoint import load_model
+from osp_model.geometry import Cameras, project_points
+from osp_model.onnx_export import OPSET, SIDECAR, export_onnx, read_sidecar, tensorrt_problems
+from osp_model.onnx_runtime import OnnxModel, check_runtime
+from osp_model.pois import box_points
+from osp_model.preprocess import prepare_images
+from osp_model.rig import CAMERA_NAMES
+from osp_model.shipped import default_checkpoint
+from osp_ros.calibration import YamlExtrinsics
+from osp_ros.conversions import camera_info_to_intrinsics, compressed_to_rgb
+
+from helpers.bags import fixture_frames
+
+GRID = [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2]  # the node's default pois.range (0.8 m)
+LOGIT_TOL = 1e-4
+LOGIT_MAX = 2e-3
+SHARE = 0.999
+
+
+@pytest.fixture(scope="session")
+def shipped():
+    model, _ = load_model(default_checkpoint())
+    model.eval().set_backbone_runtime("fp32")  # the exact model: what the graphs hold
+    return model
+
+
+@pytest.fixture(scope="session")
+def exported(shipped, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx_shipped")
+    export_onnx(shipped, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def frames(shipped):
+    """Two sets of the fixture drive (its first and last anchor) as model inputs, and the
+    camera-visible PoIs of the default grid."""
+    images, infos = fixture_frames()
+    ks = [camera_info_to_intrinsics(infos[c])[0] for c in CAMERA_NAMES]
+    cam2ego = np.stack([YamlExtrinsics(DRIVE_SMALL_CALIBRATION).get(c) for c in CAMERA_NAMES])
+    out = []
+    for i in (0, -1):
+        rgb = [compressed_to_rgb(images[c][i][1]) for c in CAMERA_NAMES]
+        x, k = prepare_images(rgb, ks, shipped.cfg)
+        out.append((x[None], Cameras.from_numpy(k.numpy(), cam2ego, shipped.cfg.image_size)))
+    pts = torch.as_tensor(box_points(GRID, 0.8), dtype=torch.float32)
+    cams = out[0][1]
+    hit = project_points(pts, cams.intrinsics[0], cams.cam2ego[0], cams.image_size).hit.any(0)
+    return out, pts[hit]
+
+
+@pytest.fixture(scope="session")
+def reference(shipped, frames):
+    """torch's value maps and last-layer logits of each set: all PoIs of the first, every
+    fourth of the second (the runtimes take ~9 s per 80k PoIs here)."""
+    sets, pts = frames
+    return [
+        (x, cams, p, *torch_logits(shipped, x, cams, p)) for (x, cams), p in zip(sets, (pts, pts[::4]), strict=True)
+    ]
+
+
+def torch_logits(model, x, cams, pts) -> tuple[list[np.ndarray], np.ndarray]:
+    with torch.inference_mode():
+        mem = model.encode(x, cams)
+        values = [v.reshape(v.shape[0], -1, *v.shape[-2:]).numpy() for mod in mem.values for v in mod]
+        return values, model.decode(mem, pts[None])[-1][0].numpy()
+
+
+def onnx_logits(om: OnnxModel, x, cams, pts) -> tuple[list[np.ndarray], np.ndarray]:
+    mem = om.encode(x, cams)
+    chunks = [om.decode_logits(mem, pts[s : s + 16384].numpy())[0][-1] for s in range(0, len(pts), 16384)]
+    return mem.values, np.concatenate(chunks)
+
+
+def test_export_writes_two_checked_graphs_and_a_sidecar_that_names_their_io(exported, shipped) -> None:
+    side = json.loads((exported / SIDECAR).read_text())
+    assert side["preset"] == "tiny" and side["input_size"] == [224, 384] and side["opset"] == OPSET >= 17
+    assert side["cameras"] == list(CAMERA_NAMES) and len(side["class_names"]) == 18
+    assert side["normalisation"]["mean"] == list(shipped.cfg.image_mean)
+    for part in ("backbone", "decoder"):
+        m = onnx.load(str(exported / f"{part}.onnx"))
+        onnx.checker.check_model(m, full_check=True)
+        assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) == OPSET
+        ins = [(i.name, [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]) for i in m.graph.input]
+        outs = [(o.name, [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim]) for o in m.graph.output]
+        assert ins == [(i["name"], i["shape"]) for i in side[part]["inputs"]]
+        assert [n for n, _ in outs] == [o["name"] for o in side[part]["outputs"]]
+    # 3 attention modules (GPCA shares PCA's) x 3 levels of (N, 64, h, w)
+    assert [o["shape"] for o in side["backbone"]["outputs"]] == [["N", 64, 28, 48], ["N", 64, 14, 24],
+                                                                 ["N", 64, 7, 12]] * 3  # fmt: skip
+
+
+def test_graphs_use_only_tensorrt_10_ops_and_no_data_dependent_shapes(exported) -> None:
+    for part in ("backbone", "decoder"):
+        path = exported / f"{part}.onnx"
+        assert tensorrt_problems(path) == []
+        ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+        assert not ops & {"NonZero", "Unique", "Compress", "TopK", "Loop", "If", "Scan"}
+    assert "GridSample" in {n.op_type for n in onnx.load(str(exported / "decoder.onnx")).graph.node}
+
+
+def test_op_check_names_what_tensorrt_would_refuse(tmp_path) -> None:
+    x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [4])
+    y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.INT64, [None, 1])
+    g = onnx.helper.make_graph([onnx.helper.make_node("NonZero", ["x"], ["y"], name="nz")], "g", [x], [y])
+    onnx.save(onnx.helper.make_model(g, opset_imports=[onnx.helper.make_opsetid("", 17)]), tmp_path / "bad.onnx")
+    assert tensorrt_problems(tmp_path / "bad.onnx") == ["NonZero 'nz': not in TensorRT 10's ONNX operator table"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_runtime_equals_torch_on_the_fixture_frames(runtime, exported, frames, reference) -> None:
+    assert 75_000 < len(frames[1]) < 85_000
+    om = OnnxModel(exported, runtime, threads=2)
+    for x, cams, pts, ref_values, ref in reference:
+        values, got = onnx_logits(om, x, cams, pts)
+        for a, b in zip(ref_values, values, strict=True):
+            assert a.shape == b.shape
+            assert np.abs(a - b).max() <= 1e-5 * max(1.0, np.abs(a).max())
+        diff = np.abs(got - ref).max(-1)
+        assert got.shape == ref.shape == (len(pts), 18)
+        assert (diff <= LOGIT_TOL).mean() >= SHARE, f"{(diff > LOGIT_TOL).sum()} PoIs above {LOGIT_TOL}"
+        assert diff.max() <= LOGIT_MAX
+        assert (got.argmax(-1) == ref.argmax(-1)).mean() >= SHARE
+
+
+def test_predict_gates_as_torch_does_and_takes_any_number_of_points(exported, shipped, frames) -> None:
+    sets, pts = frames
+    x, cams = sets[0]
+    sub = pts[::20]
+    om = OnnxModel(exported, "onnxruntime", threads=2)
+    mem = om.encode(x, cams)
+    with torch.inference_mode():
+        tmem = shipped.encode(x, cams)
+        ref = shipped.predict(tmem, sub, confidence_threshold=0.9)
+    got = om.predict(mem, sub, chunk_size=777, confidence_threshold=0.9)
+    assert (got.labels == ref.labels).float().mean() >= SHARE
+    assert (got.exit_layer == ref.exit_layer).float().mean() >= SHARE
+    assert ref.exit_layer.min() == 0 and ref.exit_layer.max() == 2  # the gate did let points leave
+    assert float((got.confidence - ref.confidence).abs().max()) <= 1e-4
+    one = om.predict(mem, sub[:1], confidence_threshold=0.9)
+    assert one.labels.shape == (1,) and int(one.labels[0]) == int(got.labels[0])
+    assert om.predict(mem, sub[:0]).labels.shape == (0,)
+
+
+def test_degraded_set_of_five_cameras_runs_with_their_slots(exported, shipped, frames) -> None:
+    sets, pts = frames
+    x, cams = sets[0]
+    keep = [0, 1, 2, 4, 5]  # CAM_BACK missing
+    cams5 = Cameras(cams.intrinsics[:, keep], cams.cam2ego[:, keep], cams.image_size, torch.tensor(keep))
+    sub = pts[::10]
+    _, ref = torch_logits(shipped, x[:, keep], cams5, sub)
+    _, got = onnx_logits(OnnxModel(exported, "onnxruntime", threads=2), x[:, keep], cams5, sub)
+    diff = np.abs(got - ref).max(-1)
+    assert (diff <= LOGIT_TOL).mean() >= SHARE and diff.max() <= LOGIT_MAX
+
+
+def test_bad_inputs_get_clear_errors(exported, tmp_path, monkeypatch) -> None:
+    om = OnnxModel(exported, "onnxruntime", threads=1)
+    with pytest.raises(ValueError, match=r"exported for cameras .*CAM_FRONT.*the node has \['CAM_A'\]"):
+        om.check_cameras(["CAM_A"])
+    cams = Cameras(torch.eye(3).expand(1, 6, 3, 3), torch.eye(4).expand(1, 6, 4, 4), (448, 768))
+    with pytest.raises(ValueError, match=r"images are \(448, 768\).*the export wants \(224, 384\)"):
+        om.encode(torch.zeros(1, 6, 3, 448, 768), cams)
+    with pytest.raises(ValueError, match="no osp_onnx.json"):
+        read_sidecar(tmp_path)
+    with pytest.raises(ValueError, match="model.runtime must be one of torch, onnxruntime, openvino"):
+        check_runtime("tensorrt")
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "openvino" else real(n, *a))
+    with pytest.raises(RuntimeError, match=r"'openvino' is not installed: pip install '\.\[onnx\]'"):
+        OnnxModel(exported, "openvino")
