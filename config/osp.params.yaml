@@ -45,6 +45,8 @@
       threads: 2
       backbone_runtime: auto                       # auto (bf16 where native, else channels_last) | fp32 | channels_last | bf16
       plan_max_points: 131072                      # observed PoIs up to this many keep camera-free decoder work (~0.9 kB each); 0 = off
+      runtime: torch                               # torch | onnxruntime | openvino (these two run model.onnx)
+      onnx: ""                                     # `osp export-onnx` directory for onnxruntime / openvino
     # -- points of interest (runtime) --
     pois:
       mode: visible_grid                           # grid | visible_grid | boxes | points

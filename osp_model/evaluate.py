@@ -47,6 +47,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=BACKBONE_RUNTIMES,
         help="how the backbone runs (default fp32, the exact model; the node's default is auto)",
     )
+    p.add_argument(
+        "--runtime",
+        default="torch",
+        choices=("torch", "onnxruntime", "openvino"),
+        help="what runs the model: torch (--checkpoint) or a runtime of the `osp export-onnx` directory --onnx",
+    )
+    p.add_argument("--onnx", help="`osp export-onnx` directory for --runtime onnxruntime / openvino")
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
 
 
@@ -164,18 +171,32 @@ def evaluate(
     return res
 
 
+def _load(args: argparse.Namespace, ckpt) -> tuple:
+    """(model, its backbone runtime) for `osp eval`'s --runtime: a checkpoint in torch, else the
+    --onnx export under that runtime (which then names the backbone's runtime too)."""
+    if args.runtime == "torch":
+        model, _ = load_model(ckpt)
+        model.to(args.device)
+        return model, model.set_backbone_runtime(args.backbone_runtime)
+    from .onnx_runtime import OnnxModel
+
+    if not args.onnx:
+        raise ValueError(f"--runtime {args.runtime} needs --onnx DIR (an `osp export-onnx` directory)")
+    if args.device != "cpu":
+        raise ValueError(f"--runtime {args.runtime} runs on what it finds; leave --device cpu")
+    return OnnxModel(args.onnx, args.runtime, torch.get_num_threads()), args.runtime
+
+
 def run(args: argparse.Namespace) -> int:
     from .data.occ3d import Occ3DDataset
     from .shipped import default_checkpoint
 
     ckpt = args.checkpoint or default_checkpoint()
     try:
-        model, meta = load_model(ckpt)
-    except CheckpointError as exc:
+        model, runtime = _load(args, ckpt)
+    except (CheckpointError, ValueError, RuntimeError) as exc:
         print(f"osp eval: {exc}", file=sys.stderr)
         return 2
-    model.to(args.device)
-    runtime = model.set_backbone_runtime(args.backbone_runtime)
     info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
     ds = Occ3DDataset(args.data, info, model.cfg, train=False)
     baselines = None
@@ -193,8 +214,9 @@ def run(args: argparse.Namespace) -> int:
         args.chunk_size,
         baselines,
     )
-    res["checkpoint"] = str(ckpt)
+    res["checkpoint"] = str(ckpt) if args.runtime == "torch" else str(args.onnx)
     res["backbone_runtime"] = runtime
+    res["runtime"] = args.runtime
     print(res["table"])
     print(
         f"frames {res['frames']}  mIoU {res['model']['mIoU']:.2f}  geometric IoU "

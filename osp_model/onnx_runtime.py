@@ -121,6 +121,12 @@ class OnnxModel:
     def eval(self) -> OnnxModel:
         return self
 
+    def to(self, device: torch.device | str) -> OnnxModel:
+        """Itself: the runtime chose its device; only the CPU holds its inputs and results."""
+        if torch.device(device).type != "cpu":
+            raise ValueError(f"an exported model takes its inputs on the CPU, not {device}")
+        return self
+
     def check_cameras(self, names: Sequence[str]) -> None:
         """ValueError unless `names` are the export's camera order (the sidecar's `cameras`)."""
         want = list(self.sidecar["cameras"])

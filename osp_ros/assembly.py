@@ -36,6 +36,7 @@ __all__ = [
     "confidence_threshold",
     "intrinsics_from_info",
     "load_checkpoint",
+    "load_model",
     "load_params_file",
     "motion_wait",
     "no_extrinsics_reason",
@@ -288,6 +289,30 @@ def load_checkpoint(checkpoint: str, device: str = "cpu", backbone_runtime: str 
     model = model.to(device).eval()
     model.set_backbone_runtime(backbone_runtime)
     return model, path
+
+
+def load_model(values: Mapping[str, Any], device: str = "cpu") -> tuple[Any, str]:
+    """(model, one line saying what runs it) for the values' model.runtime: torch loads
+    model.checkpoint (`load_checkpoint`), onnxruntime / openvino run the export in model.onnx,
+    which must be for the values' cameras. ConfigError naming what is wrong."""
+    runtime = str(values["model.runtime"])
+    if runtime == "torch":
+        model, path = load_checkpoint(values["model.checkpoint"], device, values["model.backbone_runtime"])
+        return model, f"torch on {device}, model {model.cfg.name} from {path}, backbone {model.backbone_runtime}"
+    from osp_model.onnx_runtime import OnnxModel
+
+    if not values["model.onnx"]:
+        raise ConfigError(
+            f"model.runtime is {runtime} but model.onnx is '': run `osp export-onnx CHECKPOINT --out DIR`"
+        )
+    if device != "cpu":
+        raise ConfigError(f"model.device {device}: model.runtime {runtime} picks its own device (leave it cpu)")
+    try:
+        model = OnnxModel(values["model.onnx"], runtime, int(values["model.threads"]))
+        model.check_cameras([str(c) for c in values["cameras"]])
+    except (ValueError, RuntimeError) as exc:
+        raise ConfigError(f"model.onnx: {exc}") from None
+    return model, model.describe()
 
 
 def no_info_reason(pipeline: Any, frame_set: FrameSet) -> str | None:

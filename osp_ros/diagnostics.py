@@ -131,6 +131,7 @@ class NodeStatus(NodeCounters):
     resets: int = 0  # clock jumps back
     max_processing_time: float = 0.0  # the budget (0 = none)
     extrinsics: str = ""  # the extrinsics source in use (tf, yaml) or why none yet
+    runtime: str = ""  # what runs the model (assembly.load_model's line)
 
     @classmethod
     def from_counters(cls, counters: NodeCounters, **rest: Any) -> NodeStatus:
@@ -270,4 +271,5 @@ def _summary_values(st: NodeStatus, dropped: Counter) -> list[KeyValue]:
         _kv("callback_errors", st.callback_errors),
         _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
         _kv("ego_motion", _motion_value(st)),
+        _kv("model_runtime", st.runtime or "n/a"),
     ]

@@ -155,16 +155,12 @@ class _OccupancyCore:
             self.cameras = self._resolve_cameras(v)
             spec = assembly.poi_spec(v)
             set_torch_threads(s.model_threads)
-            model, path = assembly.load_checkpoint(v["model.checkpoint"], s.model_device, v["model.backbone_runtime"])
+            model, self.runtime = assembly.load_model(v, s.model_device)
             self.pipeline = assembly.build_pipeline(v, model, self.extrinsics, spec, self.motion)
             self.collector = assembly.build_collector(v)
         except assembly.ConfigError as exc:
             raise StartupError(str(exc)) from None
-        self.get_logger().info(
-            f"model {model.cfg.name} from {path} on {s.model_device}, backbone {model.backbone_runtime} "
-            f"({model.num_parameters() / 1e6:.1f} M parameters); PoIs {spec.mode} "
-            f"({spec.count} points before selection)"
-        )
+        self.get_logger().info(f"model runtime {self.runtime}; PoIs {spec.mode} ({spec.count} points before selection)")
         self._reset_stats()
         self._diag = DiagnosticsBuilder(self.get_name())
         try:
@@ -675,6 +671,7 @@ class _OccupancyCore:
                 resets=sync.resets,
                 max_processing_time=s.max_processing_time,
                 extrinsics=self.extrinsics.choice or "waiting for /tf_static",
+                runtime=self.runtime,
             )
 
     def _diagnose(self) -> None:

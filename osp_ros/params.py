@@ -40,6 +40,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 
 from osp_model.backbone_runtime import BACKBONE_RUNTIMES
 from osp_model.classes import CLASS_NAMES
+from osp_model.onnx_runtime import RUNTIMES as MODEL_RUNTIMES
 from osp_model.rig import CAMERA_NAMES
 
 __all__ = [
@@ -245,6 +246,22 @@ PARAMS: tuple[ParamSpec, ...] = (
         "attention rows, hit pairs) between sets, about 0.9 kB per point; more, or 0, recompute it every set.",
         True,
         range=(0, 10_000_000),
+    ),
+    ParamSpec(
+        "model.runtime",
+        "torch",
+        "What runs the model: torch (model.checkpoint), or onnxruntime / openvino (the `osp export-onnx` "
+        "directory model.onnx; pip install '.[onnx]'). ONNX Runtime takes TensorRT's or CUDA's execution "
+        "provider where installed, else the CPU's.",
+        True,
+        choices=MODEL_RUNTIMES,
+    ),
+    ParamSpec(
+        "model.onnx",
+        "",
+        "`osp export-onnx` directory (backbone.onnx, decoder.onnx, osp_onnx.json) for model.runtime "
+        "onnxruntime / openvino; its cameras must be `cameras`.",
+        True,
     ),
     # -- points of interest (runtime) ----------------------------------------------------------
     ParamSpec(

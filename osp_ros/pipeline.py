@@ -181,7 +181,9 @@ class OccupancyPipeline:
             raise ValueError(f"plan_max_points must be >= 0, got {plan_max_points}")
         self.plan_max_points = int(plan_max_points)
         self._plan: tuple | None = None  # (points, observed mask, PointPlan) of the last set
-        self.device = next(model.parameters()).device
+        # An exported model (osp_model.onnx_runtime) names its own device: its inputs stay on the CPU.
+        device = getattr(model, "device", None)
+        self.device = device if device is not None else next(model.parameters()).device
         self._lock = threading.RLock()  # RLock: _extrinsic runs both with and without it held
         self._intrinsics: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._undistort: dict[str, tuple] = {}  # camera -> undistort.undistort_map of raw images

@@ -19,9 +19,11 @@ import numpy as np
 import onnx
 import pytest
 import torch
+import yaml
 
-from msg_fixtures import DRIVE_SMALL_CALIBRATION
+from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
 from osp_model.checkpoint import load_model
+from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
 from osp_model.onnx_export import OPSET, SIDECAR, export_onnx, read_sidecar, tensorrt_problems
 from osp_model.onnx_runtime import OnnxModel, check_runtime
@@ -30,9 +32,9 @@ from osp_model.preprocess import prepare_images
 from osp_model.rig import CAMERA_NAMES
 from osp_model.shipped import default_checkpoint
 from osp_ros.calibration import YamlExtrinsics
-from osp_ros.conversions import camera_info_to_intrinsics, compressed_to_rgb
+from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
 
-from helpers.bags import fixture_frames
+from helpers.bags import BOX, VOXEL, clouds_by_stamp, fixture_frames
 
 GRID = [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2]  # the node's default pois.range (0.8 m)
 LOGIT_TOL = 1e-4
@@ -195,3 +197,63 @@ def test_bad_inputs_get_clear_errors(exported, tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "openvino" else real(n, *a))
     with pytest.raises(RuntimeError, match=r"'openvino' is not installed: pip install '\.\[onnx\]'"):
         OnnxModel(exported, "openvino")
+
+
+def _cloud_labels(path) -> dict[int, dict[tuple, int]]:
+    """{stamp: {(x, y, z) in mm: label}} of a replay's clouds."""
+    out = {}
+    for stamp, msg in clouds_by_stamp(path).items():
+        arrs = cloud_to_points(msg)
+        xyz = np.rint(arrs["xyz"] * 1000).astype(np.int64)
+        out[stamp] = {tuple(p): int(lb) for p, lb in zip(xyz, arrs["label"], strict=True)}
+    return out
+
+
+@pytest.mark.slow
+def test_replay_with_onnxruntime_gives_the_clouds_torch_gives(exported, tmp_path) -> None:
+    from osp_ros.cli import main as osp_main
+
+    labels = {}
+    for runtime in ("torch", "onnxruntime"):
+        params = tmp_path / f"{runtime}.params.yaml"
+        model = {"threads": 2, "backbone_runtime": "fp32", "runtime": runtime, "onnx": str(exported)}
+        p = {"model": model, "pois": {"mode": "boxes", "boxes": BOX, "voxel_size": VOXEL}, "sync": {"min_cameras": 6}}
+        params.write_text(yaml.safe_dump({"occupancy_node": {"ros__parameters": p}}))
+        out = tmp_path / f"out_{runtime}"
+        assert osp_main(["replay", str(DRIVE_SMALL), str(out), "--params", str(params), "--no-progress"]) == 0
+        labels[runtime] = _cloud_labels(out)
+    assert sorted(labels["torch"]) == sorted(labels["onnxruntime"]) and len(labels["torch"]) == 18
+    equal = total = 0
+    for stamp, ref in labels["torch"].items():
+        got = labels["onnxruntime"][stamp]
+        union = set(ref) | set(got)  # a point in one cloud only was free (not published) in the other
+        equal += sum(ref.get(p, FREE) == got.get(p, FREE) for p in union)
+        total += len(union)
+    assert total > 10_000 and equal / total >= SHARE, f"{total - equal} of {total} points differ"
+
+
+def test_node_assembly_loads_each_runtime_and_refuses_what_does_not_fit(exported) -> None:
+    from osp_ros.assembly import ConfigError, load_model
+    from osp_ros.params import DEFAULTS
+
+    values = dict(DEFAULTS, **{"model.runtime": "onnxruntime", "model.onnx": str(exported), "model.threads": 1})
+    model, line = load_model(values)
+    assert line.startswith("onnxruntime (CPUExecutionProvider), preset tiny")
+    assert model.cfg.image_size == (224, 384)
+    model, line = load_model(dict(values, **{"model.runtime": "openvino"}))
+    assert line.startswith("openvino (OpenVINO CPU f32), preset tiny")
+    model, line = load_model(dict(values, **{"model.runtime": "torch", "model.backbone_runtime": "fp32"}))
+    assert line.startswith("torch on cpu, model tiny from ") and line.endswith("backbone fp32")
+    with pytest.raises(ConfigError, match=r"model.runtime is onnxruntime but model.onnx is ''"):
+        load_model(dict(values, **{"model.onnx": ""}))
+    with pytest.raises(ConfigError, match=r"exported for cameras .* the node has \['CAM_FRONT', 'CAM_BACK'\]"):
+        load_model(dict(values, cameras=["CAM_FRONT", "CAM_BACK"]))
+
+
+def test_diagnostics_name_the_runtime() -> None:
+    from osp_ros.diagnostics import CameraStatus, DiagnosticsBuilder, NodeStatus
+
+    cams = [CameraStatus(c, 12.0, 0.05, True) for c in CAMERA_NAMES]
+    st = NodeStatus(cams, 1.0, frames_processed=1, runtime="onnxruntime (CPUExecutionProvider), preset tiny")
+    summary = DiagnosticsBuilder("n").build(st).status[-1]
+    assert {kv.key: kv.value for kv in summary.values}["model_runtime"] == st.runtime

@@ -102,6 +102,8 @@ class ReplayOptions:
     params: str | os.PathLike | None = None  # None: the installed config/osp.params.yaml
     params_overrides: Mapping[str, Any] | None = None
     checkpoint: str | os.PathLike | None = None  # None: model.checkpoint of the params
+    runtime: str | None = None  # None: model.runtime of the params
+    onnx: str | os.PathLike | None = None  # None: model.onnx of the params
     calibration: str | os.PathLike | None = None  # None: extrinsics_source of the params
     inputs: str = "auto"  # remap preset: auto, nuscenes, autoware, none
     remap: tuple[str, ...] = ()  # FROM:=TO rules, after the preset's
@@ -122,6 +124,8 @@ class ReplayOptions:
             out_bag=args.out_bag,
             params=args.params,
             checkpoint=args.checkpoint,
+            runtime=args.runtime,
+            onnx=args.onnx,
             calibration=args.calibration,
             inputs=args.inputs,
             remap=tuple(args.remap or ()),
@@ -162,6 +166,7 @@ class ReplayStats:
     ego_motion: Counter = field(default_factory=Counter)  # published sets per compensation source label
     motion_reasons: Counter = field(default_factory=Counter)  # why sets ran uncompensated
     backbone_runtime: str = ""  # the model's concrete backbone runtime (model.backbone_runtime)
+    runtime: str = ""  # what ran the model (assembly.load_model's line)
     observed: list = field(default_factory=list)  # PoIs some camera sees (the decoder's points), per set
 
     @property
@@ -559,22 +564,21 @@ class Replayer:
             raise ReplayError(f"calibration {calib_from}: {exc}") from None
         motion = _bag_motion(reader, values, self.remapper, self.log)
         torch.set_num_threads(int(values["model.threads"]))
+        opts = self.options
+        chosen = {"model.checkpoint": opts.checkpoint, "model.runtime": opts.runtime, "model.onnx": opts.onnx}
+        model_values = dict(values, **{k: str(v) for k, v in chosen.items() if v})
         try:
-            model, ckpt = assembly.load_checkpoint(
-                self.options.checkpoint or values["model.checkpoint"],
-                values["model.device"],
-                values["model.backbone_runtime"],
-            )
+            model, self.stats.runtime = assembly.load_model(model_values, values["model.device"])
         except assembly.ConfigError as exc:
             raise ReplayError(str(exc)) from None
         self.pipeline = assembly.build_pipeline(values, model, extrinsics, self.spec, motion)
-        self.stats.backbone_runtime = model.backbone_runtime
+        self.stats.backbone_runtime = getattr(model, "backbone_runtime", model_values["model.runtime"])
         self.collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         self.stats.sync = self.collector.stats
         self.base_frame = norm_frame(values["base_frame"])
         order = " else ".join(src.label for src in motion.sources) or "none"
         self.log(
-            f"model {model.cfg.name} from {ckpt}, backbone {model.backbone_runtime}; calibration {calib_from}; "
+            f"model runtime {self.stats.runtime}; calibration {calib_from}; "
             f"ego motion {values['ego_motion.source']} "
             f"({order}); PoIs {self.spec.mode} ({self.spec.count} points before selection)"
         )
@@ -726,6 +730,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint", help="model checkpoint (default: model.checkpoint of the params, else the shipped model)"
     )
+    parser.add_argument(
+        "--runtime",
+        choices=("torch", "onnxruntime", "openvino"),
+        help="what runs the model (default: model.runtime of the params, else torch)",
+    )
+    parser.add_argument("--onnx", help="`osp export-onnx` directory for --runtime onnxruntime / openvino")
     parser.add_argument(
         "--calibration",
         help="calibration YAML (default: extrinsics_source of the params: /tf_static of the bag or a YAML file)",
