@@ -738,7 +738,15 @@ TABLES: dict[str, Callable[[BenchContext], Table]] = {
     "backbone": table_backbone_split,
     "backbone_options": table_backbone_options,
     "fps": table_gpu_fps,
+    "onnx": lambda ctx: _table_onnx(ctx),
 }
+
+
+def _table_onnx(ctx: BenchContext) -> Table:
+    """Table 11, the exported model's runtimes (issue 27): in osp_model/bench_onnx.py."""
+    from .bench_onnx import table_onnx_runtimes
+
+    return table_onnx_runtimes(ctx)
 
 
 def machine_line(device: torch.device) -> str:

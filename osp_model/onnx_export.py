@@ -256,16 +256,23 @@ def _sidecar(model: nn.Module, level_shapes: list[tuple[int, int]], opset: int) 
 
 
 @torch.no_grad()
-def export_onnx(model: nn.Module, out_dir: str | os.PathLike, opset: int = OPSET, check: bool = True) -> Path:
+def export_onnx(
+    model: nn.Module,
+    out_dir: str | os.PathLike,
+    opset: int = OPSET,
+    check: bool = True,
+    parts: tuple[str, ...] = ("backbone", "decoder"),
+) -> Path:
     """Write backbone.onnx, decoder.onnx and the sidecar (osp_onnx.json) of `model` into
-    `out_dir`; returns the sidecar's path. `check`: run onnx.checker on both files."""
+    `out_dir`; returns the sidecar's path. `check`: run onnx.checker on the files. `parts`: the
+    graphs to write (the sidecar describes both; a partial export is for tests and timings)."""
     if opset < 17:
         raise ValueError(f"opset must be >= 17 (LayerNormalization, GridSample), got {opset}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     cfg = model.cfg
-    n = cfg.num_cams
+    n = min(2, cfg.num_cams)  # traced with two cameras (N is dynamic): an R101 at 1600x928 traces in seconds
     h, w = cfg.image_size
     images = torch.zeros(n, 3, h, w)
     slots = torch.arange(n, dtype=torch.long)
@@ -273,20 +280,22 @@ def export_onnx(model: nn.Module, out_dir: str | os.PathLike, opset: int = OPSET
     names = value_names(model)
     values = bb(images, slots)
     level_shapes = [tuple(v.shape[-2:]) for v in values[: cfg.num_levels]]
-    _export(bb, (images, slots), out / "backbone.onnx", ["images", "camera_slots"], names,
-            {"images": {0: "N"}, "camera_slots": {0: "N"}, **{v: {0: "N"} for v in names}}, opset)  # fmt: skip
-    k, t = _dummy_cameras(model, n)
-    points = torch.rand(64, 3) * 40 - 20
-    dec_in = ["points", "intrinsics", "cam2ego", *names]
-    axes = {"points": {0: "P"}, "intrinsics": {0: "N"}, "cam2ego": {0: "N"}, **{v: {0: "N"} for v in names}}
-    axes.update({"logits": {1: "P"}, "labels": {0: "P"}, "confidence": {0: "P"}})
-    _export(DecoderGraph(model, level_shapes).eval(), (points, k, t, *values), out / "decoder.onnx", dec_in,
-            ["logits", "labels", "confidence"], axes, opset)  # fmt: skip
+    if "backbone" in parts:
+        _export(bb, (images, slots), out / "backbone.onnx", ["images", "camera_slots"], names,
+                {"images": {0: "N"}, "camera_slots": {0: "N"}, **{v: {0: "N"} for v in names}}, opset)  # fmt: skip
+    if "decoder" in parts:
+        k, t = _dummy_cameras(model, n)
+        points = torch.rand(64, 3) * 40 - 20
+        dec_in = ["points", "intrinsics", "cam2ego", *names]
+        axes = {"points": {0: "P"}, "intrinsics": {0: "N"}, "cam2ego": {0: "N"}, **{v: {0: "N"} for v in names}}
+        axes.update({"logits": {1: "P"}, "labels": {0: "P"}, "confidence": {0: "P"}})
+        _export(DecoderGraph(model, level_shapes).eval(), (points, k, t, *values), out / "decoder.onnx", dec_in,
+                ["logits", "labels", "confidence"], axes, opset)  # fmt: skip
     if check:
         import onnx
 
-        for f in ("backbone.onnx", "decoder.onnx"):
-            onnx.checker.check_model(str(out / f), full_check=True)
+        for f in parts:
+            onnx.checker.check_model(str(out / f"{f}.onnx"), full_check=True)
     path = out / SIDECAR
     path.write_text(json.dumps(_sidecar(model, level_shapes, opset), indent=2) + "\n")
     return path

@@ -3,6 +3,9 @@
 # the CUDA tests, then `osp bench --device cuda` (decoder, attention, backbone, backbone runtimes,
 # replay, fps; fp32 and bf16 backbones)
 # with its tables written to $OUT (or out/). Under 8 minutes on one H100.
+# Then TensorRT (issue 27), where `tensorrt` imports or trtexec is on PATH: the shipped model
+# through `osp export-onnx`, scripts/build_trt_engine.sh at fp32 and fp16, and each engine's
+# outputs against ONNX Runtime's (python -m osp_model.onnx_trt). Not run yet: no GPU lent so far.
 #
 #   OUT=/tmp/out PYTHON=python3 bash scripts/device_check.sh
 #
@@ -42,5 +45,16 @@ log "osp bench --device cuda --tables $tables"
 timeout 300 "$PY" -m osp_ros.cli bench --device cuda --tables "$tables" --out "$OUT/benchmarks_cuda.md" 2>&1 |
   tee "$OUT/bench_cuda.log" | tail -40
 [[ ${PIPESTATUS[0]} -eq 0 ]] || status=1
+if "$PY" -c "import tensorrt, onnx, onnxruntime" 2>/dev/null; then
+  log "TensorRT: export, engines fp32 and fp16, compare with ONNX Runtime"
+  "$PY" -m osp_ros.cli export-onnx shipped --out "$OUT/onnx" 2>&1 | tee "$OUT/trt.log" | tail -4
+  for prec in fp32 fp16; do
+    timeout 600 bash scripts/build_trt_engine.sh "$OUT/onnx" "$prec" >>"$OUT/trt.log" 2>&1 || { status=1; log "engine $prec failed (see trt.log)"; continue; }
+    "$PY" -m osp_model.onnx_trt "$OUT/onnx" --precision "$prec" 2>&1 | tee -a "$OUT/device_check.log"
+    [[ ${PIPESTATUS[0]} -eq 0 ]] || status=1
+  done
+else
+  log "no tensorrt / onnx / onnxruntime for $PY: TensorRT not checked (pip install tensorrt '.[onnx]')"
+fi
 log "done, exit $status; tables in $OUT/benchmarks_cuda.md"
 exit $status

@@ -29,7 +29,7 @@ from osp_model.onnx_export import OPSET, SIDECAR, export_onnx, read_sidecar, ten
 from osp_model.onnx_runtime import OnnxModel, check_runtime
 from osp_model.pois import box_points
 from osp_model.preprocess import prepare_images
-from osp_model.rig import CAMERA_NAMES
+from osp_model.rig import CAMERA_NAMES, rig_arrays
 from osp_model.shipped import default_checkpoint
 from osp_ros.calibration import YamlExtrinsics
 from osp_ros.conversions import camera_info_to_intrinsics, cloud_to_points, compressed_to_rgb
@@ -257,3 +257,67 @@ def test_diagnostics_name_the_runtime() -> None:
     st = NodeStatus(cams, 1.0, frames_processed=1, runtime="onnxruntime (CPUExecutionProvider), preset tiny")
     summary = DiagnosticsBuilder("n").build(st).status[-1]
     assert {kv.key: kv.value for kv in summary.values}["model_runtime"] == st.runtime
+
+
+def _random_offsets(model: torch.nn.Module) -> None:
+    """Deformable convs that sample off the regular grid (a fresh one has zero offsets)."""
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for m in model.modules():
+            if hasattr(m, "conv_offset"):
+                m.conv_offset.weight.copy_(torch.randn(m.conv_offset.weight.shape, generator=g) * 0.02)
+                m.conv_offset.bias.copy_(torch.randn(m.conv_offset.bias.shape, generator=g) * 2.0)
+
+
+def test_dcn_exports_as_grid_sample_and_equals_dcn_py(tmp_path) -> None:
+    """osp_model/dcn.py's DCNv2 (one GridSample for all taps, then a matmul) in ONNX Runtime."""
+    import onnxruntime as ort
+
+    from osp_model.dcn import ModulatedDeformConv2d
+
+    torch.manual_seed(0)
+    layer = ModulatedDeformConv2d(16, 24, 3, stride=2, padding=1, deform_groups=2).eval()
+    _random_offsets(layer)
+    x = torch.randn(2, 16, 23, 37) * 3
+    with torch.no_grad():
+        ref = layer(x).numpy()
+        torch.onnx.export(layer, (x,), str(tmp_path / "dcn.onnx"), input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {0: "B"}}, opset_version=OPSET, dynamo=False)  # fmt: skip
+    assert tensorrt_problems(tmp_path / "dcn.onnx") == []
+    assert "GridSample" in {n.op_type for n in onnx.load(str(tmp_path / "dcn.onnx")).graph.node}
+    sess = ort.InferenceSession(str(tmp_path / "dcn.onnx"), providers=["CPUExecutionProvider"])
+    for batch in (x, x[:1]):
+        got = sess.run(None, {"x": batch.numpy()})[0]
+        want = ref[: len(batch)]
+        assert got.shape == want.shape == (len(batch), 24, 12, 19)
+        assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
+
+
+@pytest.mark.slow
+def test_official_style_model_with_dcn_equals_torch(tmp_path) -> None:
+    """The official recipe (caffe-style bottleneck ResNet, DCNv2 in C4 and C5, BGR input, 2-level
+    FPN, the paper's decoder: E 256, 8 heads, 8 points) with random weights, the ResNet shrunk to
+    50 layers at 256x448 so it runs in a test; the R101 at 1600x928 is measured in the README."""
+    from osp_model.config import get_preset
+    from osp_model.model import OSP
+
+    cfg = get_preset("official_r101").replace(depth=50, image_size=(256, 448))
+    torch.manual_seed(0)
+    model = OSP(cfg).eval()
+    _random_offsets(model)
+    export_onnx(model, tmp_path)
+    x = torch.randn(1, 6, 3, 256, 448) * 50
+    k, t, _ = rig_arrays(448 / 1600)
+    k[:, 1] *= 256 / 252  # the rig's 1600x900 scaled to 448 wide, stretched to 256 high
+    cams = Cameras.from_numpy(k, t, (256, 448))
+    pts = torch.as_tensor(box_points([-32, -32, -1.4, 32, 32, 3.4], 1.6), dtype=torch.float32)
+    pts = pts[project_points(pts, cams.intrinsics[0], cams.cam2ego[0], (256, 448)).hit.any(0)]
+    ref_values, ref = torch_logits(model, x, cams, pts)
+    for runtime in ("onnxruntime", "openvino"):
+        values, got = onnx_logits(OnnxModel(tmp_path, runtime, threads=2), x, cams, pts)
+        assert len(values) == 3 * 2  # 3 attention modules x 2 levels
+        for a, b in zip(ref_values, values, strict=True):
+            assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max(), runtime
+        diff = np.abs(got - ref).max(-1)
+        assert (diff <= LOGIT_TOL).mean() >= SHARE and diff.max() <= LOGIT_MAX, (runtime, diff.max())
+        assert (got.argmax(-1) == ref.argmax(-1)).mean() >= SHARE
