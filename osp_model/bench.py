@@ -739,14 +739,15 @@ TABLES: dict[str, Callable[[BenchContext], Table]] = {
     "backbone_options": table_backbone_options,
     "fps": table_gpu_fps,
     "onnx": lambda ctx: _table_onnx(ctx),
+    "onnx_r101": lambda ctx: _table_onnx(ctx, paper=True),
 }
 
 
-def _table_onnx(ctx: BenchContext) -> Table:
-    """Table 11, the exported model's runtimes (issue 27): in osp_model/bench_onnx.py."""
-    from .bench_onnx import table_onnx_runtimes
+def _table_onnx(ctx: BenchContext, paper: bool = False) -> Table:
+    """Tables 11 and 12, the exported model's runtimes (issue 27): in osp_model/bench_onnx.py."""
+    from .bench_onnx import table_onnx_paper_backbone, table_onnx_runtimes
 
-    return table_onnx_runtimes(ctx)
+    return table_onnx_paper_backbone(ctx) if paper else table_onnx_runtimes(ctx)
 
 
 def machine_line(device: torch.device) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -98,4 +99,48 @@ def table_onnx_runtimes(ctx: BenchContext) -> Table:
         "(every point x every camera), so their decoder does ~6x the sampling of the hit pairs",
         "ratios > 1x: slower than torch. Missing runtimes are left out: pip install '.[onnx]'",
     ]
+    return t
+
+
+def table_onnx_paper_backbone(ctx: BenchContext) -> Table:
+    """The official 4-level R101 (DCNv2 in C4, C5) backbone graph at 1600x928, random weights."""
+    from .config import get_preset
+    from .model import OSP
+    from .onnx_export import BackboneGraph, export_onnx
+    from .onnx_runtime import _Session
+
+    t = Table(
+        "12. The exported backbone at paper size: official_r101_full, 1600x928, one camera, random weights",
+        ["runtime", "time (s)", "vs torch", "max |value diff|", "max relative"],
+    )
+    if importlib.util.find_spec("onnx") is None:
+        t.notes.append("onnx is not installed, so nothing was measured: pip install '.[onnx]' (or `make onnx`)")
+        return t
+    torch.manual_seed(0)
+    model = OSP(get_preset("official_r101_full")).eval()
+    with torch.no_grad():  # deformable convs off the regular grid (a fresh one has zero offsets)
+        for m in model.modules():
+            if hasattr(m, "conv_offset"):
+                m.conv_offset.weight.normal_(0, 0.01)
+                m.conv_offset.bias.normal_(0, 0.5)
+    x = torch.randn(1, 3, *model.cfg.image_size) * 50
+    slots = torch.zeros(1, dtype=torch.long)
+    with tempfile.TemporaryDirectory(prefix="osp-bench-onnx-") as tmp, torch.inference_mode():
+        export_onnx(model, tmp, parts=("backbone",))
+        graph = BackboneGraph(model)
+        fns = {"torch (fp32)": lambda: [v.numpy() for v in graph(x, slots)]}
+        for rt in ("onnxruntime", "openvino"):
+            if importlib.util.find_spec(rt) is not None:
+                sess = _Session(Path(tmp) / "backbone.onnx", rt, torch.get_num_threads(), None)
+                fns[rt] = lambda s=sess: s.run({"images": x.numpy(), "camera_slots": slots.numpy()})
+        res = timed_interleaved(fns, 1, ctx.device, warmup=0)
+    base, ref = res["torch (fp32)"]
+    for rt, (tm, out) in res.items():
+        diff = max(float(np.abs(a - b).max()) for a, b in zip(ref, out, strict=True))
+        rel = max(float(np.abs(a - b).max() / np.abs(a).max()) for a, b in zip(ref, out, strict=True))
+        t.rows.append([rt, f"{tm:.1f}", f"{tm / base:.2f}x", f"{diff:.1e}", f"{rel:.1e}"])
+    t.notes.append(
+        f"all {len(ref)} value maps (3 attention modules x 4 levels); one timed call each, no warm-up; "
+        f"{torch.get_num_threads()} threads"
+    )
     return t

@@ -80,6 +80,13 @@ class _Session:
             self.request = self.sess.create_infer_request()
             self.outputs = [o.get_any_name() for o in self.sess.outputs]
 
+    def input_shape(self, index: int = 0) -> list:
+        """The graph's declared shape of input `index` (a dynamic axis: a name or None)."""
+        if self.runtime == "onnxruntime":
+            return list(self.sess.get_inputs()[index].shape)
+        dims = self.sess.inputs[index].get_partial_shape()
+        return [d.get_length() if d.is_static else None for d in dims]
+
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         if self.runtime == "onnxruntime":
             return self.sess.run(None, feeds)
@@ -107,6 +114,13 @@ class OnnxModel:
         self.backbone = _Session(self.dir / self.sidecar["backbone"]["file"], runtime, threads, providers)
         self.decoder = _Session(self.dir / self.sidecar["decoder"]["file"], runtime, threads, providers)
         self.value_names = [o["name"] for o in self.sidecar["backbone"]["outputs"]]
+        size = list(self.sidecar["input_size"])
+        graph = self.backbone.input_shape(0)[-2:]
+        if graph != size or list(self.cfg.image_size) != size:
+            raise ValueError(
+                f"{self.dir}: the sidecar says input size {size} (config {list(self.cfg.image_size)}), "
+                f"backbone.onnx takes {graph}: not one export"
+            )
         self.device = torch.device("cpu")  # where inputs and results live (torch tensors on the CPU)
 
     @property

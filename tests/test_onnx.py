@@ -189,6 +189,15 @@ def test_bad_inputs_get_clear_errors(exported, tmp_path, monkeypatch) -> None:
         om.encode(torch.zeros(1, 6, 3, 448, 768), cams)
     with pytest.raises(ValueError, match="no osp_onnx.json"):
         read_sidecar(tmp_path)
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for f in ("backbone.onnx", "decoder.onnx"):
+        (mixed / f).symlink_to(exported / f)
+    side = json.loads((exported / SIDECAR).read_text())
+    side["input_size"] = side["config"]["image_size"] = [448, 768]
+    (mixed / SIDECAR).write_text(json.dumps(side))
+    with pytest.raises(ValueError, match=r"sidecar says input size \[448, 768\].*backbone.onnx takes \[224, 384\]"):
+        OnnxModel(mixed, "onnxruntime")
     with pytest.raises(ValueError, match="model.runtime must be one of torch, onnxruntime, openvino"):
         check_runtime("tensorrt")
     import importlib.util
