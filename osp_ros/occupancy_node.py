@@ -671,7 +671,7 @@ class _OccupancyCore:
                 resets=sync.resets,
                 max_processing_time=s.max_processing_time,
                 extrinsics=self.extrinsics.choice or "waiting for /tf_static",
-                runtime=self.runtime,
+                runtime=getattr(self, "runtime", ""),
             )
 
     def _diagnose(self) -> None:

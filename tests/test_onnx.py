@@ -149,6 +149,7 @@ def test_runtime_equals_torch_on_the_fixture_frames(runtime, exported, frames, r
         assert (got.argmax(-1) == ref.argmax(-1)).mean() >= SHARE
 
 
+@pytest.mark.slow
 def test_predict_gates_as_torch_does_and_takes_any_number_of_points(exported, shipped, frames) -> None:
     sets, pts = frames
     x, cams = sets[0]
@@ -168,6 +169,7 @@ def test_predict_gates_as_torch_does_and_takes_any_number_of_points(exported, sh
     assert om.predict(mem, sub[:0]).labels.shape == (0,)
 
 
+@pytest.mark.slow
 def test_degraded_set_of_five_cameras_runs_with_their_slots(exported, shipped, frames) -> None:
     sets, pts = frames
     x, cams = sets[0]
@@ -241,6 +243,7 @@ def test_replay_with_onnxruntime_gives_the_clouds_torch_gives(exported, tmp_path
     assert total > 10_000 and equal / total >= SHARE, f"{total - equal} of {total} points differ"
 
 
+@pytest.mark.slow
 def test_node_assembly_loads_each_runtime_and_refuses_what_does_not_fit(exported) -> None:
     from osp_ros.assembly import ConfigError, load_model
     from osp_ros.params import DEFAULTS

@@ -84,9 +84,9 @@ ROS_IMPORTS = {
 PIP_ONLY = {"rosbags", "mcap", "mcap_ros2"}
 # Optional accelerators: the GPU kernel (Triton ships with CUDA builds of torch) and the
 # backbone runtimes osp bench compares (pip extra "bench"), and the exported model's (extra "onnx",
-# `make onnx`). The product runs without them, so
+# `make onnx`; tensorrt for the engine check). The product runs without them, so
 # each import must sit under a fallback (see test_optional_imports_have_a_fallback).
-OPTIONAL = {"triton", "onnx", "onnxruntime", "openvino"}
+OPTIONAL = {"triton", "onnx", "onnxruntime", "openvino", "tensorrt"}
 OWN = {"osp_model", "osp_ros", "msg_fixtures", "helpers"}
 # Modules whose import needs another package at run time (its key must be declared too).
 IMPLIES = {"rclpy.lifecycle": "lifecycle_msgs"}
