@@ -221,11 +221,11 @@ def _cloud_labels(path) -> dict[int, dict[tuple, int]]:
 
 
 @pytest.mark.slow
-def test_replay_with_onnxruntime_gives_the_clouds_torch_gives(exported, tmp_path) -> None:
+def test_replay_with_each_runtime_gives_the_clouds_torch_gives(exported, tmp_path) -> None:
     from osp_ros.cli import main as osp_main
 
     labels = {}
-    for runtime in ("torch", "onnxruntime"):
+    for runtime in ("torch", "onnxruntime", "openvino"):
         params = tmp_path / f"{runtime}.params.yaml"
         model = {"threads": 2, "backbone_runtime": "fp32", "runtime": runtime, "onnx": str(exported)}
         p = {"model": model, "pois": {"mode": "boxes", "boxes": BOX, "voxel_size": VOXEL}, "sync": {"min_cameras": 6}}
@@ -233,14 +233,15 @@ def test_replay_with_onnxruntime_gives_the_clouds_torch_gives(exported, tmp_path
         out = tmp_path / f"out_{runtime}"
         assert osp_main(["replay", str(DRIVE_SMALL), str(out), "--params", str(params), "--no-progress"]) == 0
         labels[runtime] = _cloud_labels(out)
-    assert sorted(labels["torch"]) == sorted(labels["onnxruntime"]) and len(labels["torch"]) == 18
-    equal = total = 0
-    for stamp, ref in labels["torch"].items():
-        got = labels["onnxruntime"][stamp]
-        union = set(ref) | set(got)  # a point in one cloud only was free (not published) in the other
-        equal += sum(ref.get(p, FREE) == got.get(p, FREE) for p in union)
-        total += len(union)
-    assert total > 10_000 and equal / total >= SHARE, f"{total - equal} of {total} points differ"
+    for runtime in ("onnxruntime", "openvino"):
+        assert sorted(labels["torch"]) == sorted(labels[runtime]) and len(labels["torch"]) == 18
+        equal = total = 0
+        for stamp, ref in labels["torch"].items():
+            got = labels[runtime][stamp]
+            union = set(ref) | set(got)  # a point in one cloud only was free (not published) in the other
+            equal += sum(ref.get(p, FREE) == got.get(p, FREE) for p in union)
+            total += len(union)
+        assert total > 10_000 and equal / total >= SHARE, f"{runtime}: {total - equal} of {total} points differ"
 
 
 @pytest.mark.slow
