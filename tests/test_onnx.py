@@ -334,3 +334,25 @@ def test_official_style_model_with_dcn_equals_torch(tmp_path) -> None:
         diff = np.abs(got - ref).max(-1)
         assert (diff <= LOGIT_TOL).mean() >= SHARE and diff.max() <= LOGIT_MAX, (runtime, diff.max())
         assert (got.argmax(-1) == ref.argmax(-1)).mean() >= SHARE
+
+
+@pytest.mark.slow
+def test_eval_with_onnxruntime_scores_as_torch_does(exported, tmp_path, capsys) -> None:
+    from osp_model.data.world import generate_split
+    from osp_ros.cli import main as osp_main
+
+    generate_split(tmp_path, "val", num_scenes=1, seed=5, scale=0.24, frames_per_scene=4, keyframes_only=True)
+    res = {}
+    for runtime in ("torch", "onnxruntime"):
+        js = tmp_path / f"{runtime}.json"
+        args = ["eval", "--data", str(tmp_path), "--region", "20", "--json", str(js), "--runtime", runtime]
+        assert osp_main([*args, "--onnx", str(exported)] if runtime != "torch" else args) == 0
+        res[runtime] = json.loads(js.read_text())
+    capsys.readouterr()
+    torch_res, ort = res["torch"], res["onnxruntime"]
+    assert ort["runtime"] == "onnxruntime" and torch_res["backbone_runtime"] == "fp32"
+    assert ort["frames"] == torch_res["frames"] >= 1 and ort["model"]["voxels"] == torch_res["model"]["voxels"] > 1000
+    assert abs(ort["model"]["mIoU"] - torch_res["model"]["mIoU"]) <= 0.5
+    assert abs(ort["model"]["geometric_IoU"] - torch_res["model"]["geometric_IoU"]) <= 0.5
+    assert osp_main(["eval", "--data", str(tmp_path), "--runtime", "openvino"]) == 2
+    assert "--runtime openvino needs --onnx DIR" in capsys.readouterr().err
