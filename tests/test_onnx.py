@@ -5,10 +5,9 @@ The shipped model is exported once per session; its graphs run on the fixture dr
 and are held against torch (fp32 backbone, the default fused decoder path).
 
 Tolerances (issue #27): labels equal for >= 99.9 % of the PoIs and max |logit difference|
-<= 1e-4. The second holds for >= 99.9 % of the PoIs but not for every one: torch's own
-float32 paths (fused vs hits vs float64) differ by up to ~4e-4 at a few hundred of the 80k
-points of the default grid, measured on this 2-core AMD EPYC, so the bound over all points
-is 2e-3.
+<= 1e-4. The second is asserted for >= 99.9 % of the PoIs, and 2e-3 for all: torch's own
+float32 paths (fused vs hits vs float64) differ by up to ~4e-4 at a few hundred points of an
+80k-point box grid, measured on this 2-core AMD EPYC (here the runtimes stayed within 1.1e-4).
 """
 
 from __future__ import annotations
