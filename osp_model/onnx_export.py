@@ -379,15 +379,21 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     """`osp export-onnx`: export a checkpoint and print what was written."""
     import importlib.util
+    import sys
 
-    from .checkpoint import load_model
+    from .checkpoint import CheckpointError, load_model
     from .shipped import default_checkpoint
 
     if importlib.util.find_spec("onnx") is None:
-        raise SystemExit("osp export-onnx needs the onnx package: pip install '.[onnx]' (or `make onnx`)")
+        print("osp export-onnx: needs the onnx package: pip install '.[onnx]' (or `make onnx`)", file=sys.stderr)
+        return 2
     path = default_checkpoint() if args.checkpoint == "shipped" else args.checkpoint
-    model, _ = load_model(path)
-    side = export_onnx(model, args.out, args.opset)
+    try:
+        model, _ = load_model(path)
+        side = export_onnx(model, args.out, args.opset)
+    except (CheckpointError, ValueError) as exc:
+        print(f"osp export-onnx: {exc}", file=sys.stderr)
+        return 2
     for f in ("backbone.onnx", "decoder.onnx", SIDECAR):
         p = Path(args.out) / f
         problems = tensorrt_problems(p) if f.endswith(".onnx") else []

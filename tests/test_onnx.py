@@ -123,6 +123,15 @@ def test_graphs_use_only_tensorrt_10_ops_and_no_data_dependent_shapes(exported) 
     assert "GridSample" in {n.op_type for n in onnx.load(str(exported / "decoder.onnx")).graph.node}
 
 
+def test_export_command_refuses_a_missing_checkpoint_and_a_low_opset(tmp_path, capsys) -> None:
+    from osp_ros.cli import main as osp_main
+
+    assert osp_main(["export-onnx", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")]) == 2
+    assert "osp export-onnx: checkpoint not found" in capsys.readouterr().err
+    assert osp_main(["export-onnx", "shipped", "--out", str(tmp_path / "o"), "--opset", "16"]) == 2
+    assert "opset must be >= 17" in capsys.readouterr().err
+
+
 def test_op_check_names_what_tensorrt_would_refuse(tmp_path) -> None:
     x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [4])
     y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.INT64, [None, 1])
