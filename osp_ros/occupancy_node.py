@@ -677,17 +677,18 @@ class _OccupancyCore:
         if queries is None:  # a request taken after the query thread stopped
             return refused()
         try:
-            job = queries.submit(self._query_response, answer, request, response)
+            job = queries.submit(self._query_response, request, response, answer)
         except RuntimeError:  # the pool shut down between the check and the submit
             return refused()
         job.add_done_callback(finished)
         return await done
 
-    def _query_response(self, answer: Callable, request: Any, response: Any) -> Any:
-        """The answer to one request (the query thread): never raises."""
+    def _query_response(self, request: Any, response: Any, answer: Callable | None = None) -> Any:
+        """The answer to one request (the query thread; `answer` defaults to ~/query_points'):
+        never raises."""
         self._last_query = time.monotonic()  # lazy mode: a query keeps frames coming
         try:
-            message, ok = answer(request, response)
+            message, ok = (answer or self._answer)(request, response)
         except Exception as exc:  # a service callback must answer, never raise
             message, ok = f"internal error: {type(exc).__name__}: {exc}", False
         response.success = ok
