@@ -3,7 +3,8 @@
 - `grid_mask` (BEVFormer's GridMask with use_h, use_w, ratio 0.5, mode 1, no rotation, prob
   0.7): on the normalised batch, one mask for all its images. Stripes of width l = d * ratio
   every d pixels (random d in [2, H), random phase) are kept along both axes; the (d - l)
-  square blocks between them are zeroed, about a quarter of the image.
+  square blocks between them are zeroed, about a quarter of the image. The official draws
+  them on a 1.5x canvas and crops its centre (`style="official"`).
 - `photometric_distortion` (PhotoMetricDistortionMultiViewImage): per view, each step with
   probability 1/2: brightness +-32, contrast x[0.5, 1.5] (before or after the colour steps),
   saturation x[0.5, 1.5], hue +-18 degrees, a random channel permutation. On float images in
@@ -16,17 +17,43 @@ import numpy as np
 import torch
 
 
-def grid_mask(images: torch.Tensor, rng: np.random.Generator, prob: float = 0.7, ratio: float = 0.5) -> torch.Tensor:
-    """(..., H, W) normalised images, the same block mask on all of them with probability `prob`."""
+def grid_mask(
+    images: torch.Tensor, rng: np.random.Generator, prob: float = 0.7, ratio: float = 0.5, style: str = "osp"
+) -> torch.Tensor:
+    """(..., H, W) normalised images, the same block mask on all of them with probability `prob`.
+
+    `style="osp"`: stripes every d pixels over the image from a random phase. `"official"`:
+    the stripes start at a random offset on a canvas of int(1.5 H) x int(1.5 W), as many as
+    fit whole periods of it, and the image takes the canvas's centre, so an edge band may
+    have no stripe (and be zeroed where no crossing stripe keeps it).
+    """
+    if style not in ("osp", "official"):
+        raise ValueError(f"grid mask style must be 'osp' or 'official', got {style!r}")
     if prob <= 0.0 or rng.random() >= prob:
         return images
     h, w = images.shape[-2:]
     d = int(rng.integers(2, max(3, h)))
     keep = min(max(int(d * ratio + 0.5), 1), d - 1)
-    rows = (np.arange(h) + rng.integers(d)) % d < keep
-    cols = (np.arange(w) + rng.integers(d)) % d < keep
+    if style == "official":
+        rows, cols = (
+            _canvas_stripes(h, d, keep, int(rng.integers(d))),
+            _canvas_stripes(w, d, keep, int(rng.integers(d))),
+        )
+    else:
+        rows = (np.arange(h) + rng.integers(d)) % d < keep
+        cols = (np.arange(w) + rng.integers(d)) % d < keep
     mask = torch.from_numpy(rows[:, None] | cols[None, :]).to(images)
     return images * mask
+
+
+def _canvas_stripes(n: int, d: int, keep: int, start: int) -> np.ndarray:
+    """The kept lines of one axis of the official GridMask: stripes [start + d i, + keep) for
+    i < canvas // d on a canvas of int(1.5 n), cut to its centre n."""
+    canvas = int(1.5 * n)
+    r = np.arange(canvas) - start
+    on = (r >= 0) & (r // d < canvas // d) & (r % d < keep)
+    lo = (canvas - n) // 2
+    return on[lo : lo + n]
 
 
 def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:

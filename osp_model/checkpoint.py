@@ -352,12 +352,14 @@ def _cfg_name(model: torch.nn.Module) -> str:
     return f"preset {cfg.name!r}" if cfg is not None else type(model).__name__
 
 
-def load_backbone_weights(model: torch.nn.Module, path: str | os.PathLike) -> int:
-    """Load only `backbone.*` (ResNet + FPN) from a file: an osp checkpoint, or any state dict
-    (plain or under "state_dict"/"model") of a model with the same backbone, e.g. a
-    `VolumeBaseline`'s. Every backbone weight must be there with its shape; returns how many
-    tensors were loaded. This is how plugin mode puts a volume model's backbone under OSP.
-    """
+def official_to_ours(key: str) -> str | None:
+    """Our name for an official (mmdet3d) key by the official key map (None: no rule maps it)."""
+    return _apply(_FORWARD, key)
+
+
+def read_state_dict(path: str | os.PathLike) -> Mapping[str, Any]:
+    """The state dict in any torch file (plain, or under "model" / "state_dict" as osp and mmcv
+    checkpoints keep it), read with weights_only=True."""
     try:
         data = torch.load(Path(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -372,19 +374,44 @@ def load_backbone_weights(model: torch.nn.Module, path: str | os.PathLike) -> in
                 break
     if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
         raise CheckpointError(f"{path}: no state dict (a dict of parameter names to tensors) in it")
+    return state
+
+
+def _mmdet_backbone(state: Mapping[str, Any]) -> dict[str, Any]:
+    """`img_backbone.*` / `img_neck.*` keys (BEVFormer, FCOS3D, hustvl/osp) under our `backbone.*` names."""
+    out = {}
+    for k, v in state.items():
+        if k.startswith(("img_backbone.", "img_neck.")):
+            ours = official_to_ours(k)
+            out[ours if ours is not None else k] = v
+    return out
+
+
+def load_backbone_weights(model: torch.nn.Module, path: str | os.PathLike) -> int:
+    """Load only the ResNet + FPN from a file: an osp checkpoint or any state dict (plain or under
+    "state_dict"/"model") with `backbone.*` keys of the same backbone (e.g. a `VolumeBaseline`'s),
+    or a BEVFormer-style mmdet checkpoint with `img_backbone.*` / `img_neck.*` keys. Every
+    backbone weight must be there with its shape; returns how many tensors were loaded. This is
+    how plugin mode puts a volume model's backbone under OSP.
+    """
+    state = read_state_dict(path)
     prefix = "backbone."
+    if not any(k.startswith(prefix) for k in state):
+        state = _mmdet_backbone(state)
     sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
     backbone = model.backbone
     expected = backbone.state_dict()
-    missing = [prefix + k for k in expected if k not in sub]
-    extra = [prefix + k for k in sub if k not in expected]
+    # A BN step counter is not worth refusing a backbone for (a frozen BN keeps none).
+    counter = "num_batches_tracked"
+    missing = [prefix + k for k in expected if k not in sub and not k.endswith(counter)]
+    extra = [prefix + k for k in sub if k not in expected and not k.endswith(counter)]
     bad = [
         f"{prefix}{k} {tuple(v.shape)} vs {tuple(expected[k].shape)}"
         for k, v in sub.items()
         if k in expected and (not isinstance(v, torch.Tensor) or tuple(v.shape) != tuple(expected[k].shape))
     ]
     if not sub:
-        raise CheckpointError(f"{path} has no backbone.* weights")
+        raise CheckpointError(f"{path} has no backbone.* (nor img_backbone.* / img_neck.*) weights")
     if missing or extra or bad:
         parts = [
             f"{len(x)} {what}: {_some(x)}"
@@ -392,7 +419,8 @@ def load_backbone_weights(model: torch.nn.Module, path: str | os.PathLike) -> in
             if x
         ]
         raise CheckpointError(f"{path}: its backbone does not fit this model ({_cfg_name(model)}): " + "; ".join(parts))
-    backbone.load_state_dict(sub, strict=True)
+    sub = {k: v for k, v in sub.items() if k in expected}
+    backbone.load_state_dict(sub, strict=False)  # complete but for BN step counters (checked above)
     return len(sub)
 
 
@@ -436,5 +464,7 @@ __all__ = [
     "OFFICIAL_SKIPPED",
     "load_external_weights",
     "load_backbone_weights",
+    "official_to_ours",
+    "read_state_dict",
     "get_preset",
 ]

@@ -12,6 +12,10 @@ from typing import Any
 
 from .grid import SCENE_RANGE
 
+INITS = ("osp", "official")
+LR_SCHEDULES = ("iter", "epoch")
+PADS = ("ignore", "official")
+
 
 @dataclass(frozen=True)
 class OSPConfig:
@@ -74,6 +78,20 @@ class OSPConfig:
     neck_lr_mult: float = 1.0  # FPN learning rate factor (official: 1, img_neck at the full rate)
     grid_mask_prob: float = 0.0  # GridMask on the training batch (official: 0.7)
     photometric_distortion: bool = False  # per-view brightness/contrast/HSV/channel jitter (official: on)
+    # GridMask's stripes: "osp" (periodic over the image itself) or "official" (drawn on a canvas
+    # 1.5x the image from a random start, then the centre cropped: a stripe may miss an edge).
+    grid_mask_style: str = "osp"
+    # Decoder and head initialisation: "osp" (zero sampling-offset and attention weights, PyTorch
+    # defaults elsewhere) or "official" (TransformerOcc.init_weights: xavier on every weight of
+    # two or more dimensions, see osp_model/init.py).
+    init: str = "osp"
+    # Cosine learning-rate steps: "iter" (every optimiser step) or "epoch" (mmcv's by_epoch=True:
+    # constant within an epoch; the warm-up still counts iterations).
+    lr_schedule: str = "iter"
+    # A frame with fewer than K camera-visible voxels is padded with invisible ones: "ignore"
+    # (random ones, labels ignored) or "official" (the first invisible voxels in grid order,
+    # trained on their labels, as the official sample_pts).
+    pad_invisible: str = "ignore"
 
     def __post_init__(self) -> None:
         if self.depth not in (18, 34, 50, 101):
@@ -102,6 +120,10 @@ class OSPConfig:
             raise ValueError(f"num_level_embeds ({self.num_level_embeds}) < num_levels ({self.num_levels})")
         if not 0.0 <= self.grid_mask_prob <= 1.0:
             raise ValueError(f"grid_mask_prob must be in [0, 1], got {self.grid_mask_prob}")
+        choices = (("init", INITS), ("lr_schedule", LR_SCHEDULES), ("pad_invisible", PADS), ("grid_mask_style", INITS))
+        for key, allowed in choices:
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key} must be one of {allowed}, got {getattr(self, key)!r}")
 
     @property
     def pos_dim(self) -> int:
@@ -164,6 +186,10 @@ def _official(name: str, fpn_stages: tuple[int, ...], num_levels: int, image_siz
         neck_lr_mult=1.0,
         grid_mask_prob=0.7,  # GridMask(use_h, use_w, ratio 0.5, mode 1, prob 0.7)
         photometric_distortion=True,  # PhotoMetricDistortionMultiViewImage
+        grid_mask_style="official",  # GridMask: stripes on int(1.5 h) x int(1.5 w), centre crop
+        init="official",  # TransformerOcc.init_weights (its attentions are not re-initialised)
+        lr_schedule="epoch",  # lr_config CosineAnnealing under EpochBasedRunner (by_epoch=True)
+        pad_invisible="official",  # bevformer_occ_head.sample_pts with use_mask=False
     )
 
 

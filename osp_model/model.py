@@ -23,6 +23,7 @@ from .deformable_attention import attention_path
 from .fused_attention import class_max
 from .geometry import Cameras
 from .head import PointHead
+from .init import official_init
 
 
 @dataclass
@@ -82,6 +83,8 @@ class OSP(nn.Module):
         self.backbone = ImageBackbone.from_config(cfg)
         self.decoder = PointDecoder(cfg)
         self.head = PointHead(cfg.embed_dim, cfg.num_classes)
+        if cfg.init == "official":
+            official_init(self.decoder, self.head)
         self.backbone_runtime = "fp32"  # concrete (see set_backbone_runtime); training is always fp32
 
     # -- stage 1: image features ------------------------------------------------------

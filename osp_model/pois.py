@@ -102,6 +102,7 @@ def sample_training_points(
     scene_range: Sequence[float] = SCENE_RANGE,
     voxel_size: float = OCC3D_VOXEL_SIZE,
     balance: float = 0.0,
+    pad: str = "ignore",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
@@ -110,8 +111,10 @@ def sample_training_points(
     uniform draw), so a pedestrian's dozen voxels are seen every step, not once in a few
     hundred. The other points are drawn uniformly from the visible voxels (the official
     sampling, balance = 0). When fewer than K voxels are visible, the rest is padded with
-    invisible voxels marked invalid (valid=False) so that batches keep one shape; their labels
-    are 255 (ignored). The jitter is uniform in [-jitter, +jitter] per axis (official code:
+    invisible voxels marked invalid (valid=False) so that batches keep one shape: with
+    `pad="ignore"` random ones labelled 255 (ignored), with `pad="official"` the first invisible
+    voxels in grid order with their own labels, trained on as the official `sample_pts` does
+    (use_mask=False). The jitter is uniform in [-jitter, +jitter] per axis (official code:
     0.19 m; the paper's text says 0.1 m); the label stays the voxel's, as a jittered point is
     still inside it when jitter < voxel_size / 2.
     Returns points (K, 3) float32, labels (K,) int64, valid (K,) bool.
@@ -121,6 +124,8 @@ def sample_training_points(
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
     if not 0.0 <= balance <= 1.0:
         raise ValueError(f"balance must be in [0, 1], got {balance}")
+    if pad not in ("ignore", "official"):
+        raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
@@ -130,14 +135,19 @@ def sample_training_points(
         valid = np.ones(num_points, dtype=bool)
     else:
         invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
-        pad = rng.choice(invis, size=num_points - len(vis), replace=len(invis) < num_points - len(vis))
-        chosen = np.concatenate([rng.permutation(vis), pad])
+        need = num_points - len(vis)
+        if pad == "official":
+            filler = np.resize(invis, need)  # grid order; cycles only if the grid has fewer voxels than K
+        else:
+            filler = rng.choice(invis, size=need, replace=len(invis) < need)
+        chosen = np.concatenate([rng.permutation(vis), filler])
         valid = np.arange(num_points) < len(vis)
     centres = _index_to_centre(chosen, semantics.shape, scene_range, voxel_size)
     if jitter > 0:
         centres = centres + rng.uniform(-jitter, jitter, size=centres.shape)
     labels = flat_sem[chosen].astype(np.int64)
-    labels[~valid] = 255
+    if pad != "official":
+        labels[~valid] = 255
     return centres.astype(np.float32), labels, valid
 
 

@@ -28,6 +28,7 @@ from .augment import grid_mask
 from .checkpoint import CheckpointError, load_backbone_weights, read_checkpoint, save_checkpoint
 from .config import OSPConfig, get_preset
 from .geometry import Cameras
+from .load_from import load_from_file
 from .losses import class_weights, occupancy_loss
 from .model import OSP
 
@@ -63,6 +64,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(e.g. camera embeddings) keep their initialisation and are listed",
     )
     p.add_argument(
+        "--init-from",
+        metavar="PATH",
+        help="mmdet checkpoint (e.g. FCOS3D's r101_dcn_fcos3d_pretrain.pth, as the official load_from): copy every "
+        "tensor whose name (by the official key map) and shape fit, report what was copied and what not",
+    )
+    p.add_argument(
+        "--plugin",
+        metavar="PATH",
+        help="plugin mode on a shared backbone: --freeze-backbone --backbone-from PATH, PATH a BEVFormer-style "
+        "checkpoint (img_backbone.*, img_neck.*) or osp's volume baseline (osp train --volume)",
+    )
+    p.add_argument(
         "--freeze-backbone",
         action="store_true",
         help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
@@ -80,9 +93,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--class-weights",
-        default="data",
-        choices=["data", "nuscenes", "none"],
-        help="CE weights from the training split's voxel counts, the nuScenes counts, or none",
+        default="auto",
+        choices=["auto", "data", "nuscenes", "none"],
+        help="CE weights from the training split's voxel counts, the nuScenes counts, or none; auto (default): "
+        "nuScenes' for Occ3D-nuScenes infos (as the official head), the split's for the synthetic world",
+    )
+    p.add_argument(
+        "--lr-schedule",
+        choices=["iter", "epoch"],
+        help="cosine steps per iteration or per epoch (mmcv by_epoch=True); default: the preset's lr_schedule",
     )
     p.add_argument(
         "--train-region",
@@ -106,6 +125,20 @@ def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio
         return warmup_ratio + (1.0 - warmup_ratio) * step / warmup
     t = (step - warmup) / max(1, total - warmup)
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
+
+
+def lr_factor_by_epoch(
+    step: int, total: int, steps_per_epoch: int, warmup: int, warmup_ratio: float, min_ratio: float
+) -> float:
+    """mmcv 1.4's CosineAnnealing with by_epoch=True and a linear warm-up of `warmup` iterations:
+    the cosine of epoch e / max_epochs (constant within an epoch), times the warm-up ramp
+    warmup_ratio + (1 - warmup_ratio) * step / warmup while step < warmup."""
+    per = max(1, steps_per_epoch)
+    epochs = max(1, -(-total // per))
+    regular = min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step // per) / epochs)))
+    if warmup > 0 and step < warmup:
+        return regular * (warmup_ratio + (1.0 - warmup_ratio) * step / warmup)
+    return regular
 
 
 def param_groups(model: OSP, lr: float, backbone_mult: float, neck_mult: float, weight_decay: float) -> list[dict]:
@@ -235,6 +268,23 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
     )
 
 
+def class_weight_source(kind: str, metadata: dict) -> tuple[str, str]:
+    """--class-weights auto resolved from the info file's metadata: (kind, why).
+
+    Occ3D-nuScenes infos (`osp nuscenes-infos`, or the pickle infos of the BEVFormer/Occ3D
+    tooling, whose metadata names a nuScenes version) take the nuScenes counts the official
+    head uses; the synthetic world and anything unrecognised take the split's own counts.
+    """
+    if kind != "auto":
+        return kind, "asked for"
+    generator, version = str(metadata.get("generator", "")), str(metadata.get("version", ""))
+    if generator == "osp_model.data.world":
+        return "data", "synthetic world infos"
+    if generator == "osp nuscenes-infos" or version.startswith("v1.0"):
+        return "nuscenes", f"Occ3D-nuScenes infos ({version or generator})"
+    return "data", "infos of no known data set"
+
+
 def _loss_weights(kind: str, dataset) -> torch.Tensor | None:
     """CE class weights: the training split's own voxel counts, nuScenes', or none."""
     if kind == "data":
@@ -252,12 +302,17 @@ class Trainer:
         self.out = Path(args.out)
         self.cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
         self.dataset = _dataset(args, self.cfg, rank)
-        self.weights = _loss_weights(args.class_weights, self.dataset)
+        self.class_weights, why = class_weight_source(args.class_weights, self.dataset.metadata)
+        if rank == 0:
+            print(f"osp train: class weights: {self.class_weights} ({why})", file=sys.stderr)
+        self.weights = _loss_weights(self.class_weights, self.dataset)
+        self.lr_schedule = args.lr_schedule or self.cfg.lr_schedule
         if self.weights is not None:
             self.weights = self.weights.to(device)
         self.model = OSP(self.cfg).to(device)
         self.step = 0
         self.ema: float | None = None
+        self.init_from_report: str | None = None
 
     def build(self) -> bool:
         """Weights (init, backbone, resume), optimiser and DDP; False on a bad --backbone-from."""
@@ -269,6 +324,15 @@ class Trainer:
                     f"osp train: --init has no {', '.join(added)}: they start from their initialisation",
                     file=sys.stderr,
                 )
+        if args.init_from and not self.state:
+            try:
+                report = load_from_file(model, args.init_from)
+            except CheckpointError as exc:
+                print(f"osp train: --init-from: {exc}", file=sys.stderr)
+                return False
+            self.init_from_report = report.summary()
+            if self.rank == 0:
+                print(f"osp train: --init-from {args.init_from}: {self.init_from_report}", file=sys.stderr)
         frozen = plugin_backbone(model, args, self.state)
         if frozen is None:
             return False
@@ -308,6 +372,9 @@ class Trainer:
             "jitter": args.jitter,
             "train_region": args.train_region,
             "balance": args.balance,
+            "init_from": self.init_from_report,
+            "class_weights": self.class_weights,
+            "lr_schedule": self.lr_schedule,
             "lr": args.lr,
             "steps_total": args.steps,
             "command": " ".join(sys.argv),
@@ -337,12 +404,19 @@ class Trainer:
     def train_step(self, batch: dict) -> tuple[float, float]:
         """One optimiser step on a batch; (loss, gradient norm before clipping)."""
         args, cfg = self.args, self.cfg
-        f = lr_factor(self.step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
+        if self.lr_schedule == "epoch":
+            per_epoch = len(self.dataset) // (args.batch_size * self.world)
+            f = lr_factor_by_epoch(
+                self.step, args.steps, per_epoch, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio
+            )
+        else:
+            f = lr_factor(self.step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
         for g in self.opt.param_groups:
             g["lr"] = g["base_lr"] * f
         images, cams, points, labels = batch_to_device(batch, self.device, cfg.image_size)
         if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
-            images = grid_mask(images, np.random.default_rng([args.seed, self.rank, self.step]), cfg.grid_mask_prob)
+            rng = np.random.default_rng([args.seed, self.rank, self.step])
+            images = grid_mask(images, rng, cfg.grid_mask_prob, style=cfg.grid_mask_style)
         loss = training_loss(self.ddp(images, cams, points), labels, self.weights, cfg)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -395,6 +469,11 @@ class Trainer:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plugin:
+        if args.backbone_from and args.backbone_from != args.plugin:
+            print("osp train: --plugin PATH already names the backbone: drop --backbone-from", file=sys.stderr)
+            return 2
+        args.freeze_backbone, args.backbone_from = True, args.plugin
     rank, world, local_rank = _dist_setup(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -40,7 +40,7 @@ def _log(out) -> list[dict]:
     return [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
 
 
-def test_official_preset_trains_two_steps_with_dcn_and_augmentation(world, tmp_path, monkeypatch) -> None:
+def test_official_preset_trains_two_steps_with_dcn_and_augmentation(world, tmp_path, monkeypatch, capsys) -> None:
     cfg = train_mod.apply_overrides(get_preset("official_r101"), ["image_size=[64,128]"])
     assert cfg.dcn_stages == (False, False, True, True) and cfg.grid_mask_prob == 0.7 and cfg.photometric_distortion
     torch.manual_seed(0)
@@ -49,9 +49,9 @@ def test_official_preset_trains_two_steps_with_dcn_and_augmentation(world, tmp_p
     calls = {"grid_mask": [], "photometric": 0}
     real_mask, real_photo = train_mod.grid_mask, augment.photometric_distortion
 
-    def spy_mask(images, rng, prob):
-        out = real_mask(images, rng, prob)
-        calls["grid_mask"].append((prob, not torch.equal(out, images)))
+    def spy_mask(images, rng, prob, style):
+        out = real_mask(images, rng, prob, style=style)
+        calls["grid_mask"].append((prob, style))
         return out
 
     def spy_photo(img, rng):
@@ -68,10 +68,16 @@ def test_official_preset_trains_two_steps_with_dcn_and_augmentation(world, tmp_p
     assert rc == 0
     log = _log(out)
     assert [r["step"] for r in log] == [1, 2] and all(math.isfinite(r["loss"]) for r in log)
-    assert [p for p, _ in calls["grid_mask"]] == [0.7, 0.7]  # once per batch, the official probability
+    assert calls["grid_mask"] == [(0.7, "official")] * 2  # once per batch, the official probability and canvas
     assert calls["photometric"] == 12  # every view of both samples
     ck = read_checkpoint(out / "final.pt")
     assert ck["config"]["dcn_stages"] == [False, False, True, True] and ck["config"]["name"] == "official_r101+custom"
+    # The class weights follow the data (a synthetic world: its own counts) and say so; the
+    # official preset's cosine steps per epoch (2 samples: one epoch, its lr constant after warm-up
+    # would be; here both steps are in the 500-step warm-up, 1/3 then 1/3 + 2/3 / 500).
+    assert "class weights: data (synthetic world infos)" in capsys.readouterr().err
+    assert (ck["meta"]["class_weights"], ck["meta"]["lr_schedule"]) == ("data", "epoch")
+    assert [r["lr"] for r in log] == pytest.approx([2e-4 / 3, 2e-4 * (1 / 3 + 2 / 3 / 500)])
     before, after = init.state_dict(), ck["model"]
     # DCN offsets (zero at init) moved; stage 1, the stem and every frozen BN did not.
     for k in ("backbone.resnet.layer3.0.conv2.conv_offset.weight", "backbone.resnet.layer4.2.conv2.conv_offset.bias"):
@@ -135,3 +141,33 @@ def test_backbone_from_a_misfit_file_is_refused(world, tmp_path, capsys) -> None
     assert rc == 2
     err = capsys.readouterr().err
     assert "--backbone-from" in err and "misshapen" in err and "backbone.fpn.lateral.0.weight" in err
+
+
+def test_init_from_and_plugin_take_mmdet_checkpoints(world, tmp_path, capsys) -> None:
+    from osp_model.checkpoint import official_name
+
+    cfg = train_mod.apply_overrides(get_preset("tiny"), SMALL)
+    torch.manual_seed(2)
+    src = OSP(cfg)
+    state = {official_name(k): v for k, v in src.state_dict().items() if k.startswith("backbone.")}
+    state["pts_bbox_head.cls_convs.0.conv.weight"] = torch.zeros(3)  # an FCOS3D head: ignored
+    torch.save({"meta": {}, "state_dict": state}, tmp_path / "fcos3d.pth")
+    small = sum((["--set", s] for s in SMALL), [])
+    out = tmp_path / "init_from"
+    rc = _train(world, out, "--preset", "tiny", *small, "--points", "200", "--steps", "1", "--lr", "0",
+                "--init-from", str(tmp_path / "fcos3d.pth"))  # fmt: skip
+    assert rc == 0
+    err = capsys.readouterr().err
+    n = len(state) - 1
+    assert f"copied {n} tensors" in err and "ignored 1 keys that fit nothing here: pts_bbox_head" in err
+    ck = read_checkpoint(out / "final.pt")
+    assert ck["meta"]["init_from"].startswith(f"copied {n} tensors")
+    w = "backbone.resnet.layer1.0.conv1.weight"
+    assert torch.equal(ck["model"][w], src.state_dict()[w])  # lr 0: the copied weights as they came
+    out = tmp_path / "plugin"
+    rc = _train(world, out, "--preset", "tiny", *small, "--points", "200", "--steps", "1",
+                "--plugin", str(tmp_path / "fcos3d.pth"))  # fmt: skip
+    assert rc == 0
+    ck = read_checkpoint(out / "final.pt")
+    assert ck["meta"]["freeze_backbone"] is True and ck["meta"]["backbone_from"].endswith("fcos3d.pth")
+    assert torch.equal(ck["model"][w], src.state_dict()[w])

@@ -231,7 +231,15 @@ class Occ3DDataset(Dataset):
             if self.train_region is not None:  # paper Table 4: train inside a square, test beyond it
                 mask = mask & _square(sem.shape, scene_range, voxel, self.train_region)
             pts, labels, valid = sample_training_points(
-                sem, mask, self.num_points, self.jitter, rng, scene_range, voxel, balance=self.balance
+                sem,
+                mask,
+                self.num_points,
+                self.jitter,
+                rng,
+                scene_range,
+                voxel,
+                balance=self.balance,
+                pad=self.config.pad_invisible,
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
             item["labels"] = torch.from_numpy(np.asarray(labels, np.int64))
