@@ -37,7 +37,7 @@ from .deformable_attention import (
     pack_values,
 )
 from .geometry import Cameras
-from .model import OSP
+from .model import OFFICIAL_EXIT_SHARES, OSP
 from .pois import grid_centers, visible_grid
 from .rig import rig_arrays
 from .shipped import SHIPPED_SCALE
@@ -277,6 +277,12 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
             ]
         )
     model.set_attention(None)
+    _decoder_scaling_notes(t, times, new, diff, ctx.device)
+    return t
+
+
+def _decoder_scaling_notes(t: Table, times: dict, new: str, diff: float | None, device: torch.device) -> None:
+    """Table 1's verdicts (speed-up, agreement, linearity) and how it was measured."""
     if diff is not None:
         r = times["hits", 20000] / times[new, 20000]
         t.notes.append(
@@ -284,7 +290,7 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
             f"max |logit difference| {diff:.1e} (target <= 1e-4: {'met' if diff <= 1e-4 else 'MISSED'})"
         )
     else:
-        t.notes.append(f"the fused path is not available here ({fused_status(ctx.device)}): hits only")
+        t.notes.append(f"the fused path is not available here ({fused_status(device)}): hits only")
     ratio = times[new, 128000] / (64 * times[new, 2000])
     verdict = "met" if ratio <= 1.3 else "MISSED"
     t.notes.append(f"linearity of {new}: t(128k) / (64 * t(2k)) = {ratio:.2f} (target <= 1.3: {verdict})")
@@ -298,7 +304,6 @@ def table_decoder_scaling(ctx: BenchContext) -> Table:
         "at 20,000 PoIs both paths are timed in turn, each timed call after an untimed one of the same path "
         "(the hit path's large temporaries otherwise slowed the fused call after them)"
     )
-    return t
 
 
 def _attention_case(ctx: BenchContext, cfg: OSPConfig, n_pts: int):
@@ -511,11 +516,20 @@ def _gated_frame(ctx: BenchContext, model, item, run: _GatedRun, centres, keep, 
     run.t_enc += t
     run.n_points += len(idx)
     for th in run.thresholds:
-        predict = partial(model.predict, memory, pts, confidence_threshold=th)
+        gate = {"exit_shares": th} if isinstance(th, tuple) else {"confidence_threshold": th}
+        predict = partial(model.predict, memory, pts, **gate)
         t, pred = timed_result(predict, 1, ctx.device, warmup=warm)
         run.t_dec[th] += t
         run.work[th] += pred.work_fraction * len(idx)
         run.metrics[th].update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
+
+
+def _gate_label(rule) -> str:
+    if rule is None:
+        return "full (none)"
+    if isinstance(rule, tuple):
+        return "top-k shares " + " / ".join(f"{x:g}" for x in rule)
+    return f"threshold {rule:g}"
 
 
 def table_gated_inference(ctx: BenchContext) -> Table:
@@ -530,7 +544,7 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     model, _ = load_model(ctx.checkpoint or default_checkpoint(), map_location=ctx.device)
     model.eval().to(ctx.device)
     cfg = model.cfg
-    run = _GatedRun([None, 0.8, 0.9, 0.95])
+    run = _GatedRun([None, 0.8, 0.9, 0.95, OFFICIAL_EXIT_SHARES])
     frames = 4 if ctx.quick else 16
     stride = 4 if ctx.quick else 1
     with tempfile.TemporaryDirectory(prefix="osp-bench-") as tmp:
@@ -545,14 +559,14 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     t = Table(
         f"4. Confidence-gated inference ({cfg.name} checkpoint, {len(picks)} held-out frames, camera-visible "
         "Occ3D voxels)",
-        ["threshold", "point-layer work", "decoder time ratio", "frame time ratio", "mIoU", "mIoU change"],
+        ["rule", "point-layer work", "decoder time ratio", "frame time ratio", "mIoU", "mIoU change"],
     )
     for th in run.thresholds:
         m = run.metrics[th].summary()["mIoU"]
         frame_ratio = (run.t_enc + run.t_dec[th]) / (run.t_enc + run.t_dec[None])
         t.rows.append(
             [
-                "full (none)" if th is None else f"{th:g}",
+                _gate_label(th),
                 f"{run.work[th] / run.n_points:.3f}",
                 f"{run.t_dec[th] / run.t_dec[None]:.2f}",
                 f"{frame_ratio:.2f}",
@@ -568,6 +582,11 @@ def table_gated_inference(ctx: BenchContext) -> Table:
     t.notes.append(
         "point-layer work = decoder layers run per point / layers of full inference; a point leaves after "
         "the layer whose max softmax reaches the threshold"
+    )
+    t.notes.append(
+        "top-k shares: the official (commented-out) adaptive_select as a gate: per chunk of n points the "
+        "n // 1000 + 1 most confident leave after the first layer, n // 5 more after the second "
+        "(`OSP.predict(exit_shares=...)`)"
     )
     t.notes.append(
         "paper (its 'Adaptability of OSP' table): threshold 0.9 gives 0.93x relative computation for -0.33 "

@@ -38,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--band", type=float, nargs=2, metavar=("INNER", "OUTER"), help="score only inner/2 < max(|x|,|y|) <= outer/2"
     )
     p.add_argument("--confidence-threshold", type=float, help="gated inference threshold (e.g. 0.9)")
+    p.add_argument(
+        "--exit-shares",
+        type=float,
+        nargs="+",
+        metavar="SHARE",
+        help="gated inference by top-k shares per layer (official adaptive_select: 0.001 0.2)",
+    )
     p.add_argument("--max-frames", type=int, help="score the first N frames only")
     p.add_argument("--chunk-size", type=int, default=16384)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -117,6 +124,7 @@ def evaluate(
     max_frames=None,
     chunk_size=16384,
     baselines=None,
+    exit_shares=None,
 ) -> dict:
     """Score a model (and optional baselines) on a dataset; returns the results dict."""
     cfg = model.cfg
@@ -136,7 +144,9 @@ def evaluate(
         mask, sem, idx = scored_voxels(item, keep)
         t0 = time.perf_counter()
         memory = encode_item(model, item, device)
-        pred = model.predict(memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold)
+        pred = model.predict(
+            memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold, exit_shares=exit_shares
+        )
         times.append(time.perf_counter() - t0)
         work.append(pred.work_fraction)
         metric.update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
@@ -152,6 +162,7 @@ def evaluate(
         "region": region,
         "band": band,
         "confidence_threshold": threshold,
+        "exit_shares": None if exit_shares is None else list(exit_shares),
     }
     res["table"] = metric.table()
     for name, m in base_metrics.items():
@@ -192,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
         args.max_frames,
         args.chunk_size,
         baselines,
+        args.exit_shares,
     )
     res["checkpoint"] = str(ckpt)
     res["backbone_runtime"] = runtime

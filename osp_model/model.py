@@ -8,7 +8,8 @@ per frame set; `decode(memory, points)` runs the decoder and head for any points
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -74,6 +75,34 @@ class PointPlan:
 
 class Cancelled(Exception):
     """`predict` stopped between chunks because its `cancel` callback said so (a shutdown)."""
+
+
+OFFICIAL_EXIT_SHARES = (0.001, 0.2)  # adaptive_select: x1 = n // 1000 + 1, x2 = n * 20 // 100
+
+
+def exit_counts(n: int, shares: Sequence[float], num_layers: int) -> list[int]:
+    """How many of a chunk's n points leave after each layer but the last under `exit_shares`:
+    floor(n * share), plus one after the first layer as the official x1 = n * 1 // 1000 + 1."""
+    shares = tuple(float(s) for s in shares)
+    if not shares or len(shares) > num_layers - 1:
+        raise ValueError(f"exit_shares needs 1 to {num_layers - 1} shares (one per layer but the last), got {shares}")
+    if any(s < 0 for s in shares) or sum(shares) > 1:
+        raise ValueError(f"exit_shares must be >= 0 and sum to at most 1, got {shares}")
+    counts = [math.floor(n * s + 1e-9) for s in shares] + [0] * (num_layers - 1 - len(shares))
+    counts[0] += 1
+    out, left = [], n
+    for c in counts:
+        out.append(min(c, left))
+        left -= out[-1]
+    return out
+
+
+def _most_confident(conf: torch.Tensor, k: int) -> torch.Tensor:
+    """Mask of the k highest values of conf."""
+    leave = torch.zeros_like(conf, dtype=torch.bool)
+    if k > 0:
+        leave[conf.topk(min(k, conf.numel())).indices] = True
+    return leave
 
 
 class OSP(nn.Module):
@@ -175,6 +204,7 @@ class OSP(nn.Module):
         confidence_threshold: float | None = None,
         return_probs: bool = False,
         cancel: Callable[[], bool] | None = None,
+        exit_shares: Sequence[float] | None = None,
     ) -> Prediction:
         """Labels and confidence for any number of points of one frame of `memory`.
 
@@ -182,11 +212,20 @@ class OSP(nn.Module):
         With `confidence_threshold`, a point whose max softmax reaches it after a layer
         leaves with that layer's prediction (the paper's gated inference, 0.9); the rest
         go on. A threshold above 1 is full inference; 0 keeps the first layer for all.
+        `exit_shares` is the other rule, the official (commented-out) `adaptive_select`: per
+        chunk of n points, after layer i the `exit_counts(n, exit_shares)[i]` most confident
+        points still running leave (official: (0.001, 0.2), i.e. n // 1000 + 1 after the first
+        layer, n // 5 after the second, the rest at the last). Shares are taken per chunk, in
+        the order predict runs the points, as the official takes them per chunk of 8000.
         `cancel`, when given, is asked before each chunk; True raises Cancelled.
         `points` may be a `plan_points` plan: its work is reused for the chunk size and the
         weights it was made for (its hit pairs for its frame of the same cameras only);
         otherwise its points run as plain points would.
         """
+        if exit_shares is not None and confidence_threshold is not None:
+            raise ValueError("give a confidence threshold or exit shares, not both")
+        if exit_shares is not None:
+            exit_counts(chunk_size, exit_shares, self.cfg.num_layers)  # checks the shares
         device = memory.values[0][0].device
         plan = points if isinstance(points, PointPlan) else None
         if plan is not None and (
@@ -220,7 +259,8 @@ class OSP(nn.Module):
             first = None if plan is None else plan.starts[k]
             if first is not None and not same_cameras:
                 first = replace(first, pairs=None)
-            p, w = self._predict_chunk(memory, pts[sl], frame, confidence_threshold, first)
+            gate = confidence_threshold if exit_shares is None else tuple(exit_shares)
+            p, w = self._predict_chunk(memory, pts[sl], frame, gate, first)
             cf, lb = class_max(p[0])
             if order is None:
                 labels[sl], conf[sl], exit_layer[sl] = lb, cf, p[1]
@@ -237,7 +277,12 @@ class OSP(nn.Module):
         return Prediction(labels, conf, exit_layer, work / total if n else 1.0, probs_out)
 
     def _predict_chunk(
-        self, memory: DecoderMemory, pts: torch.Tensor, frame: int, threshold: float | None, first: PointStart | None
+        self,
+        memory: DecoderMemory,
+        pts: torch.Tensor,
+        frame: int,
+        gate: float | tuple[float, ...] | None,
+        first: PointStart | None,
     ):
         dec = self.decoder
         num_layers = self.cfg.num_layers
@@ -250,13 +295,14 @@ class OSP(nn.Module):
         if first is None:
             first = dec.start(pts, frame_idx, memory.cameras)
         pos, pairs, rows = first.pos, first.pairs, first.rows
+        counts = exit_counts(pts.shape[0], gate, num_layers) if isinstance(gate, tuple) else None
         work = 0
         for i in range(num_layers):
             if pairs is None:  # the PoIs' own hits change only when gating lets points leave
                 pairs = dec.hit_pairs(pts, frame_idx, memory.cameras)
             query = dec.layer_step(i, query, pts, frame_idx, pos, pairs, memory, rows if i == 0 else None)
             work += active.numel()
-            if i < num_layers - 1 and threshold is None:
+            if i < num_layers - 1 and gate is None:
                 continue  # no gating: only the last layer's head is needed
             probs = self.head.probabilities(query)
             if i == num_layers - 1 and active.numel() == final.shape[0]:
@@ -264,8 +310,10 @@ class OSP(nn.Module):
                 break
             if i == num_layers - 1:
                 leave = torch.ones_like(active, dtype=torch.bool)
+            elif counts is not None:
+                leave = _most_confident(class_max(probs)[0], counts[i])
             else:
-                leave = class_max(probs)[0] >= threshold
+                leave = class_max(probs)[0] >= gate
             final[active[leave]] = probs[leave]
             exit_layer[active[leave]] = i
             keep = ~leave

@@ -58,35 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-lr-ratio", type=float, default=1e-3)
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
     p.add_argument("--resume", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
-    p.add_argument(
-        "--init",
-        help="osp checkpoint whose weights start the run (a fresh optimiser); parameters the preset adds "
-        "(e.g. camera embeddings) keep their initialisation and are listed",
-    )
-    p.add_argument(
-        "--init-from",
-        metavar="PATH",
-        help="mmdet checkpoint (e.g. FCOS3D's r101_dcn_fcos3d_pretrain.pth, as the official load_from): copy every "
-        "tensor whose name (by the official key map) and shape fit, report what was copied and what not",
-    )
-    p.add_argument(
-        "--plugin",
-        metavar="PATH",
-        help="plugin mode on a shared backbone: --freeze-backbone --backbone-from PATH, PATH a BEVFormer-style "
-        "checkpoint (img_backbone.*, img_neck.*) or osp's volume baseline (osp train --volume)",
-    )
-    p.add_argument(
-        "--freeze-backbone",
-        action="store_true",
-        help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
-        "stay in eval mode",
-    )
-    p.add_argument(
-        "--backbone-from",
-        metavar="PATH",
-        help="load the ResNet + FPN from this file (an osp checkpoint or any state dict with backbone.* keys, e.g. a "
-        "volume model's), for --freeze-backbone on a volume model's backbone",
-    )
+    _add_start_arguments(p)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
@@ -117,6 +89,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)",
     )
     p.add_argument("--no-progress", action="store_true")
+
+
+def _add_start_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the weights start: --init, --init-from, plugin mode."""
+    p.add_argument(
+        "--init",
+        help="osp checkpoint whose weights start the run (a fresh optimiser); parameters the preset adds "
+        "(e.g. camera embeddings) keep their initialisation and are listed",
+    )
+    p.add_argument(
+        "--init-from",
+        metavar="PATH",
+        help="mmdet checkpoint (e.g. FCOS3D's r101_dcn_fcos3d_pretrain.pth, as the official load_from): copy every "
+        "tensor whose name (by the official key map) and shape fit, report what was copied and what not",
+    )
+    p.add_argument(
+        "--plugin",
+        metavar="PATH",
+        help="plugin mode on a shared backbone: --freeze-backbone --backbone-from PATH, PATH a BEVFormer-style "
+        "checkpoint (img_backbone.*, img_neck.*) or osp's volume baseline (osp train --volume)",
+    )
+    p.add_argument(
+        "--freeze-backbone",
+        action="store_true",
+        help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
+        "stay in eval mode",
+    )
+    p.add_argument(
+        "--backbone-from",
+        metavar="PATH",
+        help="load the ResNet + FPN from this file (an osp checkpoint or any state dict with backbone.* keys, e.g. a "
+        "volume model's), for --freeze-backbone on a volume model's backbone",
+    )
 
 
 def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio: float) -> float:

@@ -45,13 +45,17 @@ def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> N
     generate_split(tmp_path, "val", num_scenes=1, seed=1, scale=0.18, frames_per_scene=1, keyframes_only=True)
     ctx = bench.BenchContext(torch.device("cpu"), quick=False, repeats=1, data=str(tmp_path))
     table = bench.table_gated_inference(ctx)
-    assert [r[0] for r in table.rows] == ["full (none)", "0.8", "0.9", "0.95"]
+    labels = ["full (none)", "threshold 0.8", "threshold 0.9", "threshold 0.95", "top-k shares 0.001 / 0.2"]
+    assert [r[0] for r in table.rows] == labels
     work = [float(r[1]) for r in table.rows]
     assert work[0] == 1.0 and 0 < work[1] <= work[2] <= work[3] <= 1.0  # a higher bar lets fewer points leave early
+    # The official shares: about 0.1 % leave after layer 1 and 20 % after layer 2 (per chunk).
+    assert work[4] == pytest.approx((0.001 + 2 * 0.2 + 3 * 0.799) / 3, abs=2e-3)
     model, _ = load_model(default_checkpoint())
     ds = Occ3DDataset(tmp_path, tmp_path / "infos_val.json", model.cfg, train=False)
-    for row, th in ((table.rows[0], None), (table.rows[2], 0.9)):
-        res = evaluate(model, ds, torch.device("cpu"), threshold=th)
+    for row, th in ((table.rows[0], None), (table.rows[2], 0.9), (table.rows[4], (0.001, 0.2))):
+        gate = {"exit_shares": th} if isinstance(th, tuple) else {"threshold": th}
+        res = evaluate(model, ds, torch.device("cpu"), **gate)
         assert row[4] == f"{res['model']['mIoU']:.2f}"
         assert float(row[1]) == pytest.approx(res["work_fraction"], abs=1e-3)
     # the change is of the unrounded mIoUs: within a rounding step of the printed ones

@@ -348,3 +348,35 @@ def test_param_groups_slow_the_resnet_only_as_the_official_recipe():
     assert sum(len(g["params"]) for g in groups.values()) == sum(p.requires_grad for p in model.parameters())
     assert groups["backbone.resnet."]["lr"] == pytest.approx(2e-5) and groups["backbone.fpn."]["lr"] == 2e-4
     assert groups["rest"]["lr"] == 2e-4 and all(g["weight_decay"] == 0.01 for g in groups.values())
+
+
+@pytest.mark.slow  # several seconds of model work
+def test_exit_shares_keep_the_official_adaptive_select_counts(setup):
+    from osp_model.model import OFFICIAL_EXIT_SHARES, exit_counts
+
+    model, _, _, memory, pts = setup
+    n = pts.shape[0]
+    assert exit_counts(n, OFFICIAL_EXIT_SHARES, 3) == [n // 1000 + 1, n * 20 // 100]
+    with torch.no_grad():
+        layers = [lg[0].softmax(-1) for lg in model.decode(memory, pts[None])]
+    one = model.predict(memory, pts, chunk_size=n, exit_shares=OFFICIAL_EXIT_SHARES, return_probs=True)
+    counts = torch.bincount(one.exit_layer, minlength=3).tolist()
+    assert counts == [n // 1000 + 1, n * 20 // 100, n - n // 1000 - 1 - n * 20 // 100]
+    assert one.work_fraction == pytest.approx((counts[0] + 2 * counts[1] + 3 * counts[2]) / (3 * n))
+    # Each point keeps its exit layer's output; those that left first were the most confident
+    # then (to the decode path's rounding: 1e-4).
+    for i in range(3):
+        sel = one.exit_layer == i
+        assert torch.allclose(one.probs[sel], layers[i][sel], atol=1e-4), i
+    conf0 = layers[0].max(-1).values
+    assert float(conf0[one.exit_layer == 0].min()) >= float(conf0.topk(counts[0]).values[-1]) - 1e-4
+    conf1 = layers[1].max(-1).values
+    stayed = one.exit_layer == 2
+    assert float(conf1[one.exit_layer == 1].min()) >= float(conf1[stayed].max()) - 1e-4
+    # Per chunk, as the official: 16,384 + 3,616 points leave 17 + 4 after the first layer.
+    two = model.predict(memory, pts, chunk_size=16384, exit_shares=OFFICIAL_EXIT_SHARES)
+    assert torch.bincount(two.exit_layer, minlength=3).tolist()[:2] == [17 + 4, 3276 + 723]
+    with pytest.raises(ValueError, match="not both"):
+        model.predict(memory, pts, confidence_threshold=0.9, exit_shares=OFFICIAL_EXIT_SHARES)
+    with pytest.raises(ValueError, match="sum to at most 1"):
+        model.predict(memory, pts, exit_shares=(0.7, 0.5))
