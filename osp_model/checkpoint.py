@@ -121,6 +121,8 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
         cfg = OSPConfig.from_dict(data["config"])
     except Exception as exc:
         raise CheckpointError(f"{path}: bad config: {type(exc).__name__}: {exc}") from None
+    if data.get("meta", {}).get("model") == "volume":
+        raise CheckpointError(f"{path} is a volume model: give it to osp eval as --plugin, with an OSP --checkpoint")
     if expect_preset is not None and cfg.name != expect_preset:
         raise CheckpointError(f"{path} holds preset {cfg.name!r}, expected {expect_preset!r}")
     try:

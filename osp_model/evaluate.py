@@ -55,6 +55,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="how the backbone runs (default fp32, the exact model; the node's default is auto)",
     )
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
+    p.add_argument(
+        "--plugin",
+        metavar="VOLUME",
+        help="score OSP as a plugin of this volume model (osp train --volume), --checkpoint the OSP trained on its "
+        "backbone (osp train --plugin VOLUME): the volume alone, OSP alone and the fusion at each of --rules",
+    )
+    p.add_argument(
+        "--rules",
+        nargs="+",
+        metavar="RULE",
+        help="plugin selection rules: volume, osp, threshold:T, fraction:F, region:S, joined by + "
+        "(default: volume osp threshold:0.5 threshold:0.9 fraction:0.2 region:20 region:40 region:50 region:80)",
+    )
+    p.add_argument("--volume-weight", type=float, default=0.5, help="plugin fusion: w in w p_volume + (1-w) p_OSP")
 
 
 def region_mask(
@@ -178,6 +192,11 @@ def evaluate(
 def run(args: argparse.Namespace) -> int:
     from .data.occ3d import Occ3DDataset
     from .shipped import default_checkpoint
+
+    if args.plugin:
+        from .plugin_eval import run as run_plugin
+
+        return run_plugin(args)
 
     ckpt = args.checkpoint or default_checkpoint()
     try:

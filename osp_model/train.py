@@ -31,6 +31,7 @@ from .geometry import Cameras
 from .load_from import load_from_file
 from .losses import class_weights, occupancy_loss
 from .model import OSP
+from .volume import VolumeBaseline, logits_at_points
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -109,6 +110,12 @@ def _add_start_arguments(p: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="plugin mode on a shared backbone: --freeze-backbone --backbone-from PATH, PATH a BEVFormer-style "
         "checkpoint (img_backbone.*, img_neck.*) or osp's volume baseline (osp train --volume)",
+    )
+    p.add_argument(
+        "--volume",
+        action="store_true",
+        help="train osp's volume baseline (osp_model.volume.VolumeBaseline, the plugin's volume model) instead of "
+        "OSP, on the same points and loss; with --plugin PATH its head learns on a frozen backbone from PATH",
     )
     p.add_argument(
         "--freeze-backbone",
@@ -314,7 +321,8 @@ class Trainer:
         self.lr_schedule = args.lr_schedule or self.cfg.lr_schedule
         if self.weights is not None:
             self.weights = self.weights.to(device)
-        self.model = OSP(self.cfg).to(device)
+        self.volume = bool(args.volume or (state and state.get("meta", {}).get("model") == "volume"))
+        self.model = (VolumeBaseline(self.cfg) if self.volume else OSP(self.cfg)).to(device)
         self.step = 0
         self.ema: float | None = None
         self.init_from_report: str | None = None
@@ -365,7 +373,9 @@ class Trainer:
     def _meta(self) -> dict:
         args, state = self.args, self.state
         backbone_from = os.path.abspath(args.backbone_from) if args.backbone_from else None
+        kind = {"model": "volume", "volume": self.model.settings} if self.volume else {}
         return {
+            **kind,
             "freeze_backbone": self.frozen,
             "backbone_from": backbone_from or (state or {}).get("meta", {}).get("backbone_from"),
             "preset": self.cfg.name,
@@ -422,7 +432,11 @@ class Trainer:
         if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
             rng = np.random.default_rng([args.seed, self.rank, self.step])
             images = grid_mask(images, rng, cfg.grid_mask_prob, style=cfg.grid_mask_style)
-        loss = training_loss(self.ddp(images, cams, points), labels, self.weights, cfg)
+        if self.volume:  # the volume's logits at the voxels of the same training points
+            outs = [logits_at_points(self.ddp(images, cams), points, self.model.grid)]
+        else:
+            outs = self.ddp(images, cams, points)
+        loss = training_loss(outs, labels, self.weights, cfg)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), args.grad_clip)

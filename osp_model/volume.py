@@ -115,6 +115,15 @@ class VolumeBaseline(nn.Module):
         self.full_shape = grid_shape(cfg.scene_range, voxel_size)
         self.register_buffer("centres", torch.as_tensor(centres), persistent=False)
 
+    @property
+    def grid(self) -> VoxelGrid:
+        return VoxelGrid(self.cfg.scene_range, self.voxel_size)
+
+    @property
+    def settings(self) -> dict:
+        """The constructor's arguments besides the config (kept in its checkpoint's meta)."""
+        return {"coarse": self.coarse, "hidden": self.head[0].out_channels, "voxel_size": self.voxel_size}
+
     def voxel_features(self, level: torch.Tensor, cameras: Cameras) -> torch.Tensor:
         """Average the stride-8 features of the hit cameras at every coarse voxel centre."""
         b, n = cameras.batch, cameras.num_cams
@@ -141,9 +150,7 @@ class VolumeBaseline(nn.Module):
     def volume_frame(self, images: torch.Tensor, cameras: Cameras) -> VolumeFrame:
         """One backbone pass: the features and logits the plugin takes (images (B, N, 3, H, W))."""
         levels = self.backbone(images.flatten(0, 1))
-        return VolumeFrame(
-            levels, cameras, self.decode(levels, cameras), VoxelGrid(self.cfg.scene_range, self.voxel_size)
-        )
+        return VolumeFrame(levels, cameras, self.decode(levels, cameras), self.grid)
 
 
 @dataclass
@@ -153,6 +160,36 @@ class Refinement:
     labels: np.ndarray
     probs: np.ndarray
     refined: np.ndarray
+
+
+def choose_voxels(
+    confidence: np.ndarray,
+    threshold: float | None = None,
+    fraction: float | None = None,
+    candidates: np.ndarray | None = None,
+) -> np.ndarray:
+    """The plugin's selection rules over the volume's flat confidences: the least confident
+    (`threshold`, `fraction` of the candidates, or both), among `candidates` (a region's flat
+    indices) when given; a region with neither rule is chosen whole. Sorted flat indices."""
+    conf = np.asarray(confidence).reshape(-1)
+    if candidates is None:
+        return select_low_confidence(conf, threshold, fraction)
+    candidates = np.unique(np.asarray(candidates, dtype=np.int64))
+    if candidates.size and (candidates[0] < 0 or candidates[-1] >= conf.size):
+        raise ValueError(f"candidates must be flat voxel indices in [0, {conf.size})")
+    if threshold is None and fraction is None:
+        return candidates
+    return candidates[select_low_confidence(conf[candidates], threshold, fraction)]
+
+
+def logits_at_points(logits: torch.Tensor, points: torch.Tensor, grid: VoxelGrid) -> torch.Tensor:
+    """(B, X, Y, Z, C) logits at the voxels holding points (B, K, 3) -> (B, K, C): how a volume
+    model is trained on the same jittered voxel centres as OSP (a point lies in its voxel)."""
+    lo = points.new_tensor(grid.scene_range[:3])
+    dims = points.new_tensor(grid.shape) - 1
+    ijk = ((points - lo) / grid.voxel_size).floor().clamp(min=0).minimum(dims).long()
+    b = torch.arange(logits.shape[0], device=logits.device)[:, None]
+    return logits[b, ijk[..., 0], ijk[..., 1], ijk[..., 2]]
 
 
 def refine_volume(
@@ -187,17 +224,7 @@ def refine_volume(
     if grid.shape != shape:
         raise ValueError(f"volume_logits have {shape} voxels, the grid {grid.shape}")
     flat = probs.reshape(-1, probs.shape[-1]).copy()
-    conf = flat.max(-1)
-    if candidates is None:
-        chosen = select_low_confidence(conf, threshold, fraction)
-    else:
-        candidates = np.unique(np.asarray(candidates, dtype=np.int64))
-        if candidates.size and (candidates[0] < 0 or candidates[-1] >= conf.size):
-            raise ValueError(f"candidates must be flat voxel indices in [0, {conf.size})")
-        if threshold is None and fraction is None:
-            chosen = candidates
-        else:
-            chosen = candidates[select_low_confidence(conf[candidates], threshold, fraction)]
+    chosen = choose_voxels(flat.max(-1), threshold, fraction, candidates)
     if chosen.size:
         centres = grid.centres()[chosen]
         p_osp = np.asarray(osp_infer(centres), dtype=np.float32)
@@ -267,3 +294,19 @@ class OSPPlugin:
             frame.grid.voxel_size,
             candidates,
         )
+
+
+def load_volume_model(path) -> VolumeBaseline:
+    """A `VolumeBaseline` from an osp checkpoint `osp train --volume` wrote (weights_only)."""
+    from .checkpoint import CheckpointError, read_checkpoint
+
+    data = read_checkpoint(path)
+    meta = data.get("meta", {})
+    if meta.get("model") != "volume":
+        raise CheckpointError(f"{path} is not a volume model (osp train --volume writes one)")
+    model = VolumeBaseline(OSPConfig.from_dict(data["config"]), **meta.get("volume", {}))
+    try:
+        model.load_state_dict(data["model"], strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit its volume model: {exc}") from None
+    return model
