@@ -156,3 +156,14 @@ def test_official_grid_mask_draws_on_a_larger_canvas_and_crops() -> None:
     assert edge_gaps > 0
     with pytest.raises(ValueError, match="style"):
         grid_mask(images, np.random.default_rng(0), style="rotated")
+
+
+def test_the_four_level_variant_at_0_8_scale_takes_fcos3ds_neck_inputs() -> None:
+    from osp_model.train import apply_overrides
+
+    cfg = apply_overrides(get_preset("official_r101"), ["fpn_stages=[1,2,3]", "num_levels=4"])
+    assert cfg.image_size == (736, 1280) and cfg.resize == "fit_pad"
+    fpn = OSP(cfg).backbone.fpn
+    # FCOS3D's FPN (start_level 1 of [256, 512, 1024, 2048]) has these laterals: all shapes agree.
+    assert [tuple(m.weight.shape) for m in fpn.lateral] == [(256, 512, 1, 1), (256, 1024, 1, 1), (256, 2048, 1, 1)]
+    assert len(fpn.output) == 4
