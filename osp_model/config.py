@@ -195,10 +195,13 @@ def _official(name: str, fpn_stages: tuple[int, ...], num_levels: int, image_siz
 
 PRESETS: dict[str, OSPConfig] = {
     # projects/configs/osp/osp.py: C4 + C5 into a 2-level FPN, 1600x900 scaled by 0.8 and
-    # padded to 1280x736.
+    # padded to 1280x736. The paper's 2-level row of its image-feature ablation: 38.67 mIoU.
     "official_r101": _official("official_r101", (2, 3), 2, (736, 1280)),
     # projects/configs/osp/osp_minibatch.py: C3..C5 into a 4-level FPN at the full 1600x900,
     # padded to 1600x928 (that config pads in training only; here test images are padded too).
+    # The nearest official config to the paper's headline (4 levels, 39.41 mIoU), which the
+    # ablation varied only in levels, so maybe at osp.py's 0.8 scale: that one is official_r101
+    # with fpn_stages=(1, 2, 3), num_levels=4 (README: Which preset is which paper row).
     "official_r101_full": _official("official_r101_full", (1, 2, 3), 4, (928, 1600)),
     # Runs on two CPU cores: ResNet-18, a narrow decoder and small images (1600x900 scaled by
     # 0.24 to 384x216, padded to 384x224). Trained from scratch (no ImageNet weights reach these

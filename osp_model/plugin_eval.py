@@ -184,6 +184,11 @@ def run(args: argparse.Namespace) -> int:
     from .data.occ3d import Occ3DDataset
     from .shipped import default_checkpoint
 
+    other = [f for f in ("region", "band", "confidence_threshold", "exit_shares", "train_info") if getattr(args, f)]
+    if other:
+        names = ", ".join("--" + f.replace("_", "-") for f in other)
+        print(f"osp eval: {names} do not apply to --plugin (its --rules select the voxels)", file=sys.stderr)
+        return 2
     try:
         volume = load_volume_model(args.plugin)
         osp, _ = load_model(args.checkpoint or default_checkpoint())

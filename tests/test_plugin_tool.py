@@ -116,5 +116,7 @@ def test_osp_eval_plugin_cli_and_its_refusals(trained, tmp_path, capsys) -> None
     save_checkpoint(tmp_path / "other.pt", OSP(cfg), cfg)
     rc = _eval([*base, "--checkpoint", str(tmp_path / "other.pt"), "--plugin", str(vol_path)])
     assert rc == 2 and "not the volume model's" in capsys.readouterr().err
+    assert _eval([*base, "--plugin", str(vol_path), "--region", "20"]) == 2
+    assert "--region do not apply to --plugin" in capsys.readouterr().err
     with pytest.raises(ValueError, match="expected volume, osp"):
         Rule.parse("region40")
