@@ -1,9 +1,11 @@
 """`osp train`: train OSP on an Occ3D-format data set (synthetic or real).
 
 AdamW (lr 2e-4, weight decay 0.01, backbone lr x0.1), grad clip 35, linear warmup then
-cosine decay, K points per sample from the camera-visible voxels, periodic and final
-checkpoints, resume. Plugin mode (--freeze-backbone, optionally --backbone-from a volume
-model's weights) trains the decoder and head on a frozen backbone in eval mode. Under
+cosine decay (per step, or per epoch as mmcv's by_epoch), K points per sample from the
+camera-visible voxels, periodic and final checkpoints, resume. --init-from starts from an
+mmdet checkpoint as the official load_from (non-strict). Plugin mode (--plugin PATH, i.e.
+--freeze-backbone --backbone-from PATH) trains the decoder and head on a frozen backbone in
+eval mode; --volume trains the plugin's volume model (osp_model.volume) instead of OSP. Under
 `torchrun --nproc_per_node=N` it trains with DDP (gloo on CPU, nccl on GPU); rank 0 writes
 checkpoints and the progress bar.
 """
