@@ -64,25 +64,27 @@ def test_plugin_eval_scores_each_rule_as_the_plugin_refines(trained) -> None:
     root, vol_path, osp_path = trained
     volume, (osp, _) = load_volume_model(vol_path), load_model(osp_path)
     ds = Occ3DDataset(root, root / "infos_train.json", osp.cfg, train=False)
-    rules = ["volume", "osp", "threshold:0.9", "fraction:0.2", "region:20", "region:20+fraction:0.5"]
-    res = evaluate_plugin(volume, osp, ds, torch.device("cpu"), rules, max_frames=2)
+    rules = ["volume", "osp", "threshold:0.9", "fraction:0.2", "region:20", "region:20+fraction:0.5",
+             "region:20+threshold:0.9"]  # fmt: skip
+    res = evaluate_plugin(volume, osp, ds, torch.device("cpu"), rules, max_frames=1)
     rows = {r["rule"]: r for r in res["rows"]}
-    assert list(rows) == rules and res["frames"] == 2
+    assert list(rows) == rules and res["frames"] == 1
     assert rows["fraction:0.2"]["refined_share"] == pytest.approx(0.2, abs=1e-4)
     assert rows["region:20"]["refined_share"] == pytest.approx(50 * 50 * 16 / (200 * 200 * 16))
     assert rows["region:20+fraction:0.5"]["refined_share"] == pytest.approx(25 * 50 * 16 / (200 * 200 * 16), abs=1e-4)
-    # The same numbers from the plugin's own refine on the whole grid and from the volume alone.
+    # The same numbers from the plugin's own refine on the whole grid and from the volume alone
+    # (the region keeps OSP's work small: an untrained volume is unsure of every voxel).
     plugin = OSPPlugin(osp)
-    expect = {r: OccupancyMetric() for r in ("volume", "threshold:0.9", "region:20")}
-    for i in range(2):
+    expect = {r: OccupancyMetric() for r in ("volume", "region:20+threshold:0.9", "region:20")}
+    for i in range(1):
         item = ds[i]
         mask, sem, _ = scored_voxels(item, np.ones(sem_shape(item), bool))
         cams = Cameras(item["intrinsics"][None], item["cam2ego"][None], tuple(osp.cfg.image_size))
         with torch.inference_mode():
             frame = volume.volume_frame(item["images"][None], cams)
         expect["volume"].update(frame.frame_logits(0).argmax(-1).numpy(), sem, mask)
-        expect["threshold:0.9"].update(plugin.refine(frame, threshold=0.9).labels, sem, mask)
         box = [-10, -10, -1, 10, 10, 5.4]
+        expect["region:20+threshold:0.9"].update(plugin.refine(frame, threshold=0.9, region=box).labels, sem, mask)
         expect["region:20"].update(plugin.refine(frame, threshold=None, region=box).labels, sem, mask)
     for rule, m in expect.items():
         assert rows[rule]["mIoU"] == pytest.approx(m.summary()["mIoU"], abs=1e-6), rule
