@@ -97,6 +97,13 @@ def exit_counts(n: int, shares: Sequence[float], num_layers: int) -> list[int]:
     return out
 
 
+def _check_gate(threshold: float | None, shares: Sequence[float] | None, chunk_size: int, num_layers: int) -> None:
+    if shares is not None and threshold is not None:
+        raise ValueError("give a confidence threshold or exit shares, not both")
+    if shares is not None:
+        exit_counts(chunk_size, shares, num_layers)  # raises on bad shares
+
+
 def _most_confident(conf: torch.Tensor, k: int) -> torch.Tensor:
     """Mask of the k highest values of conf."""
     leave = torch.zeros_like(conf, dtype=torch.bool)
@@ -222,10 +229,7 @@ class OSP(nn.Module):
         weights it was made for (its hit pairs for its frame of the same cameras only);
         otherwise its points run as plain points would.
         """
-        if exit_shares is not None and confidence_threshold is not None:
-            raise ValueError("give a confidence threshold or exit shares, not both")
-        if exit_shares is not None:
-            exit_counts(chunk_size, exit_shares, self.cfg.num_layers)  # checks the shares
+        _check_gate(confidence_threshold, exit_shares, chunk_size, self.cfg.num_layers)
         device = memory.values[0][0].device
         plan = points if isinstance(points, PointPlan) else None
         if plan is not None and (

@@ -98,3 +98,15 @@ def test_osp_imports_only_the_subcommand_it_runs() -> None:
     assert "replay" in res.stdout and "nuscenes-to-bag" in res.stdout  # the listing names them all
     marks = [line for line in lines if line.startswith("[")]
     assert marks == ["[]", "['osp_ros.topics']"]
+
+
+def test_no_product_function_is_over_80_lines() -> None:
+    """The developers' guide: no product function over 80 lines (decorators not counted)."""
+    long = []
+    for path in sorted([*(ROOT / "osp_model").rglob("*.py"), *(ROOT / "osp_ros").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > 80:
+                    long.append(f"{path.relative_to(ROOT)}::{node.name} ({lines} lines)")
+    assert not long, long
