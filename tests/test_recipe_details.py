@@ -74,13 +74,13 @@ def test_official_init_is_xavier_on_every_matrix_of_the_decoder_and_head() -> No
         assert float(w.detach().abs().max()) > 0.8 * bound, name  # a uniform draw of >= 96 values fills its range
     # Biases keep what the constructors give: the offsets' fan, zero attention logits, -1 m.
     assert torch.equal(a_off.sampling_offsets.bias, a_ours.sampling_offsets.bias)
-    assert float(a_off.attention_weights.bias.abs().max()) == 0.0
+    assert float(a_off.attention_weights.bias.detach().abs().max()) == 0.0
     assert torch.equal(off.decoder.group_offsets.bias, torch.full((3,), -1.0))
     # The query position MLP sits outside the official init_weights: PyTorch's default bound 1/sqrt(fan_in).
     pw = off.decoder.pos_encoder.mlp[0].weight
     assert float(pw.detach().abs().max()) <= 1 / math.sqrt(pw.shape[1]) + 1e-7 < _xavier_bound(pw)
     # Embeddings N(0, 1), the backbone untouched by the decoder's init.
-    assert 0.7 < float(off.decoder.cams_embeds.std()) < 1.3
+    assert 0.7 < float(off.decoder.cams_embeds.detach().std()) < 1.3
     assert torch.equal(
         ours.backbone.fpn.state_dict()["lateral.0.weight"], off.backbone.fpn.state_dict()["lateral.0.weight"]
     )
