@@ -38,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--band", type=float, nargs=2, metavar=("INNER", "OUTER"), help="score only inner/2 < max(|x|,|y|) <= outer/2"
     )
     p.add_argument("--confidence-threshold", type=float, help="gated inference threshold (e.g. 0.9)")
+    p.add_argument(
+        "--exit-shares",
+        type=float,
+        nargs="+",
+        metavar="SHARE",
+        help="gated inference by top-k shares per layer (official adaptive_select: 0.001 0.2)",
+    )
     p.add_argument("--max-frames", type=int, help="score the first N frames only")
     p.add_argument("--chunk-size", type=int, default=16384)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -55,6 +62,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--onnx", help="`osp export-onnx` directory for --runtime onnxruntime / openvino")
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
+    p.add_argument(
+        "--plugin",
+        metavar="VOLUME",
+        help="score OSP as a plugin of this volume model (osp train --volume), --checkpoint the OSP trained on its "
+        "backbone (osp train --plugin VOLUME): the volume alone, OSP alone and the fusion at each of --rules",
+    )
+    p.add_argument(
+        "--rules",
+        nargs="+",
+        metavar="RULE",
+        help="plugin selection rules: volume, osp, threshold:T, fraction:F, region:S, joined by + "
+        "(default: volume osp threshold:0.5 threshold:0.9 fraction:0.2 region:20 region:40 region:50 region:80)",
+    )
+    p.add_argument("--volume-weight", type=float, default=0.5, help="plugin fusion: w in w p_volume + (1-w) p_OSP")
 
 
 def region_mask(
@@ -124,6 +145,7 @@ def evaluate(
     max_frames=None,
     chunk_size=16384,
     baselines=None,
+    exit_shares=None,
 ) -> dict:
     """Score a model (and optional baselines) on a dataset; returns the results dict."""
     cfg = model.cfg
@@ -143,7 +165,9 @@ def evaluate(
         mask, sem, idx = scored_voxels(item, keep)
         t0 = time.perf_counter()
         memory = encode_item(model, item, device)
-        pred = model.predict(memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold)
+        pred = model.predict(
+            memory, centres[idx], chunk_size=chunk_size, confidence_threshold=threshold, exit_shares=exit_shares
+        )
         times.append(time.perf_counter() - t0)
         work.append(pred.work_fraction)
         metric.update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
@@ -159,6 +183,7 @@ def evaluate(
         "region": region,
         "band": band,
         "confidence_threshold": threshold,
+        "exit_shares": None if exit_shares is None else list(exit_shares),
     }
     res["table"] = metric.table()
     for name, m in base_metrics.items():
@@ -191,6 +216,11 @@ def run(args: argparse.Namespace) -> int:
     from .data.occ3d import Occ3DDataset
     from .shipped import default_checkpoint
 
+    if args.plugin:
+        from .plugin_eval import run as run_plugin
+
+        return run_plugin(args)
+
     ckpt = args.checkpoint or default_checkpoint()
     try:
         model, runtime = _load(args, ckpt)
@@ -213,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
         args.max_frames,
         args.chunk_size,
         baselines,
+        args.exit_shares,
     )
     res["checkpoint"] = str(ckpt) if args.runtime == "torch" else str(args.onnx)
     res["backbone_runtime"] = runtime

@@ -1,9 +1,11 @@
 """`osp train`: train OSP on an Occ3D-format data set (synthetic or real).
 
 AdamW (lr 2e-4, weight decay 0.01, backbone lr x0.1), grad clip 35, linear warmup then
-cosine decay, K points per sample from the camera-visible voxels, periodic and final
-checkpoints, resume. Plugin mode (--freeze-backbone, optionally --backbone-from a volume
-model's weights) trains the decoder and head on a frozen backbone in eval mode. Under
+cosine decay (per step, or per epoch as mmcv's by_epoch), K points per sample from the
+camera-visible voxels, periodic and final checkpoints, resume. --init-from starts from an
+mmdet checkpoint as the official load_from (non-strict). Plugin mode (--plugin PATH, i.e.
+--freeze-backbone --backbone-from PATH) trains the decoder and head on a frozen backbone in
+eval mode; --volume trains the plugin's volume model (osp_model.volume) instead of OSP. Under
 `torchrun --nproc_per_node=N` it trains with DDP (gloo on CPU, nccl on GPU); rank 0 writes
 checkpoints and the progress bar.
 """
@@ -28,8 +30,10 @@ from .augment import grid_mask
 from .checkpoint import CheckpointError, load_backbone_weights, read_checkpoint, save_checkpoint
 from .config import OSPConfig, get_preset
 from .geometry import Cameras
+from .load_from import load_from_file
 from .losses import class_weights, occupancy_loss
 from .model import OSP
+from .volume import VolumeBaseline, logits_at_points
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,32 +61,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-lr-ratio", type=float, default=1e-3)
     p.add_argument("--ckpt-every", type=int, default=500, help="steps between periodic checkpoints")
     p.add_argument("--resume", help="checkpoint to resume from ('auto': <out>/last.pt if present)")
-    p.add_argument(
-        "--init",
-        help="osp checkpoint whose weights start the run (a fresh optimiser); parameters the preset adds "
-        "(e.g. camera embeddings) keep their initialisation and are listed",
-    )
-    p.add_argument(
-        "--freeze-backbone",
-        action="store_true",
-        help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
-        "stay in eval mode",
-    )
-    p.add_argument(
-        "--backbone-from",
-        metavar="PATH",
-        help="load the ResNet + FPN from this file (an osp checkpoint or any state dict with backbone.* keys, e.g. a "
-        "volume model's), for --freeze-backbone on a volume model's backbone",
-    )
+    _add_start_arguments(p)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--workers", type=int, default=1, help="data loader processes")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: leave)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--class-weights",
-        default="data",
-        choices=["data", "nuscenes", "none"],
-        help="CE weights from the training split's voxel counts, the nuScenes counts, or none",
+        default="auto",
+        choices=["auto", "data", "nuscenes", "none"],
+        help="CE weights from the training split's voxel counts, the nuScenes counts, or none; auto (default): "
+        "nuScenes' for Occ3D-nuScenes infos (as the official head), the split's for the synthetic world",
+    )
+    p.add_argument(
+        "--lr-schedule",
+        choices=["iter", "epoch"],
+        help="cosine steps per iteration or per epoch (mmcv by_epoch=True); default: the preset's lr_schedule",
     )
     p.add_argument(
         "--train-region",
@@ -100,12 +94,65 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _add_start_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the weights start: --init, --init-from, plugin mode."""
+    p.add_argument(
+        "--init",
+        help="osp checkpoint whose weights start the run (a fresh optimiser); parameters the preset adds "
+        "(e.g. camera embeddings) keep their initialisation and are listed",
+    )
+    p.add_argument(
+        "--init-from",
+        metavar="PATH",
+        help="mmdet checkpoint (e.g. FCOS3D's r101_dcn_fcos3d_pretrain.pth, as the official load_from): copy every "
+        "tensor whose name (by the official key map) and shape fit, report what was copied and what not",
+    )
+    p.add_argument(
+        "--plugin",
+        metavar="PATH",
+        help="plugin mode on a shared backbone: --freeze-backbone --backbone-from PATH, PATH a BEVFormer-style "
+        "checkpoint (img_backbone.*, img_neck.*) or osp's volume baseline (osp train --volume)",
+    )
+    p.add_argument(
+        "--volume",
+        action="store_true",
+        help="train osp's volume baseline (osp_model.volume.VolumeBaseline, the plugin's volume model) instead of "
+        "OSP, on the same points and loss; with --plugin PATH its head learns on a frozen backbone from PATH",
+    )
+    p.add_argument(
+        "--freeze-backbone",
+        action="store_true",
+        help="plugin mode (paper Sec. 5.2): train the decoder and head only; the ResNet + FPN get no gradient and "
+        "stay in eval mode",
+    )
+    p.add_argument(
+        "--backbone-from",
+        metavar="PATH",
+        help="load the ResNet + FPN from this file (an osp checkpoint or any state dict with backbone.* keys, e.g. a "
+        "volume model's), for --freeze-backbone on a volume model's backbone",
+    )
+
+
 def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio: float) -> float:
     """Linear warmup from warmup_ratio to 1, then cosine from 1 to min_ratio."""
     if warmup > 0 and step < warmup:
         return warmup_ratio + (1.0 - warmup_ratio) * step / warmup
     t = (step - warmup) / max(1, total - warmup)
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
+
+
+def lr_factor_by_epoch(
+    step: int, total: int, steps_per_epoch: int, warmup: int, warmup_ratio: float, min_ratio: float
+) -> float:
+    """mmcv 1.4's CosineAnnealing with by_epoch=True and a linear warm-up of `warmup` iterations:
+    the cosine of epoch e / max_epochs (constant within an epoch), times the warm-up ramp
+    warmup_ratio + (1 - warmup_ratio) * step / warmup while step < warmup."""
+    per = max(1, steps_per_epoch)
+    epochs = max(1, -(-total // per))
+    regular = min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step // per) / epochs)))
+    if warmup > 0 and step < warmup:
+        return regular * (warmup_ratio + (1.0 - warmup_ratio) * step / warmup)
+    return regular
 
 
 def param_groups(model: OSP, lr: float, backbone_mult: float, neck_mult: float, weight_decay: float) -> list[dict]:
@@ -235,6 +282,23 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
     )
 
 
+def class_weight_source(kind: str, metadata: dict) -> tuple[str, str]:
+    """--class-weights auto resolved from the info file's metadata: (kind, why).
+
+    Occ3D-nuScenes infos (`osp nuscenes-infos`, or the pickle infos of the BEVFormer/Occ3D
+    tooling, whose metadata names a nuScenes version) take the nuScenes counts the official
+    head uses; the synthetic world and anything unrecognised take the split's own counts.
+    """
+    if kind != "auto":
+        return kind, "asked for"
+    generator, version = str(metadata.get("generator", "")), str(metadata.get("version", ""))
+    if generator == "osp_model.data.world":
+        return "data", "synthetic world infos"
+    if generator == "osp nuscenes-infos" or version.startswith("v1.0"):
+        return "nuscenes", f"Occ3D-nuScenes infos ({version or generator})"
+    return "data", "infos of no known data set"
+
+
 def _loss_weights(kind: str, dataset) -> torch.Tensor | None:
     """CE class weights: the training split's own voxel counts, nuScenes', or none."""
     if kind == "data":
@@ -252,12 +316,18 @@ class Trainer:
         self.out = Path(args.out)
         self.cfg = OSPConfig.from_dict(state["config"]) if state else apply_overrides(get_preset(args.preset), args.set)
         self.dataset = _dataset(args, self.cfg, rank)
-        self.weights = _loss_weights(args.class_weights, self.dataset)
+        self.class_weights, why = class_weight_source(args.class_weights, self.dataset.metadata)
+        if rank == 0:
+            print(f"osp train: class weights: {self.class_weights} ({why})", file=sys.stderr)
+        self.weights = _loss_weights(self.class_weights, self.dataset)
+        self.lr_schedule = args.lr_schedule or self.cfg.lr_schedule
         if self.weights is not None:
             self.weights = self.weights.to(device)
-        self.model = OSP(self.cfg).to(device)
+        self.volume = bool(args.volume or (state and state.get("meta", {}).get("model") == "volume"))
+        self.model = (VolumeBaseline(self.cfg) if self.volume else OSP(self.cfg)).to(device)
         self.step = 0
         self.ema: float | None = None
+        self.init_from_report: str | None = None
 
     def build(self) -> bool:
         """Weights (init, backbone, resume), optimiser and DDP; False on a bad --backbone-from."""
@@ -269,6 +339,15 @@ class Trainer:
                     f"osp train: --init has no {', '.join(added)}: they start from their initialisation",
                     file=sys.stderr,
                 )
+        if args.init_from and not self.state:
+            try:
+                report = load_from_file(model, args.init_from)
+            except CheckpointError as exc:
+                print(f"osp train: --init-from: {exc}", file=sys.stderr)
+                return False
+            self.init_from_report = report.summary()
+            if self.rank == 0:
+                print(f"osp train: --init-from {args.init_from}: {self.init_from_report}", file=sys.stderr)
         frozen = plugin_backbone(model, args, self.state)
         if frozen is None:
             return False
@@ -296,7 +375,9 @@ class Trainer:
     def _meta(self) -> dict:
         args, state = self.args, self.state
         backbone_from = os.path.abspath(args.backbone_from) if args.backbone_from else None
+        kind = {"model": "volume", "volume": self.model.settings} if self.volume else {}
         return {
+            **kind,
             "freeze_backbone": self.frozen,
             "backbone_from": backbone_from or (state or {}).get("meta", {}).get("backbone_from"),
             "preset": self.cfg.name,
@@ -308,6 +389,9 @@ class Trainer:
             "jitter": args.jitter,
             "train_region": args.train_region,
             "balance": args.balance,
+            "init_from": self.init_from_report,
+            "class_weights": self.class_weights,
+            "lr_schedule": self.lr_schedule,
             "lr": args.lr,
             "steps_total": args.steps,
             "command": " ".join(sys.argv),
@@ -337,13 +421,24 @@ class Trainer:
     def train_step(self, batch: dict) -> tuple[float, float]:
         """One optimiser step on a batch; (loss, gradient norm before clipping)."""
         args, cfg = self.args, self.cfg
-        f = lr_factor(self.step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
+        if self.lr_schedule == "epoch":
+            per_epoch = len(self.dataset) // (args.batch_size * self.world)
+            f = lr_factor_by_epoch(
+                self.step, args.steps, per_epoch, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio
+            )
+        else:
+            f = lr_factor(self.step, args.steps, args.warmup_steps, args.warmup_ratio, args.min_lr_ratio)
         for g in self.opt.param_groups:
             g["lr"] = g["base_lr"] * f
         images, cams, points, labels = batch_to_device(batch, self.device, cfg.image_size)
         if cfg.grid_mask_prob > 0:  # one mask per batch, drawn from (seed, rank, step)
-            images = grid_mask(images, np.random.default_rng([args.seed, self.rank, self.step]), cfg.grid_mask_prob)
-        loss = training_loss(self.ddp(images, cams, points), labels, self.weights, cfg)
+            rng = np.random.default_rng([args.seed, self.rank, self.step])
+            images = grid_mask(images, rng, cfg.grid_mask_prob, style=cfg.grid_mask_style)
+        if self.volume:  # the volume's logits at the voxels of the same training points
+            outs = [logits_at_points(self.ddp(images, cams), points, self.model.grid)]
+        else:
+            outs = self.ddp(images, cams, points)
+        loss = training_loss(outs, labels, self.weights, cfg)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), args.grad_clip)
@@ -395,6 +490,11 @@ class Trainer:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plugin:
+        if args.backbone_from and args.backbone_from != args.plugin:
+            print("osp train: --plugin PATH already names the backbone: drop --backbone-from", file=sys.stderr)
+            return 2
+        args.freeze_backbone, args.backbone_from = True, args.plugin
     rank, world, local_rank = _dist_setup(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
