@@ -26,7 +26,7 @@ import torch
 
 from .config import OSPConfig
 from .geometry import Cameras
-from .model import Cancelled, Prediction
+from .model import Cancelled, Prediction, _check_gate, exit_counts
 from .onnx_export import read_sidecar
 
 RUNTIMES = ("torch", "onnxruntime", "openvino")
@@ -185,11 +185,14 @@ class OnnxModel:
         confidence_threshold: float | None = None,
         return_probs: bool = False,
         cancel: Callable[[], bool] | None = None,
+        exit_shares: Sequence[float] | None = None,
     ) -> Prediction:
-        """Labels and confidence of any number of points, as `OSP.predict` (frame 0 only). The
-        graph computes every layer for every point, so the work fraction is always 1."""
+        """Labels and confidence of any number of points, as `OSP.predict` (frame 0 only), with
+        either gate (`confidence_threshold` or `exit_shares`, per chunk). The graph computes
+        every layer for every point, so the work fraction is always 1."""
         if frame != 0:
             raise ValueError("an exported model runs one set at a time (frame 0)")
+        _check_gate(confidence_threshold, exit_shares, chunk_size, self.cfg.num_layers)
         pts = torch.as_tensor(np.asarray(points), dtype=torch.float32).reshape(-1, 3).numpy()
         n, layers = len(pts), self.cfg.num_layers
         labels, conf = np.empty(n, np.int64), np.empty(n, np.float32)
@@ -200,7 +203,7 @@ class OnnxModel:
                 raise Cancelled(f"cancelled after {start} of {n} points")
             sl = slice(start, min(n, start + chunk_size))
             logits, lb, cf = self.decode_logits(memory, pts[sl])
-            if confidence_threshold is None and not return_probs:
+            if confidence_threshold is None and exit_shares is None and not return_probs:
                 labels[sl], conf[sl] = lb, cf
                 continue
             p = _softmax(logits)  # (L, Q, C)
@@ -209,6 +212,8 @@ class OnnxModel:
                 passed = p[:-1].max(-1) >= confidence_threshold  # (L-1, Q)
                 early = passed.any(0)
                 layer[early] = passed.argmax(0)[early]
+            elif exit_shares is not None:
+                layer = _exit_layers(p, exit_shares)
             chosen = p[layer, np.arange(p.shape[1])]
             labels[sl], conf[sl], exit_layer[sl] = chosen.argmax(-1), chosen.max(-1), layer
             if probs is not None:
@@ -216,6 +221,19 @@ class OnnxModel:
         out_probs = None if probs is None else torch.from_numpy(probs)
         return Prediction(torch.from_numpy(labels), torch.from_numpy(conf), torch.from_numpy(exit_layer), 1.0,
                           out_probs)  # fmt: skip
+
+
+def _exit_layers(p: np.ndarray, shares: Sequence[float]) -> np.ndarray:
+    """(Q,) the layer each point of a chunk leaves at under `exit_shares`: after layer i, the
+    `exit_counts` most confident of the points still running (as OSP.predict)."""
+    layers, q = p.shape[0], p.shape[1]
+    layer = np.full(q, layers - 1, np.int64)
+    running = np.ones(q, bool)
+    for i, k in enumerate(exit_counts(q, shares, layers)):
+        idx = np.flatnonzero(running)
+        top = idx[np.argsort(-p[i, idx].max(-1), kind="stable")[:k]]
+        layer[top], running[top] = i, False
+    return layer
 
 
 def _softmax(x: np.ndarray) -> np.ndarray:

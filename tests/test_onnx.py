@@ -174,6 +174,16 @@ def test_predict_gates_as_torch_does_and_takes_any_number_of_points(exported, sh
     assert float((got.confidence - ref.confidence).abs().max()) <= 1e-4
     one = om.predict(mem, sub[:1], confidence_threshold=0.9)
     assert one.labels.shape == (1,) and int(one.labels[0]) == int(got.labels[0])
+    # The official top-k share rule (osp eval --exit-shares) too, in one chunk: torch's predict
+    # chunks the points in its own (image-cell) order, so only whole sets pick the same points.
+    with torch.inference_mode():
+        ref = shipped.predict(tmem, sub, chunk_size=len(sub), exit_shares=(0.001, 0.2))
+    got = om.predict(mem, sub, chunk_size=len(sub), exit_shares=(0.001, 0.2))
+    np.testing.assert_array_equal(np.bincount(got.exit_layer, minlength=3), np.bincount(ref.exit_layer, minlength=3))
+    assert (got.exit_layer == ref.exit_layer).float().mean() >= SHARE
+    assert (got.labels == ref.labels).float().mean() >= SHARE
+    with pytest.raises(ValueError, match="not both"):
+        om.predict(mem, sub, confidence_threshold=0.9, exit_shares=(0.001, 0.2))
     assert om.predict(mem, sub[:0]).labels.shape == (0,)
 
 
