@@ -29,7 +29,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -285,14 +285,13 @@ class _OccupancyCore:
                 CameraInfo, cam.info_topic, lambda m, c=cam.name: self._guarded(self._on_info, c, m), sensors
             )
         motion = s.ego_motion_source
-        if s.extrinsics_source != "yaml" or motion != "none" or s.output_frame != s.base_frame:
-            cb = lambda m: self._guarded(self._on_tf_static, m)  # noqa: E731
-            sub = self.create_subscription(TFMessage, "/tf_static", cb, TF_STATIC_QOS, callback_group=sensors)
-            self._entities.append(("subscription", sub))
-        if motion in ("auto", "tf") or s.output_frame != s.base_frame:  # /tf: the ego's motion, output_frame
-            cb = lambda m: self._guarded(self._on_tf, m)  # noqa: E731
-            sub = self.create_subscription(TFMessage, "/tf", cb, TF_QOS, callback_group=sensors)
-            self._entities.append(("subscription", sub))
+        # /tf_static and /tf always: besides extrinsics, motion and output_frame, the services
+        # take points and paths in any frame TF reaches, which no parameter names in advance.
+        for topic, qos, on in (("/tf_static", TF_STATIC_QOS, self._on_tf_static), ("/tf", TF_QOS, self._on_tf)):
+            cb = lambda m, on=on: self._guarded(on, m)  # noqa: E731
+            self._entities.append(
+                ("subscription", self.create_subscription(TFMessage, topic, cb, qos, callback_group=sensors))
+            )
         if motion in ("auto", "odometry"):
             cb = lambda m: self._guarded(self._on_odometry, m)  # noqa: E731
             self._subscribe(Odometry, self.motion.odometry.topic, cb, sensors, _odometry_qos())
@@ -709,13 +708,11 @@ class _OccupancyCore:
         except QueryError as exc:
             return str(exc), False
         frame = request_frame(request, self.base_frame)
-        try:  # stamp 0 asks the newest frame: the points are placed at that frame's stamp
-            in_base = xyz if frame == self.base_frame else transform_points(xyz, self._to_base(frame, stamp))
-        except QueryError as exc:
-            return str(exc), False
-        try:
-            res = self.pipeline.query(in_base, stamp, tolerance_ns=self.settings.service_stamp_tolerance_ns)
-        except PipelineError as exc:
+        try:  # the points are placed at the stamp of the frame that answers (stamp 0: the newest)
+            at = self.pipeline.frame_stamp(stamp, self.settings.service_stamp_tolerance_ns)
+            in_base = xyz if frame == self.base_frame else transform_points(xyz, self._to_base(frame, at))
+            res = self.pipeline.query(in_base, at, tolerance_ns=0)
+        except (QueryError, PipelineError) as exc:
             return str(exc), False
         stamp_msg = ns_to_stamp(res.frame_stamp_ns)
         response.frame_stamp = stamp_msg
@@ -728,12 +725,11 @@ class _OccupancyCore:
             msg += f"; {unseen} seen by no camera of that frame (label 255, confidence 0)"
         return msg, True
 
-    def _to_base(self, frame: str, stamp_ns: int) -> np.ndarray:
-        """4x4 `frame` -> base_frame at a request's stamp (0: the newest cached frame's);
-        QueryError naming the frame when TF cannot reach it."""
+    def _to_base(self, frame: str, at: int) -> np.ndarray:
+        """4x4 `frame` -> base_frame at the answering frame's stamp `at`; QueryError naming the
+        frame when TF cannot reach it."""
         if frame in ("", self.base_frame):
             return np.eye(4)
-        at = stamp_ns or max(self.pipeline.cached_stamps(), default=0)
         try:
             return self._lookup(self.base_frame, frame, at)
         except KeyError as exc:
@@ -746,8 +742,9 @@ class _OccupancyCore:
         defaults = path_defaults(self.values)
         try:  # pose count, NaN, frames, the band (osp_ros/path_query.py), then TF and the point budget
             req = path_request(request, defaults)
-            to_base = self._to_base(req.frame, req.stamp_ns)
-            ans = answer_path(self.pipeline, req, to_base, defaults, self.settings.service_stamp_tolerance_ns)
+            at = self.pipeline.frame_stamp(req.stamp_ns, self.settings.service_stamp_tolerance_ns)
+            to_base = self._to_base(req.frame, at)
+            ans = answer_path(self.pipeline, replace(req, stamp_ns=at), to_base, defaults, tolerance_ns=0)
         except (QueryError, PipelineError) as exc:
             return str(exc), False
         return fill_path_response(response, ans, np.linalg.inv(to_base), req.frame or self.base_frame), True
@@ -769,12 +766,12 @@ class _OccupancyCore:
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list) -> None:
-        if self.pipeline is None:  # a lifecycle node not configured: the values are read at configure
-            return
         changed = {p.name for p in params}
-        for p in params:
+        for p in params:  # also before configure: the next change is checked against these
             if p.name in DEFAULTS:
                 self.values[p.name] = self._value(p.value)
+        if self.pipeline is None:  # a lifecycle node not configured: configure reads the values
+            return
         self.settings = NodeSettings.from_values(self.values)  # one consistent set, never half-updated
         self._health.stale_timeout = self.settings.stale_timeout
         if changed & set(POI_PARAMS):

@@ -589,6 +589,27 @@ class OccupancyPipeline:
         return plan
 
     # -- queries --------------------------------------------------------------------------------
+    def frame_stamp(self, stamp_ns: int = 0, tolerance_ns: int | None = None) -> int:
+        """The stamp of the cached frame `query` would answer from (PipelineError as it would):
+        what a caller moves points in another frame to base_frame at, before it asks."""
+        with self._lock:
+            return self._entry(int(stamp_ns), tolerance_ns).stamp_ns
+
+    def _entry(self, stamp_ns: int, tolerance_ns: int | None) -> _Cached:
+        """The cached frame of a stamp (0: the newest), within `tolerance_ns` of it; lock held."""
+        if not self._cache:
+            raise PipelineError("no frame has been predicted yet")
+        if stamp_ns == 0:
+            return self._cache[next(reversed(self._cache))]
+        entry = min(self._cache.values(), key=lambda c: abs(c.stamp_ns - stamp_ns))
+        if tolerance_ns is not None and abs(entry.stamp_ns - stamp_ns) > tolerance_ns:
+            stamps = list(self._cache)
+            raise PipelineError(
+                f"no cached frame within {tolerance_ns / 1e9:g} s of stamp {stamp_ns / 1e9:.9f} s "
+                f"(cached: {len(stamps)} frames, {stamps[0] / 1e9:.9f} .. {stamps[-1] / 1e9:.9f} s)"
+            )
+        return entry
+
     def query(self, points: np.ndarray, stamp_ns: int = 0, tolerance_ns: int | None = None) -> QueryResult:
         """Labels and confidence at any points (P, 3), from a cached frame (decoder only).
 
@@ -600,20 +621,8 @@ class OccupancyPipeline:
             raise PipelineError(f"query points must be (P, 3), got shape {pts.shape}")
         if not np.all(np.isfinite(pts)):
             raise PipelineError("query points contain NaN or Inf")
-        stamp_ns = int(stamp_ns)
         with self._lock:
-            if not self._cache:
-                raise PipelineError("no frame has been predicted yet")
-            if stamp_ns == 0:
-                entry = self._cache[next(reversed(self._cache))]
-            else:
-                entry = min(self._cache.values(), key=lambda c: abs(c.stamp_ns - stamp_ns))
-                if tolerance_ns is not None and abs(entry.stamp_ns - stamp_ns) > tolerance_ns:
-                    stamps = list(self._cache)
-                    raise PipelineError(
-                        f"no cached frame within {tolerance_ns / 1e9:g} s of stamp {stamp_ns / 1e9:.9f} s "
-                        f"(cached: {len(stamps)} frames, {stamps[0] / 1e9:.9f} .. {stamps[-1] / 1e9:.9f} s)"
-                    )
+            entry = self._entry(int(stamp_ns), tolerance_ns)
             threshold = self.confidence_threshold
         observed = self._hit_any(pts, entry.memory.cameras, entry.content)
         labels = np.full(len(pts), UNOBSERVED, np.uint8)
