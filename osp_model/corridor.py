@@ -45,7 +45,7 @@ class Blocked:
     """The first blocked station along a corridor, or free to the end (`blocked` False)."""
 
     blocked: bool
-    arc: float  # m along the path (the corridor's length when free)
+    arc: float  # m along the path where that station begins (the corridor's length when free)
     label: int  # the blocking point's class (FREE when free)
     confidence: float
     index: int  # the blocking point's row in the corridor (-1 when free)
@@ -99,7 +99,7 @@ def stations(
         raise ValueError(f"max_length must be > 0, got {max_length}")
     arcs, voxels, edge = [], [], 0.0
     while edge < length:  # each station is the centre of its voxel's extent along the path
-        v = voxel_at(edge, steps)
+        v = voxel_at(edge + 1e-9, steps)  # the sum of fifty 0.2 m steps is a hair under 10 m
         arcs.append(edge + v / 2)
         voxels.append(v)
         edge += v
@@ -133,17 +133,22 @@ def corridor_points(
             f"a corridor needs half_width > 0 and z_band (lo, hi) with hi > lo, got {half_width}, {z_band}"
         )
     arc, pos, normal, voxel = stations(path, max_length, steps)
-    n_lat = np.maximum(1, np.round(2 * half_width / voxel)).astype(np.int64)
-    n_z = np.maximum(1, np.round((zhi - zlo) / voxel)).astype(np.int64)
+    # Counted in float64 first: a huge band must be refused, not overflow int64 into nonsense.
+    n_lat_f = np.maximum(1.0, np.round(2 * half_width / voxel))
+    n_z_f = np.maximum(1.0, np.round((zhi - zlo) / voxel))
+    total_f = float((n_lat_f * n_z_f).sum())
+    limit = float(max_points) if max_points is not None else float(2**31)
+    if total_f > limit:
+        raise ValueError(f"the corridor holds {total_f:.0f} points, over the limit of {int(limit)}")
+    n_lat, n_z = n_lat_f.astype(np.int64), n_z_f.astype(np.int64)
     total = int((n_lat * n_z).sum())
-    if max_points is not None and total > max_points:
-        raise ValueError(f"the corridor holds {total} points, over the limit of {max_points}")
     rows = np.repeat(np.arange(len(arc)), n_lat * n_z)
     start = np.repeat(np.cumsum(n_lat * n_z) - n_lat * n_z, n_lat * n_z)
     k = np.arange(total) - start  # index within the station's lateral x height block
     i, j = k // n_z[rows], k % n_z[rows]
     v = voxel[rows]
-    lat = (i - (n_lat[rows] - 1) / 2) * v
+    # Spacings of about one voxel that tile the band exactly, so that it is covered to its edges.
+    lat = (i + 0.5) * (2 * half_width / n_lat[rows]) - half_width
     z = zlo + (j + 0.5) * (zhi - zlo) / n_z[rows]
     xy = pos[rows] + normal[rows] * lat[:, None]
     points = np.column_stack([xy, z]).astype(np.float32)
@@ -160,7 +165,8 @@ def first_blocked(
 ) -> Blocked:
     """The nearest station (smallest arc) holding a point of an obstacle class (not free, not
     unobserved, not in `ignore`) with confidence >= `min_confidence`; among that station's
-    blocking points, the most confident one."""
+    blocking points, the most confident one. Its distance is where the station begins (its
+    centre less half its voxel): the nearest the obstacle can be, as a planner needs it."""
     labels, confidence = np.asarray(labels).reshape(-1), np.asarray(confidence, np.float64).reshape(-1)
     if len(labels) != len(corridor.arc) or len(confidence) != len(corridor.arc):
         raise ValueError(
@@ -172,4 +178,5 @@ def first_blocked(
         return Blocked(False, corridor.length, FREE, 0.0, -1)
     nearest = hit[corridor.arc[hit] == corridor.arc[hit].min()]
     best = int(nearest[np.argmax(confidence[nearest])])
-    return Blocked(True, float(corridor.arc[best]), int(labels[best]), float(confidence[best]), best)
+    start = float(corridor.arc[best]) - float(corridor.voxel[best]) / 2
+    return Blocked(True, start, int(labels[best]), float(confidence[best]), best)

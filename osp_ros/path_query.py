@@ -117,6 +117,11 @@ def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
     if not zhi > zlo:
         raise QueryError(f"z_max ({zhi:g}) must be above z_min ({zlo:g})")
     length = _field(request.max_length, defaults.max_length, "max_length")
+    # The parameters' own ranges (osp_ros/params.py): a corridor wider or taller is no corridor.
+    for name, value, lo, hi in (("half_width", half, 0.05, 50.0), ("z_min", zlo, -100.0, 100.0),
+                                ("z_max", zhi, -100.0, 100.0), ("max_length", length, 0.1, 10_000.0)):  # fmt: skip
+        if not lo <= value <= hi:
+            raise QueryError(f"{name} {value:g} is outside [{lo:g}, {hi:g}]")
     conf = _field(request.min_confidence, defaults.min_confidence, "min_confidence")
     if conf > 1.0:
         raise QueryError(f"min_confidence is a probability in (0, 1], got {conf:g}")

@@ -27,8 +27,8 @@ def test_stations_tile_the_path_with_growing_voxels() -> None:
     np.testing.assert_allclose(lo[0], 0.0, atol=1e-9)
     np.testing.assert_allclose(lo[1:], hi[:-1], atol=1e-9)  # contiguous, no gap, no overlap
     assert hi[-1] >= 60.0 > lo[-1]
-    np.testing.assert_array_equal(voxel, [voxel_at(a) for a in lo])  # exact: sizes from the table
-    assert (voxel[arc < 10] == 0.2).sum() == 50 and (voxel[(arc > 10) & (arc < 30)] == 0.4).sum() == 50
+    np.testing.assert_array_equal(voxel, [voxel_at(a + 1e-6) for a in lo])  # exact: sizes from the table
+    assert (voxel == 0.2).sum() == 50 and (voxel == 0.4).sum() == 50  # 10 m of 0.2 m, 20 m of 0.4 m, no more
     np.testing.assert_allclose(pos[:, 0], arc, atol=1e-9)
     np.testing.assert_allclose(normal, np.tile([0.0, 1.0], (len(arc), 1)), atol=1e-12)  # left of +x is +y
 
@@ -41,6 +41,9 @@ def test_corridor_points_fill_the_band_along_a_bend() -> None:
     assert d.max() <= 1.0 + 1e-5  # never outside the band
     assert (c.points[:, 2] > -1.0).all() and (c.points[:, 2] < 2.2).all()
     assert np.all(np.abs(c.lateral) <= 1.0 - c.voxel / 2 + 1e-6)
+    for v in (0.2, 0.4, 0.8):  # the band is tiled to its edges: the outer points sit half a spacing in
+        outer = np.abs(c.lateral[c.voxel == v]).max()
+        assert outer + (2.0 / round(2.0 / v)) / 2 == pytest.approx(1.0, abs=1e-5)
     # At each station, lateral offsets x heights on the station's own voxel: 2 m / v by 3.2 m / v.
     for v in (0.2, 0.4, 0.8):
         at = c.voxel == v
@@ -88,7 +91,7 @@ def test_first_blocked_is_within_one_voxel_of_the_near_face(near: float) -> None
     hit = first_blocked(c, labels, conf)
     assert hit.blocked and hit.label == CAR and hit.confidence == pytest.approx(0.9)
     assert abs(hit.arc - near) <= voxel_at(near)
-    assert labels[hit.index] == CAR and c.arc[hit.index] == pytest.approx(hit.arc)
+    assert labels[hit.index] == CAR and c.arc[hit.index] - c.voxel[hit.index] / 2 == pytest.approx(hit.arc)
 
 
 def test_a_path_beside_or_around_the_car_is_free_and_confidence_gates() -> None:
@@ -119,5 +122,9 @@ def test_the_ground_does_not_block_unless_asked() -> None:
     conf = np.full(len(road), 0.99)
     assert not first_blocked(c, road, conf).blocked  # the default ignores the ground's classes
     strict = first_blocked(c, road, conf, ignore=())
-    assert strict.blocked and strict.label == CLASS_INDEX["driveable_surface"] and strict.arc == pytest.approx(0.1)
+    assert (
+        strict.blocked
+        and strict.label == CLASS_INDEX["driveable_surface"]
+        and strict.arc == pytest.approx(0.0, abs=1e-6)
+    )
     assert set(GROUND_CLASSES) == {CLASS_INDEX[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")}

@@ -128,6 +128,8 @@ def test_requests_are_checked_before_any_work(oracle) -> None:
         (request([(0, 0), (5, 0)], z_min=2.0, z_max=1.0), "z_max"),
         (request([(0, 0), (5, 0)], min_confidence=1.5), "min_confidence"),
         (request([(0, 0), (5, 0)], max_length=float("inf")), "max_length is inf"),
+        (request([(0, 0), (5, 0)], half_width=1e20), "half_width 1e\\+20 is outside"),
+        (request([(0, 0), (5, 0)], z_min=-3e38), "z_min -3e\\+38 is outside"),
     ]
     for req, reason in cases:
         with pytest.raises(QueryError, match=reason):
