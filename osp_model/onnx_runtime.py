@@ -188,8 +188,10 @@ class OnnxModel:
         exit_shares: Sequence[float] | None = None,
     ) -> Prediction:
         """Labels and confidence of any number of points, as `OSP.predict` (frame 0 only), with
-        either gate (`confidence_threshold` or `exit_shares`, per chunk). The graph computes
-        every layer for every point, so the work fraction is always 1."""
+        either gate (`confidence_threshold` or `exit_shares`, per chunk). Chunks are taken in
+        the caller's order, while torch's predict chunks in its image-cell order, so with more
+        points than `chunk_size` the share rule picks other points than torch's does (the same
+        counts). The graph computes every layer for every point, so the work fraction is 1."""
         if frame != 0:
             raise ValueError("an exported model runs one set at a time (frame 0)")
         _check_gate(confidence_threshold, exit_shares, chunk_size, self.cfg.num_layers)

@@ -185,6 +185,10 @@ def run(args: argparse.Namespace) -> int:
     from .shipped import default_checkpoint
 
     other = [f for f in ("region", "band", "confidence_threshold", "exit_shares", "train_info") if getattr(args, f)]
+    # The plugin runs both models in torch on the shared backbone: other runtimes are refused, not ignored.
+    other += ["onnx"] if getattr(args, "onnx", None) else []
+    other += ["runtime"] if getattr(args, "runtime", "torch") not in (None, "torch") else []
+    other += ["backbone_runtime"] if getattr(args, "backbone_runtime", "fp32") not in (None, "fp32") else []
     if other:
         names = ", ".join("--" + f.replace("_", "-") for f in other)
         print(f"osp eval: {names} do not apply to --plugin (its --rules select the voxels)", file=sys.stderr)

@@ -120,5 +120,7 @@ def test_osp_eval_plugin_cli_and_its_refusals(trained, tmp_path, capsys) -> None
     assert rc == 2 and "not the volume model's" in capsys.readouterr().err
     assert _eval([*base, "--plugin", str(vol_path), "--region", "20"]) == 2
     assert "--region do not apply to --plugin" in capsys.readouterr().err
+    assert _eval([*base, "--plugin", str(vol_path), "--runtime", "onnxruntime", "--onnx", str(tmp_path)]) == 2
+    assert "--onnx, --runtime do not apply to --plugin" in capsys.readouterr().err  # refused, never ignored
     with pytest.raises(ValueError, match="expected volume, osp"):
         Rule.parse("region40")
