@@ -430,7 +430,7 @@ def test_a_slow_query_leaves_the_single_threaded_executor_free(checkpoint: Path,
             time.sleep(1.0)
             raise PipelineError("no frame has been predicted yet")
 
-        monkeypatch.setattr(node.pipeline, "query", slow_query)
+        monkeypatch.setattr(node.pipeline, "frame_stamp", slow_query)  # the answer's first pipeline call
         client = client_node.create_client(QueryPoints, "/occupancy_node/query_points")
         spin.start()
         assert client.wait_for_service(timeout_sec=scaled(10))
