@@ -98,8 +98,11 @@ def stations(
     if not length > 0:
         raise ValueError(f"max_length must be > 0, got {max_length}")
     arcs, voxels, edge = [], [], 0.0
-    while edge < length:  # each station is the centre of its voxel's extent along the path
-        v = voxel_at(edge + 1e-9, steps)  # the sum of fifty 0.2 m steps is a hair under 10 m
+    # Each station is the centre of its voxel's extent along the path. The sum of fifty 0.2 m
+    # steps is a hair under 10 m: both tests carry a nanometre of slack so that no sliver station
+    # of the next voxel size is added past a path that ends on a step boundary.
+    while edge < length - 1e-9:
+        v = voxel_at(edge + 1e-9, steps)
         arcs.append(edge + v / 2)
         voxels.append(v)
         edge += v
