@@ -52,7 +52,7 @@
       onnx: ""                                     # `osp export-onnx` directory for onnxruntime / openvino
     # -- points of interest (runtime) --
     pois:
-      mode: visible_grid                           # grid | visible_grid | boxes | points
+      mode: visible_grid                           # grid | visible_grid | boxes | points | path (~/input/path)
       range: [-40.2, -40.2, -1.2, 39.8, 39.8, 5.2] # m, base_frame; whole voxels per axis; this
                                                    # 0.8 m grid hits every other Occ3D voxel centre
       voxel_size: 0.8                              # m
@@ -67,11 +67,13 @@
     service:
       max_points: 100000
       stamp_tolerance: 0.5                         # s between a query stamp and a cached frame
-    path:                                          # ~/query_path: a corridor along a nav_msgs/Path
+    path:                                          # corridors along a nav_msgs/Path: pois.mode path, ~/query_path
       half_width: 1.2                              # m either side of the path (a request's 0)
       z_min: 0.2                                   # m in base_frame, above a ground at z 0
       z_max: 2.2
       max_length: 60.0                             # m along the path
+      voxels: [0.2, 10.0, 0.4, 30.0, 0.8]          # voxel, up to m, ..., voxel beyond
+      max_age: 2.0                                 # s (pois.mode path) a path is used after its stamp; 0 = always
       min_confidence: 0.5                          # an occupied point this confident blocks
       max_points: 200000                           # corridor points per request
       max_poses: 10000

@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
+from .path_query import voxel_steps
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
@@ -165,6 +166,10 @@ def check_values(values: Mapping[str, Any]) -> None:
     bad = [c for c in cams if not c or not all(ch.isalnum() or ch == "_" for ch in c) or c[0].isdigit()]
     if bad:  # each name is a topic name token (~/input/<camera>/...)
         raise ConfigError(f"camera names must be letters, digits and '_' (not first a digit), got {bad}")
+    try:
+        voxel_steps(values["path.voxels"])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def poi_spec(values: Mapping[str, Any]) -> PoiSpec:

@@ -121,6 +121,8 @@ class NodeCounters:
     callback_errors: int = 0  # callbacks that raised (caught: the node goes on)
     ego_motion: str = ""  # the last frame's motion source ("none": not compensated, "": no frame yet)
     ego_motion_reason: str = ""  # why it was not compensated although a source was asked for or has data
+    pois_problem: str = ""  # pois.mode path: why the last set did not take the newest path ('' = it did)
+    corridor_points: int | None = None  # pois.mode path: PoIs of the corridor in use (None = other modes)
 
 
 @dataclass
@@ -254,6 +256,8 @@ class DiagnosticsBuilder:
             parts.append("degraded, last frame without " + ", ".join(st.last_missing))
         if st.ego_motion_reason:
             parts.append(f"no ego-motion compensation ({st.ego_motion_reason})")
+        if st.pois_problem:
+            parts.append(f"pois.mode path: {st.pois_problem}")
         parts.extend(st.geometry)  # WARN while they last, not as news once
         return parts
 
@@ -282,4 +286,6 @@ def _summary_values(st: NodeStatus, dropped: Counter) -> list[KeyValue]:
         _kv("last_frame_missing", ", ".join(st.last_missing) or "none"),
         _kv("ego_motion", _motion_value(st)),
         _kv("model_runtime", st.runtime or "n/a"),
+        _kv("corridor_points", "n/a" if st.corridor_points is None else st.corridor_points),
+        _kv("pois_problem", st.pois_problem or "none"),
     ]

@@ -4,10 +4,10 @@
 
 Contract (node `occupancy_node`; private names follow its namespace; README, "The node"):
     subscribes  ~/input/<camera>/image[/compressed], ~/input/<camera>/camera_info,
-                /tf_static, /tf, ~/input/odometry
+                /tf_static, /tf, ~/input/odometry, ~/input/path (nav_msgs/Path, pois.mode path)
     publishes   ~/occupancy (PointCloud2 in output_frame, default base_frame, the anchor image's
                 stamp), /diagnostics
-    serves      ~/query_points (osp_interfaces/srv/QueryPoints)
+    serves      ~/query_points (osp_interfaces/srv/QueryPoints), ~/query_path (QueryPath)
     exits       1 on a start-up error (parameters, QoS overrides, calibration, checkpoint);
                 0 on SIGINT/SIGTERM, also during start-up
 
@@ -36,6 +36,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -59,7 +60,8 @@ from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
 from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
-from .path_query import answer_path, fill_path_response, path_defaults, path_request
+from .path_pois import PathInput, corridor_for_set, path_input
+from .path_query import answer_path, fill_path_response, path_defaults, path_request, voxel_steps
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
@@ -67,7 +69,7 @@ from .process_tuning import set_torch_threads, tune_process
 from .query import QueryError, query_points_from_request, request_frame
 from .settings import NodeSettings
 from .sync import FrameSet, LatestSlot
-from .topics import CLOUD_NAME, ODOMETRY_NAME, PATH_QUERY_NAME, QUERY_NAME, camera_topics
+from .topics import CLOUD_NAME, ODOMETRY_NAME, PATH_INPUT_NAME, PATH_QUERY_NAME, QUERY_NAME, camera_topics
 from .transforms import norm_frame, transform_points
 
 __all__ = ["NODE_NAME", "OccupancyNode", "StartupError", "main", "run"]
@@ -83,6 +85,12 @@ TF_STATIC_QOS = QoSProfile(  # what tf2_ros' static listener asks for: latched, 
 TF_QOS = QoSProfile(  # tf2_ros' listener's: reliable, volatile, a deep queue
     history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
 )
+
+
+def _path_qos() -> QoSProfile:
+    """A fresh profile: reliable (a planner that publishes only on a new plan must not lose
+    it), the newest path only."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def _odometry_qos() -> QoSProfile:
@@ -242,6 +250,9 @@ class _OccupancyCore:
         self._resets_seen = 0
         self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
+        self._path_lock = threading.Lock()
+        self._path: PathInput | None = None  # the newest ~/input/path (pois.mode path)
+        self._corridor: np.ndarray | None = None  # the corridor in use (base_frame), kept while unchanged
         self._geometry_logged: set[str] = set()
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
@@ -295,6 +306,9 @@ class _OccupancyCore:
         if motion in ("auto", "odometry"):
             cb = lambda m: self._guarded(self._on_odometry, m)  # noqa: E731
             self._subscribe(Odometry, self.motion.odometry.topic, cb, sensors, _odometry_qos())
+        # Whatever the mode: pois.mode may become path at run time and take the newest path then.
+        on_path = lambda m: self._guarded(self._on_path, m)  # noqa: E731
+        self._subscribe(PathMsg, self.resolve_topic_name(PATH_INPUT_NAME), on_path, sensors, _path_qos())
         self._entities += [
             ("service", self.create_service(QueryPoints, QUERY_NAME, self._on_query, callback_group=service)),
             ("service", self.create_service(QueryPath, PATH_QUERY_NAME, self._on_query_path, callback_group=service)),
@@ -475,6 +489,44 @@ class _OccupancyCore:
         except ValueError as exc:  # TransformError
             self.get_logger().warning(f"{exc}; that message is ignored", throttle_duration_sec=LOG_THROTTLE)
 
+    def _on_path(self, msg: PathMsg) -> None:
+        """Keep the newest path (checked now; moved to base_frame per set: `_path_pois`)."""
+        newest = path_input(msg, self._clock_ns(), int(self.values["path.max_poses"]))
+        with self._path_lock:
+            self._path = newest
+
+    def _path_pois(self, anchor_ns: int) -> np.ndarray | None:
+        """pois.mode path: the corridor of the newest path at a set's anchor stamp; when that
+        path cannot be used, the previous corridor (None before the first), the reason logged
+        and kept for diagnostics."""
+        with self._path_lock:
+            newest = self._path
+        v = self.values
+
+        def to_base(frame: str, at: int) -> np.ndarray:
+            return np.eye(4) if frame == self.base_frame else self._lookup(self.base_frame, frame, at)
+
+        corridor, why = corridor_for_set(
+            newest, anchor_ns, to_base, path_defaults(v), float(v["path.max_age"]), int(v["pois.max_points"])
+        )
+        if corridor is not None:
+            pts = corridor.points
+            if self._corridor is None or not np.array_equal(pts, self._corridor):
+                self._corridor = pts  # a new array only when it moved: masks and plans are kept by identity
+        else:
+            kept = (
+                "no corridor yet, set dropped"
+                if self._corridor is None
+                else (f"keeping the previous corridor ({len(self._corridor)} points)")
+            )
+            self.get_logger().warning(
+                f"set {anchor_ns / 1e9:.3f} s, pois.mode path: {why}; {kept}", throttle_duration_sec=LOG_THROTTLE
+            )
+        with self._stats_lock:
+            self._counters.pois_problem = why
+            self._counters.corridor_points = None if self._corridor is None else len(self._corridor)
+        return self._corridor
+
     def _bad_image(self, camera: str, reason: str) -> None:
         cam = self.cameras[camera]
         with self._stats_lock:
@@ -565,9 +617,16 @@ class _OccupancyCore:
             self._counters.skipped_lazy += idle
         if idle:
             return
+        points = None
+        if self.values["pois.mode"] == "path":
+            points = self._path_pois(frame_set.stamp_ns)
+            if points is None:
+                with self._stats_lock:
+                    self._counters.dropped["pois.mode path: no usable path yet"] += 1
+                return
         assembly.motion_wait(self.pipeline, frame_set, self.settings.ego_motion_wait, self._clock_ns)
         try:
-            result = self.pipeline.process(frame_set, cancel=self._stop.is_set)
+            result = self.pipeline.process(frame_set, cancel=self._stop.is_set, points=points)
         except Cancelled:
             return  # shutting down: the frame is abandoned, not failed
         except PipelineError as exc:
@@ -758,6 +817,11 @@ class _OccupancyCore:
             reason = check_value(name, value)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
+        if "path.voxels" in changes:
+            try:
+                voxel_steps(changes["path.voxels"])
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
         if any(n in POI_PARAMS for n in changes):
             merged = {n: changes.get(n, self.values[n]) for n in POI_PARAMS}
             spec, reason = validate_poi_params(merged)
@@ -778,6 +842,9 @@ class _OccupancyCore:
             spec, reason = validate_poi_params({n: self.values[n] for n in POI_PARAMS})
             if spec is not None:  # validated just before; a race cannot make it fail
                 self.pipeline.set_pois(spec)
+                if spec.mode != "path":
+                    with self._stats_lock:
+                        self._counters.pois_problem, self._counters.corridor_points = "", None
                 self.get_logger().info(f"PoIs now {spec.mode}: {spec.count} points before selection")
         if changed & set(_PIPELINE_PARAMS):
             self.pipeline.configure(

@@ -288,8 +288,9 @@ PARAMS: tuple[ParamSpec, ...] = (
         "pois.mode",
         "visible_grid",
         "Which points are predicted each frame: grid (pois.range at pois.voxel_size), visible_grid (the "
-        "grid voxels some camera sees), boxes (pois.boxes), points (pois.points).",
-        choices=("grid", "visible_grid", "boxes", "points"),
+        "grid voxels some camera sees), boxes (pois.boxes), points (pois.points), path (the corridor along the "
+        "newest ~/input/path: path.half_width, path.z_min/z_max, path.max_length, path.voxels).",
+        choices=("grid", "visible_grid", "boxes", "points", "path"),
     ),
     # The default 0.8 m grid is shifted by 0.2 m so that its points are every other voxel
     # centre of the Occ3D 0.4 m grid: each PoI then samples one Occ3D voxel exactly, and
@@ -336,21 +337,43 @@ PARAMS: tuple[ParamSpec, ...] = (
         "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).",
         range=(0.0, 3600.0),
     ),
+    # path.*: the corridor of pois.mode path, and ~/query_path's defaults for a request's zeros.
     ParamSpec(
         "path.half_width",
         1.2,
-        "~/query_path: the corridor's default half-width (m either side of the path).",
+        "Corridor half-width (m either side of the path): pois.mode path, ~/query_path's default.",
         range=(0.05, 50.0),
     ),
     ParamSpec(
         "path.z_min",
         0.2,
-        "~/query_path: the corridor's default floor (m, base_frame; above a ground at z 0).",
+        "Corridor floor (m, base_frame; above a ground at z 0): pois.mode path, ~/query_path's default.",
         range=(-100.0, 100.0),
     ),
-    ParamSpec("path.z_max", 2.2, "~/query_path: the corridor's default top (m, base_frame).", range=(-100.0, 100.0)),
     ParamSpec(
-        "path.max_length", 60.0, "~/query_path: default corridor length along the path (m).", range=(0.1, 10_000.0)
+        "path.z_max",
+        2.2,
+        "Corridor top (m, base_frame): pois.mode path, ~/query_path's default.",
+        range=(-100.0, 100.0),
+    ),
+    ParamSpec(
+        "path.max_length",
+        60.0,
+        "Corridor length along the path (m): pois.mode path, ~/query_path's default.",
+        range=(0.1, 10_000.0),
+    ),
+    ParamSpec(
+        "path.voxels",
+        [0.2, 10.0, 0.4, 30.0, 0.8],
+        "Corridor voxel size growing along the path: [voxel, up to m, voxel, up to m, ..., voxel beyond] "
+        "(default 0.2 m to 10 m, 0.4 m to 30 m, 0.8 m beyond); pois.mode path and ~/query_path.",
+    ),
+    ParamSpec(
+        "path.max_age",
+        2.0,
+        "pois.mode path: seconds a path stays in use after its stamp (its arrival, for stamp 0), measured "
+        "against each set's anchor stamp; older, the node keeps its previous corridor (0 = no limit).",
+        range=(0.0, 1e6),
     ),
     ParamSpec(
         "path.min_confidence",

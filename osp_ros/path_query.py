@@ -25,6 +25,8 @@ __all__ = [
     "PathRequest",
     "PathAnswer",
     "path_defaults",
+    "voxel_steps",
+    "path_positions",
     "path_request",
     "answer_path",
     "fill_path_response",
@@ -45,6 +47,25 @@ class PathDefaults:
     steps: tuple[tuple[float, float], ...] = DEFAULT_STEPS
 
 
+def voxel_steps(flat: Any) -> tuple[tuple[float, float], ...]:
+    """corridor steps ((up to m, voxel m), ...) of the path.voxels parameter [voxel, up to,
+    voxel, up to, ..., voxel beyond]; ValueError with the reason."""
+    try:
+        v = [float(x) for x in flat]
+    except (TypeError, ValueError):
+        raise ValueError(f"path.voxels must be a list of numbers, got {flat!r}") from None
+    if len(v) % 2 == 0:
+        raise ValueError(
+            f"path.voxels must be [voxel, up to m, ..., voxel beyond] (an odd count), got {len(v)} numbers"
+        )
+    voxels, ups = v[0::2], v[1::2]
+    if not all(np.isfinite(x) and 0.01 <= x <= 100.0 for x in voxels):
+        raise ValueError(f"path.voxels: each voxel must be in [0.01, 100] m, got {voxels}")
+    if not all(np.isfinite(u) and u > 0 for u in ups) or any(b <= a for a, b in zip(ups, ups[1:], strict=False)):
+        raise ValueError(f"path.voxels: the distances must be finite, > 0 and increasing, got {ups}")
+    return tuple(zip([*ups, float("inf")], voxels, strict=True))
+
+
 def path_defaults(values: Any) -> PathDefaults:
     """The node's path.* parameter values (osp_ros/params.py) as PathDefaults."""
     return PathDefaults(
@@ -55,6 +76,7 @@ def path_defaults(values: Any) -> PathDefaults:
         min_confidence=float(values["path.min_confidence"]),
         max_points=int(values["path.max_points"]),
         max_poses=int(values["path.max_poses"]),
+        steps=voxel_steps(values["path.voxels"]),
     )
 
 
@@ -95,12 +117,12 @@ def _field(value: float, default: float, name: str, positive: bool = True) -> fl
     return v
 
 
-def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
-    """Check a QueryPath request (size, finiteness, corridor shape) before any work; QueryError."""
-    path = request.path
+def path_positions(path: Any, max_poses: int) -> tuple[str, np.ndarray]:
+    """(frame '' when none, positions (N, 3) float64) of a nav_msgs/Path, checked: at least two
+    and at most `max_poses` poses, finite, one frame; QueryError with the reason."""
     n = len(path.poses)
-    if n > defaults.max_poses:
-        raise QueryError(f"{n} poses in the path, path.max_poses is {defaults.max_poses}")
+    if n > max_poses:
+        raise QueryError(f"{n} poses in the path, path.max_poses is {max_poses}")
     if n < 2:
         raise QueryError(f"the path has {n} pose(s): a corridor needs at least two")
     xyz = np.array([(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in path.poses], np.float64)
@@ -111,6 +133,13 @@ def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
     frame = norm_frame(path.header.frame_id)
     if frames - {frame}:
         raise QueryError(f"the poses name frames {sorted(frames)} but the path {frame!r}: give one frame")
+    return frame, xyz
+
+
+def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
+    """Check a QueryPath request (size, finiteness, corridor shape) before any work; QueryError."""
+    path = request.path
+    frame, xyz = path_positions(path, defaults.max_poses)
     half = _field(request.half_width, defaults.half_width, "half_width")
     zlo = _field(request.z_min, defaults.z_min, "z_min", positive=False)
     zhi = _field(request.z_max, defaults.z_max, "z_max", positive=False)

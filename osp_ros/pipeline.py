@@ -382,8 +382,12 @@ class OccupancyPipeline:
         return hit.any(0).numpy()
 
     # -- frames ---------------------------------------------------------------------------------
-    def process(self, frame_set: FrameSet, cancel: Callable[[], bool] | None = None) -> FrameResult:
-        """Encode a frame set (cached under its stamp) and predict the current PoIs.
+    def process(
+        self, frame_set: FrameSet, cancel: Callable[[], bool] | None = None, points: np.ndarray | None = None
+    ) -> FrameResult:
+        """Encode a frame set (cached under its stamp) and predict the current PoIs, or `points`
+        (P, 3) float32 for this set only (pois.mode path: the corridor at its stamp; hand the
+        same array object again while it is unchanged, which keeps its masks and plan).
 
         `cancel` (e.g. a shutdown flag) is asked between point chunks; True raises
         osp_model.model.Cancelled, which is not a PipelineError: nothing was wrong.
@@ -410,7 +414,10 @@ class OccupancyPipeline:
         timings["encode"] = t2 - t1
         with self._lock:
             threshold, publish_free, min_conf = self.confidence_threshold, self.publish_free, self.min_confidence
-        points = self._current_points()
+        if points is None:
+            points = self._current_points()
+        elif points.dtype != np.float32 or points.ndim != 2 or points.shape[1] != 3:
+            raise PipelineError(f"frame {stamp}: PoIs must be (P, 3) float32, got {points.dtype} {points.shape}")
         # Compensated cameras move every frame: their observed mask is their own.
         geometry = None if comp.source == "none" else np.stack(ts).tobytes()
         observed = self._observed(points, cameras, used_t, content, geometry)

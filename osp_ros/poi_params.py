@@ -2,7 +2,7 @@
 
 Pure (numpy + osp_model.pois). Parameters, all under `pois.`:
 
-    mode        grid | visible_grid | boxes | points
+    mode        grid | visible_grid | boxes | points | path
     range       [xmin, ymin, zmin, xmax, ymax, zmax], metres in the base frame (grid modes)
     voxel_size  > 0 m, the grid pitch (grid modes and boxes); the range (each box) must be a
                 whole number of voxels
@@ -11,7 +11,9 @@ Pure (numpy + osp_model.pois). Parameters, all under `pois.`:
     max_points  safety cap: a set larger than this is rejected, with its count
 
 Every field is checked whatever the mode (a malformed list is an error even while unused);
-counts are checked for the active mode only. `visible_grid` is the grid minus the voxels no
+counts are checked for the active mode only. `path` takes its points from the newest
+`~/input/path` each set (the node builds that corridor: osp_ros/path_pois.py), so its spec
+holds no points of its own (`build` gives none, `count` is 0). `visible_grid` is the grid minus the voxels no
 camera sees by frustum; the cap applies to the whole grid before that selection (it bounds
 the projection work), and the selection needs intrinsics, so `PoiSpec.build` takes them when
 they are known (`needs_calibration`).
@@ -30,7 +32,7 @@ from osp_model.pois import box_points, grid_centers, grid_shape, manual_points, 
 
 __all__ = ["MODES", "PARAM_NAMES", "PoiError", "PoiSpec", "parse_poi_params", "validate_poi_params", "CameraGeometry"]
 
-MODES = ("grid", "visible_grid", "boxes", "points")
+MODES = ("grid", "visible_grid", "boxes", "points", "path")
 PARAM_NAMES = ("pois.mode", "pois.range", "pois.voxel_size", "pois.boxes", "pois.points", "pois.max_points")
 
 
@@ -75,6 +77,8 @@ class PoiSpec:
             for cam in cameras:  # per camera: each may have its own image size
                 seen |= visible_mask(pts, cam.intrinsics[None], cam.cam2base[None], cam.image_size)
             return pts[seen]
+        if self.mode == "path":  # the node gives each set its corridor (osp_ros/path_pois.py)
+            return np.zeros((0, 3), np.float32)
         if self.mode == "boxes":
             return np.concatenate([box_points(b, self.voxel_size) for b in self.boxes])
         return manual_points(np.asarray(self.points, np.float32).reshape(-1, 3))
@@ -150,6 +154,8 @@ def parse_poi_params(values: Mapping[str, Any]) -> PoiSpec:
         count = sum(_grid_count(f"pois.boxes box {i} {list(b)} at {voxel:g} m", b, voxel) for i, b in enumerate(boxes))
         if count > max_points:
             raise PoiError(f"pois.boxes at {voxel:g} m give {count} points, above pois.max_points {max_points}")
+    elif mode == "path":
+        count = 0  # the corridor's size is checked against max_points per path (path_pois.py)
     else:
         count = len(points) // 3
         if count == 0:

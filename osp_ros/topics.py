@@ -56,6 +56,7 @@ __all__ = [
     "nuscenes_info_topic",
     "NUSCENES_ODOMETRY_TOPIC",
     "ODOMETRY_NAME",
+    "PATH_INPUT_NAME",
     "parse_remap",
     "autoware_sources",
     "params_file_inputs",
@@ -77,6 +78,7 @@ CLOUD_NAME = "~/occupancy"
 QUERY_NAME = "~/query_points"
 PATH_QUERY_NAME = "~/query_path"
 ODOMETRY_NAME = "~/input/odometry"
+PATH_INPUT_NAME = "~/input/path"  # nav_msgs/Path for pois.mode path (Nav2: remap to /plan)
 NUSCENES_ODOMETRY_TOPIC = "/odom"  # where osp's fixture and `osp nuscenes-to-bag` put nav_msgs/Odometry
 AUTOWARE_ODOMETRY_TOPIC = "/localization/kinematic_state"
 

@@ -1,7 +1,7 @@
 """The node's modes, in this process over a real DDS graph (its own domain): the lifecycle
 (managed) variant driven through its lifecycle services, lazy mode, the processing budget in
-diagnostics, and TF extrinsics (sets dropped until /tf_static reaches every camera, then the
-clouds of the YAML calibration exactly)."""
+diagnostics, TF extrinsics (sets dropped until /tf_static reaches every camera, then the
+clouds of the YAML calibration exactly), and pois.mode path (the corridor of ~/input/path)."""
 
 from __future__ import annotations
 
@@ -14,16 +14,19 @@ from typing import Any
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from nav_msgs.msg import Path as NavPath
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
 
 from osp_interfaces.srv import QueryPoints
+from osp_model.corridor import DEFAULT_STEPS, corridor_points
 from osp_model.rig import CAMERA_NAMES
-from osp_ros.conversions import cloud_to_points, intrinsics_to_camera_info, stamp_to_ns, static_tf_message
+from osp_ros.conversions import cloud_to_points, intrinsics_to_camera_info, ns_to_stamp, stamp_to_ns, static_tf_message
 from osp_ros.diagnostics import DiagnosticsBuilder
 from osp_ros.lifecycle_node import OccupancyLifecycleNode
 from osp_ros.occupancy_node import OccupancyNode
@@ -386,6 +389,84 @@ def test_tf_extrinsics_drop_sets_until_tf_static_reaches_every_camera(graph: Gra
         got = cloud_to_points(graph.clouds[-1])
         np.testing.assert_array_equal(got["xyz"], expect.xyz)
         np.testing.assert_array_equal(got["label"], expect.label)
+    finally:
+        graph.executor.remove_node(node)
+        node.destroy_node()
+
+
+def _path_msg(xy: list[tuple[float, float]], frame: str, stamp_ns: int) -> NavPath:
+    msg = NavPath()
+    msg.header.frame_id, msg.header.stamp = frame, ns_to_stamp(stamp_ns)
+    for x, y in xy:
+        p = PoseStamped()
+        p.pose.position.x, p.pose.position.y = float(x), float(y)
+        msg.poses.append(p)
+    return msg
+
+
+def test_path_mode_follows_the_newest_path_and_keeps_the_corridor_of_a_bad_one(graph: Graph, checkpoint: Path) -> None:
+    over = _overrides(
+        checkpoint, extrinsics_source="yaml", publish_free=True, **{"pois.mode": "path", "path.max_length": 12.0}
+    )
+    node = OccupancyNode(context=graph.ctx, namespace=NS, parameter_overrides=over)
+    ref = Reference(checkpoint)
+    stamp = [frames.T0_NS + i * frames.PERIOD_NS for i in range(6)]
+    try:
+        _feed_infos(node, graph)
+        node._process(_frame_set(0, graph.rig.size))  # no path yet: the set is dropped, saying why
+        st = node.node_status()
+        assert st.frames_processed == 0 and st.dropped == {"pois.mode path: no usable path yet": 1}
+        assert st.pois_problem == "no path received on ~/input/path yet" and st.corridor_points is None
+
+        graph.listen(f"{NS}/occupancy_node/occupancy")
+        graph.add(node)
+        wait_until(lambda: node.cloud_pub.get_subscription_count() > 0, 30.0, "the cloud subscriber")
+        # The path arrives over DDS on ~/input/path, a curve ahead and to the left.
+        xy = [(2.0, 0.0), (6.0, 0.5), (10.0, 2.0), (14.0, 4.0)]
+        pub = graph.helper.create_publisher(NavPath, f"{NS}/occupancy_node/input/path", 1)
+        wait_until(lambda: pub.get_subscription_count() > 0, 30.0, "the node's path subscription")
+        pub.publish(_path_msg(xy, "base_link", stamp[1]))
+        wait_until(lambda: node._path is not None, 30.0, "the path at the node")
+        node._process(_frame_set(1, graph.rig.size))
+        wait_until(lambda: graph.clouds, 30.0, "the cloud")
+        corridor = corridor_points(np.array(xy), 1.2, (0.2, 2.2), 12.0, DEFAULT_STEPS)
+        st = node.node_status()
+        assert (st.pois_problem, st.corridor_points) == ("", len(corridor.points))
+        ref.pipeline(corridor.points).configure(publish_free=True)  # as the node's publish_free
+        expect, _ = ref.process(stamp[1], box=corridor.points)
+        got = cloud_to_points(graph.clouds[-1])
+        assert len(got["xyz"]) > 0.5 * len(corridor.points)  # most of it in front of CAM_FRONT
+        np.testing.assert_array_equal(got["xyz"], expect.xyz)
+        np.testing.assert_array_equal(got["label"], expect.label)
+
+        # An unusable newest path: the previous corridor stays, diagnostics WARN with the reason.
+        for bad, reason in (
+            (_path_msg([(3.0, 0.0)], "base_link", stamp[2]), "the path has 1 pose(s)"),
+            (_path_msg(xy, "map", stamp[2]), "the path's frame 'map' is unreachable"),
+            (_path_msg(xy, "base_link", stamp[2] - 3 * 10**9), "stale: 3.00 s older than the set"),
+        ):
+            node._on_path(bad)
+            n = len(graph.clouds)
+            node._process(_frame_set(2, graph.rig.size))
+            wait_until(lambda n=n: len(graph.clouds) > n, 30.0, "the cloud")
+            np.testing.assert_array_equal(cloud_to_points(graph.clouds[-1])["xyz"], expect.xyz)
+            st = node.node_status()
+            assert reason in st.pois_problem and st.corridor_points == len(corridor.points)
+            summary = DiagnosticsBuilder().build(_live(st)).status[-1]
+            assert summary.level == DiagnosticStatus.WARN and "pois.mode path: " + st.pois_problem in summary.message
+
+        # A new path, and the next set decodes its corridor; the band is the parameters'.
+        node.set_parameters([Parameter("path.z_max", value=1.4), Parameter("path.voxels", value=[0.4])])
+        node._on_path(_path_msg([(0.0, -1.0), (8.0, -1.0)], "base_link", stamp[3]))
+        n = len(graph.clouds)
+        node._process(_frame_set(3, graph.rig.size))
+        wait_until(lambda: len(graph.clouds) > n, 30.0, "the cloud")
+        second = corridor_points(np.array([(0.0, -1.0), (8.0, -1.0)]), 1.2, (0.2, 1.4), 12.0, ((np.inf, 0.4),))
+        assert node.node_status().corridor_points == len(second.points) == 20 * 6 * 3
+        got = cloud_to_points(graph.clouds[-1])["xyz"]
+        assert set(map(tuple, got)) <= set(map(tuple, second.points)) and len(got) > 0
+        bad = node.set_parameters([Parameter("path.voxels", value=[0.4, 10.0])])[0]
+        assert not bad.successful and "odd count" in bad.reason
     finally:
         graph.executor.remove_node(node)
         node.destroy_node()

@@ -444,7 +444,17 @@ def test_bad_input_exits_2_with_the_reason(setup, tmp_path: Path, capsys) -> Non
     assert r.rc == 2 and "exists already" in r.err
     r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o4"), "--params", str(setup.params), "--copy", "/nope")
     assert r.rc == 2 and "--copy /nope: not in the bag" in r.err
-    assert not any((tmp_path / f"o{i}").exists() for i in range(1, 5))  # no half-made outputs
+    path_mode = write_params(tmp_path / "path.yaml", setup.ckpt)
+    path_mode.write_text(path_mode.read_text().replace("mode: boxes", "mode: path"))
+    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o5"), "--params", str(path_mode))
+    assert r.rc == 2 and "pois.mode path follows the node's ~/input/path, which osp replay does not read" in r.err
+    bad_voxels = write_params(tmp_path / "voxels.yaml", setup.ckpt)
+    doc = yaml.safe_load(bad_voxels.read_text())
+    doc["occupancy_node"]["ros__parameters"]["path"] = {"voxels": [0.2, 10.0]}
+    bad_voxels.write_text(yaml.safe_dump(doc))
+    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o6"), "--params", str(bad_voxels))
+    assert r.rc == 2 and "path.voxels" in r.err and "odd count" in r.err
+    assert not any((tmp_path / f"o{i}").exists() for i in range(1, 7))  # no half-made outputs
 
 
 def test_params_file_rules(tmp_path: Path) -> None:

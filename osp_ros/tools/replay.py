@@ -518,6 +518,11 @@ class Replayer:
             self.spec = assembly.poi_spec(self.values)
         except assembly.ConfigError as exc:
             raise ReplayError(f"{params}: {exc}") from None
+        if self.spec.mode == "path":
+            raise ReplayError(
+                f"{params}: pois.mode path follows the node's ~/input/path, which osp replay does not read: "
+                "replay with another pois.mode, or play the bag to the node beside the planner (osp play)"
+            )
         if ignored:
             self.log(f"params file {params}: ignoring parameters the node does not declare: {', '.join(ignored)}")
 

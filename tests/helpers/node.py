@@ -58,8 +58,11 @@ class Reference:
         self._pipes: dict[tuple, OccupancyPipeline] = {}
 
     def pipeline(self, pois: Any) -> OccupancyPipeline:
-        """A pipeline predicting `pois`: a box (list of 6) at VOXEL, or a PoiSpec."""
-        key = tuple(pois) if isinstance(pois, list) else pois
+        """A pipeline predicting `pois`: a box (list of 6) at VOXEL, a PoiSpec, or points (P, 3)."""
+        if isinstance(pois, np.ndarray):
+            key = ("points", pois.shape, pois.tobytes())
+        else:
+            key = tuple(pois) if isinstance(pois, list) else pois
         if key not in self._pipes:
             pts = box_points(pois, VOXEL) if isinstance(pois, list) else pois
             pipe = OccupancyPipeline(self.model, self.extrinsics, CAMERA_NAMES, pois=pts, cache_frames=50)

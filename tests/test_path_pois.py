@@ -1,0 +1,125 @@
+"""pois.mode path without a node (osp_ros/path_pois.py): the newest path checked on arrival,
+then per set moved to base_frame at the anchor stamp and turned into its corridor, or the
+reason it cannot be (none yet, unusable, stale, unreachable frame, over pois.max_points)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+
+from osp_model.corridor import DEFAULT_STEPS, corridor_points
+from osp_model.geometry import rigid_transform
+from osp_ros.conversions import ns_to_stamp
+from osp_ros.params import DEFAULTS
+from osp_ros.path_pois import corridor_for_set, path_input
+from osp_ros.path_query import PathDefaults, path_defaults, voxel_steps
+from osp_ros.poi_params import parse_poi_params
+
+ANCHOR = 1_533_000_000_500_000_000
+SHAPE = PathDefaults(half_width=1.0, z_min=0.2, z_max=1.8, max_length=20.0)
+
+
+def path_msg(xy, frame="", stamp=ANCHOR, z=0.0) -> Path:
+    """A nav_msgs/Path; frame '' is base_frame."""
+    msg = Path()
+    msg.header.frame_id, msg.header.stamp = frame, ns_to_stamp(stamp)
+    for x, y in xy:
+        p = PoseStamped()
+        p.pose.position.x, p.pose.position.y, p.pose.position.z = float(x), float(y), z
+        msg.poses.append(p)
+    return msg
+
+
+def identity(frame: str, at: int) -> np.ndarray:
+    raise AssertionError("a path in base_frame needs no lookup")
+
+
+def test_a_path_in_base_frame_gives_its_corridor() -> None:
+    xy = [(1.0, 0.0), (9.0, 0.0), (15.0, 3.0)]
+    newest = path_input(path_msg(xy, frame=""), 0, 100)
+    corridor, why = corridor_for_set(newest, ANCHOR, identity, SHAPE, 2.0, 10**6)
+    assert why == ""
+    expect = corridor_points(np.array(xy), 1.0, (0.2, 1.8), 20.0, DEFAULT_STEPS)
+    np.testing.assert_array_equal(corridor.points, expect.points)  # exact: the same function on the same input
+    # The voxel grows along the path: 0.2 m for the first 10 m, then 0.4 m.
+    np.testing.assert_allclose(np.unique(corridor.voxel[corridor.arc < 10]), [0.2], rtol=1e-6)
+    np.testing.assert_allclose(np.unique(corridor.voxel[corridor.arc > 10]), [0.4], rtol=1e-6)
+
+
+def test_a_path_in_another_frame_is_moved_to_base_frame_at_the_anchor_stamp() -> None:
+    # map -> base_link: the ego stands at (100, 50) in map, turned 90 degrees left.
+    yaw = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    map_to_base = np.linalg.inv(rigid_transform(yaw, np.array([100.0, 50.0, 0.0])))
+    asked = []
+
+    def to_base(frame: str, at: int) -> np.ndarray:
+        asked.append((frame, at))
+        return map_to_base
+
+    # In map the path runs from the ego 10 m along map's +y: ahead of the ego.
+    newest = path_input(path_msg([(100.0, 50.0), (100.0, 60.0)], frame="/map"), 0, 100)
+    corridor, why = corridor_for_set(newest, ANCHOR, to_base, SHAPE, 0.0, 10**6)
+    assert why == "" and asked == [("map", ANCHOR)]
+    assert np.all(np.abs(corridor.points[:, 1]) <= 1.0 + 1e-5)
+    assert corridor.points[:, 0].min() == pytest.approx(0.1, abs=1e-5)
+    assert corridor.points[:, 0].max() == pytest.approx(9.9, abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("msg", "reason"),
+    [
+        (path_msg([]), "the newest path (0 poses) is unusable: the path has 0 pose(s)"),
+        (path_msg([(1.0, 0.0), (float("nan"), 0.0)]), "1 path pose(s) have NaN/Inf positions"),
+        (path_msg([(1.0, 0.0), (1.0, 0.0)]), "the path has no length"),
+        (path_msg([(0.0, 0.0), (5.0, 0.0)], stamp=ANCHOR - 2_500_000_000), "stale: 2.50 s older than the set"),
+        (path_msg([(0.0, 0.0), (5.0, 0.0)], frame="odom"), "the path's frame 'odom' is unreachable at"),
+        # 20 m (SHAPE's max_length): 50 stations of 10 x 8 points at 0.2 m, then 25 of 5 x 4 at 0.4 m
+        (path_msg([(0.0, 0.0), (500.0, 0.0)]), "the corridor holds 4500 points, over pois.max_points 1000"),
+    ],
+)
+def test_a_path_that_cannot_be_used_gives_the_reason(msg: Path, reason: str) -> None:
+    def to_base(frame: str, at: int) -> np.ndarray:
+        raise KeyError("no transform from 'odom'")
+
+    newest = path_input(msg, 0, 100)
+    corridor, why = corridor_for_set(newest, ANCHOR, to_base, SHAPE, 2.0, 1000)
+    assert corridor is None and reason in why, why
+
+
+def test_no_path_yet_and_the_age_limit() -> None:
+    assert corridor_for_set(None, ANCHOR, identity, SHAPE, 2.0, 1000) == (None, "no path received on ~/input/path yet")
+    old = path_input(path_msg([(0.0, 0.0), (5.0, 0.0)], stamp=ANCHOR - 3600 * 10**9), 0, 100)
+    assert corridor_for_set(old, ANCHOR, identity, SHAPE, 0.0, 10**6)[1] == ""  # max_age 0: any age
+    # A stamp 0 counts from the path's arrival on the node's clock.
+    unstamped = path_input(path_msg([(0.0, 0.0), (5.0, 0.0)], stamp=0), ANCHOR - 10**9, 100)
+    assert unstamped.stamp_ns == ANCHOR - 10**9
+    assert corridor_for_set(unstamped, ANCHOR, identity, SHAPE, 0.5, 10**6)[1].startswith("the newest path is stale")
+
+
+def test_too_many_poses_are_refused_on_arrival() -> None:
+    newest = path_input(path_msg([(float(i), 0.0) for i in range(11)]), 0, 10)
+    assert newest.positions is None and newest.error == "11 poses in the path, path.max_poses is 10"
+
+
+def test_path_voxels_parameter() -> None:
+    assert voxel_steps(DEFAULTS["path.voxels"]) == DEFAULT_STEPS
+    assert path_defaults(DEFAULTS).steps == DEFAULT_STEPS
+    assert voxel_steps([0.5]) == ((float("inf"), 0.5),)
+    for bad, why in (
+        ([0.2, 10.0], "odd count"),
+        ([0.2, 10.0, 0.4, 5.0, 0.8], "increasing"),
+        ([0.0, 10.0, 0.4], "each voxel must be in [0.01, 100]"),
+        ([0.2, float("inf"), 0.4], "finite"),
+        (["a"], "a list of numbers"),
+    ):
+        with pytest.raises(ValueError) as err:
+            voxel_steps(bad)
+        assert why in str(err.value)
+
+
+def test_poi_spec_of_path_mode_holds_no_points_of_its_own() -> None:
+    values = {k: v for k, v in DEFAULTS.items() if k.startswith("pois.")}
+    spec = parse_poi_params({**values, "pois.mode": "path"})
+    assert (spec.mode, spec.count, spec.build().shape) == ("path", 0, (0, 3))
