@@ -82,3 +82,23 @@ def test_ego_motion_table_scores_the_same_frames_with_and_without(monkeypatch) -
         # the change is of the unrounded mIoUs: within a rounding step of the printed ones
         assert abs(float(row[3]) - (with_ - without)) <= 0.0101 and 0 < without < 100 and 0 < with_ < 100
         assert float(row[5].split()[0]) == pytest.approx(speed * late, abs=0.02)
+
+
+def test_path_table_sizes_its_corridors_and_answers_with_both() -> None:
+    from osp_model.corridor import corridor_points
+    from osp_ros.tools import bench_path
+    from osp_ros.tools.bench import TABLES
+
+    assert TABLES["path"].__name__ == "_table_path"  # `osp bench --tables path`
+    table = bench_path.table_path(bench.BenchContext(torch.device("cpu"), quick=True, repeats=1))
+    assert len(table.rows) == len(bench_path.TARGETS)
+    for row, target in zip(table.rows, bench_path.TARGETS, strict=True):
+        n, hw = int(row[0].replace(",", "")), bench_path._half_width_for(target, 45.0)
+        assert row[1] == f"{hw:.2f}"
+        # the bisected half-width gives the smallest corridor of at least the target (counts step
+        # with whole voxels across, so the nearest is up to a station's worth over)
+        assert target <= n < 1.5 * target
+        assert len(corridor_points(bench_path.np.array(bench_path.PATH_XY), hw, (0.2, 2.2), 45.0).points) == n
+        for answer in row[5:7]:
+            assert answer == "free" or answer.startswith("blocked at ")
+        assert float(row[4].rstrip("x")) > 0

@@ -256,3 +256,13 @@ def _table_ego_motion(ctx: BenchContext) -> Table:
 
 
 TABLES["motion"] = _table_ego_motion
+
+
+def _table_path(ctx: BenchContext) -> Table:
+    """Table 13, ~/query_path against the whole grid (issue 29): in osp_ros/tools/bench_path.py."""
+    from .bench_path import table_path
+
+    return table_path(ctx)
+
+
+TABLES["path"] = _table_path
