@@ -74,18 +74,48 @@ def _pipeline(model: Any) -> Any:
     return pipe
 
 
+def _grid_answer(pipe: Any, grid: np.ndarray, lo: np.ndarray, voxel: float, shape: np.ndarray,
+                 corridor: Any, min_confidence: float) -> Any:  # fmt: skip
+    """The whole grid decoded, each corridor point then taking its grid voxel's label: the
+    first blocked station as a planner without the service would find it."""
+    from osp_model.classes import FREE
+    from osp_model.corridor import first_blocked
+
+    res = pipe.query(grid)
+    idx = np.floor((corridor.points - lo) / voxel).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < shape), axis=1)  # the grid knows nothing past its box
+    flat = np.ravel_multi_index(tuple(np.clip(idx, 0, shape - 1).T), tuple(shape))
+    labels = np.where(inside, res.labels[flat], FREE)
+    conf = np.where(inside, res.confidence[flat], 0.0)
+    return first_blocked(corridor, labels, conf, min_confidence)
+
+
+def _service(pipe: Any, req: Any, defaults: Any) -> Any:
+    """~/query_path's work as the node does it, without DDS."""
+    from osp_interfaces.srv import QueryPath
+
+    from ..path_query import answer_path, fill_path_response, path_request
+
+    checked = path_request(req, defaults)
+    ans = answer_path(pipe, checked, np.eye(4), defaults)
+    fill_path_response(QueryPath.Response(), ans, np.eye(4), "base_link")
+    return ans
+
+
+def _say(b: Any) -> str:
+    return f"blocked at {b.arc:.1f} m (class {b.label})" if b.blocked else "free"
+
+
 def table_path(ctx: BenchContext) -> Table:
     """~/query_path at about 1k, 10k and 50k corridor points, and the whole grid for the same answer."""
     import torch
 
-    from osp_interfaces.srv import QueryPath
     from osp_model.checkpoint import load_model
-    from osp_model.classes import FREE
-    from osp_model.corridor import corridor_points, first_blocked
+    from osp_model.corridor import corridor_points
     from osp_model.pois import grid_centers
     from osp_model.shipped import default_checkpoint
 
-    from ..path_query import PathDefaults, answer_path, fill_path_response, path_request
+    from ..path_query import PathDefaults
 
     model, _ = load_model(ctx.checkpoint or default_checkpoint(), map_location=ctx.device)
     model.eval().to(ctx.device)
@@ -110,45 +140,19 @@ def table_path(ctx: BenchContext) -> Table:
             "answer (grid)",
         ],  # fmt: skip
     )
-
-    def grid_answer(corridor: Any) -> tuple[Any, Any]:
-        res = pipe.query(grid)
-        idx = np.floor((corridor.points - lo) / voxel).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < shape), axis=1)  # the grid knows nothing past its box
-        flat = np.ravel_multi_index(tuple(np.clip(idx, 0, shape - 1).T), tuple(shape))
-        labels = np.where(inside, res.labels[flat], FREE)
-        conf = np.where(inside, res.confidence[flat], 0.0)
-        blocked = first_blocked(corridor, labels, conf, defaults.min_confidence)
-        return res, blocked
-
-    def service(req: Any) -> Any:
-        checked = path_request(req, defaults)
-        ans = answer_path(pipe, checked, np.eye(4), defaults)
-        fill_path_response(QueryPath.Response(), ans, np.eye(4), "base_link")
-        return ans
-
-    def say(b: Any) -> str:
-        return f"blocked at {b.arc:.1f} m (class {b.label})" if b.blocked else "free"
-
     reps_grid = 1 if ctx.quick else max(1, ctx.repeats // 2)
     for n in TARGETS:
         hw = _half_width_for(n, length)
         corridor = corridor_points(np.array(PATH_XY), hw, (0.2, 2.2), length)
         req = _request(PATH_XY, hw)
         req.max_length = length
-        t_service, ans = timed_result(lambda req=req: service(req), ctx.repeats, ctx.device)
-        t_grid, (_, grid_blocked) = timed_result(lambda c=corridor: grid_answer(c), reps_grid, ctx.device, warmup=0)
-        t.rows.append(
-            [
-                f"{len(corridor.points):,}",
-                f"{hw:.2f}",
-                f"{1e3 * t_service:.0f}",
-                f"{1e3 * t_grid:.0f}",
-                f"{t_grid / t_service:.1f}x",
-                say(ans.blocked),
-                say(grid_blocked),
-            ]  # fmt: skip
-        )
+        t_service, ans = timed_result(lambda req=req: _service(pipe, req, defaults), ctx.repeats, ctx.device)
+        t_grid, grid_blocked = timed_result(
+            lambda c=corridor: _grid_answer(pipe, grid, lo, voxel, shape, c, defaults.min_confidence),
+            reps_grid, ctx.device, warmup=0,
+        )  # fmt: skip
+        t.rows.append([f"{len(corridor.points):,}", f"{hw:.2f}", f"{1e3 * t_service:.0f}", f"{1e3 * t_grid:.0f}",
+                       f"{t_grid / t_service:.1f}x", _say(ans.blocked), _say(grid_blocked)])  # fmt: skip
     t_points = timed(lambda: pipe.query(grid[:1000]), ctx.repeats, ctx.device)
     t.notes.append(
         f"service = request checks, corridor, decoder at its points, first blocked station, reply and cloud "
