@@ -88,7 +88,7 @@ def test_visible_grid_needs_calibration_and_matches_osp_model() -> None:
 @pytest.mark.parametrize(
     "kw, expected",
     [
-        (dict(mode="voxels"), "pois.mode must be one of grid, visible_grid, boxes, points, got 'voxels'"),
+        (dict(mode="voxels"), "pois.mode must be one of grid, visible_grid, boxes, points, path, got 'voxels'"),
         (dict(voxel_size=0.0), "pois.voxel_size must be > 0 m, got 0.0"),
         (dict(voxel_size=-1.0), "pois.voxel_size must be > 0 m"),
         (dict(voxel_size="big"), "pois.voxel_size must be a number"),
@@ -256,7 +256,7 @@ def test_poi_params_bad_values(case) -> None:
 @st.composite
 def counted_pois(draw):
     """(values, exact point count), grids of up to 2**66 points."""
-    mode = draw(st.sampled_from(MODES))
+    mode = draw(st.sampled_from([m for m in MODES if m != "path"]))  # path: per set (tests/test_path_pois.py)
     voxel = draw(st.sampled_from([0.125, 0.25, 0.5, 1.0, 2.0]))  # exact binary fractions: exact ranges
     axis = st.one_of(
         st.integers(1, 60), st.integers(1, 2**22), st.integers(2**21, 2**22)
