@@ -90,6 +90,9 @@ def side_by_side(
     return out
 
 
+NUSCENES_VIEW = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+
+
 def overlay_points(
     images: Sequence[np.ndarray],
     names: Sequence[str],
@@ -100,42 +103,40 @@ def overlay_points(
     max_points: int = 20000,
     seed: int = 0,
 ) -> Image.Image:
-    """The camera images (2 rows of 3) with labelled points projected and coloured by class.
+    """The camera images (rows of 3) with labelled points projected and coloured by class.
 
-    intrinsics (N, 3, 3) must be those of `images` at their own size. Far points are drawn
-    first so that near ones stay on top.
+    intrinsics (N, 3, 3) must be those of `images`, each at its own size (a rig may mix sizes:
+    each tile is its image, in a cell of the largest). nuScenes' six are laid out as its
+    viewer does (front-left, front, front-right / back-left, back, back-right), any other rig
+    in the order given. Far points are drawn first so that near ones stay on top.
     """
     rng = np.random.default_rng(seed)
     if len(xyz) > max_points:
         sel = rng.choice(len(xyz), max_points, replace=False)
         xyz, labels = xyz[sel], labels[sel]
-    h, w = images[0].shape[:2]
-    proj = project_points(
-        np.asarray(xyz, np.float64), np.asarray(intrinsics, np.float64), np.asarray(cam2ego, np.float64), (h, w)
-    )
+    pts = np.asarray(xyz, np.float64)
     tiles = []
     font = ImageFont.load_default()
-    for i, (img, name) in enumerate(zip(images, names, strict=False)):
+    for i, (img, name) in enumerate(zip(images, names, strict=True)):
+        h, w = img.shape[:2]
+        proj = project_points(pts, np.asarray(intrinsics[i : i + 1], np.float64),
+                              np.asarray(cam2ego[i : i + 1], np.float64), (h, w))  # fmt: skip
         tile = Image.fromarray(np.ascontiguousarray(img))
         d = ImageDraw.Draw(tile)
-        hit = np.flatnonzero(proj.hit[i])
-        order = hit[np.argsort(-proj.depth[i, hit])]
+        hit = np.flatnonzero(proj.hit[0])
+        order = hit[np.argsort(-proj.depth[0, hit])]
         r = max(1, w // 320)
         for j in order:
-            u, v = proj.uv[i, j]
+            u, v = proj.uv[0, j]
             d.ellipse([u - r, v - r, u + r, v + r], fill=tuple(int(c) for c in PALETTE[labels[j]]))
         d.text((4, 2), name, fill=(255, 255, 255), font=font)
         tiles.append(tile)
-    # nuScenes viewing order: front-left, front, front-right / back-left, back, back-right.
-    order = [
-        names.index(n) if n in names else i
-        for i, n in enumerate(
-            ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
-        )
-    ][: len(tiles)]
-    grid = Image.new("RGB", (3 * w, ((len(tiles) + 2) // 3) * h), BACKGROUND)
+    names = list(names)
+    order = [names.index(n) for n in NUSCENES_VIEW] if sorted(names) == sorted(NUSCENES_VIEW) else range(len(tiles))
+    ch, cw = max(t.height for t in tiles), max(t.width for t in tiles)
+    grid = Image.new("RGB", (min(3, len(tiles)) * cw, ((len(tiles) + 2) // 3) * ch), BACKGROUND)
     for k, i in enumerate(order):
-        grid.paste(tiles[i], ((k % 3) * w, (k // 3) * h))
+        grid.paste(tiles[i], ((k % 3) * cw, (k // 3) * ch))
     return grid
 
 

@@ -34,6 +34,30 @@ def test_bev_from_points_paints_each_points_own_cell_size_and_keeps_the_highest(
     assert one[100, 100] == 7 and one[101, 100] == 8 and (one != FREE).sum() == 2
 
 
+def test_overlay_tiles_a_rig_of_its_own_names_and_sizes_in_its_order():
+    from osp_model.viz import BACKGROUND, NUSCENES_VIEW, overlay_points
+
+    sizes = [(40, 60), (30, 80), (40, 60), (20, 40)]  # mixed, as a robot's cameras may be
+    images = [np.full((*hw, 3), 10 * (i + 1), np.uint8) for i, hw in enumerate(sizes)]
+    k = np.array([[[20.0, 0, w / 2], [0, 20.0, h / 2], [0, 0, 1]] for h, w in sizes])
+    grid = np.asarray(overlay_points(images, ["A", "B", "C", "D"], np.zeros((0, 3)), np.zeros(0, np.uint8), k,
+                                     np.stack([np.eye(4)] * 4)))  # fmt: skip
+    assert grid.shape == (2 * 40, 3 * 80, 3)  # rows of 3 cells of the largest image
+    for i, (h, w) in enumerate(sizes):  # each image whole, bottom-right of its label, in its cell
+        y, x = (i // 3) * 40, (i % 3) * 80
+        assert (grid[y + h - 1, x + w - 1] == 10 * (i + 1)).all()
+        if w < 80:
+            assert (grid[y + h - 1, x + w] == BACKGROUND).all()
+    six = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+    tiles = [np.full((40, 60, 3), 10 * (i + 1), np.uint8) for i in range(6)]
+    grid = np.asarray(overlay_points(tiles, six, np.zeros((0, 3)), np.zeros(0, np.uint8),
+                                     np.stack([k[0]] * 6), np.stack([np.eye(4)] * 6)))  # fmt: skip
+    assert grid.shape == (2 * 40, 3 * 60, 3)
+    # nuScenes' six as its viewer lays them out: front-left, front, front-right / back-left, back, back-right
+    cells = [int(grid[(c // 3) * 40 + 39, (c % 3) * 60 + 59, 0]) for c in range(6)]
+    assert cells == [10 * (six.index(n) + 1) for n in NUSCENES_VIEW]
+
+
 def test_render_a_replayed_bag(tmp_path, capsys):
     ckpt = tmp_path / "m.pt"
     make_checkpoint(ckpt)

@@ -229,15 +229,14 @@ def render_bag(
         title = f"stamp {stamp / 1e9:.3f} s: {len(xyz)} predicted points"
         maps = write_maps(out, prefix, title, xyz, labels, gt, corridor)
 
-        values = dict(DEFAULTS)
+        values = dict(DEFAULTS, cameras=list(cameras))  # the extrinsics these cameras need, no others
         cam_topics = {c: camera_topics(c, "compressed", *_bag_resolver(reader, values)) for c in cameras}
-        extrinsics, _ = resolve_extrinsics(Path(bag), reader, values, calibration, cam_topics)
+        seen = {c: (_messages(reader, t.image), _messages(reader, t.info)) for c, t in cam_topics.items()}
+        seen = {c: m for c, m in seen.items() if m[0] and m[1]}
+        # A bag of clouds only (osp replay without --copy-all) needs no extrinsics: maps only.
+        extrinsics = resolve_extrinsics(Path(bag), reader, values, calibration, cam_topics)[0] if seen else None
         images, ks, exts, names = [], [], [], []
-        for cam in cameras:
-            imgs = _messages(reader, cam_topics[cam].image)
-            infos = _messages(reader, cam_topics[cam].info)
-            if not imgs or not infos:
-                continue
+        for cam, (imgs, infos) in seen.items():
             t_img, img = min(imgs, key=lambda tm: abs(tm[0] - stamp))
             _, info = min(infos, key=lambda tm: abs(tm[0] - t_img))
             rgb = compressed_to_rgb(img) if hasattr(img, "format") else None
