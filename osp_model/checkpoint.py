@@ -135,7 +135,14 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
         model.load_state_dict(data["model"], strict=True)
     except Exception as exc:  # RuntimeError for shape or key mismatches; others for non-tensor values
         raise CheckpointError(f"{path}: weights do not fit preset {cfg.name!r}: {exc}") from None
-    return model, data.get("meta", {})
+    from .rig import model_cameras
+
+    meta = data.get("meta", {})
+    try:
+        model.trained_cameras = model_cameras(cfg, meta)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad meta cameras {meta.get('cameras')!r}: {exc}") from None
+    return model, meta
 
 
 def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True) -> Path:

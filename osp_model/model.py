@@ -25,6 +25,7 @@ from .fused_attention import class_max
 from .geometry import Cameras
 from .head import PointHead
 from .init import official_init
+from .rig import model_cameras
 
 
 @dataclass
@@ -122,6 +123,9 @@ class OSP(nn.Module):
         if cfg.init == "official":
             official_init(self.decoder, self.head)
         self.backbone_runtime = "fp32"  # concrete (see set_backbone_runtime); training is always fp32
+        # The camera order its camera embeddings are for (None: any rig); a checkpoint's own
+        # meta["cameras"] replaces the nuScenes default when loaded (osp_model/rig.py).
+        self.trained_cameras: tuple[str, ...] | None = model_cameras(cfg)
 
     # -- stage 1: image features ------------------------------------------------------
     def image_features(self, images: torch.Tensor) -> list[torch.Tensor]:

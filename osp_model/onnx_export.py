@@ -34,7 +34,6 @@ from torch import nn
 from .classes import CLASS_NAMES
 from .geometry import DEPTH_EPS
 from .position_encoding import normalize_points, sine_encoding
-from .rig import CAMERA_NAMES
 
 OPSET = 17
 SIDECAR = "osp_onnx.json"
@@ -229,7 +228,8 @@ def _sidecar(model: nn.Module, level_shapes: list[tuple[int, int]], opset: int) 
             "resize": cfg.resize,
             "pixel_range": "0-255, (x - mean) / std per channel",
         },  # fmt: skip
-        "cameras": list(CAMERA_NAMES[: cfg.num_cams]),
+        # the camera embeddings' slots by name (null: a model for any rig)
+        "cameras": None if model.trained_cameras is None else list(model.trained_cameras),
         "class_names": list(CLASS_NAMES),
         "opset": opset,
         "level_shapes": [list(s) for s in level_shapes],

@@ -28,6 +28,7 @@ from .config import OSPConfig
 from .geometry import Cameras
 from .model import Cancelled, Prediction, _check_gate, exit_counts
 from .onnx_export import read_sidecar
+from .rig import rig_mismatch
 
 RUNTIMES = ("torch", "onnxruntime", "openvino")
 INSTALL_HINT = "pip install '.[onnx]' in the osp checkout (or `make onnx`)"
@@ -110,6 +111,9 @@ class OnnxModel:
         self.dir = Path(export_dir)
         self.sidecar = read_sidecar(self.dir)
         self.cfg = OSPConfig.from_dict(self.sidecar["config"])
+        # null in the sidecar: a model without camera embeddings, for any rig
+        named = self.sidecar.get("cameras")
+        self.trained_cameras = None if named is None or not self.cfg.camera_embeds else tuple(named)
         self.runtime = runtime
         self.backbone = _Session(self.dir / self.sidecar["backbone"]["file"], runtime, threads, providers)
         self.decoder = _Session(self.dir / self.sidecar["decoder"]["file"], runtime, threads, providers)
@@ -142,10 +146,11 @@ class OnnxModel:
         return self
 
     def check_cameras(self, names: Sequence[str]) -> None:
-        """ValueError unless `names` are the export's camera order (the sidecar's `cameras`)."""
-        want = list(self.sidecar["cameras"])
-        if list(names) != want:
-            raise ValueError(f"{self.dir}: exported for cameras {want}, the node has {list(names)}")
+        """ValueError unless the export runs on cameras `names` (the sidecar's `cameras`, in
+        that order, for a model with camera embeddings; any 1 to 12 without)."""
+        mismatch = rig_mismatch(self.trained_cameras, names)
+        if mismatch:
+            raise ValueError(f"{self.dir}: exported for cameras {self.sidecar.get('cameras')}: {mismatch}")
 
     def encode(self, images: torch.Tensor, cameras: Cameras) -> OnnxMemory:
         """The backbone graph on one set: images (1, N, 3, H, W) normalised, as `OSP.encode`."""
@@ -157,7 +162,7 @@ class OnnxModel:
                 f"images are {tuple(images.shape[-2:])} (cameras for {cameras.image_size}), the export wants {size}"
             )
         slots = cameras.slot_index().cpu().numpy().astype(np.int64)
-        if slots.min() < 0 or slots.max() >= self.cfg.num_cams:
+        if self.cfg.camera_embeds and (slots.min() < 0 or slots.max() >= self.cfg.num_cams):
             raise ValueError(f"camera slots {slots.tolist()}: the export has {self.cfg.num_cams} cameras")
         x = images[0].detach().cpu().numpy().astype(np.float32, copy=False)
         values = self.backbone.run({"images": np.ascontiguousarray(x), "camera_slots": slots})

@@ -398,3 +398,47 @@ def random_rig(seed: int | np.random.Generator) -> Rig:
         )
         cams.append(CameraCalibration(f"CAM_{i}", k, camera_rotation(float(yaw), pitch, roll), t, (h, w)))
     return Rig(tuple(cams))
+
+
+def model_cameras(cfg: Any, meta: Mapping[str, Any] | None = None) -> tuple[str, ...] | None:
+    """The camera order a model's camera embeddings were trained for, or None when it has none
+    (its cameras are only their geometry: any rig of 1 to MAX_CAMERAS cameras).
+
+    A checkpoint names them in meta["cameras"] (osp train writes its data's cameras there);
+    one that does not (the official weights, older osp checkpoints) was trained on nuScenes,
+    whose slots are `CAMERA_NAMES` in that order.
+    """
+    if not getattr(cfg, "camera_embeds", False):
+        return None
+    named = (meta or {}).get("cameras")
+    if named:
+        if isinstance(named, str) or len(named) != int(cfg.num_cams):
+            raise ValueError(f"a model with {cfg.num_cams} camera embeddings names its cameras, got {named!r}")
+        return tuple(str(c) for c in named)
+    return CAMERA_NAMES[: int(cfg.num_cams)]
+
+
+def rig_mismatch(trained: Sequence[str] | None, cameras: Sequence[str]) -> str:
+    """Why a model trained for cameras `trained` (None: any rig) cannot run on `cameras` (the
+    node's `cameras`, in order), or '' when it can. Camera embeddings are by slot: another
+    count, other names or another order would give each camera another camera's embedding,
+    a wrong answer rather than an error, so each is refused by name."""
+    cams = [str(c) for c in cameras]
+    if not 1 <= len(cams) <= MAX_CAMERAS:
+        return f"a rig has 1 to {MAX_CAMERAS} cameras, got {len(cams)}"
+    if trained is None:
+        return ""
+    want = [str(c) for c in trained]
+    if cams == want:
+        return ""
+    hint = (
+        "; the model's camera embeddings fix its rig: give `cameras` its names in its order if your rig "
+        "has that layout, else use a model without camera embeddings (camera_embeds off) trained for any rig"
+    )
+    if len(cams) != len(want):
+        return f"the model was trained for {len(want)} cameras {want}, the rig has {len(cams)} {cams}{hint}"
+    missing, extra = [c for c in want if c not in cams], [c for c in cams if c not in want]
+    if missing or extra:
+        return f"the rig's cameras {extra} are not the model's {want}, whose {missing} the rig lacks{hint}"
+    moved = [f"{c} is slot {want.index(c)}, the rig's {i}" for i, c in enumerate(cams) if want[i] != c]
+    return f"the model's camera order is {want}, the rig's {cams} ({'; '.join(moved)}){hint}"

@@ -369,8 +369,28 @@ class Trainer:
             else model
         )
         set_train_mode(self.ddp, model, frozen)
+        self.cameras = self._rig_cameras()
+        if self.cameras is False:
+            return False
         self.meta = self._meta()
         return True
+
+    def _rig_cameras(self) -> list[str] | None | bool:
+        """The cameras a model with camera embeddings learns, in slot order (its checkpoint's
+        meta["cameras"], which the node checks its rig against); None without embeddings;
+        False (said on stderr) when the data mixes rigs, which slot embeddings cannot learn."""
+        if not getattr(self.cfg, "camera_embeds", False) or self.volume:
+            return None
+        rigs = sorted({self.dataset.camera_names(i) for i in range(len(self.dataset))})
+        if len(rigs) > 1 or (rigs and len(rigs[0]) != self.cfg.num_cams):
+            print(
+                f"osp train: preset {self.cfg.name!r} has {self.cfg.num_cams} camera embeddings by slot, "
+                f"the data's cameras are {[list(r) for r in rigs[:3]]}{' ...' if len(rigs) > 3 else ''}: "
+                "train it on one rig of that many cameras, or with --set camera_embeds=false for any rig",
+                file=sys.stderr,
+            )
+            return False
+        return list(rigs[0]) if rigs else None
 
     def _meta(self) -> dict:
         args, state = self.args, self.state
@@ -381,6 +401,7 @@ class Trainer:
             "freeze_backbone": self.frozen,
             "backbone_from": backbone_from or (state or {}).get("meta", {}).get("backbone_from"),
             "preset": self.cfg.name,
+            "cameras": self.cameras,
             "seed": args.seed,
             "data": os.path.abspath(args.data),
             "info": os.path.basename(str(self.dataset.info_path)),

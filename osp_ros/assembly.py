@@ -18,6 +18,8 @@ from typing import Any
 
 import yaml
 
+from osp_model.rig import MAX_CAMERAS
+
 from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .path_query import voxel_steps
 from .poi_params import PARAM_NAMES as POI_PARAMS
@@ -159,6 +161,8 @@ def check_values(values: Mapping[str, Any]) -> None:
     cams = [str(c) for c in values["cameras"]]
     if not cams or len(set(cams)) != len(cams):
         raise ConfigError(f"cameras must be distinct names, got {cams}")
+    if len(cams) > MAX_CAMERAS:
+        raise ConfigError(f"cameras: a rig has 1 to {MAX_CAMERAS} cameras, got {len(cams)}")
     if values["anchor_camera"] not in cams:
         raise ConfigError(f"anchor_camera {values['anchor_camera']!r} is not one of cameras {cams}")
     if values["sync.min_cameras"] > len(cams):
@@ -300,9 +304,15 @@ def load_model(values: Mapping[str, Any], device: str = "cpu") -> tuple[Any, str
     """(model, one line saying what runs it) for the values' model.runtime: torch loads
     model.checkpoint (`load_checkpoint`), onnxruntime / openvino run the export in model.onnx,
     which must be for the values' cameras. ConfigError naming what is wrong."""
+    from osp_model.rig import rig_mismatch
+
     runtime = str(values["model.runtime"])
     if runtime == "torch":
         model, path = load_checkpoint(values["model.checkpoint"], device, values["model.backbone_runtime"])
+        mismatch = rig_mismatch(model.trained_cameras, [str(c) for c in values["cameras"]])
+        if mismatch:  # at configure, naming count, names or order: never a wrong answer later
+            shipped = "" if values["model.checkpoint"] else " (the shipped model, trained on nuScenes' rig)"
+            raise ConfigError(f"model.checkpoint {path}{shipped}: {mismatch}")
         return model, f"torch on {device}, model {model.cfg.name} from {path}, backbone {model.backbone_runtime}"
     from osp_model.onnx_runtime import OnnxModel
 

@@ -70,6 +70,7 @@ from osp_model.classes import FREE
 from osp_model.geometry import Cameras, project_points
 from osp_model.model import PointPlan
 from osp_model.preprocess import content_size, prepare_image
+from osp_model.rig import rig_mismatch
 
 from . import undistort
 from .calibration import ExtrinsicsSource
@@ -172,6 +173,9 @@ class OccupancyPipeline:
         self.camera_names = tuple(camera_names)
         if not self.camera_names or len(set(self.camera_names)) != len(self.camera_names):
             raise ValueError(f"camera_names must be distinct, got {list(self.camera_names)}")
+        mismatch = rig_mismatch(getattr(model, "trained_cameras", None), self.camera_names)
+        if mismatch:  # camera embeddings by slot: another rig would be a wrong answer, not an error
+            raise ValueError(f"cameras {list(self.camera_names)}: {mismatch}")
         if not 1 <= min_cameras <= len(self.camera_names):
             raise ValueError(f"min_cameras must be in [1, {len(self.camera_names)}], got {min_cameras}")
         self.min_cameras = min_cameras

@@ -202,7 +202,9 @@ def test_degraded_set_of_five_cameras_runs_with_their_slots(exported, shipped, f
 
 def test_bad_inputs_get_clear_errors(exported, tmp_path, monkeypatch) -> None:
     om = OnnxModel(exported, "onnxruntime", threads=1)
-    with pytest.raises(ValueError, match=r"exported for cameras .*CAM_FRONT.*the node has \['CAM_A'\]"):
+    with pytest.raises(
+        ValueError, match=r"exported for cameras .*CAM_FRONT.*trained for 6 cameras .*the rig has 1 \['CAM_A'\]"
+    ):
         om.check_cameras(["CAM_A"])
     cams = Cameras(torch.eye(3).expand(1, 6, 3, 3), torch.eye(4).expand(1, 6, 4, 4), (448, 768))
     with pytest.raises(ValueError, match=r"images are \(448, 768\).*the export wants \(224, 384\)"):
@@ -277,7 +279,7 @@ def test_node_assembly_loads_each_runtime_and_refuses_what_does_not_fit(exported
     assert line.startswith("torch on cpu, model tiny from ") and line.endswith("backbone fp32")
     with pytest.raises(ConfigError, match=r"model.runtime is onnxruntime but model.onnx is ''"):
         load_model(dict(values, **{"model.onnx": ""}))
-    with pytest.raises(ConfigError, match=r"exported for cameras .* the node has \['CAM_FRONT', 'CAM_BACK'\]"):
+    with pytest.raises(ConfigError, match=r"exported for cameras .*the rig has 2 \['CAM_FRONT', 'CAM_BACK'\]"):
         load_model(dict(values, cameras=["CAM_FRONT", "CAM_BACK"]))
 
 

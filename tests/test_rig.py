@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 from pathlib import Path
@@ -11,6 +13,7 @@ import pytest
 import yaml
 from PIL import Image
 
+from osp_model.checkpoint import load_model
 from osp_model.classes import FREE
 from osp_model.data import render as R
 from osp_model.data.occ3d import Occ3DDataset
@@ -284,12 +287,12 @@ def test_world_random_rig_is_recorded_and_loads(tmp_path):
     from osp_ros.cli import main
 
     args = ["world", "--out", str(tmp_path), "--split", "r", "--scenes", "2", "--frames-per-scene", "1"]
-    assert main(args + ["--scale", "0.15", "--rig", "random", "--rig-seed", "5", "--keyframes-only"]) == 0
+    assert main(args + ["--scale", "0.15", "--rig", "random", "--rig-seed", "6", "--keyframes-only"]) == 0
     meta = json.loads((tmp_path / "infos_r.json").read_text())["metadata"]
-    assert meta["rig"] == {"source": "random", "seed": 5} and meta["image_size"] is None
+    assert meta["rig"] == {"source": "random", "seed": 6} and meta["image_size"] is None
     assert json.loads((tmp_path / "world_r.json").read_text())["scene_rigs"] == meta["scene_rigs"]
     infos = json.loads((tmp_path / "infos_r.json").read_text())["infos"]
-    rigs = [random_rig(rig_seed(5, "r", i)).scaled(0.15) for i in range(2)]
+    rigs = [random_rig(rig_seed(6, "r", i)).scaled(0.15) for i in range(2)]
     assert rigs[0] != rigs[1]
     cfg = get_preset("tiny").replace(resize="stretch", image_size=(96, 160), extrinsics="sensor2ego")
     ds = Occ3DDataset(tmp_path, "infos_r.json", cfg, train=False)
@@ -307,6 +310,22 @@ def test_world_random_rig_is_recorded_and_loads(tmp_path):
         h, w = np.array(rig.image_sizes).T
         np.testing.assert_allclose(item["intrinsics"][:, 0, 0].numpy(), rig.intrinsics[:, 0, 0] * 160 / w, rtol=1e-5)
         np.testing.assert_allclose(item["intrinsics"][:, 1, 1].numpy(), rig.intrinsics[:, 1, 1] * 96 / h, rtol=1e-5)
+    # Slot embeddings cannot learn a rig per scene: osp train refuses them and says what to do;
+    # without them (rig-agnostic) it trains, and the checkpoint is for any rig. --workers 0: a
+    # data loader worker forked after test_onnx's onnxruntime/OpenVINO thread pools, in this one
+    # pytest process, took the process down (SIGSEGV); osp train alone never loads either.
+    train = ["train", "--data", str(tmp_path), "--info", "infos_r.json", "--steps", "2", "--points", "200",
+             "--no-progress", "--workers", "0", "--set", "image_size=[64,96]", "--set", "embed_dim=32",
+             "--set", "num_heads=2", "--set", "ffn_dim=64"]  # fmt: skip
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert main([*train, "--out", str(tmp_path / "embeds")]) == 2
+    assert "has 6 camera embeddings by slot, the data's cameras are [['CAM_0', " in err.getvalue()  # 4 and 8
+    assert "--set camera_embeds=false for any rig" in err.getvalue()
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert main([*train, "--out", str(tmp_path / "any"), "--set", "camera_embeds=false"]) == 0
+    model, meta = load_model(tmp_path / "any" / "final.pt")
+    assert meta["cameras"] is None and model.trained_cameras is None
 
 
 @pytest.mark.slow

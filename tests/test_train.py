@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from osp_model.checkpoint import load_model, read_checkpoint
+from osp_model.rig import CAMERA_NAMES
 
 from helpers.timing import scaled
 
@@ -86,6 +87,8 @@ def test_short_training_lowers_the_loss_and_resumes(world, tmp_path):
     assert ck["step"] == 40 and ck["meta"]["points"] == 2000 and ck["config"]["embed_dim"] == 32
     model, meta = load_model(out / "final.pt")
     assert model.cfg.image_size == (64, 128)
+    # camera embeddings by slot: the checkpoint names the rig they are for, the node checks it
+    assert meta["cameras"] == list(CAMERA_NAMES) and model.trained_cameras == CAMERA_NAMES
     # Resume from the last checkpoint for 5 more steps: the log continues at step 41.
     r = _osp(*common, "--steps", "45", "--resume", "auto")
     assert r.returncode == 0, r.stderr[-2000:]
