@@ -12,17 +12,19 @@ import numpy as np
 import pytest
 import yaml
 
-from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION
+from msg_fixtures import DRIVE_SMALL, DRIVE_SMALL_CALIBRATION, ROBOT4_SMALL, ROBOT4_SMALL_CALIBRATION
 from msg_fixtures.make_fixtures import DEFAULT_SCALE, MOTION_PERIOD_NS, calibration_path, ego_pose_at, make_fixture
 from osp_model.data.scene import make_scene
 from osp_model.data.world import camera_time_offsets, frame_timestamp, render_frame
-from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG
+from osp_model.rig import CAMERA_NAMES, NUSCENES_RIG, load_rig
 from osp_ros.bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader, topic_counts
 from osp_ros.calibration import StaticTransformExtrinsics, YamlExtrinsics
 from osp_ros.conversions import cloud_to_points, compressed_to_rgb
 from osp_ros.ego_motion import invert
 
 from helpers.bags import assert_same_messages, read_bag
+
+ROBOT4_RIG = Path(__file__).resolve().parents[1] / "config" / "calibration_robot4.yaml"
 
 pytestmark = [pytest.mark.slow]
 
@@ -220,17 +222,24 @@ def test_ground_truth_clouds_give_back_the_world_arrays() -> None:
 
 
 @pytest.mark.portability
-def test_regenerating_gives_the_same_messages(tmp_path: Path) -> None:
-    out = make_fixture(tmp_path / "drive_small", force=False)  # the README's defaults
-    assert (out / "metadata.yaml").read_bytes() == (DRIVE_SMALL / "metadata.yaml").read_bytes()
-    assert calibration_path(out).read_bytes() == DRIVE_SMALL_CALIBRATION.read_bytes()
+@pytest.mark.parametrize("which", ["drive_small", "robot4_small"])
+def test_regenerating_gives_the_same_messages(tmp_path: Path, which: str) -> None:
+    # msg_fixtures/README.md's commands: the defaults, and the four-camera robot's
+    drive = which == "drive_small"
+    kwargs = {} if drive else {"seconds": 1.0, "scale": 0.5, "rig": load_rig(ROBOT4_RIG)}
+    committed, calibration = (
+        (DRIVE_SMALL, DRIVE_SMALL_CALIBRATION) if drive else (ROBOT4_SMALL, ROBOT4_SMALL_CALIBRATION)
+    )
+    out = make_fixture(tmp_path / which, force=False, **kwargs)
+    assert (out / "metadata.yaml").read_bytes() == (committed / "metadata.yaml").read_bytes()
+    assert calibration_path(out).read_bytes() == calibration.read_bytes()
     # Message by message rather than the MCAP's bytes: images, stamps, frames and every integer
     # exactly, floats to 1e-9 (m, rad, m/s). The generator avoids BLAS (make_fixtures.
     # _relative_motion), so on the Intel and AMD machines the bytes are identical too; but its
     # poses come from libm's and numpy's sin/cos/atan, which a CPU or library of another kind may
     # round in the last bit, and the odometry's twist (a difference over 1 ms) amplifies that to
     # ~1e-11 m/s. A tolerance that is 1e5 times that still catches any real change.
-    new, old = read_bag(out), read_bag(DRIVE_SMALL)
+    new, old = read_bag(out), read_bag(committed)
     assert [(topic, t) for topic, t, _ in new] == [(topic, t) for topic, t, _ in old]
     for (topic, t, a), (_, _, b) in zip(new, old, strict=True):
         assert_same_messages(a, b, atol=1e-9, where=f"{topic} @ {t}")

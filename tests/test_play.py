@@ -50,7 +50,7 @@ def _env(domain: int) -> dict:
 
 
 def _domain() -> int:
-    return random_domain(101, 200)
+    return random_domain(101, 170)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int | None:

@@ -23,7 +23,8 @@ def ros_env(domain: int) -> dict:
 
 
 def random_domain(lo: int, hi: int) -> int:
-    """A ROS_DOMAIN_ID in [lo, hi]; test files use disjoint ranges so parallel runs do not meet."""
+    """A ROS_DOMAIN_ID in [lo, hi]; test files use disjoint ranges so parallel runs do not meet
+    (Fast DDS refuses ids above 232: its port numbers would overflow)."""
     return random.Random(os.getpid() ^ time.time_ns()).randint(lo, hi)
 
 
