@@ -60,7 +60,7 @@ from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
 from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
-from .path_pois import PathInput, corridor_for_set, path_input
+from .path_pois import PathFollower
 from .path_query import answer_path, fill_path_response, path_defaults, path_request, voxel_steps
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
@@ -251,8 +251,7 @@ class _OccupancyCore:
         self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
         self._path_lock = threading.Lock()
-        self._path: PathInput | None = None  # the newest ~/input/path (pois.mode path)
-        self._corridor: np.ndarray | None = None  # the corridor in use (base_frame), kept while unchanged
+        self._path = PathFollower()  # pois.mode path: the newest ~/input/path and the corridor in use
         self._geometry_logged: set[str] = set()
         self._cam_log = {c: self.get_logger().get_child(c) for c in self.cameras}  # own throttle state each
 
@@ -491,41 +490,35 @@ class _OccupancyCore:
 
     def _on_path(self, msg: PathMsg) -> None:
         """Keep the newest path (checked now; moved to base_frame per set: `_path_pois`)."""
-        newest = path_input(msg, self._clock_ns(), int(self.values["path.max_poses"]))
         with self._path_lock:
-            self._path = newest
+            self._path.add(msg, self._clock_ns(), int(self.values["path.max_poses"]))
 
     def _path_pois(self, anchor_ns: int) -> np.ndarray | None:
         """pois.mode path: the corridor of the newest path at a set's anchor stamp; when that
         path cannot be used, the previous corridor (None before the first), the reason logged
         and kept for diagnostics."""
-        with self._path_lock:
-            newest = self._path
-        v = self.values
 
         def to_base(frame: str, at: int) -> np.ndarray:
             return np.eye(4) if frame == self.base_frame else self._lookup(self.base_frame, frame, at)
 
-        corridor, why = corridor_for_set(
-            newest, anchor_ns, to_base, path_defaults(v), float(v["path.max_age"]), int(v["pois.max_points"])
-        )
-        if corridor is not None:
-            pts = corridor.points
-            if self._corridor is None or not np.array_equal(pts, self._corridor):
-                self._corridor = pts  # a new array only when it moved: masks and plans are kept by identity
-        else:
+        v = self.values
+        with self._path_lock:
+            corridor, why = self._path.points(
+                anchor_ns, to_base, path_defaults(v), float(v["path.max_age"]), int(v["pois.max_points"])
+            )
+        if why:
             kept = (
                 "no corridor yet, set dropped"
-                if self._corridor is None
-                else (f"keeping the previous corridor ({len(self._corridor)} points)")
+                if corridor is None
+                else f"keeping the previous corridor ({len(corridor)} points)"
             )
             self.get_logger().warning(
                 f"set {anchor_ns / 1e9:.3f} s, pois.mode path: {why}; {kept}", throttle_duration_sec=LOG_THROTTLE
             )
         with self._stats_lock:
             self._counters.pois_problem = why
-            self._counters.corridor_points = None if self._corridor is None else len(self._corridor)
-        return self._corridor
+            self._counters.corridor_points = None if corridor is None else len(corridor)
+        return corridor
 
     def _bad_image(self, camera: str, reason: str) -> None:
         cam = self.cameras[camera]

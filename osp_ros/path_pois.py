@@ -1,11 +1,12 @@
 """PoIs that follow the planner's path (`pois.mode path`), without a node.
 
-The node keeps the newest `~/input/path` (nav_msgs/Path) as a `PathInput` (or the reason it
-cannot be used), and before each set asks `corridor_for_set` for that set's PoIs: the path
+The node (and osp replay) keeps the newest `~/input/path` (nav_msgs/Path) as a `PathInput` (or
+the reason it cannot be used), and before each set asks `corridor_for_set` for that set's PoIs: the path
 moved to base_frame at the set's anchor stamp, then the corridor along it
 (osp_model/corridor.py) at the path.* shape. A path that is empty, stale, in a frame TF cannot
 reach, or whose corridor is over `pois.max_points` gives no corridor but the reason; the node
-then keeps its previous corridor (and says why in the log and diagnostics).
+then keeps its previous corridor (and says why in the log and diagnostics): `PathFollower`
+holds both and is what the node and replay share.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from .conversions import stamp_to_ns
 from .path_query import PathDefaults, path_positions
 from .query import QueryError
 
-__all__ = ["PathInput", "path_input", "corridor_for_set"]
+__all__ = ["PathFollower", "PathInput", "corridor_for_set", "path_input"]
 
 
 @dataclass(frozen=True)
@@ -83,3 +84,33 @@ def corridor_for_set(
     except ValueError as exc:
         return None, str(exc).replace("the limit of", "pois.max_points")
     return corridor, ""
+
+
+class PathFollower:
+    """The newest path and the corridor in use, for one stream of sets (not thread-safe: the
+    node holds its lock around each call). The path.* values come with each call: the node's
+    may change between sets."""
+
+    def __init__(self) -> None:
+        self.newest: PathInput | None = None
+        self.corridor: np.ndarray | None = None  # base_frame points, the same array while unchanged
+
+    def add(self, msg: Any, received_ns: int, max_poses: int) -> None:
+        """A path message received at `received_ns` (checked now; moved to base_frame per set)."""
+        self.newest = path_input(msg, received_ns, max_poses)
+
+    def points(
+        self,
+        anchor_ns: int,
+        to_base: Callable[[str, int], np.ndarray],
+        shape: PathDefaults,
+        max_age_s: float,
+        max_points: int,
+    ) -> tuple[np.ndarray | None, str]:
+        """(PoIs, why) of a set at `anchor_ns` (arguments as `corridor_for_set`): the newest
+        path's corridor and ''; when it cannot be used, the previous corridor (None before the
+        first) and the reason."""
+        corridor, why = corridor_for_set(self.newest, anchor_ns, to_base, shape, max_age_s, max_points)
+        if corridor is not None and (self.corridor is None or not np.array_equal(corridor.points, self.corridor)):
+            self.corridor = corridor.points  # a new array only when it moved: masks and plans are kept by identity
+        return self.corridor, why

@@ -123,3 +123,109 @@ def test_poi_spec_of_path_mode_holds_no_points_of_its_own() -> None:
     values = {k: v for k, v in DEFAULTS.items() if k.startswith("pois.")}
     spec = parse_poi_params({**values, "pois.mode": "path"})
     assert (spec.mode, spec.count, spec.build().shape) == ("path", 0, (0, 3))
+
+
+# -- osp replay in pois.mode path: the bag's paths, as the node takes them ----------------------
+
+
+def _bag_with_paths(dst, paths) -> None:
+    """drive_small with `paths` ([(log time, Path)]) on /plan."""
+    from msg_fixtures import DRIVE_SMALL
+    from osp_ros.bag_io import BagWriter, open_reader
+
+    with open_reader(DRIVE_SMALL) as reader, BagWriter(dst) as w:
+        for c in reader.connections:
+            w.add_topic(c.topic, c.msgtype, c.ext.offered_qos_profiles, msgdef=c.msgdef.data, digest=c.digest)
+        w.add_topic("/plan", "nav_msgs/msg/Path")
+        for c, t, raw in reader.messages():
+            w.write(c.topic, t, raw)
+        for t, msg in paths:
+            w.write_msg("/plan", t, msg)
+
+
+@pytest.mark.slow
+def test_replay_follows_the_bags_paths_through_tf_and_keeps_the_last_corridor(tmp_path) -> None:
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+
+    import yaml
+
+    from msg_fixtures import DRIVE_SMALL
+    from osp_ros.bag_io import open_reader
+    from osp_ros.cli import main as osp_main
+    from osp_ros.conversions import cloud_to_points
+    from osp_ros.transforms import TransformBuffer
+
+    from helpers.bags import clouds_by_stamp, make_checkpoint, write_params
+
+    t0 = 1_533_000_000_000_000_000
+    buffer = TransformBuffer(cache_s=None)
+    with open_reader(DRIVE_SMALL) as reader:
+        for c, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic.startswith("/tf")]):
+            buffer.add(reader.deserialize(raw, c.msgtype), static=c.topic == "/tf_static")
+    # Path 1 in odom: 25 m straight ahead of where the ego is at 0.2 s, so that its corridor
+    # moves back in base_link as the ego drives on; path 2 in base_link, curving left.
+    odom_at = buffer.lookup("odom", "base_link", t0 + 200_000_000)
+    ahead = np.c_[np.linspace(0.0, 25.0, 6), np.zeros(6), np.zeros(6), np.ones(6)] @ odom_at.T
+    turn = [(x, 0.02 * x * x) for x in np.linspace(0.0, 20.0, 8)]
+    paths = [(t0 + 200_000_000, path_msg(ahead[:, :2], frame="odom", stamp=0)),
+             (t0 + 900_000_000, path_msg(turn, frame="", stamp=0))]  # fmt: skip
+    bag = tmp_path / "with_paths"
+    _bag_with_paths(bag, paths)
+    ckpt = tmp_path / "m.pt"
+    make_checkpoint(ckpt)
+    shape = {"half_width": 1.0, "max_length": 20.0, "max_age": 0.0}
+    params = write_params(tmp_path / "p.yaml", ckpt, publish_free=True)
+    doc = yaml.safe_load(params.read_text())
+    doc["occupancy_node"]["ros__parameters"].update(pois={"mode": "path"}, path=shape)
+    params.write_text(yaml.safe_dump(doc))
+
+    def replay(out: str, *extra: str) -> tuple[int, str]:
+        argv = ["replay", str(bag), str(tmp_path / out), "--params", str(params), "--no-progress", *extra]
+        with redirect_stdout(io.StringIO()) as so, redirect_stderr(io.StringIO()) as se:
+            rc = osp_main(argv)
+        return rc, so.getvalue() + se.getvalue()
+
+    rc, log = replay("no_remap")
+    assert rc == 2 and "which the bag lacks; its paths are on /plan: --remap ~/input/path:=/plan" in log
+    rc, log = replay("out", "--remap", "~/input/path:=/plan")
+    assert rc == 0, log
+    clouds = clouds_by_stamp(tmp_path / "out")
+    dropped = int(log.split("pois.mode path: no usable path yet: ")[1].split()[0].rstrip(";"))
+    assert len(clouds) + dropped == 18 and 1 <= dropped <= 3  # the sets completed before path 1
+
+    def expected(path_xy: np.ndarray, to_base: np.ndarray) -> set:
+        base = np.c_[path_xy, np.zeros(len(path_xy)), np.ones(len(path_xy))] @ to_base.T
+        pts = corridor_points(base[:, :2], 1.0, (0.2, 2.2), 20.0, DEFAULT_STEPS).points
+        return {tuple(p) for p in pts.astype(np.float32)}
+
+    firsts, turns = 0, 0
+    for stamp, cloud in clouds.items():
+        got = {tuple(p) for p in cloud_to_points(cloud)["xyz"]}
+        first = expected(ahead[:, :2], buffer.lookup("base_link", "odom", stamp))
+        second = expected(np.array(turn), np.eye(4))
+        # publish_free: the observed points of the corridor, no others (a set near 0.9 s may
+        # have completed before or after path 2 was logged)
+        which = first if got <= first else second
+        assert got <= which and len(got) > 0.3 * len(which), (stamp, len(got), len(which))
+        firsts += which is first
+        turns += which is second
+        if stamp < t0 + 800_000_000:
+            assert which is first
+        if stamp > t0 + 1_000_000_000:
+            assert which is second
+    assert firsts >= 5 and turns >= 4
+    near = [s for s in clouds if s < t0 + 800_000_000]
+    xs = [cloud_to_points(clouds[s])["xyz"][:, 0].min() for s in (near[0], near[-1])]
+    assert xs[1] < xs[0] - 1.0  # the odom path stayed on the road: it came closer in base_link
+
+    # path.max_age 0.3 s: path 1 is fresh for a few sets, then stale; its last corridor is kept
+    stale = dict(shape, max_age=0.3)
+    params.write_text(params.read_text().replace("max_age: 0.0", "max_age: 0.3"))
+    assert yaml.safe_load(params.read_text())["occupancy_node"]["ros__parameters"]["path"] == stale
+    rc, log = replay("stale", "--remap", "~/input/path:=/plan", "--max-sets", "10")
+    assert rc == 0, log
+    assert "pois.mode path, sets on the previous corridor: the newest path is stale: " in log
+    kept = [cloud_to_points(c)["xyz"] for s, c in sorted(clouds_by_stamp(tmp_path / "stale").items())
+            if s > t0 + 550_000_000]  # fmt: skip
+    assert len(kept) >= 2 and all(np.array_equal(k, kept[0]) for k in kept)  # the same PoIs, unmoved

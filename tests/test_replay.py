@@ -447,7 +447,10 @@ def test_bad_input_exits_2_with_the_reason(setup, tmp_path: Path, capsys) -> Non
     path_mode = write_params(tmp_path / "path.yaml", setup.ckpt)
     path_mode.write_text(path_mode.read_text().replace("mode: boxes", "mode: path"))
     r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o5"), "--params", str(path_mode))
-    assert r.rc == 2 and "pois.mode path follows the node's ~/input/path, which osp replay does not read" in r.err
+    assert r.rc == 2 and "pois.mode path follows ~/input/path (/occupancy_node/input/path" in r.err
+    assert "which the bag lacks" in r.err
+    r = run_replay(capsys, str(DRIVE_SMALL), str(tmp_path / "o5"), "--params", str(path_mode), "--eval")
+    assert r.rc == 2 and "--eval scores the Occ3D grid at the PoIs; a corridor along a path is not that grid" in r.err
     bad_voxels = write_params(tmp_path / "voxels.yaml", setup.ckpt)
     doc = yaml.safe_load(bad_voxels.read_text())
     doc["occupancy_node"]["ros__parameters"]["path"] = {"voxels": [0.2, 10.0]}

@@ -37,6 +37,12 @@ remap rules: /odom for the nuscenes preset) are read before the sets, all of the
 set is compensated with the samples around its stamps as the live node, which waits for
 them, is. The summary counts the sets per motion source and says why any ran without.
 
+pois.mode path follows the bag's nav_msgs/Path on the node's ~/input/path (under the remap
+rules; `--remap ~/input/path:=/plan`): each path taken at its log time, each set's corridor
+moved to base_frame through the bag's /tf at the anchor stamp, as the node does (the
+previous corridor kept when the newest path cannot be used; sets before the first usable
+path dropped). `--eval` refuses the mode: a corridor is not the Occ3D grid.
+
 What differs from the live node, on purpose: no wall clock, so no staleness and no
 degraded mode (a set missing a camera is dropped as "missing CAM_X", counted in the
 summary; sync.min_cameras still bounds what the pipeline accepts), and no superseding.
@@ -169,6 +175,7 @@ class ReplayStats:
     backbone_runtime: str = ""  # the model's concrete backbone runtime (model.backbone_runtime)
     runtime: str = ""  # what ran the model (assembly.load_model's line)
     observed: list = field(default_factory=list)  # PoIs some camera sees (the decoder's points), per set
+    path_problems: Counter = field(default_factory=Counter)  # pois.mode path: sets on the previous corridor, why
 
     @property
     def dropped(self) -> Counter:
@@ -227,6 +234,11 @@ class ReplayStats:
                 lines.append(line + ")")
         if self.ego_motion:
             lines.append(_motion_summary(self.ego_motion, self.motion_reasons))
+        if self.path_problems:
+            lines.append(
+                "pois.mode path, sets on the previous corridor: "
+                + "; ".join(f"{why}: {n}" for why, n in sorted(self.path_problems.items()))
+            )
         if self.metric is not None:
             if self.eval_frames:
                 s = self.metric.summary()
@@ -464,6 +476,7 @@ class Replayer:
         self.evaluator = None
         self.loop_start = 0.0
         self.going = True
+        self.path_topic: str | None = None  # pois.mode path: the bag's ~/input/path
 
     def __enter__(self) -> Replayer:
         self.open()
@@ -518,10 +531,10 @@ class Replayer:
             self.spec = assembly.poi_spec(self.values)
         except assembly.ConfigError as exc:
             raise ReplayError(f"{params}: {exc}") from None
-        if self.spec.mode == "path":
+        if self.spec.mode == "path" and self.options.eval:
             raise ReplayError(
-                f"{params}: pois.mode path follows the node's ~/input/path, which osp replay does not read: "
-                "replay with another pois.mode, or play the bag to the node beside the planner (osp play)"
+                f"{params}: --eval scores the Occ3D grid at the PoIs; a corridor along a path is not that grid: "
+                "replay with pois.mode grid or boxes to score"
             )
         if ignored:
             self.log(f"params file {params}: ignoring parameters the node does not declare: {', '.join(ignored)}")
@@ -546,6 +559,9 @@ class Replayer:
             raise ReplayError(f"--copy {', '.join(unknown)}: not in the bag (it has {', '.join(sorted(topics))})")
         if opts.topic in self.copy:
             raise ReplayError(f"the output topic {opts.topic} is also a copied input topic; pick another with --topic")
+        self.path_topic = None
+        if self.spec.mode == "path":
+            self.path_topic = self.path_input_topic(reader)
         self.gt_kind = {}
         if opts.eval:
             if GT_TOPIC not in topics or GT_MASK_TOPIC not in topics:
@@ -553,6 +569,61 @@ class Replayer:
             self.evaluator = _Evaluator()
             self.stats.metric = self.evaluator.metric
             self.gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"}
+
+    def path_input_topic(self, reader: Any) -> str:
+        """pois.mode path: the bag's topic of the node's ~/input/path (under the remap rules)."""
+        from ..topics import PATH_INPUT_NAME
+
+        topic = self.remapper.resolve(PATH_INPUT_NAME)
+        info = reader.topics.get(topic)
+        if info is None or info.msgcount == 0 or not info.msgtype.endswith("/Path"):
+            paths = sorted(t for t, i in reader.topics.items() if i.msgtype.endswith("/Path") and i.msgcount)
+            raise ReplayError(
+                f"pois.mode path follows {PATH_INPUT_NAME} ({topic} under the remap rules), which the bag "
+                + ("lacks" if info is None or info.msgcount == 0 else f"has as {info.msgtype}, not nav_msgs/msg/Path")
+                + (f"; its paths are on {', '.join(paths)}: --remap {PATH_INPUT_NAME}:={paths[0]}" if paths else "")
+            )
+        return topic
+
+    def path_frames(self, reader: Any) -> Any:
+        """pois.mode path: a TransformBuffer of the bag's whole /tf_static and /tf (read before the
+        sets, as the ego motion's), where each path is moved to base_frame at its set's stamp."""
+        from ..transforms import TransformBuffer
+
+        buffer = TransformBuffer(cache_s=None)
+        conns = [c for c in reader.connections if c.topic in ("/tf_static", "/tf") and c.msgcount > 0]
+        bad = 0
+        for conn, _, raw in reader.messages(connections=conns) if conns else ():
+            try:
+                buffer.add(reader.deserialize(raw, conn.msgtype), static=conn.topic == "/tf_static")
+            except ValueError:  # TransformError: ignored, as the node does
+                bad += 1
+        if bad:
+            self.log(f"pois.mode path: ignored {bad} unusable /tf or /tf_static message(s)")
+        return buffer
+
+    def path_pois(self, anchor_ns: int) -> Any:
+        """pois.mode path: the set's corridor, as the node's `_path_pois` (the previous corridor
+        when the newest path cannot be used, None before the first); each reason logged once."""
+        from ..path_query import path_defaults
+
+        values, base, ns = self.values, self.base_frame, self.pipeline.motion.extrapolation_ns
+
+        def to_base(frame: str, at: int) -> Any:
+            return np.eye(4) if frame == base else self.tf.lookup(base, frame, at, ns, 2 * ns if ns > 0 else None)
+
+        corridor, why = self.path.points(
+            anchor_ns, to_base, path_defaults(values), float(values["path.max_age"]), int(values["pois.max_points"])
+        )
+        if why:
+            kind = why.split(":")[0]  # "the newest path is stale", without this set's figures
+            if kind not in self.path_logged:
+                self.path_logged.add(kind)
+                kept = "the set dropped" if corridor is None else f"the previous corridor ({len(corridor)} points) kept"
+                self.log(f"set {anchor_ns / 1e9:.6f} s, pois.mode path: {why}; {kept}")
+            if corridor is not None:  # a dropped set is counted with the drops
+                self.stats.path_problems[kind] += 1
+        return corridor
 
     def build(self, reader: Any) -> None:
         """Extrinsics, ego motion, model, pipeline and collector, as the node builds them."""
@@ -588,6 +659,10 @@ class Replayer:
         self.collector = assembly.build_collector(values, drop_log=None)  # the report lists every dropped set
         self.stats.sync = self.collector.stats
         self.base_frame = norm_frame(values["base_frame"])
+        if self.path_topic is not None:
+            from ..path_pois import PathFollower
+
+            self.path, self.tf, self.path_logged = PathFollower(), self.path_frames(reader), set()
         order = " else ".join(src.label for src in motion.sources) or "none"
         self.log(
             f"model runtime {self.stats.runtime}; calibration {calib_from}; "
@@ -623,9 +698,15 @@ class Replayer:
         if reason:
             stats.dropped_sets.append((frame_set.stamp_ns, reason))
             return
+        points = None
+        if self.path_topic is not None:
+            points = self.path_pois(frame_set.stamp_ns)
+            if points is None:
+                stats.dropped_sets.append((frame_set.stamp_ns, "pois.mode path: no usable path yet"))
+                return
         t0 = time.perf_counter()
         try:
-            result = pipeline.process(frame_set)
+            result = pipeline.process(frame_set, points=points)
         except PipelineError as exc:
             stats.dropped_sets.append((frame_set.stamp_ns, f"failed: {exc}"))
             return
@@ -676,7 +757,7 @@ class Replayer:
         from tqdm import tqdm
 
         reader = self.reader
-        wanted = set(self.images) | set(self.infos) | set(self.copy) | set(self.gt_kind)
+        wanted = set(self.images) | set(self.infos) | set(self.copy) | set(self.gt_kind) | {self.path_topic}
         conns = [c for c in reader.connections if c.topic in wanted]
         bar = tqdm(
             total=sum(c.msgcount for c in conns),
@@ -727,6 +808,8 @@ class Replayer:
                 return False
             self.going = self.run_sets(self.collector.add(self.images[topic], stamp, msg))
             return True
+        elif topic == self.path_topic:  # received at its log time, as the node on the bag's clock
+            self.path.add(reader.deserialize(raw, conn.msgtype), logtime, int(self.values["path.max_poses"]))
         elif topic in self.gt_kind:
             msg = reader.deserialize(raw, conn.msgtype)
             self.evaluator.add_gt(self.gt_kind[topic], stamp_to_ns(msg.header.stamp), msg)
