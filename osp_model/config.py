@@ -55,6 +55,9 @@ class OSPConfig:
     # has both and sizes its level table for 4 levels whatever num_levels is (num_level_embeds).
     num_cams: int = 6
     camera_embeds: bool = False
+    # Instead of slots: an embedding of each camera's mounting and field of view
+    # (osp_model/camera_geometry.py), for a model that runs on any rig.
+    camera_geometry: bool = False
     level_embeds: bool = False
     num_level_embeds: int = 0  # rows of the level table; 0 = num_levels
     # Input images: (height, width) fed to the network, normalisation and channel order.
@@ -116,6 +119,8 @@ class OSPConfig:
             raise ValueError(f"extrinsics must be 'sensor2ego' or 'sensor2lidar', got {self.extrinsics!r}")
         if self.num_cams < 1:
             raise ValueError(f"num_cams must be >= 1, got {self.num_cams}")
+        if self.camera_embeds and self.camera_geometry:
+            raise ValueError("camera_embeds (by slot) and camera_geometry (any rig) exclude each other: choose one")
         if self.num_level_embeds and self.num_level_embeds < self.num_levels:
             raise ValueError(f"num_level_embeds ({self.num_level_embeds}) < num_levels ({self.num_levels})")
         if not 0.0 <= self.grid_mask_prob <= 1.0:

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .camera_geometry import CameraGeometryEmbed, camera_geometry_features
 from .config import OSPConfig
 from .deformable_attention import (
     attention_path,
@@ -336,6 +337,7 @@ class PointDecoder(nn.Module):
         self.group_offsets = nn.Linear(cfg.embed_dim, cfg.gpca_points * 3) if cfg.use_gpca else None
         # Added to the image features before every attention's value_proj (official: normal init).
         self.cams_embeds = nn.Parameter(torch.randn(cfg.num_cams, cfg.embed_dim)) if cfg.camera_embeds else None
+        self.camera_geometry = CameraGeometryEmbed(cfg.embed_dim) if cfg.camera_geometry else None
         num_level_embeds = cfg.num_level_embeds or cfg.num_levels
         self.level_embeds = nn.Parameter(torch.randn(num_level_embeds, cfg.embed_dim)) if cfg.level_embeds else None
         if self.group_offsets is not None:
@@ -357,7 +359,7 @@ class PointDecoder(nn.Module):
 
     def embed_features(self, levels: list[torch.Tensor], cameras: Cameras) -> list[torch.Tensor]:
         """Image features per level (B*N, E, h, w) plus each camera's and each level's embedding."""
-        if self.cams_embeds is None and self.level_embeds is None:
+        if self.cams_embeds is None and self.level_embeds is None and self.camera_geometry is None:
             return levels
         add = levels[0].new_zeros(levels[0].shape[0], levels[0].shape[1])
         if self.cams_embeds is not None:
@@ -368,6 +370,8 @@ class PointDecoder(nn.Module):
                     " cameras (its training rig's order)"
                 )
             add = add + self.cams_embeds[slots].repeat(cameras.batch, 1)
+        if self.camera_geometry is not None:
+            add = add + self.camera_geometry(camera_geometry_features(cameras).to(add))
         out = []
         for lvl, f in enumerate(levels):
             a = add if self.level_embeds is None else add + self.level_embeds[lvl]

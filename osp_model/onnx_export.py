@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .camera_geometry import GEOMETRY_FEATURES
 from .classes import CLASS_NAMES
 from .geometry import DEPTH_EPS
 from .position_encoding import normalize_points, sine_encoding
@@ -87,12 +88,17 @@ class BackboneGraph(nn.Module):
         self.decoder = model.decoder
         self.attns = nn.ModuleList(_attention_modules(model))
 
-    def forward(self, images: torch.Tensor, camera_slots: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def forward(
+        self, images: torch.Tensor, camera_slots: torch.Tensor, camera_geometry: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, ...]:
         levels = self.backbone(images)
         dec = self.decoder
         add = None
         if dec.cams_embeds is not None:
             add = dec.cams_embeds[camera_slots]  # (N, E)
+        if dec.camera_geometry is not None:  # (N, GEOMETRY_FEATURES) from the runtime: any rig
+            geo = dec.camera_geometry(camera_geometry)
+            add = geo if add is None else add + geo
         outs = []
         for attn in self.attns:
             for lvl, f in enumerate(levels):
@@ -235,7 +241,9 @@ def _sidecar(model: nn.Module, level_shapes: list[tuple[int, int]], opset: int) 
         "level_shapes": [list(s) for s in level_shapes],
         "backbone": {
             "file": "backbone.onnx",
-            "inputs": [_io("images", ["N", 3, h, w], "float32"), _io("camera_slots", ["N"], "int64")],
+            "inputs": [_io("images", ["N", 3, h, w], "float32")]  # the graph keeps the inputs it uses
+            + ([_io("camera_slots", ["N"], "int64")] if cfg.camera_embeds else [])
+            + ([_io("camera_geometry", ["N", GEOMETRY_FEATURES], "float32")] if cfg.camera_geometry else []),
             "outputs": vals,
         },
         "decoder": {
@@ -278,11 +286,14 @@ def export_onnx(
     slots = torch.arange(n, dtype=torch.long)
     bb = BackboneGraph(model).eval()
     names = value_names(model)
-    values = bb(images, slots)
+    bb_args, bb_in = (images, slots), ["images", "camera_slots"]
+    if cfg.camera_geometry:
+        bb_args, bb_in = (*bb_args, torch.rand(n, GEOMETRY_FEATURES)), [*bb_in, "camera_geometry"]
+    values = bb(*bb_args)
     level_shapes = [tuple(v.shape[-2:]) for v in values[: cfg.num_levels]]
     if "backbone" in parts:
-        _export(bb, (images, slots), out / "backbone.onnx", ["images", "camera_slots"], names,
-                {"images": {0: "N"}, "camera_slots": {0: "N"}, **{v: {0: "N"} for v in names}}, opset)  # fmt: skip
+        _export(bb, bb_args, out / "backbone.onnx", bb_in, names,
+                {**{i: {0: "N"} for i in bb_in}, **{v: {0: "N"} for v in names}}, opset)  # fmt: skip
     if "decoder" in parts:
         k, t = _dummy_cameras(model, n)
         points = torch.rand(64, 3) * 40 - 20

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .camera_geometry import camera_geometry_features
 from .config import OSPConfig
 from .geometry import Cameras
 from .model import Cancelled, Prediction, _check_gate, exit_counts
@@ -71,6 +72,7 @@ class _Session:
             self.sess = ort.InferenceSession(str(path), opts, providers=wanted)
             self.device = self.sess.get_providers()[0]
             self.outputs = [o.name for o in self.sess.get_outputs()]
+            self.inputs = {i.name for i in self.sess.get_inputs()}
         else:
             import openvino as ov
 
@@ -80,6 +82,7 @@ class _Session:
             self.device = "OpenVINO CPU f32"
             self.request = self.sess.create_infer_request()
             self.outputs = [o.get_any_name() for o in self.sess.outputs]
+            self.inputs = {i.get_any_name() for i in self.sess.inputs}
 
     def input_shape(self, index: int = 0) -> list:
         """The graph's declared shape of input `index` (a dynamic axis: a name or None)."""
@@ -89,6 +92,9 @@ class _Session:
         return [d.get_length() if d.is_static else None for d in dims]
 
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        # The exporter drops an input the graph does not use (camera_slots of a model without
+        # slot embeddings): feed only what this graph takes.
+        feeds = {k: v for k, v in feeds.items() if k in self.inputs}
         if self.runtime == "onnxruntime":
             return self.sess.run(None, feeds)
         res = self.request.infer(feeds)
@@ -165,7 +171,10 @@ class OnnxModel:
         if self.cfg.camera_embeds and (slots.min() < 0 or slots.max() >= self.cfg.num_cams):
             raise ValueError(f"camera slots {slots.tolist()}: the export has {self.cfg.num_cams} cameras")
         x = images[0].detach().cpu().numpy().astype(np.float32, copy=False)
-        values = self.backbone.run({"images": np.ascontiguousarray(x), "camera_slots": slots})
+        feeds = {"images": np.ascontiguousarray(x), "camera_slots": slots}
+        if self.cfg.camera_geometry:  # each camera's mounting and field of view: a model for any rig
+            feeds["camera_geometry"] = camera_geometry_features(cameras).cpu().numpy().astype(np.float32)
+        values = self.backbone.run(feeds)
         shapes = [tuple(s) for s in self.sidecar["level_shapes"]]
         return OnnxMemory(values, cameras, shapes)
 

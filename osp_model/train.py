@@ -386,7 +386,8 @@ class Trainer:
             print(
                 f"osp train: preset {self.cfg.name!r} has {self.cfg.num_cams} camera embeddings by slot, "
                 f"the data's cameras are {[list(r) for r in rigs[:3]]}{' ...' if len(rigs) > 3 else ''}: "
-                "train it on one rig of that many cameras, or with --set camera_embeds=false for any rig",
+                "train it on one rig of that many cameras, or with --set camera_embeds=false for any rig "
+                "(and --set camera_geometry=true to embed each camera's mounting and field of view instead)",
                 file=sys.stderr,
             )
             return False
