@@ -318,6 +318,31 @@ def test_a_camera_missing_for_a_stretch_is_counted_not_fatal(replayed, setup, ca
         assert bytes(c.data) == bytes(replayed.clouds[t].data)
 
 
+def test_an_autoware_bag_takes_the_presets_odom_frame_as_the_launch_file_does(setup, capsys) -> None:
+    """The autoware preset's ego_motion.odom_frame map (its localization's map -> base_link)
+    applies in replay too: this bag's /tf has odom -> base_link only, so the motion falls
+    back to its odometry, as the node under `inputs:=autoware` would."""
+    from osp_ros.topics import ODOMETRY_NAME, Remapper, preset_remaps
+
+    def topics(preset: str) -> list[str]:
+        r = Remapper(preset_remaps(preset, list(CAMERA_NAMES)))
+        cams = [camera_topics(c, "compressed", r.resolve, r.expand) for c in CAMERA_NAMES]
+        return [t for ct in cams for t in (ct.image, ct.info)] + [r.resolve(ODOMETRY_NAME)]
+
+    rename = dict(zip(topics("nuscenes"), topics("autoware"), strict=True))
+    bag = setup.tmp / "autoware"
+    with open_reader(DRIVE_SMALL) as reader, BagWriter(bag) as w:
+        for c in reader.connections:
+            w.add_topic(rename.get(c.topic, c.topic), c.msgtype, c.ext.offered_qos_profiles, msgdef=c.msgdef.data,
+                        digest=c.digest)  # fmt: skip
+        for c, t, raw in reader.messages():
+            w.write(rename.get(c.topic, c.topic), t, raw)
+    r = run_replay(capsys, str(bag), str(setup.tmp / "autoware_out"), "--params", str(setup.params), "--max-sets", "3")
+    assert r.rc == 0, r.err
+    assert "inputs autoware: ego_motion.odom_frame map (was odom), as the launch preset sets it" in r.err
+    assert "ego motion: 3 set(s) from odometry" in r.out, r.out
+
+
 def test_bare_mcap_and_max_sets(replayed, setup, capsys) -> None:
     out = setup.tmp / "bare_out"
     r = run_replay(

@@ -18,7 +18,9 @@ new rosbag2 MCAP folder) with
 Which bag topics are a camera's inputs: the node's own rule (osp_ros/topics.py) under remap
 rules, `--remap FROM:=TO` (as `--ros-args -r` gives them to the node) after those of
 `--inputs PRESET` (nuscenes, autoware, none); `--inputs auto` (the default) takes the first
-preset whose anchor camera image topic is in the bag.
+preset whose anchor camera image topic is in the bag. The preset's own parameters apply over
+the params file's, as the launch file's `inputs:=` sets them (autoware: ego_motion.odom_frame
+map, said on stderr).
 
 Parameters come from the same params file the node reads (`--params`, default the
 installed config/osp.params.yaml; the `/**:` section, then the `occupancy_node:` one).
@@ -321,9 +323,11 @@ def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) ->
     cams = [str(c) for c in values["cameras"]]
     if inputs != "auto":
         try:
-            return Remapper(explicit + preset_remaps(inputs, cams, values.get("autoware.cameras")))
+            remapper = Remapper(explicit + preset_remaps(inputs, cams, values.get("autoware.cameras")))
         except ValueError as exc:
             raise ReplayError(f"--inputs {inputs}: {exc}") from None
+        remapper.preset = inputs  # which preset's parameters apply (`preset_parameters`)
+        return remapper
     present = {t for t, info in reader.topics.items() if info.msgcount > 0}
     anchor = str(values["anchor_camera"])
     for preset in ("nuscenes", "autoware", "none"):
@@ -333,8 +337,11 @@ def input_remapper(reader: Any, values: dict, inputs: str, remaps: list[str]) ->
             continue
         ct = camera_topics(anchor, values["image_transport"], remapper.resolve, remapper.expand)
         if ct.image in present:
+            remapper.preset = preset
             return remapper
-    return Remapper(explicit)  # nothing matches: _camera_topics names what it looked for
+    remapper = Remapper(explicit)  # nothing matches: _camera_topics names what it looked for
+    remapper.preset = "none"
+    return remapper
 
 
 def _camera_topics(reader: Any, values: dict, remapper: Any) -> dict[str, Any]:
@@ -545,6 +552,7 @@ class Replayer:
 
         opts, values = self.options, self.values
         self.remapper = input_remapper(reader, values, opts.inputs, list(opts.remap))
+        self.preset_parameters(self.remapper.preset)
         self.cam_topics = _camera_topics(reader, values, self.remapper)
         present = set(reader.topics)
         self.images = {ct.image: cam for cam, ct in self.cam_topics.items() if ct.image in present}
@@ -569,6 +577,16 @@ class Replayer:
             self.evaluator = _Evaluator()
             self.stats.metric = self.evaluator.metric
             self.gt_kind = {GT_TOPIC: "occ", GT_MASK_TOPIC: "mask"}
+
+    def preset_parameters(self, preset: str) -> None:
+        """The parameters the inputs' preset sets besides its remaps, over the params file's, as
+        the launch file's `inputs:=` (autoware: ego_motion.odom_frame map)."""
+        from ..topics import preset_parameters
+
+        for name, value in preset_parameters(preset).items():
+            if self.values[name] != value:
+                self.log(f"inputs {preset}: {name} {value} (was {self.values[name]}), as the launch preset sets it")
+                self.values[name] = value
 
     def path_input_topic(self, reader: Any) -> str:
         """pois.mode path: the bag's topic of the node's ~/input/path (under the remap rules)."""
