@@ -252,7 +252,8 @@ def test_a_distorted_camera_info_is_undistorted_and_p_is_not_k() -> None:
     p[:2, :2] *= 0.9  # rectification (image_proc) chose another camera matrix for the rectified images
     info.p = np.concatenate([p, np.zeros((3, 1))], axis=1).reshape(-1)
     torch.manual_seed(0)
-    pipe = OccupancyPipeline(OSP(get_preset("tiny")).eval(), _yaml(), ["CAM_FRONT"], pois=np.zeros((1, 3)))
+    one_camera = get_preset("tiny").replace(camera_embeds=False)  # slot embeddings would refuse a 1-camera rig
+    pipe = OccupancyPipeline(OSP(one_camera).eval(), _yaml(), ["CAM_FRONT"], pois=np.zeros((1, 3)))
 
     assert assembly.intrinsics_from_info(pipe, "CAM_FRONT", info, rectified=True)
     np.testing.assert_array_equal(pipe.intrinsics("CAM_FRONT")[0], p)  # rectified images: P, D unused
