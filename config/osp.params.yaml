@@ -67,6 +67,7 @@
     service:
       max_points: 100000
       stamp_tolerance: 0.5                         # s between a query stamp and a cached frame
+      lazy_wait: 2.0                               # s a zero-stamp query waits after a lazy idle for a new frame
     path:                                          # corridors along a nav_msgs/Path: pois.mode path, ~/query_path
       half_width: 1.2                              # m either side of the path (a request's 0)
       z_min: 0.2                                   # m in base_frame, above a ground at z 0

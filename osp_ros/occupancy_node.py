@@ -250,6 +250,9 @@ class _OccupancyCore:
         self._resets_seen = 0
         self._counters = NodeCounters()  # under _stats_lock
         self._last_query = -float("inf")
+        # lazy: when the node last idled, and when it last cached a frame (monotonic s): a
+        # zero-stamp query waits for a frame newer than an idle stretch (`_lazy_fresh_frame`)
+        self._idle_mono = self._frame_mono = -float("inf")
         self._path_lock = threading.Lock()
         self._path = PathFollower()  # pois.mode path: the newest ~/input/path and the corridor in use
         self._geometry_logged: set[str] = set()
@@ -374,6 +377,8 @@ class _OccupancyCore:
                 self.collector.set_required(self.cameras)
             self._subscribe_images()
             self.get_logger().info("lazy: a cloud subscriber or a query: image subscriptions back")
+        if self._image_subs is None:
+            self._idle_mono = time.monotonic()
         with self._stats_lock:
             self._counters.lazy_asleep = self._image_subs is None
         return self._image_subs is None
@@ -609,6 +614,7 @@ class _OccupancyCore:
             self._counters.lazy_idle = idle
             self._counters.skipped_lazy += idle
         if idle:
+            self._idle_mono = time.monotonic()
             return
         points = None
         if self.values["pois.mode"] == "path":
@@ -628,6 +634,7 @@ class _OccupancyCore:
                 self._counters.last_failure = str(exc)
             self.get_logger().error(str(exc), throttle_duration_sec=LOG_THROTTLE)
             return
+        self._frame_mono = time.monotonic()  # cached: queries may take this frame
         infer = time.perf_counter() - t0
         for cam, err in result.camera_errors.items():
             if err.startswith("bad image"):
@@ -752,6 +759,30 @@ class _OccupancyCore:
             response.frame_stamp = ns_to_stamp(0)
         return response
 
+    def _lazy_fresh_frame(self, stamp_ns: int) -> str:
+        """lazy: '' when a query of `stamp_ns` may take the cached frames; for a zero stamp
+        (the newest) after an idle stretch, first wait up to service.lazy_wait for a frame
+        newer than it (the query woke inference), and say why not when none came: the newest
+        cached frame would be one from before the idle, without a word."""
+        if stamp_ns != 0 or not self.settings.lazy or self._frame_mono >= self._idle_mono:
+            return ""
+        wait = self.settings.service_lazy_wait
+        deadline = time.monotonic() + wait
+        while self._frame_mono < self._idle_mono and time.monotonic() < deadline:
+            if self._stop.wait(0.02):
+                break
+        if self._frame_mono >= self._idle_mono:
+            return ""
+        cached = (
+            "the newest cached frame is from before the node idled"
+            if self._frame_mono > -float("inf")
+            else "no frame is cached yet, the node idled since it started"
+        )
+        return (
+            f"lazy: {cached} (no cloud subscriber, no query within lazy_timeout); this query woke inference but "
+            f"no new frame came within service.lazy_wait ({wait:g} s): ask again"
+        )
+
     def _answer(self, request: QueryPoints.Request, response: QueryPoints.Response) -> tuple[str, bool]:
         try:  # size cap, empty, malformed cloud or stamp, NaN/Inf (osp_ros/query.py)
             xyz, stamp = query_points_from_request(
@@ -759,6 +790,9 @@ class _OccupancyCore:
             )
         except QueryError as exc:
             return str(exc), False
+        why = self._lazy_fresh_frame(stamp)
+        if why:
+            return why, False
         frame = request_frame(request, self.base_frame)
         try:  # the points are placed at the stamp of the frame that answers (stamp 0: the newest)
             at = self.pipeline.frame_stamp(stamp, self.settings.service_stamp_tolerance_ns)
@@ -794,6 +828,9 @@ class _OccupancyCore:
         defaults = path_defaults(self.values)
         try:  # pose count, NaN, frames, the band (osp_ros/path_query.py), then TF and the point budget
             req = path_request(request, defaults)
+            why = self._lazy_fresh_frame(req.stamp_ns)
+            if why:
+                return why, False
             at = self.pipeline.frame_stamp(req.stamp_ns, self.settings.service_stamp_tolerance_ns)
             to_base = self._to_base(req.frame, at)
             ans = answer_path(self.pipeline, replace(req, stamp_ns=at), to_base, defaults, tolerance_ns=0)

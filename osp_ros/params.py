@@ -332,6 +332,13 @@ PARAMS: tuple[ParamSpec, ...] = (
         "service.max_points", 100000, "Most points one ~/query_points request may ask for.", range=(1, 10_000_000)
     ),
     ParamSpec(
+        "service.lazy_wait",
+        2.0,
+        "Seconds a zero-stamp query waits, in lazy mode after an idle stretch, for a frame newer than the "
+        "idle (none in time: refused, never the old frame).",
+        range=(0.0, 60.0),
+    ),
+    ParamSpec(
         "service.stamp_tolerance",
         0.5,
         "Seconds: a query stamp must be this close to a cached frame (a zero stamp asks the latest frame).",

@@ -40,6 +40,7 @@ class NodeSettings:
     model_threads: int
     service_max_points: int
     service_stamp_tolerance_ns: int
+    service_lazy_wait: float
     lazy: bool
     lazy_timeout: float
     diagnostics_period: float
@@ -67,6 +68,7 @@ class NodeSettings:
             model_threads=int(v["model.threads"]),
             service_max_points=int(v["service.max_points"]),
             service_stamp_tolerance_ns=int(round(float(v["service.stamp_tolerance"]) * 1e9)),
+            service_lazy_wait=float(v["service.lazy_wait"]),
             lazy=bool(v["lazy"]),
             lazy_timeout=float(v["lazy_timeout"]),
             diagnostics_period=float(v["diagnostics.period"]),

@@ -6,6 +6,7 @@ clouds of the YAML calibration exactly), and pois.mode path (the corridor of ~/i
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
@@ -268,17 +269,37 @@ def test_lazy_mode_skips_inference_without_subscriber_or_query(graph: Graph, che
         node._process(_frame_set(2, graph.rig.size))
         assert node.node_status().skipped_lazy == 2
 
-        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
-        assert resp.success, resp.message
-        node._process(_frame_set(3, graph.rig.size))
+        # A zero-stamp query after the idle wakes it but would get frame 1, from before the idle:
+        # it waits service.lazy_wait for a newer frame, and none comes here, so it is refused.
+        node.set_parameters([Parameter("service.lazy_wait", value=0.3)])
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())
+        assert not resp.success and "lazy: the newest cached frame is from before the node idled" in resp.message
+        assert "no new frame came within service.lazy_wait (0.3 s)" in resp.message
+        one = node.pipeline.frame_stamp(0, 0)  # frame 1 is still there for a query that names it
+        old = node._query_response(query_request(query_points()[:20], stamp_ns=one), QueryPoints.Response())
+        assert old.success and stamp_to_ns(old.frame_stamp) == one, old.message
+        node._process(_frame_set(3, graph.rig.size))  # the query woke it: frame 3 is inferred
         st = node.node_status()
         assert (st.skipped_lazy, st.frames_processed) == (2, 2)
-        node.set_parameters([Parameter("lazy_timeout", value=0.0)])  # the query is now too long ago
-        node._process(_frame_set(4, graph.rig.size))
-        assert node.node_status().skipped_lazy == 3
-        node.set_parameters([Parameter("lazy", value=False)])
-        node._process(_frame_set(5, graph.rig.size))
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())
+        assert resp.success and stamp_to_ns(resp.frame_stamp) == node.pipeline.frame_stamp(0, 0) != one
+        # While a query waits, a frame that comes in time answers it.
+        node.set_parameters([Parameter("lazy_timeout", value=0.0), Parameter("service.lazy_wait", value=30.0)])
+        node._process(_frame_set(4, graph.rig.size))  # idle again (skipped)
+        node.set_parameters([Parameter("lazy_timeout", value=600.0)])
+        waiter = threading.Timer(0.3, lambda: node._process(_frame_set(5, graph.rig.size)))
+        waiter.start()
+        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())
+        waiter.join()
+        assert resp.success and stamp_to_ns(resp.frame_stamp) == node.pipeline.frame_stamp(0, 0), resp.message
         assert node.node_status().frames_processed == 3
+        node.set_parameters([Parameter("service.lazy_wait", value=2.0)])
+        node.set_parameters([Parameter("lazy_timeout", value=0.0)])  # the query is now too long ago
+        node._process(_frame_set(6, graph.rig.size))
+        assert node.node_status().skipped_lazy == 4
+        node.set_parameters([Parameter("lazy", value=False)])
+        node._process(_frame_set(7, graph.rig.size))
+        assert node.node_status().frames_processed == 4
     finally:
         graph.executor.remove_node(node)
         node.destroy_node()
