@@ -433,7 +433,8 @@ def rig_mismatch(trained: Sequence[str] | None, cameras: Sequence[str]) -> str:
         return ""
     hint = (
         "; the model's camera embeddings fix its rig: give `cameras` its names in its order if your rig "
-        "has that layout, else use a model without camera embeddings (camera_embeds off) trained for any rig"
+        "has that layout, else use a model for any rig (camera_embeds off; camera_geometry on to embed each "
+        "camera by its mounting)"
     )
     if len(cams) != len(want):
         return f"the model was trained for {len(want)} cameras {want}, the rig has {len(cams)} {cams}{hint}"

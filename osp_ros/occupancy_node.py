@@ -769,6 +769,7 @@ class _OccupancyCore:
         wait = self.settings.service_lazy_wait
         deadline = time.monotonic() + wait
         while self._frame_mono < self._idle_mono and time.monotonic() < deadline:
+            self._last_query = time.monotonic()  # a waiting query is in demand: lazy_timeout may be shorter
             if self._stop.wait(0.02):
                 break
         if self._frame_mono >= self._idle_mono:

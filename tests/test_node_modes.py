@@ -39,7 +39,7 @@ from helpers.node import Reference, make_checkpoint, query_points, query_request
 from helpers.procs import random_domain
 from helpers.rig import CameraRig, rig_transforms
 from helpers.ros_node import BackgroundNode
-from helpers.timing import wait_until
+from helpers.timing import scaled, wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -332,15 +332,23 @@ def test_lazy_mode_drops_the_image_subscriptions_while_idle(graph: Graph, checkp
 
         graph.listen(f"{NS}/occupancy_node/occupancy")  # a subscriber wakes it
         wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "the image subscription back")
-        graph.publish_until(lambda: graph.clouds, 0, 120.0, "a cloud after waking")
+        nxt = graph.publish_until(lambda: graph.clouds, 0, 120.0, "a cloud after waking")
         st = node.node_status()
         assert not st.lazy_asleep and list(st.last_missing) == []  # the first set after waking: all six
         graph.unlisten()
         wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped again")
 
-        resp = node._query_response(query_request(query_points()[:20]), QueryPoints.Response())  # a query wakes it
-        assert resp.success, resp.message
+        # A query wakes it, and waits (service.lazy_wait) for a frame from after the idle.
+        before = node.pipeline.frame_stamp(0, 0)
+        node.set_parameters([Parameter("service.lazy_wait", value=float(scaled(60.0)))])
+        got: list = []
+        ask = threading.Thread(target=lambda: got.append(node._query_response(query_request(query_points()[:20]),
+                                                                              QueryPoints.Response())))  # fmt: skip
+        ask.start()
         wait_until(lambda: graph.subscriptions_of(image) == 1, 30.0, "back for the query")
+        graph.publish_until(lambda: not ask.is_alive(), nxt, 120.0, "the query answered after waking")
+        ask.join()
+        assert got[0].success and stamp_to_ns(got[0].frame_stamp) > before, got[0].message
         wait_until(lambda: graph.subscriptions_of(image) == 0, 30.0, "dropped after lazy_timeout")
     finally:
         graph.executor.remove_node(node)
