@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from .config import OSPConfig, get_preset
+from .rig import model_cameras
 
 FORMAT = "osp"
 VERSION = 1
@@ -135,8 +136,6 @@ def load_model(path: str | os.PathLike, expect_preset: str | None = None, map_lo
         model.load_state_dict(data["model"], strict=True)
     except Exception as exc:  # RuntimeError for shape or key mismatches; others for non-tensor values
         raise CheckpointError(f"{path}: weights do not fit preset {cfg.name!r}: {exc}") from None
-    from .rig import model_cameras
-
     meta = data.get("meta", {})
     try:
         model.trained_cameras = model_cameras(cfg, meta)

@@ -29,7 +29,7 @@ from .config import OSPConfig
 from .geometry import Cameras
 from .model import Cancelled, Prediction, _check_gate, exit_counts
 from .onnx_export import read_sidecar
-from .rig import rig_mismatch
+from .rig import model_cameras, rig_mismatch
 
 RUNTIMES = ("torch", "onnxruntime", "openvino")
 INSTALL_HINT = "pip install '.[onnx]' in the osp checkout (or `make onnx`)"
@@ -117,9 +117,7 @@ class OnnxModel:
         self.dir = Path(export_dir)
         self.sidecar = read_sidecar(self.dir)
         self.cfg = OSPConfig.from_dict(self.sidecar["config"])
-        # null in the sidecar: a model without camera embeddings, for any rig
-        named = self.sidecar.get("cameras")
-        self.trained_cameras = None if named is None or not self.cfg.camera_embeds else tuple(named)
+        self.trained_cameras = model_cameras(self.cfg, self.sidecar)  # the sidecar names them as meta does
         self.runtime = runtime
         self.backbone = _Session(self.dir / self.sidecar["backbone"]["file"], runtime, threads, providers)
         self.decoder = _Session(self.dir / self.sidecar["decoder"]["file"], runtime, threads, providers)

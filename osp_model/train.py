@@ -379,7 +379,7 @@ class Trainer:
         """The cameras a model with camera embeddings learns, in slot order (its checkpoint's
         meta["cameras"], which the node checks its rig against); None without embeddings;
         False (said on stderr) when the data mixes rigs, which slot embeddings cannot learn."""
-        if not getattr(self.cfg, "camera_embeds", False) or self.volume:
+        if not self.cfg.camera_embeds or self.volume:
             return None
         rigs = sorted({self.dataset.camera_names(i) for i in range(len(self.dataset))})
         if len(rigs) > 1 or (rigs and len(rigs[0]) != self.cfg.num_cams):

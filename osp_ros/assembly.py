@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from osp_model.rig import MAX_CAMERAS
+from osp_model.rig import MAX_CAMERAS, rig_mismatch
 
 from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
 from .path_query import voxel_steps
@@ -304,8 +304,6 @@ def load_model(values: Mapping[str, Any], device: str = "cpu") -> tuple[Any, str
     """(model, one line saying what runs it) for the values' model.runtime: torch loads
     model.checkpoint (`load_checkpoint`), onnxruntime / openvino run the export in model.onnx,
     which must be for the values' cameras. ConfigError naming what is wrong."""
-    from osp_model.rig import rig_mismatch
-
     runtime = str(values["model.runtime"])
     if runtime == "torch":
         model, path = load_checkpoint(values["model.checkpoint"], device, values["model.backbone_runtime"])

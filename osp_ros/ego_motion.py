@@ -66,6 +66,7 @@ __all__ = [
     "OdometryMotion",
     "TfMotion",
     "invert",
+    "max_gap",
 ]
 
 MODES = ("auto", "tf", "odometry", "none")
@@ -86,7 +87,7 @@ def invert(t: np.ndarray) -> np.ndarray:
     return out
 
 
-def _max_gap(extrapolation_ns: int) -> int | None:
+def max_gap(extrapolation_ns: int) -> int | None:
     """The widest gap between two samples still interpolated across: twice the extrapolation
     limit (0: no limit on either side, tf2's rule)."""
     return 2 * extrapolation_ns if extrapolation_ns > 0 else None
@@ -137,7 +138,7 @@ class TfMotion:
     def pose(self, stamp_ns: int, extrapolation_ns: int) -> np.ndarray:
         try:
             return self.buffer.lookup(
-                self.fixed_frame, self.base_frame, stamp_ns, extrapolation_ns, _max_gap(extrapolation_ns)
+                self.fixed_frame, self.base_frame, stamp_ns, extrapolation_ns, max_gap(extrapolation_ns)
             )
         except KeyError as exc:
             raise MotionUnavailable(str(exc.args[0]) if exc.args else str(exc)) from None
@@ -202,7 +203,7 @@ class OdometryMotion:
                 raise MotionUnavailable(self.missing())
             child = self._child
             try:
-                child_pose = self._track.at(stamp_ns, extrapolation_ns, _max_gap(extrapolation_ns))
+                child_pose = self._track.at(stamp_ns, extrapolation_ns, max_gap(extrapolation_ns))
             except KeyError as exc:
                 raise MotionUnavailable(str(exc.args[0]) if exc.args else str(exc)) from None
         if child == self.base_frame:

@@ -58,6 +58,7 @@ from .calibration import CalibrationError, YamlExtrinsics
 from .camera_health import CameraHealth, CameraState
 from .conversions import ns_to_stamp, points_to_cloud, stamp_to_ns
 from .diagnostics import CameraStatus, DiagnosticsBuilder, NodeCounters, NodeStatus, RateMeter
+from .ego_motion import max_gap
 from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .path_pois import PathFollower
@@ -652,7 +653,7 @@ class _OccupancyCore:
         """4x4 source -> target through /tf_static and /tf at a stamp (the ego motion's
         extrapolation rule, README "The node"); KeyError with the reason."""
         ns = self.motion.extrapolation_ns
-        return self.extrinsics.tf.buffer.lookup(target, source, stamp_ns, ns, 2 * ns if ns > 0 else None)
+        return self.extrinsics.tf.buffer.lookup(target, source, stamp_ns, ns, max_gap(ns))
 
     def _output_cloud(self, result: Any) -> Any:
         """The cloud in output_frame, or None (the set dropped, the reason counted) when TF

@@ -38,6 +38,7 @@ from helpers.bags import clouds_by_stamp, write_params
 from helpers.procs import random_domain, ros_env, stop
 from helpers.ros_node import RELIABLE, Listener, more_than
 from helpers.timing import read_text, scaled, wait_until
+from helpers.tolerance import near_frustum_edge
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = tuple(load_rig(ROBOT4_SMALL_CALIBRATION).names)  # CAM_FRONT, CAM_RIGHT, CAM_BACK, CAM_LEFT
@@ -159,6 +160,9 @@ def test_the_pipeline_runs_a_random_rig_of_mixed_image_sizes_as_the_model_by_han
         seen = (proj.hit & (proj.uv[..., 0] < lim[:, 1:2]) & (proj.uv[..., 1] < lim[:, 0:1])).any(0).numpy()
         pred = model.predict(model.encode(x[None], cams), pts[seen])
     assert res.cameras == names and res.num_observed == int(seen.sum()) > 100
+    # The pipeline's mask is the compiled frustum test where the extension is; the two agree
+    # exactly as no PoI lies within 1e-3 px of an edge of a picture (as in test_pipeline).
+    assert not near_frustum_edge(pts, cams.intrinsics[0], cams.cam2ego[0], cams.image_size, lim.numpy()).any()
     np.testing.assert_array_equal(res.xyz, pts[seen])  # exact: the same points, kept in order
     np.testing.assert_array_equal(res.label, pred.labels.numpy().astype(np.uint8))
     np.testing.assert_allclose(res.confidence, pred.confidence.numpy(), rtol=1e-5, atol=1e-6)

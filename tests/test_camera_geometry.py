@@ -87,7 +87,9 @@ def test_the_embedding_changes_the_features_by_geometry(tmp_path) -> None:
         moved[0, 1, :3, 3] += torch.tensor([0.0, 0.0, 1.0])  # the right camera one metre higher
         other = model.decoder.embed_features(feats, Cameras(cams.intrinsics, moved, cams.image_size))[0][:, :, 0, 0]
     assert (other[1] - base[1]).abs().max() > 1e-4
-    torch.testing.assert_close(other[[0, 2, 3]], base[[0, 2, 3]], rtol=0, atol=0)  # exact: per camera
+    # the other cameras keep theirs: a row per camera, but through a matmul whose kernel may
+    # block rows together, so to float32 noise rather than bit for bit
+    torch.testing.assert_close(other[[0, 2, 3]], base[[0, 2, 3]], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="camera_embeds .* and camera_geometry .* exclude each other"):
         tiny(camera_embeds=True, camera_geometry=True)
     # a checkpoint of it is for any rig: the node takes four cameras or eight

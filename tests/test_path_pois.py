@@ -194,16 +194,20 @@ def test_replay_follows_the_bags_paths_through_tf_and_keeps_the_last_corridor(tm
     dropped = int(log.split("pois.mode path: no usable path yet: ")[1].split()[0].rstrip(";"))
     assert len(clouds) + dropped == 18 and 1 <= dropped <= 3  # the sets completed before path 1
 
-    def expected(path_xy: np.ndarray, to_base: np.ndarray) -> set:
-        base = np.c_[path_xy, np.zeros(len(path_xy)), np.ones(len(path_xy))] @ to_base.T
-        pts = corridor_points(base[:, :2], 1.0, (0.2, 2.2), 20.0, DEFAULT_STEPS).points
-        return {tuple(p) for p in pts.astype(np.float32)}
+    corridor_shape = path_defaults({**DEFAULTS, "path.half_width": 1.0, "path.max_length": 20.0})
+
+    def expected(msg: Path, stamp: int) -> set:
+        """The corridor of `msg` at a set's stamp, by the node's own rule (tested above), as
+        float32 points: the same arithmetic as replay's, so the cloud's points are among them."""
+        to_base = lambda frame, at: buffer.lookup("base_link", frame, at)  # noqa: E731
+        corridor, why = corridor_for_set(path_input(msg, 0, 100), stamp, to_base, corridor_shape, 0.0, 10**7)
+        assert corridor is not None, why
+        return {tuple(p) for p in corridor.points.astype(np.float32)}
 
     firsts, turns = 0, 0
     for stamp, cloud in clouds.items():
         got = {tuple(p) for p in cloud_to_points(cloud)["xyz"]}
-        first = expected(ahead[:, :2], buffer.lookup("base_link", "odom", stamp))
-        second = expected(np.array(turn), np.eye(4))
+        first, second = expected(paths[0][1], stamp), expected(paths[1][1], stamp)
         # publish_free: the observed points of the corridor, no others (a set near 0.9 s may
         # have completed before or after path 2 was logged)
         which = first if got <= first else second
@@ -226,6 +230,9 @@ def test_replay_follows_the_bags_paths_through_tf_and_keeps_the_last_corridor(tm
     rc, log = replay("stale", "--remap", "~/input/path:=/plan", "--max-sets", "10")
     assert rc == 0, log
     assert "pois.mode path, sets on the previous corridor: the newest path is stale: " in log
-    kept = [cloud_to_points(c)["xyz"] for s, c in sorted(clouds_by_stamp(tmp_path / "stale").items())
-            if s > t0 + 550_000_000]  # fmt: skip
-    assert len(kept) >= 2 and all(np.array_equal(k, kept[0]) for k in kept)  # the same PoIs, unmoved
+    stale_clouds = clouds_by_stamp(tmp_path / "stale")
+    last_fresh = max(s for s in stale_clouds if s - paths[0][0] <= 300_000_000)  # path 1 at most 0.3 s old
+    kept = {s: {tuple(p) for p in cloud_to_points(c)["xyz"]} for s, c in stale_clouds.items() if s > last_fresh}
+    assert len(kept) >= 2
+    for s, got in kept.items():  # the last fresh corridor's PoIs, unmoved: not the path moved to s
+        assert got <= expected(paths[0][1], last_fresh) and not got <= expected(paths[0][1], s), s

@@ -425,11 +425,15 @@ class _Evaluator:
 # the replay
 
 
-def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], None]) -> Any:
-    """The node's EgoMotion (ego_motion.source) fed with the bag's whole /tf, odometry (the
-    node's ~/input/odometry under the remap rules) and /tf_static (frames in between), read
-    before the replay: offline, the samples after a set's last image are there already, as
-    they are for the live node by the time it runs the set (it waits for them)."""
+def _bag_motion(
+    reader: Any, values: dict, remapper: Any, log: Callable[[str], None], with_tf: bool = False
+) -> tuple[Any, Any]:
+    """(the node's EgoMotion (ego_motion.source), the TransformBuffer it looks /tf up in) fed
+    with the bag's whole /tf, odometry (the node's ~/input/odometry under the remap rules) and
+    /tf_static (frames in between), read before the replay: offline, the samples after a set's
+    last image are there already, as they are for the live node by the time it runs the set
+    (it waits for them). `with_tf`: /tf and /tf_static also when the motion takes none
+    (pois.mode path moves its paths through the buffer), in the same one read of the bag."""
     from .. import assembly
     from ..topics import ODOMETRY_NAME
     from ..transforms import TransformBuffer
@@ -438,10 +442,11 @@ def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], N
     motion = assembly.build_motion(
         values, buffer, remapper.resolve(ODOMETRY_NAME), lambda target, source: buffer.lookup(target, source), True
     )
-    if values["ego_motion.source"] == "none":
-        return motion
-    feed = {"/tf_static": lambda m: buffer.add(m), "/tf": motion.add_tf}
-    if motion.odometry is not None:
+    moving = values["ego_motion.source"] != "none"
+    if not moving and not with_tf:
+        return motion, buffer
+    feed = {"/tf_static": lambda m: buffer.add(m), "/tf": motion.add_tf}  # add_tf: into `buffer`, dynamic
+    if moving and motion.odometry is not None:
         feed[motion.odometry.topic] = motion.add_odometry
     conns = [
         c
@@ -457,7 +462,7 @@ def _bag_motion(reader: Any, values: dict, remapper: Any, log: Callable[[str], N
                 bad[conn.topic] += 1
     if bad:
         log("ignored unusable motion messages: " + "; ".join(f"{t}: {n}" for t, n in sorted(bad.items())))
-    return motion
+    return motion, buffer
 
 
 class Replayer:
@@ -603,32 +608,16 @@ class Replayer:
             )
         return topic
 
-    def path_frames(self, reader: Any) -> Any:
-        """pois.mode path: a TransformBuffer of the bag's whole /tf_static and /tf (read before the
-        sets, as the ego motion's), where each path is moved to base_frame at its set's stamp."""
-        from ..transforms import TransformBuffer
-
-        buffer = TransformBuffer(cache_s=None)
-        conns = [c for c in reader.connections if c.topic in ("/tf_static", "/tf") and c.msgcount > 0]
-        bad = 0
-        for conn, _, raw in reader.messages(connections=conns) if conns else ():
-            try:
-                buffer.add(reader.deserialize(raw, conn.msgtype), static=conn.topic == "/tf_static")
-            except ValueError:  # TransformError: ignored, as the node does
-                bad += 1
-        if bad:
-            self.log(f"pois.mode path: ignored {bad} unusable /tf or /tf_static message(s)")
-        return buffer
-
     def path_pois(self, anchor_ns: int) -> Any:
         """pois.mode path: the set's corridor, as the node's `_path_pois` (the previous corridor
         when the newest path cannot be used, None before the first); each reason logged once."""
+        from ..ego_motion import max_gap
         from ..path_query import path_defaults
 
         values, base, ns = self.values, self.base_frame, self.pipeline.motion.extrapolation_ns
 
         def to_base(frame: str, at: int) -> Any:
-            return np.eye(4) if frame == base else self.tf.lookup(base, frame, at, ns, 2 * ns if ns > 0 else None)
+            return np.eye(4) if frame == base else self.tf.lookup(base, frame, at, ns, max_gap(ns))
 
         corridor, why = self.path.points(
             anchor_ns, to_base, path_defaults(values), float(values["path.max_age"]), int(values["pois.max_points"])
@@ -663,7 +652,7 @@ class Replayer:
             assembly.camera_frames(values, extrinsics)
         except assembly.ConfigError as exc:
             raise ReplayError(f"calibration {calib_from}: {exc}") from None
-        motion = _bag_motion(reader, values, self.remapper, self.log)
+        motion, frames = _bag_motion(reader, values, self.remapper, self.log, with_tf=self.path_topic is not None)
         torch.set_num_threads(int(values["model.threads"]))
         opts = self.options
         chosen = {"model.checkpoint": opts.checkpoint, "model.runtime": opts.runtime, "model.onnx": opts.onnx}
@@ -680,7 +669,7 @@ class Replayer:
         if self.path_topic is not None:
             from ..path_pois import PathFollower
 
-            self.path, self.tf, self.path_logged = PathFollower(), self.path_frames(reader), set()
+            self.path, self.tf, self.path_logged = PathFollower(), frames, set()
         order = " else ".join(src.label for src in motion.sources) or "none"
         self.log(
             f"model runtime {self.stats.runtime}; calibration {calib_from}; "
