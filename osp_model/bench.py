@@ -794,7 +794,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, help="timing repeats (default 5, quick 3)")
     p.add_argument("--checkpoint", help="checkpoint for the tables that need a trained model")
     p.add_argument("--data", help="data root for the tables that score mIoU")
-    p.add_argument("--out", default="docs/benchmarks.md", help="markdown output ('' to skip)")
+    p.add_argument(
+        "--out",
+        help="markdown output ('' to skip; default docs/benchmarks.md when every table runs, none for a "
+        "--tables subset, which would otherwise replace the full file with a part of it)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -818,7 +822,10 @@ def run(args: argparse.Namespace) -> int:
         md = table.markdown()
         print(md, flush=True)
         parts.append(md)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text("# osp benchmarks\n\n" + "\n".join(parts))
+    out = args.out if args.out is not None else ("docs/benchmarks.md" if set(names) == set(TABLES) else "")
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text("# osp benchmarks\n\n" + "\n".join(parts))
+    elif args.out is None:
+        print("osp bench: a subset of the tables: markdown on stdout only (--out FILE to write it)")
     return 0

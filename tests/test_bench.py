@@ -41,6 +41,20 @@ def test_unknown_tables_and_a_missing_gpu_are_refused(monkeypatch, capsys, tmp_p
     assert not (tmp_path / "b.md").exists()
 
 
+def test_a_subset_of_tables_never_replaces_the_full_file(monkeypatch, capsys, tmp_path: Path) -> None:
+    fake = {n: (lambda ctx, n=n: bench.Table(f"{n}. Fake", ["x"], rows=[[n]])) for n in ("1", "2")}
+    monkeypatch.setattr(bench, "TABLES", fake)
+    monkeypatch.chdir(tmp_path)
+    full = tmp_path / "docs" / "benchmarks.md"
+    assert bench.run(_args(tables="1")) == 0
+    assert not full.exists() and "markdown on stdout only" in capsys.readouterr().out
+    assert bench.run(_args(tables="2", out=str(tmp_path / "two.md"))) == 0
+    assert "### 2. Fake" in (tmp_path / "two.md").read_text() and not full.exists()
+    assert bench.run(_args(tables="1,2")) == 0
+    text = full.read_text()
+    assert "### 1. Fake" in text and "### 2. Fake" in text
+
+
 def test_gated_table_agrees_with_osp_eval_on_the_same_frame(tmp_path: Path) -> None:
     generate_split(tmp_path, "val", num_scenes=1, seed=1, scale=0.18, frames_per_scene=1, keyframes_only=True)
     ctx = bench.BenchContext(torch.device("cpu"), quick=False, repeats=1, data=str(tmp_path))
