@@ -43,7 +43,7 @@
       max_extrapolation: 0.1                       # s past a source's newest sample: beyond, it is stale
       wait: 0.05                                   # s (node clock) a set waits for motion to reach its last image
     model:
-      checkpoint: ""                               # "" = the shipped model
+      checkpoint: ""                               # "" = the shipped model for the rig
       device: cpu                                  # cpu | cuda
       threads: 2
       backbone_runtime: auto                       # auto (bf16 where native, else channels_last) | fp32 | channels_last | bf16

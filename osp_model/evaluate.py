@@ -29,7 +29,7 @@ from .pois import grid_centers, grid_shape
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="osp checkpoint (default: the shipped model)")
+    p.add_argument("--checkpoint", help="osp checkpoint (default: the shipped model for the data's rig)")
     p.add_argument("--data", required=True, help="data root")
     p.add_argument("--info", default="infos_val.json", help="info file of the split to score")
     p.add_argument("--train-info", help="training split info file: enables the trivial baselines")
@@ -213,21 +213,34 @@ def _load(args: argparse.Namespace, ckpt) -> tuple:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .data.occ3d import Occ3DDataset
-    from .shipped import default_checkpoint
+    from .data.occ3d import Occ3DDataset, data_rigs
+    from .rig import rig_mismatch
+    from .shipped import shipped_for
 
     if args.plugin:
         from .plugin_eval import run as run_plugin
 
         return run_plugin(args)
 
-    ckpt = args.checkpoint or default_checkpoint()
+    info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
+    try:
+        rigs = data_rigs(info)
+    except (OSError, ValueError) as exc:
+        print(f"osp eval: {exc}", file=sys.stderr)
+        return 2
+    # Without --checkpoint, the shipped model for the data's rig (nuScenes' six, or any rig).
+    ckpt = args.checkpoint or shipped_for(rigs[0] if len(rigs) == 1 else ())
     try:
         model, runtime = _load(args, ckpt)
     except (CheckpointError, ValueError, RuntimeError) as exc:
         print(f"osp eval: {exc}", file=sys.stderr)
         return 2
-    info = args.info if os.path.isabs(args.info) else os.path.join(args.data, args.info)
+    trained = getattr(model, "trained_cameras", None)
+    for rig in rigs:  # a model for one rig scored on another would be a wrong number, not an error
+        mismatch = rig_mismatch(trained, rig)
+        if mismatch:
+            print(f"osp eval: {ckpt}: {mismatch}", file=sys.stderr)
+            return 2
     ds = Occ3DDataset(args.data, info, model.cfg, train=False)
     baselines = None
     if args.train_info:

@@ -382,7 +382,10 @@ def read_sidecar(out_dir: str | os.PathLike) -> dict[str, Any]:
 
 def add_arguments(p) -> None:
     """`osp export-onnx`'s arguments."""
-    p.add_argument("checkpoint", help="osp checkpoint (.pt); 'shipped' = the shipped model")
+    p.add_argument(
+        "checkpoint",
+        help="osp checkpoint (.pt); 'shipped' = the shipped nuScenes-rig model, 'shipped-anyrig' = the any-rig one",
+    )
     p.add_argument("--out", required=True, help="directory for backbone.onnx, decoder.onnx and osp_onnx.json")
     p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (>= 17; default {OPSET})")
 
@@ -393,12 +396,13 @@ def run(args) -> int:
     import sys
 
     from .checkpoint import CheckpointError, load_model
-    from .shipped import default_checkpoint
+    from .shipped import anyrig_checkpoint, default_checkpoint
 
     if importlib.util.find_spec("onnx") is None:
         print("osp export-onnx: needs the onnx package: pip install '.[onnx]' (or `make onnx`)", file=sys.stderr)
         return 2
-    path = default_checkpoint() if args.checkpoint == "shipped" else args.checkpoint
+    shipped = {"shipped": default_checkpoint, "shipped-anyrig": anyrig_checkpoint}
+    path = shipped[args.checkpoint]() if args.checkpoint in shipped else args.checkpoint
     try:
         model, _ = load_model(path)
         side = export_onnx(model, args.out, args.opset)

@@ -198,12 +198,42 @@ def set_train_mode(module: torch.nn.Module, model: OSP, frozen_backbone: bool) -
         model.backbone.eval()
 
 
-def init_from(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
-    """Load a state dict that may lack parameters the model adds; returns their names.
+SLOT_EMBEDS = "decoder.cams_embeds"
+
+
+def slots_to_geometry(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> str:
+    """Warm-start a model without camera slot embeddings from one with them (the shipped model to
+    a rig-agnostic one): drop the slot vectors from `state` and start the model's geometry
+    embedding at their mean (its last layer zero, its bias the mean), so that on the first step
+    every camera gets the vector an average camera of the old rig had, not a random one.
+    Returns what was done ('' when nothing was)."""
+    decoder = getattr(model, "decoder", None)
+    if SLOT_EMBEDS not in state or getattr(decoder, "cams_embeds", True) is not None:
+        return ""
+    slots = state.pop(SLOT_EMBEDS).float()
+    geometry = getattr(decoder, "camera_geometry", None)
+    if geometry is None:
+        return f"dropped the {slots.shape[0]} camera slot embeddings (the model has none)"
+    last = geometry.mlp[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(slots.mean(0))
+    return (
+        f"dropped the {slots.shape[0]} camera slot embeddings; the camera geometry embedding starts at "
+        "their mean (last layer zero)"
+    )
+
+
+def init_from(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> tuple[list[str], str]:
+    """Load a state dict that may lack parameters the model adds; returns their names and what
+    `slots_to_geometry` did ('' when nothing).
 
     Anything else that does not fit (a key the model lacks, a shape that differs) is an error:
-    a warm start from a different network would silently train from noise.
+    a warm start from a different network would silently train from noise. The one exception is
+    the camera slot embeddings of a model for one rig, which `slots_to_geometry` handles.
     """
+    state = dict(state)
+    note = slots_to_geometry(model, state)
     own = model.state_dict()
     extra = sorted(set(state) - set(own))
     shapes = sorted(k for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape))
@@ -212,7 +242,10 @@ def init_from(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[st
             f"osp train: --init does not fit the preset: unknown keys {extra[:5]}, other shapes {shapes[:5]}"
         )
     result = model.load_state_dict(state, strict=False)
-    return list(result.missing_keys)
+    missing = list(result.missing_keys)
+    if note:  # the geometry embedding's start was chosen, not left at its initialisation
+        missing = [k for k in missing if not k.startswith("decoder.camera_geometry.")]
+    return missing, note
 
 
 def batch_to_device(batch: dict, device: torch.device, image_size: tuple[int, int]):
@@ -333,7 +366,9 @@ class Trainer:
         """Weights (init, backbone, resume), optimiser and DDP; False on a bad --backbone-from."""
         args, model, cfg = self.args, self.model, self.cfg
         if args.init and not self.state:
-            added = init_from(model, read_checkpoint(args.init)["model"])
+            added, note = init_from(model, read_checkpoint(args.init)["model"])
+            if note and self.rank == 0:
+                print(f"osp train: --init: {note}", file=sys.stderr)
             if added and self.rank == 0:
                 print(
                     f"osp train: --init has no {', '.join(added)}: they start from their initialisation",

@@ -13,7 +13,7 @@ and logging around these pieces.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import yaml
@@ -279,15 +279,20 @@ def build_pipeline(
     )
 
 
-def load_checkpoint(checkpoint: str, device: str = "cpu", backbone_runtime: str = "fp32") -> tuple[Any, str]:
+def load_checkpoint(
+    checkpoint: str,
+    device: str = "cpu",
+    backbone_runtime: str = "fp32",
+    cameras: Sequence[str] | None = None,
+) -> tuple[Any, str]:
     """(model in eval mode on `device`, its backbone on `backbone_runtime`, the path used);
-    '' = the shipped model. ConfigError."""
+    '' = the shipped model for the rig of `cameras` (osp_model.shipped.shipped_for). ConfigError."""
     import torch
 
     from osp_model.checkpoint import CheckpointError, load_model
-    from osp_model.shipped import default_checkpoint
+    from osp_model.shipped import shipped_for
 
-    path = checkpoint or str(default_checkpoint())
+    path = checkpoint or str(shipped_for(cameras))
     if device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("model.device is cuda but torch sees no CUDA device")
     try:
@@ -306,11 +311,11 @@ def load_model(values: Mapping[str, Any], device: str = "cpu") -> tuple[Any, str
     which must be for the values' cameras. ConfigError naming what is wrong."""
     runtime = str(values["model.runtime"])
     if runtime == "torch":
-        model, path = load_checkpoint(values["model.checkpoint"], device, values["model.backbone_runtime"])
-        mismatch = rig_mismatch(model.trained_cameras, [str(c) for c in values["cameras"]])
+        cameras = [str(c) for c in values["cameras"]]
+        model, path = load_checkpoint(values["model.checkpoint"], device, values["model.backbone_runtime"], cameras)
+        mismatch = rig_mismatch(model.trained_cameras, cameras)
         if mismatch:  # at configure, naming count, names or order: never a wrong answer later
-            shipped = "" if values["model.checkpoint"] else " (the shipped model, trained on nuScenes' rig)"
-            raise ConfigError(f"model.checkpoint {path}{shipped}: {mismatch}")
+            raise ConfigError(f"model.checkpoint {path}: {mismatch}")
         return model, f"torch on {device}, model {model.cfg.name} from {path}, backbone {model.backbone_runtime}"
     from osp_model.onnx_runtime import OnnxModel
 

@@ -12,7 +12,8 @@ Semantics worth knowing:
 - `min_confidence`: published points below it are dropped (0.0 keeps all).
 - `calibration_file` '' = none for auto (it waits for /tf_static), the installed
   config/calibration_nuscenes.yaml for extrinsics_source yaml;
-  `model.checkpoint` '' = the shipped model (osp_model.shipped).
+  `model.checkpoint` '' = the shipped model for the rig (osp_model.shipped.shipped_for: the
+  nuScenes model for nuScenes' six cameras in their order, the any-rig model otherwise).
 - `base_frame` must be the calibration's base frame (yaml) or the TF frame the cameras'
   frames are looked up in (tf); the model predicts in it. The cloud is published in
   `output_frame` ('' = base_frame) and queries are answered in their own frame, both through TF.
@@ -248,7 +249,13 @@ PARAMS: tuple[ParamSpec, ...] = (
         True,
         range=(0.0, 5.0),
     ),
-    ParamSpec("model.checkpoint", "", "osp checkpoint (.pt); '' = the shipped model.", True),
+    ParamSpec(
+        "model.checkpoint",
+        "",
+        "osp checkpoint (.pt); '' = the shipped model for the rig: nuScenes' for its six cameras, else the any-rig "
+        "one.",
+        True,
+    ),
     ParamSpec("model.device", "cpu", "Torch device for the model: cpu or cuda.", True, choices=("cpu", "cuda")),
     ParamSpec("model.threads", 2, "Torch intra-op threads (CPU).", True, range=(1, 256)),
     ParamSpec(

@@ -20,11 +20,12 @@ import torch
 from PIL import Image
 from sensor_msgs.msg import PointCloud2
 
-from msg_fixtures import ROBOT4_SMALL, ROBOT4_SMALL_CALIBRATION
+from msg_fixtures import DRIVE_SMALL, ROBOT4_SMALL, ROBOT4_SMALL_CALIBRATION
 from osp_model.checkpoint import CheckpointError, load_model, save_checkpoint
 from osp_model.config import get_preset
 from osp_model.model import OSP
 from osp_model.rig import CAMERA_NAMES, load_rig, model_cameras, random_rig, rig_mismatch
+from osp_model.shipped import anyrig_checkpoint, default_checkpoint, shipped_for
 from osp_model.viz import BACKGROUND
 from osp_ros import assembly
 from osp_ros.assembly import ConfigError
@@ -32,6 +33,7 @@ from osp_ros.bag_io import open_reader
 from osp_ros.cli import main as osp_main
 from osp_ros.conversions import cloud_to_points, stamp_to_ns
 from osp_ros.params import DEFAULTS
+from osp_ros.tools.render import bag_cameras
 from osp_ros.topics import nuscenes_image_topic, nuscenes_info_topic, preset_remaps, remap_args
 
 from helpers.bags import clouds_by_stamp, write_params
@@ -93,8 +95,16 @@ def test_a_checkpoint_names_its_cameras_and_older_ones_are_nuscenes(tmp_path: Pa
 
 
 def test_the_node_configuration_refuses_another_rig_and_takes_its_own(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="model.checkpoint .*shipped.*: the model was trained for 6 cameras"):
-        assembly.load_model(_values("", ROBOT))  # the shipped model is nuScenes' six
+    # model.checkpoint '': the shipped model for the rig, nuScenes' for its six, else the any-rig one
+    assert shipped_for(None) == shipped_for(list(CAMERA_NAMES)) == default_checkpoint()
+    assert shipped_for(CAMERA_NAMES[1:] + CAMERA_NAMES[:1]) == shipped_for([]) == anyrig_checkpoint()
+    nuscenes, line = assembly.load_model(_values("", CAMERA_NAMES))
+    assert nuscenes.trained_cameras == CAMERA_NAMES and str(default_checkpoint()) in line
+    for cameras in (ROBOT, CAMERA_NAMES[::-1], CAMERA_NAMES[:5]):
+        model, line = assembly.load_model(_values("", cameras))
+        assert model.trained_cameras is None and model.cfg.camera_geometry and str(anyrig_checkpoint()) in line
+    with pytest.raises(ConfigError, match="tiny_synthetic.pt: the model was trained for 6 cameras"):
+        assembly.load_model(_values(default_checkpoint(), ROBOT))  # named, the nuScenes model stays nuScenes'
     robot = _checkpoint(tmp_path / "robot.pt", ROBOT)
     assert assembly.load_model(_values(robot, ROBOT))[0].trained_cameras == ROBOT
     with pytest.raises(ConfigError, match="the model's camera order is"):
@@ -107,7 +117,8 @@ def test_the_node_configuration_refuses_another_rig_and_takes_its_own(tmp_path: 
 
 
 def test_the_node_process_exits_with_the_mismatch_before_it_subscribes() -> None:
-    cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "-p", f"cameras:={list(ROBOT)}"]
+    cmd = [sys.executable, "-m", "osp_ros.occupancy_node", "--ros-args", "-p", f"cameras:={list(ROBOT)}",
+           "-p", f"model.checkpoint:={default_checkpoint()}"]  # fmt: skip
     proc = subprocess.run(cmd, env=ros_env(random_domain(171, 200)), cwd=REPO, capture_output=True, text=True,
                           timeout=scaled(120))  # fmt: skip
     assert proc.returncode == 1, proc.stderr[-3000:]
@@ -261,3 +272,13 @@ def test_render_draws_the_robots_four_cameras_by_name(robot, tmp_path) -> None:
     # the ground near each camera: four views, no camera twice (the old layout drew CAM_FRONT twice)
     assert min(np.abs(a.astype(int) - b).mean() for i, a in enumerate(tiles) for b in tiles[i + 1 :]) > 1.0
     assert (grid[240:, 320:] == BACKGROUND).all()
+    # without --cameras: the bag's own CameraInfo topics, in the bag's order, the same picture
+    with redirect_stdout(io.StringIO()), redirect_stderr(io.StringIO()) as err:
+        assert osp_main(["render", str(tmp / "replayed"), "--out", str(tmp_path / "auto")]) == 0, err.getvalue()
+    assert np.array_equal(np.asarray(Image.open(tmp_path / "auto" / "render_cameras.png").convert("RGB")), grid)
+    for bag, cameras in ((tmp / "replayed", ROBOT), (DRIVE_SMALL, CAMERA_NAMES)):
+        reader = open_reader(bag)
+        try:
+            assert bag_cameras(reader) == cameras
+        finally:
+            reader.close()

@@ -142,3 +142,32 @@ def test_osp_train_on_random_rigs_with_geometry_embeddings(tmp_path) -> None:
     untrained = OSP(model.cfg).decoder.camera_geometry.state_dict()
     learned = model.decoder.camera_geometry.state_dict()
     assert any(not torch.equal(learned[k], untrained[k]) for k in learned)  # it trained
+
+
+def test_a_warm_start_from_slot_embeddings_gives_every_camera_their_mean(tmp_path) -> None:
+    from osp_model.train import init_from
+
+    torch.manual_seed(0)
+    slot_model = OSP(tiny(camera_embeds=True))
+    state = slot_model.state_dict()
+    model = OSP(tiny(camera_geometry=True))
+    missing, note = init_from(model, state)
+    assert missing == [] and "dropped the 6 camera slot embeddings" in note
+    assert "decoder.cams_embeds" in state  # the caller's dict is left whole
+    cams = rig_cameras(model.cfg, REPO / "config" / "calibration_robot4.yaml")
+    with torch.no_grad():
+        per_camera = model.decoder.camera_geometry(camera_geometry_features(cams))
+    mean = slot_model.decoder.cams_embeds.detach().mean(0)
+    torch.testing.assert_close(per_camera, mean.expand(4, -1), rtol=0, atol=1e-6)
+    for key, value in model.state_dict().items():  # everything else is the slot model's
+        if not key.startswith("decoder.camera_geometry."):
+            assert torch.equal(value, state[key]), key
+    # a model with neither embedding drops them and says so; a key of another network is refused
+    _, note = init_from(OSP(tiny()), state)
+    assert note == "dropped the 6 camera slot embeddings (the model has none)"
+    with pytest.raises(SystemExit, match="unknown keys \\['decoder.extra'\\]"):
+        init_from(OSP(tiny(camera_geometry=True)), {**state, "decoder.extra": torch.zeros(1)})
+    # a slot model warm-started from a slot model keeps its slots: nothing is dropped
+    same = OSP(tiny(camera_embeds=True))
+    assert init_from(same, state) == ([], "")
+    assert torch.equal(same.decoder.cams_embeds, slot_model.decoder.cams_embeds)

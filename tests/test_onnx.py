@@ -130,6 +130,10 @@ def test_export_command_refuses_a_missing_checkpoint_and_a_low_opset(tmp_path, c
     assert "osp export-onnx: checkpoint not found" in capsys.readouterr().err
     assert osp_main(["export-onnx", "shipped", "--out", str(tmp_path / "o"), "--opset", "16"]) == 2
     assert "opset must be >= 17" in capsys.readouterr().err
+    # the any-rig model by its short name: an export for any rig (no cameras named)
+    assert osp_main(["export-onnx", "shipped-anyrig", "--out", str(tmp_path / "any")]) == 0
+    side = json.loads((tmp_path / "any" / "osp_onnx.json").read_text())
+    assert side["cameras"] is None and side["config"]["camera_geometry"] is True
 
 
 def test_op_check_names_what_tensorrt_would_refuse(tmp_path) -> None:

@@ -106,6 +106,29 @@ BAD_RIGS = {
 }
 
 
+def test_the_example_rigs_the_any_rig_model_is_scored_on(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_eval_rigs", REPO / "scripts" / "make_eval_rigs.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(tmp_path)  # the committed files are the script's output, byte for byte
+    for name in ("calibration_car8.yaml", "calibration_car5_pitched.yaml"):
+        assert (tmp_path / name).read_text() == (REPO / "config" / name).read_text()
+    car8, car5 = (
+        load_rig(REPO / "config" / "calibration_car8.yaml"),
+        load_rig(REPO / "config" / "calibration_car5_pitched.yaml"),
+    )
+    assert len(car8) == 8 and len(car5) == 5
+    np.testing.assert_allclose(np.degrees(car8.yaws()) % 360, np.arange(8) * 45.0, atol=1e-6)
+    np.testing.assert_allclose(_fov_deg(car8), 70.0, atol=0.01)
+    np.testing.assert_allclose(_fov_deg(car5), 90.0, atol=0.01)
+    # optical axes (camera z in ego): level but one, which looks 20 degrees below the horizon
+    down = np.degrees(np.arcsin(-car5.cam2ego[:, 2, 2]))
+    np.testing.assert_allclose(down, [0.0, 20.0, 0.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(np.degrees(np.arcsin(-car8.cam2ego[:, 2, 2])), 0.0, atol=1e-6)
+
+
 @pytest.mark.parametrize("case", sorted(BAD_RIGS))
 def test_bad_rig_files_are_refused_with_the_reason(tmp_path, case):
     edit, reason = BAD_RIGS[case]
@@ -346,6 +369,17 @@ def test_world_through_a_rig_file(tmp_path, robot):
         written = z["mask_camera"].astype(bool)
     scene = make_scene(scene_seed(0, "f", 0), 1)
     assert np.array_equal(written, ground_truth(scene, 0, rig=robot).mask_camera)  # exact: same code, same process
+    # osp eval scores it with the shipped model for any rig, and refuses the nuScenes one by name
+    from osp_model.shipped import anyrig_checkpoint, default_checkpoint
+
+    ev = ["eval", "--data", str(tmp_path), "--info", "infos_f.json", "--json", str(tmp_path / "ev.json")]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main(ev) == 0, err.getvalue()
+    scored = json.loads((tmp_path / "ev.json").read_text())
+    assert scored["checkpoint"] == str(anyrig_checkpoint()) and scored["frames"] == 1
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+        assert main([*ev, "--checkpoint", str(default_checkpoint())]) == 2
+    assert "the model was trained for 6 cameras" in err.getvalue() and "the rig has 4" in err.getvalue()
 
 
 @pytest.mark.slow

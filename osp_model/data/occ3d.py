@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,21 @@ def load_infos(path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"{p}: expected a dict with an 'infos' list or a list of infos")
     data.setdefault("metadata", {})
     return data
+
+
+def info_cameras(info: Mapping[str, Any]) -> tuple[str, ...]:
+    """A sample's cameras in the order a data set stacks them by default: nuScenes' six when
+    it has them all, else its own `cams` in the order its info lists them."""
+    cams = info.get("cams", {})
+    return CAMERA_NAMES if all(c in cams for c in CAMERA_NAMES) else tuple(cams)
+
+
+def data_rigs(info_file: str | os.PathLike) -> list[tuple[str, ...]]:
+    """The distinct camera lists (`info_cameras`) of an info file's samples, in first-seen order."""
+    seen: dict[tuple[str, ...], None] = {}
+    for info in load_infos(info_file)["infos"]:
+        seen.setdefault(info_cameras(info), None)
+    return list(seen)
 
 
 class Occ3DDataset(Dataset):
@@ -198,8 +213,7 @@ class Occ3DDataset(Dataset):
         """The cameras of sample `index`, in the order its item stacks them."""
         if self.cameras is not None:
             return self.cameras
-        cams = self.infos[index].get("cams", {})
-        return CAMERA_NAMES if all(c in cams for c in CAMERA_NAMES) else tuple(cams)
+        return info_cameras(self.infos[index])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         info = self.infos[index]

@@ -47,7 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="calibration YAML (default: the bag's /tf_static, else the file beside the bag)",
     )
     p.add_argument(
-        "--cameras", default="CAM_FRONT,CAM_FRONT_RIGHT,CAM_FRONT_LEFT,CAM_BACK,CAM_BACK_LEFT,CAM_BACK_RIGHT"
+        "--cameras",
+        help="cameras to draw, comma-separated, in this order (default: the bag's CameraInfo topics, "
+        "nuScenes' order for its six)",
     )
     p.add_argument(
         "--path",
@@ -74,6 +76,19 @@ def _bag_resolver(reader: Any, values: dict) -> tuple[Any, Any]:
 
     remapper = input_remapper(reader, values, "auto", [])
     return remapper.resolve, remapper.expand
+
+
+def bag_cameras(reader: Any) -> tuple[str, ...]:
+    """The cameras of a bag: the token before `camera_info` of each CameraInfo topic, in the
+    order the bag lists them (nuScenes' order when they are its six cameras)."""
+    from osp_model.rig import CAMERA_NAMES
+
+    names: dict[str, None] = {}
+    for conn in reader.connections:
+        parts = conn.topic.strip("/").split("/")
+        if conn.msgtype.endswith("CameraInfo") and len(parts) >= 2:
+            names.setdefault(parts[-2], None)
+    return CAMERA_NAMES if set(names) == set(CAMERA_NAMES) else tuple(names)
 
 
 def _messages(reader: Any, topic: str) -> list[tuple[int, Any]]:
@@ -196,7 +211,6 @@ def render_bag(
     """Write the pictures (`write_maps`, and the cameras) for one stamp of a bag; returns what
     was drawn."""
     from osp_model.geometry import scale_intrinsics
-    from osp_model.rig import CAMERA_NAMES
     from osp_model.viz import overlay_points
 
     from ..bag_io import GT_MASK_TOPIC, GT_TOPIC, gt_grid, open_reader
@@ -205,11 +219,11 @@ def render_bag(
     from ..params import DEFAULTS
     from ..topics import camera_topics
 
-    cameras = tuple(cameras or CAMERA_NAMES)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     reader = open_reader(bag)
     try:
+        cameras = tuple(cameras or bag_cameras(reader))
         clouds = dict(_messages(reader, topic))
         if not clouds:
             raise ValueError(f"{bag} has no messages on {topic}")
@@ -266,18 +280,25 @@ def render_dataset_frame(
 
     from osp_model.checkpoint import load_model
     from osp_model.classes import FREE
-    from osp_model.data.occ3d import Occ3DDataset
+    from osp_model.data.occ3d import Occ3DDataset, info_cameras, load_infos
     from osp_model.geometry import Cameras
     from osp_model.pois import grid_centers
     from osp_model.preprocess import denormalize
-    from osp_model.rig import CAMERA_NAMES
-    from osp_model.shipped import default_checkpoint
+    from osp_model.rig import rig_mismatch
+    from osp_model.shipped import shipped_for
     from osp_model.viz import overlay_points
 
-    model, _ = load_model(checkpoint or default_checkpoint())
+    info_path = info if Path(info).is_absolute() or Path(info).exists() else Path(data) / info
+    samples = load_infos(info_path)["infos"]
+    if not 0 <= index < len(samples):
+        raise ValueError(f"--index {index} outside the {len(samples)} samples of {info}")
+    cameras = info_cameras(samples[index])
+    path = checkpoint or shipped_for(cameras)
+    model, _ = load_model(path)
+    mismatch = rig_mismatch(model.trained_cameras, cameras)
+    if mismatch:
+        raise ValueError(f"{path}: {mismatch}")
     ds = Occ3DDataset(data, info, model.cfg, train=False)
-    if not 0 <= index < len(ds):
-        raise ValueError(f"--index {index} outside the {len(ds)} samples of {info}")
     item = ds[index]
     sem = item["semantics"].numpy()
     mask = item["mask_camera"].numpy()
@@ -296,7 +317,7 @@ def render_dataset_frame(
     cam_path = out / f"{prefix}_cameras.png"
     overlay_points(
         list(denormalize(item["images"], model.cfg)),
-        list(CAMERA_NAMES),
+        list(cameras),
         xyz[occ],
         labels[occ],
         item["intrinsics"].numpy(),
@@ -327,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
             args.topic,
             args.stamp,
             args.calibration,
-            tuple(c for c in args.cameras.split(",") if c),
+            tuple(c for c in (args.cameras or "").split(",") if c) or None,
             corridor=(args.path, args.half_width) if args.path is not None else None,
         )
     except (ValueError, OSError, RuntimeError, KeyError) as exc:  # CheckpointError is a RuntimeError
