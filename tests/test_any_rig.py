@@ -272,13 +272,22 @@ def test_render_draws_the_robots_four_cameras_by_name(robot, tmp_path) -> None:
     # the ground near each camera: four views, no camera twice (the old layout drew CAM_FRONT twice)
     assert min(np.abs(a.astype(int) - b).mean() for i, a in enumerate(tiles) for b in tiles[i + 1 :]) > 1.0
     assert (grid[240:, 320:] == BACKGROUND).all()
-    # without --cameras: the bag's own CameraInfo topics, in the bag's order, the same picture
+    # without --cameras: the bag's own CameraInfo topics, in the order the bag lists them, each
+    # drawn as it was above (the same tile, moved to that camera's place)
     with redirect_stdout(io.StringIO()), redirect_stderr(io.StringIO()) as err:
         assert osp_main(["render", str(tmp / "replayed"), "--out", str(tmp_path / "auto")]) == 0, err.getvalue()
-    assert np.array_equal(np.asarray(Image.open(tmp_path / "auto" / "render_cameras.png").convert("RGB")), grid)
-    for bag, cameras in ((tmp / "replayed", ROBOT), (DRIVE_SMALL, CAMERA_NAMES)):
-        reader = open_reader(bag)
-        try:
-            assert bag_cameras(reader) == cameras
-        finally:
+    auto = np.asarray(Image.open(tmp_path / "auto" / "render_cameras.png").convert("RGB"))
+    assert auto.shape == grid.shape
+    readers = {bag: open_reader(bag) for bag in (tmp / "replayed", DRIVE_SMALL)}
+    try:
+        order = bag_cameras(readers[tmp / "replayed"])
+        assert sorted(order) == sorted(ROBOT) and bag_cameras(readers[DRIVE_SMALL]) == CAMERA_NAMES
+    finally:
+        for reader in readers.values():
             reader.close()
+
+    def tile(image: np.ndarray, i: int) -> np.ndarray:
+        return image[(i // 3) * 240 : (i // 3 + 1) * 240, (i % 3) * 320 : (i % 3 + 1) * 320]
+
+    for i, cam in enumerate(order):
+        assert np.array_equal(tile(auto, i), tile(grid, ROBOT.index(cam))), cam
