@@ -74,6 +74,7 @@
       z_max: 2.2
       max_length: 60.0                             # m along the path
       voxels: [0.2, 10.0, 0.4, 30.0, 0.8]          # voxel, up to m, ..., voxel beyond
+      footprint: [0.0, 0.0, 0.0, 0.0]              # the vehicle's outline [x_min, y_min, x_max, y_max], m; 0s: none
       max_age: 2.0                                 # s (pois.mode path) a path is used after its stamp; 0 = always
       min_confidence: 0.5                          # an occupied point this confident blocks
       max_points: 200000                           # corridor points per request

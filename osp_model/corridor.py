@@ -159,6 +159,21 @@ def corridor_points(
     return Corridor(points, arc[rows].astype(np.float32), lat.astype(np.float32), v.astype(np.float32), length)
 
 
+def without_footprint(corridor: Corridor, box: Sequence[float] | None) -> Corridor:
+    """The corridor less its points inside the vehicle's own outline `box` [x_min, y_min, x_max,
+    y_max] (the corridor's frame, ground plane; None keeps all): no camera sees inside the
+    vehicle, so what the model says there means nothing to a planner. ValueError when no point
+    is left."""
+    if box is None:
+        return corridor
+    x0, y0, x1, y1 = (float(v) for v in box)
+    p = corridor.points
+    keep = ~((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1))
+    if not keep.any():
+        raise ValueError(f"the whole corridor lies inside the vehicle's footprint {[x0, y0, x1, y1]}")
+    return Corridor(p[keep], corridor.arc[keep], corridor.lateral[keep], corridor.voxel[keep], corridor.length)
+
+
 def first_blocked(
     corridor: Corridor,
     labels: np.ndarray,
@@ -183,3 +198,69 @@ def first_blocked(
     best = int(nearest[np.argmax(confidence[nearest])])
     start = float(corridor.arc[best]) - float(corridor.voxel[best]) / 2
     return Blocked(True, start, int(labels[best]), float(confidence[best]), best)
+
+
+def labels_at(
+    points: np.ndarray,
+    semantics: np.ndarray,
+    mask_camera: np.ndarray,
+    scene_range: Sequence[float],
+    voxel_size: float,
+) -> np.ndarray:
+    """Ground-truth labels (P,) of an Occ3D volume at points, each its voxel's label: a free
+    voxel no camera sees, and a point outside the grid, are IGNORE_INDEX (unknown, so never
+    blocking); an occupied voxel blocks seen or not, as it does for the vehicle."""
+    lo = np.asarray(scene_range[:3], np.float64)
+    idx = np.floor((np.asarray(points, np.float64) - lo) / voxel_size).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < np.asarray(semantics.shape)), axis=1)
+    out = np.full(len(idx), IGNORE_INDEX, np.int64)
+    i = tuple(idx[inside].T)
+    sem = semantics[i].astype(np.int64)
+    out[inside] = np.where(mask_camera[i].astype(bool) | (sem != FREE), sem, IGNORE_INDEX)
+    return out
+
+
+class CorridorScore:
+    """How well a model finds the first obstacle along corridors, against the ground truth.
+
+    Per corridor, with a tolerance of one voxel (the larger of the corridor's voxel at the true
+    obstacle and the ground truth's own voxel): *found* (blocked within the tolerance of the true
+    near face), *early* (blocked before it: a phantom obstacle or a dilated one, the planner
+    brakes for nothing), *late* (blocked past it, or free: the planner drives into it), and on
+    corridors free in truth, *free* or *phantom*."""
+
+    def __init__(self, grid_voxel: float = 0.4) -> None:
+        self.grid_voxel = float(grid_voxel)
+        self.rows: list[dict] = []
+
+    def update(self, corridor: Corridor, truth: Blocked, pred: Blocked) -> dict:
+        """Score one corridor; returns its row (also kept for the summary)."""
+        row: dict = {"truth_arc": round(truth.arc, 3) if truth.blocked else None,
+                     "pred_arc": round(pred.arc, 3) if pred.blocked else None,
+                     "truth_label": truth.label, "pred_label": pred.label}  # fmt: skip
+        if truth.blocked:
+            tol = max(self.grid_voxel, float(corridor.voxel[truth.index]))
+            err = round(pred.arc - truth.arc, 3) if pred.blocked else None
+            row["error"] = err
+            row["outcome"] = "found" if err is not None and abs(err) <= tol + 1e-6 else (
+                "early" if err is not None and err < 0 else "late")  # fmt: skip
+            row["right_class"] = bool(pred.blocked and pred.label == truth.label)
+        else:
+            row["outcome"] = "phantom" if pred.blocked else "free"
+        self.rows.append(row)
+        return row
+
+    def summary(self) -> dict:
+        """Counts by outcome, the share found, and the error of the blocked ones (m)."""
+        outcomes = [r["outcome"] for r in self.rows]
+        blocked = [r for r in self.rows if r["truth_arc"] is not None]
+        errors = [r["error"] for r in blocked if r["error"] is not None]
+        counts = {k: outcomes.count(k) for k in ("found", "early", "late", "free", "phantom")}
+        return {
+            "corridors": len(self.rows),
+            **counts,
+            "found_share": counts["found"] / len(blocked) if blocked else None,
+            "found_right_class": sum(r["outcome"] == "found" and r["right_class"] for r in blocked),
+            "median_error_m": float(np.median(errors)) if errors else None,
+            "median_abs_error_m": float(np.median(np.abs(errors))) if errors else None,
+        }

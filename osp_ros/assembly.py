@@ -21,7 +21,7 @@ import yaml
 from osp_model.rig import MAX_CAMERAS, rig_mismatch
 
 from .params import CLASS_NAMES_PARAM, DEFAULTS, REMOVED, check_value
-from .path_query import voxel_steps
+from .path_query import footprint_box, voxel_steps
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import PoiSpec, validate_poi_params
 from .sync import FrameSet, SetCollector
@@ -172,6 +172,7 @@ def check_values(values: Mapping[str, Any]) -> None:
         raise ConfigError(f"camera names must be letters, digits and '_' (not first a digit), got {bad}")
     try:
         voxel_steps(values["path.voxels"])
+        footprint_box(values["path.footprint"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -62,7 +62,7 @@ from .ego_motion import max_gap
 from .extrinsics import DIFF_DEG, DIFF_M, NodeExtrinsics, optical_frame_problem
 from .params import DEFAULTS, REMOVED, check_value, declare_all, default_calibration_file
 from .path_pois import PathFollower
-from .path_query import answer_path, fill_path_response, path_defaults, path_request, voxel_steps
+from .path_query import answer_path, fill_path_response, footprint_box, path_defaults, path_request, voxel_steps
 from .pipeline import PipelineError
 from .poi_params import PARAM_NAMES as POI_PARAMS
 from .poi_params import validate_poi_params
@@ -849,11 +849,12 @@ class _OccupancyCore:
             reason = check_value(name, value)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
-        if "path.voxels" in changes:
-            try:
-                voxel_steps(changes["path.voxels"])
-            except ValueError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
+        for name, check in (("path.voxels", voxel_steps), ("path.footprint", footprint_box)):
+            if name in changes:
+                try:
+                    check(changes[name])
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
         if any(n in POI_PARAMS for n in changes):
             merged = {n: changes.get(n, self.values[n]) for n in POI_PARAMS}
             spec, reason = validate_poi_params(merged)

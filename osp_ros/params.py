@@ -383,6 +383,13 @@ PARAMS: tuple[ParamSpec, ...] = (
         "(default 0.2 m to 10 m, 0.4 m to 30 m, 0.8 m beyond); pois.mode path and ~/query_path.",
     ),
     ParamSpec(
+        "path.footprint",
+        [0.0, 0.0, 0.0, 0.0],
+        "The vehicle's own outline [x_min, y_min, x_max, y_max] (m, base_frame): corridor points inside it are "
+        "left out (no camera sees inside the vehicle; a path from base_link starts there); all zeros: none. "
+        "pois.mode path and ~/query_path.",
+    ),
+    ParamSpec(
         "path.max_age",
         2.0,
         "pois.mode path: seconds a path stays in use after its stamp (its arrival, for stamp 0), measured "

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from osp_model.corridor import Corridor, corridor_points
+from osp_model.corridor import Corridor, corridor_points, without_footprint
 
 from .conversions import stamp_to_ns
 from .path_query import PathDefaults, path_positions
@@ -81,6 +81,7 @@ def corridor_for_set(
         corridor = corridor_points(
             base[:, :2], shape.half_width, (shape.z_min, shape.z_max), shape.max_length, shape.steps, max_points
         )
+        corridor = without_footprint(corridor, shape.footprint)
     except ValueError as exc:
         return None, str(exc).replace("the limit of", "pois.max_points")
     return corridor, ""

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from osp_model.corridor import DEFAULT_STEPS, Blocked, Corridor, corridor_points, first_blocked
+from osp_model.corridor import DEFAULT_STEPS, Blocked, Corridor, corridor_points, first_blocked, without_footprint
 
 from .conversions import ns_to_stamp, stamp_to_ns
 from .query import QueryError
@@ -26,6 +26,7 @@ __all__ = [
     "PathAnswer",
     "path_defaults",
     "voxel_steps",
+    "footprint_box",
     "path_positions",
     "path_request",
     "answer_path",
@@ -45,6 +46,7 @@ class PathDefaults:
     max_points: int = 200_000  # corridor points per request
     max_poses: int = 10_000
     steps: tuple[tuple[float, float], ...] = DEFAULT_STEPS
+    footprint: tuple[float, float, float, float] | None = None  # the vehicle's outline in base_frame
 
 
 def voxel_steps(flat: Any) -> tuple[tuple[float, float], ...]:
@@ -66,6 +68,22 @@ def voxel_steps(flat: Any) -> tuple[tuple[float, float], ...]:
     return tuple(zip([*ups, float("inf")], voxels, strict=True))
 
 
+def footprint_box(flat: Any) -> tuple[float, float, float, float] | None:
+    """The path.footprint parameter [x_min, y_min, x_max, y_max] (m, base_frame) as a box, None
+    for all zeros (no footprint); ValueError with the reason."""
+    try:
+        v = [float(x) for x in flat]
+    except (TypeError, ValueError):
+        raise ValueError(f"path.footprint must be a list of numbers, got {flat!r}") from None
+    if len(v) != 4:
+        raise ValueError(f"path.footprint must be [x_min, y_min, x_max, y_max] (4 numbers), got {len(v)}")
+    if all(x == 0.0 for x in v):
+        return None
+    if not all(np.isfinite(x) and abs(x) <= 100.0 for x in v) or not (v[2] > v[0] and v[3] > v[1]):
+        raise ValueError(f"path.footprint must be finite, within 100 m, with x_max > x_min and y_max > y_min, got {v}")
+    return (v[0], v[1], v[2], v[3])
+
+
 def path_defaults(values: Any) -> PathDefaults:
     """The node's path.* parameter values (osp_ros/params.py) as PathDefaults."""
     return PathDefaults(
@@ -77,6 +95,7 @@ def path_defaults(values: Any) -> PathDefaults:
         max_points=int(values["path.max_points"]),
         max_poses=int(values["path.max_poses"]),
         steps=voxel_steps(values["path.voxels"]),
+        footprint=footprint_box(values["path.footprint"]),
     )
 
 
@@ -173,6 +192,7 @@ def answer_path(
         corridor = corridor_points(
             base[:, :2], req.half_width, req.z_band, req.max_length, defaults.steps, max_points=defaults.max_points
         )
+        corridor = without_footprint(corridor, defaults.footprint)
     except ValueError as exc:
         raise QueryError(str(exc).replace("the limit of", "path.max_points,")) from None
     res = pipeline.query(corridor.points, req.stamp_ns, tolerance_ns=tolerance_ns)

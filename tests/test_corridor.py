@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from osp_model.classes import CLASS_INDEX, FREE
-from osp_model.corridor import DEFAULT_STEPS, GROUND_CLASSES, corridor_points, first_blocked, stations, voxel_at
+from osp_model.corridor import (
+    DEFAULT_STEPS,
+    GROUND_CLASSES,
+    CorridorScore,
+    corridor_points,
+    first_blocked,
+    labels_at,
+    stations,
+    voxel_at,
+)
 
 CAR = CLASS_INDEX["car"]
 
@@ -128,3 +137,36 @@ def test_the_ground_does_not_block_unless_asked() -> None:
         and strict.arc == pytest.approx(0.0, abs=1e-6)
     )
     assert set(GROUND_CLASSES) == {CLASS_INDEX[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")}
+
+
+def test_ground_truth_labels_at_points_and_the_corridor_score() -> None:
+    """labels_at reads each point's voxel (unseen free and outside the grid: unknown); the score
+    sorts corridors into found (within one voxel), early, late, free and phantom."""
+    rng, voxel = [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], 0.4
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[125:137, 98:103, 3:6] = CAR  # x 10.0-14.8, y -0.8-1.2, z 0.2-1.4
+    mask = np.zeros(sem.shape, bool)
+    mask[100:125, :, :] = True  # seen from x = 0 to the car's near face
+    pts = np.array([[10.1, 0.1, 0.5], [9.9, 0.1, 0.5], [20.0, 0.0, 0.5], [50.0, 0.0, 0.5], [12.0, 0.0, -3.0]])
+    np.testing.assert_array_equal(labels_at(pts, sem, mask, rng, voxel), [CAR, FREE, 255, 255, 255])
+    lane = corridor_points(np.array([[0.0, 0.0], [40.0, 0.0]]), 0.6, (0.2, 2.2))
+    truth = first_blocked(lane, labels_at(lane.points, sem, mask, rng, voxel), np.ones(len(lane.arc)))
+    assert truth.blocked and truth.label == CAR and truth.arc == pytest.approx(10.0, abs=0.2)
+    score = CorridorScore(voxel)
+
+    def pred(near: float | None, label: int = CAR) -> tuple:
+        labels = np.full(len(lane.arc), FREE)
+        if near is not None:
+            labels[(lane.points[:, 0] >= near) & (lane.points[:, 0] < near + 3)] = label
+        return first_blocked(lane, labels, np.full(len(labels), 0.9))
+
+    rows = [score.update(lane, truth, pred(p, lb)) for p, lb in
+            ((10.3, CAR), (10.0, CLASS_INDEX["truck"]), (3.0, CAR), (12.0, CAR), (None, CAR))]  # fmt: skip
+    assert [r["outcome"] for r in rows] == ["found", "found", "early", "late", "late"]
+    assert [r["right_class"] for r in rows] == [True, False, True, True, False]
+    empty = first_blocked(lane, np.full(len(lane.arc), FREE), np.ones(len(lane.arc)))
+    assert [score.update(lane, empty, pred(p))["outcome"] for p in (None, 20.0)] == ["free", "phantom"]
+    s = score.summary()
+    assert (s["corridors"], s["found"], s["early"], s["late"], s["free"], s["phantom"]) == (7, 2, 1, 2, 1, 1)
+    assert s["found_share"] == pytest.approx(2 / 5) and s["found_right_class"] == 1
+    assert s["median_error_m"] == pytest.approx(0.2, abs=0.05)  # of -7.0, 0.0, 0.4, 2.0 (free has none)

@@ -496,6 +496,8 @@ def test_path_mode_follows_the_newest_path_and_keeps_the_corridor_of_a_bad_one(g
         assert set(map(tuple, got)) <= set(map(tuple, second.points)) and len(got) > 0
         bad = node.set_parameters([Parameter("path.voxels", value=[0.4, 10.0])])[0]
         assert not bad.successful and "odd count" in bad.reason
+        bad = node.set_parameters([Parameter("path.footprint", value=[3.9, -1.0, -1.0, 1.0])])[0]
+        assert not bad.successful and "x_max > x_min" in bad.reason and node.values["path.footprint"] == [0.0] * 4
     finally:
         graph.executor.remove_node(node)
         node.destroy_node()

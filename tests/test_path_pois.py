@@ -14,7 +14,7 @@ from osp_model.geometry import rigid_transform
 from osp_ros.conversions import ns_to_stamp
 from osp_ros.params import DEFAULTS
 from osp_ros.path_pois import corridor_for_set, path_input
-from osp_ros.path_query import PathDefaults, path_defaults, voxel_steps
+from osp_ros.path_query import PathDefaults, footprint_box, path_defaults, voxel_steps
 from osp_ros.poi_params import parse_poi_params
 
 ANCHOR = 1_533_000_000_500_000_000
@@ -117,6 +117,30 @@ def test_path_voxels_parameter() -> None:
         with pytest.raises(ValueError) as err:
             voxel_steps(bad)
         assert why in str(err.value)
+
+
+def test_the_footprint_leaves_the_vehicles_own_outline_out() -> None:
+    """A path from base_link starts inside the vehicle: path.footprint drops those points, the
+    arc lengths still count from the path's start; all zeros (the default) keeps them all."""
+    assert footprint_box(DEFAULTS["path.footprint"]) is None and path_defaults(DEFAULTS).footprint is None
+    box = footprint_box([-1.0, -1.0, 3.9, 1.0])
+    assert box == (-1.0, -1.0, 3.9, 1.0)
+    msg = path_msg([(0.0, 0.0), (20.0, 0.0)])
+    full, _ = corridor_for_set(path_input(msg, 0, 10), ANCHOR, identity, SHAPE, 0.0, 10**6)
+    cut, why = corridor_for_set(path_input(msg, 0, 10), ANCHOR, identity, PathDefaults(**{**SHAPE.__dict__,
+                                "footprint": box}), 0.0, 10**6)  # fmt: skip
+    assert why == "" and 0 < len(cut.points) < len(full.points)
+    assert cut.points[:, 0].min() > 3.9 and full.points[:, 0].min() < 0.2
+    inside = full.points[:, 0] <= 3.9  # the half-width 1.0 corridor lies within |y| <= 1.0
+    assert len(full.points) - len(cut.points) == int(inside.sum())
+    np.testing.assert_array_equal(cut.arc, full.arc[~inside])
+    short, why = corridor_for_set(path_input(path_msg([(0.0, 0.0), (3.0, 0.0)]), 0, 10), ANCHOR, identity,
+                                  PathDefaults(**{**SHAPE.__dict__, "footprint": box}), 0.0, 10**6)  # fmt: skip
+    assert short is None and "inside the vehicle's footprint" in why
+    for bad, reason in (([1.0, 0.0, 0.0, 1.0], "x_max > x_min"), ([0.0, 1.0], "4 numbers"),
+                        ([0.0, 0.0, float("nan"), 1.0], "finite"), (["a"], "list of numbers")):  # fmt: skip
+        with pytest.raises(ValueError, match=reason):
+            footprint_box(bad)
 
 
 def test_poi_spec_of_path_mode_holds_no_points_of_its_own() -> None:

@@ -90,6 +90,17 @@ def test_a_path_beside_or_around_the_car_is_free(oracle) -> None:
         assert not ans.blocked.blocked, xy
 
 
+def test_the_footprint_is_left_out_and_the_answer_stays(oracle) -> None:
+    plain, d = PathDefaults(), PathDefaults(footprint=(-1.0, -1.5, 3.9, 1.5))
+    req = path_request(request([(0, 0), (40, 0)]), d)
+    full, cut = answer_path(oracle, req, np.eye(4), plain), answer_path(oracle, req, np.eye(4), d)
+    assert oracle.calls[-1][0] == len(cut.corridor.points) < len(full.corridor.points)  # never decoded
+    assert cut.corridor.points[:, 0].min() > 3.9
+    assert cut.blocked.arc == pytest.approx(full.blocked.arc) and cut.blocked.label == CAR
+    with pytest.raises(QueryError, match="footprint"):
+        answer_path(oracle, path_request(request([(0, 0), (3, 0)]), d), np.eye(4), d)
+
+
 def test_the_reply_is_in_the_paths_frame(oracle) -> None:
     d = PathDefaults()
     # The path in a frame 'odom' whose origin is 5 m behind base_link and turned 90 degrees.
