@@ -22,10 +22,13 @@ import torch
 from .backbone_runtime import BACKBONE_RUNTIMES
 from .checkpoint import CheckpointError, load_model
 from .classes import FREE, NUM_CLASSES
+from .corridor import CorridorScore, corridor_points, first_blocked, labels_at
 from .geometry import Cameras
 from .grid import VOXEL_SIZE
 from .metrics import OccupancyMetric
 from .pois import grid_centers, grid_shape
+
+LANE_BAND = (0.2, 2.2)  # the lane corridor's heights (m, ego frame): above the road, to a van's roof
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,6 +47,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         metavar="SHARE",
         help="gated inference by top-k shares per layer (official adaptive_select: 0.001 0.2)",
+    )
+    p.add_argument(
+        "--corridor",
+        type=float,
+        nargs=2,
+        metavar=("HALF_WIDTH", "START"),
+        help="also score the first obstacle along the ego's lane: a corridor of HALF_WIDTH m straight ahead from "
+        "x = START m (e.g. the vehicle's front) to the box edge, band 0.2-2.2 m, found / early / late against "
+        "the ground truth's (osp_model.corridor.CorridorScore)",
     )
     p.add_argument("--max-frames", type=int, help="score the first N frames only")
     p.add_argument("--chunk-size", type=int, default=16384)
@@ -146,8 +158,10 @@ def evaluate(
     chunk_size=16384,
     baselines=None,
     exit_shares=None,
+    corridor=None,
 ) -> dict:
-    """Score a model (and optional baselines) on a dataset; returns the results dict."""
+    """Score a model (and optional baselines) on a dataset; returns the results dict. With
+    `corridor` (half_width, start_x), also the first obstacle along the lane ahead."""
     cfg = model.cfg
     voxel = VOXEL_SIZE
     shape = grid_shape(cfg.scene_range, voxel)
@@ -157,6 +171,11 @@ def evaluate(
     base_metrics = (
         {"most_frequent_class": OccupancyMetric(), "height_layer_majority": OccupancyMetric()} if baselines else {}
     )
+    lane, lane_score = None, None
+    if corridor is not None:
+        half, start = (float(v) for v in corridor)
+        path = np.array([[start, 0.0], [cfg.scene_range[3], 0.0]])
+        lane, lane_score = corridor_points(path, half, LANE_BAND, max_points=10**6), CorridorScore(voxel)
     n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
     work, times = [], []
     model.eval().to(device)
@@ -171,6 +190,14 @@ def evaluate(
         times.append(time.perf_counter() - t0)
         work.append(pred.work_fraction)
         metric.update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
+        if lane is not None:
+            got = model.predict(memory, lane.points, chunk_size=chunk_size)
+            truth = labels_at(lane.points, sem, np.asarray(item["mask_camera"]), cfg.scene_range, voxel)
+            lane_score.update(
+                lane,
+                first_blocked(lane, truth, np.ones(len(truth))),
+                first_blocked(lane, got.labels.cpu().numpy(), got.confidence.cpu().numpy()),
+            )
         if baselines:
             top, per_z = baselines
             base_metrics["most_frequent_class"].update(np.full(sem.shape, top), sem, mask)
@@ -185,6 +212,9 @@ def evaluate(
         "confidence_threshold": threshold,
         "exit_shares": None if exit_shares is None else list(exit_shares),
     }
+    if lane_score is not None:
+        res["corridor"] = {"half_width": corridor[0], "start": corridor[1], "band": list(LANE_BAND),
+                           **lane_score.summary(), "per_frame": lane_score.rows}  # fmt: skip
     res["table"] = metric.table()
     for name, m in base_metrics.items():
         res[name] = m.summary()
@@ -257,6 +287,7 @@ def run(args: argparse.Namespace) -> int:
         args.chunk_size,
         baselines,
         args.exit_shares,
+        args.corridor,
     )
     res["checkpoint"] = str(ckpt) if args.runtime == "torch" else str(args.onnx)
     res["backbone_runtime"] = runtime
@@ -267,6 +298,14 @@ def run(args: argparse.Namespace) -> int:
         f"{res['model']['geometric_IoU']:.2f}  work {res['work_fraction']:.3f}  "
         f"{res['seconds_per_frame']:.2f} s/frame"
     )
+    if "corridor" in res:
+        c = res["corridor"]
+        print(
+            f"lane corridor (half-width {c['half_width']:g} m from x = {c['start']:g} m): {c['found']} found "
+            f"({c['found_right_class']} with the right class), {c['early']} early, {c['late']} late of "
+            f"{c['found'] + c['early'] + c['late']} blocked; {c['free']} free, {c['phantom']} phantom of "
+            f"{c['free'] + c['phantom']} free; median error {c['median_error_m']} m"
+        )
     for name in ("most_frequent_class", "height_layer_majority"):
         if name in res:
             print(f"baseline {name}: mIoU {res[name]['mIoU']:.2f}  geometric IoU {res[name]['geometric_IoU']:.2f}")

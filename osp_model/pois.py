@@ -103,14 +103,19 @@ def sample_training_points(
     voxel_size: float = OCC3D_VOXEL_SIZE,
     balance: float = 0.0,
     pad: str = "ignore",
+    near: float = 0.0,
+    near_radius: float = 10.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
     A fraction `balance` of the K is drawn class by class: each class present among the
     visible voxels gets an equal share (fewer when it has fewer voxels; the rest goes to the
     uniform draw), so a pedestrian's dozen voxels are seen every step, not once in a few
-    hundred. The other points are drawn uniformly from the visible voxels (the official
-    sampling, balance = 0). When fewer than K voxels are visible, the rest is padded with
+    hundred. A fraction `near` is drawn uniformly from the visible voxels whose centre lies
+    within `near_radius` metres of the ego in the ground plane, where a planner asks most and
+    where a voxel is a small share of the scene (fewer when there are fewer; the rest goes to
+    the uniform draw). The other points are drawn uniformly from the visible voxels (the
+    official sampling, balance = near = 0). When fewer than K voxels are visible, the rest is padded with
     invisible voxels marked invalid (valid=False) so that batches keep one shape: with
     `pad="ignore"` random ones labelled 255 (ignored), with `pad="official"` the first invisible
     voxels in grid order with their own labels, trained on as the official `sample_pts` does
@@ -124,14 +129,19 @@ def sample_training_points(
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
     if not 0.0 <= balance <= 1.0:
         raise ValueError(f"balance must be in [0, 1], got {balance}")
+    if not 0.0 <= near <= 1.0 or balance + near > 1.0:
+        raise ValueError(f"near must be in [0, 1 - balance], got near {near} with balance {balance}")
+    if not near_radius > 0:
+        raise ValueError(f"near_radius must be > 0 m, got {near_radius}")
     if pad not in ("ignore", "official"):
         raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
         balanced = _class_balanced(vis, flat_sem[vis], int(round(balance * num_points)), rng)
-        uniform = rng.choice(vis, size=num_points - len(balanced), replace=False)
-        chosen = np.concatenate([balanced, uniform])
+        close = _near(vis, int(round(near * num_points)), near_radius, semantics.shape, scene_range, voxel_size, rng)
+        uniform = rng.choice(vis, size=num_points - len(balanced) - len(close), replace=False)
+        chosen = np.concatenate([balanced, close, uniform])
         valid = np.ones(num_points, dtype=bool)
     else:
         invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
@@ -166,6 +176,24 @@ def _class_balanced(voxels: np.ndarray, labels: np.ndarray, count: int, rng: np.
         picked.append(rng.choice(members, size=take, replace=False))
         left -= take
     return np.concatenate(picked)
+
+
+def _near(
+    voxels: np.ndarray,
+    count: int,
+    radius: float,
+    shape: tuple[int, ...],
+    scene_range: Sequence[float],
+    voxel_size: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Up to `count` of `voxels` (flat indices) whose centre is within `radius` m of the ego
+    in the ground plane, uniformly (without replacement)."""
+    if count <= 0:
+        return voxels[:0]
+    xy = _index_to_centre(voxels, shape, scene_range, voxel_size)[:, :2]
+    inside = voxels[np.einsum("ij,ij->i", xy, xy) <= radius * radius]
+    return rng.choice(inside, size=min(count, len(inside)), replace=False)
 
 
 def _index_to_centre(

@@ -51,6 +51,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=0.0,
         help="fraction of the training points drawn class by class (0: uniform over visible voxels, as official)",
     )
+    p.add_argument(
+        "--near",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn from the visible voxels within --near-radius of the ego "
+        "(0: none, as official), where a planner's corridor asks most",
+    )
+    p.add_argument("--near-radius", type=float, default=10.0, metavar="METRES", help="radius of --near (ground plane)")
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
     p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
@@ -312,6 +320,8 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
         seed=args.seed + 1000 * rank,
         train_region=args.train_region,
         balance=args.balance,
+        near=args.near,
+        near_radius=args.near_radius,
     )
 
 
@@ -446,6 +456,8 @@ class Trainer:
             "jitter": args.jitter,
             "train_region": args.train_region,
             "balance": args.balance,
+            "near": args.near,
+            "near_radius": args.near_radius,
             "init_from": self.init_from_report,
             "class_weights": self.class_weights,
             "lr_schedule": self.lr_schedule,

@@ -126,3 +126,29 @@ def test_balanced_training_points_cover_every_visible_class():
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     with pytest.raises(ValueError, match="balance"):
         sample_training_points(sem, mask, 10, balance=1.5)
+
+
+def test_near_training_points_oversample_the_ego_surroundings():
+    """A fraction of the points from within near_radius of the ego: in an 80 m scene the 8 m
+    disc is about 3 % of the visible voxels; with near=0.4 it holds at least 40 % of the draw,
+    and the rest still covers the whole scene."""
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    mask = np.zeros(sem.shape, bool)
+    mask[:, :, :4] = True
+    for s in range(5):
+        plain = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(s))[0]
+        pts, labels, valid = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(s), near=0.4,
+                                                    near_radius=8.0)  # fmt: skip
+        r_plain, r = np.hypot(*plain[:, :2].T), np.hypot(*pts[:, :2].T)
+        assert (r_plain <= 8.0).mean() < 0.06
+        assert 0.4 <= (r <= 8.0).mean() < 0.46 and r.max() > 30.0
+        assert len(pts) == 2000 and valid.all() and len(np.unique(pts[:800], axis=0)) == 800
+    # A disc with fewer visible voxels than its share gives all it has; the uniform draw takes the rest.
+    small = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), near=0.5, near_radius=0.3)[0]
+    assert len(small) == 2000 and (np.hypot(*small[:, :2].T) <= 0.3).sum() >= 4
+    a = sample_training_points(sem, mask, 500, 0.1, np.random.default_rng(3))
+    b = sample_training_points(sem, mask, 500, 0.1, np.random.default_rng(3), near=0.0)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    for bad in ({"near": 0.6, "balance": 0.5}, {"near": -0.1}, {"near": 0.2, "near_radius": 0.0}):
+        with pytest.raises(ValueError, match="near"):
+            sample_training_points(sem, mask, 10, **bad)

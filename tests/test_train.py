@@ -134,9 +134,12 @@ def test_ddp_two_processes_on_cpu(world, tmp_path):
 def test_eval_reports_miou_baselines_and_json(world, tmp_path):
     out = tmp_path / "run"
     r = _osp(
-        "train", "--data", str(world), "--out", str(out), "--steps", "3", "--points", "500", "--no-progress", *SMALL
-    )
+        "train", "--data", str(world), "--out", str(out), "--steps", "3", "--points", "500", "--no-progress",
+        "--near", "0.25", *SMALL,
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
+    meta = read_checkpoint(out / "final.pt")["meta"]
+    assert (meta["near"], meta["near_radius"], meta["balance"]) == (0.25, 10.0, 0.0)
     js = tmp_path / "eval.json"
     r = _osp(
         "eval",
@@ -170,12 +173,20 @@ def test_eval_reports_miou_baselines_and_json(world, tmp_path):
         "infos_val.json",
         "--region",
         "20",
+        "--corridor",
+        "0.6",
+        "3.0",
         "--json",
         "-",
     )
     assert r.returncode == 0, r.stderr[-2000:]
     reg = json.loads(r.stdout[r.stdout.index("{") :])
     assert 0 < reg["model"]["voxels"] < res["model"]["voxels"]
+    # The lane corridor: one scored corridor per frame, each with one outcome.
+    lane = reg["corridor"]
+    assert (lane["corridors"], len(lane["per_frame"]), lane["start"], lane["half_width"]) == (2, 2, 3.0, 0.6)
+    assert sum(lane[k] for k in ("found", "early", "late", "free", "phantom")) == 2
+    assert "corridor" not in res and "lane corridor (half-width 0.6 m from x = 3 m)" in r.stdout
 
 
 def test_eval_refuses_a_bad_checkpoint(world, tmp_path):

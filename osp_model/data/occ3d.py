@@ -104,6 +104,8 @@ class Occ3DDataset(Dataset):
         extrinsics: str | None = None,
         train_region: float | None = None,
         balance: float = 0.0,
+        near: float = 0.0,
+        near_radius: float = 10.0,
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -127,6 +129,7 @@ class Occ3DDataset(Dataset):
         self.extrinsics = extrinsics
         self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
         self.balance = balance  # fraction of the training points drawn class by class
+        self.near, self.near_radius = near, near_radius  # fraction drawn within near_radius m of the ego
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -268,6 +271,8 @@ class Occ3DDataset(Dataset):
                 scene_range,
                 voxel,
                 balance=self.balance,
+                near=self.near,
+                near_radius=self.near_radius,
                 pad=self.config.pad_invisible,
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
