@@ -261,6 +261,6 @@ class CorridorScore:
             **counts,
             "found_share": counts["found"] / len(blocked) if blocked else None,
             "found_right_class": sum(r["outcome"] == "found" and r["right_class"] for r in blocked),
-            "median_error_m": float(np.median(errors)) if errors else None,
-            "median_abs_error_m": float(np.median(np.abs(errors))) if errors else None,
+            "median_error_m": round(float(np.median(errors)), 3) if errors else None,
+            "median_abs_error_m": round(float(np.median(np.abs(errors))), 3) if errors else None,
         }

@@ -184,7 +184,9 @@ def test_predict_gates_as_torch_does_and_takes_any_number_of_points(exported, sh
         ref = shipped.predict(tmem, sub, chunk_size=len(sub), exit_shares=(0.001, 0.2))
     got = om.predict(mem, sub, chunk_size=len(sub), exit_shares=(0.001, 0.2))
     np.testing.assert_array_equal(np.bincount(got.exit_layer, minlength=3), np.bincount(ref.exit_layer, minlength=3))
-    assert (got.exit_layer == ref.exit_layer).float().mean() >= SHARE
+    # A near-tie at a top-k cut swaps a pair of points between layers: a few pairs, not a share.
+    swapped = int((got.exit_layer != ref.exit_layer).sum())
+    assert swapped <= max(6, int(0.002 * len(sub))), swapped
     assert (got.labels == ref.labels).float().mean() >= SHARE
     with pytest.raises(ValueError, match="not both"):
         om.predict(mem, sub, confidence_threshold=0.9, exit_shares=(0.001, 0.2))

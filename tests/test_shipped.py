@@ -19,12 +19,13 @@ from osp_model.shipped import SHIPPED_SCALE, anyrig_checkpoint, default_checkpoi
 
 pytestmark = [pytest.mark.slow]
 
-EVAL_JSON = Path(__file__).resolve().parents[1] / "docs" / "shipped_model_eval.json"
+# The trivial baselines' tables are of the synth24 training split (data, not model): the stage-2 eval holds them.
+EVAL_JSON = Path(__file__).resolve().parents[1] / "docs" / "shipped_model_eval_stage2.json"
 
 
 def _frame_miou(model, rig, scene_seed_: int, scale: float) -> tuple[float, float, float]:
     """mIoU of `model` on keyframe 6 of a held-out scene rendered through `rig`, and of the two
-    trivial baselines (docs/shipped_model_eval.json's tables) on the same voxels."""
+    trivial baselines (the tables of EVAL_JSON) on the same voxels."""
     from osp_model.data.scene import make_scene
     from osp_model.data.world import render_frame
 
