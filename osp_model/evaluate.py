@@ -21,9 +21,9 @@ import torch
 
 from .backbone_runtime import BACKBONE_RUNTIMES
 from .checkpoint import CheckpointError, load_model
-from .classes import FREE, NUM_CLASSES
+from .classes import FREE, IGNORE_INDEX, NUM_CLASSES
 from .corridor import CorridorScore, corridor_points, first_blocked, labels_at
-from .geometry import Cameras
+from .geometry import Cameras, project_points
 from .grid import VOXEL_SIZE
 from .metrics import OccupancyMetric
 from .pois import grid_centers, grid_shape
@@ -140,6 +140,20 @@ def encode_item(model, item: dict, device: torch.device):
         return model.encode(torch.as_tensor(item["images"])[None].to(device), cams)
 
 
+def observed_predict(model, memory, points: np.ndarray, chunk_size: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+    """Labels and confidence (numpy) at points as the node answers a query: a point no camera
+    sees is IGNORE_INDEX (unobserved) with confidence 0, never the decoder's guess."""
+    cams = memory.cameras
+    pts = torch.as_tensor(points, dtype=torch.float32)
+    seen = project_points(pts, cams.intrinsics[0].cpu(), cams.cam2ego[0].cpu(), cams.image_size).hit.any(0).numpy()
+    labels = np.full(len(points), IGNORE_INDEX, np.int64)
+    conf = np.zeros(len(points), np.float32)
+    if seen.any():
+        got = model.predict(memory, pts[seen], chunk_size=chunk_size)
+        labels[seen], conf[seen] = got.labels.cpu().numpy(), got.confidence.cpu().numpy()
+    return labels, conf
+
+
 def labels_volume(pred_labels: torch.Tensor, idx: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """Predictions at the scored voxels into a full volume (free elsewhere)."""
     full = np.full(int(np.prod(shape)), FREE, np.int64)
@@ -191,12 +205,11 @@ def evaluate(
         work.append(pred.work_fraction)
         metric.update(labels_volume(pred.labels, idx, sem.shape), sem, mask)
         if lane is not None:
-            got = model.predict(memory, lane.points, chunk_size=chunk_size)
             truth = labels_at(lane.points, sem, np.asarray(item["mask_camera"]), cfg.scene_range, voxel)
             lane_score.update(
                 lane,
                 first_blocked(lane, truth, np.ones(len(truth))),
-                first_blocked(lane, got.labels.cpu().numpy(), got.confidence.cpu().numpy()),
+                first_blocked(lane, *observed_predict(model, memory, lane.points, chunk_size)),
             )
         if baselines:
             top, per_z = baselines
