@@ -10,7 +10,7 @@ from PIL import Image
 
 from osp_model.classes import CLASS_NAMES, FREE
 from osp_model.data import render as R
-from osp_model.data.scene import GROUND_CLASSES, KEYFRAME_INTERVAL, VoxelGrid, make_scene
+from osp_model.data.scene import GROUND_CLASSES, KEYFRAME_INTERVAL, VoxelGrid, make_scene, voxelize
 from osp_model.data.world import (
     camera_time_offsets,
     generate_split,
@@ -443,3 +443,44 @@ SCENE_DIGESTS = {
 
 def test_scene_generation_keeps_its_random_stream():
     assert {s: _scene_digest(s) for s in SCENE_DIGESTS} == SCENE_DIGESTS
+
+
+def _lane_ahead_near_face(scene) -> float:
+    """x (m, ego frame) of the first obstacle voxel straight ahead of the ego at frame 0, 1 m up."""
+    grid = VoxelGrid.occ3d(80.0)
+    pose = scene.ego_pose(0)
+    sem = voxelize(scene.primitives_at(0).transformed(np.linalg.inv(pose)), scene.road, pose, grid)
+    lo, v = np.asarray(grid.scene_range[:3]), grid.voxel_size
+    j, k = int((0.0 - lo[1]) // v), int((1.0 - lo[2]) // v)
+    column = sem[:, j, k]
+    ahead = [
+        i for i in range(len(column)) if lo[0] + i * v >= 0 and column[i] != FREE and column[i] not in GROUND_CLASSES
+    ]
+    return float(lo[0] + ahead[0] * v)
+
+
+def test_the_gap_ahead_of_the_ego_is_drawn_and_the_rest_of_the_scene_stays():
+    default = make_scene(7, 1)
+    assert 13.6 <= _lane_ahead_near_face(default) <= 14.4  # EGO_GAP, the scene of every world so far
+    for gap in (6.0, 10.0):  # near: straight ahead stays in the lane as the road bends
+        scene = make_scene(7, 1, ego_gap=(gap, gap))
+        assert gap - 0.4 <= _lane_ahead_near_face(scene) <= gap + 0.4
+        assert scene.road == default.road and np.array_equal(scene.ego_track, default.ego_track)
+    drawn = [_lane_ahead_near_face(make_scene(s, 1, ego_gap=(5.0, 12.0))) for s in range(4)]
+    assert all(4.6 <= g for g in drawn) and max(drawn) - min(drawn) > 1.0
+    with pytest.raises(ValueError, match="ego_gap"):
+        make_scene(7, 1, ego_gap=(10.0, 5.0))
+
+
+def test_cli_ego_gap_is_recorded_and_checked(tmp_path, capsys):
+    from osp_ros.cli import main
+
+    args = ["world", "--out", str(tmp_path), "--scenes", "1", "--frames-per-scene", "1", "--scale", "0.05"]
+    assert main([*args, "--seed", "3", "--ego-gap", "7", "7"]) == 0
+    meta = json.loads((tmp_path / "infos_train.json").read_text())["metadata"]
+    assert meta["ego_gap"] == [7.0, 7.0]
+    gt = np.load(tmp_path / json.loads((tmp_path / "infos_train.json").read_text())["infos"][0]["occ_gt_path"])
+    scene = make_scene(scene_seed(3, "train", 0), 1, ego_gap=(7.0, 7.0))
+    assert np.array_equal(gt["semantics"], ground_truth(scene, 0).semantics)  # the scene with that gap
+    assert main([*args, "--ego-gap", "9", "3"]) == 2
+    assert "--ego-gap needs 0 <= LO <= HI, got 9 3" in capsys.readouterr().err

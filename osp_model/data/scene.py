@@ -27,6 +27,7 @@ from ..grid import GRID_SHAPE, SCENE_RANGE, VOXEL_SIZE
 FRAME_RATE = 12.0  # Hz, the nuScenes camera rate
 KEYFRAME_INTERVAL = 6  # every 6th frame is a 2 Hz keyframe (an annotated sample)
 CONTENT_MARGIN = 170.0  # metres of world built beyond both ends of the ego's route
+EGO_GAP = 14.0  # metres of free road ahead of the ego in its lane, unless make_scene draws it
 # Sidewalk cross-section, from the kerb (|d| = e1) out: street furniture (poles, trees,
 # parked two-wheelers) up to e1 + 1.25, two walking lanes at these offsets, and a back
 # strip (clutter, people standing) along the sidewalk's back edge e2. Sidewalks are at
@@ -571,13 +572,23 @@ class _Layout:
     x_lo: float
     x_hi: float
     blocked: dict[int, list[tuple[float, float]]]
+    ego_gap: float = EGO_GAP  # free road ahead of the ego in its lane, to the next vehicle's tail (m)
 
 
-def make_scene(seed: int, num_frames: int = 120) -> Scene:
-    """Generate a street scene deterministically from `seed`, for `num_frames` 12 Hz frames."""
+def make_scene(seed: int, num_frames: int = 120, ego_gap: tuple[float, float] | None = None) -> Scene:
+    """Generate a street scene deterministically from `seed`, for `num_frames` 12 Hz frames.
+
+    `ego_gap` (lo, hi): the free road ahead of the ego in its lane is drawn from it (m, to the
+    tail of the next vehicle, which drives at the ego's speed); None keeps EGO_GAP. The draw
+    has its own random stream, so the rest of the scene is that of the seed either way."""
     if num_frames < 1:
         raise ValueError("a scene needs at least one frame")
     lay = _layout(np.random.default_rng(seed), num_frames)
+    if ego_gap is not None:
+        lo, hi = (float(v) for v in ego_gap)
+        if not 0.0 <= lo <= hi:
+            raise ValueError(f"ego_gap must be 0 <= lo <= hi, got {ego_gap}")
+        lay.ego_gap = float(np.random.default_rng([seed, 0x6E67]).uniform(lo, hi))
     _construction_site(lay)
     for side in (-1, 1):
         _buildings(lay, side)
@@ -786,8 +797,8 @@ def _lane_traffic(lay: _Layout, side: int, k: int, featured: list[tuple[float, s
                 kind = "car"
             length = float(rng.uniform(*_VEHICLE_LENGTHS[kind]))
             x = cursor + length / 2
-        if is_ego and x - length / 2 < ego_x0 + 14.0 and x + length / 2 > ego_x0 - 12.0:
-            x = ego_x0 + 14.0 + length / 2  # keep the ego's own gap free
+        if is_ego and x - length / 2 < ego_x0 + lay.ego_gap and x + length / 2 > ego_x0 - 12.0:
+            x = ego_x0 + lay.ego_gap + length / 2  # keep the ego's own gap free
         if not (vx == 0.0 and road.crossing_distance(np.array([x]))[0] < 2.0):  # stopped traffic keeps junctions clear
             _add_vehicle(b, kind, b.road_object(x, d, vx=vx, flip=side > 0), length)
         cursor = x + length / 2 + rng.uniform(6.0, 35.0)

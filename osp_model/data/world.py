@@ -269,6 +269,7 @@ class _Job:
     jpeg_quality: int
     rig: Rig | None = None  # None: a random rig per scene, drawn from rig_seed
     rig_seed: int = 0
+    ego_gap: tuple[float, float] | None = None  # make_scene's: None keeps the scene's 14 m
 
 
 def rig_seed(seed: int, split: str, index: int) -> int:
@@ -350,7 +351,7 @@ def _sweep_info(frame: Frame, cams: dict[str, dict]) -> dict:
 
 def _write_scene(job: _Job) -> tuple[list[dict], dict]:
     """Generate, render and write one scene; return its keyframe infos and its rig (`to_dict`)."""
-    scene = make_scene(scene_seed(job.seed, job.split, job.index), job.frames)
+    scene = make_scene(scene_seed(job.seed, job.split, job.index), job.frames, ego_gap=job.ego_gap)
     name = f"scene-{job.split}-{job.index:04d}"
     scene_token = _token(job.seed, job.split, job.index, "scene")
     l_t, l_r = _pose_fields(rigid_transform(_render.LIDAR_ROTATION, _render.LIDAR_TRANSLATION))
@@ -412,6 +413,7 @@ def generate_split(
     progress: bool = False,
     rig: Rig | str | os.PathLike | None = None,
     rig_seed: int | None = None,
+    ego_gap: tuple[float, float] | None = None,
 ) -> Path:
     """Write a synthetic split in the Occ3D-nuScenes layout; returns the info file's path.
 
@@ -423,6 +425,8 @@ def generate_split(
 
     `rig`: None (nuScenes), a `Rig`, a calibration file's path, or "random" for a rig per
     scene drawn from (`rig_seed`, default `seed`; split; scene index), at image `scale`.
+    `ego_gap` (lo, hi): each scene's free road ahead of the ego in its lane, drawn in that
+    range (m; None: 14 m in every scene, as before).
     """
     if num_scenes < 1 or frames_per_scene < 1:
         raise ValueError("need at least one scene of at least one frame")
@@ -438,7 +442,8 @@ def generate_split(
         _Job(str(out), split, seed, i, frames_per_scene, scale, extent, keyframes_only, save_maps, jpeg_quality)
         for i in range(num_scenes)
     ]
-    jobs = [dataclasses.replace(j, rig=fixed, rig_seed=rig_seed) for j in jobs]
+    gap = None if ego_gap is None else (float(ego_gap[0]), float(ego_gap[1]))
+    jobs = [dataclasses.replace(j, rig=fixed, rig_seed=rig_seed, ego_gap=gap) for j in jobs]
     t0 = time.time()
     if workers <= 1 or num_scenes == 1:
         results = []
@@ -457,6 +462,8 @@ def generate_split(
     infos = [info for r, _ in results for info in r]
     params = _world_params(split, seed, num_scenes, frames_per_scene, keyframes_only, scale, extent)
     params.update(jpeg_quality=jpeg_quality, save_maps=save_maps)
+    if gap is not None:  # older worlds have none: 14 m
+        params["ego_gap"] = list(gap)
     params.update(_rig_params(source, fixed, scale, rig_seed, {r[0]["scene_name"]: d for r, d in results if r}))
     info_path = out / f"infos_{split}.json"
     info_path.write_text(json.dumps({"metadata": params, "infos": infos}, indent=1))
@@ -536,6 +543,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--rig-seed", type=int, default=None, help="seed of --rig random (default: --seed)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--ego-gap",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help="draw each scene's free road ahead of the ego in its lane from LO..HI m (default: 14 m in every "
+        "scene); past about 45 m the lane ahead is free within the box",
+    )
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (output does not depend on it)")
     parser.add_argument(
         "--extent", type=float, default=80.0, choices=(80.0, 160.0), help="ground-truth box side in metres"
@@ -550,6 +566,9 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     scale = args.scale if args.scale is not None else 0.5 if args.rig is None else 1.0
+    if args.ego_gap is not None and not 0.0 <= args.ego_gap[0] <= args.ego_gap[1]:
+        print(f"osp world: --ego-gap needs 0 <= LO <= HI, got {args.ego_gap[0]:g} {args.ego_gap[1]:g}", file=sys.stderr)
+        return 2
     try:
         if args.rig not in (None, "random"):
             load_rig(args.rig)  # refused here with the reason, before any output
@@ -573,6 +592,7 @@ def run(args: argparse.Namespace) -> int:
         progress=True,
         rig=args.rig,
         rig_seed=args.rig_seed,
+        ego_gap=args.ego_gap,
     )
     n = len(json.loads(path.read_text())["infos"])
     print(f"wrote {n} samples of {args.scenes} scenes to {path} in {time.time() - t0:.1f} s")
