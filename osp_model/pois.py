@@ -15,6 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .classes import FREE
+from .corridor import GROUND_CLASSES
 from .geometry import project_points
 from .grid import SCENE_RANGE
 from .grid import VOXEL_SIZE as OCC3D_VOXEL_SIZE
@@ -105,6 +107,8 @@ def sample_training_points(
     pad: str = "ignore",
     near: float = 0.0,
     near_radius: float = 10.0,
+    edge: float = 0.0,
+    edge_width: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
@@ -114,7 +118,10 @@ def sample_training_points(
     hundred. A fraction `near` is drawn uniformly from the visible voxels whose centre lies
     within `near_radius` metres of the ego in the ground plane, where a planner asks most and
     where a voxel is a small share of the scene (fewer when there are fewer; the rest goes to
-    the uniform draw). The other points are drawn uniformly from the visible voxels (the
+    the uniform draw). A fraction `edge` is drawn uniformly from the visible free voxels within
+    `edge_width` voxels (in x and y, same layer) of an object voxel (any class but free and the
+    ground's): the free space right beside a vehicle, which a camera model dilates the object
+    into and a uniform draw rarely asks about. The other points are drawn uniformly from the visible voxels (the
     official sampling, balance = near = 0). When fewer than K voxels are visible, the rest is padded with
     invisible voxels marked invalid (valid=False) so that batches keep one shape: with
     `pad="ignore"` random ones labelled 255 (ignored), with `pad="official"` the first invisible
@@ -133,6 +140,12 @@ def sample_training_points(
         raise ValueError(f"near must be in [0, 1 - balance], got near {near} with balance {balance}")
     if not near_radius > 0:
         raise ValueError(f"near_radius must be > 0 m, got {near_radius}")
+    if not 0.0 <= edge <= 1.0 or balance + near + edge > 1.0:
+        raise ValueError(
+            f"edge must be in [0, 1 - balance - near], got edge {edge} with balance {balance}, near {near}"
+        )
+    if int(edge_width) != edge_width or edge_width < 1:
+        raise ValueError(f"edge_width must be a whole number of voxels >= 1, got {edge_width}")
     if pad not in ("ignore", "official"):
         raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
     flat_sem = semantics.reshape(-1)
@@ -140,8 +153,9 @@ def sample_training_points(
     if len(vis) >= num_points:
         balanced = _class_balanced(vis, flat_sem[vis], int(round(balance * num_points)), rng)
         close = _near(vis, int(round(near * num_points)), near_radius, semantics.shape, scene_range, voxel_size, rng)
-        uniform = rng.choice(vis, size=num_points - len(balanced) - len(close), replace=False)
-        chosen = np.concatenate([balanced, close, uniform])
+        beside = _beside_objects(semantics, mask_camera, int(round(edge * num_points)), int(edge_width), rng)
+        uniform = rng.choice(vis, size=num_points - len(balanced) - len(close) - len(beside), replace=False)
+        chosen = np.concatenate([balanced, close, beside, uniform])
         valid = np.ones(num_points, dtype=bool)
     else:
         invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
@@ -194,6 +208,27 @@ def _near(
     xy = _index_to_centre(voxels, shape, scene_range, voxel_size)[:, :2]
     inside = voxels[np.einsum("ij,ij->i", xy, xy) <= radius * radius]
     return rng.choice(inside, size=min(count, len(inside)), replace=False)
+
+
+def _beside_objects(
+    semantics: np.ndarray, mask_camera: np.ndarray, count: int, width: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Up to `count` flat indices of visible free voxels within `width` voxels (x, y) of an
+    object voxel, uniformly (without replacement)."""
+    if count <= 0:
+        return np.zeros(0, np.int64)
+    obj = (semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES)
+    near = obj.copy()
+    for axis in (0, 1):  # a square dilation, one axis at a time
+        grown = near.copy()
+        for d in range(1, width + 1):
+            lo, hi = [slice(None)] * 3, [slice(None)] * 3
+            lo[axis], hi[axis] = slice(d, None), slice(None, -d)
+            grown[tuple(lo)] |= near[tuple(hi)]
+            grown[tuple(hi)] |= near[tuple(lo)]
+        near = grown
+    cand = np.flatnonzero((near & (semantics == FREE) & mask_camera.astype(bool)).reshape(-1))
+    return rng.choice(cand, size=min(count, len(cand)), replace=False)
 
 
 def _index_to_centre(

@@ -59,6 +59,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(0: none, as official), where a planner's corridor asks most",
     )
     p.add_argument("--near-radius", type=float, default=10.0, metavar="METRES", help="radius of --near (ground plane)")
+    p.add_argument(
+        "--edge",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn from the visible free voxels within --edge-width voxels of an "
+        "object (0: none, as official): the free space beside a vehicle, which camera models dilate objects into",
+    )
+    p.add_argument("--edge-width", type=int, default=3, metavar="VOXELS", help="reach of --edge in x and y (voxels)")
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
     p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
@@ -322,6 +330,8 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
         balance=args.balance,
         near=args.near,
         near_radius=args.near_radius,
+        edge=args.edge,
+        edge_width=args.edge_width,
     )
 
 
@@ -458,6 +468,8 @@ class Trainer:
             "balance": args.balance,
             "near": args.near,
             "near_radius": args.near_radius,
+            "edge": args.edge,
+            "edge_width": args.edge_width,
             "init_from": self.init_from_report,
             "class_weights": self.class_weights,
             "lr_schedule": self.lr_schedule,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from osp_model.classes import FREE
+from osp_model.classes import CLASS_INDEX, FREE
 from osp_model.pois import (
     box_points,
     grid_centers,
@@ -126,6 +126,36 @@ def test_balanced_training_points_cover_every_visible_class():
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     with pytest.raises(ValueError, match="balance"):
         sample_training_points(sem, mask, 10, balance=1.5)
+
+
+def test_edge_training_points_ask_about_the_free_space_beside_objects():
+    """A fraction of the points from the free voxels within edge_width of an object (a car on
+    the road here): a uniform draw hardly asks there, the edge draw gives it its share, free."""
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[:, :, 0] = CLASS_INDEX["driveable_surface"]
+    sem[120:130, 100:105, 2:6] = CLASS_INDEX["car"]
+    mask = np.zeros(sem.shape, bool)
+    mask[:, :, :8] = True
+    lo, v = np.array([-40.0, -40.0, -1.0]), 0.4
+
+    def beside(pts: np.ndarray) -> np.ndarray:
+        ijk = np.floor((pts - lo) / v).astype(int)
+        box = (ijk[:, 0] >= 117) & (ijk[:, 0] < 133) & (ijk[:, 1] >= 97) & (ijk[:, 1] < 108)
+        car = (ijk[:, 0] >= 120) & (ijk[:, 0] < 130) & (ijk[:, 1] >= 100) & (ijk[:, 1] < 105)
+        return box & (ijk[:, 2] >= 2) & (ijk[:, 2] < 6) & ~car
+
+    plain = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0))[0]
+    pts, labels, valid = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), edge=0.2)
+    assert beside(plain).mean() < 0.01
+    assert 0.2 <= beside(pts).mean() < 0.22 and valid.all()  # 400 of its 504 voxels
+    assert np.all(labels[beside(pts)] == FREE) and np.abs(pts[:, 0]).max() > 30.0  # the rest: the whole scene
+    # One voxel of reach: the band is the ring right around the car.
+    ring = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(1), edge=0.05, edge_width=1)[0][:100]
+    ijk = np.floor((ring - lo) / v).astype(int)
+    assert ijk[:, 0].min() >= 119 and ijk[:, 0].max() <= 130 and ijk[:, 1].min() >= 99 and ijk[:, 1].max() <= 105
+    for bad in ({"edge": 0.6, "near": 0.5}, {"edge": -0.1}, {"edge": 0.1, "edge_width": 0}):
+        with pytest.raises(ValueError, match="edge"):
+            sample_training_points(sem, mask, 10, **bad)
 
 
 def test_near_training_points_oversample_the_ego_surroundings():

@@ -106,6 +106,8 @@ class Occ3DDataset(Dataset):
         balance: float = 0.0,
         near: float = 0.0,
         near_radius: float = 10.0,
+        edge: float = 0.0,
+        edge_width: int = 3,
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -130,6 +132,7 @@ class Occ3DDataset(Dataset):
         self.train_region = train_region  # metres: training points only with |x|, |y| <= region / 2
         self.balance = balance  # fraction of the training points drawn class by class
         self.near, self.near_radius = near, near_radius  # fraction drawn within near_radius m of the ego
+        self.edge, self.edge_width = edge, edge_width  # fraction drawn in the free space beside objects
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -273,6 +276,8 @@ class Occ3DDataset(Dataset):
                 balance=self.balance,
                 near=self.near,
                 near_radius=self.near_radius,
+                edge=self.edge,
+                edge_width=self.edge_width,
                 pad=self.config.pad_invisible,
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
