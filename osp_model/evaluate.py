@@ -23,10 +23,10 @@ from .backbone_runtime import BACKBONE_RUNTIMES
 from .checkpoint import CheckpointError, load_model
 from .classes import FREE, IGNORE_INDEX, NUM_CLASSES
 from .corridor import CorridorScore, corridor_points, first_blocked, labels_at
-from .geometry import Cameras, project_points
+from .geometry import Cameras
 from .grid import VOXEL_SIZE
 from .metrics import OccupancyMetric
-from .pois import grid_centers, grid_shape
+from .pois import grid_centers, grid_shape, visible_mask
 
 LANE_BAND = (0.2, 2.2)  # the lane corridor's heights (m, ego frame): above the road, to a van's roof
 
@@ -145,7 +145,9 @@ def observed_predict(model, memory, points: np.ndarray, chunk_size: int = 16384)
     sees is IGNORE_INDEX (unobserved) with confidence 0, never the decoder's guess."""
     cams = memory.cameras
     pts = torch.as_tensor(points, dtype=torch.float32)
-    seen = project_points(pts, cams.intrinsics[0].cpu(), cams.cam2ego[0].cpu(), cams.image_size).hit.any(0).numpy()
+    seen = visible_mask(
+        np.asarray(points), cams.intrinsics[0].cpu().numpy(), cams.cam2ego[0].cpu().numpy(), cams.image_size
+    )
     labels = np.full(len(points), IGNORE_INDEX, np.int64)
     conf = np.zeros(len(points), np.float32)
     if seen.any():
