@@ -109,6 +109,7 @@ def sample_training_points(
     near_radius: float = 10.0,
     edge: float = 0.0,
     edge_width: int = 3,
+    edge_sides: str = "free",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
@@ -121,39 +122,30 @@ def sample_training_points(
     the uniform draw). A fraction `edge` is drawn uniformly from the visible free voxels within
     `edge_width` voxels (in x and y, same layer) of an object voxel (any class but free and the
     ground's): the free space right beside a vehicle, which a camera model dilates the object
-    into and a uniform draw rarely asks about. The other points are drawn uniformly from the visible voxels (the
-    official sampling, balance = near = 0). When fewer than K voxels are visible, the rest is padded with
-    invisible voxels marked invalid (valid=False) so that batches keep one shape: with
-    `pad="ignore"` random ones labelled 255 (ignored), with `pad="official"` the first invisible
-    voxels in grid order with their own labels, trained on as the official `sample_pts` does
-    (use_mask=False). The jitter is uniform in [-jitter, +jitter] per axis (official code:
-    0.19 m; the paper's text says 0.1 m); the label stays the voxel's, as a jittered point is
-    still inside it when jitter < voxel_size / 2.
+    into and a uniform draw rarely asks about (`edge_sides="both"`: half of them from the
+    object's own visible voxels along that boundary, see `_beside_objects`). The other points
+    are drawn uniformly from the visible voxels (the official sampling, balance = near = 0).
+    When fewer than K voxels are visible, the rest is padded with invisible voxels marked
+    invalid (valid=False) so that batches keep one shape: with `pad="ignore"` random ones
+    labelled 255 (ignored), with `pad="official"` the first invisible voxels in grid order with
+    their own labels, trained on as the official `sample_pts` does (use_mask=False). The
+    jitter is uniform in [-jitter, +jitter] per axis (official code: 0.19 m; the paper's text
+    says 0.1 m); the label stays the voxel's, as a jittered point is still inside it when
+    jitter < voxel_size / 2.
     Returns points (K, 3) float32, labels (K,) int64, valid (K,) bool.
     """
     rng = np.random.default_rng() if rng is None else rng
     if semantics.shape != mask_camera.shape:
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
-    if not 0.0 <= balance <= 1.0:
-        raise ValueError(f"balance must be in [0, 1], got {balance}")
-    if not 0.0 <= near <= 1.0 or balance + near > 1.0:
-        raise ValueError(f"near must be in [0, 1 - balance], got near {near} with balance {balance}")
-    if not near_radius > 0:
-        raise ValueError(f"near_radius must be > 0 m, got {near_radius}")
-    if not 0.0 <= edge <= 1.0 or balance + near + edge > 1.0:
-        raise ValueError(
-            f"edge must be in [0, 1 - balance - near], got edge {edge} with balance {balance}, near {near}"
-        )
-    if int(edge_width) != edge_width or edge_width < 1:
-        raise ValueError(f"edge_width must be a whole number of voxels >= 1, got {edge_width}")
-    if pad not in ("ignore", "official"):
-        raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
+    _check_draw(balance, near, near_radius, edge, edge_width, edge_sides, pad)
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
         balanced = _class_balanced(vis, flat_sem[vis], int(round(balance * num_points)), rng)
         close = _near(vis, int(round(near * num_points)), near_radius, semantics.shape, scene_range, voxel_size, rng)
-        beside = _beside_objects(semantics, mask_camera, int(round(edge * num_points)), int(edge_width), rng)
+        beside = _beside_objects(
+            semantics, mask_camera, int(round(edge * num_points)), int(edge_width), rng, edge_sides
+        )
         uniform = rng.choice(vis, size=num_points - len(balanced) - len(close) - len(beside), replace=False)
         chosen = np.concatenate([balanced, close, beside, uniform])
         valid = np.ones(num_points, dtype=bool)
@@ -173,6 +165,28 @@ def sample_training_points(
     if pad != "official":
         labels[~valid] = 255
     return centres.astype(np.float32), labels, valid
+
+
+def _check_draw(
+    balance: float, near: float, near_radius: float, edge: float, edge_width: int, edge_sides: str, pad: str
+) -> None:
+    """ValueError, with the reason, for draw settings `sample_training_points` cannot honour."""
+    if not 0.0 <= balance <= 1.0:
+        raise ValueError(f"balance must be in [0, 1], got {balance}")
+    if not 0.0 <= near <= 1.0 or balance + near > 1.0:
+        raise ValueError(f"near must be in [0, 1 - balance], got near {near} with balance {balance}")
+    if not near_radius > 0:
+        raise ValueError(f"near_radius must be > 0 m, got {near_radius}")
+    if not 0.0 <= edge <= 1.0 or balance + near + edge > 1.0:
+        raise ValueError(
+            f"edge must be in [0, 1 - balance - near], got edge {edge} with balance {balance}, near {near}"
+        )
+    if int(edge_width) != edge_width or edge_width < 1:
+        raise ValueError(f"edge_width must be a whole number of voxels >= 1, got {edge_width}")
+    if edge_sides not in ("free", "both"):
+        raise ValueError(f"edge_sides must be 'free' or 'both', got {edge_sides!r}")
+    if pad not in ("ignore", "official"):
+        raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
 
 
 def _class_balanced(voxels: np.ndarray, labels: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -210,25 +224,43 @@ def _near(
     return rng.choice(inside, size=min(count, len(inside)), replace=False)
 
 
-def _beside_objects(
-    semantics: np.ndarray, mask_camera: np.ndarray, count: int, width: int, rng: np.random.Generator
-) -> np.ndarray:
-    """Up to `count` flat indices of visible free voxels within `width` voxels (x, y) of an
-    object voxel, uniformly (without replacement)."""
-    if count <= 0:
-        return np.zeros(0, np.int64)
-    obj = (semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES)
-    near = obj.copy()
-    for axis in (0, 1):  # a square dilation, one axis at a time
-        grown = near.copy()
+def _grow_xy(mask: np.ndarray, width: int) -> np.ndarray:
+    """`mask` grown to every voxel within `width` voxels of it in x and in y (a square of
+    2 * width + 1 across, same layer)."""
+    out = mask.copy()
+    for axis in (0, 1):  # separable: x then y gives the square, at 2 * width shifts
+        grown = out.copy()
         for d in range(1, width + 1):
             lo, hi = [slice(None)] * 3, [slice(None)] * 3
             lo[axis], hi[axis] = slice(d, None), slice(None, -d)
-            grown[tuple(lo)] |= near[tuple(hi)]
-            grown[tuple(hi)] |= near[tuple(lo)]
-        near = grown
-    cand = np.flatnonzero((near & (semantics == FREE) & mask_camera.astype(bool)).reshape(-1))
-    return rng.choice(cand, size=min(count, len(cand)), replace=False)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _beside_objects(
+    semantics: np.ndarray, mask_camera: np.ndarray, count: int, width: int, rng: np.random.Generator,
+    sides: str = "free",
+) -> np.ndarray:  # fmt: skip
+    """Up to `count` flat indices of visible free voxels within `width` voxels (x, y) of an
+    object voxel, uniformly (without replacement). sides="both": half of them instead from
+    the visible object voxels within `width` of such a free voxel (the object's side of the
+    same boundary), so that the draw sharpens the boundary without tilting the class prior
+    toward free."""
+    if count <= 0:
+        return np.zeros(0, np.int64)
+    obj = (semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES)
+    seen = mask_camera.astype(bool)
+    free_side = _grow_xy(obj, width) & (semantics == FREE) & seen
+    cand = np.flatnonzero(free_side.reshape(-1))
+    if sides == "free":
+        return rng.choice(cand, size=min(count, len(cand)), replace=False)
+    inside = np.flatnonzero((_grow_xy(free_side, width) & obj & seen).reshape(-1))
+    # Each side at most half: where an object shows few voxels, fewer points, not more free ones.
+    n_obj = min(count // 2, len(inside))
+    n_free = min(count - count // 2, len(cand))
+    return np.concatenate([rng.choice(cand, size=n_free, replace=False), rng.choice(inside, size=n_obj, replace=False)])
 
 
 def _index_to_centre(

@@ -67,6 +67,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "object (0: none, as official): the free space beside a vehicle, which camera models dilate objects into",
     )
     p.add_argument("--edge-width", type=int, default=3, metavar="VOXELS", help="reach of --edge in x and y (voxels)")
+    p.add_argument(
+        "--edge-sides",
+        choices=("free", "both"),
+        default="free",
+        help="both: half of --edge from the objects' own visible voxels along the same boundary, so that the "
+        "class prior stays (free: all of it in the free space)",
+    )
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
     p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
@@ -332,6 +339,7 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
         near_radius=args.near_radius,
         edge=args.edge,
         edge_width=args.edge_width,
+        edge_sides=args.edge_sides,
     )
 
 
@@ -470,6 +478,7 @@ class Trainer:
             "near_radius": args.near_radius,
             "edge": args.edge,
             "edge_width": args.edge_width,
+            "edge_sides": args.edge_sides,
             "init_from": self.init_from_report,
             "class_weights": self.class_weights,
             "lr_schedule": self.lr_schedule,

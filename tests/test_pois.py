@@ -153,9 +153,18 @@ def test_edge_training_points_ask_about_the_free_space_beside_objects():
     ring = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(1), edge=0.05, edge_width=1)[0][:100]
     ijk = np.floor((ring - lo) / v).astype(int)
     assert ijk[:, 0].min() >= 119 and ijk[:, 0].max() <= 130 and ijk[:, 1].min() >= 99 and ijk[:, 1].max() <= 105
-    for bad in ({"edge": 0.6, "near": 0.5}, {"edge": -0.1}, {"edge": 0.1, "edge_width": 0}):
+    for bad in ({"edge": 0.6, "near": 0.5}, {"edge": -0.1}, {"edge": 0.1, "edge_width": 0}, {"edge_sides": "car"}):
         with pytest.raises(ValueError, match="edge"):
             sample_training_points(sem, mask, 10, **bad)
+    # Both sides of the boundary: half in the free band, half the car's own shell (width 1:
+    # the car voxels next to that band), so the free share of the draw does not grow.
+    kw = {"edge": 0.1, "edge_width": 1, "edge_sides": "both"}
+    pts, labels, valid = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(2), **kw)
+    ijk = np.floor((pts[:200] - lo) / v).astype(int)
+    assert np.all(labels[:100] == FREE) and np.all(labels[100:200] == CLASS_INDEX["car"]) and valid.all()
+    shell = np.isin(ijk[100:, 0], (120, 129)) | np.isin(ijk[100:, 1], (100, 104))
+    assert shell.all() and len(np.unique(ijk[100:], axis=0)) == 100  # 100 of its 104 shell voxels, no repeat
+    assert (labels == CLASS_INDEX["car"]).sum() >= 100 > (labels[200:] == CLASS_INDEX["car"]).sum()
 
 
 def test_near_training_points_oversample_the_ego_surroundings():

@@ -108,6 +108,7 @@ class Occ3DDataset(Dataset):
         near_radius: float = 10.0,
         edge: float = 0.0,
         edge_width: int = 3,
+        edge_sides: str = "free",
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -133,6 +134,7 @@ class Occ3DDataset(Dataset):
         self.balance = balance  # fraction of the training points drawn class by class
         self.near, self.near_radius = near, near_radius  # fraction drawn within near_radius m of the ego
         self.edge, self.edge_width = edge, edge_width  # fraction drawn in the free space beside objects
+        self.edge_sides = edge_sides  # "both": half of it on the objects' side of that boundary
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -278,6 +280,7 @@ class Occ3DDataset(Dataset):
                 near_radius=self.near_radius,
                 edge=self.edge,
                 edge_width=self.edge_width,
+                edge_sides=self.edge_sides,
                 pad=self.config.pad_invisible,
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
