@@ -9,6 +9,7 @@ message), `answer_path` decodes, `fill_path_response` writes the reply in the pa
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,7 @@ __all__ = [
     "footprint_box",
     "path_positions",
     "path_request",
+    "query_path_request",
     "answer_path",
     "fill_path_response",
 ]
@@ -178,6 +180,23 @@ def path_request(request: Any, defaults: PathDefaults) -> PathRequest:
     except ValueError as exc:
         raise QueryError(f"malformed request: {exc}") from None
     return PathRequest(frame, stamp, xyz, half, (zlo, zhi), length, conf)
+
+
+def query_path_request(xy: Sequence[tuple[float, float]], half_width: float = 0.0, frame_id: str = "base_link") -> Any:
+    """A QueryPath request for the path through `xy` (m) in `frame_id` (half_width 0: the
+    node's path.half_width), as a planner would send it."""
+    from geometry_msgs.msg import PoseStamped
+
+    from osp_interfaces.srv import QueryPath
+
+    req = QueryPath.Request()
+    req.path.header.frame_id = frame_id
+    for x, y in xy:
+        p = PoseStamped()
+        p.pose.position.x, p.pose.position.y = float(x), float(y)
+        req.path.poses.append(p)
+    req.half_width = float(half_width)
+    return req
 
 
 def answer_path(

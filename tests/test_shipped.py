@@ -61,7 +61,7 @@ def test_shipped_checkpoint_loads_and_beats_the_trivial_baselines():
     from osp_model.rig import NUSCENES
 
     model, meta = load_model(default_checkpoint(), expect_preset="tiny")
-    assert meta["seed"] == 0 and meta["step"] == meta["steps_total"]
+    assert meta["step"] == meta["steps_total"] and meta["stored_dtype"] == "float16"  # a finished run, exported
     ours, most, layers = _frame_miou(model, NUSCENES, scene_seed(1, "heldout", 0), SHIPPED_SCALE)
     assert ours > 3 * max(most, layers), (ours, most, layers)  # the target of the shipped model
     assert ours > 0.15

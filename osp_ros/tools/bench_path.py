@@ -20,21 +20,6 @@ PATH_XY = [(1.0, 0.0), (12.0, 0.0), (22.0, 4.0), (30.0, 12.0), (34.0, 22.0), (35
 TARGETS = (1_000, 10_000, 50_000)
 
 
-def _request(xy: list[tuple[float, float]], half_width: float) -> Any:
-    from geometry_msgs.msg import PoseStamped
-
-    from osp_interfaces.srv import QueryPath
-
-    req = QueryPath.Request()
-    req.path.header.frame_id = "base_link"
-    for x, y in xy:
-        p = PoseStamped()
-        p.pose.position.x, p.pose.position.y = float(x), float(y)
-        req.path.poses.append(p)
-    req.half_width = float(half_width)
-    return req
-
-
 def _half_width_for(n: int, length: float) -> float:
     """The corridor half-width whose corridor along PATH_XY holds about n points (bisection)."""
     from osp_model.corridor import corridor_points
@@ -115,7 +100,7 @@ def table_path(ctx: BenchContext) -> Table:
     from osp_model.pois import grid_centers
     from osp_model.shipped import default_checkpoint
 
-    from ..path_query import PathDefaults
+    from ..path_query import PathDefaults, query_path_request
 
     model, _ = load_model(ctx.checkpoint or default_checkpoint(), map_location=ctx.device)
     model.eval().to(ctx.device)
@@ -144,7 +129,7 @@ def table_path(ctx: BenchContext) -> Table:
     for n in TARGETS:
         hw = _half_width_for(n, length)
         corridor = corridor_points(np.array(PATH_XY), hw, (0.2, 2.2), length)
-        req = _request(PATH_XY, hw)
+        req = query_path_request(PATH_XY, hw)
         req.max_length = length
         t_service, ans = timed_result(lambda req=req: _service(pipe, req, defaults), ctx.repeats, ctx.device)
         t_grid, grid_blocked = timed_result(
