@@ -57,7 +57,7 @@ from ..classes import CLASS_NAMES, FREE
 from ..geometry import matrix_to_quaternion, rigid_transform
 from ..rig import NUSCENES, Rig, load_rig, random_rig
 from . import render as _render
-from .scene import FRAME_RATE, KEYFRAME_INTERVAL, Scene, VoxelGrid, make_scene, voxelize
+from .scene import EGO_GAP, FRAME_RATE, KEYFRAME_INTERVAL, Scene, VoxelGrid, make_scene, voxelize
 
 VERSION = "osp-world-1.0"
 BASE_TIMESTAMP = 1_533_000_000_000_000  # microseconds, an August 2018 day like nuScenes
@@ -269,7 +269,7 @@ class _Job:
     jpeg_quality: int
     rig: Rig | None = None  # None: a random rig per scene, drawn from rig_seed
     rig_seed: int = 0
-    ego_gap: tuple[float, float] | None = None  # make_scene's: None keeps the scene's 14 m
+    ego_gap: tuple[float, float] | None = None  # make_scene's: None keeps EGO_GAP
 
 
 def rig_seed(seed: int, split: str, index: int) -> int:
@@ -426,7 +426,7 @@ def generate_split(
     `rig`: None (nuScenes), a `Rig`, a calibration file's path, or "random" for a rig per
     scene drawn from (`rig_seed`, default `seed`; split; scene index), at image `scale`.
     `ego_gap` (lo, hi): each scene's free road ahead of the ego in its lane, drawn in that
-    range (m; None: 14 m in every scene, as before).
+    range (m; None: EGO_GAP in every scene, as before).
     """
     if num_scenes < 1 or frames_per_scene < 1:
         raise ValueError("need at least one scene of at least one frame")
@@ -462,7 +462,7 @@ def generate_split(
     infos = [info for r, _ in results for info in r]
     params = _world_params(split, seed, num_scenes, frames_per_scene, keyframes_only, scale, extent)
     params.update(jpeg_quality=jpeg_quality, save_maps=save_maps)
-    if gap is not None:  # older worlds have none: 14 m
+    if gap is not None:  # older worlds have none: EGO_GAP
         params["ego_gap"] = list(gap)
     params.update(_rig_params(source, fixed, scale, rig_seed, {r[0]["scene_name"]: d for r, d in results if r}))
     info_path = out / f"infos_{split}.json"
@@ -549,7 +549,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs=2,
         metavar=("LO", "HI"),
         default=None,
-        help="draw each scene's free road ahead of the ego in its lane from LO..HI m (default: 14 m in every "
+        help=f"draw each scene's free road ahead of the ego in its lane from LO..HI m (default: {EGO_GAP:g} m in every "
         "scene); past about 45 m the lane ahead is free within the box",
     )
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (output does not depend on it)")
