@@ -110,6 +110,9 @@ def sample_training_points(
     edge: float = 0.0,
     edge_width: int = 3,
     edge_sides: str = "free",
+    ray: float = 0.0,
+    cam2ego: np.ndarray | None = None,
+    ray_sides: str = "free",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The training PoIs: K voxel centres drawn from the camera-visible voxels, jittered.
 
@@ -123,8 +126,12 @@ def sample_training_points(
     `edge_width` voxels (in x and y, same layer) of an object voxel (any class but free and the
     ground's): the free space right beside a vehicle, which a camera model dilates the object
     into and a uniform draw rarely asks about (`edge_sides="both"`: half of them from the
-    object's own visible voxels along that boundary, see `_beside_objects`). The other points
-    are drawn uniformly from the visible voxels (the official sampling, balance = near = 0).
+    object's own visible voxels along that boundary, see `_beside_objects`). A fraction `ray`
+    is drawn on the segments from a camera (`cam2ego` (N, 4, 4), the rig) to visible object
+    voxels, each label the truth's there: mostly the free space in front of an object, which
+    looks like the object from that camera (`ray_sides="both"`: half of them the object voxels
+    the rays end at), see `_on_rays`. The other points are drawn uniformly from the visible
+    voxels (the official sampling, all fractions 0).
     When fewer than K voxels are visible, the rest is padded with invisible voxels marked
     invalid (valid=False) so that batches keep one shape: with `pad="ignore"` random ones
     labelled 255 (ignored), with `pad="official"` the first invisible voxels in grid order with
@@ -137,7 +144,7 @@ def sample_training_points(
     rng = np.random.default_rng() if rng is None else rng
     if semantics.shape != mask_camera.shape:
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
-    _check_draw(balance, near, near_radius, edge, edge_width, edge_sides, pad)
+    _check_draw(balance, near, near_radius, edge, edge_width, edge_sides, pad, ray, cam2ego is not None, ray_sides)
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
@@ -146,18 +153,14 @@ def sample_training_points(
         beside = _beside_objects(
             semantics, mask_camera, int(round(edge * num_points)), int(edge_width), rng, edge_sides
         )
-        uniform = rng.choice(vis, size=num_points - len(balanced) - len(close) - len(beside), replace=False)
-        chosen = np.concatenate([balanced, close, beside, uniform])
+        n_ray = int(round(ray * num_points))
+        rays = _on_rays(semantics, mask_camera, n_ray, cam2ego, scene_range, voxel_size, rng, ray_sides)
+        special = np.concatenate([balanced, close, beside, rays])
+        uniform = rng.choice(vis, size=num_points - len(special), replace=False)
+        chosen = np.concatenate([special, uniform])
         valid = np.ones(num_points, dtype=bool)
     else:
-        invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
-        need = num_points - len(vis)
-        if pad == "official":
-            filler = np.resize(invis, need)  # grid order; cycles only if the grid has fewer voxels than K
-        else:
-            filler = rng.choice(invis, size=need, replace=len(invis) < need)
-        chosen = np.concatenate([rng.permutation(vis), filler])
-        valid = np.arange(num_points) < len(vis)
+        chosen, valid = _padded(vis, mask_camera, num_points, pad, rng)
     centres = _index_to_centre(chosen, semantics.shape, scene_range, voxel_size)
     if jitter > 0:
         centres = centres + rng.uniform(-jitter, jitter, size=centres.shape)
@@ -167,9 +170,24 @@ def sample_training_points(
     return centres.astype(np.float32), labels, valid
 
 
+def _padded(
+    vis: np.ndarray, mask_camera: np.ndarray, num_points: int, pad: str, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """All `vis` voxels, then invisible ones up to `num_points` (see `sample_training_points`'s
+    `pad`): (flat indices, valid)."""
+    invis = np.flatnonzero(~mask_camera.reshape(-1).astype(bool))
+    need = num_points - len(vis)
+    if pad == "official":
+        filler = np.resize(invis, need)  # grid order; cycles only if the grid has fewer voxels than K
+    else:
+        filler = rng.choice(invis, size=need, replace=len(invis) < need)
+    return np.concatenate([rng.permutation(vis), filler]), np.arange(num_points) < len(vis)
+
+
 def _check_draw(
-    balance: float, near: float, near_radius: float, edge: float, edge_width: int, edge_sides: str, pad: str
-) -> None:
+    balance: float, near: float, near_radius: float, edge: float, edge_width: int, edge_sides: str, pad: str,
+    ray: float = 0.0, has_rig: bool = False, ray_sides: str = "free",
+) -> None:  # fmt: skip
     """ValueError, with the reason, for draw settings `sample_training_points` cannot honour."""
     if not 0.0 <= balance <= 1.0:
         raise ValueError(f"balance must be in [0, 1], got {balance}")
@@ -185,6 +203,12 @@ def _check_draw(
         raise ValueError(f"edge_width must be a whole number of voxels >= 1, got {edge_width}")
     if edge_sides not in ("free", "both"):
         raise ValueError(f"edge_sides must be 'free' or 'both', got {edge_sides!r}")
+    if not 0.0 <= ray <= 1.0 or balance + near + edge + ray > 1.0:
+        raise ValueError(f"ray must be in [0, 1 - balance - near - edge], got ray {ray}")
+    if ray > 0 and not has_rig:
+        raise ValueError("ray > 0 needs the rig (cam2ego) to draw the camera rays from")
+    if ray_sides not in ("free", "both"):
+        raise ValueError(f"ray_sides must be 'free' or 'both', got {ray_sides!r}")
     if pad not in ("ignore", "official"):
         raise ValueError(f"pad must be 'ignore' or 'official', got {pad!r}")
 
@@ -261,6 +285,48 @@ def _beside_objects(
     n_obj = min(count // 2, len(inside))
     n_free = min(count - count // 2, len(cand))
     return np.concatenate([rng.choice(cand, size=n_free, replace=False), rng.choice(inside, size=n_obj, replace=False)])
+
+
+def _on_rays(
+    semantics: np.ndarray,
+    mask_camera: np.ndarray,
+    count: int,
+    cam2ego: np.ndarray | None,
+    scene_range: Sequence[float],
+    voxel_size: float,
+    rng: np.random.Generator,
+    sides: str = "free",
+) -> np.ndarray:
+    """Up to `count` flat indices of visible voxels on the segments from a camera to visible
+    object voxels (any class but free and the ground's), a uniform fraction of the way along;
+    sides="both": half of the segments, each with the object voxel it ends at.
+
+    Each object voxel is paired with the camera that looks most straight at it (its optical
+    axis, cam2ego's third column), so the segment is a ray that camera sees the object along:
+    every point on it projects onto the object's pixels there, and only the 3D position says
+    it is in front of the object (free) or on it. Points outside the grid or the camera mask
+    are dropped (fewer points; the rest goes to the uniform draw); repeats are kept once."""
+    if count <= 0:
+        return np.zeros(0, np.int64)
+    obj = np.flatnonzero(((semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES) & mask_camera).reshape(-1))
+    if len(obj) == 0:
+        return np.zeros(0, np.int64)
+    targets = rng.choice(obj, size=count if sides == "free" else count - count // 2)
+    ends = _index_to_centre(targets, semantics.shape, scene_range, voxel_size)
+    cams = np.asarray(cam2ego, np.float64).reshape(-1, 4, 4)
+    origins, axes = cams[:, :3, 3], cams[:, :3, 2]
+    to = ends[:, None, :] - origins[None]  # (count, N, 3)
+    facing = np.einsum("knc,nc->kn", to, axes) / np.maximum(np.linalg.norm(to, axis=-1), 1e-9)
+    start = origins[np.argmax(facing, axis=1)]
+    pts = start + rng.uniform(0.0, 1.0, size=(len(ends), 1)) * (ends - start)
+    ijk = np.floor((pts - np.asarray(scene_range[:3], np.float64)) / voxel_size).astype(np.int64)
+    inside = np.all((ijk >= 0) & (ijk < np.asarray(semantics.shape)), axis=1)
+    flat = np.unique(np.ravel_multi_index(tuple(ijk[inside].T), semantics.shape))
+    flat = flat[mask_camera.reshape(-1)[flat].astype(bool)]
+    if sides == "free":
+        return flat
+    # The pixel's answer at the object's depth beside its answers in front of it.
+    return np.concatenate([flat, targets[: count // 2]])
 
 
 def _index_to_centre(

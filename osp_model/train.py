@@ -45,35 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=1, help="samples per step and process")
     p.add_argument("--points", type=int, default=8000, help="training PoIs per sample (K)")
     p.add_argument("--jitter", type=float, default=0.19, help="uniform PoI jitter, metres (paper text: 0.1)")
-    p.add_argument(
-        "--balance",
-        type=float,
-        default=0.0,
-        help="fraction of the training points drawn class by class (0: uniform over visible voxels, as official)",
-    )
-    p.add_argument(
-        "--near",
-        type=float,
-        default=0.0,
-        help="fraction of the training points drawn from the visible voxels within --near-radius of the ego "
-        "(0: none, as official), where a planner's corridor asks most",
-    )
-    p.add_argument("--near-radius", type=float, default=10.0, metavar="METRES", help="radius of --near (ground plane)")
-    p.add_argument(
-        "--edge",
-        type=float,
-        default=0.0,
-        help="fraction of the training points drawn from the visible free voxels within --edge-width voxels of an "
-        "object (0: none, as official): the free space beside a vehicle, which camera models dilate objects into",
-    )
-    p.add_argument("--edge-width", type=int, default=3, metavar="VOXELS", help="reach of --edge in x and y (voxels)")
-    p.add_argument(
-        "--edge-sides",
-        choices=("free", "both"),
-        default="free",
-        help="both: half of --edge from the objects' own visible voxels along the same boundary, so that the "
-        "class prior stays (free: all of it in the free space)",
-    )
+    _add_draw_arguments(p)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--backbone-lr-mult", type=float, help="ResNet lr factor (default: the preset's backbone_lr_mult)")
     p.add_argument("--neck-lr-mult", type=float, help="FPN lr factor (default: the preset's neck_lr_mult)")
@@ -115,6 +87,53 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="override a preset field, e.g. --set embed_dim=32 --set image_size=[64,128] (YAML values)",
     )
     p.add_argument("--no-progress", action="store_true")
+
+
+def _add_draw_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the training points are drawn (all 0: uniformly over the visible voxels, as official)."""
+    p.add_argument(
+        "--balance",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn class by class (0: uniform over visible voxels, as official)",
+    )
+    p.add_argument(
+        "--near",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn from the visible voxels within --near-radius of the ego "
+        "(0: none, as official), where a planner's corridor asks most",
+    )
+    p.add_argument("--near-radius", type=float, default=10.0, metavar="METRES", help="radius of --near (ground plane)")
+    p.add_argument(
+        "--edge",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn from the visible free voxels within --edge-width voxels of an "
+        "object (0: none, as official): the free space beside a vehicle, which camera models dilate objects into",
+    )
+    p.add_argument("--edge-width", type=int, default=3, metavar="VOXELS", help="reach of --edge in x and y (voxels)")
+    p.add_argument(
+        "--edge-sides",
+        choices=("free", "both"),
+        default="free",
+        help="both: half of --edge from the objects' own visible voxels along the same boundary, so that the "
+        "class prior stays (free: all of it in the free space)",
+    )
+    p.add_argument(
+        "--ray",
+        type=float,
+        default=0.0,
+        help="fraction of the training points drawn on the camera rays to visible objects, labelled as the truth "
+        "there (0: none, as official): mostly the free space in front of an object, which looks like it",
+    )
+    p.add_argument(
+        "--ray-sides",
+        choices=("free", "both"),
+        default="free",
+        help="both: half of --ray the object voxels the rays end at, each beside the free points in front of it "
+        "(free: the rays' points only)",
+    )
 
 
 def _add_start_arguments(p: argparse.ArgumentParser) -> None:
@@ -340,6 +359,8 @@ def _dataset(args: argparse.Namespace, cfg: OSPConfig, rank: int):
         edge=args.edge,
         edge_width=args.edge_width,
         edge_sides=args.edge_sides,
+        ray=args.ray,
+        ray_sides=args.ray_sides,
     )
 
 
@@ -479,6 +500,8 @@ class Trainer:
             "edge": args.edge,
             "edge_width": args.edge_width,
             "edge_sides": args.edge_sides,
+            "ray": args.ray,
+            "ray_sides": args.ray_sides,
             "init_from": self.init_from_report,
             "class_weights": self.class_weights,
             "lr_schedule": self.lr_schedule,

@@ -167,6 +167,48 @@ def test_edge_training_points_ask_about_the_free_space_beside_objects():
     assert (labels == CLASS_INDEX["car"]).sum() >= 100 > (labels[200:] == CLASS_INDEX["car"]).sum()
 
 
+def test_ray_training_points_ask_about_the_free_space_a_camera_sees_an_object_through():
+    """A fraction of the points on the segments from the camera that faces an object to its
+    voxels: the free space that projects onto the car's pixels, which a uniform draw hardly
+    asks about. A camera behind the ego (facing away, 5 m to the side) is never the origin."""
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[:, :, 0] = CLASS_INDEX["driveable_surface"]
+    sem[125:135, 98:103, 2:6] = CLASS_INDEX["car"]  # x 10-14 m, y -0.8-1.2 m, z -0.2-1.4 m
+    mask = np.zeros(sem.shape, bool)
+    mask[:, :, :8] = True
+    front, rear = np.eye(4), np.eye(4)
+    front[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # optical axis (third column) along +x
+    front[:3, 3] = [1.5, 0.0, 1.5]
+    rear[:3, :3] = [[0, 0, -1], [1, 0, 0], [0, -1, 0]]  # along -x
+    rear[:3, 3] = [0.0, 5.0, 1.5]
+    rig = np.stack([rear, front])
+    lo, v = np.array([-40.0, -40.0, -1.0]), 0.4
+
+    def in_front_of_car(pts: np.ndarray) -> np.ndarray:
+        ijk = np.floor((pts - lo) / v).astype(int)
+        return (ijk[:, 0] >= 103) & (ijk[:, 0] < 125) & (ijk[:, 1] >= 97) & (ijk[:, 1] < 104) & (ijk[:, 2] >= 2)
+
+    plain = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0))[0]
+    pts, labels, valid = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), ray=0.2, cam2ego=rig)
+    assert in_front_of_car(plain).mean() < 0.01 and valid.all()
+    # 400 draws, the repeats near the camera kept once (about 130 voxels, 6 %), all free.
+    assert in_front_of_car(pts).mean() > 0.04 and np.all(labels[in_front_of_car(pts)] == FREE)
+    # The rear camera's segments to the car would cross x 0-10 m at y 1.6-4.8 m: the uniform share there.
+    ijk = np.floor((pts - lo) / v).astype(int)
+    rear_way = (ijk[:, 0] >= 100) & (ijk[:, 0] < 125) & (ijk[:, 1] >= 104) & (ijk[:, 1] < 112) & (ijk[:, 2] >= 2)
+    assert rear_way.mean() < 0.01 and (labels == CLASS_INDEX["car"]).sum() > 5  # some reach the car itself
+    # Both: half the segments, each with the car voxel it ends at (no fewer car points than rays).
+    both = {"ray": 0.2, "cam2ego": rig, "ray_sides": "both"}
+    _, lb, _ = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), **both)
+    assert (lb == CLASS_INDEX["car"]).sum() >= 200 > (labels == CLASS_INDEX["car"]).sum()
+    with pytest.raises(ValueError, match="ray_sides"):
+        sample_training_points(sem, mask, 10, **{**both, "ray_sides": "car"})
+    with pytest.raises(ValueError, match="cam2ego"):
+        sample_training_points(sem, mask, 10, ray=0.1)
+    with pytest.raises(ValueError, match="ray"):
+        sample_training_points(sem, mask, 10, edge=0.5, ray=0.6, cam2ego=rig)
+
+
 def test_near_training_points_oversample_the_ego_surroundings():
     """A fraction of the points from within near_radius of the ego: in an 80 m scene the 8 m
     disc is about 3 % of the visible voxels; with near=0.4 it holds at least 40 % of the draw,

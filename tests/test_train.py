@@ -135,12 +135,14 @@ def test_eval_reports_miou_baselines_and_json(world, tmp_path):
     out = tmp_path / "run"
     r = _osp(
         "train", "--data", str(world), "--out", str(out), "--steps", "3", "--points", "500", "--no-progress",
-        "--near", "0.25", "--edge", "0.1", "--edge-width", "2", "--edge-sides", "both", *SMALL,
+        "--near", "0.25", "--edge", "0.1", "--edge-width", "2", "--edge-sides", "both",
+        "--ray", "0.1", "--ray-sides", "both", *SMALL,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     meta = read_checkpoint(out / "final.pt")["meta"]
     assert (meta["near"], meta["near_radius"], meta["balance"]) == (0.25, 10.0, 0.0)
     assert (meta["edge"], meta["edge_width"], meta["edge_sides"]) == (0.1, 2, "both")
+    assert (meta["ray"], meta["ray_sides"]) == (0.1, "both")
     js = tmp_path / "eval.json"
     r = _osp(
         "eval",

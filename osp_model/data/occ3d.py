@@ -109,6 +109,8 @@ class Occ3DDataset(Dataset):
         edge: float = 0.0,
         edge_width: int = 3,
         edge_sides: str = "free",
+        ray: float = 0.0,
+        ray_sides: str = "free",
     ):
         self.root = Path(root)
         info = Path(info_file)
@@ -135,6 +137,8 @@ class Occ3DDataset(Dataset):
         self.near, self.near_radius = near, near_radius  # fraction drawn within near_radius m of the ego
         self.edge, self.edge_width = edge, edge_width  # fraction drawn in the free space beside objects
         self.edge_sides = edge_sides  # "both": half of it on the objects' side of that boundary
+        self.ray = ray  # fraction drawn on the camera rays to objects (mostly the free space before them)
+        self.ray_sides = ray_sides  # "both": half of it the object voxels those rays end at
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -281,6 +285,9 @@ class Occ3DDataset(Dataset):
                 edge=self.edge,
                 edge_width=self.edge_width,
                 edge_sides=self.edge_sides,
+                ray=self.ray,
+                cam2ego=np.stack(exts),
+                ray_sides=self.ray_sides,
                 pad=self.config.pad_invisible,
             )
             item["points"] = torch.from_numpy(np.asarray(pts, np.float32))
