@@ -144,7 +144,8 @@ def sample_training_points(
     rng = np.random.default_rng() if rng is None else rng
     if semantics.shape != mask_camera.shape:
         raise ValueError(f"semantics {semantics.shape} and mask_camera {mask_camera.shape} differ")
-    _check_draw(balance, near, near_radius, edge, edge_width, edge_sides, pad, ray, cam2ego is not None, ray_sides)
+    has_rig = cam2ego is not None and len(cam2ego) > 0
+    _check_draw(balance, near, near_radius, edge, edge_width, edge_sides, pad, ray, has_rig, ray_sides)
     flat_sem = semantics.reshape(-1)
     vis = np.flatnonzero(mask_camera.reshape(-1).astype(bool))
     if len(vis) >= num_points:
@@ -155,7 +156,7 @@ def sample_training_points(
         )
         n_ray = int(round(ray * num_points))
         rays = _on_rays(semantics, mask_camera, n_ray, cam2ego, scene_range, voxel_size, rng, ray_sides)
-        special = np.concatenate([balanced, close, beside, rays])
+        special = np.concatenate([balanced, close, beside, rays])[:num_points]  # each rounded: may pass K by one
         uniform = rng.choice(vis, size=num_points - len(special), replace=False)
         chosen = np.concatenate([special, uniform])
         valid = np.ones(num_points, dtype=bool)
@@ -204,9 +205,12 @@ def _check_draw(
     if edge_sides not in ("free", "both"):
         raise ValueError(f"edge_sides must be 'free' or 'both', got {edge_sides!r}")
     if not 0.0 <= ray <= 1.0 or balance + near + edge + ray > 1.0:
-        raise ValueError(f"ray must be in [0, 1 - balance - near - edge], got ray {ray}")
+        raise ValueError(
+            f"ray must be in [0, 1 - balance - near - edge], got ray {ray} with balance {balance}, near {near}, "
+            f"edge {edge}"
+        )
     if ray > 0 and not has_rig:
-        raise ValueError("ray > 0 needs the rig (cam2ego) to draw the camera rays from")
+        raise ValueError("ray > 0 needs the rig (cam2ego, one or more cameras) to draw the camera rays from")
     if ray_sides not in ("free", "both"):
         raise ValueError(f"ray_sides must be 'free' or 'both', got {ray_sides!r}")
     if pad not in ("ignore", "official"):
@@ -301,23 +305,26 @@ def _on_rays(
     object voxels (any class but free and the ground's), a uniform fraction of the way along;
     sides="both": half of the segments, each with the object voxel it ends at.
 
-    Each object voxel is paired with the camera that looks most straight at it (its optical
-    axis, cam2ego's third column), so the segment is a ray that camera sees the object along:
-    every point on it projects onto the object's pixels there, and only the 3D position says
-    it is in front of the object (free) or on it. Points outside the grid or the camera mask
-    are dropped (fewer points; the rest goes to the uniform draw); repeats are kept once."""
+    Object voxels are drawn with replacement, and each is paired with the camera whose optical
+    axis (cam2ego's third column) points most straight at it, so the segment is a ray that
+    camera sees the object along: every point on it projects onto the object's pixels there,
+    and only the 3D position says it is in front of the object (free) or on it. A voxel no
+    camera faces (every axis at 90 degrees or more from it) is skipped, and points outside the
+    grid or the camera mask are dropped (fewer points; the rest goes to the uniform draw); ray
+    points that repeat are kept once, the end voxels of sides="both" as drawn."""
     if count <= 0:
         return np.zeros(0, np.int64)
     obj = np.flatnonzero(((semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES) & mask_camera).reshape(-1))
     if len(obj) == 0:
         return np.zeros(0, np.int64)
-    targets = rng.choice(obj, size=count if sides == "free" else count - count // 2)
+    targets = rng.choice(obj, size=count if sides == "free" else count - count // 2, replace=True)
     ends = _index_to_centre(targets, semantics.shape, scene_range, voxel_size)
     cams = np.asarray(cam2ego, np.float64).reshape(-1, 4, 4)
     origins, axes = cams[:, :3, 3], cams[:, :3, 2]
     to = ends[:, None, :] - origins[None]  # (count, N, 3)
     facing = np.einsum("knc,nc->kn", to, axes) / np.maximum(np.linalg.norm(to, axis=-1), 1e-9)
-    start = origins[np.argmax(facing, axis=1)]
+    faced = facing.max(axis=1) > 0
+    targets, ends, start = targets[faced], ends[faced], origins[np.argmax(facing, axis=1)][faced]
     pts = start + rng.uniform(0.0, 1.0, size=(len(ends), 1)) * (ends - start)
     ijk = np.floor((pts - np.asarray(scene_range[:3], np.float64)) / voxel_size).astype(np.int64)
     inside = np.all((ijk >= 0) & (ijk < np.asarray(semantics.shape)), axis=1)

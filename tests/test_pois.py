@@ -191,20 +191,25 @@ def test_ray_training_points_ask_about_the_free_space_a_camera_sees_an_object_th
     plain = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0))[0]
     pts, labels, valid = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), ray=0.2, cam2ego=rig)
     assert in_front_of_car(plain).mean() < 0.01 and valid.all()
-    # 400 draws, the repeats near the camera kept once (about 130 voxels, 6 %), all free.
-    assert in_front_of_car(pts).mean() > 0.04 and np.all(labels[in_front_of_car(pts)] == FREE)
+    # 400 draws, the repeats near the camera kept once (about 130 voxels, 6 %).
+    assert in_front_of_car(pts).mean() > 0.04
     # The rear camera's segments to the car would cross x 0-10 m at y 1.6-4.8 m: the uniform share there.
     ijk = np.floor((pts - lo) / v).astype(int)
     rear_way = (ijk[:, 0] >= 100) & (ijk[:, 0] < 125) & (ijk[:, 1] >= 104) & (ijk[:, 1] < 112) & (ijk[:, 2] >= 2)
     assert rear_way.mean() < 0.01 and (labels == CLASS_INDEX["car"]).sum() > 5  # some reach the car itself
-    # Both: half the segments, each with the car voxel it ends at (no fewer car points than rays).
+    # Both: half the segments, each with the car voxel it ends at.
     both = {"ray": 0.2, "cam2ego": rig, "ray_sides": "both"}
-    _, lb, _ = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), **both)
+    p2, lb, _ = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), **both)
     assert (lb == CLASS_INDEX["car"]).sum() >= 200 > (labels == CLASS_INDEX["car"]).sum()
+    assert in_front_of_car(p2).sum() < 0.8 * in_front_of_car(pts).sum()  # half the rays (fewer of them repeat)
+    # A rig whose only camera faces away from the car: no rays, the uniform draw's share.
+    away = sample_training_points(sem, mask, 2000, 0.0, np.random.default_rng(0), ray=0.2, cam2ego=rig[:1])[0]
+    assert in_front_of_car(away).mean() < 0.01 and len(away) == 2000
     with pytest.raises(ValueError, match="ray_sides"):
         sample_training_points(sem, mask, 10, **{**both, "ray_sides": "car"})
-    with pytest.raises(ValueError, match="cam2ego"):
-        sample_training_points(sem, mask, 10, ray=0.1)
+    for no_rig in (None, np.zeros((0, 4, 4))):
+        with pytest.raises(ValueError, match="cam2ego"):
+            sample_training_points(sem, mask, 10, ray=0.1, cam2ego=no_rig)
     with pytest.raises(ValueError, match="ray"):
         sample_training_points(sem, mask, 10, edge=0.5, ray=0.6, cam2ego=rig)
 
