@@ -267,6 +267,11 @@ def _grow_xy(mask: np.ndarray, width: int) -> np.ndarray:
     return out
 
 
+def _objects(semantics: np.ndarray) -> np.ndarray:
+    """Voxels of an object class (any but free and the ground's), as the edge and ray draws see them."""
+    return ~np.isin(semantics, (FREE, *GROUND_CLASSES))
+
+
 def _beside_objects(
     semantics: np.ndarray, mask_camera: np.ndarray, count: int, width: int, rng: np.random.Generator,
     sides: str = "free",
@@ -278,7 +283,7 @@ def _beside_objects(
     toward free."""
     if count <= 0:
         return np.zeros(0, np.int64)
-    obj = (semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES)
+    obj = _objects(semantics)
     seen = mask_camera.astype(bool)
     free_side = _grow_xy(obj, width) & (semantics == FREE) & seen
     cand = np.flatnonzero(free_side.reshape(-1))
@@ -314,7 +319,7 @@ def _on_rays(
     points that repeat are kept once, the end voxels of sides="both" as drawn."""
     if count <= 0:
         return np.zeros(0, np.int64)
-    obj = np.flatnonzero(((semantics != FREE) & ~np.isin(semantics, GROUND_CLASSES) & mask_camera).reshape(-1))
+    obj = np.flatnonzero((_objects(semantics) & mask_camera).reshape(-1))
     if len(obj) == 0:
         return np.zeros(0, np.int64)
     targets = rng.choice(obj, size=count if sides == "free" else count - count // 2, replace=True)

@@ -250,10 +250,11 @@ class Occ3DDataset(Dataset):
         # The one resize/normalise path of the project, shared with the node and replay.
         images, intrinsics = prepare_images(rgb, ks, self.config)
         gt = self._load_gt(index)
+        cam2ego = np.stack(exts)
         item: dict[str, Any] = {
             "images": images,
             "intrinsics": intrinsics,
-            "cam2ego": torch.from_numpy(np.stack(exts).astype(np.float32)),
+            "cam2ego": torch.from_numpy(cam2ego.astype(np.float32)),
             "semantics": torch.from_numpy(gt["semantics"].astype(np.int64)),
             "mask_camera": torch.from_numpy(gt["mask_camera"]),
             "mask_lidar": torch.from_numpy(gt["mask_lidar"]),
@@ -286,7 +287,7 @@ class Occ3DDataset(Dataset):
                 edge_width=self.edge_width,
                 edge_sides=self.edge_sides,
                 ray=self.ray,
-                cam2ego=np.stack(exts),
+                cam2ego=cam2ego,
                 ray_sides=self.ray_sides,
                 pad=self.config.pad_invisible,
             )
